@@ -1,0 +1,119 @@
+//! `denoiser/1` checkpoints (SPEC §6): one safetensors file holding the config
+//! as JSON in `__metadata__` and every tensor by name. Loading is strict: a
+//! missing or extra tensor, a wrong shape or dtype, a non-finite value or a
+//! bad config is refused with a line that names it.
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::model::{Denoiser, Layout, Stats};
+use crate::tensors::{self, Data, Out, TensorFile};
+use crate::{bail, ensure};
+use safetensors::tensor::Dtype;
+use std::collections::HashMap;
+use std::path::Path;
+
+pub const FORMAT_KEY: &str = "forcing.format";
+pub const CONFIG_KEY: &str = "forcing.config";
+pub const DENOISER_FORMAT: &str = "denoiser/1";
+
+pub fn load(path: &Path) -> Result<Denoiser> {
+    let file = TensorFile::read(path)?;
+    from_file(file)
+}
+
+pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Denoiser> {
+    from_file(TensorFile::parse(bytes, name)?)
+}
+
+fn from_file(mut file: TensorFile) -> Result<Denoiser> {
+    let path = file.path.clone();
+    let format = file.metadata.get(FORMAT_KEY).cloned();
+    match format.as_deref() {
+        Some(DENOISER_FORMAT) => {}
+        Some(other) => bail!("{path}: format '{other}' is not supported (expected {DENOISER_FORMAT})"),
+        None => bail!("{path}: no '{FORMAT_KEY}' in the metadata; not a forcing checkpoint"),
+    }
+    let Some(cfg_text) = file.metadata.get(CONFIG_KEY).cloned() else {
+        bail!("{path}: no '{CONFIG_KEY}' in the metadata");
+    };
+    let config = Config::from_json(&cfg_text).map_err(|e| Error::Msg(format!("{path}: {e}")))?;
+    let layout = Layout::denoiser(&config);
+    let mut params = vec![0.0f32; layout.len];
+    for slot in &layout.tensors {
+        let v = take_float(&mut file, &slot.name, &slot.shape)?;
+        params[slot.range()].copy_from_slice(&v);
+    }
+    let mut stats = Stats {
+        mean: Vec::with_capacity(config.feature_dim()),
+        std: Vec::with_capacity(config.feature_dim()),
+    };
+    for m in &config.modalities {
+        let mean = take_float(&mut file, &format!("stats.{}.mean", m.name), &[m.dim])?;
+        let std_name = format!("stats.{}.std", m.name);
+        let std = take_float(&mut file, &std_name, &[m.dim])?;
+        if let Some(i) = std.iter().position(|&s| s <= 0.0) {
+            bail!("{path}: tensor '{std_name}' has a non-positive value at index {i}");
+        }
+        stats.mean.extend(mean);
+        stats.std.extend(std);
+    }
+    if let Some(extra) = file.remaining().first() {
+        bail!("{path}: unexpected tensor '{extra}' for this config");
+    }
+    Denoiser::from_parts(config, params, stats)
+}
+
+/// A float tensor of an exact shape; F32, F16 and BF16 are accepted.
+fn take_float(file: &mut TensorFile, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+    let path = file.path.clone();
+    let Some(t) = file.tensors.remove(name) else {
+        bail!("{path}: missing tensor '{name}'");
+    };
+    ensure!(
+        matches!(t.stored, Dtype::F32 | Dtype::F16 | Dtype::BF16),
+        "{path}: tensor '{name}' has dtype {:?}, expected F32 (or F16/BF16)",
+        t.stored
+    );
+    ensure!(
+        t.shape == shape,
+        "{path}: tensor '{name}' has shape {:?}, expected {shape:?}",
+        t.shape
+    );
+    let Data::F32(v) = t.data else { unreachable!("float dtypes decode to f32") };
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        bail!("{path}: tensor '{name}' has a non-finite value at index {i}");
+    }
+    Ok(v)
+}
+
+/// The tensors of a model under `prefix`, stats included, in file order.
+pub fn tensors_of<'a>(model: &'a Denoiser, prefix: &str) -> Vec<(String, Vec<usize>, Out<'a>)> {
+    let mut out: Vec<(String, Vec<usize>, Out<'a>)> = model
+        .layout
+        .tensors
+        .iter()
+        .map(|s| (format!("{prefix}{}", s.name), s.shape.clone(), Out::F32(model.tensor(s))))
+        .collect();
+    for (m, span) in model.config.modalities.iter().zip(model.config.spans()) {
+        let dim = vec![m.dim];
+        out.push((format!("{prefix}stats.{}.mean", m.name), dim.clone(), Out::F32(&model.stats.mean[span.clone()])));
+        out.push((format!("{prefix}stats.{}.std", m.name), dim, Out::F32(&model.stats.std[span])));
+    }
+    out
+}
+
+pub fn metadata(format: &str, config: &Config) -> HashMap<String, String> {
+    HashMap::from([
+        (FORMAT_KEY.to_string(), format.to_string()),
+        (CONFIG_KEY.to_string(), config.to_json()),
+    ])
+}
+
+pub fn to_bytes(model: &Denoiser) -> Result<Vec<u8>> {
+    tensors::to_bytes(&tensors_of(model, ""), Some(metadata(DENOISER_FORMAT, &model.config)))
+}
+
+/// Saves atomically (temporary file, then rename).
+pub fn save(model: &Denoiser, path: &Path) -> Result<()> {
+    tensors::write_atomic(path, &to_bytes(model)?)
+}

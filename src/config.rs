@@ -1,0 +1,173 @@
+//! The model config (SPEC §1, §3, §6): modalities in order, transformer sizes,
+//! the number of noise levels and the prediction type. It travels as JSON in a
+//! checkpoint's `forcing.config`; unknown keys are kept and written back.
+
+use crate::error::Result;
+use crate::{bail, ensure};
+use serde::{Deserialize, Serialize};
+use std::ops::Range;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// Sensed at run time.
+    Observation,
+    /// Only in training data.
+    Privileged,
+    /// Commanded.
+    Action,
+    /// Task signal.
+    Reward,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Prediction {
+    /// The network predicts the noise ε (the MDF paper's choice).
+    #[default]
+    Epsilon,
+    /// The network predicts v = sqrt(a)·ε − sqrt(1−a)·x0.
+    VPrediction,
+    /// The network predicts x0.
+    Sample,
+}
+
+impl Prediction {
+    pub fn name(self) -> &'static str {
+        match self {
+            Prediction::Epsilon => "epsilon",
+            Prediction::VPrediction => "v_prediction",
+            Prediction::Sample => "sample",
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Modality {
+    pub name: String,
+    pub dim: usize,
+    pub role: Role,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    pub modalities: Vec<Modality>,
+    pub d_model: usize,
+    pub n_layers: usize,
+    pub n_heads: usize,
+    pub mlp_ratio: f64,
+    pub level_embed_dim: usize,
+    pub max_len: usize,
+    /// K: the number of noise levels above clean.
+    #[serde(default = "default_levels")]
+    pub levels: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prediction: Option<Prediction>,
+    /// Keys this version does not know are kept, ignored and saved again.
+    #[serde(flatten)]
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+fn default_levels() -> usize {
+    1000
+}
+
+impl Config {
+    /// Parses and validates a config from JSON text.
+    pub fn from_json(text: &str) -> Result<Config> {
+        let cfg: Config = match serde_json::from_str(text) {
+            Ok(c) => c,
+            Err(e) => bail!("bad config: {e}"),
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("config serialises")
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        ensure!(!self.modalities.is_empty(), "bad config: no modalities");
+        for (i, m) in self.modalities.iter().enumerate() {
+            ensure!(!m.name.is_empty(), "bad config: modality {i} has an empty name");
+            ensure!(m.dim > 0, "bad config: modality '{}' has dim 0", m.name);
+            ensure!(
+                !self.modalities[..i].iter().any(|o| o.name == m.name),
+                "bad config: modality '{}' appears twice",
+                m.name
+            );
+        }
+        ensure!(self.d_model > 0, "bad config: d_model must be positive");
+        ensure!(self.n_layers > 0, "bad config: n_layers must be positive");
+        ensure!(self.n_heads > 0, "bad config: n_heads must be positive");
+        ensure!(
+            self.d_model % self.n_heads == 0,
+            "bad config: d_model {} is not divisible by n_heads {}",
+            self.d_model,
+            self.n_heads
+        );
+        let hidden = self.mlp_ratio * self.d_model as f64;
+        ensure!(
+            self.mlp_ratio > 0.0 && hidden.fract() == 0.0,
+            "bad config: mlp_ratio {} times d_model {} is not a positive whole number",
+            self.mlp_ratio,
+            self.d_model
+        );
+        ensure!(
+            self.level_embed_dim > 0 && self.level_embed_dim % 2 == 0,
+            "bad config: level_embed_dim must be even and positive, got {}",
+            self.level_embed_dim
+        );
+        ensure!(self.max_len > 0, "bad config: max_len must be positive");
+        ensure!(self.levels >= 2, "bad config: levels (K) must be at least 2");
+        Ok(())
+    }
+
+    pub fn prediction(&self) -> Prediction {
+        self.prediction.unwrap_or_default()
+    }
+
+    /// M, the number of modalities.
+    pub fn n_modalities(&self) -> usize {
+        self.modalities.len()
+    }
+
+    /// D = Σ d_m, features per timestep.
+    pub fn feature_dim(&self) -> usize {
+        self.modalities.iter().map(|m| m.dim).sum()
+    }
+
+    /// D_in = Σ (d_m + E), the fused token width.
+    pub fn token_dim(&self) -> usize {
+        self.feature_dim() + self.n_modalities() * self.level_embed_dim
+    }
+
+    pub fn d_head(&self) -> usize {
+        self.d_model / self.n_heads
+    }
+
+    pub fn mlp_hidden(&self) -> usize {
+        (self.mlp_ratio * self.d_model as f64) as usize
+    }
+
+    /// Feature range `offset_m .. offset_m + d_m` of modality `m`.
+    pub fn span(&self, m: usize) -> Range<usize> {
+        let start: usize = self.modalities[..m].iter().map(|m| m.dim).sum();
+        start..start + self.modalities[m].dim
+    }
+
+    pub fn spans(&self) -> Vec<Range<usize>> {
+        (0..self.n_modalities()).map(|m| self.span(m)).collect()
+    }
+
+    pub fn modality_index(&self, name: &str) -> Result<usize> {
+        match self.modalities.iter().position(|m| m.name == name) {
+            Some(i) => Ok(i),
+            None => {
+                let names: Vec<&str> = self.modalities.iter().map(|m| m.name.as_str()).collect();
+                bail!("unknown modality '{name}' (the model has {})", names.join(", "))
+            }
+        }
+    }
+}

@@ -1,0 +1,151 @@
+//! The CPU backend: the reference for correctness and the fallback on
+//! machines without a GPU. Matmuls go through faer; element-wise kernels are
+//! multiversioned for AVX-512 / AVX2.
+
+pub mod ops;
+pub mod simd;
+
+use crate::backend::Forward;
+use crate::ensure;
+use crate::error::Result;
+use crate::model::Denoiser;
+
+/// Activations of one batch shape, allocated once and reused by every call
+/// with that shape (a 200-step sampling loop allocates nothing per step).
+struct Workspace {
+    batch: usize,
+    steps: usize,
+    u: Vec<f32>,
+    h: Vec<f32>,
+    hn: Vec<f32>,
+    qkv: Vec<f32>,
+    att: Vec<f32>,
+    mlp: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+impl Workspace {
+    fn new(model: &Denoiser, batch: usize, steps: usize) -> Workspace {
+        let c = &model.config;
+        let rows = batch * steps;
+        let d = c.d_model;
+        Workspace {
+            batch,
+            steps,
+            u: vec![0.0; rows * c.token_dim()],
+            h: vec![0.0; rows * d],
+            hn: vec![0.0; rows * d],
+            qkv: vec![0.0; rows * 3 * d],
+            att: vec![0.0; rows * d],
+            mlp: vec![0.0; rows * c.mlp_hidden().max(d)],
+            scores: vec![0.0; batch * steps * steps],
+        }
+    }
+}
+
+/// A loaded model ready to run on the CPU.
+pub struct CpuDenoiser {
+    model: Denoiser,
+    /// `[K+1, E]` level embeddings, so token assembly is a copy.
+    embedding: Vec<f32>,
+    ws: Option<Workspace>,
+}
+
+impl CpuDenoiser {
+    pub fn new(model: Denoiser) -> CpuDenoiser {
+        let embedding = ops::level_embedding_table(model.config.levels, model.config.level_embed_dim);
+        CpuDenoiser {
+            model,
+            embedding,
+            ws: None,
+        }
+    }
+
+    pub fn into_model(self) -> Denoiser {
+        self.model
+    }
+
+    /// `u_t = concat_m [x_{t,m}, emb(L_{t,m})]` for every row.
+    fn assemble(&self, x: &[f32], levels: &[u32], u: &mut [f32]) {
+        let c = &self.model.config;
+        let (dx, m_count, e) = (c.feature_dim(), c.n_modalities(), c.level_embed_dim);
+        let spans = c.spans();
+        let din = c.token_dim();
+        for ((xr, lr), ur) in x.chunks_exact(dx).zip(levels.chunks_exact(m_count)).zip(u.chunks_exact_mut(din)) {
+            let mut at = 0;
+            for (span, &lvl) in spans.iter().zip(lr) {
+                let n = span.len();
+                ur[at..at + n].copy_from_slice(&xr[span.clone()]);
+                at += n;
+                let k = lvl as usize;
+                ur[at..at + e].copy_from_slice(&self.embedding[k * e..(k + 1) * e]);
+                at += e;
+            }
+        }
+    }
+}
+
+impl Forward for CpuDenoiser {
+    fn model(&self) -> &Denoiser {
+        &self.model
+    }
+
+    fn forward(&mut self, x: &[f32], levels: &[u32], batch: usize, steps: usize, out: &mut [f32]) -> Result<()> {
+        let c = &self.model.config;
+        let (dx, m_count) = (c.feature_dim(), c.n_modalities());
+        ensure!(steps >= 1 && steps <= c.max_len, "window of {steps} steps: the model takes 1 to {}", c.max_len);
+        ensure!(x.len() == batch * steps * dx, "x has {} values, expected B·T·D = {}", x.len(), batch * steps * dx);
+        ensure!(levels.len() == batch * steps * m_count, "levels has {} values, expected B·T·M = {}", levels.len(), batch * steps * m_count);
+        ensure!(out.len() == batch * steps * dx, "output has {} values, expected {}", out.len(), batch * steps * dx);
+        if let Some(&bad) = levels.iter().find(|&&l| l as usize > c.levels) {
+            crate::bail!("level {bad} is outside 0..={}", c.levels);
+        }
+        let mut ws = match self.ws.take() {
+            Some(ws) if ws.batch == batch && ws.steps == steps => ws,
+            _ => Workspace::new(&self.model, batch, steps),
+        };
+        self.assemble(x, levels, &mut ws.u);
+        self.run(&mut ws, out);
+        self.ws = Some(ws);
+        Ok(())
+    }
+}
+
+impl CpuDenoiser {
+    /// SPEC §3 steps 3–5 on assembled tokens.
+    fn run(&self, ws: &mut Workspace, out: &mut [f32]) {
+        let m = &self.model;
+        let (p, l, c) = (&m.params[..], &m.layout, &m.config);
+        let (rows, d, steps) = (ws.batch * ws.steps, c.d_model, ws.steps);
+        let hidden = c.mlp_hidden();
+        let mlp = &mut ws.mlp[..rows * hidden.max(d)];
+
+        // Embed: h_t = fc2(gelu(fc1(u_t))) + pos[t].
+        let e1 = &mut mlp[..rows * d];
+        ops::linear(p, l.embed_fc1, &ws.u, e1, rows, false);
+        ops::gelu(e1);
+        ops::linear(p, l.embed_fc2, e1, &mut ws.h, rows, false);
+        let pos = &p[l.pos..l.pos + steps * d];
+        for seq in ws.h.chunks_exact_mut(steps * d) {
+            simd::add_assign(seq, pos);
+        }
+
+        for blk in &l.blocks {
+            // h = h + proj(attn(norm1(h)))
+            ops::layer_norm(p, blk.norm1, &ws.h, &mut ws.hn);
+            ops::linear(p, blk.qkv, &ws.hn, &mut ws.qkv, rows, false);
+            ops::attention(&ws.qkv, &mut ws.att, ws.batch, steps, d, c.n_heads, &mut ws.scores);
+            ops::linear(p, blk.proj, &ws.att, &mut ws.h, rows, true);
+            // h = h + fc2(gelu(fc1(norm2(h))))
+            ops::layer_norm(p, blk.norm2, &ws.h, &mut ws.hn);
+            let m1 = &mut mlp[..rows * hidden];
+            ops::linear(p, blk.fc1, &ws.hn, m1, rows, false);
+            ops::gelu(m1);
+            ops::linear(p, blk.fc2, m1, &mut ws.h, rows, true);
+        }
+
+        // Head: o_t = out(norm(h_t)).
+        ops::layer_norm(p, l.head_norm, &ws.h, &mut ws.hn);
+        ops::linear(p, l.head_out, &ws.hn, out, rows, false);
+    }
+}

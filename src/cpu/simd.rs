@@ -1,0 +1,161 @@
+//! Element-wise kernels (exp, tanh-GELU, LayerNorm, softmax) written as plain
+//! loops and compiled three times: for AVX-512, for AVX2+FMA and for the
+//! baseline. The widest the CPU supports is picked once at run time, so the
+//! binary stays portable while this Xeon runs 16-lane code.
+
+use std::sync::OnceLock;
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+    Scalar,
+}
+
+pub fn isa() -> Isa {
+    static ISA: OnceLock<Isa> = OnceLock::new();
+    *ISA.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+                && std::arch::is_x86_feature_detected!("avx512dq")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Isa::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Scalar
+    })
+}
+
+/// Defines `pub fn $name(..)` that runs `$body` compiled for the best ISA.
+macro_rules! multiversion {
+    ($(#[$m:meta])* pub fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        pub fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn inner($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,fma,avx2")]
+                unsafe fn v4($($arg: $ty),*) { inner($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn v3($($arg: $ty),*) { inner($($arg),*) }
+                match isa() {
+                    // SAFETY: `isa()` checked that the CPU has these features.
+                    Isa::Avx512 => return unsafe { v4($($arg),*) },
+                    Isa::Avx2 => return unsafe { v3($($arg),*) },
+                    Isa::Scalar => {}
+                }
+            }
+            inner($($arg),*)
+        }
+    };
+}
+
+/// e^x in f32 within about 2 ulp, branch-free so loops over it vectorise:
+/// x = n·ln2 + r with |r| ≤ ln2/2, e^r by its degree-7 Taylor polynomial,
+/// 2^n by building the exponent bits. Inputs are clamped to the finite range.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + 0.5).floor();
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0 / 5040.0;
+    let p = p * r + 1.0 / 720.0;
+    let p = p * r + 1.0 / 120.0;
+    let p = p * r + 1.0 / 24.0;
+    let p = p * r + 1.0 / 6.0;
+    let p = p * r + 0.5;
+    let p = p * r + 1.0;
+    let p = p * r + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+/// tanh-GELU, `0.5·x·(1 + tanh(u))` with `u = sqrt(2/π)(x + 0.044715x³)`,
+/// computed as `x / (1 + e^(−2u))`, the same function without a tanh call.
+#[inline(always)]
+pub fn gelu_scalar(x: f32) -> f32 {
+    const C: f32 = 0.797_884_6; // sqrt(2/π)
+    let u = C * (x + 0.044_715 * x * x * x);
+    x / (1.0 + exp(-2.0 * u))
+}
+
+multiversion! {
+    /// In-place tanh-GELU.
+    pub fn gelu(x: &mut [f32]) {
+        for v in x.iter_mut() {
+            *v = gelu_scalar(*v);
+        }
+    }
+}
+
+multiversion! {
+    /// LayerNorm over rows of width `w.len()` (eps 1e-5, biased variance,
+    /// two passes so large means do not cancel).
+    pub fn layer_norm(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
+        let d = w.len();
+        for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+            let mean = xr.iter().sum::<f32>() / d as f32;
+            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let inv = 1.0 / (var + 1e-5).sqrt();
+            for (((o, &v), &g), &bb) in yr.iter_mut().zip(xr).zip(w).zip(b) {
+                *o = (v - mean) * inv * g + bb;
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// Softmax of one row in place.
+    pub fn softmax(x: &mut [f32]) {
+        let max = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        let mut sum = 0.0;
+        for v in x.iter_mut() {
+            *v = exp(*v - max);
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        for v in x.iter_mut() {
+            *v *= inv;
+        }
+    }
+}
+
+multiversion! {
+    /// `y[i] += x[i]`.
+    pub fn add_assign(y: &mut [f32], x: &[f32]) {
+        for (a, b) in y.iter_mut().zip(x) {
+            *a += b;
+        }
+    }
+}
+
+multiversion! {
+    /// Fills each row of `y` (width `b.len()`) with `b`.
+    pub fn fill_rows(y: &mut [f32], b: &[f32]) {
+        for row in y.chunks_exact_mut(b.len()) {
+            row.copy_from_slice(b);
+        }
+    }
+}
+
+multiversion! {
+    /// Adds `b` to each row of `y` (width `b.len()`).
+    pub fn add_rows(y: &mut [f32], b: &[f32]) {
+        for row in y.chunks_exact_mut(b.len()) {
+            for (a, c) in row.iter_mut().zip(b) {
+                *a += c;
+            }
+        }
+    }
+}

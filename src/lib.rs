@@ -1,0 +1,24 @@
+//! forcing: Multimodal Diffusion Forcing (MDF) for robot trajectories.
+//!
+//! One latent diffusion transformer over T×M trajectory windows, with an
+//! independent noise level per (timestep, modality). The noise-level matrix
+//! turns it into a policy, a world-action model, a dynamics or
+//! inverse-dynamics model, a state estimator or an anomaly detector.
+//! `../shared/SPEC.md` (mirrored in `docs/`) is the contract.
+
+pub mod error;
+
+pub mod anomaly;
+pub mod backend;
+pub mod checkpoint;
+pub mod config;
+pub mod cpu;
+pub mod level;
+pub mod model;
+pub mod prediction;
+pub mod rng;
+pub mod sampler;
+pub mod schedule;
+pub mod tensors;
+
+pub use error::{Error, Result};

@@ -1,0 +1,126 @@
+//! DDIM over the blocks of the noise-level matrix (SPEC §4). Targets start as
+//! ε at level K and move down the trailing levels together; conditions are
+//! fed unchanged at their own level; discards stay the noise drawn once, at K.
+
+use crate::backend::Forward;
+use crate::config::Prediction;
+use crate::ensure;
+use crate::error::Result;
+use crate::level::{Block, Blocks};
+use crate::prediction::{eps_hat, x0_hat, LevelCoeffs};
+use crate::rng::Rng;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct SampleOptions {
+    /// S, the number of DDIM steps.
+    pub steps: usize,
+    /// η: 0 is deterministic DDIM, 1 is DDPM-like.
+    pub eta: f32,
+    /// Clamp x̂0 to [−c, c]; `None` is off.
+    pub clip: Option<f32>,
+    /// Seeds the noise that is not given and the per-step z when η > 0.
+    pub seed: u64,
+}
+
+impl SampleOptions {
+    /// The SPEC §4 defaults for a prediction type: clipping at 5 for
+    /// `epsilon` (the first step from level K divides by sqrt(ᾱ(K))), off
+    /// for `v_prediction` and `sample`.
+    pub fn defaults(prediction: Prediction, steps: usize) -> SampleOptions {
+        SampleOptions {
+            steps,
+            eta: 0.0,
+            clip: default_clip(prediction),
+            seed: 0,
+        }
+    }
+}
+
+pub fn default_clip(prediction: Prediction) -> Option<f32> {
+    match prediction {
+        Prediction::Epsilon => Some(5.0),
+        Prediction::VPrediction | Prediction::Sample => None,
+    }
+}
+
+/// Samples the target entries of `x [B, T, D]` given the blocks. `noise`
+/// (`[B, T, D]`) is the ε of target and discard entries; when absent it is
+/// drawn from the seed (one normal per value, in row-major order). With
+/// η > 0 each step then draws a fresh `[B, T, D]` z from the same stream.
+pub fn sample(f: &mut dyn Forward, x: &[f32], blocks: &Blocks, noise: Option<&[f32]>, opts: &SampleOptions) -> Result<Vec<f32>> {
+    let cfg = f.model().config.clone();
+    let schedule = f.model().schedule.clone();
+    let (batch, steps) = (blocks.batch, blocks.steps);
+    let dx = cfg.feature_dim();
+    let m_count = cfg.n_modalities();
+    let k = cfg.levels as u32;
+    ensure!(blocks.modalities == m_count, "blocks have {} modalities, the model has {m_count}", blocks.modalities);
+    ensure!(x.len() == batch * steps * dx, "x has {} values, expected B·T·D = {}", x.len(), batch * steps * dx);
+    ensure!(opts.eta >= 0.0 && opts.eta.is_finite(), "eta must be a finite number ≥ 0, got {}", opts.eta);
+    if let Some(c) = opts.clip {
+        ensure!(c > 0.0 && c.is_finite(), "clip must be a positive number, got {c}");
+    }
+    let trail = schedule.trailing_steps(opts.steps)?;
+    let mut rng = Rng::new(opts.seed);
+    let drawn;
+    let noise = match noise {
+        Some(n) => {
+            ensure!(n.len() == x.len(), "noise has {} values, expected {}", n.len(), x.len());
+            n
+        }
+        None => {
+            drawn = rng.normals(x.len());
+            &drawn[..]
+        }
+    };
+    let spans = cfg.spans();
+    let entries = |kind: Block| -> Vec<std::ops::Range<usize>> {
+        let mut out = Vec::new();
+        for bt in 0..batch * steps {
+            for (m, span) in spans.iter().enumerate() {
+                if blocks.block[bt * m_count + m] == kind {
+                    out.push(bt * dx + span.start..bt * dx + span.end);
+                }
+            }
+        }
+        out
+    };
+    let targets = entries(Block::Target);
+    let mut cur = x.to_vec();
+    for r in targets.iter().chain(&entries(Block::Discard)) {
+        cur[r.clone()].copy_from_slice(&noise[r.clone()]);
+    }
+    let prediction = cfg.prediction();
+    let mut levels = vec![0u32; batch * steps * m_count];
+    let mut out = vec![0.0f32; x.len()];
+    let mut z = vec![0.0f32; if opts.eta > 0.0 { x.len() } else { 0 }];
+    for w in trail.windows(2) {
+        let (from, to) = (w[0], w[1]);
+        blocks.levels_with_targets_at(from as u32, k, &mut levels);
+        f.forward(&cur, &levels, batch, steps, &mut out)?;
+        let (a, a_next) = (schedule.abar(from), schedule.abar(to));
+        let sigma = opts.eta as f64 * ((1.0 - a_next) / (1.0 - a)).sqrt() * (1.0 - a / a_next).max(0.0).sqrt();
+        let here = LevelCoeffs::new(schedule.abar[from]);
+        let c_x0 = a_next.sqrt() as f32;
+        let c_eps = (1.0 - a_next - sigma * sigma).max(0.0).sqrt() as f32;
+        let sigma = sigma as f32;
+        if sigma > 0.0 {
+            rng.fill_normal(&mut z);
+        }
+        for r in &targets {
+            for i in r.clone() {
+                let mut x0 = x0_hat(prediction, here, cur[i], out[i]);
+                if let Some(c) = opts.clip {
+                    x0 = x0.clamp(-c, c);
+                }
+                let eps = eps_hat(prediction, here, cur[i], out[i]);
+                let mut next = c_x0 * x0 + c_eps * eps;
+                if sigma > 0.0 {
+                    next += sigma * z[i];
+                }
+                cur[i] = next;
+            }
+        }
+    }
+    Ok(cur)
+}
