@@ -1,8 +1,13 @@
-//! What a backend offers the sampler and the anomaly scorer: one denoiser
-//! forward over a batch of windows. The CPU path implements it with faer.
+//! What a backend offers: one denoiser forward over a batch of windows
+//! (`Forward`), and whole sampling and anomaly calls (`Engine`), which a GPU
+//! backend runs on the device without reading back between steps. The CPU
+//! path takes the generic loops of `sampler` and `anomaly`.
 
+use crate::anomaly::{AnomalyOptions, AnomalyScores};
 use crate::error::Result;
+use crate::level::Blocks;
 use crate::model::Denoiser;
+use crate::sampler::SampleOptions;
 
 pub trait Forward {
     fn model(&self) -> &Denoiser;
@@ -10,4 +15,19 @@ pub trait Forward {
     /// The head output `o [B, T, D]` for inputs `x [B, T, D]` at levels
     /// `[B, T, M]` (SPEC §3).
     fn forward(&mut self, x: &[f32], levels: &[u32], batch: usize, steps: usize, out: &mut [f32]) -> Result<()>;
+}
+
+pub trait Engine: Forward {
+    fn as_forward(&mut self) -> &mut dyn Forward;
+
+    /// A human-readable name of the device ("cpu (faer, AVX-512)", an adapter name).
+    fn device_name(&self) -> String;
+
+    fn sample(&mut self, x: &[f32], blocks: &Blocks, noise: Option<&[f32]>, opts: &SampleOptions) -> Result<Vec<f32>> {
+        crate::sampler::sample(self.as_forward(), x, blocks, noise, opts)
+    }
+
+    fn anomaly(&mut self, x: &[f32], batch: usize, steps: usize, noise: Option<&[f32]>, opts: &AnomalyOptions) -> Result<AnomalyScores> {
+        crate::anomaly::anomaly(self.as_forward(), x, batch, steps, noise, opts)
+    }
 }

@@ -5,7 +5,7 @@
 pub mod ops;
 pub mod simd;
 
-use crate::backend::Forward;
+use crate::backend::{Engine, Forward};
 use crate::ensure;
 use crate::error::Result;
 use crate::model::Denoiser;
@@ -147,5 +147,15 @@ impl CpuDenoiser {
         // Head: o_t = out(norm(h_t)).
         ops::layer_norm(p, l.head_norm, &ws.h, &mut ws.hn);
         ops::linear(p, l.head_out, &ws.hn, out, rows, false);
+    }
+}
+
+impl Engine for CpuDenoiser {
+    fn as_forward(&mut self) -> &mut dyn Forward {
+        self
+    }
+
+    fn device_name(&self) -> String {
+        format!("cpu (faer, {:?}, {} threads)", simd::isa(), rayon::current_num_threads())
     }
 }
