@@ -1,5 +1,5 @@
-//! The noise schedule (SPEC §2): squared-cosine ᾱ over levels 0..=K, computed
-//! in f64 and stored in f32, and the DDIM "trailing" step levels (SPEC §4).
+//! The noise schedule (SPEC §2): squared-cosine ᾱ over levels 0..=K, the
+//! cumulative product in f64, stored in f32, and the DDIM "trailing" step levels (SPEC §4).
 
 use crate::ensure;
 use crate::error::Result;
@@ -20,8 +20,12 @@ impl Schedule {
         abar64.push(1.0);
         let mut acp = 1.0f64;
         for j in 0..k_levels {
-            let beta = (1.0 - f((j + 1) as f64 / k) / f(j as f64 / k)).min(0.999);
-            acp *= 1.0 - beta;
+            // β_j is held in f32 and 1 − β_j taken in f32, as diffusers'
+            // float32 `betas`/`alphas` tensors hold them; the product runs in
+            // f64. This matters at the last level, where β is clipped to
+            // 0.999 and f32(0.999) moves 1 − β by 1.3e-5 relative.
+            let beta = (1.0 - f((j + 1) as f64 / k) / f(j as f64 / k)).min(0.999) as f32;
+            acp *= (1.0 - beta) as f64;
             abar64.push(acp);
         }
         // Everything downstream reads the stored f32 table, as a PyTorch
