@@ -8,6 +8,8 @@
 
 pub mod error;
 
+pub mod cli;
+
 pub mod anomaly;
 pub mod backend;
 pub mod checkpoint;
@@ -17,6 +19,7 @@ pub mod device;
 pub mod level;
 pub mod model;
 pub mod prediction;
+pub mod presets;
 pub mod rng;
 pub mod sampler;
 pub mod schedule;

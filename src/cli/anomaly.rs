@@ -1,0 +1,73 @@
+//! `forcing anomaly`: scores per (timestep, modality) and their argmax.
+
+use super::inputs;
+use crate::anomaly::{AnomalyOptions, Scoring};
+use crate::error::Result;
+use crate::tensors::{self, Out, TensorFile};
+use crate::bail;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Tensors `x [B,T,D]` and optional `noise [B,T,D]` (ε of every entry, reused at every level).
+    #[arg(long)]
+    input: PathBuf,
+    /// Tensors `score [B,T,M]` (f32) and `argmax [B,2]` (i32: t, m).
+    #[arg(long)]
+    output: PathBuf,
+    /// I, comma-separated noise levels, each in 2..=K.
+    #[arg(long, default_value = "50,150,300")]
+    levels: String,
+    /// `sweep` (one entry corrupted at a time) or `global` (all at once).
+    #[arg(long, default_value = "sweep")]
+    mode: String,
+    /// Noise samples per level, averaged (without a `noise` tensor).
+    #[arg(long, default_value_t = 1)]
+    samples: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value = "auto")]
+    device: String,
+}
+
+pub fn parse_levels(s: &str) -> Result<Vec<usize>> {
+    let mut out = Vec::new();
+    for part in s.split(',') {
+        match part.trim().parse::<usize>() {
+            Ok(v) => out.push(v),
+            Err(_) => bail!("--levels takes comma-separated integers, got '{part}'"),
+        }
+    }
+    Ok(out)
+}
+
+pub fn run(a: Args, verbose: bool) -> Result<()> {
+    let (model, mut engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
+    let c = &model.config;
+    let mut file = TensorFile::read(&a.input)?;
+    let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
+    let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
+    inputs::no_extra(&file)?;
+    let opts = AnomalyOptions {
+        levels: parse_levels(&a.levels)?,
+        scoring: Scoring::parse(&a.mode)?,
+        samples: a.samples,
+        seed: a.seed,
+    };
+    let start = std::time::Instant::now();
+    let scores = engine.anomaly(&x, b, t, noise.as_deref(), &opts)?;
+    if verbose {
+        eprintln!("anomaly {} B={b} T={t}: {:.2} ms", a.mode, start.elapsed().as_secs_f64() * 1e3);
+    }
+    let argmax: Vec<i32> = scores.argmax.iter().flat_map(|&(t, m)| [t as i32, m as i32]).collect();
+    tensors::write(
+        &a.output,
+        &[
+            ("score".into(), vec![b, t, c.n_modalities()], Out::F32(&scores.score)),
+            ("argmax".into(), vec![b, 2], Out::I32(&argmax)),
+        ],
+        None,
+    )
+}

@@ -1,0 +1,54 @@
+//! `forcing eval`: one forward (SPEC §7).
+
+use super::inputs;
+use crate::error::Result;
+use crate::prediction::{eps_hat, LevelCoeffs};
+use crate::tensors::{self, Out, TensorFile};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Tensors `x [B,T,D]` (f32) and `levels [B,T,M]` (i32).
+    #[arg(long)]
+    input: PathBuf,
+    /// Tensors `output [B,T,D]` (head output) and `eps [B,T,D]` (ε̂).
+    #[arg(long)]
+    output: PathBuf,
+    #[arg(long, default_value = "auto")]
+    device: String,
+}
+
+pub fn run(a: Args, verbose: bool) -> Result<()> {
+    let (model, mut engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
+    let c = &model.config;
+    let mut file = TensorFile::read(&a.input)?;
+    let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
+    let levels = inputs::read_levels(&mut file, "levels", b, t, c.n_modalities(), c.levels)?;
+    inputs::no_extra(&file)?;
+    let mut out = vec![0.0f32; x.len()];
+    let start = std::time::Instant::now();
+    engine.forward(&x, &levels, b, t, &mut out)?;
+    if verbose {
+        eprintln!("forward B={b} T={t}: {:.3} ms", start.elapsed().as_secs_f64() * 1e3);
+    }
+    let (dx, m_count) = (c.feature_dim(), c.n_modalities());
+    let spans = c.spans();
+    let mut eps = vec![0.0f32; x.len()];
+    for bt in 0..b * t {
+        for (m, span) in spans.iter().enumerate() {
+            let coeffs = LevelCoeffs::new(model.schedule.abar[levels[bt * m_count + m] as usize]);
+            for j in span.clone() {
+                let i = bt * dx + j;
+                eps[i] = eps_hat(c.prediction(), coeffs, x[i], out[i]);
+            }
+        }
+    }
+    let shape = vec![b, t, dx];
+    tensors::write(
+        &a.output,
+        &[("output".into(), shape.clone(), Out::F32(&out)), ("eps".into(), shape, Out::F32(&eps))],
+        None,
+    )
+}

@@ -1,0 +1,68 @@
+//! Shared pieces of the tensor-file commands (SPEC §7): loading a model onto
+//! a device and reading `x [B, T, D]`-shaped inputs against its config.
+
+use crate::backend::Engine;
+use crate::checkpoint;
+use crate::device::{self, DeviceChoice};
+use crate::ensure;
+use crate::error::Result;
+use crate::model::Denoiser;
+use crate::tensors::TensorFile;
+use std::path::Path;
+
+pub fn open(checkpoint: &Path, device: &str, verbose: bool) -> Result<(Denoiser, Box<dyn Engine>)> {
+    let choice = DeviceChoice::parse(device)?;
+    let model = checkpoint::load(checkpoint)?;
+    let engine = device::open(model.clone(), choice)?;
+    if verbose {
+        eprintln!("device: {}", engine.device_name());
+    }
+    Ok((model, engine))
+}
+
+/// `x [B, T, D]` checked against the model: D matches, 1 ≤ T ≤ max_len, B ≥ 1.
+pub fn read_x(file: &mut TensorFile, model: &Denoiser, name: &str) -> Result<(usize, usize, Vec<f32>)> {
+    let c = &model.config;
+    let (shape, x) = file.take_f32(name, &[None, None, Some(c.feature_dim())])?;
+    let (b, t) = (shape[0], shape[1]);
+    ensure!(b >= 1, "{}: tensor '{name}' has batch 0", file.path);
+    ensure!(
+        t >= 1 && t <= c.max_len,
+        "{}: tensor '{name}' has {t} timesteps; the model takes 1 to max_len = {}",
+        file.path,
+        c.max_len
+    );
+    Ok((b, t, x))
+}
+
+/// An optional `[B, T, D]` f32 tensor such as `noise`.
+pub fn read_like_x(file: &mut TensorFile, name: &str, b: usize, t: usize, d: usize) -> Result<Option<Vec<f32>>> {
+    if !file.has(name) {
+        return Ok(None);
+    }
+    Ok(Some(file.take_f32(name, &[Some(b), Some(t), Some(d)])?.1))
+}
+
+/// A `[B, T, M]` i32 tensor.
+pub fn read_bt_m(file: &mut TensorFile, name: &str, b: usize, t: usize, m: usize) -> Result<Vec<i32>> {
+    Ok(file.take_i32(name, &[Some(b), Some(t), Some(m)])?.1)
+}
+
+/// Levels as a `[B, T, M]` i32 tensor with every value in 0..=K.
+pub fn read_levels(file: &mut TensorFile, name: &str, b: usize, t: usize, m: usize, k: usize) -> Result<Vec<u32>> {
+    let v = read_bt_m(file, name, b, t, m)?;
+    let mut out = Vec::with_capacity(v.len());
+    for (i, &l) in v.iter().enumerate() {
+        ensure!(l >= 0 && l as usize <= k, "{}: '{name}' entry {i} is {l}, outside 0..={k}", file.path);
+        out.push(l as u32);
+    }
+    Ok(out)
+}
+
+/// Refuses tensors the command does not know, so a misspelt name is caught.
+pub fn no_extra(file: &TensorFile) -> Result<()> {
+    if let Some(extra) = file.remaining().first() {
+        crate::bail!("{}: unexpected tensor '{extra}' for this command", file.path);
+    }
+    Ok(())
+}

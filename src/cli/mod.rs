@@ -1,0 +1,95 @@
+//! The `forcing` command line. Every failure prints one line naming the
+//! problem and exits non-zero; nothing is written unless the whole command
+//! succeeded (outputs go through a temporary file and a rename).
+
+mod anomaly;
+mod demo;
+mod eval;
+mod inputs;
+mod inspect;
+mod sample;
+
+use crate::error::Result;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "forcing", version, about = "Multimodal Diffusion Forcing for robot trajectories")]
+struct Cli {
+    /// Print what runs where (device, shapes, timings) on stderr.
+    #[arg(long, global = true)]
+    verbose: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a checkpoint with random weights for a config.
+    Init {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Print a checkpoint's config, parameter count and tensors.
+    Inspect { checkpoint: PathBuf },
+    /// One denoiser forward: x and levels in, head output and ε̂ out.
+    Eval(eval::Args),
+    /// DDIM sampling over condition/target/discard blocks or a named mode.
+    Sample(sample::Args),
+    /// Anomaly scores per (timestep, modality), sweep or global.
+    Anomaly(anomaly::Args),
+    /// Print the noise schedule and the DDIM trailing levels as JSON.
+    Schedule {
+        /// K, the number of noise levels.
+        #[arg(long, default_value_t = 1000)]
+        levels: usize,
+        /// S, the number of DDIM steps.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+    },
+    /// Initialise a small model and show a policy sample and an anomaly sweep.
+    Demo(demo::Args),
+}
+
+/// Runs the CLI and returns the process exit code.
+pub fn main() -> i32 {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand) {
+                let _ = e.print();
+                return if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand { 2 } else { 0 };
+            }
+            // clap's message spans several lines; the first names the problem.
+            let text = e.render().to_string();
+            let first = text.lines().next().unwrap_or("error: bad arguments");
+            eprintln!("{} (see 'forcing --help')", first.trim_end());
+            return 2;
+        }
+    };
+    match run(cli) {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("error: {e}");
+            1
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let verbose = cli.verbose;
+    match cli.command {
+        Command::Init { config, output, seed } => inspect::init(&config, &output, seed),
+        Command::Inspect { checkpoint } => inspect::inspect(&checkpoint),
+        Command::Eval(a) => eval::run(a, verbose),
+        Command::Sample(a) => sample::run(a, verbose),
+        Command::Anomaly(a) => anomaly::run(a, verbose),
+        Command::Schedule { levels, steps } => inspect::schedule(levels, steps),
+        Command::Demo(a) => demo::run(a, verbose),
+    }
+}

@@ -1,0 +1,115 @@
+//! `forcing sample`: DDIM over blocks from the input file or a named mode.
+
+use super::inputs;
+use crate::error::{Error, Result};
+use crate::level::{Blocks, Mode, ModeSpec};
+use crate::sampler::{default_clip, SampleOptions};
+use crate::tensors::{self, Out, TensorFile};
+use crate::{bail, ensure};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Tensors `x [B,T,D]` (condition values), `block [B,T,M]` (i32: 0
+    /// condition, 1 target, 2 discard; not with --mode), optional `levels
+    /// [B,T,M]` (condition levels) and `noise [B,T,D]`.
+    #[arg(long)]
+    input: PathBuf,
+    /// Tensor `x [B,T,D]`.
+    #[arg(long)]
+    output: PathBuf,
+    /// S, the number of DDIM steps.
+    #[arg(long)]
+    steps: usize,
+    #[arg(long, default_value_t = 0.0)]
+    eta: f32,
+    /// Clamp x̂0 to [−X, X], or `off`. Default: 5 for epsilon models, off otherwise.
+    #[arg(long)]
+    clip: Option<String>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// Build the blocks from a named mode instead of `block`: policy,
+    /// world-action, dynamics, inverse-dynamics, state-estimation.
+    #[arg(long)]
+    mode: Option<String>,
+    /// History steps of the mode's window (t < h).
+    #[arg(long, requires = "mode")]
+    history: Option<usize>,
+    /// Future steps of the mode's window; history + future must equal T.
+    #[arg(long, requires = "mode")]
+    future: Option<usize>,
+    /// Modalities to treat as missing (discarded), comma-separated.
+    #[arg(long, value_delimiter = ',', requires = "mode")]
+    missing: Vec<String>,
+    /// Extra modalities to sample as targets, comma-separated.
+    #[arg(long = "target", value_delimiter = ',', requires = "mode")]
+    targets: Vec<String>,
+}
+
+pub fn parse_clip(arg: Option<&str>, default: Option<f32>) -> Result<Option<f32>> {
+    match arg {
+        None => Ok(default),
+        Some("off") => Ok(None),
+        Some(s) => match s.parse::<f32>() {
+            Ok(v) if v > 0.0 && v.is_finite() => Ok(Some(v)),
+            _ => bail!("--clip takes a positive number or 'off', got '{s}'"),
+        },
+    }
+}
+
+pub fn run(a: Args, verbose: bool) -> Result<()> {
+    let (model, mut engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
+    let c = &model.config;
+    let mut file = TensorFile::read(&a.input)?;
+    let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
+    let m_count = c.n_modalities();
+    let cond_levels = if file.has("levels") {
+        Some(inputs::read_bt_m(&mut file, "levels", b, t, m_count)?)
+    } else {
+        None
+    };
+    let blocks = match &a.mode {
+        Some(name) => {
+            ensure!(!file.has("block"), "{}: has a 'block' tensor and --mode was given; use one", file.path);
+            let mode = Mode::parse(name)?;
+            let history = a.history.unwrap_or(t.min(1));
+            let future = a.future.unwrap_or(t.saturating_sub(history));
+            ensure!(history + future == t, "--history {history} + --future {future} must equal the input's T = {t}");
+            let mut spec = ModeSpec::new(mode, history, future);
+            spec.missing = a.missing.clone();
+            spec.targets = a.targets.clone();
+            let plan = spec.plan(c)?.repeat(b);
+            match &cond_levels {
+                Some(l) => Blocks::from_codes([b, t, m_count], &plan.codes(), Some(l), c.levels)?,
+                None => plan,
+            }
+        }
+        None => {
+            if !file.has("block") {
+                bail!("{}: missing tensor 'block' (or give --mode)", file.path);
+            }
+            let codes = inputs::read_bt_m(&mut file, "block", b, t, m_count)?;
+            Blocks::from_codes([b, t, m_count], &codes, cond_levels.as_deref(), c.levels)
+                .map_err(|e| Error::Msg(format!("{}: {e}", file.path)))?
+        }
+    };
+    let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
+    inputs::no_extra(&file)?;
+    let opts = SampleOptions {
+        steps: a.steps,
+        eta: a.eta,
+        clip: parse_clip(a.clip.as_deref(), default_clip(c.prediction()))?,
+        seed: a.seed,
+    };
+    let start = std::time::Instant::now();
+    let out = engine.sample(&x, &blocks, noise.as_deref(), &opts)?;
+    if verbose {
+        let ms = start.elapsed().as_secs_f64() * 1e3;
+        eprintln!("sample B={b} T={t} S={}: {ms:.2} ms ({:.3} ms/step)", a.steps, ms / a.steps as f64);
+    }
+    tensors::write(&a.output, &[("x".into(), vec![b, t, c.feature_dim()], Out::F32(&out))], None)
+}
