@@ -48,15 +48,19 @@ pub struct CpuDenoiser {
     model: Denoiser,
     /// `[K+1, E]` level embeddings, so token assembly is a copy.
     embedding: Vec<f32>,
+    /// Linear weights transposed to `[inp, out]`, by weight offset.
+    wt: std::collections::HashMap<usize, Vec<f32>>,
     ws: Option<Workspace>,
 }
 
 impl CpuDenoiser {
     pub fn new(model: Denoiser) -> CpuDenoiser {
         let embedding = ops::level_embedding_table(model.config.levels, model.config.level_embed_dim);
+        let wt = ops::transposed_weights(&model.params, &model.layout.linears());
         CpuDenoiser {
             model,
             embedding,
+            wt,
             ws: None,
         }
     }
@@ -119,12 +123,15 @@ impl CpuDenoiser {
         let (rows, d, steps) = (ws.batch * ws.steps, c.d_model, ws.steps);
         let hidden = c.mlp_hidden();
         let mlp = &mut ws.mlp[..rows * hidden.max(d)];
+        let linear = |lin: crate::model::Linear, x: &[f32], y: &mut [f32], residual: bool| {
+            ops::linear(p, &self.wt[&lin.w], lin, x, y, rows, residual)
+        };
 
         // Embed: h_t = fc2(gelu(fc1(u_t))) + pos[t].
         let e1 = &mut mlp[..rows * d];
-        ops::linear(p, l.embed_fc1, &ws.u, e1, rows, false);
+        linear(l.embed_fc1, &ws.u, e1, false);
         ops::gelu(e1);
-        ops::linear(p, l.embed_fc2, e1, &mut ws.h, rows, false);
+        linear(l.embed_fc2, e1, &mut ws.h, false);
         let pos = &p[l.pos..l.pos + steps * d];
         for seq in ws.h.chunks_exact_mut(steps * d) {
             simd::add_assign(seq, pos);
@@ -133,20 +140,20 @@ impl CpuDenoiser {
         for blk in &l.blocks {
             // h = h + proj(attn(norm1(h)))
             ops::layer_norm(p, blk.norm1, &ws.h, &mut ws.hn);
-            ops::linear(p, blk.qkv, &ws.hn, &mut ws.qkv, rows, false);
+            linear(blk.qkv, &ws.hn, &mut ws.qkv, false);
             ops::attention(&ws.qkv, &mut ws.att, ws.batch, steps, d, c.n_heads, &mut ws.scores);
-            ops::linear(p, blk.proj, &ws.att, &mut ws.h, rows, true);
+            linear(blk.proj, &ws.att, &mut ws.h, true);
             // h = h + fc2(gelu(fc1(norm2(h))))
             ops::layer_norm(p, blk.norm2, &ws.h, &mut ws.hn);
             let m1 = &mut mlp[..rows * hidden];
-            ops::linear(p, blk.fc1, &ws.hn, m1, rows, false);
+            linear(blk.fc1, &ws.hn, m1, false);
             ops::gelu(m1);
-            ops::linear(p, blk.fc2, m1, &mut ws.h, rows, true);
+            linear(blk.fc2, m1, &mut ws.h, true);
         }
 
         // Head: o_t = out(norm(h_t)).
         ops::layer_norm(p, l.head_norm, &ws.h, &mut ws.hn);
-        ops::linear(p, l.head_out, &ws.hn, out, rows, false);
+        linear(l.head_out, &ws.hn, out, false);
     }
 }
 

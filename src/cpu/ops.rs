@@ -18,23 +18,42 @@ fn par_for(macs: usize) -> Par {
     }
 }
 
-/// `y (+)= x Wᵀ + b` for `x: [rows, inp]`, `y: [rows, out]`. With
-/// `residual` the product is added to what `y` holds (a fused residual add).
-pub fn linear(params: &[f32], lin: Linear, x: &[f32], y: &mut [f32], rows: usize, residual: bool) {
+/// `y (+)= x Wᵀ + b` for `x: [rows, inp]`, `y: [rows, out]`, with `wt` the
+/// weight pre-transposed to `[inp, out]` row-major: in that layout faer's
+/// kernels read it without packing, which at B·T = 10 rows was 45% of the
+/// forward. With `residual` the product is added to what `y` holds.
+pub fn linear(params: &[f32], wt: &[f32], lin: Linear, x: &[f32], y: &mut [f32], rows: usize, residual: bool) {
     let (inp, out) = (lin.inp, lin.out);
     debug_assert_eq!(x.len(), rows * inp);
     debug_assert_eq!(y.len(), rows * out);
+    debug_assert_eq!(wt.len(), inp * out);
     let bias = &params[lin.b..lin.b + out];
     if residual {
         simd::add_rows(y, bias);
     } else {
         simd::fill_rows(y, bias);
     }
-    // W is [out, inp] row-major, which is Wᵀ [inp, out] column-major.
-    let w = MatRef::from_column_major_slice(&params[lin.w..lin.w + out * inp], inp, out);
+    let w = MatRef::from_row_major_slice(wt, inp, out);
     let x = MatRef::from_row_major_slice(x, rows, inp);
     let y = MatMut::from_row_major_slice_mut(y, rows, out);
     faer::linalg::matmul::matmul(y, Accum::Add, x, w, 1.0f32, par_for(rows * inp * out));
+}
+
+/// Every linear's weight transposed to `[inp, out]`, keyed by weight offset.
+pub fn transposed_weights(params: &[f32], linears: &[Linear]) -> std::collections::HashMap<usize, Vec<f32>> {
+    linears
+        .iter()
+        .map(|l| {
+            let w = &params[l.w..l.w + l.out * l.inp];
+            let mut t = vec![0.0f32; l.inp * l.out];
+            for o in 0..l.out {
+                for i in 0..l.inp {
+                    t[i * l.out + o] = w[o * l.inp + i];
+                }
+            }
+            (l.w, t)
+        })
+        .collect()
 }
 
 pub fn layer_norm(params: &[f32], norm: Norm, x: &[f32], y: &mut [f32]) {
@@ -50,60 +69,19 @@ pub fn gelu(x: &mut [f32]) {
 /// heads as contiguous slices of `d_head`) into `out: [B·T, d]`. `scores`
 /// holds T·T values of scratch per batch element.
 pub fn attention(qkv: &[f32], out: &mut [f32], batch: usize, steps: usize, d: usize, heads: usize, scores: &mut [f32]) {
-    let dh = d / heads;
-    let scale = 1.0 / (dh as f32).sqrt();
     let per_seq = steps * 3 * d;
-    let run = |b: usize, out: &mut [f32], s: &mut [f32]| {
-        let seq = &qkv[b * per_seq..(b + 1) * per_seq];
-        for h in 0..heads {
-            for i in 0..steps {
-                let q = &seq[i * 3 * d + h * dh..][..dh];
-                let row = &mut s[i * steps..(i + 1) * steps];
-                for (j, sj) in row.iter_mut().enumerate() {
-                    let k = &seq[j * 3 * d + d + h * dh..][..dh];
-                    *sj = dot(q, k) * scale;
-                }
-                simd::softmax(row);
-                let o = &mut out[i * d + h * dh..][..dh];
-                o.fill(0.0);
-                for (j, &p) in row.iter().enumerate() {
-                    let v = &seq[j * 3 * d + 2 * d + h * dh..][..dh];
-                    for (a, &vv) in o.iter_mut().zip(v) {
-                        *a += p * vv;
-                    }
-                }
-            }
-        }
-    };
     let tt = steps * steps;
     if batch >= 8 && rayon::current_num_threads() > 1 {
         use rayon::prelude::*;
         out.par_chunks_mut(steps * d)
             .zip(scores.par_chunks_mut(tt))
-            .enumerate()
-            .for_each(|(b, (o, s))| run(b, o, s));
+            .zip(qkv.par_chunks(per_seq))
+            .for_each(|((o, s), seq)| simd::attend(seq, o, s, steps, d, heads));
     } else {
-        for (b, o) in out.chunks_mut(steps * d).enumerate() {
-            run(b, o, &mut scores[..tt]);
+        for (o, seq) in out.chunks_mut(steps * d).zip(qkv.chunks(per_seq)) {
+            simd::attend(seq, o, &mut scores[..tt], steps, d, heads);
         }
     }
-}
-
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    // Four partial sums let the compiler keep independent FMA chains.
-    let mut acc = [0.0f32; 4];
-    let chunks = a.len() / 4;
-    for c in 0..chunks {
-        for l in 0..4 {
-            acc[l] += a[4 * c + l] * b[4 * c + l];
-        }
-    }
-    let mut s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
-    for i in 4 * chunks..a.len() {
-        s += a[i] * b[i];
-    }
-    s
 }
 
 /// The sinusoidal level embedding of every level 0..=K, `[K+1, E]`:

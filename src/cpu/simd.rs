@@ -77,7 +77,10 @@ pub fn exp(x: f32) -> f32 {
     let p = p * r + 0.5;
     let p = p * r + 1.0;
     let p = p * r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // SAFETY: the clamp keeps n within −126..=127, so the cast is exact
+    // (and, unlike `as`, needs no saturation code, so the loop vectorises).
+    let n = unsafe { n.to_int_unchecked::<i32>() };
+    let scale = f32::from_bits(((n + 127) as u32) << 23);
     p * scale
 }
 
@@ -99,14 +102,77 @@ multiversion! {
     }
 }
 
+/// Lanes of the partial sums below: wide enough for one AVX-512 register,
+/// so strict left-to-right float sums do not block vectorisation.
+const LANES: usize = 16;
+
+/// Adds the lanes pairwise in halves, which compiles to a few shuffles
+/// instead of 15 dependent scalar adds.
+#[inline(always)]
+fn reduce(acc: [f32; LANES]) -> f32 {
+    let mut a8 = [0.0f32; 8];
+    for l in 0..8 {
+        a8[l] = acc[l] + acc[l + 8];
+    }
+    let mut a4 = [0.0f32; 4];
+    for l in 0..4 {
+        a4[l] = a8[l] + a8[l + 4];
+    }
+    (a4[0] + a4[2]) + (a4[1] + a4[3])
+}
+
+/// Σ x in LANES independent partial sums.
+#[inline(always)]
+pub fn sum(x: &[f32]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for l in 0..LANES {
+            acc[l] += c[l];
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().sum();
+    reduce(acc) + tail
+}
+
+/// Σ a·b in LANES independent partial sums.
+#[inline(always)]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let mut ca = a.chunks_exact(LANES);
+    let mut cb = b.chunks_exact(LANES);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    reduce(acc) + tail
+}
+
+/// Σ (x − c)² in LANES independent partial sums.
+#[inline(always)]
+fn sum_sq_dev(x: &[f32], c: f32) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for ch in &mut chunks {
+        for l in 0..LANES {
+            let d = ch[l] - c;
+            acc[l] += d * d;
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().map(|v| (v - c) * (v - c)).sum();
+    reduce(acc) + tail
+}
+
 multiversion! {
     /// LayerNorm over rows of width `w.len()` (eps 1e-5, biased variance,
     /// two passes so large means do not cancel).
     pub fn layer_norm(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
         let d = w.len();
         for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-            let mean = xr.iter().sum::<f32>() / d as f32;
-            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let mean = sum(xr) / d as f32;
+            let var = sum_sq_dev(xr, mean) / d as f32;
             let inv = 1.0 / (var + 1e-5).sqrt();
             for (((o, &v), &g), &bb) in yr.iter_mut().zip(xr).zip(w).zip(b) {
                 *o = (v - mean) * inv * g + bb;
@@ -116,18 +182,44 @@ multiversion! {
 }
 
 multiversion! {
-    /// Softmax of one row in place.
-    pub fn softmax(x: &mut [f32]) {
-        let max = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-        let mut sum = 0.0;
-        for v in x.iter_mut() {
-            *v = exp(*v - max);
-            sum += *v;
+    /// Attention of one sequence, all heads: `seq [T, 3d]` (`[q | k | v]`)
+    /// into `out [T, d]`, with `s` T·T scratch for the scores.
+    pub fn attend(seq: &[f32], out: &mut [f32], s: &mut [f32], steps: usize, d: usize, heads: usize) {
+        let dh = d / heads;
+        let scale = 1.0 / (dh as f32).sqrt();
+        for h in 0..heads {
+            for i in 0..steps {
+                let q = &seq[i * 3 * d + h * dh..][..dh];
+                let row = &mut s[i * steps..(i + 1) * steps];
+                for (j, sj) in row.iter_mut().enumerate() {
+                    *sj = dot(q, &seq[j * 3 * d + d + h * dh..][..dh]) * scale;
+                }
+                softmax_row(row);
+                let o = &mut out[i * d + h * dh..][..dh];
+                o.fill(0.0);
+                for (j, &p) in row.iter().enumerate() {
+                    let v = &seq[j * 3 * d + 2 * d + h * dh..][..dh];
+                    for (a, &vv) in o.iter_mut().zip(v) {
+                        *a += p * vv;
+                    }
+                }
+            }
         }
-        let inv = 1.0 / sum;
-        for v in x.iter_mut() {
-            *v *= inv;
-        }
+    }
+}
+
+/// Softmax of one row in place.
+#[inline(always)]
+fn softmax_row(x: &mut [f32]) {
+    let max = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut sum = 0.0;
+    for v in x.iter_mut() {
+        *v = exp(*v - max);
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    for v in x.iter_mut() {
+        *v *= inv;
     }
 }
 

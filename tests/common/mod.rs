@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
+pub mod reference;
+
 use forcing::tensors::TensorFile;
 use std::path::PathBuf;
 
@@ -48,4 +50,56 @@ pub fn fresh_seed(tag: &str) -> u64 {
     };
     eprintln!("{tag}: seed {seed} (replay with FORCING_TEST_SEED={seed})");
     seed
+}
+
+use forcing::config::{Config, Modality, Prediction, Role};
+use forcing::rng::Rng;
+
+/// A random small config: 1–4 modalities of random roles and sizes, d_head
+/// 2–8, 1–3 layers, mlp_ratio 1–4, E 2–16, K 10–1000.
+pub fn random_config(rng: &mut Rng, prediction: Prediction) -> Config {
+    let roles = [Role::Observation, Role::Privileged, Role::Action, Role::Reward];
+    let n_mod = 1 + rng.below(4) as usize;
+    let modalities = (0..n_mod)
+        .map(|i| Modality {
+            name: format!("m{i}"),
+            dim: 1 + rng.below(7) as usize,
+            role: roles[rng.below(4) as usize],
+        })
+        .collect();
+    let n_heads = 1 + rng.below(3) as usize;
+    let d_head = 2 + rng.below(7) as usize;
+    Config {
+        modalities,
+        d_model: n_heads * d_head,
+        n_layers: 1 + rng.below(3) as usize,
+        n_heads,
+        mlp_ratio: (1 + rng.below(4)) as f64,
+        level_embed_dim: 2 * (1 + rng.below(8) as usize),
+        max_len: 2 + rng.below(10) as usize,
+        levels: [10, 100, 1000][rng.below(3) as usize],
+        prediction: Some(prediction),
+        extra: Default::default(),
+    }
+}
+
+/// A model with random weights whose outputs are O(1): the documented init
+/// plus random LayerNorm affines and position embeddings of size ~0.5.
+pub fn random_model(cfg: Config, seed: u64) -> forcing::model::Denoiser {
+    let mut m = forcing::model::Denoiser::init(cfg, seed).unwrap();
+    let mut rng = Rng::new(seed ^ 0xabcdef);
+    for n in m.layout.norms() {
+        for v in &mut m.params[n.w..n.w + 2 * n.dim] {
+            *v += 0.3 * rng.normal() as f32;
+        }
+    }
+    let pos = m.layout.pos;
+    for v in &mut m.params[pos..pos + m.config.max_len * m.config.d_model] {
+        *v = 0.5 * rng.normal() as f32;
+    }
+    m
+}
+
+pub fn to_f64(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
 }

@@ -1,0 +1,78 @@
+//! The CPU forward against the independent naive f64 reference on random
+//! configs, shapes and levels.
+
+mod common;
+
+use common::reference::RefModel;
+use common::*;
+use forcing::backend::Forward;
+use forcing::checkpoint;
+use forcing::config::Prediction;
+use forcing::cpu::CpuDenoiser;
+use forcing::rng::Rng;
+
+#[test]
+fn forward_matches_f64_reference_on_random_configs() {
+    let seed = fresh_seed("forward");
+    let mut rng = Rng::new(seed);
+    for case in 0..12 {
+        let cfg = random_config(&mut rng, Prediction::Epsilon);
+        let model = random_model(cfg.clone(), rng.next_u64());
+        let reference = RefModel::from_bytes(&checkpoint::to_bytes(&model).unwrap());
+        let mut cpu = CpuDenoiser::new(model);
+        // Two shapes per model: the workspace must follow shape changes.
+        for _ in 0..2 {
+            let batch = 1 + rng.below(4) as usize;
+            let steps = 1 + rng.below(cfg.max_len as u64) as usize;
+            let x = rng.normals(batch * steps * cfg.feature_dim());
+            let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities())
+                .map(|_| rng.below(cfg.levels as u64 + 1) as u32)
+                .collect();
+            let mut out = vec![f32::NAN; x.len()];
+            cpu.forward(&x, &levels, batch, steps, &mut out).unwrap();
+            let want = reference.forward(&to_f64(&x), &levels, batch, steps);
+            let e = rel_err64(&out, &want);
+            eprintln!("case {case}: rel err {e:.2e}");
+            // f32 rounding of k·f_i in the level embedding (as PyTorch does)
+            // moves arguments near k = 1000 by ~6e-5.
+            assert!(e < 1e-5, "case {case}: rel err {e} (cfg {cfg:?}, B={batch}, T={steps})");
+        }
+    }
+}
+
+#[test]
+fn forward_is_exact_at_small_levels() {
+    // With levels ≤ 10 the embedding arguments are exact enough that only
+    // f32 arithmetic separates the two implementations.
+    let seed = fresh_seed("forward-small-levels");
+    let mut rng = Rng::new(seed);
+    let cfg = random_config(&mut rng, Prediction::Epsilon);
+    let model = random_model(cfg.clone(), seed);
+    let reference = RefModel::from_bytes(&checkpoint::to_bytes(&model).unwrap());
+    let mut cpu = CpuDenoiser::new(model);
+    let (batch, steps) = (3, cfg.max_len);
+    let x = rng.normals(batch * steps * cfg.feature_dim());
+    let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities()).map(|_| rng.below(11) as u32).collect();
+    let mut out = vec![f32::NAN; x.len()];
+    cpu.forward(&x, &levels, batch, steps, &mut out).unwrap();
+    let e = rel_err64(&out, &reference.forward(&to_f64(&x), &levels, batch, steps));
+    assert!(e < 2e-6, "rel err {e}");
+}
+
+#[test]
+fn forward_rejects_bad_shapes_and_levels() {
+    let mut rng = Rng::new(1);
+    let cfg = random_config(&mut rng, Prediction::Epsilon);
+    let mut cpu = CpuDenoiser::new(random_model(cfg.clone(), 1));
+    let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
+    let mut out = vec![0.0; dx];
+    let too_long = cfg.max_len + 1;
+    let x = vec![0.0; too_long * dx];
+    let mut out_long = vec![0.0; too_long * dx];
+    let err = cpu.forward(&x, &vec![0; too_long * m], 1, too_long, &mut out_long).unwrap_err();
+    assert!(err.to_string().contains("max_len") || err.to_string().contains("1 to"), "{err}");
+    let err = cpu.forward(&vec![0.0; dx], &vec![cfg.levels as u32 + 1; m], 1, 1, &mut out).unwrap_err();
+    assert!(err.to_string().contains("outside"), "{err}");
+    let err = cpu.forward(&vec![0.0; dx + 1], &vec![0; m], 1, 1, &mut out).unwrap_err();
+    assert!(err.to_string().contains("x has"), "{err}");
+}
