@@ -138,14 +138,16 @@ impl RefModel {
     }
 }
 
-/// ᾱ over 0..=K from the SPEC §2 formulas, all in f64.
+/// ᾱ over 0..=K from the SPEC §2 formulas in f64, with β_j held in f32 as
+/// diffusers holds it (the golden schedule is exact only so; docs/spec-notes.md).
 pub fn abar(k_levels: usize) -> Vec<f64> {
     let k = k_levels as f64;
     let f = |s: f64| (((s + 0.008) / 1.008) * std::f64::consts::PI / 2.0).cos().powi(2);
     let mut out = vec![1.0];
     let mut acp = 1.0;
     for j in 0..k_levels {
-        acp *= 1.0 - (1.0 - f((j + 1) as f64 / k) / f(j as f64 / k)).min(0.999);
+        let beta = (1.0 - f((j + 1) as f64 / k) / f(j as f64 / k)).min(0.999) as f32;
+        acp *= (1.0 - beta) as f64;
         out.push(acp);
     }
     out
