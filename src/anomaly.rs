@@ -37,6 +37,18 @@ pub struct AnomalyOptions {
     pub seed: u64,
 }
 
+impl AnomalyOptions {
+    /// Checks the options against a model with K levels.
+    pub fn validate(&self, k: usize) -> Result<()> {
+        ensure!(!self.levels.is_empty(), "no anomaly levels given");
+        for &i in &self.levels {
+            ensure!((2..=k).contains(&i), "anomaly level {i} is outside 2..={k}");
+        }
+        ensure!(self.samples >= 1, "samples must be at least 1");
+        Ok(())
+    }
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct AnomalyScores {
     pub batch: usize,
@@ -65,11 +77,7 @@ pub fn anomaly(f: &mut dyn Forward, x: &[f32], batch: usize, steps: usize, noise
     let schedule = f.model().schedule.clone();
     let (dx, m_count, k) = (cfg.feature_dim(), cfg.n_modalities(), cfg.levels);
     ensure!(x.len() == batch * steps * dx, "x has {} values, expected B·T·D = {}", x.len(), batch * steps * dx);
-    ensure!(!opts.levels.is_empty(), "no anomaly levels given");
-    for &i in &opts.levels {
-        ensure!((2..=k).contains(&i), "anomaly level {i} is outside 2..={k}");
-    }
-    ensure!(opts.samples >= 1, "samples must be at least 1");
+    opts.validate(k)?;
     if let Some(n) = noise {
         ensure!(n.len() == x.len(), "noise has {} values, expected {}", n.len(), x.len());
         ensure!(opts.samples == 1, "given noise is one sample; --samples must be 1 with it");

@@ -46,16 +46,17 @@ pub fn parse_levels(s: &str) -> Result<Vec<usize>> {
 pub fn run(a: Args, verbose: bool) -> Result<()> {
     let (model, mut engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
     let c = &model.config;
-    let mut file = TensorFile::read(&a.input)?;
-    let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
-    let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
-    inputs::no_extra(&file)?;
     let opts = AnomalyOptions {
         levels: parse_levels(&a.levels)?,
         scoring: Scoring::parse(&a.mode)?,
         samples: a.samples,
         seed: a.seed,
     };
+    opts.validate(c.levels)?;
+    let mut file = TensorFile::read(&a.input)?;
+    let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
+    let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
+    inputs::no_extra(&file)?;
     let start = std::time::Instant::now();
     let scores = engine.anomaly(&x, b, t, noise.as_deref(), &opts)?;
     if verbose {

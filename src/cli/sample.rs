@@ -23,10 +23,10 @@ pub struct Args {
     /// S, the number of DDIM steps.
     #[arg(long)]
     steps: usize,
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     eta: f32,
     /// Clamp x̂0 to [−X, X], or `off`. Default: 5 for epsilon models, off otherwise.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     clip: Option<String>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -64,6 +64,14 @@ pub fn parse_clip(arg: Option<&str>, default: Option<f32>) -> Result<Option<f32>
 pub fn run(a: Args, verbose: bool) -> Result<()> {
     let (model, mut engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
     let c = &model.config;
+    // Flags first, so a bad flag is reported before any file is read.
+    let opts = SampleOptions {
+        steps: a.steps,
+        eta: a.eta,
+        clip: parse_clip(a.clip.as_deref(), default_clip(c.prediction()))?,
+        seed: a.seed,
+    };
+    model.schedule.trailing_steps(opts.steps)?;
     let mut file = TensorFile::read(&a.input)?;
     let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
     let m_count = c.n_modalities();
@@ -99,12 +107,6 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     };
     let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
     inputs::no_extra(&file)?;
-    let opts = SampleOptions {
-        steps: a.steps,
-        eta: a.eta,
-        clip: parse_clip(a.clip.as_deref(), default_clip(c.prediction()))?,
-        seed: a.seed,
-    };
     let start = std::time::Instant::now();
     let out = engine.sample(&x, &blocks, noise.as_deref(), &opts)?;
     if verbose {

@@ -1,0 +1,149 @@
+//! `denoiser/1` round trips and every bad-file case of SPEC §6.
+
+mod common;
+
+use common::*;
+use forcing::checkpoint::{self, metadata, tensors_of, DENOISER_FORMAT};
+use forcing::config::Prediction;
+use forcing::rng::Rng;
+use forcing::tensors::{self, Out};
+use std::collections::HashMap;
+
+fn model() -> forcing::model::Denoiser {
+    let mut rng = Rng::new(fresh_seed("checkpoint"));
+    random_model(random_config(&mut rng, Prediction::VPrediction), rng.next_u64())
+}
+
+fn err_of(bytes: Vec<u8>) -> String {
+    checkpoint::from_bytes(&bytes, "ck.safetensors").unwrap_err().to_string()
+}
+
+/// The model's tensors with `edit` applied, serialised with `meta`.
+fn with<'a>(m: &'a forcing::model::Denoiser, meta: HashMap<String, String>, edit: impl FnOnce(&mut Vec<(String, Vec<usize>, Out<'a>)>)) -> Vec<u8> {
+    let mut t = tensors_of(m, "");
+    edit(&mut t);
+    tensors::to_bytes(&t, Some(meta)).unwrap()
+}
+
+#[test]
+fn round_trip_is_exact_and_unknown_config_keys_survive() {
+    let mut m = model();
+    m.config.extra.insert("note".into(), serde_json::json!({"kept": true}));
+    let dir = std::env::temp_dir().join(format!("forcing-ck-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.safetensors");
+    checkpoint::save(&m, &path).unwrap();
+    let back = checkpoint::load(&path).unwrap();
+    assert_eq!(back.config, m.config);
+    assert_eq!(back.params, m.params);
+    assert_eq!(back.stats, m.stats);
+    // No temporary file is left beside it.
+    let names: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names.len(), 1, "{names:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn golden_checkpoint_loads() {
+    let m = checkpoint::load(&golden("denoiser.safetensors")).unwrap();
+    assert_eq!(m.config.d_model, 32);
+    assert_eq!(m.config.prediction(), Prediction::Epsilon);
+}
+
+#[test]
+fn half_precision_tensors_are_accepted() {
+    let m = model();
+    for (kind, dtype) in [("f16", safetensors::Dtype::F16), ("bf16", safetensors::Dtype::BF16)] {
+        let t = tensors_of(&m, "");
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)>;
+        let mut bufs: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (name, shape, data) in &t {
+            let Out::F32(v) = data else { unreachable!() };
+            let bytes: Vec<u8> = v
+                .iter()
+                .flat_map(|&x| match kind {
+                    "f16" => half::f16::from_f32(x).to_le_bytes(),
+                    _ => half::bf16::from_f32(x).to_le_bytes(),
+                })
+                .collect();
+            bufs.push((name.clone(), shape.clone(), bytes));
+        }
+        views = bufs
+            .iter()
+            .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(dtype, s.clone(), b).unwrap()))
+            .collect();
+        let bytes = safetensors::serialize(views, Some(metadata(DENOISER_FORMAT, &m.config))).unwrap();
+        let back = checkpoint::from_bytes(&bytes, "half").unwrap();
+        let tol = if kind == "f16" { 1e-3 } else { 8e-3 };
+        let e = rel_err(&back.params, &m.params);
+        assert!(e < tol, "{kind}: rel err {e}");
+    }
+}
+
+#[test]
+fn every_bad_file_is_refused_with_the_name_of_the_problem() {
+    let m = model();
+    let meta = || metadata(DENOISER_FORMAT, &m.config);
+    let e = err_of(with(&m, meta(), |t| {
+        t.retain(|(n, _, _)| n != "blocks.0.attn.qkv.weight");
+    }));
+    assert!(e.contains("missing tensor 'blocks.0.attn.qkv.weight'"), "{e}");
+
+    let extra = [1.0f32];
+    let e = err_of(with(&m, meta(), |t| t.push(("blocks.99.oops".into(), vec![1], Out::F32(&extra)))));
+    assert!(e.contains("unexpected tensor 'blocks.99.oops'"), "{e}");
+
+    let e = err_of(with(&m, meta(), |t| {
+        let i = t.iter().position(|(n, _, _)| n == "embed.pos").unwrap();
+        let s = &mut t[i].1;
+        s.swap(0, 1);
+        if s[0] == s[1] {
+            s.insert(0, 1);
+        }
+    }));
+    assert!(e.contains("'embed.pos' has shape"), "{e}");
+
+    let ints = vec![0i32; m.config.d_model];
+    let e = err_of(with(&m, meta(), |t| {
+        let i = t.iter().position(|(n, _, _)| n == "head.norm.weight").unwrap();
+        t[i].2 = Out::I32(&ints);
+    }));
+    assert!(e.contains("'head.norm.weight' has dtype I32"), "{e}");
+
+    let mut nan = m.tensor(&m.layout.tensors[3]).to_vec();
+    nan[0] = f32::NAN;
+    let name3 = m.layout.tensors[3].name.clone();
+    let e = err_of(with(&m, meta(), |t| t[3].2 = Out::F32(&nan)));
+    assert!(e.contains(&format!("'{name3}' has a non-finite value")), "{e}");
+
+    let zero_std = vec![0.0f32; m.config.modalities[0].dim];
+    let std_name = format!("stats.{}.std", m.config.modalities[0].name);
+    let e = err_of(with(&m, meta(), |t| {
+        let i = t.iter().position(|(n, _, _)| *n == std_name).unwrap();
+        t[i].2 = Out::F32(&zero_std);
+    }));
+    assert!(e.contains(&std_name), "{e}");
+
+    let mut bad_cfg = m.config.clone();
+    bad_cfg.n_heads = bad_cfg.d_model + 1;
+    let e = err_of(with(&m, metadata(DENOISER_FORMAT, &bad_cfg), |_| {}));
+    assert!(e.contains("bad config") && e.contains("n_heads"), "{e}");
+
+    let mut broken = meta();
+    broken.insert("forcing.config".into(), "{not json".into());
+    assert!(err_of(with(&m, broken, |_| {})).contains("bad config"));
+
+    let mut wrong = meta();
+    wrong.insert("forcing.format".into(), "something/9".into());
+    assert!(err_of(with(&m, wrong, |_| {})).contains("format 'something/9'"));
+
+    let mut none = meta();
+    none.remove("forcing.format");
+    assert!(err_of(with(&m, none, |_| {})).contains("not a forcing checkpoint"));
+
+    let good = checkpoint::to_bytes(&m).unwrap();
+    for cut in [0, 7, 100, good.len() / 2, good.len() - 1] {
+        let e = err_of(good[..cut].to_vec());
+        assert!(e.contains("not a valid safetensors file"), "cut {cut}: {e}");
+    }
+}
