@@ -2,6 +2,7 @@
 //! machines without a GPU. Matmuls go through faer; element-wise kernels are
 //! multiversioned for AVX-512 / AVX2.
 
+pub mod gemm;
 pub mod ops;
 pub mod simd;
 

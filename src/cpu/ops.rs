@@ -4,24 +4,11 @@
 
 use super::simd;
 use crate::model::{Linear, Norm};
-use faer::{Accum, MatMut, MatRef, Par};
-
-/// Below this many multiply-adds a matmul stays on one thread: splitting it
-/// costs more than it saves.
-const PAR_MIN_MACS: usize = 1 << 21;
-
-fn par_for(macs: usize) -> Par {
-    if macs >= PAR_MIN_MACS && rayon::current_num_threads() > 1 {
-        Par::rayon(0)
-    } else {
-        Par::Seq
-    }
-}
 
 /// `y (+)= x Wᵀ + b` for `x: [rows, inp]`, `y: [rows, out]`, with `wt` the
-/// weight pre-transposed to `[inp, out]` row-major: in that layout faer's
-/// kernels read it without packing, which at B·T = 10 rows was 45% of the
-/// forward. With `residual` the product is added to what `y` holds.
+/// weight pre-transposed to `[inp, out]` row-major, so no kernel packs it
+/// per call (packing was 45% of the forward at B·T = 10 rows). With
+/// `residual` the product is added to what `y` holds.
 pub fn linear(params: &[f32], wt: &[f32], lin: Linear, x: &[f32], y: &mut [f32], rows: usize, residual: bool) {
     let (inp, out) = (lin.inp, lin.out);
     debug_assert_eq!(x.len(), rows * inp);
@@ -33,10 +20,7 @@ pub fn linear(params: &[f32], wt: &[f32], lin: Linear, x: &[f32], y: &mut [f32],
     } else {
         simd::fill_rows(y, bias);
     }
-    let w = MatRef::from_row_major_slice(wt, inp, out);
-    let x = MatRef::from_row_major_slice(x, rows, inp);
-    let y = MatMut::from_row_major_slice_mut(y, rows, out);
-    faer::linalg::matmul::matmul(y, Accum::Add, x, w, 1.0f32, par_for(rows * inp * out));
+    super::gemm::gemm_add(x, wt, y, rows, inp, out);
 }
 
 /// Every linear's weight transposed to `[inp, out]`, keyed by weight offset.
