@@ -28,7 +28,10 @@ fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
 
 fn main() {
     let quick = std::env::var("FORCING_BENCH_QUICK").is_ok();
-    let filter: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let filter: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
     println!("| config | B | forward (ms) | 200-step policy sample (ms) | per step (ms) |");
     println!("| --- | --- | --- | --- | --- |");
     for (name, cfg) in [("small", presets::small()), ("base", presets::base())] {
@@ -38,22 +41,37 @@ fn main() {
         let model = Denoiser::init(cfg.clone(), 1).unwrap();
         let mut cpu = CpuDenoiser::new(model);
         let (history, future) = (2, 8);
-        let plan = ModeSpec::new(Mode::Policy, history, future).plan(&cfg).unwrap();
+        let plan = ModeSpec::new(Mode::Policy, history, future)
+            .plan(&cfg)
+            .unwrap();
         for batch in [1usize, 60] {
             let t = history + future;
             let mut rng = Rng::new(7);
             let x = rng.normals(batch * t * cfg.feature_dim());
-            let levels: Vec<u32> = (0..batch * t * cfg.n_modalities()).map(|_| rng.below(1001) as u32).collect();
+            let levels: Vec<u32> = (0..batch * t * cfg.n_modalities())
+                .map(|_| rng.below(1001) as u32)
+                .collect();
             let mut out = vec![0.0; x.len()];
-            let reps = if quick { 5 } else if batch == 1 { 400 } else { 30 };
-            let fwd = median_ms(reps, || cpu.forward(&x, &levels, batch, t, &mut out).unwrap());
+            let reps = if quick {
+                5
+            } else if batch == 1 {
+                400
+            } else {
+                30
+            };
+            let fwd = median_ms(reps, || {
+                cpu.forward(&x, &levels, batch, t, &mut out).unwrap()
+            });
             let blocks = plan.repeat(batch);
             let opts = SampleOptions::defaults(cfg.prediction(), 200);
             let reps = if quick || batch > 1 { 3 } else { 15 };
             let smp = median_ms(reps, || {
                 cpu.sample(&x, &blocks, None, &opts).unwrap();
             });
-            println!("| {name} | {batch} | {fwd:.3} | {smp:.1} | {:.3} |", smp / 200.0);
+            println!(
+                "| {name} | {batch} | {fwd:.3} | {smp:.1} | {:.3} |",
+                smp / 200.0
+            );
         }
     }
 }

@@ -38,7 +38,9 @@ fn constant_epsilon_model_gives_closed_form_scores_and_localises() {
     let mut noise = rng.normals(x.len());
     // Plant the largest noise/answer mismatch at a known entry per batch element.
     let m_hot = rng.below(cfg.n_modalities() as u64) as usize;
-    let t_hot: Vec<usize> = (0..batch).map(|_| rng.below(steps as u64) as usize).collect();
+    let t_hot: Vec<usize> = (0..batch)
+        .map(|_| rng.below(steps as u64) as usize)
+        .collect();
     for (b, &t) in t_hot.iter().enumerate() {
         for j in cfg.span(m_hot) {
             noise[(b * steps + t) * dx + j] = c[j] + 50.0;
@@ -47,13 +49,25 @@ fn constant_epsilon_model_gives_closed_form_scores_and_localises() {
     let levels = vec![2, cfg.levels / 3 + 2, cfg.levels];
     let ab = abar(cfg.levels);
     for scoring in [Scoring::Sweep, Scoring::Global] {
-        let opts = AnomalyOptions { levels: levels.clone(), scoring, samples: 1, seed: 0 };
+        let opts = AnomalyOptions {
+            levels: levels.clone(),
+            scoring,
+            samples: 1,
+            seed: 0,
+        };
         let got = anomaly(&mut cpu, &x, batch, steps, Some(&noise), &opts).unwrap();
         let mut want = Vec::new();
         for bt in 0..batch * steps {
             for span in cfg.spans() {
-                let err: f64 = span.clone().map(|j| (noise[bt * dx + j] as f64 - c[j] as f64).powi(2)).sum();
-                let d: f64 = levels.iter().map(|&i| weight(&ab, i) * err / span.len() as f64).sum::<f64>() / levels.len() as f64;
+                let err: f64 = span
+                    .clone()
+                    .map(|j| (noise[bt * dx + j] as f64 - c[j] as f64).powi(2))
+                    .sum();
+                let d: f64 = levels
+                    .iter()
+                    .map(|&i| weight(&ab, i) * err / span.len() as f64)
+                    .sum::<f64>()
+                    / levels.len() as f64;
                 want.push(d);
             }
         }
@@ -66,7 +80,15 @@ fn constant_epsilon_model_gives_closed_form_scores_and_localises() {
 }
 
 /// SPEC §4 in f64 over the reference model.
-fn reference_scores(r: &RefModel, x: &[f32], eps: &[f32], batch: usize, steps: usize, levels: &[usize], sweep: bool) -> Vec<f64> {
+fn reference_scores(
+    r: &RefModel,
+    x: &[f32],
+    eps: &[f32],
+    batch: usize,
+    steps: usize,
+    levels: &[usize],
+    sweep: bool,
+) -> Vec<f64> {
     let c = &r.cfg;
     let (dx, m_count) = (c.feature_dim(), c.modalities.len());
     let ab = abar(c.levels);
@@ -82,15 +104,21 @@ fn reference_scores(r: &RefModel, x: &[f32], eps: &[f32], batch: usize, steps: u
                         let mut xin = to_f64(&x[b * steps * dx..(b + 1) * steps * dx]);
                         let mut lv = vec![0u32; steps * m_count];
                         for j in span.clone() {
-                            xin[t * dx + j] = noised(x[(b * steps + t) * dx + j], eps[(b * steps + t) * dx + j]);
+                            xin[t * dx + j] =
+                                noised(x[(b * steps + t) * dx + j], eps[(b * steps + t) * dx + j]);
                         }
                         lv[t * m_count + m] = i as u32;
                         let o = r.forward(&xin, &lv, 1, steps);
                         let err: f64 = span
                             .clone()
-                            .map(|j| (eps[(b * steps + t) * dx + j] as f64 - x0_eps(c.prediction(), a, xin[t * dx + j], o[t * dx + j]).1).powi(2))
+                            .map(|j| {
+                                (eps[(b * steps + t) * dx + j] as f64
+                                    - x0_eps(c.prediction(), a, xin[t * dx + j], o[t * dx + j]).1)
+                                    .powi(2)
+                            })
                             .sum();
-                        score[(b * steps + t) * m_count + m] += weight(&ab, i) * err / span.len() as f64 / levels.len() as f64;
+                        score[(b * steps + t) * m_count + m] +=
+                            weight(&ab, i) * err / span.len() as f64 / levels.len() as f64;
                     }
                 }
             }
@@ -101,9 +129,14 @@ fn reference_scores(r: &RefModel, x: &[f32], eps: &[f32], batch: usize, steps: u
                 for (m, span) in spans.iter().enumerate() {
                     let err: f64 = span
                         .clone()
-                        .map(|j| (eps[bt * dx + j] as f64 - x0_eps(c.prediction(), a, xin[bt * dx + j], o[bt * dx + j]).1).powi(2))
+                        .map(|j| {
+                            (eps[bt * dx + j] as f64
+                                - x0_eps(c.prediction(), a, xin[bt * dx + j], o[bt * dx + j]).1)
+                                .powi(2)
+                        })
                         .sum();
-                    score[bt * m_count + m] += weight(&ab, i) * err / span.len() as f64 / levels.len() as f64;
+                    score[bt * m_count + m] +=
+                        weight(&ab, i) * err / span.len() as f64 / levels.len() as f64;
                 }
             }
         }
@@ -115,7 +148,11 @@ fn reference_scores(r: &RefModel, x: &[f32], eps: &[f32], batch: usize, steps: u
 fn sweep_and_global_match_the_reference_for_every_prediction_type() {
     let seed = fresh_seed("anomaly-reference");
     let mut rng = Rng::new(seed);
-    for p in [Prediction::Epsilon, Prediction::VPrediction, Prediction::Sample] {
+    for p in [
+        Prediction::Epsilon,
+        Prediction::VPrediction,
+        Prediction::Sample,
+    ] {
         let mut cfg = random_config(&mut rng, p);
         cfg.max_len = cfg.max_len.min(5);
         let model = random_model(cfg.clone(), rng.next_u64());
@@ -124,9 +161,17 @@ fn sweep_and_global_match_the_reference_for_every_prediction_type() {
         let (batch, steps) = (2, cfg.max_len);
         let x = rng.normals(batch * steps * cfg.feature_dim());
         let eps = rng.normals(x.len());
-        let levels = vec![2 + rng.below(cfg.levels as u64 - 1) as usize, cfg.levels / 2];
+        let levels = vec![
+            2 + rng.below(cfg.levels as u64 - 1) as usize,
+            cfg.levels / 2,
+        ];
         for (scoring, sweep) in [(Scoring::Sweep, true), (Scoring::Global, false)] {
-            let opts = AnomalyOptions { levels: levels.clone(), scoring, samples: 1, seed: 0 };
+            let opts = AnomalyOptions {
+                levels: levels.clone(),
+                scoring,
+                samples: 1,
+                seed: 0,
+            };
             let got = anomaly(&mut cpu, &x, batch, steps, Some(&eps), &opts).unwrap();
             let want = reference_scores(&reference, &x, &eps, batch, steps, &levels, sweep);
             let e = rel_err64(&got.score, &want);
@@ -142,7 +187,12 @@ fn drawn_samples_are_seeded_and_averaged() {
     let mut cpu = CpuDenoiser::new(random_model(cfg.clone(), 5));
     let steps = cfg.max_len;
     let x = rng.normals(steps * cfg.feature_dim());
-    let opts = |samples, seed| AnomalyOptions { levels: vec![10.min(cfg.levels)], scoring: Scoring::Global, samples, seed };
+    let opts = |samples, seed| AnomalyOptions {
+        levels: vec![10.min(cfg.levels)],
+        scoring: Scoring::Global,
+        samples,
+        seed,
+    };
     let a = anomaly(&mut cpu, &x, 1, steps, None, &opts(3, 1)).unwrap();
     let b = anomaly(&mut cpu, &x, 1, steps, None, &opts(3, 1)).unwrap();
     let c = anomaly(&mut cpu, &x, 1, steps, None, &opts(3, 2)).unwrap();
@@ -167,11 +217,22 @@ fn rejects_bad_levels_and_noise_with_samples() {
     let cfg = random_config(&mut rng, Prediction::Epsilon);
     let mut cpu = CpuDenoiser::new(random_model(cfg.clone(), 2));
     let x = vec![0.0; cfg.feature_dim()];
-    let mk = |levels: Vec<usize>, samples| AnomalyOptions { levels, scoring: Scoring::Sweep, samples, seed: 0 };
-    let e = anomaly(&mut cpu, &x, 1, 1, None, &mk(vec![1], 1)).unwrap_err().to_string();
+    let mk = |levels: Vec<usize>, samples| AnomalyOptions {
+        levels,
+        scoring: Scoring::Sweep,
+        samples,
+        seed: 0,
+    };
+    let e = anomaly(&mut cpu, &x, 1, 1, None, &mk(vec![1], 1))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("outside 2..="), "{e}");
-    let e = anomaly(&mut cpu, &x, 1, 1, None, &mk(vec![cfg.levels + 1], 1)).unwrap_err().to_string();
+    let e = anomaly(&mut cpu, &x, 1, 1, None, &mk(vec![cfg.levels + 1], 1))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("outside"), "{e}");
-    let e = anomaly(&mut cpu, &x, 1, 1, Some(&x.clone()), &mk(vec![2], 2)).unwrap_err().to_string();
+    let e = anomaly(&mut cpu, &x, 1, 1, Some(&x.clone()), &mk(vec![2], 2))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("samples"), "{e}");
 }

@@ -11,15 +11,24 @@ use std::collections::HashMap;
 
 fn model() -> forcing::model::Denoiser {
     let mut rng = Rng::new(fresh_seed("checkpoint"));
-    random_model(random_config(&mut rng, Prediction::VPrediction), rng.next_u64())
+    random_model(
+        random_config(&mut rng, Prediction::VPrediction),
+        rng.next_u64(),
+    )
 }
 
 fn err_of(bytes: Vec<u8>) -> String {
-    checkpoint::from_bytes(&bytes, "ck.safetensors").unwrap_err().to_string()
+    checkpoint::from_bytes(&bytes, "ck.safetensors")
+        .unwrap_err()
+        .to_string()
 }
 
 /// The model's tensors with `edit` applied, serialised with `meta`.
-fn with<'a>(m: &'a forcing::model::Denoiser, meta: HashMap<String, String>, edit: impl FnOnce(&mut Vec<(String, Vec<usize>, Out<'a>)>)) -> Vec<u8> {
+fn with<'a>(
+    m: &'a forcing::model::Denoiser,
+    meta: HashMap<String, String>,
+    edit: impl FnOnce(&mut Vec<(String, Vec<usize>, Out<'a>)>),
+) -> Vec<u8> {
     let mut t = tensors_of(m, "");
     edit(&mut t);
     tensors::to_bytes(&t, Some(meta)).unwrap()
@@ -28,7 +37,9 @@ fn with<'a>(m: &'a forcing::model::Denoiser, meta: HashMap<String, String>, edit
 #[test]
 fn round_trip_is_exact_and_unknown_config_keys_survive() {
     let mut m = model();
-    m.config.extra.insert("note".into(), serde_json::json!({"kept": true}));
+    m.config
+        .extra
+        .insert("note".into(), serde_json::json!({"kept": true}));
     let dir = std::env::temp_dir().join(format!("forcing-ck-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("m.safetensors");
@@ -38,7 +49,10 @@ fn round_trip_is_exact_and_unknown_config_keys_survive() {
     assert_eq!(back.params, m.params);
     assert_eq!(back.stats, m.stats);
     // No temporary file is left beside it.
-    let names: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(names.len(), 1, "{names:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -53,7 +67,10 @@ fn golden_checkpoint_loads() {
 #[test]
 fn half_precision_tensors_are_accepted() {
     let m = model();
-    for (kind, dtype) in [("f16", safetensors::Dtype::F16), ("bf16", safetensors::Dtype::BF16)] {
+    for (kind, dtype) in [
+        ("f16", safetensors::Dtype::F16),
+        ("bf16", safetensors::Dtype::BF16),
+    ] {
         let t = tensors_of(&m, "");
         let views: Vec<(String, safetensors::tensor::TensorView<'_>)>;
         let mut bufs: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
@@ -70,9 +87,15 @@ fn half_precision_tensors_are_accepted() {
         }
         views = bufs
             .iter()
-            .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(dtype, s.clone(), b).unwrap()))
+            .map(|(n, s, b)| {
+                (
+                    n.clone(),
+                    safetensors::tensor::TensorView::new(dtype, s.clone(), b).unwrap(),
+                )
+            })
             .collect();
-        let bytes = safetensors::serialize(views, Some(metadata(DENOISER_FORMAT, &m.config))).unwrap();
+        let bytes =
+            safetensors::serialize(views, Some(metadata(DENOISER_FORMAT, &m.config))).unwrap();
         let back = checkpoint::from_bytes(&bytes, "half").unwrap();
         let tol = if kind == "f16" { 1e-3 } else { 8e-3 };
         let e = rel_err(&back.params, &m.params);
@@ -87,10 +110,15 @@ fn every_bad_file_is_refused_with_the_name_of_the_problem() {
     let e = err_of(with(&m, meta(), |t| {
         t.retain(|(n, _, _)| n != "blocks.0.attn.qkv.weight");
     }));
-    assert!(e.contains("missing tensor 'blocks.0.attn.qkv.weight'"), "{e}");
+    assert!(
+        e.contains("missing tensor 'blocks.0.attn.qkv.weight'"),
+        "{e}"
+    );
 
     let extra = [1.0f32];
-    let e = err_of(with(&m, meta(), |t| t.push(("blocks.99.oops".into(), vec![1], Out::F32(&extra)))));
+    let e = err_of(with(&m, meta(), |t| {
+        t.push(("blocks.99.oops".into(), vec![1], Out::F32(&extra)))
+    }));
     assert!(e.contains("unexpected tensor 'blocks.99.oops'"), "{e}");
 
     let e = err_of(with(&m, meta(), |t| {
@@ -105,7 +133,10 @@ fn every_bad_file_is_refused_with_the_name_of_the_problem() {
 
     let ints = vec![0i32; m.config.d_model];
     let e = err_of(with(&m, meta(), |t| {
-        let i = t.iter().position(|(n, _, _)| n == "head.norm.weight").unwrap();
+        let i = t
+            .iter()
+            .position(|(n, _, _)| n == "head.norm.weight")
+            .unwrap();
         t[i].2 = Out::I32(&ints);
     }));
     assert!(e.contains("'head.norm.weight' has dtype I32"), "{e}");
@@ -114,7 +145,10 @@ fn every_bad_file_is_refused_with_the_name_of_the_problem() {
     nan[0] = f32::NAN;
     let name3 = m.layout.tensors[3].name.clone();
     let e = err_of(with(&m, meta(), |t| t[3].2 = Out::F32(&nan)));
-    assert!(e.contains(&format!("'{name3}' has a non-finite value")), "{e}");
+    assert!(
+        e.contains(&format!("'{name3}' has a non-finite value")),
+        "{e}"
+    );
 
     let zero_std = vec![0.0f32; m.config.modalities[0].dim];
     let std_name = format!("stats.{}.std", m.config.modalities[0].name);

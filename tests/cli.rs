@@ -9,7 +9,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn forcing(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_forcing")).args(args).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
+        .args(args)
+        .output()
+        .unwrap();
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).to_string(),
@@ -33,7 +36,11 @@ fn fails(args: &[&str], needle: &str) {
     let (code, _, err) = forcing(args);
     assert_ne!(code, 0, "{args:?} succeeded");
     assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
-    assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: not one line: {err}");
+    assert_eq!(
+        err.trim_end().lines().count(),
+        1,
+        "{args:?}: not one line: {err}"
+    );
     assert!(err.contains(needle), "{args:?}: '{err}' lacks '{needle}'");
 }
 
@@ -42,7 +49,17 @@ fn golden_eval_sample_and_anomaly_through_the_cli() {
     let d = tmp("golden");
     let ck = golden("denoiser.safetensors");
     let out = d.join("eval.safetensors");
-    let (code, _, err) = forcing(&["eval", "--checkpoint", s(&ck), "--input", s(&golden("eval_input.safetensors")), "--output", s(&out), "--device", "cpu"]);
+    let (code, _, err) = forcing(&[
+        "eval",
+        "--checkpoint",
+        s(&ck),
+        "--input",
+        s(&golden("eval_input.safetensors")),
+        "--output",
+        s(&out),
+        "--device",
+        "cpu",
+    ]);
     assert_eq!(code, 0, "{err}");
     let mut got = TensorFile::read(&out).unwrap();
     let mut want = read("eval_output.safetensors");
@@ -52,16 +69,50 @@ fn golden_eval_sample_and_anomaly_through_the_cli() {
     }
 
     let out = d.join("sample.safetensors");
-    let (code, _, err) = forcing(&["sample", "--checkpoint", s(&ck), "--input", s(&golden("sample_input.safetensors")), "--output", s(&out), "--steps", "20", "--clip", "3"]);
+    let (code, _, err) = forcing(&[
+        "sample",
+        "--checkpoint",
+        s(&ck),
+        "--input",
+        s(&golden("sample_input.safetensors")),
+        "--output",
+        s(&out),
+        "--steps",
+        "20",
+        "--clip",
+        "3",
+    ]);
     assert_eq!(code, 0, "{err}");
-    let e = rel_err(&f32s(&mut TensorFile::read(&out).unwrap(), "x").1, &f32s(&mut read("sample_output_20steps.safetensors"), "clip_3").1);
+    let e = rel_err(
+        &f32s(&mut TensorFile::read(&out).unwrap(), "x").1,
+        &f32s(&mut read("sample_output_20steps.safetensors"), "clip_3").1,
+    );
     assert!(e < 1e-4, "sample: {e}");
 
     let out = d.join("anomaly.safetensors");
-    let (code, _, err) = forcing(&["anomaly", "--checkpoint", s(&ck), "--input", s(&golden("anomaly_input.safetensors")), "--output", s(&out), "--levels", "50,150,300", "--mode", "global"]);
+    let (code, _, err) = forcing(&[
+        "anomaly",
+        "--checkpoint",
+        s(&ck),
+        "--input",
+        s(&golden("anomaly_input.safetensors")),
+        "--output",
+        s(&out),
+        "--levels",
+        "50,150,300",
+        "--mode",
+        "global",
+    ]);
     assert_eq!(code, 0, "{err}");
     let mut got = TensorFile::read(&out).unwrap();
-    let e = rel_err(&f32s(&mut got, "score").1, &f32s(&mut read("anomaly_output_levels_50_150_300.safetensors"), "global").1);
+    let e = rel_err(
+        &f32s(&mut got, "score").1,
+        &f32s(
+            &mut read("anomaly_output_levels_50_150_300.safetensors"),
+            "global",
+        )
+        .1,
+    );
     assert!(e < 1e-5, "anomaly: {e}");
     let (shape, am) = got.take_i32("argmax", &[None, None]).unwrap();
     assert_eq!(shape, vec![2, 2]);
@@ -76,11 +127,24 @@ fn init_inspect_schedule_and_mode_sampling() {
     std::fs::write(&cfg, r#"{"modalities":[{"name":"wrench","dim":6,"role":"observation"},{"name":"action","dim":3,"role":"action"}],
         "d_model":16,"n_layers":1,"n_heads":2,"mlp_ratio":2,"level_embed_dim":8,"max_len":6,"levels":100,"prediction":"v_prediction"}"#).unwrap();
     let ck = d.join("m.safetensors");
-    let (code, _, err) = forcing(&["init", "--config", s(&cfg), "--output", s(&ck), "--seed", "4"]);
+    let (code, _, err) = forcing(&[
+        "init",
+        "--config",
+        s(&cfg),
+        "--output",
+        s(&ck),
+        "--seed",
+        "4",
+    ]);
     assert_eq!(code, 0, "{err}");
     let (code, out, _) = forcing(&["inspect", s(&ck)]);
     assert_eq!(code, 0);
-    assert!(out.contains("blocks.0.attn.qkv.weight") && out.contains("v_prediction") && out.contains("wrench"), "{out}");
+    assert!(
+        out.contains("blocks.0.attn.qkv.weight")
+            && out.contains("v_prediction")
+            && out.contains("wrench"),
+        "{out}"
+    );
 
     let (code, out, _) = forcing(&["schedule", "--levels", "100", "--steps", "4"]);
     assert_eq!(code, 0);
@@ -93,16 +157,93 @@ fn init_inspect_schedule_and_mode_sampling() {
     let inp = d.join("in.safetensors");
     tensors::write(&inp, &[("x".into(), vec![2, 5, 9], Out::F32(&x))], None).unwrap();
     let out = d.join("out.safetensors");
-    let (code, _, err) = forcing(&["sample", "--checkpoint", s(&ck), "--input", s(&inp), "--output", s(&out), "--steps", "10", "--mode", "inverse-dynamics", "--history", "5", "--future", "0", "--seed", "3"]);
+    let (code, _, err) = forcing(&[
+        "sample",
+        "--checkpoint",
+        s(&ck),
+        "--input",
+        s(&inp),
+        "--output",
+        s(&out),
+        "--steps",
+        "10",
+        "--mode",
+        "inverse-dynamics",
+        "--history",
+        "5",
+        "--future",
+        "0",
+        "--seed",
+        "3",
+    ]);
     assert_eq!(code, 0, "{err}");
     let (_, y) = f32s(&mut TensorFile::read(&out).unwrap(), "x");
     for bt in 0..10 {
-        assert_eq!(&y[bt * 9..bt * 9 + 6], &x[bt * 9..bt * 9 + 6], "conditions unchanged");
-        assert_ne!(&y[bt * 9 + 6..bt * 9 + 9], &x[bt * 9 + 6..bt * 9 + 9], "actions sampled");
+        assert_eq!(
+            &y[bt * 9..bt * 9 + 6],
+            &x[bt * 9..bt * 9 + 6],
+            "conditions unchanged"
+        );
+        assert_ne!(
+            &y[bt * 9 + 6..bt * 9 + 9],
+            &x[bt * 9 + 6..bt * 9 + 9],
+            "actions sampled"
+        );
     }
-    fails(&["sample", "--checkpoint", s(&ck), "--input", s(&inp), "--output", s(&out), "--steps", "10", "--mode", "policy", "--history", "2", "--future", "2"], "must equal the input's T = 5");
-    fails(&["sample", "--checkpoint", s(&ck), "--input", s(&inp), "--output", s(&out), "--steps", "10", "--mode", "policy", "--missing", "torque"], "unknown modality 'torque'");
-    fails(&["sample", "--checkpoint", s(&ck), "--input", s(&inp), "--output", s(&out), "--steps", "10", "--mode", "flying"], "unknown mode 'flying'");
+    fails(
+        &[
+            "sample",
+            "--checkpoint",
+            s(&ck),
+            "--input",
+            s(&inp),
+            "--output",
+            s(&out),
+            "--steps",
+            "10",
+            "--mode",
+            "policy",
+            "--history",
+            "2",
+            "--future",
+            "2",
+        ],
+        "must equal the input's T = 5",
+    );
+    fails(
+        &[
+            "sample",
+            "--checkpoint",
+            s(&ck),
+            "--input",
+            s(&inp),
+            "--output",
+            s(&out),
+            "--steps",
+            "10",
+            "--mode",
+            "policy",
+            "--missing",
+            "torque",
+        ],
+        "unknown modality 'torque'",
+    );
+    fails(
+        &[
+            "sample",
+            "--checkpoint",
+            s(&ck),
+            "--input",
+            s(&inp),
+            "--output",
+            s(&out),
+            "--steps",
+            "10",
+            "--mode",
+            "flying",
+        ],
+        "unknown mode 'flying'",
+    );
     std::fs::remove_dir_all(&d).unwrap();
 }
 
@@ -128,40 +269,249 @@ fn bad_input_gives_one_line_and_a_nonzero_exit() {
     let mut nan = x.clone();
     nan[5] = f32::INFINITY;
 
-    let good = write("good.st", &[("x".into(), vec![2, 6, 19], Out::F32(&x)), ("levels".into(), vec![2, 6, 4], Out::I32(&lv))]);
-    let p = write("dtype.st", &[("x".into(), vec![2, 6, 19], Out::F32(&x)), ("levels".into(), vec![2, 6, 4], Out::F32(&lv_f))]);
-    fails(&["eval", "--checkpoint", ck, "--input", s(&p), "--output", o], "'levels' has dtype F32, expected I32");
-    let p = write("range.st", &[("x".into(), vec![2, 6, 19], Out::F32(&x)), ("levels".into(), vec![2, 6, 4], Out::I32(&big))]);
-    fails(&["eval", "--checkpoint", ck, "--input", s(&p), "--output", o], "outside 0..=1000");
-    let p = write("dim.st", &[("x".into(), vec![2, 6, 18], Out::F32(&wrong_d)), ("levels".into(), vec![2, 6, 4], Out::I32(&lv))]);
-    fails(&["eval", "--checkpoint", ck, "--input", s(&p), "--output", o], "'x' has shape [2, 6, 18], expected [_, _, 19]");
+    let good = write(
+        "good.st",
+        &[
+            ("x".into(), vec![2, 6, 19], Out::F32(&x)),
+            ("levels".into(), vec![2, 6, 4], Out::I32(&lv)),
+        ],
+    );
+    let p = write(
+        "dtype.st",
+        &[
+            ("x".into(), vec![2, 6, 19], Out::F32(&x)),
+            ("levels".into(), vec![2, 6, 4], Out::F32(&lv_f)),
+        ],
+    );
+    fails(
+        &["eval", "--checkpoint", ck, "--input", s(&p), "--output", o],
+        "'levels' has dtype F32, expected I32",
+    );
+    let p = write(
+        "range.st",
+        &[
+            ("x".into(), vec![2, 6, 19], Out::F32(&x)),
+            ("levels".into(), vec![2, 6, 4], Out::I32(&big)),
+        ],
+    );
+    fails(
+        &["eval", "--checkpoint", ck, "--input", s(&p), "--output", o],
+        "outside 0..=1000",
+    );
+    let p = write(
+        "dim.st",
+        &[
+            ("x".into(), vec![2, 6, 18], Out::F32(&wrong_d)),
+            ("levels".into(), vec![2, 6, 4], Out::I32(&lv)),
+        ],
+    );
+    fails(
+        &["eval", "--checkpoint", ck, "--input", s(&p), "--output", o],
+        "'x' has shape [2, 6, 18], expected [_, _, 19]",
+    );
     let p = write("long.st", &[("x".into(), vec![1, 13, 19], Out::F32(&long))]);
-    fails(&["anomaly", "--checkpoint", ck, "--input", s(&p), "--output", o], "max_len = 12");
-    let p = write("nan.st", &[("x".into(), vec![2, 6, 19], Out::F32(&nan)), ("levels".into(), vec![2, 6, 4], Out::I32(&lv))]);
-    fails(&["eval", "--checkpoint", ck, "--input", s(&p), "--output", o], "non-finite");
-    let p = write("codes.st", &[("x".into(), vec![2, 6, 19], Out::F32(&x)), ("block".into(), vec![2, 6, 4], Out::I32(&codes))]);
-    fails(&["sample", "--checkpoint", ck, "--input", s(&p), "--output", o, "--steps", "5"], "code 7");
+    fails(
+        &[
+            "anomaly",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&p),
+            "--output",
+            o,
+        ],
+        "max_len = 12",
+    );
+    let p = write(
+        "nan.st",
+        &[
+            ("x".into(), vec![2, 6, 19], Out::F32(&nan)),
+            ("levels".into(), vec![2, 6, 4], Out::I32(&lv)),
+        ],
+    );
+    fails(
+        &["eval", "--checkpoint", ck, "--input", s(&p), "--output", o],
+        "non-finite",
+    );
+    let p = write(
+        "codes.st",
+        &[
+            ("x".into(), vec![2, 6, 19], Out::F32(&x)),
+            ("block".into(), vec![2, 6, 4], Out::I32(&codes)),
+        ],
+    );
+    fails(
+        &[
+            "sample",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&p),
+            "--output",
+            o,
+            "--steps",
+            "5",
+        ],
+        "code 7",
+    );
     let p = write("noblock.st", &[("x".into(), vec![2, 6, 19], Out::F32(&x))]);
-    fails(&["sample", "--checkpoint", ck, "--input", s(&p), "--output", o, "--steps", "5"], "missing tensor 'block'");
-    let p = write("extra.st", &[("x".into(), vec![2, 6, 19], Out::F32(&x)), ("levels".into(), vec![2, 6, 4], Out::I32(&lv)), ("lvls".into(), vec![2, 6, 4], Out::I32(&lv))]);
-    fails(&["eval", "--checkpoint", ck, "--input", s(&p), "--output", o], "unexpected tensor 'lvls'");
+    fails(
+        &[
+            "sample",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&p),
+            "--output",
+            o,
+            "--steps",
+            "5",
+        ],
+        "missing tensor 'block'",
+    );
+    let p = write(
+        "extra.st",
+        &[
+            ("x".into(), vec![2, 6, 19], Out::F32(&x)),
+            ("levels".into(), vec![2, 6, 4], Out::I32(&lv)),
+            ("lvls".into(), vec![2, 6, 4], Out::I32(&lv)),
+        ],
+    );
+    fails(
+        &["eval", "--checkpoint", ck, "--input", s(&p), "--output", o],
+        "unexpected tensor 'lvls'",
+    );
 
-    fails(&["eval", "--checkpoint", ck, "--input", s(&d.join("absent.st")), "--output", o], "absent.st");
-    fails(&["eval", "--checkpoint", s(&d.join("absent-ck.st")), "--input", s(&good), "--output", o], "absent-ck.st");
+    fails(
+        &[
+            "eval",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&d.join("absent.st")),
+            "--output",
+            o,
+        ],
+        "absent.st",
+    );
+    fails(
+        &[
+            "eval",
+            "--checkpoint",
+            s(&d.join("absent-ck.st")),
+            "--input",
+            s(&good),
+            "--output",
+            o,
+        ],
+        "absent-ck.st",
+    );
     std::fs::write(d.join("junk.st"), b"not a safetensors file at all").unwrap();
-    fails(&["inspect", s(&d.join("junk.st"))], "not a valid safetensors file");
-    fails(&["eval", "--checkpoint", ck, "--input", s(&good), "--output", o, "--device", "tpu"], "unknown device 'tpu'");
-    fails(&["sample", "--checkpoint", ck, "--input", s(&good), "--output", o, "--steps", "5", "--clip", "-2"], "--clip");
-    fails(&["sample", "--checkpoint", ck, "--input", s(&good), "--output", o, "--steps", "0"], "steps");
-    fails(&["anomaly", "--checkpoint", ck, "--input", s(&good), "--output", o, "--levels", "50,x"], "--levels");
-    fails(&["anomaly", "--checkpoint", ck, "--input", s(&good), "--output", o, "--levels", "1"], "outside 2..=1000");
-    fails(&["anomaly", "--checkpoint", ck, "--input", s(&good), "--output", o, "--mode", "local"], "unknown anomaly mode");
-    fails(&["schedule", "--levels", "1000", "--steps", "2000"], "steps must be between");
+    fails(
+        &["inspect", s(&d.join("junk.st"))],
+        "not a valid safetensors file",
+    );
+    fails(
+        &[
+            "eval",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&good),
+            "--output",
+            o,
+            "--device",
+            "tpu",
+        ],
+        "unknown device 'tpu'",
+    );
+    fails(
+        &[
+            "sample",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&good),
+            "--output",
+            o,
+            "--steps",
+            "5",
+            "--clip",
+            "-2",
+        ],
+        "--clip",
+    );
+    fails(
+        &[
+            "sample",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&good),
+            "--output",
+            o,
+            "--steps",
+            "0",
+        ],
+        "steps",
+    );
+    fails(
+        &[
+            "anomaly",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&good),
+            "--output",
+            o,
+            "--levels",
+            "50,x",
+        ],
+        "--levels",
+    );
+    fails(
+        &[
+            "anomaly",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&good),
+            "--output",
+            o,
+            "--levels",
+            "1",
+        ],
+        "outside 2..=1000",
+    );
+    fails(
+        &[
+            "anomaly",
+            "--checkpoint",
+            ck,
+            "--input",
+            s(&good),
+            "--output",
+            o,
+            "--mode",
+            "local",
+        ],
+        "unknown anomaly mode",
+    );
+    fails(
+        &["schedule", "--levels", "1000", "--steps", "2000"],
+        "steps must be between",
+    );
     fails(&["eval", "--checkpoint", ck, "--bogus"], "--bogus");
     fails(&["frobnicate"], "frobnicate");
-    fails(&["init", "--config", s(&d.join("nope.json")), "--output", o], "nope.json");
+    fails(
+        &["init", "--config", s(&d.join("nope.json")), "--output", o],
+        "nope.json",
+    );
     std::fs::write(d.join("bad.json"), r#"{"modalities":[],"d_model":8,"n_layers":1,"n_heads":2,"mlp_ratio":2,"level_embed_dim":4,"max_len":4}"#).unwrap();
-    fails(&["init", "--config", s(&d.join("bad.json")), "--output", o], "no modalities");
+    fails(
+        &["init", "--config", s(&d.join("bad.json")), "--output", o],
+        "no modalities",
+    );
     assert!(!out.exists(), "a failed command wrote its output");
     std::fs::remove_dir_all(&d).unwrap();
 }

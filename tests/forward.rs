@@ -35,7 +35,10 @@ fn forward_matches_f64_reference_on_random_configs() {
             eprintln!("case {case}: rel err {e:.2e}");
             // f32 rounding of k·f_i in the level embedding (as PyTorch does)
             // moves arguments near k = 1000 by ~6e-5.
-            assert!(e < 1e-5, "case {case}: rel err {e} (cfg {cfg:?}, B={batch}, T={steps})");
+            assert!(
+                e < 1e-5,
+                "case {case}: rel err {e} (cfg {cfg:?}, B={batch}, T={steps})"
+            );
         }
     }
 }
@@ -52,7 +55,9 @@ fn forward_is_exact_at_small_levels() {
     let mut cpu = CpuDenoiser::new(model);
     let (batch, steps) = (3, cfg.max_len);
     let x = rng.normals(batch * steps * cfg.feature_dim());
-    let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities()).map(|_| rng.below(11) as u32).collect();
+    let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities())
+        .map(|_| rng.below(11) as u32)
+        .collect();
     let mut out = vec![f32::NAN; x.len()];
     cpu.forward(&x, &levels, batch, steps, &mut out).unwrap();
     let e = rel_err64(&out, &reference.forward(&to_f64(&x), &levels, batch, steps));
@@ -69,10 +74,25 @@ fn forward_rejects_bad_shapes_and_levels() {
     let too_long = cfg.max_len + 1;
     let x = vec![0.0; too_long * dx];
     let mut out_long = vec![0.0; too_long * dx];
-    let err = cpu.forward(&x, &vec![0; too_long * m], 1, too_long, &mut out_long).unwrap_err();
-    assert!(err.to_string().contains("max_len") || err.to_string().contains("1 to"), "{err}");
-    let err = cpu.forward(&vec![0.0; dx], &vec![cfg.levels as u32 + 1; m], 1, 1, &mut out).unwrap_err();
+    let err = cpu
+        .forward(&x, &vec![0; too_long * m], 1, too_long, &mut out_long)
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("max_len") || err.to_string().contains("1 to"),
+        "{err}"
+    );
+    let err = cpu
+        .forward(
+            &vec![0.0; dx],
+            &vec![cfg.levels as u32 + 1; m],
+            1,
+            1,
+            &mut out,
+        )
+        .unwrap_err();
     assert!(err.to_string().contains("outside"), "{err}");
-    let err = cpu.forward(&vec![0.0; dx + 1], &vec![0; m], 1, 1, &mut out).unwrap_err();
+    let err = cpu
+        .forward(&vec![0.0; dx + 1], &vec![0; m], 1, 1, &mut out)
+        .unwrap_err();
     assert!(err.to_string().contains("x has"), "{err}");
 }

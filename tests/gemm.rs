@@ -11,7 +11,18 @@ use forcing::rng::Rng;
 #[test]
 fn gemm_add_matches_naive_f64_on_edge_shapes() {
     let mut rng = Rng::new(fresh_seed("gemm"));
-    let shapes = [(1, 1, 1), (1, 7, 17), (5, 3, 63), (6, 16, 64), (7, 33, 65), (10, 128, 149), (13, 9, 130), (48, 20, 31), (49, 20, 31), (120, 64, 200)];
+    let shapes = [
+        (1, 1, 1),
+        (1, 7, 17),
+        (5, 3, 63),
+        (6, 16, 64),
+        (7, 33, 65),
+        (10, 128, 149),
+        (13, 9, 130),
+        (48, 20, 31),
+        (49, 20, 31),
+        (120, 64, 200),
+    ];
     for &(rows, inp, out) in &shapes {
         let x = rng.normals(rows * inp);
         let wt = rng.normals(inp * out);
@@ -21,7 +32,10 @@ fn gemm_add_matches_naive_f64_on_edge_shapes() {
         let want: Vec<f64> = (0..rows * out)
             .map(|i| {
                 let (r, c) = (i / out, i % out);
-                prefill[i] as f64 + (0..inp).map(|k| x[r * inp + k] as f64 * wt[k * out + c] as f64).sum::<f64>()
+                prefill[i] as f64
+                    + (0..inp)
+                        .map(|k| x[r * inp + k] as f64 * wt[k * out + c] as f64)
+                        .sum::<f64>()
             })
             .collect();
         let e = rel_err64(&y, &want);

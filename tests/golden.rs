@@ -20,8 +20,18 @@ fn model() -> CpuDenoiser {
 fn schedule_matches_golden_json() {
     let text = std::fs::read_to_string(golden("schedule_1000_200.json")).unwrap();
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let abar: Vec<f64> = v["abar"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-    let levels: Vec<usize> = v["levels"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect();
+    let abar: Vec<f64> = v["abar"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let levels: Vec<usize> = v["levels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap() as usize)
+        .collect();
     let s = Schedule::cosine(1000);
     assert_eq!(abar.len(), 1001);
     for (k, (&want, &got)) in abar.iter().zip(&s.abar).enumerate() {
@@ -54,10 +64,16 @@ fn sample_matches_golden_with_blocks() {
     let (bshape, codes) = i32s(&mut inp, "block");
     let (_, lv) = i32s(&mut inp, "levels");
     let (_, noise) = f32s(&mut inp, "noise");
-    let blocks = Blocks::from_codes([bshape[0], bshape[1], bshape[2]], &codes, Some(&lv), 1000).unwrap();
+    let blocks =
+        Blocks::from_codes([bshape[0], bshape[1], bshape[2]], &codes, Some(&lv), 1000).unwrap();
     let mut want = read("sample_output_20steps.safetensors");
     for (name, clip) in [("clip_off", None), ("clip_3", Some(3.0))] {
-        let opts = SampleOptions { steps: 20, eta: 0.0, clip, seed: 0 };
+        let opts = SampleOptions {
+            steps: 20,
+            eta: 0.0,
+            clip,
+            seed: 0,
+        };
         let got = sample(&mut m, &x, &blocks, Some(&noise), &opts).unwrap();
         let (_, w) = f32s(&mut want, name);
         let e = rel_err(&got, &w);
@@ -73,7 +89,12 @@ fn all_target_sample_matches_diffusers() {
     let (shape, noise) = f32s(&mut f, "noise");
     let (_, want) = f32s(&mut f, "x");
     let blocks = Blocks::filled(shape[0], shape[1], 4, forcing::level::Block::Target);
-    let opts = SampleOptions { steps: 20, eta: 0.0, clip: None, seed: 0 };
+    let opts = SampleOptions {
+        steps: 20,
+        eta: 0.0,
+        clip: None,
+        seed: 0,
+    };
     let x = vec![0.0; noise.len()];
     let got = sample(&mut m, &x, &blocks, Some(&noise), &opts).unwrap();
     let e = rel_err(&got, &want);
@@ -88,7 +109,12 @@ fn anomaly_matches_golden() {
     let (_, noise) = f32s(&mut inp, "noise");
     let mut want = read("anomaly_output_levels_50_150_300.safetensors");
     for (name, scoring) in [("sweep", Scoring::Sweep), ("global", Scoring::Global)] {
-        let opts = AnomalyOptions { levels: vec![50, 150, 300], scoring, samples: 1, seed: 0 };
+        let opts = AnomalyOptions {
+            levels: vec![50, 150, 300],
+            scoring,
+            samples: 1,
+            seed: 0,
+        };
         let got = anomaly(&mut m, &x, shape[0], shape[1], Some(&noise), &opts).unwrap();
         let (_, w) = f32s(&mut want, name);
         let e = rel_err(&got.score, &w);

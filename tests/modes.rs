@@ -4,9 +4,18 @@ use forcing::config::{Config, Modality, Role};
 use forcing::level::{Mode, ModeSpec};
 
 fn cfg() -> Config {
-    let m = |name: &str, role| Modality { name: name.into(), dim: 2, role };
+    let m = |name: &str, role| Modality {
+        name: name.into(),
+        dim: 2,
+        role,
+    };
     Config {
-        modalities: vec![m("obs", Role::Observation), m("priv", Role::Privileged), m("act", Role::Action), m("rew", Role::Reward)],
+        modalities: vec![
+            m("obs", Role::Observation),
+            m("priv", Role::Privileged),
+            m("act", Role::Action),
+            m("rew", Role::Reward),
+        ],
         d_model: 8,
         n_layers: 1,
         n_heads: 2,
@@ -38,8 +47,14 @@ fn presets_follow_the_spec() {
     assert_eq!(t(Mode::Policy), ["CC...", "TT...", "CCTTT", "....."]);
     assert_eq!(t(Mode::WorldAction), ["CCTTT", "TTTTT", "CCTTT", "TTTTT"]);
     assert_eq!(t(Mode::Dynamics), ["CCTTT", ".....", "CCCCC", "....."]);
-    assert_eq!(t(Mode::InverseDynamics), ["CCCCC", ".....", "TTTTT", "....."]);
-    assert_eq!(t(Mode::StateEstimation), ["CCCCC", "TTTTT", ".....", "....."]);
+    assert_eq!(
+        t(Mode::InverseDynamics),
+        ["CCCCC", ".....", "TTTTT", "....."]
+    );
+    assert_eq!(
+        t(Mode::StateEstimation),
+        ["CCCCC", "TTTTT", ".....", "....."]
+    );
 }
 
 #[test]
@@ -48,13 +63,26 @@ fn missing_and_extra_targets_and_run_time_horizons() {
     spec.missing = vec!["obs".into()];
     spec.targets = vec!["rew".into()];
     assert_eq!(table(&spec), [".....", "T....", "CTTTT", "TTTTT"]);
-    let e = ModeSpec::new(Mode::Policy, 4, 3).plan(&cfg()).unwrap_err().to_string();
+    let e = ModeSpec::new(Mode::Policy, 4, 3)
+        .plan(&cfg())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("max_len 6"), "{e}");
     let mut both = ModeSpec::new(Mode::Policy, 1, 1);
     both.missing = vec!["act".into()];
     both.targets = vec!["act".into()];
-    assert!(both.plan(&cfg()).unwrap_err().to_string().contains("both missing and a target"));
-    for name in ["policy", "world-action", "dynamics", "inverse-dynamics", "state-estimation"] {
+    assert!(both
+        .plan(&cfg())
+        .unwrap_err()
+        .to_string()
+        .contains("both missing and a target"));
+    for name in [
+        "policy",
+        "world-action",
+        "dynamics",
+        "inverse-dynamics",
+        "state-estimation",
+    ] {
         assert_eq!(Mode::parse(name).unwrap().name(), name);
     }
 }

@@ -13,8 +13,12 @@ use forcing::rng::Rng;
 use forcing::sampler::{sample, SampleOptions};
 
 fn random_blocks(rng: &mut Rng, batch: usize, steps: usize, m: usize, k: usize) -> Blocks {
-    let codes: Vec<i32> = (0..batch * steps * m).map(|_| rng.below(3) as i32).collect();
-    let levels: Vec<i32> = (0..batch * steps * m).map(|_| rng.below(k as u64 / 10 + 1) as i32).collect();
+    let codes: Vec<i32> = (0..batch * steps * m)
+        .map(|_| rng.below(3) as i32)
+        .collect();
+    let levels: Vec<i32> = (0..batch * steps * m)
+        .map(|_| rng.below(k as u64 / 10 + 1) as i32)
+        .collect();
     Blocks::from_codes([batch, steps, m], &codes, Some(&levels), k).unwrap()
 }
 
@@ -22,21 +26,36 @@ fn random_blocks(rng: &mut Rng, batch: usize, steps: usize, m: usize, k: usize) 
 fn conditions_come_back_bit_identical_and_discards_stay_noise() {
     let seed = fresh_seed("sampler-blocks");
     let mut rng = Rng::new(seed);
-    for p in [Prediction::Epsilon, Prediction::VPrediction, Prediction::Sample] {
+    for p in [
+        Prediction::Epsilon,
+        Prediction::VPrediction,
+        Prediction::Sample,
+    ] {
         let cfg = random_config(&mut rng, p);
         let mut cpu = CpuDenoiser::new(random_model(cfg.clone(), rng.next_u64()));
         let (batch, steps) = (2, cfg.max_len);
         let blocks = random_blocks(&mut rng, batch, steps, cfg.n_modalities(), cfg.levels);
         let x = rng.normals(batch * steps * cfg.feature_dim());
         let noise = rng.normals(x.len());
-        let opts = SampleOptions { steps: 7, eta: 0.5, clip: Some(4.0), seed: rng.next_u64() };
+        let opts = SampleOptions {
+            steps: 7,
+            eta: 0.5,
+            clip: Some(4.0),
+            seed: rng.next_u64(),
+        };
         let out = sample(&mut cpu, &x, &blocks, Some(&noise), &opts).unwrap();
         let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
         for bt in 0..batch * steps {
             for (mi, span) in cfg.spans().into_iter().enumerate() {
                 let r = bt * dx + span.start..bt * dx + span.end;
                 match blocks.block[bt * m + mi] {
-                    Block::Condition => assert_eq!(out[r.clone()].iter().map(|v| v.to_bits()).collect::<Vec<_>>(), x[r].iter().map(|v| v.to_bits()).collect::<Vec<_>>()),
+                    Block::Condition => assert_eq!(
+                        out[r.clone()]
+                            .iter()
+                            .map(|v| v.to_bits())
+                            .collect::<Vec<_>>(),
+                        x[r].iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                    ),
                     Block::Discard => assert_eq!(&out[r.clone()], &noise[r]),
                     Block::Target => assert!(out[r].iter().all(|v| v.is_finite())),
                 }
@@ -47,12 +66,21 @@ fn conditions_come_back_bit_identical_and_discards_stay_noise() {
 
 /// DDIM with every entry a target, written out in f64 from SPEC §4 over the
 /// reference model.
-fn closed_form(reference: &RefModel, noise: &[f32], batch: usize, steps: usize, s: usize, clip: Option<f64>) -> Vec<f64> {
+fn closed_form(
+    reference: &RefModel,
+    noise: &[f32],
+    batch: usize,
+    steps: usize,
+    s: usize,
+    clip: Option<f64>,
+) -> Vec<f64> {
     let c = &reference.cfg;
     let k = c.levels;
     let ab = abar(k);
     let stride = k as f64 / s as f64;
-    let mut trail: Vec<usize> = (0..s).map(|j| (k as f64 - j as f64 * stride).round_ties_even() as usize).collect();
+    let mut trail: Vec<usize> = (0..s)
+        .map(|j| (k as f64 - j as f64 * stride).round_ties_even() as usize)
+        .collect();
     trail.push(0);
     let mut x = to_f64(noise);
     let m_count = c.modalities.len();
@@ -75,7 +103,11 @@ fn closed_form(reference: &RefModel, noise: &[f32], batch: usize, steps: usize, 
 fn all_target_run_equals_closed_form_ddim() {
     let seed = fresh_seed("sampler-closed-form");
     let mut rng = Rng::new(seed);
-    for (p, clip) in [(Prediction::Epsilon, Some(3.0)), (Prediction::VPrediction, None), (Prediction::Sample, None)] {
+    for (p, clip) in [
+        (Prediction::Epsilon, Some(3.0)),
+        (Prediction::VPrediction, None),
+        (Prediction::Sample, None),
+    ] {
         let cfg = random_config(&mut rng, p);
         let model = random_model(cfg.clone(), rng.next_u64());
         let reference = RefModel::from_bytes(&checkpoint::to_bytes(&model).unwrap());
@@ -84,8 +116,20 @@ fn all_target_run_equals_closed_form_ddim() {
         let s = 1 + rng.below(12.min(cfg.levels as u64)) as usize;
         let noise = rng.normals(batch * steps * cfg.feature_dim());
         let blocks = Blocks::filled(batch, steps, cfg.n_modalities(), Block::Target);
-        let opts = SampleOptions { steps: s, eta: 0.0, clip: clip.map(|c| c as f32), seed: 0 };
-        let got = sample(&mut cpu, &vec![0.0; noise.len()], &blocks, Some(&noise), &opts).unwrap();
+        let opts = SampleOptions {
+            steps: s,
+            eta: 0.0,
+            clip: clip.map(|c| c as f32),
+            seed: 0,
+        };
+        let got = sample(
+            &mut cpu,
+            &vec![0.0; noise.len()],
+            &blocks,
+            Some(&noise),
+            &opts,
+        )
+        .unwrap();
         let want = closed_form(&reference, &noise, batch, steps, s, clip);
         let e = rel_err64(&got, &want);
         assert!(e < 1e-4, "{p:?} S={s}: rel err {e}");
@@ -103,16 +147,37 @@ fn eta_zero_is_deterministic_and_eta_positive_follows_the_seed() {
     let x = vec![0.0; batch * steps * cfg.feature_dim()];
     let noise = rng.normals(x.len());
     let run = |cpu: &mut CpuDenoiser, eta: f32, seed: u64, noise: Option<&[f32]>| {
-        sample(cpu, &x, &blocks, noise, &SampleOptions { steps: 5, eta, clip: None, seed }).unwrap()
+        sample(
+            cpu,
+            &x,
+            &blocks,
+            noise,
+            &SampleOptions {
+                steps: 5,
+                eta,
+                clip: None,
+                seed,
+            },
+        )
+        .unwrap()
     };
     // η = 0 with given noise: the seed plays no part.
-    assert_eq!(run(&mut cpu, 0.0, 1, Some(&noise)), run(&mut cpu, 0.0, 2, Some(&noise)));
+    assert_eq!(
+        run(&mut cpu, 0.0, 1, Some(&noise)),
+        run(&mut cpu, 0.0, 2, Some(&noise))
+    );
     // Drawn noise follows the seed.
     assert_eq!(run(&mut cpu, 0.0, 3, None), run(&mut cpu, 0.0, 3, None));
     assert_ne!(run(&mut cpu, 0.0, 3, None), run(&mut cpu, 0.0, 4, None));
     // η > 0 adds seeded z each step.
-    assert_eq!(run(&mut cpu, 1.0, 5, Some(&noise)), run(&mut cpu, 1.0, 5, Some(&noise)));
-    assert_ne!(run(&mut cpu, 1.0, 5, Some(&noise)), run(&mut cpu, 1.0, 6, Some(&noise)));
+    assert_eq!(
+        run(&mut cpu, 1.0, 5, Some(&noise)),
+        run(&mut cpu, 1.0, 5, Some(&noise))
+    );
+    assert_ne!(
+        run(&mut cpu, 1.0, 5, Some(&noise)),
+        run(&mut cpu, 1.0, 6, Some(&noise))
+    );
 }
 
 #[test]
@@ -122,11 +187,39 @@ fn rejects_bad_options() {
     let mut cpu = CpuDenoiser::new(random_model(cfg.clone(), 9));
     let blocks = Blocks::filled(1, 1, cfg.n_modalities(), Block::Target);
     let x = vec![0.0; cfg.feature_dim()];
-    let mut bad = |opts: SampleOptions| sample(&mut cpu, &x, &blocks, None, &opts).unwrap_err().to_string();
-    assert!(bad(SampleOptions { steps: 0, eta: 0.0, clip: None, seed: 0 }).contains("steps"));
-    assert!(bad(SampleOptions { steps: cfg.levels + 1, eta: 0.0, clip: None, seed: 0 }).contains("steps"));
-    assert!(bad(SampleOptions { steps: 2, eta: -1.0, clip: None, seed: 0 }).contains("eta"));
-    assert!(bad(SampleOptions { steps: 2, eta: 0.0, clip: Some(0.0), seed: 0 }).contains("clip"));
+    let mut bad = |opts: SampleOptions| {
+        sample(&mut cpu, &x, &blocks, None, &opts)
+            .unwrap_err()
+            .to_string()
+    };
+    assert!(bad(SampleOptions {
+        steps: 0,
+        eta: 0.0,
+        clip: None,
+        seed: 0
+    })
+    .contains("steps"));
+    assert!(bad(SampleOptions {
+        steps: cfg.levels + 1,
+        eta: 0.0,
+        clip: None,
+        seed: 0
+    })
+    .contains("steps"));
+    assert!(bad(SampleOptions {
+        steps: 2,
+        eta: -1.0,
+        clip: None,
+        seed: 0
+    })
+    .contains("eta"));
+    assert!(bad(SampleOptions {
+        steps: 2,
+        eta: 0.0,
+        clip: Some(0.0),
+        seed: 0
+    })
+    .contains("clip"));
     let _ = cpu.model();
 }
 

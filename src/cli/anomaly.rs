@@ -2,9 +2,9 @@
 
 use super::inputs;
 use crate::anomaly::{AnomalyOptions, Scoring};
+use crate::bail;
 use crate::error::Result;
 use crate::tensors::{self, Out, TensorFile};
-use crate::bail;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -60,13 +60,25 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let start = std::time::Instant::now();
     let scores = engine.anomaly(&x, b, t, noise.as_deref(), &opts)?;
     if verbose {
-        eprintln!("anomaly {} B={b} T={t}: {:.2} ms", a.mode, start.elapsed().as_secs_f64() * 1e3);
+        eprintln!(
+            "anomaly {} B={b} T={t}: {:.2} ms",
+            a.mode,
+            start.elapsed().as_secs_f64() * 1e3
+        );
     }
-    let argmax: Vec<i32> = scores.argmax.iter().flat_map(|&(t, m)| [t as i32, m as i32]).collect();
+    let argmax: Vec<i32> = scores
+        .argmax
+        .iter()
+        .flat_map(|&(t, m)| [t as i32, m as i32])
+        .collect();
     tensors::write(
         &a.output,
         &[
-            ("score".into(), vec![b, t, c.n_modalities()], Out::F32(&scores.score)),
+            (
+                "score".into(),
+                vec![b, t, c.n_modalities()],
+                Out::F32(&scores.score),
+            ),
             ("argmax".into(), vec![b, 2], Out::I32(&argmax)),
         ],
         None,

@@ -37,7 +37,9 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         cfg.prediction().name()
     );
     println!("  device: {}", engine.device_name());
-    println!("  (random weights: the numbers show the machinery and its speed, not a trained policy)\n");
+    println!(
+        "  (random weights: the numbers show the machinery and its speed, not a trained policy)\n"
+    );
 
     // A policy over 2 history and 8 future steps: observations and past
     // actions are conditions, future actions targets, the rest discarded.
@@ -57,12 +59,20 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     let start = Instant::now();
     let out = engine.sample(&x, &plan, None, &opts)?;
     let ms = start.elapsed().as_secs_f64() * 1e3;
-    println!("  {} DDIM steps in {ms:.1} ms ({:.3} ms per step, {:.0} Hz planning)", a.steps, ms / a.steps as f64, 1e3 / ms);
+    println!(
+        "  {} DDIM steps in {ms:.1} ms ({:.3} ms per step, {:.0} Hz planning)",
+        a.steps,
+        ms / a.steps as f64,
+        1e3 / ms
+    );
     let action = cfg.modality_index("action")?;
     let span = cfg.span(action);
     println!("  sampled actions (normalised units):");
     for t in history..steps {
-        let row: Vec<String> = out[t * cfg.feature_dim()..][span.clone()].iter().map(|v| format!("{v:+.2}")).collect();
+        let row: Vec<String> = out[t * cfg.feature_dim()..][span.clone()]
+            .iter()
+            .map(|v| format!("{v:+.2}"))
+            .collect();
         println!("    t={t}  [{}]", row.join(" "));
     }
 
@@ -82,7 +92,9 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     let scores = engine.anomaly(&window, 1, steps, None, &aopts)?;
     let ms = start.elapsed().as_secs_f64() * 1e3;
     let corruptions = steps * cfg.n_modalities() * aopts.levels.len();
-    println!("\nanomaly sweep, levels 50,150,300 ({corruptions} corruptions in one batch): {ms:.1} ms");
+    println!(
+        "\nanomaly sweep, levels 50,150,300 ({corruptions} corruptions in one batch): {ms:.1} ms"
+    );
     println!("  (a push of +4 std is injected into wrench at t=6)");
     print!("  {:<12}", "t");
     for t in 0..steps {

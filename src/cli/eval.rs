@@ -31,7 +31,10 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let start = std::time::Instant::now();
     engine.forward(&x, &levels, b, t, &mut out)?;
     if verbose {
-        eprintln!("forward B={b} T={t}: {:.3} ms", start.elapsed().as_secs_f64() * 1e3);
+        eprintln!(
+            "forward B={b} T={t}: {:.3} ms",
+            start.elapsed().as_secs_f64() * 1e3
+        );
     }
     let (dx, m_count) = (c.feature_dim(), c.n_modalities());
     let spans = c.spans();
@@ -48,7 +51,10 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let shape = vec![b, t, dx];
     tensors::write(
         &a.output,
-        &[("output".into(), shape.clone(), Out::F32(&out)), ("eps".into(), shape, Out::F32(&eps))],
+        &[
+            ("output".into(), shape.clone(), Out::F32(&out)),
+            ("eps".into(), shape, Out::F32(&eps)),
+        ],
         None,
     )
 }

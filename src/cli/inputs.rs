@@ -21,7 +21,11 @@ pub fn open(checkpoint: &Path, device: &str, verbose: bool) -> Result<(Denoiser,
 }
 
 /// `x [B, T, D]` checked against the model: D matches, 1 ≤ T ≤ max_len, B ≥ 1.
-pub fn read_x(file: &mut TensorFile, model: &Denoiser, name: &str) -> Result<(usize, usize, Vec<f32>)> {
+pub fn read_x(
+    file: &mut TensorFile,
+    model: &Denoiser,
+    name: &str,
+) -> Result<(usize, usize, Vec<f32>)> {
     let c = &model.config;
     let (shape, x) = file.take_f32(name, &[None, None, Some(c.feature_dim())])?;
     let (b, t) = (shape[0], shape[1]);
@@ -36,7 +40,13 @@ pub fn read_x(file: &mut TensorFile, model: &Denoiser, name: &str) -> Result<(us
 }
 
 /// An optional `[B, T, D]` f32 tensor such as `noise`.
-pub fn read_like_x(file: &mut TensorFile, name: &str, b: usize, t: usize, d: usize) -> Result<Option<Vec<f32>>> {
+pub fn read_like_x(
+    file: &mut TensorFile,
+    name: &str,
+    b: usize,
+    t: usize,
+    d: usize,
+) -> Result<Option<Vec<f32>>> {
     if !file.has(name) {
         return Ok(None);
     }
@@ -44,16 +54,33 @@ pub fn read_like_x(file: &mut TensorFile, name: &str, b: usize, t: usize, d: usi
 }
 
 /// A `[B, T, M]` i32 tensor.
-pub fn read_bt_m(file: &mut TensorFile, name: &str, b: usize, t: usize, m: usize) -> Result<Vec<i32>> {
+pub fn read_bt_m(
+    file: &mut TensorFile,
+    name: &str,
+    b: usize,
+    t: usize,
+    m: usize,
+) -> Result<Vec<i32>> {
     Ok(file.take_i32(name, &[Some(b), Some(t), Some(m)])?.1)
 }
 
 /// Levels as a `[B, T, M]` i32 tensor with every value in 0..=K.
-pub fn read_levels(file: &mut TensorFile, name: &str, b: usize, t: usize, m: usize, k: usize) -> Result<Vec<u32>> {
+pub fn read_levels(
+    file: &mut TensorFile,
+    name: &str,
+    b: usize,
+    t: usize,
+    m: usize,
+    k: usize,
+) -> Result<Vec<u32>> {
     let v = read_bt_m(file, name, b, t, m)?;
     let mut out = Vec::with_capacity(v.len());
     for (i, &l) in v.iter().enumerate() {
-        ensure!(l >= 0 && l as usize <= k, "{}: '{name}' entry {i} is {l}, outside 0..={k}", file.path);
+        ensure!(
+            l >= 0 && l as usize <= k,
+            "{}: '{name}' entry {i} is {l}, outside 0..={k}",
+            file.path
+        );
         out.push(l as u32);
     }
     Ok(out)
@@ -62,7 +89,10 @@ pub fn read_levels(file: &mut TensorFile, name: &str, b: usize, t: usize, m: usi
 /// Refuses tensors the command does not know, so a misspelt name is caught.
 pub fn no_extra(file: &TensorFile) -> Result<()> {
     if let Some(extra) = file.remaining().first() {
-        crate::bail!("{}: unexpected tensor '{extra}' for this command", file.path);
+        crate::bail!(
+            "{}: unexpected tensor '{extra}' for this command",
+            file.path
+        );
     }
     Ok(())
 }

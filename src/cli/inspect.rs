@@ -10,10 +10,15 @@ use std::path::Path;
 
 pub fn init(config: &Path, output: &Path, seed: u64) -> Result<()> {
     let text = std::fs::read_to_string(config).map_err(|e| Error::io(config, e))?;
-    let cfg = Config::from_json(&text).map_err(|e| Error::Msg(format!("{}: {e}", config.display())))?;
+    let cfg =
+        Config::from_json(&text).map_err(|e| Error::Msg(format!("{}: {e}", config.display())))?;
     let model = Denoiser::init(cfg, seed)?;
     checkpoint::save(&model, output)?;
-    eprintln!("wrote {} ({} parameters, seed {seed})", output.display(), model.param_count());
+    eprintln!(
+        "wrote {} ({} parameters, seed {seed})",
+        output.display(),
+        model.param_count()
+    );
     Ok(())
 }
 
@@ -33,16 +38,36 @@ pub fn inspect(path: &Path) -> Result<()> {
         c.level_embed_dim,
         c.max_len
     );
-    println!("levels      K = {}, prediction {}", c.levels, c.prediction().name());
+    println!(
+        "levels      K = {}, prediction {}",
+        c.levels,
+        c.prediction().name()
+    );
     println!("parameters  {}", model.param_count());
-    println!("modalities  (D = {}, D_in = {})", c.feature_dim(), c.token_dim());
+    println!(
+        "modalities  (D = {}, D_in = {})",
+        c.feature_dim(),
+        c.token_dim()
+    );
     for (m, span) in c.modalities.iter().zip(c.spans()) {
-        println!("  {:<16} {:>4}  {:<12} features {}..{}", m.name, m.dim, format!("{:?}", m.role).to_lowercase(), span.start, span.end);
+        println!(
+            "  {:<16} {:>4}  {:<12} features {}..{}",
+            m.name,
+            m.dim,
+            format!("{:?}", m.role).to_lowercase(),
+            span.start,
+            span.end
+        );
     }
     println!("tensors");
     for (name, t) in &file.tensors {
         let shape: Vec<String> = t.shape.iter().map(|s| s.to_string()).collect();
-        println!("  {:<32} {:<5} [{}]", name, format!("{:?}", t.stored), shape.join(", "));
+        println!(
+            "  {:<32} {:<5} [{}]",
+            name,
+            format!("{:?}", t.stored),
+            shape.join(", ")
+        );
     }
     Ok(())
 }

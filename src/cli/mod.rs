@@ -14,7 +14,11 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "forcing", version, about = "Multimodal Diffusion Forcing for robot trajectories")]
+#[command(
+    name = "forcing",
+    version,
+    about = "Multimodal Diffusion Forcing for robot trajectories"
+)]
 struct Cli {
     /// Print what runs where (device, shapes, timings) on stderr.
     #[arg(long, global = true)]
@@ -61,9 +65,18 @@ pub fn main() -> i32 {
         Ok(cli) => cli,
         Err(e) => {
             use clap::error::ErrorKind;
-            if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand) {
+            if matches!(
+                e.kind(),
+                ErrorKind::DisplayHelp
+                    | ErrorKind::DisplayVersion
+                    | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+            ) {
                 let _ = e.print();
-                return if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand { 2 } else { 0 };
+                return if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
+                    2
+                } else {
+                    0
+                };
             }
             // clap's message spans several lines; the first names the problem.
             let text = e.render().to_string();
@@ -84,7 +97,11 @@ pub fn main() -> i32 {
 fn run(cli: Cli) -> Result<()> {
     let verbose = cli.verbose;
     match cli.command {
-        Command::Init { config, output, seed } => inspect::init(&config, &output, seed),
+        Command::Init {
+            config,
+            output,
+            seed,
+        } => inspect::init(&config, &output, seed),
         Command::Inspect { checkpoint } => inspect::inspect(&checkpoint),
         Command::Eval(a) => eval::run(a, verbose),
         Command::Sample(a) => sample::run(a, verbose),

@@ -82,11 +82,18 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     };
     let blocks = match &a.mode {
         Some(name) => {
-            ensure!(!file.has("block"), "{}: has a 'block' tensor and --mode was given; use one", file.path);
+            ensure!(
+                !file.has("block"),
+                "{}: has a 'block' tensor and --mode was given; use one",
+                file.path
+            );
             let mode = Mode::parse(name)?;
             let history = a.history.unwrap_or(t.min(1));
             let future = a.future.unwrap_or(t.saturating_sub(history));
-            ensure!(history + future == t, "--history {history} + --future {future} must equal the input's T = {t}");
+            ensure!(
+                history + future == t,
+                "--history {history} + --future {future} must equal the input's T = {t}"
+            );
             let mut spec = ModeSpec::new(mode, history, future);
             spec.missing = a.missing.clone();
             spec.targets = a.targets.clone();
@@ -111,7 +118,15 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let out = engine.sample(&x, &blocks, noise.as_deref(), &opts)?;
     if verbose {
         let ms = start.elapsed().as_secs_f64() * 1e3;
-        eprintln!("sample B={b} T={t} S={}: {ms:.2} ms ({:.3} ms/step)", a.steps, ms / a.steps as f64);
+        eprintln!(
+            "sample B={b} T={t} S={}: {ms:.2} ms ({:.3} ms/step)",
+            a.steps,
+            ms / a.steps as f64
+        );
     }
-    tensors::write(&a.output, &[("x".into(), vec![b, t, c.feature_dim()], Out::F32(&out))], None)
+    tensors::write(
+        &a.output,
+        &[("x".into(), vec![b, t, c.feature_dim()], Out::F32(&out))],
+        None,
+    )
 }

@@ -60,12 +60,24 @@ mod avx512 {
 
     /// Columns `c0 .. c0 + 64` (masked at the right edge) for all rows.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn panel(x: &[f32], wt: &[f32], y: *mut f32, rows: usize, inp: usize, out: usize, c0: usize) {
+    pub unsafe fn panel(
+        x: &[f32],
+        wt: &[f32],
+        y: *mut f32,
+        rows: usize,
+        inp: usize,
+        out: usize,
+        c0: usize,
+    ) {
         let width = (out - c0).min(PANEL);
         let mut masks = [0u16; 4];
         for (v, m) in masks.iter_mut().enumerate() {
             let lanes = width.saturating_sub(16 * v).min(16);
-            *m = if lanes == 16 { u16::MAX } else { (1u16 << lanes) - 1 };
+            *m = if lanes == 16 {
+                u16::MAX
+            } else {
+                (1u16 << lanes) - 1
+            };
         }
         let mut r0 = 0;
         while r0 < rows {
@@ -85,7 +97,16 @@ mod avx512 {
     /// R rows × 64 columns held in registers across the whole k loop.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const R: usize>(x: &[f32], wt: &[f32], y: *mut f32, inp: usize, out: usize, c0: usize, r0: usize, masks: &[u16; 4]) {
+    unsafe fn tile<const R: usize>(
+        x: &[f32],
+        wt: &[f32],
+        y: *mut f32,
+        inp: usize,
+        out: usize,
+        c0: usize,
+        r0: usize,
+        masks: &[u16; 4],
+    ) {
         let mut acc = [[_mm512_setzero_ps(); 4]; R];
         for (r, a) in acc.iter_mut().enumerate() {
             for (v, av) in a.iter_mut().enumerate() {

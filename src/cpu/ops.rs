@@ -9,7 +9,15 @@ use crate::model::{Linear, Norm};
 /// weight pre-transposed to `[inp, out]` row-major, so no kernel packs it
 /// per call (packing was 45% of the forward at B·T = 10 rows). With
 /// `residual` the product is added to what `y` holds.
-pub fn linear(params: &[f32], wt: &[f32], lin: Linear, x: &[f32], y: &mut [f32], rows: usize, residual: bool) {
+pub fn linear(
+    params: &[f32],
+    wt: &[f32],
+    lin: Linear,
+    x: &[f32],
+    y: &mut [f32],
+    rows: usize,
+    residual: bool,
+) {
     let (inp, out) = (lin.inp, lin.out);
     debug_assert_eq!(x.len(), rows * inp);
     debug_assert_eq!(y.len(), rows * out);
@@ -24,7 +32,10 @@ pub fn linear(params: &[f32], wt: &[f32], lin: Linear, x: &[f32], y: &mut [f32],
 }
 
 /// Every linear's weight transposed to `[inp, out]`, keyed by weight offset.
-pub fn transposed_weights(params: &[f32], linears: &[Linear]) -> std::collections::HashMap<usize, Vec<f32>> {
+pub fn transposed_weights(
+    params: &[f32],
+    linears: &[Linear],
+) -> std::collections::HashMap<usize, Vec<f32>> {
     linears
         .iter()
         .map(|l| {
@@ -42,7 +53,12 @@ pub fn transposed_weights(params: &[f32], linears: &[Linear]) -> std::collection
 
 pub fn layer_norm(params: &[f32], norm: Norm, x: &[f32], y: &mut [f32]) {
     let d = norm.dim;
-    simd::layer_norm(x, &params[norm.w..norm.w + d], &params[norm.b..norm.b + d], y);
+    simd::layer_norm(
+        x,
+        &params[norm.w..norm.w + d],
+        &params[norm.b..norm.b + d],
+        y,
+    );
 }
 
 pub fn gelu(x: &mut [f32]) {
@@ -52,7 +68,15 @@ pub fn gelu(x: &mut [f32]) {
 /// Bidirectional multi-head attention over `qkv: [B·T, 3d]` (`[q | k | v]`,
 /// heads as contiguous slices of `d_head`) into `out: [B·T, d]`. `scores`
 /// holds T·T values of scratch per batch element.
-pub fn attention(qkv: &[f32], out: &mut [f32], batch: usize, steps: usize, d: usize, heads: usize, scores: &mut [f32]) {
+pub fn attention(
+    qkv: &[f32],
+    out: &mut [f32],
+    batch: usize,
+    steps: usize,
+    d: usize,
+    heads: usize,
+    scores: &mut [f32],
+) {
     let per_seq = steps * 3 * d;
     let tt = steps * steps;
     if batch >= 8 && rayon::current_num_threads() > 1 {

@@ -8,7 +8,9 @@ use std::path::PathBuf;
 
 /// `../shared/golden/NAME` from the crate root.
 pub fn golden(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/golden").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/golden")
+        .join(name)
 }
 
 pub fn read(name: &str) -> TensorFile {
@@ -26,7 +28,11 @@ pub fn i32s(file: &mut TensorFile, name: &str) -> (Vec<usize>, Vec<i32>) {
 /// ‖a − b‖ / ‖b‖ in f64.
 pub fn rel_err(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len());
-    let num: f64 = a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum();
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum();
     let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
     (num / den.max(1e-300)).sqrt()
 }
@@ -58,7 +64,12 @@ use forcing::rng::Rng;
 /// A random small config: 1–4 modalities of random roles and sizes, d_head
 /// 2–8, 1–3 layers, mlp_ratio 1–4, E 2–16, K 10–1000.
 pub fn random_config(rng: &mut Rng, prediction: Prediction) -> Config {
-    let roles = [Role::Observation, Role::Privileged, Role::Action, Role::Reward];
+    let roles = [
+        Role::Observation,
+        Role::Privileged,
+        Role::Action,
+        Role::Reward,
+    ];
     let n_mod = 1 + rng.below(4) as usize;
     let modalities = (0..n_mod)
         .map(|i| Modality {

@@ -72,7 +72,12 @@ impl RefModel {
     /// The head output o for x [B,T,D] and levels [B,T,M].
     pub fn forward(&self, x: &[f64], levels: &[u32], batch: usize, steps: usize) -> Vec<f64> {
         let c = &self.cfg;
-        let (d, e, m_count, dx) = (c.d_model, c.level_embed_dim, c.modalities.len(), c.feature_dim());
+        let (d, e, m_count, dx) = (
+            c.d_model,
+            c.level_embed_dim,
+            c.modalities.len(),
+            c.feature_dim(),
+        );
         let half = e / 2;
         let mut u = Vec::new();
         for bt in 0..batch * steps {
@@ -86,7 +91,10 @@ impl RefModel {
                 u.extend((0..half).map(|i| (k * f(i)).cos()));
             }
         }
-        let gelu = |v: f64| 0.5 * v * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (v + 0.044715 * v.powi(3))).tanh());
+        let gelu = |v: f64| {
+            0.5 * v
+                * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (v + 0.044715 * v.powi(3))).tanh())
+        };
         let mut h: Vec<f64> = self.linear("embed.fc1", &u).into_iter().map(gelu).collect();
         h = self.linear("embed.fc2", &h);
         let pos = self.p("embed.pos");
@@ -100,16 +108,22 @@ impl RefModel {
         let dh = d / heads;
         for l in 0..c.n_layers {
             let pre = format!("blocks.{l}");
-            let qkv = self.linear(&format!("{pre}.attn.qkv"), &self.layer_norm(&format!("{pre}.norm1"), &h));
+            let qkv = self.linear(
+                &format!("{pre}.attn.qkv"),
+                &self.layer_norm(&format!("{pre}.norm1"), &h),
+            );
             let mut att = vec![0.0; batch * steps * d];
             for b in 0..batch {
                 for hd in 0..heads {
                     for i in 0..steps {
                         let q = |t: usize, j: usize| qkv[(b * steps + t) * 3 * d + hd * dh + j];
                         let k = |t: usize, j: usize| qkv[(b * steps + t) * 3 * d + d + hd * dh + j];
-                        let v = |t: usize, j: usize| qkv[(b * steps + t) * 3 * d + 2 * d + hd * dh + j];
+                        let v =
+                            |t: usize, j: usize| qkv[(b * steps + t) * 3 * d + 2 * d + hd * dh + j];
                         let s: Vec<f64> = (0..steps)
-                            .map(|t| (0..dh).map(|j| q(i, j) * k(t, j)).sum::<f64>() / (dh as f64).sqrt())
+                            .map(|t| {
+                                (0..dh).map(|j| q(i, j) * k(t, j)).sum::<f64>() / (dh as f64).sqrt()
+                            })
                             .collect();
                         let mx = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                         let z: f64 = s.iter().map(|v| (v - mx).exp()).sum();
@@ -125,7 +139,10 @@ impl RefModel {
                 *hv += av;
             }
             let m1: Vec<f64> = self
-                .linear(&format!("{pre}.mlp.fc1"), &self.layer_norm(&format!("{pre}.norm2"), &h))
+                .linear(
+                    &format!("{pre}.mlp.fc1"),
+                    &self.layer_norm(&format!("{pre}.norm2"), &h),
+                )
                 .into_iter()
                 .map(gelu)
                 .collect();
@@ -142,7 +159,11 @@ impl RefModel {
 /// diffusers holds it (the golden schedule is exact only so; docs/spec-notes.md).
 pub fn abar(k_levels: usize) -> Vec<f64> {
     let k = k_levels as f64;
-    let f = |s: f64| (((s + 0.008) / 1.008) * std::f64::consts::PI / 2.0).cos().powi(2);
+    let f = |s: f64| {
+        (((s + 0.008) / 1.008) * std::f64::consts::PI / 2.0)
+            .cos()
+            .powi(2)
+    };
     let mut out = vec![1.0];
     let mut acp = 1.0;
     for j in 0..k_levels {
