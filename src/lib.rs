@@ -24,5 +24,6 @@ pub mod rng;
 pub mod sampler;
 pub mod schedule;
 pub mod tensors;
+pub mod train;
 
 pub use error::{Error, Result};

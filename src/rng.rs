@@ -25,6 +25,18 @@ impl Rng {
         }
     }
 
+    /// The whole generator state (xoshiro words and the cached second
+    /// normal of a Box–Muller pair), so a training run can be resumed with
+    /// exactly the stream it would have drawn.
+    pub fn state(&self) -> ([u64; 4], Option<f64>) {
+        (self.s, self.spare)
+    }
+
+    /// A generator continuing from a saved `state()`.
+    pub fn from_state(s: [u64; 4], spare: Option<f64>) -> Rng {
+        Rng { s, spare }
+    }
+
     pub fn next_u64(&mut self) -> u64 {
         let s = &mut self.s;
         let out = (s[0].wrapping_add(s[3])).rotate_left(23).wrapping_add(s[0]);

@@ -58,6 +58,9 @@ macro_rules! multiversion {
     };
 }
 
+// The training kernels (`train::kernels`) are compiled the same way.
+pub(crate) use multiversion;
+
 /// e^x in f32 within about 2 ulp, branch-free so loops over it vectorise:
 /// x = n·ln2 + r with |r| ≤ ln2/2, e^r by its degree-7 Taylor polynomial,
 /// 2^n by building the exponent bits. Inputs are clamped to the finite range.

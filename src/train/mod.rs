@@ -1,0 +1,15 @@
+//! Training on the CPU (issue 5): hand-written forward/backward passes per op
+//! (`ops`, `kernels`), the whole-model training forward and backward (`net`),
+//! the MDF objective (`objective`), AdamW with its schedule, clipping and EMA
+//! (`optim`), and the `Trainer` that ties them together with save/resume.
+
+pub mod kernels;
+pub mod net;
+pub mod objective;
+pub mod ops;
+pub mod optim;
+pub mod trainer;
+
+pub use net::{Net, Workspace};
+pub use optim::AdamWConfig;
+pub use trainer::{loss_and_grad, StepStats, TrainConfig, Trainer};

@@ -1,0 +1,134 @@
+//! The MDF training objective (SPEC §3): noise levels per entry, forward
+//! noising, and the mean squared error between the prediction type's target
+//! and the head output over the entries with level ≥ 1.
+
+use crate::config::{Config, Prediction};
+use crate::prediction::{target, LevelCoeffs};
+use crate::rng::Rng;
+use crate::schedule::Schedule;
+
+/// Draws the level matrix `[B, T, M]` of a batch. Each window is, with
+/// probability `structured_rate`, *structured*: every modality is clean
+/// (level 0 at all steps) with probability ½ and the other modalities share
+/// one level uniform in 1..=K, the shape of the matrices the sampler feeds
+/// (conditions clean, targets moving down together). Otherwise every entry
+/// gets its own level uniform in 0..=K (MDF's objective). Draw order, per
+/// window: one uniform (structured or not), then either M uniforms (clean
+/// or not) and one level, or T·M levels in row-major order.
+pub fn sample_levels(
+    rng: &mut Rng,
+    k: usize,
+    modalities: usize,
+    steps: usize,
+    structured_rate: f64,
+    out: &mut [u32],
+) {
+    for win in out.chunks_exact_mut(steps * modalities) {
+        if rng.uniform() < structured_rate {
+            // The first row holds the clean flags (0 clean, 1 noisy), then
+            // the shared level, and is copied to the other steps.
+            let (first, rest) = win.split_at_mut(modalities);
+            for f in first.iter_mut() {
+                *f = u32::from(rng.uniform() >= 0.5);
+            }
+            let shared = 1 + rng.below(k as u64) as u32;
+            for f in first.iter_mut() {
+                *f *= shared;
+            }
+            for row in rest.chunks_exact_mut(modalities) {
+                row.copy_from_slice(first);
+            }
+        } else {
+            for o in win.iter_mut() {
+                *o = rng.below(k as u64 + 1) as u32;
+            }
+        }
+    }
+}
+
+/// Forward noising (SPEC §2): `x = sqrt(ā)·x0 + sqrt(1 − ā)·ε` per entry at
+/// its level; level 0 returns `x0` exactly.
+pub fn noise_batch(
+    cfg: &Config,
+    schedule: &Schedule,
+    x0: &[f32],
+    noise: &[f32],
+    levels: &[u32],
+    x: &mut [f32],
+) {
+    let (dx, m_count) = (cfg.feature_dim(), cfg.n_modalities());
+    let spans = cfg.spans();
+    for (((x0r, nr), lr), xr) in x0
+        .chunks_exact(dx)
+        .zip(noise.chunks_exact(dx))
+        .zip(levels.chunks_exact(m_count))
+        .zip(x.chunks_exact_mut(dx))
+    {
+        for (span, &lvl) in spans.iter().zip(lr) {
+            if lvl == 0 {
+                xr[span.clone()].copy_from_slice(&x0r[span.clone()]);
+                continue;
+            }
+            let c = LevelCoeffs::new(schedule.abar[lvl as usize]);
+            for i in span.clone() {
+                xr[i] = c.sqrt_a * x0r[i] + c.sqrt_1ma * nr[i];
+            }
+        }
+    }
+}
+
+/// The loss `mean (o − target)²` over every scalar of the entries with
+/// level ≥ 1, and its gradient `d_out = ∂loss/∂o` (0 on clean entries).
+/// A batch with no noisy entry has loss 0 and a zero gradient.
+#[allow(clippy::too_many_arguments)]
+pub fn mse_loss(
+    cfg: &Config,
+    schedule: &Schedule,
+    prediction: Prediction,
+    x0: &[f32],
+    noise: &[f32],
+    levels: &[u32],
+    out: &[f32],
+    d_out: &mut [f32],
+) -> f32 {
+    let (dx, m_count) = (cfg.feature_dim(), cfg.n_modalities());
+    let spans = cfg.spans();
+    let count: usize = levels
+        .chunks_exact(m_count)
+        .map(|lr| {
+            spans
+                .iter()
+                .zip(lr)
+                .filter(|(_, &l)| l >= 1)
+                .map(|(s, _)| s.len())
+                .sum::<usize>()
+        })
+        .sum();
+    d_out.fill(0.0);
+    if count == 0 {
+        return 0.0;
+    }
+    let inv = 1.0 / count as f32;
+    // Sum in f64: thousands of squares per batch, and the loss is logged.
+    let mut sum = 0.0f64;
+    for ((((x0r, nr), lr), or), dr) in x0
+        .chunks_exact(dx)
+        .zip(noise.chunks_exact(dx))
+        .zip(levels.chunks_exact(m_count))
+        .zip(out.chunks_exact(dx))
+        .zip(d_out.chunks_exact_mut(dx))
+    {
+        for (span, &lvl) in spans.iter().zip(lr) {
+            if lvl == 0 {
+                continue;
+            }
+            let c = LevelCoeffs::new(schedule.abar[lvl as usize]);
+            for i in span.clone() {
+                let diff = or[i] - target(prediction, c, x0r[i], nr[i]);
+                sum += (diff as f64) * (diff as f64);
+                dr[i] = 2.0 * diff * inv;
+            }
+        }
+    }
+    (sum / count as f64) as f32
+}

@@ -1,0 +1,477 @@
+//! `Trainer`: MDF training of a `Denoiser` on normalised windows `[N, T, D]`,
+//! deterministic from its seed, with its whole state (step, weights, EMA,
+//! Adam moments, RNG) saved to one safetensors file so that a resumed run
+//! continues bit for bit.
+
+use super::net::{Net, Workspace};
+use super::objective::{mse_loss, noise_batch, sample_levels};
+use super::optim::{self, AdamWConfig};
+use crate::config::Config;
+use crate::cpu::ops::level_embedding_table;
+use crate::error::{Error, Result};
+use crate::model::{Denoiser, Stats};
+use crate::rng::Rng;
+use crate::tensors::{self, Out, TensorFile};
+use crate::{bail, ensure};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Training hyper-parameters; saved with the state.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Windows per step, drawn uniformly with replacement.
+    pub batch: usize,
+    /// The planned number of steps: the cosine schedule reaches its floor there.
+    pub total_steps: u64,
+    /// Peak learning rate.
+    pub lr: f32,
+    pub warmup_steps: u64,
+    /// The final learning rate as a fraction of `lr`.
+    pub min_lr_ratio: f32,
+    pub adamw: AdamWConfig,
+    /// Global gradient-norm clip.
+    pub grad_clip: f32,
+    /// The EMA's decay (with the warm-up of `optim::ema_decay_at`).
+    pub ema_decay: f32,
+    /// Fraction of windows with structured levels (`objective::sample_levels`).
+    pub structured_rate: f64,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            batch: 64,
+            total_steps: 10_000,
+            lr: 1e-3,
+            warmup_steps: 200,
+            min_lr_ratio: 0.1,
+            adamw: AdamWConfig::default(),
+            grad_clip: 1.0,
+            ema_decay: 0.999,
+            structured_rate: 0.5,
+            seed: 0,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<()> {
+        ensure!(self.batch >= 1, "batch must be at least 1");
+        ensure!(
+            self.total_steps >= 1,
+            "the number of steps must be at least 1"
+        );
+        ensure!(
+            self.lr > 0.0 && self.lr.is_finite(),
+            "lr must be a positive number, got {}",
+            self.lr
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.min_lr_ratio),
+            "min_lr_ratio must be in [0, 1], got {}",
+            self.min_lr_ratio
+        );
+        let a = &self.adamw;
+        ensure!(
+            (0.0..1.0).contains(&a.beta1) && (0.0..1.0).contains(&a.beta2),
+            "AdamW betas must be in [0, 1), got {} and {}",
+            a.beta1,
+            a.beta2
+        );
+        ensure!(
+            a.eps > 0.0 && a.eps.is_finite(),
+            "AdamW eps must be positive, got {}",
+            a.eps
+        );
+        ensure!(
+            a.weight_decay >= 0.0 && a.weight_decay.is_finite(),
+            "weight decay must be ≥ 0, got {}",
+            a.weight_decay
+        );
+        ensure!(
+            self.grad_clip > 0.0 && self.grad_clip.is_finite(),
+            "grad_clip must be positive, got {}",
+            self.grad_clip
+        );
+        ensure!(
+            (0.0..1.0).contains(&self.ema_decay),
+            "ema_decay must be in [0, 1), got {}",
+            self.ema_decay
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.structured_rate),
+            "structured_rate must be in [0, 1], got {}",
+            self.structured_rate
+        );
+        Ok(())
+    }
+}
+
+/// What one step did, for progress bars and loss logs.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepStats {
+    /// Steps done after this one (1-based).
+    pub step: u64,
+    pub loss: f32,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f32,
+    pub lr: f32,
+}
+
+/// The loss of one batch and its gradient, accumulated into `grads`: `x` is
+/// the noised input at `levels`, `x0` and `noise` the clean data and ε it
+/// was made from. `ws` must have been built for this batch shape.
+#[allow(clippy::too_many_arguments)]
+pub fn loss_and_grad(
+    model: &Denoiser,
+    table: &[f32],
+    ws: &mut Workspace,
+    x: &[f32],
+    levels: &[u32],
+    x0: &[f32],
+    noise: &[f32],
+    d_out: &mut [f32],
+    grads: &mut [f32],
+) -> f32 {
+    let net = Net::of(model, table);
+    net.forward(ws, x, levels);
+    let loss = mse_loss(
+        &model.config,
+        &model.schedule,
+        model.config.prediction(),
+        x0,
+        noise,
+        levels,
+        &ws.out,
+        d_out,
+    );
+    net.backward(ws, d_out, grads, None);
+    loss
+}
+
+pub const STATE_FORMAT: &str = "train-state/1";
+const KEY_FORMAT: &str = "forcing.format";
+const KEY_CONFIG: &str = "forcing.config";
+const KEY_TRAIN: &str = "forcing.train";
+const KEY_STEP: &str = "forcing.step";
+const KEY_RNG: &str = "forcing.rng";
+const KEY_DATA: &str = "forcing.data_shape";
+
+#[derive(Serialize, Deserialize)]
+struct RngState {
+    s: [u64; 4],
+    /// The cached Box–Muller normal as f64 bits, so it survives JSON exactly.
+    spare: Option<u64>,
+}
+
+pub struct Trainer {
+    cfg: TrainConfig,
+    model: Denoiser,
+    ema: Vec<f32>,
+    adam_m: Vec<f32>,
+    adam_v: Vec<f32>,
+    grads: Vec<f32>,
+    decay: Vec<bool>,
+    table: Vec<f32>,
+    windows: Vec<f32>,
+    shape: [usize; 3],
+    step: u64,
+    rng: Rng,
+    ws: Workspace,
+    x0: Vec<f32>,
+    noise: Vec<f32>,
+    x: Vec<f32>,
+    levels: Vec<u32>,
+    d_out: Vec<f32>,
+}
+
+impl Trainer {
+    /// A fresh run from `model`'s weights (the EMA starts equal to them) on
+    /// `windows: [N, T, D]`, already normalised with `model.stats`.
+    pub fn new(
+        model: Denoiser,
+        windows: Vec<f32>,
+        shape: [usize; 3],
+        cfg: TrainConfig,
+    ) -> Result<Trainer> {
+        let ema = model.params.clone();
+        let zeros = vec![0.0; model.params.len()];
+        let rng = Rng::new(cfg.seed);
+        Self::assemble(
+            model,
+            windows,
+            shape,
+            cfg,
+            ema,
+            zeros.clone(),
+            zeros,
+            0,
+            rng,
+        )
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn assemble(
+        model: Denoiser,
+        windows: Vec<f32>,
+        shape: [usize; 3],
+        cfg: TrainConfig,
+        ema: Vec<f32>,
+        adam_m: Vec<f32>,
+        adam_v: Vec<f32>,
+        step: u64,
+        rng: Rng,
+    ) -> Result<Trainer> {
+        cfg.validate()?;
+        let c = &model.config;
+        let [n, t, d] = shape;
+        ensure!(n >= 1, "no training windows");
+        ensure!(
+            t >= 1 && t <= c.max_len,
+            "training window of {t} steps: the model's max_len is {}",
+            c.max_len
+        );
+        ensure!(
+            d == c.feature_dim(),
+            "windows have {d} features per step, the model has D = {}",
+            c.feature_dim()
+        );
+        ensure!(
+            windows.len() == n * t * d,
+            "windows hold {} values, expected N·T·D = {}",
+            windows.len(),
+            n * t * d
+        );
+        if let Some(i) = windows.iter().position(|v| !v.is_finite()) {
+            bail!(
+                "training windows: value {i} (window {}) is not finite",
+                i / (t * d)
+            );
+        }
+        let rows = cfg.batch * t;
+        let ws = Workspace::new(c, cfg.batch, t);
+        let table = level_embedding_table(c.levels, c.level_embed_dim);
+        let decay = optim::decay_mask(&model.layout);
+        let len = model.params.len();
+        let m_count = c.n_modalities();
+        Ok(Trainer {
+            grads: vec![0.0; len],
+            decay,
+            table,
+            windows,
+            shape,
+            step,
+            rng,
+            ws,
+            x0: vec![0.0; rows * d],
+            noise: vec![0.0; rows * d],
+            x: vec![0.0; rows * d],
+            levels: vec![0; rows * m_count],
+            d_out: vec![0.0; rows * d],
+            cfg,
+            model,
+            ema,
+            adam_m,
+            adam_v,
+        })
+    }
+
+    /// One optimiser step. Randomness, in order: B window indices, the
+    /// level matrix (`sample_levels`), then ε for every value of the batch.
+    pub fn step(&mut self) -> Result<StepStats> {
+        let [n, t, d] = self.shape;
+        let win = t * d;
+        for b in 0..self.cfg.batch {
+            let i = self.rng.below(n as u64) as usize;
+            self.x0[b * win..(b + 1) * win].copy_from_slice(&self.windows[i * win..(i + 1) * win]);
+        }
+        let c = &self.model.config;
+        sample_levels(
+            &mut self.rng,
+            c.levels,
+            c.n_modalities(),
+            t,
+            self.cfg.structured_rate,
+            &mut self.levels,
+        );
+        self.rng.fill_normal(&mut self.noise);
+        noise_batch(
+            c,
+            &self.model.schedule,
+            &self.x0,
+            &self.noise,
+            &self.levels,
+            &mut self.x,
+        );
+        self.grads.fill(0.0);
+        let loss = loss_and_grad(
+            &self.model,
+            &self.table,
+            &mut self.ws,
+            &self.x,
+            &self.levels,
+            &self.x0,
+            &self.noise,
+            &mut self.d_out,
+            &mut self.grads,
+        );
+        ensure!(
+            loss.is_finite(),
+            "step {}: the loss is not finite ({loss}); lower the learning rate",
+            self.step + 1
+        );
+        let grad_norm = optim::clip_grad_norm(&mut self.grads, self.cfg.grad_clip);
+        let lr = optim::lr_at(
+            self.step,
+            self.cfg.lr,
+            self.cfg.warmup_steps,
+            self.cfg.total_steps,
+            self.cfg.min_lr_ratio,
+        );
+        self.step += 1;
+        optim::adamw_step(
+            &self.cfg.adamw,
+            self.step,
+            lr,
+            &self.decay,
+            &mut self.model.params,
+            &self.grads,
+            &mut self.adam_m,
+            &mut self.adam_v,
+        );
+        optim::ema_update(
+            &mut self.ema,
+            &self.model.params,
+            optim::ema_decay_at(self.cfg.ema_decay, self.step),
+        );
+        Ok(StepStats {
+            step: self.step,
+            loss,
+            grad_norm,
+            lr,
+        })
+    }
+
+    /// `steps` more steps, calling `progress` after each.
+    pub fn train(&mut self, steps: u64, mut progress: impl FnMut(&StepStats)) -> Result<()> {
+        for _ in 0..steps {
+            let s = self.step()?;
+            progress(&s);
+        }
+        Ok(())
+    }
+
+    /// Steps done so far.
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// The model with the current (raw, not averaged) weights.
+    pub fn model(&self) -> &Denoiser {
+        &self.model
+    }
+
+    /// The model with the EMA weights, what `eval` and `sample` should use.
+    pub fn ema_model(&self) -> Denoiser {
+        Denoiser {
+            params: self.ema.clone(),
+            ..self.model.clone()
+        }
+    }
+
+    /// Saves the whole state atomically (temporary file, then rename).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let len = self.model.params.len();
+        let d = self.model.config.feature_dim();
+        let st = &self.model.stats;
+        let list = vec![
+            (
+                "params".to_string(),
+                vec![len],
+                Out::F32(&self.model.params),
+            ),
+            ("ema".to_string(), vec![len], Out::F32(&self.ema)),
+            ("adam.m".to_string(), vec![len], Out::F32(&self.adam_m)),
+            ("adam.v".to_string(), vec![len], Out::F32(&self.adam_v)),
+            ("stats.mean".to_string(), vec![d], Out::F32(&st.mean)),
+            ("stats.std".to_string(), vec![d], Out::F32(&st.std)),
+        ];
+        let (s, spare) = self.rng.state();
+        let rng = RngState {
+            s,
+            spare: spare.map(f64::to_bits),
+        };
+        let meta = HashMap::from([
+            (KEY_FORMAT.to_string(), STATE_FORMAT.to_string()),
+            (KEY_CONFIG.to_string(), self.model.config.to_json()),
+            (KEY_TRAIN.to_string(), to_json(&self.cfg)),
+            (KEY_STEP.to_string(), self.step.to_string()),
+            (KEY_RNG.to_string(), to_json(&rng)),
+            (KEY_DATA.to_string(), to_json(&self.shape)),
+        ]);
+        tensors::write(path, &list, Some(meta))
+    }
+
+    /// Continues a run saved by `save` on the same windows: the steps that
+    /// follow are bit for bit those the original run would have taken.
+    pub fn resume(path: &Path, windows: Vec<f32>, shape: [usize; 3]) -> Result<Trainer> {
+        let mut file = TensorFile::read(path)?;
+        let p = file.path.clone();
+        let format: String = meta_text(&file, KEY_FORMAT)?;
+        ensure!(
+            format == STATE_FORMAT,
+            "{p}: format '{format}' is not a training state ({STATE_FORMAT})"
+        );
+        let config = Config::from_json(&meta_text(&file, KEY_CONFIG)?)
+            .map_err(|e| Error::Msg(format!("{p}: {e}")))?;
+        let cfg: TrainConfig = meta_json(&file, KEY_TRAIN)?;
+        let rng: RngState = meta_json(&file, KEY_RNG)?;
+        let saved: [usize; 3] = meta_json(&file, KEY_DATA)?;
+        ensure!(
+            saved == shape,
+            "{p}: the run was trained on windows of shape {saved:?}, these are {shape:?}"
+        );
+        let step: u64 = meta_json(&file, KEY_STEP)?;
+        let len = crate::model::Layout::denoiser(&config).len;
+        let d = config.feature_dim();
+        let mut take =
+            |name: &str, n: usize| -> Result<Vec<f32>> { Ok(file.take_f32(name, &[Some(n)])?.1) };
+        let params = take("params", len)?;
+        let ema = take("ema", len)?;
+        let adam_m = take("adam.m", len)?;
+        let adam_v = take("adam.v", len)?;
+        let stats = Stats {
+            mean: take("stats.mean", d)?,
+            std: take("stats.std", d)?,
+        };
+        let model = Denoiser::from_parts(config, params, stats)?;
+        let rng = Rng::from_state(rng.s, rng.spare.map(f64::from_bits));
+        Self::assemble(model, windows, shape, cfg, ema, adam_m, adam_v, step, rng)
+    }
+}
+
+fn to_json<T: Serialize>(v: &T) -> String {
+    serde_json::to_string(v).expect("plain data serialises")
+}
+
+fn meta_text(file: &TensorFile, key: &str) -> Result<String> {
+    match file.metadata.get(key) {
+        Some(v) => Ok(v.clone()),
+        None => bail!(
+            "{}: no '{key}' in the metadata; not a training state",
+            file.path
+        ),
+    }
+}
+
+fn meta_json<T: serde::de::DeserializeOwned>(file: &TensorFile, key: &str) -> Result<T> {
+    let text = meta_text(file, key)?;
+    serde_json::from_str(&text)
+        .map_err(|e| Error::Msg(format!("{}: bad '{key}' in the metadata: {e}", file.path)))
+}
