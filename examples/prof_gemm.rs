@@ -19,7 +19,7 @@ fn main() {
         let iters = (2e8 as usize / (rows * inp * out)).max(3);
         let s = std::time::Instant::now();
         for _ in 0..iters {
-            gemm_add(&x, &wt, &mut y, rows, inp, out);
+            gemm_add(&x, &wt, &mut y, rows, inp, out, None);
         }
         let a = s.elapsed().as_secs_f64() / iters as f64;
         let s = std::time::Instant::now();

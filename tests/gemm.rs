@@ -11,6 +11,7 @@ use forcing::rng::Rng;
 #[test]
 fn gemm_add_matches_naive_f64_on_edge_shapes() {
     let mut rng = Rng::new(fresh_seed("gemm"));
+    let team = forcing::cpu::team::Team::new();
     let shapes = [
         (1, 1, 1),
         (1, 7, 17),
@@ -28,7 +29,10 @@ fn gemm_add_matches_naive_f64_on_edge_shapes() {
         let wt = rng.normals(inp * out);
         let prefill = rng.normals(rows * out);
         let mut y = prefill.clone();
-        gemm_add(&x, &wt, &mut y, rows, inp, out);
+        gemm_add(&x, &wt, &mut y, rows, inp, out, None);
+        let mut y2 = prefill.clone();
+        gemm_add(&x, &wt, &mut y2, rows, inp, out, team.as_ref());
+        assert_eq!(y, y2, "{rows}x{inp}x{out}: the team changed the result");
         let want: Vec<f64> = (0..rows * out)
             .map(|i| {
                 let (r, c) = (i / out, i % out);

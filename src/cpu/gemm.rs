@@ -6,6 +6,7 @@
 //! Taller products, and CPUs without AVX-512, go to faer.
 
 use super::simd::{isa, Isa};
+use super::team::Team;
 use faer::{Accum, MatMut, MatRef, Par};
 
 /// Columns per panel: four AVX-512 registers.
@@ -18,7 +19,17 @@ const PAR_MIN_MACS: usize = 1 << 21;
 /// Above this many rows faer's packed kernels are as fast or faster.
 const SHORT_ROWS: usize = 48;
 
-pub fn gemm_add(x: &[f32], wt: &[f32], y: &mut [f32], rows: usize, inp: usize, out: usize) {
+/// With a `team`, short products share their column panels between its two
+/// threads.
+pub fn gemm_add(
+    x: &[f32],
+    wt: &[f32],
+    y: &mut [f32],
+    rows: usize,
+    inp: usize,
+    out: usize,
+    team: Option<&Team>,
+) {
     debug_assert_eq!(x.len(), rows * inp);
     debug_assert_eq!(wt.len(), inp * out);
     debug_assert_eq!(y.len(), rows * out);
@@ -34,7 +45,9 @@ pub fn gemm_add(x: &[f32], wt: &[f32], y: &mut [f32], rows: usize, inp: usize, o
             // the slices whose lengths are asserted above.
             unsafe { avx512::panel(x, wt, y_ptr.0, rows, inp, out, p * PANEL) }
         };
-        if parallel {
+        if let (Some(team), true) = (team, panels > 1) {
+            team.run(panels, &run);
+        } else if parallel {
             use rayon::prelude::*;
             (0..panels).into_par_iter().for_each(run);
         } else {
@@ -52,6 +65,7 @@ pub fn gemm_add(x: &[f32], wt: &[f32], y: &mut [f32], rows: usize, inp: usize, o
 struct SendPtr(*mut f32);
 // SAFETY: panels write disjoint columns; see `gemm_add`.
 unsafe impl Sync for SendPtr {}
+unsafe impl Send for SendPtr {}
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {

@@ -5,6 +5,7 @@
 pub mod gemm;
 pub mod ops;
 pub mod simd;
+pub mod team;
 
 use crate::backend::{Engine, Forward};
 use crate::ensure;
@@ -51,6 +52,8 @@ pub struct CpuDenoiser {
     embedding: Vec<f32>,
     /// Linear weights transposed to `[inp, out]`, by weight offset.
     wt: std::collections::HashMap<usize, Vec<f32>>,
+    /// Two threads for the short products of small batches.
+    team: Option<team::Team>,
     ws: Option<Workspace>,
 }
 
@@ -63,6 +66,7 @@ impl CpuDenoiser {
             model,
             embedding,
             wt,
+            team: team::Team::new(),
             ws: None,
         }
     }
@@ -156,7 +160,16 @@ impl CpuDenoiser {
         let hidden = c.mlp_hidden();
         let mlp = &mut ws.mlp[..rows * hidden.max(d)];
         let linear = |lin: crate::model::Linear, x: &[f32], y: &mut [f32], residual: bool| {
-            ops::linear(p, &self.wt[&lin.w], lin, x, y, rows, residual)
+            ops::linear(
+                p,
+                &self.wt[&lin.w],
+                lin,
+                x,
+                y,
+                rows,
+                residual,
+                self.team.as_ref(),
+            )
         };
 
         // Embed: h_t = fc2(gelu(fc1(u_t))) + pos[t].

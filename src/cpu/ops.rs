@@ -9,6 +9,7 @@ use crate::model::{Linear, Norm};
 /// weight pre-transposed to `[inp, out]` row-major, so no kernel packs it
 /// per call (packing was 45% of the forward at B·T = 10 rows). With
 /// `residual` the product is added to what `y` holds.
+#[allow(clippy::too_many_arguments)]
 pub fn linear(
     params: &[f32],
     wt: &[f32],
@@ -17,6 +18,7 @@ pub fn linear(
     y: &mut [f32],
     rows: usize,
     residual: bool,
+    team: Option<&super::team::Team>,
 ) {
     let (inp, out) = (lin.inp, lin.out);
     debug_assert_eq!(x.len(), rows * inp);
@@ -28,7 +30,7 @@ pub fn linear(
     } else {
         simd::fill_rows(y, bias);
     }
-    super::gemm::gemm_add(x, wt, y, rows, inp, out);
+    super::gemm::gemm_add(x, wt, y, rows, inp, out, team);
 }
 
 /// Every linear's weight transposed to `[inp, out]`, keyed by weight offset.
