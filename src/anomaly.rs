@@ -60,19 +60,39 @@ const SWEEP_CHUNK: usize = 1024;
 /// Scores every entry of `x [B, T, D]`. `noise` is the ε of every entry,
 /// reused at every level (then `samples` must be 1); otherwise each sample
 /// draws a `[B, T, D]` ε from the seed.
-pub fn anomaly(f: &mut dyn Forward, x: &[f32], batch: usize, steps: usize, noise: Option<&[f32]>, opts: &AnomalyOptions) -> Result<AnomalyScores> {
+pub fn anomaly(
+    f: &mut dyn Forward,
+    x: &[f32],
+    batch: usize,
+    steps: usize,
+    noise: Option<&[f32]>,
+    opts: &AnomalyOptions,
+) -> Result<AnomalyScores> {
     let cfg = f.model().config.clone();
     let schedule = f.model().schedule.clone();
     let (dx, m_count, k) = (cfg.feature_dim(), cfg.n_modalities(), cfg.levels);
-    ensure!(x.len() == batch * steps * dx, "x has {} values, expected B·T·D = {}", x.len(), batch * steps * dx);
+    ensure!(
+        x.len() == batch * steps * dx,
+        "x has {} values, expected B·T·D = {}",
+        x.len(),
+        batch * steps * dx
+    );
     ensure!(!opts.levels.is_empty(), "no anomaly levels given");
     for &i in &opts.levels {
         ensure!((2..=k).contains(&i), "anomaly level {i} is outside 2..={k}");
     }
     ensure!(opts.samples >= 1, "samples must be at least 1");
     if let Some(n) = noise {
-        ensure!(n.len() == x.len(), "noise has {} values, expected {}", n.len(), x.len());
-        ensure!(opts.samples == 1, "given noise is one sample; --samples must be 1 with it");
+        ensure!(
+            n.len() == x.len(),
+            "noise has {} values, expected {}",
+            n.len(),
+            x.len()
+        );
+        ensure!(
+            opts.samples == 1,
+            "given noise is one sample; --samples must be 1 with it"
+        );
     }
     let spans = cfg.spans();
     let mut score = vec![0.0f64; batch * steps * m_count];
@@ -88,8 +108,30 @@ pub fn anomaly(f: &mut dyn Forward, x: &[f32], batch: usize, steps: usize, noise
             }
         };
         match opts.scoring {
-            Scoring::Sweep => sweep(f, x, eps, batch, steps, &opts.levels, &schedule, &spans, &mut score, norm)?,
-            Scoring::Global => global(f, x, eps, batch, steps, &opts.levels, &schedule, &spans, &mut score, norm)?,
+            Scoring::Sweep => sweep(
+                f,
+                x,
+                eps,
+                batch,
+                steps,
+                &opts.levels,
+                &schedule,
+                &spans,
+                &mut score,
+                norm,
+            )?,
+            Scoring::Global => global(
+                f,
+                x,
+                eps,
+                batch,
+                steps,
+                &opts.levels,
+                &schedule,
+                &spans,
+                &mut score,
+                norm,
+            )?,
         }
     }
     let score: Vec<f32> = score.iter().map(|&v| v as f32).collect();
@@ -115,7 +157,13 @@ pub fn anomaly(f: &mut dyn Forward, x: &[f32], batch: usize, steps: usize, noise
 }
 
 /// ‖ε − ε̂‖² over one entry's features.
-fn entry_error(p: crate::config::Prediction, c: LevelCoeffs, xn: &[f32], o: &[f32], eps: &[f32]) -> f64 {
+fn entry_error(
+    p: crate::config::Prediction,
+    c: LevelCoeffs,
+    xn: &[f32],
+    o: &[f32],
+    eps: &[f32],
+) -> f64 {
     xn.iter()
         .zip(o)
         .zip(eps)
@@ -146,9 +194,9 @@ fn sweep(
     // Every corruption (b, level, t, m), in that order.
     let jobs: Vec<(usize, usize, usize, usize)> = (0..batch)
         .flat_map(|b| {
-            levels
-                .iter()
-                .flat_map(move |&i| (0..steps).flat_map(move |t| (0..m_count).map(move |m| (b, i, t, m))))
+            levels.iter().flat_map(move |&i| {
+                (0..steps).flat_map(move |t| (0..m_count).map(move |m| (b, i, t, m)))
+            })
         })
         .collect();
     for chunk in jobs.chunks(SWEEP_CHUNK) {
@@ -172,8 +220,15 @@ fn sweep(
             let at = w * window + t * dx;
             let r = spans[m].clone();
             let e = &eps[b * window + t * dx..][r.clone()];
-            let err = entry_error(prediction, c, &xin[at..][r.clone()], &out[at..][r.clone()], e);
-            score[(b * steps + t) * m_count + m] += kl_weight(schedule, i) * err / r.len() as f64 * norm;
+            let err = entry_error(
+                prediction,
+                c,
+                &xin[at..][r.clone()],
+                &out[at..][r.clone()],
+                e,
+            );
+            score[(b * steps + t) * m_count + m] +=
+                kl_weight(schedule, i) * err / r.len() as f64 * norm;
         }
     }
     Ok(())
@@ -215,7 +270,13 @@ fn global(
             for (m, r) in spans.iter().enumerate() {
                 let at = li * per + bt * dx;
                 let e = &eps[bt * dx..][r.clone()];
-                let err = entry_error(prediction, c, &xin[at..][r.clone()], &out[at..][r.clone()], e);
+                let err = entry_error(
+                    prediction,
+                    c,
+                    &xin[at..][r.clone()],
+                    &out[at..][r.clone()],
+                    e,
+                );
                 score[bt * m_count + m] += wgt * err / r.len() as f64 * norm;
             }
         }

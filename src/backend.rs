@@ -14,7 +14,14 @@ pub trait Forward {
 
     /// The head output `o [B, T, D]` for inputs `x [B, T, D]` at levels
     /// `[B, T, M]` (SPEC §3).
-    fn forward(&mut self, x: &[f32], levels: &[u32], batch: usize, steps: usize, out: &mut [f32]) -> Result<()>;
+    fn forward(
+        &mut self,
+        x: &[f32],
+        levels: &[u32],
+        batch: usize,
+        steps: usize,
+        out: &mut [f32],
+    ) -> Result<()>;
 }
 
 pub trait Engine: Forward {
@@ -23,11 +30,24 @@ pub trait Engine: Forward {
     /// A human-readable name of the device ("cpu (faer, AVX-512)", an adapter name).
     fn device_name(&self) -> String;
 
-    fn sample(&mut self, x: &[f32], blocks: &Blocks, noise: Option<&[f32]>, opts: &SampleOptions) -> Result<Vec<f32>> {
+    fn sample(
+        &mut self,
+        x: &[f32],
+        blocks: &Blocks,
+        noise: Option<&[f32]>,
+        opts: &SampleOptions,
+    ) -> Result<Vec<f32>> {
         crate::sampler::sample(self.as_forward(), x, blocks, noise, opts)
     }
 
-    fn anomaly(&mut self, x: &[f32], batch: usize, steps: usize, noise: Option<&[f32]>, opts: &AnomalyOptions) -> Result<AnomalyScores> {
+    fn anomaly(
+        &mut self,
+        x: &[f32],
+        batch: usize,
+        steps: usize,
+        noise: Option<&[f32]>,
+        opts: &AnomalyOptions,
+    ) -> Result<AnomalyScores> {
         crate::anomaly::anomaly(self.as_forward(), x, batch, steps, noise, opts)
     }
 }

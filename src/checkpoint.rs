@@ -30,7 +30,9 @@ fn from_file(mut file: TensorFile) -> Result<Denoiser> {
     let format = file.metadata.get(FORMAT_KEY).cloned();
     match format.as_deref() {
         Some(DENOISER_FORMAT) => {}
-        Some(other) => bail!("{path}: format '{other}' is not supported (expected {DENOISER_FORMAT})"),
+        Some(other) => {
+            bail!("{path}: format '{other}' is not supported (expected {DENOISER_FORMAT})")
+        }
         None => bail!("{path}: no '{FORMAT_KEY}' in the metadata; not a forcing checkpoint"),
     }
     let Some(cfg_text) = file.metadata.get(CONFIG_KEY).cloned() else {
@@ -79,7 +81,9 @@ fn take_float(file: &mut TensorFile, name: &str, shape: &[usize]) -> Result<Vec<
         "{path}: tensor '{name}' has shape {:?}, expected {shape:?}",
         t.shape
     );
-    let Data::F32(v) = t.data else { unreachable!("float dtypes decode to f32") };
+    let Data::F32(v) = t.data else {
+        unreachable!("float dtypes decode to f32")
+    };
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
         bail!("{path}: tensor '{name}' has a non-finite value at index {i}");
     }
@@ -92,12 +96,26 @@ pub fn tensors_of<'a>(model: &'a Denoiser, prefix: &str) -> Vec<(String, Vec<usi
         .layout
         .tensors
         .iter()
-        .map(|s| (format!("{prefix}{}", s.name), s.shape.clone(), Out::F32(model.tensor(s))))
+        .map(|s| {
+            (
+                format!("{prefix}{}", s.name),
+                s.shape.clone(),
+                Out::F32(model.tensor(s)),
+            )
+        })
         .collect();
     for (m, span) in model.config.modalities.iter().zip(model.config.spans()) {
         let dim = vec![m.dim];
-        out.push((format!("{prefix}stats.{}.mean", m.name), dim.clone(), Out::F32(&model.stats.mean[span.clone()])));
-        out.push((format!("{prefix}stats.{}.std", m.name), dim, Out::F32(&model.stats.std[span])));
+        out.push((
+            format!("{prefix}stats.{}.mean", m.name),
+            dim.clone(),
+            Out::F32(&model.stats.mean[span.clone()]),
+        ));
+        out.push((
+            format!("{prefix}stats.{}.std", m.name),
+            dim,
+            Out::F32(&model.stats.std[span]),
+        ));
     }
     out
 }
@@ -110,7 +128,10 @@ pub fn metadata(format: &str, config: &Config) -> HashMap<String, String> {
 }
 
 pub fn to_bytes(model: &Denoiser) -> Result<Vec<u8>> {
-    tensors::to_bytes(&tensors_of(model, ""), Some(metadata(DENOISER_FORMAT, &model.config)))
+    tensors::to_bytes(
+        &tensors_of(model, ""),
+        Some(metadata(DENOISER_FORMAT, &model.config)),
+    )
 }
 
 /// Saves atomically (temporary file, then rename).

@@ -90,7 +90,10 @@ impl Config {
     pub fn validate(&self) -> Result<()> {
         ensure!(!self.modalities.is_empty(), "bad config: no modalities");
         for (i, m) in self.modalities.iter().enumerate() {
-            ensure!(!m.name.is_empty(), "bad config: modality {i} has an empty name");
+            ensure!(
+                !m.name.is_empty(),
+                "bad config: modality {i} has an empty name"
+            );
             ensure!(m.dim > 0, "bad config: modality '{}' has dim 0", m.name);
             ensure!(
                 !self.modalities[..i].iter().any(|o| o.name == m.name),
@@ -120,7 +123,10 @@ impl Config {
             self.level_embed_dim
         );
         ensure!(self.max_len > 0, "bad config: max_len must be positive");
-        ensure!(self.levels >= 2, "bad config: levels (K) must be at least 2");
+        ensure!(
+            self.levels >= 2,
+            "bad config: levels (K) must be at least 2"
+        );
         Ok(())
     }
 
@@ -166,7 +172,10 @@ impl Config {
             Some(i) => Ok(i),
             None => {
                 let names: Vec<&str> = self.modalities.iter().map(|m| m.name.as_str()).collect();
-                bail!("unknown modality '{name}' (the model has {})", names.join(", "))
+                bail!(
+                    "unknown modality '{name}' (the model has {})",
+                    names.join(", ")
+                )
             }
         }
     }

@@ -1,10 +1,10 @@
 //! Choosing where a model runs: `cpu`, `gpu` or `auto`.
 
 use crate::backend::Engine;
+use crate::bail;
 use crate::cpu::CpuDenoiser;
 use crate::error::Result;
 use crate::model::Denoiser;
-use crate::bail;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DeviceChoice {
@@ -29,6 +29,8 @@ impl DeviceChoice {
 pub fn open(model: Denoiser, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
     match choice {
         DeviceChoice::Cpu | DeviceChoice::Auto => Ok(Box::new(CpuDenoiser::new(model))),
-        DeviceChoice::Gpu => bail!("--device gpu: the GPU backend is not available in this build yet; use --device cpu"),
+        DeviceChoice::Gpu => bail!(
+            "--device gpu: the GPU backend is not available in this build yet; use --device cpu"
+        ),
     }
 }

@@ -59,7 +59,11 @@ impl Blocks {
     ) -> Result<Blocks> {
         let [batch, steps, modalities] = shape;
         let n = batch * steps * modalities;
-        ensure!(codes.len() == n, "block has {} values, expected {n}", codes.len());
+        ensure!(
+            codes.len() == n,
+            "block has {} values, expected {n}",
+            codes.len()
+        );
         let mut block = Vec::with_capacity(n);
         for (i, &c) in codes.iter().enumerate() {
             match Block::from_code(c) {
@@ -168,14 +172,50 @@ impl Mode {
         use Block::*;
         let past = t < history;
         match (self, role) {
-            (Mode::Policy, Role::Observation) => if past { Condition } else { Discard },
-            (Mode::Policy, Role::Action) => if past { Condition } else { Target },
-            (Mode::Policy, Role::Privileged) => if past { Target } else { Discard },
+            (Mode::Policy, Role::Observation) => {
+                if past {
+                    Condition
+                } else {
+                    Discard
+                }
+            }
+            (Mode::Policy, Role::Action) => {
+                if past {
+                    Condition
+                } else {
+                    Target
+                }
+            }
+            (Mode::Policy, Role::Privileged) => {
+                if past {
+                    Target
+                } else {
+                    Discard
+                }
+            }
             (Mode::Policy, Role::Reward) => Discard,
-            (Mode::WorldAction, Role::Observation) => if past { Condition } else { Target },
-            (Mode::WorldAction, Role::Action) => if past { Condition } else { Target },
+            (Mode::WorldAction, Role::Observation) => {
+                if past {
+                    Condition
+                } else {
+                    Target
+                }
+            }
+            (Mode::WorldAction, Role::Action) => {
+                if past {
+                    Condition
+                } else {
+                    Target
+                }
+            }
             (Mode::WorldAction, Role::Privileged | Role::Reward) => Target,
-            (Mode::Dynamics, Role::Observation) => if past { Condition } else { Target },
+            (Mode::Dynamics, Role::Observation) => {
+                if past {
+                    Condition
+                } else {
+                    Target
+                }
+            }
             (Mode::Dynamics, Role::Action) => Condition,
             (Mode::Dynamics, _) => Discard,
             (Mode::InverseDynamics, Role::Observation) => Condition,
@@ -217,7 +257,10 @@ impl ModeSpec {
     /// The `[1, T, M]` plan of one window.
     pub fn plan(&self, cfg: &Config) -> Result<Blocks> {
         let steps = self.steps();
-        ensure!(steps > 0, "mode window is empty: history + future must be at least 1");
+        ensure!(
+            steps > 0,
+            "mode window is empty: history + future must be at least 1"
+        );
         ensure!(
             steps <= cfg.max_len,
             "window of {steps} steps (history {} + future {}) exceeds the model's max_len {}",

@@ -13,6 +13,7 @@ pub mod backend;
 pub mod checkpoint;
 pub mod config;
 pub mod cpu;
+pub mod data;
 pub mod device;
 pub mod level;
 pub mod model;

@@ -47,25 +47,52 @@ pub fn default_clip(prediction: Prediction) -> Option<f32> {
 /// (`[B, T, D]`) is the ε of target and discard entries; when absent it is
 /// drawn from the seed (one normal per value, in row-major order). With
 /// η > 0 each step then draws a fresh `[B, T, D]` z from the same stream.
-pub fn sample(f: &mut dyn Forward, x: &[f32], blocks: &Blocks, noise: Option<&[f32]>, opts: &SampleOptions) -> Result<Vec<f32>> {
+pub fn sample(
+    f: &mut dyn Forward,
+    x: &[f32],
+    blocks: &Blocks,
+    noise: Option<&[f32]>,
+    opts: &SampleOptions,
+) -> Result<Vec<f32>> {
     let cfg = f.model().config.clone();
     let schedule = f.model().schedule.clone();
     let (batch, steps) = (blocks.batch, blocks.steps);
     let dx = cfg.feature_dim();
     let m_count = cfg.n_modalities();
     let k = cfg.levels as u32;
-    ensure!(blocks.modalities == m_count, "blocks have {} modalities, the model has {m_count}", blocks.modalities);
-    ensure!(x.len() == batch * steps * dx, "x has {} values, expected B·T·D = {}", x.len(), batch * steps * dx);
-    ensure!(opts.eta >= 0.0 && opts.eta.is_finite(), "eta must be a finite number ≥ 0, got {}", opts.eta);
+    ensure!(
+        blocks.modalities == m_count,
+        "blocks have {} modalities, the model has {m_count}",
+        blocks.modalities
+    );
+    ensure!(
+        x.len() == batch * steps * dx,
+        "x has {} values, expected B·T·D = {}",
+        x.len(),
+        batch * steps * dx
+    );
+    ensure!(
+        opts.eta >= 0.0 && opts.eta.is_finite(),
+        "eta must be a finite number ≥ 0, got {}",
+        opts.eta
+    );
     if let Some(c) = opts.clip {
-        ensure!(c > 0.0 && c.is_finite(), "clip must be a positive number, got {c}");
+        ensure!(
+            c > 0.0 && c.is_finite(),
+            "clip must be a positive number, got {c}"
+        );
     }
     let trail = schedule.trailing_steps(opts.steps)?;
     let mut rng = Rng::new(opts.seed);
     let drawn;
     let noise = match noise {
         Some(n) => {
-            ensure!(n.len() == x.len(), "noise has {} values, expected {}", n.len(), x.len());
+            ensure!(
+                n.len() == x.len(),
+                "noise has {} values, expected {}",
+                n.len(),
+                x.len()
+            );
             n
         }
         None => {
@@ -99,7 +126,9 @@ pub fn sample(f: &mut dyn Forward, x: &[f32], blocks: &Blocks, noise: Option<&[f
         blocks.levels_with_targets_at(from as u32, k, &mut levels);
         f.forward(&cur, &levels, batch, steps, &mut out)?;
         let (a, a_next) = (schedule.abar(from), schedule.abar(to));
-        let sigma = opts.eta as f64 * ((1.0 - a_next) / (1.0 - a)).sqrt() * (1.0 - a / a_next).max(0.0).sqrt();
+        let sigma = opts.eta as f64
+            * ((1.0 - a_next) / (1.0 - a)).sqrt()
+            * (1.0 - a / a_next).max(0.0).sqrt();
         let here = LevelCoeffs::new(schedule.abar[from]);
         let c_x0 = a_next.sqrt() as f32;
         let c_eps = (1.0 - a_next - sigma * sigma).max(0.0).sqrt() as f32;

@@ -15,7 +15,11 @@ impl Schedule {
     /// `squaredcos_cap_v2`; level k is diffusers timestep k − 1.
     pub fn cosine(k_levels: usize) -> Schedule {
         let k = k_levels as f64;
-        let f = |s: f64| (((s + 0.008) / 1.008) * std::f64::consts::FRAC_PI_2).cos().powi(2);
+        let f = |s: f64| {
+            (((s + 0.008) / 1.008) * std::f64::consts::FRAC_PI_2)
+                .cos()
+                .powi(2)
+        };
         let mut abar64 = Vec::with_capacity(k_levels + 1);
         abar64.push(1.0);
         let mut acp = 1.0f64;

@@ -105,7 +105,11 @@ impl TensorFile {
 
     /// An f32 tensor (stored as F32), all values finite. `shape` entries of
     /// `None` accept any size.
-    pub fn take_f32(&mut self, name: &str, shape: &[Option<usize>]) -> Result<(Vec<usize>, Vec<f32>)> {
+    pub fn take_f32(
+        &mut self,
+        name: &str,
+        shape: &[Option<usize>],
+    ) -> Result<(Vec<usize>, Vec<f32>)> {
         let t = self.take(name)?;
         ensure!(
             t.stored == Dtype::F32,
@@ -114,15 +118,24 @@ impl TensorFile {
             t.stored
         );
         self.check_shape(name, &t.shape, shape)?;
-        let Data::F32(v) = t.data else { unreachable!("F32 decodes to f32") };
+        let Data::F32(v) = t.data else {
+            unreachable!("F32 decodes to f32")
+        };
         if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-            bail!("{}: tensor '{name}' has a non-finite value at index {i}", self.path);
+            bail!(
+                "{}: tensor '{name}' has a non-finite value at index {i}",
+                self.path
+            );
         }
         Ok((t.shape, v))
     }
 
     /// An i32 tensor (stored as I32).
-    pub fn take_i32(&mut self, name: &str, shape: &[Option<usize>]) -> Result<(Vec<usize>, Vec<i32>)> {
+    pub fn take_i32(
+        &mut self,
+        name: &str,
+        shape: &[Option<usize>],
+    ) -> Result<(Vec<usize>, Vec<i32>)> {
         let t = self.take(name)?;
         self.check_shape(name, &t.shape, shape)?;
         match t.data {
@@ -136,7 +149,8 @@ impl TensorFile {
     }
 
     pub fn check_shape(&self, name: &str, got: &[usize], want: &[Option<usize>]) -> Result<()> {
-        let ok = got.len() == want.len() && got.iter().zip(want).all(|(g, w)| w.is_none_or(|w| w == *g));
+        let ok =
+            got.len() == want.len() && got.iter().zip(want).all(|(g, w)| w.is_none_or(|w| w == *g));
         if !ok {
             let want: Vec<String> = want
                 .iter()
@@ -194,7 +208,10 @@ impl View for OutView<'_> {
 }
 
 /// Serialises tensors (name, shape, data) with metadata.
-pub fn to_bytes(tensors: &[(String, Vec<usize>, Out<'_>)], metadata: Option<HashMap<String, String>>) -> Result<Vec<u8>> {
+pub fn to_bytes(
+    tensors: &[(String, Vec<usize>, Out<'_>)],
+    metadata: Option<HashMap<String, String>>,
+) -> Result<Vec<u8>> {
     let views: Vec<(String, OutView<'_>)> = tensors
         .iter()
         .map(|(n, s, d)| {
@@ -204,17 +221,30 @@ pub fn to_bytes(tensors: &[(String, Vec<usize>, Out<'_>)], metadata: Option<Hash
                 Out::I32(v) => v.len(),
             };
             assert_eq!(expect, len, "tensor {n}: shape and data disagree");
-            (n.clone(), OutView { shape: s.clone(), data: d })
+            (
+                n.clone(),
+                OutView {
+                    shape: s.clone(),
+                    data: d,
+                },
+            )
         })
         .collect();
-    safetensors::serialize(views, metadata).map_err(|e| Error::Msg(format!("cannot serialise tensors: {e}")))
+    safetensors::serialize(views, metadata)
+        .map_err(|e| Error::Msg(format!("cannot serialise tensors: {e}")))
 }
 
 /// Writes bytes to `path` through a temporary file in the same folder and a
 /// rename, so a reader never sees a half-written file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
     ensure!(!name.is_empty(), "{}: not a file path", path.display());
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
     std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
@@ -224,6 +254,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
-pub fn write(path: &Path, tensors: &[(String, Vec<usize>, Out<'_>)], metadata: Option<HashMap<String, String>>) -> Result<()> {
+pub fn write(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, Out<'_>)],
+    metadata: Option<HashMap<String, String>>,
+) -> Result<()> {
     write_atomic(path, &to_bytes(tensors, metadata)?)
 }

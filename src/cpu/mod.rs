@@ -53,7 +53,8 @@ pub struct CpuDenoiser {
 
 impl CpuDenoiser {
     pub fn new(model: Denoiser) -> CpuDenoiser {
-        let embedding = ops::level_embedding_table(model.config.levels, model.config.level_embed_dim);
+        let embedding =
+            ops::level_embedding_table(model.config.levels, model.config.level_embed_dim);
         CpuDenoiser {
             model,
             embedding,
@@ -71,7 +72,11 @@ impl CpuDenoiser {
         let (dx, m_count, e) = (c.feature_dim(), c.n_modalities(), c.level_embed_dim);
         let spans = c.spans();
         let din = c.token_dim();
-        for ((xr, lr), ur) in x.chunks_exact(dx).zip(levels.chunks_exact(m_count)).zip(u.chunks_exact_mut(din)) {
+        for ((xr, lr), ur) in x
+            .chunks_exact(dx)
+            .zip(levels.chunks_exact(m_count))
+            .zip(u.chunks_exact_mut(din))
+        {
             let mut at = 0;
             for (span, &lvl) in spans.iter().zip(lr) {
                 let n = span.len();
@@ -90,13 +95,39 @@ impl Forward for CpuDenoiser {
         &self.model
     }
 
-    fn forward(&mut self, x: &[f32], levels: &[u32], batch: usize, steps: usize, out: &mut [f32]) -> Result<()> {
+    fn forward(
+        &mut self,
+        x: &[f32],
+        levels: &[u32],
+        batch: usize,
+        steps: usize,
+        out: &mut [f32],
+    ) -> Result<()> {
         let c = &self.model.config;
         let (dx, m_count) = (c.feature_dim(), c.n_modalities());
-        ensure!(steps >= 1 && steps <= c.max_len, "window of {steps} steps: the model takes 1 to {}", c.max_len);
-        ensure!(x.len() == batch * steps * dx, "x has {} values, expected B·T·D = {}", x.len(), batch * steps * dx);
-        ensure!(levels.len() == batch * steps * m_count, "levels has {} values, expected B·T·M = {}", levels.len(), batch * steps * m_count);
-        ensure!(out.len() == batch * steps * dx, "output has {} values, expected {}", out.len(), batch * steps * dx);
+        ensure!(
+            steps >= 1 && steps <= c.max_len,
+            "window of {steps} steps: the model takes 1 to {}",
+            c.max_len
+        );
+        ensure!(
+            x.len() == batch * steps * dx,
+            "x has {} values, expected B·T·D = {}",
+            x.len(),
+            batch * steps * dx
+        );
+        ensure!(
+            levels.len() == batch * steps * m_count,
+            "levels has {} values, expected B·T·M = {}",
+            levels.len(),
+            batch * steps * m_count
+        );
+        ensure!(
+            out.len() == batch * steps * dx,
+            "output has {} values, expected {}",
+            out.len(),
+            batch * steps * dx
+        );
         if let Some(&bad) = levels.iter().find(|&&l| l as usize > c.levels) {
             crate::bail!("level {bad} is outside 0..={}", c.levels);
         }
@@ -134,7 +165,15 @@ impl CpuDenoiser {
             // h = h + proj(attn(norm1(h)))
             ops::layer_norm(p, blk.norm1, &ws.h, &mut ws.hn);
             ops::linear(p, blk.qkv, &ws.hn, &mut ws.qkv, rows, false);
-            ops::attention(&ws.qkv, &mut ws.att, ws.batch, steps, d, c.n_heads, &mut ws.scores);
+            ops::attention(
+                &ws.qkv,
+                &mut ws.att,
+                ws.batch,
+                steps,
+                d,
+                c.n_heads,
+                &mut ws.scores,
+            );
             ops::linear(p, blk.proj, &ws.att, &mut ws.h, rows, true);
             // h = h + fc2(gelu(fc1(norm2(h))))
             ops::layer_norm(p, blk.norm2, &ws.h, &mut ws.hn);
@@ -156,6 +195,10 @@ impl Engine for CpuDenoiser {
     }
 
     fn device_name(&self) -> String {
-        format!("cpu (faer, {:?}, {} threads)", simd::isa(), rayon::current_num_threads())
+        format!(
+            "cpu (faer, {:?}, {} threads)",
+            simd::isa(),
+            rayon::current_num_threads()
+        )
     }
 }

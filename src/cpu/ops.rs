@@ -39,7 +39,12 @@ pub fn linear(params: &[f32], lin: Linear, x: &[f32], y: &mut [f32], rows: usize
 
 pub fn layer_norm(params: &[f32], norm: Norm, x: &[f32], y: &mut [f32]) {
     let d = norm.dim;
-    simd::layer_norm(x, &params[norm.w..norm.w + d], &params[norm.b..norm.b + d], y);
+    simd::layer_norm(
+        x,
+        &params[norm.w..norm.w + d],
+        &params[norm.b..norm.b + d],
+        y,
+    );
 }
 
 pub fn gelu(x: &mut [f32]) {
@@ -49,7 +54,15 @@ pub fn gelu(x: &mut [f32]) {
 /// Bidirectional multi-head attention over `qkv: [B·T, 3d]` (`[q | k | v]`,
 /// heads as contiguous slices of `d_head`) into `out: [B·T, d]`. `scores`
 /// holds T·T values of scratch per batch element.
-pub fn attention(qkv: &[f32], out: &mut [f32], batch: usize, steps: usize, d: usize, heads: usize, scores: &mut [f32]) {
+pub fn attention(
+    qkv: &[f32],
+    out: &mut [f32],
+    batch: usize,
+    steps: usize,
+    d: usize,
+    heads: usize,
+    scores: &mut [f32],
+) {
     let dh = d / heads;
     let scale = 1.0 / (dh as f32).sqrt();
     let per_seq = steps * 3 * d;

@@ -153,7 +153,11 @@ impl Layout {
     }
 
     pub fn norms(&self) -> Vec<Norm> {
-        let mut out: Vec<Norm> = self.blocks.iter().flat_map(|b| [b.norm1, b.norm2]).collect();
+        let mut out: Vec<Norm> = self
+            .blocks
+            .iter()
+            .flat_map(|b| [b.norm1, b.norm2])
+            .collect();
         out.push(self.head_norm);
         out
     }

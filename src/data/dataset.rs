@@ -1,0 +1,435 @@
+//! A dataset: a TOML config naming MCAP episodes and the topics that become
+//! modalities, read, decoded and aligned (`docs/data.md` has the format).
+
+use super::align::{self, Series};
+use super::features::{Extractor, JointField};
+use super::mcap_out::OutModality;
+use super::msgs::{Msg, MsgType, ALL_TYPES};
+use super::schema;
+use super::window::{self, Windows};
+use crate::config::{Modality, Role};
+use crate::error::{Error, Result};
+use crate::model::Stats;
+use crate::{bail, ensure};
+use serde::Deserialize;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DatasetToml {
+    rate_hz: f64,
+    episodes: Vec<String>,
+    gap_tolerance_s: Option<f64>,
+    #[serde(default)]
+    modality: Vec<ModalityToml>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ModalityToml {
+    name: String,
+    role: Role,
+    topic: String,
+    fields: Option<Vec<JointField>>,
+    joints: Option<Vec<String>>,
+    points: Option<usize>,
+}
+
+/// A configured modality, with what was learned from the files.
+#[derive(Clone, Debug)]
+pub struct ModalityInfo {
+    pub name: String,
+    pub role: Role,
+    pub topic: String,
+    pub msg_type: MsgType,
+    pub dim: usize,
+    /// Messages on the topic over all episodes.
+    pub messages: usize,
+    /// Gaps longer than the tolerance over all episodes (`align.rs`).
+    pub gaps: usize,
+}
+
+/// One MCAP file, aligned.
+#[derive(Clone, Debug)]
+pub struct Episode {
+    pub path: PathBuf,
+    /// Kept tick times (ns, the recording's clock).
+    pub ticks: Vec<u64>,
+    /// `[ticks, D]` raw features.
+    pub data: Vec<f32>,
+}
+
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    rate_hz: f64,
+    tolerance_ns: u64,
+    modalities: Vec<ModalityInfo>,
+    episodes: Vec<Episode>,
+}
+
+/// Per modality while reading: the TOML entry and, once the first channel
+/// on its topic is seen, the type and the extractor.
+struct Slot {
+    toml: ModalityToml,
+    /// Set by the first episode that has the topic; with the file, for errors.
+    found: Option<(Extractor, PathBuf)>,
+    messages: usize,
+    gaps: usize,
+}
+
+impl Dataset {
+    /// Reads the TOML, expands the episode globs (relative to the TOML's
+    /// folder) and reads, decodes and aligns every episode. One line of
+    /// progress per episode goes to stderr.
+    pub fn load(toml_path: &Path) -> Result<Dataset> {
+        let file = toml_path.display();
+        let text = std::fs::read_to_string(toml_path).map_err(|e| Error::io(toml_path, e))?;
+        let cfg: DatasetToml = match toml::from_str(&text) {
+            Ok(c) => c,
+            Err(e) => {
+                let line = e
+                    .span()
+                    .map(|s| text[..s.start.min(text.len())].lines().count().max(1));
+                let at = line.map(|l| format!(" (line {l})")).unwrap_or_default();
+                bail!(
+                    "{file}: bad dataset config{at}: {}",
+                    e.message().trim().replace('\n', " ")
+                );
+            }
+        };
+        ensure!(
+            cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0,
+            "{file}: rate_hz must be positive, got {}",
+            cfg.rate_hz
+        );
+        let tolerance_s = cfg.gap_tolerance_s.unwrap_or(2.0 / cfg.rate_hz);
+        ensure!(
+            tolerance_s.is_finite() && tolerance_s > 0.0,
+            "{file}: gap_tolerance_s must be positive, got {tolerance_s}"
+        );
+        ensure!(!cfg.modality.is_empty(), "{file}: no [[modality]] tables");
+        for (i, m) in cfg.modality.iter().enumerate() {
+            ensure!(!m.name.is_empty(), "{file}: modality {i} has an empty name");
+            ensure!(
+                !cfg.modality[..i].iter().any(|o| o.name == m.name),
+                "{file}: modality '{}' appears twice",
+                m.name
+            );
+            ensure!(
+                !cfg.modality[..i].iter().any(|o| o.topic == m.topic),
+                "{file}: topic {} is used by two modalities",
+                m.topic
+            );
+        }
+        let paths = expand(toml_path, &cfg.episodes)?;
+        let mut slots: Vec<Slot> = cfg
+            .modality
+            .into_iter()
+            .map(|toml| Slot {
+                toml,
+                found: None,
+                messages: 0,
+                gaps: 0,
+            })
+            .collect();
+        let tolerance_ns = (tolerance_s * 1e9).round() as u64;
+        let mut episodes = Vec::with_capacity(paths.len());
+        for (i, path) in paths.iter().enumerate() {
+            eprintln!(
+                "forcing: reading episode {}/{}: {}",
+                i + 1,
+                paths.len(),
+                path.display()
+            );
+            let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+            let series = read_episode(path, &bytes, &mut slots)?;
+            let aligned = align::align(&series, cfg.rate_hz, tolerance_ns);
+            for ((slot, s), g) in slots.iter_mut().zip(&series).zip(&aligned.gaps) {
+                slot.messages += s.stamps.len();
+                slot.gaps += g;
+            }
+            episodes.push(Episode {
+                path: path.clone(),
+                ticks: aligned.ticks,
+                data: aligned.data,
+            });
+        }
+        let modalities = slots
+            .into_iter()
+            .map(|s| {
+                let (ex, _) = s.found.expect("every episode has every topic");
+                ModalityInfo {
+                    dim: ex.dim().expect("known after the first message"),
+                    msg_type: ex.ty,
+                    name: s.toml.name,
+                    role: s.toml.role,
+                    topic: s.toml.topic,
+                    messages: s.messages,
+                    gaps: s.gaps,
+                }
+            })
+            .collect();
+        Ok(Dataset {
+            rate_hz: cfg.rate_hz,
+            tolerance_ns,
+            modalities,
+            episodes,
+        })
+    }
+
+    /// Name, dim and role of every modality in TOML order: the `modalities`
+    /// of a model config trained on this dataset.
+    pub fn modalities(&self) -> Vec<Modality> {
+        self.modalities
+            .iter()
+            .map(|m| Modality {
+                name: m.name.clone(),
+                dim: m.dim,
+                role: m.role,
+            })
+            .collect()
+    }
+
+    /// The modalities as `mcap_out` writes them (point clouds as PointCloud2).
+    pub fn out_modalities(&self) -> Vec<OutModality> {
+        self.modalities
+            .iter()
+            .map(|m| OutModality {
+                name: m.name.clone(),
+                dim: m.dim,
+                points: m.msg_type == MsgType::PointCloud2,
+            })
+            .collect()
+    }
+
+    pub fn modality_info(&self) -> &[ModalityInfo] {
+        &self.modalities
+    }
+
+    pub fn episodes(&self) -> &[Episode] {
+        &self.episodes
+    }
+
+    pub fn rate_hz(&self) -> f64 {
+        self.rate_hz
+    }
+
+    pub fn gap_tolerance_ns(&self) -> u64 {
+        self.tolerance_ns
+    }
+
+    /// D = Σ d_m.
+    pub fn dim(&self) -> usize {
+        self.modalities.iter().map(|m| m.dim).sum()
+    }
+
+    /// Aligned ticks over all episodes.
+    pub fn steps(&self) -> usize {
+        self.episodes.iter().map(|e| e.ticks.len()).sum()
+    }
+
+    /// Windows of `steps` ticks every `stride` ticks, in raw units.
+    pub fn windows(&self, steps: usize, stride: usize) -> Result<Windows> {
+        window::windows(
+            self.episodes
+                .iter()
+                .map(|e| (e.ticks.as_slice(), e.data.as_slice())),
+            self.dim(),
+            steps,
+            stride,
+        )
+    }
+
+    /// Per-feature mean and std over all aligned steps (`window::stats`).
+    pub fn stats(&self) -> Stats {
+        window::stats(self.episodes.iter().map(|e| e.data.as_slice()), self.dim())
+    }
+
+    /// What `forcing data inspect` prints.
+    pub fn inspect_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "episodes": self.episodes.len(),
+            "steps": self.steps(),
+            "modalities": self.modalities.iter().map(|m| serde_json::json!({
+                "name": m.name,
+                "topic": m.topic,
+                "type": m.msg_type.name(),
+                "dim": m.dim,
+                "messages": m.messages,
+                "gaps": m.gaps,
+            })).collect::<Vec<_>>(),
+        })
+    }
+}
+
+/// Every glob, relative to the TOML's folder, in order; each must match.
+fn expand(toml_path: &Path, patterns: &[String]) -> Result<Vec<PathBuf>> {
+    let file = toml_path.display();
+    ensure!(!patterns.is_empty(), "{file}: 'episodes' is empty");
+    let dir = toml_path.parent().unwrap_or(Path::new(""));
+    let mut out: Vec<PathBuf> = vec![];
+    for p in patterns {
+        let full = dir.join(p);
+        let full_str = full.to_string_lossy();
+        let paths = match glob::glob(&full_str) {
+            Ok(g) => g,
+            Err(e) => bail!("{file}: bad episode glob '{p}': {e}"),
+        };
+        let mut matched: Vec<PathBuf> = vec![];
+        for entry in paths {
+            match entry {
+                Ok(path) if path.is_file() => matched.push(path),
+                Ok(_) => {}
+                Err(e) => bail!("{file}: episode glob '{p}': {e}"),
+            }
+        }
+        ensure!(
+            !matched.is_empty(),
+            "{file}: episode glob '{p}' matches no file"
+        );
+        matched.sort();
+        for m in matched {
+            if !out.contains(&m) {
+                out.push(m);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Decodes the configured topics of one MCAP file into sorted series.
+fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Series>> {
+    let file = path.display();
+    let mut series: Vec<Series> = slots.iter().map(|_| Series::default()).collect();
+    // Channel id → the modality on its topic (None: a topic not configured).
+    let mut channels: HashMap<u16, Option<usize>> = HashMap::new();
+    let mut seen_topics: Vec<String> = vec![];
+    let stream = match mcap::MessageStream::new(bytes) {
+        Ok(s) => s,
+        Err(e) => bail!("{file}: not an MCAP file: {e}"),
+    };
+    for msg in stream {
+        let msg = match msg {
+            Ok(m) => m,
+            Err(e) => bail!("{file}: cannot read MCAP ({e}); the file may be truncated"),
+        };
+        let ch = &msg.channel;
+        let m = match channels.get(&ch.id) {
+            Some(&m) => m,
+            None => {
+                if !seen_topics.contains(&ch.topic) {
+                    seen_topics.push(ch.topic.clone());
+                }
+                let m = slots.iter().position(|s| s.toml.topic == ch.topic);
+                if let Some(m) = m {
+                    open_channel(path, ch, &mut slots[m])?;
+                }
+                channels.insert(ch.id, m);
+                m
+            }
+        };
+        let Some(m) = m else { continue };
+        let slot = &mut slots[m];
+        let topic = &slot.toml.topic;
+        let (ex, _) = slot.found.as_mut().expect("opened above");
+        let decoded = Msg::decode(ex.ty, &msg.data).map_err(|e| {
+            Error::Msg(format!(
+                "{file}: topic {topic}: message {}: {e}",
+                msg.sequence
+            ))
+        })?;
+        let stamp = match decoded.header().map(|h| h.stamp) {
+            // A zero header stamp is an unset one (a publisher that never
+            // filled it in); the log time is the better clock then.
+            Some(t) if t.sec != 0 || t.nanosec != 0 => match t.nanos() {
+                Some(ns) => ns,
+                None => bail!(
+                    "{file}: topic {topic}: header stamp {}.{:09} is before 1970",
+                    t.sec,
+                    t.nanosec
+                ),
+            },
+            _ => msg.log_time,
+        };
+        let s = &mut series[m];
+        ex.extract(&decoded, &mut s.values).map_err(|e| {
+            Error::Msg(format!(
+                "{file}: topic {topic}: message {}: {e}",
+                msg.sequence
+            ))
+        })?;
+        s.stamps.push(stamp);
+    }
+    for (slot, s) in slots.iter().zip(series.iter_mut()) {
+        let topic = &slot.toml.topic;
+        if !seen_topics.contains(topic) {
+            let mut have = seen_topics.clone();
+            have.sort();
+            bail!(
+                "{file}: topic {topic} (modality '{}') not found; the file has {}",
+                slot.toml.name,
+                if have.is_empty() {
+                    "no messages".to_string()
+                } else {
+                    have.join(", ")
+                }
+            );
+        }
+        ensure!(
+            !s.stamps.is_empty(),
+            "{file}: topic {topic} has no messages"
+        );
+        let (ex, _) = slot.found.as_ref().expect("topic seen");
+        s.dim = ex.dim().expect("known after a message");
+        s.sort();
+    }
+    Ok(series)
+}
+
+/// Checks a channel on a configured topic and, for the first one, sets the
+/// modality's type from its schema.
+fn open_channel(path: &Path, ch: &mcap::Channel<'_>, slot: &mut Slot) -> Result<()> {
+    let file = path.display();
+    let topic = &ch.topic;
+    ensure!(
+        ch.message_encoding == schema::MESSAGE_ENCODING,
+        "{file}: topic {topic}: message encoding '{}' is not cdr",
+        ch.message_encoding
+    );
+    let Some(sch) = &ch.schema else {
+        bail!("{file}: topic {topic} has no schema");
+    };
+    let Some(ty) = MsgType::from_name(&sch.name) else {
+        let names: Vec<&str> = ALL_TYPES.iter().map(|t| t.name()).collect();
+        bail!(
+            "{file}: topic {topic} has type {}, which forcing does not read (it reads {})",
+            sch.name,
+            names.join(", ")
+        );
+    };
+    let text = String::from_utf8_lossy(&sch.data);
+    schema::check(ty, &sch.encoding, &text)
+        .map_err(|e| Error::Msg(format!("{file}: topic {topic}: {e}")))?;
+    match &slot.found {
+        Some((ex, first)) if ex.ty != ty => bail!(
+            "{file}: topic {topic} has type {}, but {} in {}",
+            ty.name(),
+            ex.ty.name(),
+            first.display()
+        ),
+        Some(_) => {}
+        None => {
+            let t = &slot.toml;
+            let ex =
+                Extractor::new(ty, t.fields.clone(), t.joints.clone(), t.points).map_err(|e| {
+                    Error::Msg(format!(
+                        "{file}: topic {topic} (modality '{}'): {e}",
+                        t.name
+                    ))
+                })?;
+            slot.found = Some((ex, path.to_path_buf()));
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,237 @@
+//! forcing's outputs as a ROS 2 MCAP file (schema encoding `ros2msg`,
+//! message encoding `cdr`, little-endian), for Foxglove, Lichtblick and the
+//! Python `mcap-ros2-support` decoder.
+//!
+//! Topics (`docs/data.md`):
+//! - `/forcing/prediction/{modality}`: one message per window and step,
+//!   `std_msgs/msg/Float32MultiArray` with one dimension labelled by the
+//!   modality name, or `sensor_msgs/msg/PointCloud2` (float32 x y z) for a
+//!   point cloud modality;
+//! - `/forcing/anomaly`: one `std_msgs/msg/Float32MultiArray` per window and
+//!   step with the M scores, its dimension labelled `modality`; the channel's
+//!   metadata `modalities` lists the names in order.
+//!
+//! Log and publish time are the step's tick time; the MCAP message sequence
+//! number is the window's index, so overlapping windows stay apart.
+
+use super::msgs::{
+    Float32MultiArray, Header, Msg, MsgType, MultiArrayDimension, PointCloud2, Time,
+};
+use super::schema;
+use crate::error::{Error, Result};
+use crate::{bail, ensure};
+use std::collections::{BTreeMap, HashMap};
+use std::io::Cursor;
+use std::path::Path;
+
+pub const PREDICTION_PREFIX: &str = "/forcing/prediction/";
+pub const ANOMALY_TOPIC: &str = "/forcing/anomaly";
+/// The `header.frame_id` of written point clouds.
+pub const FRAME_ID: &str = "forcing";
+
+/// A modality as written: point cloud modalities (`dim` = 3 · points, raw
+/// xyz) go out as PointCloud2, the others as Float32MultiArray.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OutModality {
+    pub name: String,
+    pub dim: usize,
+    pub points: bool,
+}
+
+pub struct McapOut {
+    writer: mcap::Writer<Cursor<Vec<u8>>>,
+    schemas: HashMap<&'static str, u16>,
+    channels: HashMap<String, u16>,
+}
+
+fn mcap_err(e: mcap::McapError) -> Error {
+    Error::Msg(format!("writing MCAP: {e}"))
+}
+
+impl McapOut {
+    pub fn new() -> Result<McapOut> {
+        let writer = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library(concat!("forcing/", env!("CARGO_PKG_VERSION")))
+            .create(Cursor::new(Vec::new()))
+            .map_err(mcap_err)?;
+        Ok(McapOut {
+            writer,
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+        })
+    }
+
+    fn channel(
+        &mut self,
+        topic: &str,
+        ty: MsgType,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<u16> {
+        if let Some(&id) = self.channels.get(topic) {
+            return Ok(id);
+        }
+        let schema_id = match self.schemas.get(ty.name()) {
+            Some(&id) => id,
+            None => {
+                let id = self
+                    .writer
+                    .add_schema(
+                        ty.name(),
+                        schema::ENCODING,
+                        schema::definition(ty).as_bytes(),
+                    )
+                    .map_err(mcap_err)?;
+                self.schemas.insert(ty.name(), id);
+                id
+            }
+        };
+        let id = self
+            .writer
+            .add_channel(schema_id, topic, schema::MESSAGE_ENCODING, &metadata)
+            .map_err(mcap_err)?;
+        self.channels.insert(topic.to_string(), id);
+        Ok(id)
+    }
+
+    fn write(&mut self, channel: u16, window: usize, stamp: u64, msg: &Msg) -> Result<()> {
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: window as u32,
+            log_time: stamp,
+            publish_time: stamp,
+        };
+        self.writer
+            .write_to_known_channel(&header, &msg.encode(true))
+            .map_err(mcap_err)
+    }
+
+    /// Sampled values `x [batch, steps, D]` (raw units, modalities
+    /// concatenated in order) with `stamps [batch, steps]` in ns.
+    pub fn predictions(
+        &mut self,
+        modalities: &[OutModality],
+        stamps: &[u64],
+        steps: usize,
+        x: &[f32],
+    ) -> Result<()> {
+        let d: usize = modalities.iter().map(|m| m.dim).sum();
+        let batch = shape(stamps, steps, x, d, "predictions")?;
+        let mut ids = Vec::with_capacity(modalities.len());
+        for m in modalities {
+            ensure!(
+                !m.points || m.dim % 3 == 0,
+                "point cloud modality '{}' has dim {}, not a multiple of 3",
+                m.name,
+                m.dim
+            );
+            let ty = if m.points {
+                MsgType::PointCloud2
+            } else {
+                MsgType::Float32MultiArray
+            };
+            ids.push(self.channel(
+                &format!("{PREDICTION_PREFIX}{}", m.name),
+                ty,
+                BTreeMap::new(),
+            )?);
+        }
+        for b in 0..batch {
+            for t in 0..steps {
+                let i = b * steps + t;
+                let row = &x[i * d..(i + 1) * d];
+                let mut off = 0;
+                for (m, &id) in modalities.iter().zip(&ids) {
+                    let v = &row[off..off + m.dim];
+                    off += m.dim;
+                    let msg = if m.points {
+                        cloud(stamps[i], v)
+                    } else {
+                        array(&m.name, v)
+                    };
+                    self.write(id, b, stamps[i], &msg)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Anomaly scores `score [batch, steps, M]` with `stamps [batch, steps]`.
+    pub fn anomaly(
+        &mut self,
+        names: &[String],
+        stamps: &[u64],
+        steps: usize,
+        score: &[f32],
+    ) -> Result<()> {
+        let batch = shape(stamps, steps, score, names.len(), "anomaly scores")?;
+        let meta = BTreeMap::from([("modalities".to_string(), names.join(","))]);
+        let id = self.channel(ANOMALY_TOPIC, MsgType::Float32MultiArray, meta)?;
+        let m = names.len();
+        for b in 0..batch {
+            for t in 0..steps {
+                let i = b * steps + t;
+                self.write(
+                    id,
+                    b,
+                    stamps[i],
+                    &array("modality", &score[i * m..(i + 1) * m]),
+                )?;
+            }
+        }
+        Ok(())
+    }
+
+    /// One raw point cloud (`xyz` = x y z per point) on `topic`.
+    pub fn point_cloud(&mut self, topic: &str, stamp: u64, xyz: &[f32]) -> Result<()> {
+        ensure!(
+            xyz.len() % 3 == 0,
+            "point cloud of {} values is not x y z triples",
+            xyz.len()
+        );
+        let id = self.channel(topic, MsgType::PointCloud2, BTreeMap::new())?;
+        self.write(id, 0, stamp, &cloud(stamp, xyz))
+    }
+
+    /// Writes the file (through a temporary file and a rename).
+    pub fn finish(mut self, path: &Path) -> Result<()> {
+        self.writer.finish().map_err(mcap_err)?;
+        let bytes = self.writer.into_inner().into_inner();
+        crate::tensors::write_atomic(path, &bytes)
+    }
+}
+
+/// Checks `[batch, steps]` stamps against `[batch, steps, d]` values and
+/// returns the batch.
+fn shape(stamps: &[u64], steps: usize, values: &[f32], d: usize, what: &str) -> Result<usize> {
+    ensure!(steps > 0, "{what}: steps must be positive");
+    if stamps.len() % steps != 0 || values.len() != stamps.len() * d {
+        bail!(
+            "{what}: {} values and {} stamps do not make [batch, {steps}, {d}]",
+            values.len(),
+            stamps.len()
+        );
+    }
+    Ok(stamps.len() / steps)
+}
+
+fn array(label: &str, v: &[f32]) -> Msg {
+    Msg::Float32MultiArray(Float32MultiArray {
+        dim: vec![MultiArrayDimension {
+            label: label.to_string(),
+            size: v.len() as u32,
+            stride: v.len() as u32,
+        }],
+        data_offset: 0,
+        data: v.to_vec(),
+    })
+}
+
+fn cloud(stamp: u64, xyz: &[f32]) -> Msg {
+    let points: Vec<[f32; 3]> = xyz.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
+    let header = Header {
+        stamp: Time::from_nanos(stamp),
+        frame_id: FRAME_ID.to_string(),
+    };
+    Msg::PointCloud2(PointCloud2::from_xyz(header, &points))
+}

@@ -1,0 +1,20 @@
+//! Robot data: ROS 2 MCAP recordings in, forcing's outputs out.
+//!
+//! `Dataset::load` reads a TOML dataset config (`docs/data.md`), decodes the
+//! configured topics of every MCAP episode (`msgs`, `cdr`, `schema`), turns
+//! messages into features (`features`), aligns them on one clock (`align`)
+//! and cuts windows and statistics (`window`). `mcap_out` writes predictions
+//! and anomaly scores back as ROS 2 messages.
+
+pub mod align;
+pub mod cdr;
+pub mod dataset;
+pub mod features;
+pub mod mcap_out;
+pub mod msgs;
+pub mod schema;
+pub mod window;
+
+pub use dataset::{Dataset, Episode, ModalityInfo};
+pub use mcap_out::{McapOut, OutModality};
+pub use window::Windows;
