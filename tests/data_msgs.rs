@@ -21,9 +21,24 @@ fn samples() -> Vec<Msg> {
         height: 1,
         width: 2,
         fields: vec![
-            PointField { name: "x".into(), offset: 0, datatype: datatype::FLOAT32, count: 1 },
-            PointField { name: "y".into(), offset: 4, datatype: datatype::FLOAT32, count: 1 },
-            PointField { name: "z".into(), offset: 8, datatype: datatype::FLOAT32, count: 1 },
+            PointField {
+                name: "x".into(),
+                offset: 0,
+                datatype: datatype::FLOAT32,
+                count: 1,
+            },
+            PointField {
+                name: "y".into(),
+                offset: 4,
+                datatype: datatype::FLOAT32,
+                count: 1,
+            },
+            PointField {
+                name: "z".into(),
+                offset: 8,
+                datatype: datatype::FLOAT32,
+                count: 1,
+            },
         ],
         is_bigendian: false,
         point_step: 12,
@@ -59,11 +74,19 @@ fn samples() -> Vec<Msg> {
             orientation: [0.0, 0.0, 0.0, 1.0],
         }),
         Msg::Float32MultiArray(Float32MultiArray {
-            dim: vec![MultiArrayDimension { label: "wrench".into(), size: 3, stride: 3 }],
+            dim: vec![MultiArrayDimension {
+                label: "wrench".into(),
+                size: 3,
+                stride: 3,
+            }],
             data_offset: 0,
             data: vec![1.0, f32::MIN_POSITIVE, -0.0],
         }),
-        Msg::Float32MultiArray(Float32MultiArray { dim: vec![], data_offset: 9, data: vec![] }),
+        Msg::Float32MultiArray(Float32MultiArray {
+            dim: vec![],
+            data_offset: 9,
+            data: vec![],
+        }),
         Msg::Float32(-1.25),
     ]
 }
@@ -91,7 +114,11 @@ fn every_truncation_is_an_error_not_a_panic() {
         for n in 0..bytes.len() {
             // Float32MultiArray with no data ends on a length; every shorter
             // prefix must still fail to decode.
-            assert!(Msg::decode(m.msg_type(), &bytes[..n]).is_err(), "{:?} cut at {n}", m.msg_type());
+            assert!(
+                Msg::decode(m.msg_type(), &bytes[..n]).is_err(),
+                "{:?} cut at {n}",
+                m.msg_type()
+            );
         }
     }
     // Garbage: a huge sequence count must not allocate or panic.
@@ -100,7 +127,10 @@ fn every_truncation_is_an_error_not_a_panic() {
     for ty in ALL_TYPES.into_iter().filter(|&t| t != MsgType::Float32) {
         assert!(Msg::decode(ty, &g).is_err(), "{ty:?}");
     }
-    assert!(Msg::decode(MsgType::Float32, &[0, 2, 0, 0, 0, 0, 0, 0]).unwrap_err().to_string().contains("XCDR1"));
+    assert!(Msg::decode(MsgType::Float32, &[0, 2, 0, 0, 0, 0, 0, 0])
+        .unwrap_err()
+        .to_string()
+        .contains("XCDR1"));
 }
 
 /// WrenchStamped by hand: after the 4-byte header, sec (4) nanosec (4),
@@ -109,8 +139,20 @@ fn every_truncation_is_an_error_not_a_panic() {
 #[test]
 fn hand_built_wrench_big_and_little() {
     for little in [false, true] {
-        let u32b = |v: u32| if little { v.to_le_bytes() } else { v.to_be_bytes() };
-        let f64b = |v: f64| if little { v.to_le_bytes() } else { v.to_be_bytes() };
+        let u32b = |v: u32| {
+            if little {
+                v.to_le_bytes()
+            } else {
+                v.to_be_bytes()
+            }
+        };
+        let f64b = |v: f64| {
+            if little {
+                v.to_le_bytes()
+            } else {
+                v.to_be_bytes()
+            }
+        };
         let mut b = vec![0, little as u8, 0, 0];
         b.extend(u32b(10));
         b.extend(u32b(20));
@@ -194,12 +236,21 @@ fn point_cloud_fields_at_any_offset_and_datatype() {
         data.push(y as u8);
         data.extend(x.to_be_bytes());
     }
-    let f = |name: &str, offset, datatype| PointField { name: name.into(), offset, datatype, count: 1 };
+    let f = |name: &str, offset, datatype| PointField {
+        name: name.into(),
+        offset,
+        datatype,
+        count: 1,
+    };
     let pc = PointCloud2 {
         header: header(0, 0, ""),
         height: 1,
         width: 2,
-        fields: vec![f("z", 0, datatype::UINT16), f("y", 2, datatype::INT8), f("x", 3, datatype::FLOAT64)],
+        fields: vec![
+            f("z", 0, datatype::UINT16),
+            f("y", 2, datatype::INT8),
+            f("x", 3, datatype::FLOAT64),
+        ],
         is_bigendian: true,
         point_step: 11,
         row_step: 22,
@@ -207,9 +258,15 @@ fn point_cloud_fields_at_any_offset_and_datatype() {
         is_dense: false,
     };
     assert_eq!(pc.xyz().unwrap(), vec![[1.5, -3.0, 500.0]]);
-    let short = PointCloud2 { data: pc.data[..15].to_vec(), ..pc.clone() };
+    let short = PointCloud2 {
+        data: pc.data[..15].to_vec(),
+        ..pc.clone()
+    };
     assert!(short.xyz().unwrap_err().to_string().contains("outside"));
-    let no_z = PointCloud2 { fields: pc.fields[1..].to_vec(), ..pc };
+    let no_z = PointCloud2 {
+        fields: pc.fields[1..].to_vec(),
+        ..pc
+    };
     assert!(no_z.xyz().unwrap_err().to_string().contains("'z'"));
 }
 
@@ -233,7 +290,10 @@ fn schema_texts_have_rosbag2_form_and_check() {
             assert_eq!(line, "=".repeat(80));
         }
         for s in &secs[1..] {
-            assert!(s.name.as_deref().is_some_and(|n| n.split('/').count() == 2), "{ty:?} {s:?}");
+            assert!(
+                s.name.as_deref().is_some_and(|n| n.split('/').count() == 2),
+                "{ty:?} {s:?}"
+            );
         }
         schema::check(ty, "ros2msg", &text).unwrap();
         assert!(schema::check(ty, "ros2idl", &text).is_err());
@@ -246,14 +306,26 @@ fn schema_texts_have_rosbag2_form_and_check() {
         .fields;
     // Constants are not fields.
     assert_eq!(pf.len(), 4);
-    let e = schema::check(MsgType::WrenchStamped, "ros2msg", &schema::definition(MsgType::PoseStamped)).unwrap_err();
+    let e = schema::check(
+        MsgType::WrenchStamped,
+        "ros2msg",
+        &schema::definition(MsgType::PoseStamped),
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("Pose pose"), "{e}");
-    assert_eq!(MsgType::from_name("geometry_msgs/WrenchStamped"), Some(MsgType::WrenchStamped));
+    assert_eq!(
+        MsgType::from_name("geometry_msgs/WrenchStamped"),
+        Some(MsgType::WrenchStamped)
+    );
     assert_eq!(MsgType::from_name("sensor_msgs/msg/Image"), None);
 }
 
 fn f32s(v: &serde_json::Value) -> Vec<f32> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect()
 }
 
 /// Decodes the fixtures written by mcap-ros2-support (little-endian, zstd)
@@ -274,28 +346,41 @@ fn independent_encoder_fixtures() {
             let schema = msg.channel.schema.as_ref().unwrap();
             assert_eq!(schema.name, ty);
             let ty = MsgType::from_name(ty).unwrap();
-            schema::check(ty, &schema.encoding, std::str::from_utf8(&schema.data).unwrap()).unwrap();
+            schema::check(
+                ty,
+                &schema.encoding,
+                std::str::from_utf8(&schema.data).unwrap(),
+            )
+            .unwrap();
             assert_eq!(msg.data[1] == 1, little);
             let m = Msg::decode(ty, &msg.data).unwrap();
-            let stamp = m.header().map(|h| h.stamp.nanos().unwrap()).unwrap_or(msg.log_time);
+            let stamp = m
+                .header()
+                .map(|h| h.stamp.nanos().unwrap())
+                .unwrap_or(msg.log_time);
             assert_eq!(stamp, e["stamp"].as_u64().unwrap(), "{file} {topic}");
             let mut feats = vec![];
             match &m {
                 Msg::JointState(j) => {
                     // gen.py swaps the joint order in message 2.
-                    let ix: Vec<usize> =
-                        ["j1", "j2"].iter().map(|n| j.name.iter().position(|x| x == n).unwrap()).collect();
+                    let ix: Vec<usize> = ["j1", "j2"]
+                        .iter()
+                        .map(|n| j.name.iter().position(|x| x == n).unwrap())
+                        .collect();
                     let pos: Vec<f32> = ix.iter().map(|&i| j.position[i] as f32).collect();
                     assert_eq!(pos, f32s(&e["position"]));
                     assert_eq!(j.velocity.len(), e["velocity"].as_array().unwrap().len());
                     assert!(j.effort.is_empty());
-                    let mut ex = Extractor::new(ty, None, Some(vec!["j1".into(), "j2".into()]), None).unwrap();
+                    let mut ex =
+                        Extractor::new(ty, None, Some(vec!["j1".into(), "j2".into()]), None)
+                            .unwrap();
                     ex.extract(&m, &mut feats).unwrap();
                     assert_eq!(feats, pos);
                 }
                 Msg::PointCloud2(pc) => {
                     let pts: Vec<Vec<f32>> = pc.xyz().unwrap().iter().map(|p| p.to_vec()).collect();
-                    let want: Vec<Vec<f32>> = e["points"].as_array().unwrap().iter().map(f32s).collect();
+                    let want: Vec<Vec<f32>> =
+                        e["points"].as_array().unwrap().iter().map(f32s).collect();
                     assert_eq!(pts, want, "{file}");
                 }
                 _ => {

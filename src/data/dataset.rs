@@ -333,12 +333,11 @@ fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Ser
         let slot = &mut slots[m];
         let topic = &slot.toml.topic;
         let (ex, _) = slot.found.as_mut().expect("opened above");
-        let decoded = Msg::decode(ex.ty, &msg.data).map_err(|e| {
-            Error::Msg(format!(
-                "{file}: topic {topic}: message {}: {e}",
-                msg.sequence
-            ))
-        })?;
+        let s = &mut series[m];
+        // The message's index on its topic in this file, for errors.
+        let k = s.stamps.len();
+        let at = |e: Error| Error::Msg(format!("{file}: topic {topic}: message {k}: {e}"));
+        let decoded = Msg::decode(ex.ty, &msg.data).map_err(at)?;
         let stamp = match decoded.header().map(|h| h.stamp) {
             // A zero header stamp is an unset one (a publisher that never
             // filled it in); the log time is the better clock then.
@@ -352,13 +351,7 @@ fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Ser
             },
             _ => msg.log_time,
         };
-        let s = &mut series[m];
-        ex.extract(&decoded, &mut s.values).map_err(|e| {
-            Error::Msg(format!(
-                "{file}: topic {topic}: message {}: {e}",
-                msg.sequence
-            ))
-        })?;
+        ex.extract(&decoded, &mut s.values).map_err(at)?;
         s.stamps.push(stamp);
     }
     for (slot, s) in slots.iter().zip(series.iter_mut()) {

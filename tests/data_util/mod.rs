@@ -41,13 +41,18 @@ impl Raw {
 }
 
 pub fn write_mcap(path: &Path, msgs: &[Raw]) {
-    let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(path).unwrap())).unwrap();
+    let mut w = mcap::Writer::new(std::io::BufWriter::new(
+        std::fs::File::create(path).unwrap(),
+    ))
+    .unwrap();
     let mut chans: BTreeMap<String, u16> = BTreeMap::new();
     for (i, m) in msgs.iter().enumerate() {
         let id = match chans.get(&m.topic) {
             Some(&id) => id,
             None => {
-                let s = w.add_schema(&m.schema_name, "ros2msg", m.schema_text.as_bytes()).unwrap();
+                let s = w
+                    .add_schema(&m.schema_name, "ros2msg", m.schema_text.as_bytes())
+                    .unwrap();
                 let id = w.add_channel(s, &m.topic, "cdr", &BTreeMap::new()).unwrap();
                 chans.insert(m.topic.clone(), id);
                 id
