@@ -397,7 +397,10 @@ fn bad_inputs_give_one_line_errors() {
         &dir,
         &TWO.replace("topic = \"/b\"", "topic = \"/b\"\npoint = 3"),
     ))));
-    assert!(e.contains("dataset.toml") && e.contains("point"), "{e}");
+    assert!(
+        e.contains("dataset.toml") && e.contains("(line 12)") && e.contains("`point`"),
+        "{e}"
+    );
     let e = one_line(err(Dataset::load(&write_toml(
         &dir,
         &TWO.replace("\"action\"", "\"actuator\""),
@@ -416,4 +419,94 @@ fn bad_inputs_give_one_line_errors() {
         &TWO.replace("topic = \"/b\"", "topic = \"/a\""),
     ))));
     assert!(e.contains("/a") && e.contains("two modalities"), "{e}");
+}
+
+/// The shipped example config loads once its globs have files: one message
+/// sequence per topic, written by forcing's own encoder.
+#[test]
+fn example_config_loads() {
+    use forcing::data::msgs::*;
+    let dir = scratch("example");
+    let example = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/dataset.example.toml"
+    ))
+    .unwrap();
+    let toml = write_toml(&dir, &example);
+    let h = |ns: u64| Header {
+        stamp: Time::from_nanos(ns),
+        frame_id: "f".into(),
+    };
+    let mut raws = vec![];
+    for i in 0..10u64 {
+        let ns = 50 * S + i * 50 * MS;
+        let pts: Vec<[f32; 3]> = (0..300).map(|k| [k as f32, i as f32, 0.5]).collect();
+        let js = JointState {
+            header: h(ns),
+            name: ["gripper", "wrist", "elbow", "shoulder"]
+                .map(String::from)
+                .to_vec(),
+            position: vec![1.0, 2.0, 3.0, 4.0],
+            velocity: vec![0.1, 0.2, 0.3, 0.4],
+            effort: vec![],
+        };
+        let pose = PoseStamped {
+            header: h(ns),
+            position: [1.0, 2.0, i as f64],
+            orientation: [0.0, 0.0, 0.0, 1.0],
+        };
+        let arr = Float32MultiArray {
+            dim: vec![],
+            data_offset: 0,
+            data: vec![0.5; 3],
+        };
+        for (topic, ty, m) in [
+            (
+                "/camera/depth/points",
+                MsgType::PointCloud2,
+                Msg::PointCloud2(PointCloud2::from_xyz(h(ns), &pts)),
+            ),
+            ("/joint_states", MsgType::JointState, Msg::JointState(js)),
+            (
+                "/mocap/object_pose",
+                MsgType::PoseStamped,
+                Msg::PoseStamped(pose),
+            ),
+            (
+                "/controller/command",
+                MsgType::Float32MultiArray,
+                Msg::Float32MultiArray(arr),
+            ),
+            (
+                "/task/progress",
+                MsgType::Float32,
+                Msg::Float32(i as f32 / 10.0),
+            ),
+        ] {
+            raws.push(Raw::new(topic, ty, ns, m.encode(true)));
+        }
+        raws.push(wrench("/ft_sensor/wrench", ns, ns, i as f64, true));
+    }
+    for sub in ["bags/pick_a", "bags/pick_b", "bags/extra"] {
+        std::fs::create_dir_all(dir.join(sub)).unwrap();
+    }
+    for f in [
+        "bags/pick_a/1.mcap",
+        "bags/pick_b/1.mcap",
+        "bags/extra/run_03.mcap",
+    ] {
+        write_mcap(&dir.join(f), &raws);
+    }
+    let ds = Dataset::load(&toml).unwrap();
+    let dims: Vec<usize> = ds.modalities().iter().map(|m| m.dim).collect();
+    assert_eq!(dims, [768, 6, 8, 7, 3, 1]);
+    assert_eq!(ds.episodes().len(), 3);
+    assert!(ds.episodes()[2].path.ends_with("bags/extra/run_03.mcap"));
+    // 20 Hz over 450 ms of messages: ticks 0, 50, …, 450 ms.
+    assert_eq!(ds.steps(), 30);
+    // Joints in the configured order, position then velocity.
+    let row = &ds.episodes()[0].data[..ds.dim()];
+    assert_eq!(&row[774..782], &[4.0, 3.0, 2.0, 1.0, 0.4, 0.3, 0.2, 0.1]);
+    // 256 of 300 points: point i is ⌊i·300/256⌋, so point 255 is 298.
+    assert_eq!(row[3 * 255], 298.0);
 }

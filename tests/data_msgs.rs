@@ -296,7 +296,8 @@ fn schema_texts_have_rosbag2_form_and_check() {
             );
         }
         schema::check(ty, "ros2msg", &text).unwrap();
-        assert!(schema::check(ty, "ros2idl", &text).is_err());
+        assert!(schema::check(ty, "jsonschema", &text).is_err());
+        schema::check(ty, "ros2idl", "module std_msgs { };").unwrap();
     }
     let secs = schema::parse(&schema::definition(MsgType::PointCloud2));
     let pf = &secs[1..]
@@ -313,6 +314,13 @@ fn schema_texts_have_rosbag2_form_and_check() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("Pose pose"), "{e}");
+    // As rosbag2 copies .msg files: comments, blank lines, constants.
+    let real = "# A wrench with reference coordinate frame and timestamp\n\n\
+                std_msgs/Header header # stamp\nuint8 KIND=3\nstring NAME = \"w#1\"\n\
+                geometry_msgs/Wrench  wrench\n\
+                ================================================================================\n\
+                MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n";
+    schema::check(MsgType::WrenchStamped, "ros2msg", real).unwrap();
     assert_eq!(
         MsgType::from_name("geometry_msgs/WrenchStamped"),
         Some(MsgType::WrenchStamped)

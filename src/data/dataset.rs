@@ -88,9 +88,13 @@ impl Dataset {
         let cfg: DatasetToml = match toml::from_str(&text) {
             Ok(c) => c,
             Err(e) => {
-                let line = e
-                    .span()
-                    .map(|s| text[..s.start.min(text.len())].lines().count().max(1));
+                let line = e.span().map(|s| {
+                    text.as_bytes()[..s.start.min(text.len())]
+                        .iter()
+                        .filter(|&&b| b == b'\n')
+                        .count()
+                        + 1
+                });
                 let at = line.map(|l| format!(" (line {l})")).unwrap_or_default();
                 bail!(
                     "{file}: bad dataset config{at}: {}",

@@ -146,10 +146,15 @@ fn base(ty: &str) -> &str {
 
 /// Refuses a channel whose schema text does not define the fields forcing
 /// will decode for `ty` (same names and base types, in order). An empty text
-/// (a writer that recorded only the type name) is accepted.
+/// (a writer that recorded only the type name) and an `ros2idl` text (which
+/// rosbag2 writes for types defined in IDL; same CDR layout) are accepted on
+/// the type name alone.
 pub fn check(ty: MsgType, encoding: &str, text: &str) -> Result<()> {
+    if encoding == "ros2idl" {
+        return Ok(());
+    }
     if encoding != ENCODING {
-        bail!("schema encoding '{encoding}' is not {ENCODING}");
+        bail!("schema encoding '{encoding}' is neither {ENCODING} nor ros2idl");
     }
     if text.trim().is_empty() {
         return Ok(());
