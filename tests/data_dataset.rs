@@ -314,7 +314,10 @@ fn bad_inputs_give_one_line_errors() {
         &toml.replace("\"/pose\"", "\"/nope\""),
     ))));
     assert!(
-        e.contains("ep.mcap") && e.contains("/nope") && e.contains("not found"),
+        e.contains("ep.mcap")
+            && e.contains("/nope")
+            && e.contains("no messages here")
+            && e.contains("/wrench"),
         "{e}"
     );
 

@@ -404,3 +404,25 @@ fn independent_encoder_fixtures() {
         assert_eq!(n, want.len());
     }
 }
+
+#[test]
+fn multi_array_features_honour_data_offset_and_length() {
+    let arr = |off: u32, data: Vec<f32>| {
+        Msg::Float32MultiArray(Float32MultiArray {
+            dim: vec![],
+            data_offset: off,
+            data,
+        })
+    };
+    let mut ex = Extractor::new(MsgType::Float32MultiArray, None, None, None).unwrap();
+    assert_eq!(ex.dim(), None);
+    let mut out = vec![];
+    ex.extract(&arr(1, vec![9.0, 1.0, 2.0]), &mut out).unwrap();
+    assert_eq!((out.as_slice(), ex.dim()), (&[1.0, 2.0][..], Some(2)));
+    let e = ex.extract(&arr(0, vec![1.0]), &mut out).unwrap_err();
+    assert!(e.to_string().contains("first one had 2"), "{e}");
+    assert!(ex.extract(&arr(4, vec![1.0]), &mut out).is_err());
+    assert!(Extractor::new(MsgType::Float32, None, None, Some(3)).is_err());
+    assert!(Extractor::new(MsgType::PointCloud2, None, None, None).is_err());
+    assert!(Extractor::new(MsgType::PointCloud2, None, None, Some(0)).is_err());
+}

@@ -364,19 +364,15 @@ fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Ser
             let mut have = seen_topics.clone();
             have.sort();
             bail!(
-                "{file}: topic {topic} (modality '{}') not found; the file has {}",
+                "{file}: topic {topic} (modality '{}') has no messages here; topics with messages: {}",
                 slot.toml.name,
                 if have.is_empty() {
-                    "no messages".to_string()
+                    "none".to_string()
                 } else {
                     have.join(", ")
                 }
             );
         }
-        ensure!(
-            !s.stamps.is_empty(),
-            "{file}: topic {topic} has no messages"
-        );
         let (ex, _) = slot.found.as_ref().expect("topic seen");
         s.dim = ex.dim().expect("known after a message");
         s.sort();

@@ -5,7 +5,7 @@
 //! | `geometry_msgs/msg/WrenchStamped` | force x y z, torque x y z (6) |
 //! | `geometry_msgs/msg/PoseStamped` | position x y z, orientation x y z w (7) |
 //! | `sensor_msgs/msg/JointState` | per configured field, every joint (fields × joints) |
-//! | `std_msgs/msg/Float32MultiArray` | `data` (its length in the first message) |
+//! | `std_msgs/msg/Float32MultiArray` | `data` after `data_offset` (its length in the first message) |
 //! | `std_msgs/msg/Float32` | `data` (1) |
 //! | `sensor_msgs/msg/PointCloud2` | `points` sampled xyz points, x y z each (3 · points) |
 
@@ -103,14 +103,22 @@ impl Extractor {
             }
             Msg::Float32(v) => out.push(*v),
             Msg::Float32MultiArray(m) => {
-                let n = *self.array_len.get_or_insert(m.data.len());
-                if m.data.len() != n {
+                // `data_offset` counts padding values before the array proper.
+                let Some(data) = m.data.get(m.data_offset as usize..) else {
                     bail!(
-                        "Float32MultiArray has {} values, the first one had {n}",
+                        "Float32MultiArray data_offset {} exceeds its {} values",
+                        m.data_offset,
                         m.data.len()
                     );
+                };
+                let n = *self.array_len.get_or_insert(data.len());
+                if data.len() != n {
+                    bail!(
+                        "Float32MultiArray has {} values, the first one had {n}",
+                        data.len()
+                    );
                 }
-                out.extend_from_slice(&m.data);
+                out.extend_from_slice(data);
             }
             Msg::JointState(m) => {
                 let joints = self.joints.get_or_insert_with(|| {
