@@ -242,10 +242,10 @@ fn jittered_and_missing_messages_match_brute_force() {
 fn fixture_episodes_inspect() {
     let ds = Dataset::load(&data_util::fixtures().join("fixture.toml")).unwrap();
     let j = ds.inspect_json();
-    assert_eq!(j["episodes"], 2);
+    assert_eq!(j["episodes"], 3);
     // Stamps (ms after the first) 0..0.009 then every 100 ms, four times:
     // ticks at 100, 200, 300 ms + 1 µs have every modality.
-    assert_eq!(j["steps"], 6);
+    assert_eq!(j["steps"], 9);
     let dims: Vec<u64> = j["modalities"]
         .as_array()
         .unwrap()
@@ -254,16 +254,17 @@ fn fixture_episodes_inspect() {
         .collect();
     assert_eq!(dims, [6, 2, 7, 4, 1, 12]);
     for m in j["modalities"].as_array().unwrap() {
-        assert_eq!(m["messages"], 8);
+        assert_eq!(m["messages"], 12);
         assert_eq!(m["gaps"], 0);
         assert_eq!(m.as_object().unwrap().len(), 6);
     }
     assert_eq!(j["modalities"][5]["type"], "sensor_msgs/msg/PointCloud2");
     assert_eq!(j.as_object().unwrap().len(), 3);
-    // Both episodes decode to the same values (LE and BE encodings of the
+    // All episodes decode to the same values (LE and BE encodings of the
     // same messages).
     let e = ds.episodes();
     assert_eq!(e[0].data, e[1].data);
+    assert_eq!(e[0].data, e[2].data);
     // Tick 1 (100 ms + 1 µs): /wrench message 1 (stamp 100 ms + 1 µs) is at
     // the tick; /joints message 1 (stamp + 2 µs) is not yet.
     let row = &e[0].data[..ds.dim()];
@@ -286,7 +287,7 @@ fn fixture_episodes_inspect() {
         );
     }
     let w = ds.windows(3, 3).unwrap();
-    assert_eq!((w.batch, w.episode.as_slice()), (2, &[0, 1][..]));
+    assert_eq!((w.batch, w.episode.as_slice()), (3, &[0, 1, 2][..]));
 }
 
 #[test]

@@ -336,14 +336,19 @@ fn f32s(v: &serde_json::Value) -> Vec<f32> {
         .collect()
 }
 
-/// Decodes the fixtures written by mcap-ros2-support (little-endian, zstd)
-/// and rosbags (big-endian, lz4) and compares with the values gen.py wrote.
+/// Decodes the fixtures written by mcap-ros2-support (little-endian, zstd),
+/// rosbags (big-endian, lz4) and rosbags' rosbag2 writer, and compares with
+/// the values gen.py wrote.
 #[test]
 fn independent_encoder_fixtures() {
     let dir = data_util::fixtures();
     let expected: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
-    for (file, little) in [("ros2_le.mcap", true), ("ros2_be.mcap", false)] {
+    for (file, little) in [
+        ("ros2_le.mcap", true),
+        ("ros2_be.mcap", false),
+        ("ros2_rosbag2.mcap", true),
+    ] {
         let bytes = std::fs::read(dir.join(file)).unwrap();
         let want = expected[file].as_array().unwrap();
         let mut n = 0;
