@@ -21,5 +21,6 @@ pub mod rng;
 pub mod sampler;
 pub mod schedule;
 pub mod tensors;
+pub mod tokenizer;
 
 pub use error::{Error, Result};

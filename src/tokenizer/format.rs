@@ -1,0 +1,101 @@
+//! `pointnet-ae/1` files (SPEC §6): one safetensors file with the config as
+//! JSON in `__metadata__` (`forcing.format`, `forcing.config`) and every
+//! tensor by name: `encoder.mlp.{j}.weight/bias`, `encoder.head.{j}.*`,
+//! `decoder.layers.{j}.{lin,gate,hyper}.weight`, `lin`/`gate` biases and
+//! `affine.{scale,shift}` (`[3]`). Loading is strict, as for `denoiser/1`: a
+//! missing or extra tensor, a wrong shape or dtype (F32 only), a non-finite
+//! value, a non-positive affine scale or a bad config is refused with a line
+//! that names it. Saving is atomic (temporary file, then rename).
+
+use super::{Affine, TokLayout, Tokenizer, TokenizerConfig};
+use crate::bail;
+use crate::checkpoint::{CONFIG_KEY, FORMAT_KEY};
+use crate::error::{Error, Result};
+use crate::tensors::{self, Out, TensorFile};
+use std::collections::HashMap;
+use std::path::Path;
+
+pub const TOKENIZER_FORMAT: &str = "pointnet-ae/1";
+pub const AFFINE_SCALE: &str = "affine.scale";
+pub const AFFINE_SHIFT: &str = "affine.shift";
+
+impl Tokenizer {
+    pub fn load(path: &Path) -> Result<Tokenizer> {
+        from_file(TensorFile::read(path)?)
+    }
+
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Tokenizer> {
+        from_file(TensorFile::parse(bytes, name)?)
+    }
+
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let mut out: Vec<(String, Vec<usize>, Out<'_>)> = self
+            .layout
+            .tensors
+            .iter()
+            .map(|s| {
+                (
+                    s.name.clone(),
+                    s.shape.clone(),
+                    Out::F32(&self.params[s.range()]),
+                )
+            })
+            .collect();
+        out.push((
+            AFFINE_SCALE.to_string(),
+            vec![3],
+            Out::F32(&self.affine.scale),
+        ));
+        out.push((
+            AFFINE_SHIFT.to_string(),
+            vec![3],
+            Out::F32(&self.affine.shift),
+        ));
+        let meta = HashMap::from([
+            (FORMAT_KEY.to_string(), TOKENIZER_FORMAT.to_string()),
+            (CONFIG_KEY.to_string(), self.config.to_json()),
+        ]);
+        tensors::to_bytes(&out, Some(meta))
+    }
+
+    /// Saves atomically (temporary file, then rename).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        tensors::write_atomic(path, &self.to_bytes()?)
+    }
+}
+
+fn from_file(mut file: TensorFile) -> Result<Tokenizer> {
+    let path = file.path.clone();
+    match file.metadata.get(FORMAT_KEY).map(String::as_str) {
+        Some(TOKENIZER_FORMAT) => {}
+        Some(other) => {
+            bail!("{path}: format '{other}' is not supported (expected {TOKENIZER_FORMAT})")
+        }
+        None => bail!("{path}: no '{FORMAT_KEY}' in the metadata; not a forcing tokenizer"),
+    }
+    let Some(cfg_text) = file.metadata.get(CONFIG_KEY) else {
+        bail!("{path}: no '{CONFIG_KEY}' in the metadata");
+    };
+    let config =
+        TokenizerConfig::from_json(cfg_text).map_err(|e| Error::Msg(format!("{path}: {e}")))?;
+    let layout = TokLayout::new(&config);
+    let mut params = vec![0.0f32; layout.len];
+    for slot in &layout.tensors {
+        let shape: Vec<Option<usize>> = slot.shape.iter().map(|&d| Some(d)).collect();
+        let (_, v) = file.take_f32(&slot.name, &shape)?;
+        params[slot.range()].copy_from_slice(&v);
+    }
+    let (_, scale) = file.take_f32(AFFINE_SCALE, &[Some(3)])?;
+    if let Some(i) = scale.iter().position(|&s| s <= 0.0) {
+        bail!("{path}: tensor '{AFFINE_SCALE}' has a non-positive value at index {i}");
+    }
+    let (_, shift) = file.take_f32(AFFINE_SHIFT, &[Some(3)])?;
+    if let Some(extra) = file.remaining().first() {
+        bail!("{path}: unexpected tensor '{extra}' for this config");
+    }
+    let affine = Affine {
+        scale: [scale[0], scale[1], scale[2]],
+        shift: [shift[0], shift[1], shift[2]],
+    };
+    Tokenizer::from_parts(config, params, affine)
+}
