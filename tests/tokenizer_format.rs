@@ -22,7 +22,9 @@ fn small_config() -> TokenizerConfig {
 fn trained_like() -> Tokenizer {
     let mut tok = Tokenizer::init(small_config(), 3).unwrap();
     let mut rng = Rng::new(4);
-    let clouds: Vec<f32> = (0..2 * 32 * 3).map(|_| 2.0 + 3.0 * rng.normal() as f32).collect();
+    let clouds: Vec<f32> = (0..2 * 32 * 3)
+        .map(|_| 2.0 + 3.0 * rng.normal() as f32)
+        .collect();
     tok.fit_affine(&clouds, 2, 32).unwrap();
     tok
 }
@@ -52,9 +54,17 @@ fn bytes(entries: &[Entry], meta: HashMap<String, String>) -> Vec<u8> {
 }
 
 fn refused(bytes: &[u8], want: &str) {
-    let err = Tokenizer::from_bytes(bytes, "bad.safetensors").unwrap_err().to_string();
-    assert!(err.contains(want), "error '{err}' does not mention '{want}'");
-    assert!(err.starts_with("bad.safetensors: "), "error '{err}' does not name the file");
+    let err = Tokenizer::from_bytes(bytes, "bad.safetensors")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(want),
+        "error '{err}' does not mention '{want}'"
+    );
+    assert!(
+        err.starts_with("bad.safetensors: "),
+        "error '{err}' does not name the file"
+    );
     assert!(!err.contains('\n'), "error '{err}' is not one line");
 }
 
@@ -67,11 +77,17 @@ fn save_and_load_round_trip() {
     tok.save(&path).unwrap();
     let back = Tokenizer::load(&path).unwrap();
     assert_eq!(back.config, tok.config);
-    assert_eq!(back.config.extra.get("note"), Some(&serde_json::json!("kept")));
+    assert_eq!(
+        back.config.extra.get("note"),
+        Some(&serde_json::json!("kept"))
+    );
     assert_eq!(back.params, tok.params);
     assert_eq!(back.affine, tok.affine);
     // No temporary file is left next to it.
-    let names: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(names.len(), 1, "{names:?}");
     std::fs::remove_dir_all(&dir).unwrap();
     // The names and shapes are SPEC §6's.
@@ -96,14 +112,20 @@ fn default_config_has_spec_decoder_widths() {
     assert_eq!(cfg.decoder, vec![128, 256, 512, 256, 128]);
     let tok = Tokenizer::init(cfg, 0).unwrap();
     assert_eq!(tok.layout.decoder.len(), 6);
-    assert_eq!(tok.tensor("decoder.layers.2.lin.weight").unwrap().len(), 512 * 256);
+    assert_eq!(
+        tok.tensor("decoder.layers.2.lin.weight").unwrap().len(),
+        512 * 256
+    );
 }
 
 #[test]
 fn missing_tensor_is_refused() {
     let (mut e, meta) = parts(&trained_like());
     e.retain(|t| t.0 != "decoder.layers.1.gate.bias");
-    refused(&bytes(&e, meta), "missing tensor 'decoder.layers.1.gate.bias'");
+    refused(
+        &bytes(&e, meta),
+        "missing tensor 'decoder.layers.1.gate.bias'",
+    );
 }
 
 #[test]
@@ -116,16 +138,29 @@ fn missing_affine_is_refused() {
 #[test]
 fn extra_tensor_is_refused() {
     let (mut e, meta) = parts(&trained_like());
-    e.push(("decoder.layers.0.hyper.bias".into(), vec![16], vec![0.0; 16]));
-    refused(&bytes(&e, meta), "unexpected tensor 'decoder.layers.0.hyper.bias'");
+    e.push((
+        "decoder.layers.0.hyper.bias".into(),
+        vec![16],
+        vec![0.0; 16],
+    ));
+    refused(
+        &bytes(&e, meta),
+        "unexpected tensor 'decoder.layers.0.hyper.bias'",
+    );
 }
 
 #[test]
 fn wrong_shape_is_refused() {
     let (mut e, meta) = parts(&trained_like());
-    let t = e.iter_mut().find(|t| t.0 == "encoder.mlp.1.weight").unwrap();
+    let t = e
+        .iter_mut()
+        .find(|t| t.0 == "encoder.mlp.1.weight")
+        .unwrap();
     t.1 = vec![8, 16];
-    refused(&bytes(&e, meta), "tensor 'encoder.mlp.1.weight' has shape [8, 16], expected [16, 8]");
+    refused(
+        &bytes(&e, meta),
+        "tensor 'encoder.mlp.1.weight' has shape [8, 16], expected [16, 8]",
+    );
 }
 
 #[test]
@@ -142,28 +177,43 @@ fn wrong_dtype_is_refused() {
             }
         })
         .collect();
-    refused(&tensors::to_bytes(&out, Some(meta)).unwrap(), "tensor 'affine.scale' has dtype I32, expected F32");
+    refused(
+        &tensors::to_bytes(&out, Some(meta)).unwrap(),
+        "tensor 'affine.scale' has dtype I32, expected F32",
+    );
 }
 
 #[test]
 fn non_finite_value_is_refused() {
     let (mut e, meta) = parts(&trained_like());
-    e.iter_mut().find(|t| t.0 == "encoder.head.0.bias").unwrap().2[5] = f32::NAN;
-    refused(&bytes(&e, meta), "tensor 'encoder.head.0.bias' has a non-finite value at index 5");
+    e.iter_mut()
+        .find(|t| t.0 == "encoder.head.0.bias")
+        .unwrap()
+        .2[5] = f32::NAN;
+    refused(
+        &bytes(&e, meta),
+        "tensor 'encoder.head.0.bias' has a non-finite value at index 5",
+    );
 }
 
 #[test]
 fn non_positive_affine_scale_is_refused() {
     let (mut e, meta) = parts(&trained_like());
     e.iter_mut().find(|t| t.0 == "affine.scale").unwrap().2[1] = 0.0;
-    refused(&bytes(&e, meta), "tensor 'affine.scale' has a non-positive value at index 1");
+    refused(
+        &bytes(&e, meta),
+        "tensor 'affine.scale' has a non-positive value at index 1",
+    );
 }
 
 #[test]
 fn wrong_or_missing_format_is_refused() {
     let (e, mut meta) = parts(&trained_like());
     meta.insert("forcing.format".into(), "denoiser/1".into());
-    refused(&bytes(&e, meta.clone()), "format 'denoiser/1' is not supported (expected pointnet-ae/1)");
+    refused(
+        &bytes(&e, meta.clone()),
+        "format 'denoiser/1' is not supported (expected pointnet-ae/1)",
+    );
     meta.remove("forcing.format");
     refused(&bytes(&e, meta), "no 'forcing.format' in the metadata");
 }
@@ -172,11 +222,17 @@ fn wrong_or_missing_format_is_refused() {
 fn bad_config_is_refused() {
     let (e, mut meta) = parts(&trained_like());
     meta.remove("forcing.config");
-    refused(&bytes(&e, meta.clone()), "no 'forcing.config' in the metadata");
+    refused(
+        &bytes(&e, meta.clone()),
+        "no 'forcing.config' in the metadata",
+    );
     meta.insert("forcing.config".into(), r#"{"z": 0}"#.into());
     refused(&bytes(&e, meta.clone()), "bad tokenizer config: z = 0");
     meta.insert("forcing.config".into(), r#"{"decoder": [16, 0]}"#.into());
-    refused(&bytes(&e, meta.clone()), "bad tokenizer config: decoder[1] = 0");
+    refused(
+        &bytes(&e, meta.clone()),
+        "bad tokenizer config: decoder[1] = 0",
+    );
     meta.insert("forcing.config".into(), "{not json".into());
     refused(&bytes(&e, meta), "bad tokenizer config");
 }
@@ -187,41 +243,87 @@ fn a_config_that_does_not_match_the_tensors_is_refused() {
     let mut cfg = small_config();
     cfg.z = 7;
     meta.insert("forcing.config".into(), cfg.to_json());
-    refused(&bytes(&e, meta), "tensor 'encoder.head.1.weight' has shape [6, 12], expected [7, 12]");
+    refused(
+        &bytes(&e, meta),
+        "tensor 'encoder.head.1.weight' has shape [6, 12], expected [7, 12]",
+    );
 }
 
 #[test]
 fn garbage_and_missing_files_are_refused() {
     refused(b"not a safetensors file", "not a valid safetensors file");
     let err = Tokenizer::load(std::path::Path::new("/nonexistent/tok.safetensors")).unwrap_err();
-    assert!(err.to_string().starts_with("/nonexistent/tok.safetensors: "), "{err}");
+    assert!(
+        err.to_string()
+            .starts_with("/nonexistent/tok.safetensors: "),
+        "{err}"
+    );
 }
 
 #[test]
 fn bad_inputs_are_one_line_errors() {
     let mut tok = trained_like();
     let msg = |r: forcing::Result<Vec<f32>>| r.unwrap_err().to_string();
-    assert!(msg(tok.encode(&[0.0; 10], 1, 3)).contains("encode: 10 values do not make 1 clouds of 3 points"));
+    assert!(msg(tok.encode(&[0.0; 10], 1, 3))
+        .contains("encode: 10 values do not make 1 clouds of 3 points"));
     assert!(msg(tok.encode(&[], 0, 3)).contains("encode: need at least one cloud"));
-    assert!(msg(tok.encode(&[0.0, f32::NAN, 0.0], 1, 1)).contains("encode: non-finite value at index 1"));
-    assert!(msg(tok.decode(&[0.0; 5], 1, 8, 0)).contains("decode: 5 latent values do not make 1 latents of size 6"));
-    assert!(msg(tok.decode(&[0.0; 6], 1, 0, 0)).contains("decode: need at least one latent and one point"));
-    assert!(msg(tok.decode(&[f32::INFINITY; 6], 1, 4, 0)).contains("decode: non-finite latent value at index 0"));
-    let e = tok.train(&[0.0; 9], 1, 3, 1, 0, 1e-3, 0, |_, _| {}).unwrap_err();
-    assert!(e.to_string().contains("train: batch must be positive"), "{e}");
-    let e = tok.train(&[0.0; 9], 1, 3, 1, 1, f32::NAN, 0, |_, _| {}).unwrap_err();
-    assert!(e.to_string().contains("train: learning rate must be positive"), "{e}");
-    let e = tok.train(&[0.0; 8], 1, 3, 1, 1, 1e-3, 0, |_, _| {}).unwrap_err();
-    assert!(e.to_string().contains("train: 8 values do not make 1 clouds of 3 points"), "{e}");
+    assert!(msg(tok.encode(&[0.0, f32::NAN, 0.0], 1, 1))
+        .contains("encode: non-finite value at index 1"));
+    assert!(msg(tok.decode(&[0.0; 5], 1, 8, 0))
+        .contains("decode: 5 latent values do not make 1 latents of size 6"));
+    assert!(msg(tok.decode(&[0.0; 6], 1, 0, 0))
+        .contains("decode: need at least one latent and one point"));
+    assert!(msg(tok.decode(&[f32::INFINITY; 6], 1, 4, 0))
+        .contains("decode: non-finite latent value at index 0"));
+    let e = tok
+        .train(&[0.0; 9], 1, 3, 1, 0, 1e-3, 0, |_, _| {})
+        .unwrap_err();
+    assert!(
+        e.to_string().contains("train: batch must be positive"),
+        "{e}"
+    );
+    let e = tok
+        .train(&[0.0; 9], 1, 3, 1, 1, f32::NAN, 0, |_, _| {})
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("train: learning rate must be positive"),
+        "{e}"
+    );
+    let e = tok
+        .train(&[0.0; 8], 1, 3, 1, 1, 1e-3, 0, |_, _| {})
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("train: 8 values do not make 1 clouds of 3 points"),
+        "{e}"
+    );
     let e = tok.fit_affine(&[1.0; 9], 1, 3).unwrap_err();
-    assert!(e.to_string().contains("fit_affine: the points have no spread"), "{e}");
+    assert!(
+        e.to_string()
+            .contains("fit_affine: the points have no spread"),
+        "{e}"
+    );
     let mut grad = vec![0.0; tok.params.len()];
-    let e = tok.loss_and_grad(&[0.0; 9], 1, 3, &[0], &[0.0; 9], &mut grad).unwrap_err();
+    let e = tok
+        .loss_and_grad(&[0.0; 9], 1, 3, &[0], &[0.0; 9], &mut grad)
+        .unwrap_err();
     assert!(e.to_string().contains("step 0 is not in 1..=200"), "{e}");
     let e = chamfer(&[0.0; 6], 2, &[0.0; 5], 2).unwrap_err();
     assert!(e.to_string().contains("chamfer: 6 and 5 values"), "{e}");
-    let e = Tokenizer::init(TokenizerConfig { encoder_mlp: vec![], ..small_config() }, 0).unwrap_err();
-    assert!(e.to_string().contains("encoder_mlp needs at least one width"), "{e}");
+    let e = Tokenizer::init(
+        TokenizerConfig {
+            encoder_mlp: vec![],
+            ..small_config()
+        },
+        0,
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("encoder_mlp needs at least one width"),
+        "{e}"
+    );
 }
 
 #[test]

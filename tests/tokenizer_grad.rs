@@ -57,7 +57,14 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 // ---------------------------------------------------------------- f64 reference
 
 /// `y = x Wᵀ + b`, `W: [out, inp]`.
-fn ref_linear(w: &[f64], b: Option<&[f64]>, x: &[f64], rows: usize, inp: usize, out: usize) -> Vec<f64> {
+fn ref_linear(
+    w: &[f64],
+    b: Option<&[f64]>,
+    x: &[f64],
+    rows: usize,
+    inp: usize,
+    out: usize,
+) -> Vec<f64> {
     let mut y = vec![0.0; rows * out];
     for r in 0..rows {
         for o in 0..out {
@@ -76,7 +83,9 @@ fn ref_relu(x: &[f64]) -> Vec<f64> {
 }
 
 fn ref_leaky(x: &[f64]) -> Vec<f64> {
-    x.iter().map(|&v| if v < 0.0 { 0.01 * v } else { v }).collect()
+    x.iter()
+        .map(|&v| if v < 0.0 { 0.01 * v } else { v })
+        .collect()
 }
 
 fn ref_max_pool(x: &[f64], batch: usize, n: usize, c: usize) -> Vec<f64> {
@@ -100,7 +109,16 @@ struct RefCsl<'a> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn ref_csl(p: &RefCsl, x: &[f64], ctx: &[f64], batch: usize, n: usize, inp: usize, out: usize, cd: usize) -> Vec<f64> {
+fn ref_csl(
+    p: &RefCsl,
+    x: &[f64],
+    ctx: &[f64],
+    batch: usize,
+    n: usize,
+    inp: usize,
+    out: usize,
+    cd: usize,
+) -> Vec<f64> {
     let l = ref_linear(p.lw, Some(p.lb), x, batch * n, inp, out);
     let g = ref_linear(p.gw, Some(p.gb), ctx, batch, cd, out);
     let h = ref_linear(p.hw, None, ctx, batch, cd, out);
@@ -139,15 +157,29 @@ fn check_linear(bias: bool) {
     let bref = bias.then_some(b.as_slice());
     let mut y = vec![0.0f32; rows * out];
     ops::linear(&params, l, &f32s(&x), &mut y, rows);
-    assert_close("linear forward", &y, &ref_linear(&w, bref, &x, rows, inp, out));
+    assert_close(
+        "linear forward",
+        &y,
+        &ref_linear(&w, bref, &x, rows, inp, out),
+    );
 
     let mut grad = vec![0.0f32; params.len()];
     let mut dx = vec![0.0f32; rows * inp];
-    ops::linear_backward(&params, l, &f32s(&x), &f32s(&dy), rows, &mut grad, Some(&mut dx));
+    ops::linear_backward(
+        &params,
+        l,
+        &f32s(&x),
+        &f32s(&dy),
+        rows,
+        &mut grad,
+        Some(&mut dx),
+    );
     let nw = numeric_grad(&w, |w| dot(&dy, &ref_linear(w, bref, &x, rows, inp, out)));
     assert_close("linear dW", &grad[..out * inp], &nw);
     if bias {
-        let nb = numeric_grad(&b, |b| dot(&dy, &ref_linear(&w, Some(b), &x, rows, inp, out)));
+        let nb = numeric_grad(&b, |b| {
+            dot(&dy, &ref_linear(&w, Some(b), &x, rows, inp, out))
+        });
         assert_close("linear db", &grad[out * inp..], &nb);
     }
     let nx = numeric_grad(&x, |x| dot(&dy, &ref_linear(&w, bref, x, rows, inp, out)));
@@ -169,7 +201,13 @@ fn away_from_zero(rng: &mut Rng, n: usize) -> Vec<f64> {
     rounded(
         rand_vec(rng, n, 1.0)
             .into_iter()
-            .map(|v| if v.abs() < 0.05 { v.signum() * 0.05 + v } else { v })
+            .map(|v| {
+                if v.abs() < 0.05 {
+                    v.signum() * 0.05 + v
+                } else {
+                    v
+                }
+            })
             .collect(),
     )
 }
@@ -184,7 +222,11 @@ fn relu_backward_matches_finite_differences() {
     assert_close("relu forward", &y, &ref_relu(&x));
     let mut dx = f32s(&dy);
     ops::relu_backward(&y, &mut dx);
-    assert_close("relu dx", &dx, &numeric_grad(&x, |x| dot(&dy, &ref_relu(x))));
+    assert_close(
+        "relu dx",
+        &dx,
+        &numeric_grad(&x, |x| dot(&dy, &ref_relu(x))),
+    );
 }
 
 #[test]
@@ -197,7 +239,11 @@ fn leaky_relu_backward_matches_finite_differences() {
     assert_close("leaky forward", &y, &ref_leaky(&x));
     let mut dx = f32s(&dy);
     ops::leaky_relu_backward(&y, &mut dx);
-    assert_close("leaky dx", &dx, &numeric_grad(&x, |x| dot(&dy, &ref_leaky(x))));
+    assert_close(
+        "leaky dx",
+        &dx,
+        &numeric_grad(&x, |x| dot(&dy, &ref_leaky(x))),
+    );
 }
 
 #[test]
@@ -239,18 +285,44 @@ fn concat_squash_backward_matches_finite_differences() {
     let o_gb = o_gw + out * cd;
     let o_hw = o_gb + out;
     let c = Csl {
-        lin: Lin { w: 0, b: Some(o_lb), out, inp },
-        gate: Lin { w: o_gw, b: Some(o_gb), out, inp: cd },
-        hyper: Lin { w: o_hw, b: None, out, inp: cd },
+        lin: Lin {
+            w: 0,
+            b: Some(o_lb),
+            out,
+            inp,
+        },
+        gate: Lin {
+            w: o_gw,
+            b: Some(o_gb),
+            out,
+            inp: cd,
+        },
+        hyper: Lin {
+            w: o_hw,
+            b: None,
+            out,
+            inp: cd,
+        },
     };
-    let refp = |lw: &[f64], lb: &[f64], gw: &[f64], gb: &[f64], hw: &[f64], x: &[f64], ctx: &[f64]| {
-        let p = RefCsl { lw, lb, gw, gb, hw };
-        dot(&dy, &ref_csl(&p, x, ctx, batch, n, inp, out, cd))
-    };
+    let refp =
+        |lw: &[f64], lb: &[f64], gw: &[f64], gb: &[f64], hw: &[f64], x: &[f64], ctx: &[f64]| {
+            let p = RefCsl { lw, lb, gw, gb, hw };
+            dot(&dy, &ref_csl(&p, x, ctx, batch, n, inp, out, cd))
+        };
     let mut y = vec![0.0f32; batch * n * out];
     let saved = ops::concat_squash(&params, c, &f32s(&x), &f32s(&ctx), batch, n, &mut y);
-    let p = RefCsl { lw: &lw, lb: &lb, gw: &gw, gb: &gb, hw: &hw };
-    assert_close("csl forward", &y, &ref_csl(&p, &x, &ctx, batch, n, inp, out, cd));
+    let p = RefCsl {
+        lw: &lw,
+        lb: &lb,
+        gw: &gw,
+        gb: &gb,
+        hw: &hw,
+    };
+    assert_close(
+        "csl forward",
+        &y,
+        &ref_csl(&p, &x, &ctx, batch, n, inp, out, cd),
+    );
 
     let mut grad = vec![0.0f32; params.len()];
     let mut dx = vec![0.0f32; x.len()];
@@ -268,13 +340,41 @@ fn concat_squash_backward_matches_finite_differences() {
         Some(&mut dx),
         &mut dctx,
     );
-    assert_close("csl d lin.w", &grad[..o_lb], &numeric_grad(&lw, |v| refp(v, &lb, &gw, &gb, &hw, &x, &ctx)));
-    assert_close("csl d lin.b", &grad[o_lb..o_gw], &numeric_grad(&lb, |v| refp(&lw, v, &gw, &gb, &hw, &x, &ctx)));
-    assert_close("csl d gate.w", &grad[o_gw..o_gb], &numeric_grad(&gw, |v| refp(&lw, &lb, v, &gb, &hw, &x, &ctx)));
-    assert_close("csl d gate.b", &grad[o_gb..o_hw], &numeric_grad(&gb, |v| refp(&lw, &lb, &gw, v, &hw, &x, &ctx)));
-    assert_close("csl d hyper.w", &grad[o_hw..], &numeric_grad(&hw, |v| refp(&lw, &lb, &gw, &gb, v, &x, &ctx)));
-    assert_close("csl dx", &dx, &numeric_grad(&x, |v| refp(&lw, &lb, &gw, &gb, &hw, v, &ctx)));
-    assert_close("csl dctx", &dctx, &numeric_grad(&ctx, |v| refp(&lw, &lb, &gw, &gb, &hw, &x, v)));
+    assert_close(
+        "csl d lin.w",
+        &grad[..o_lb],
+        &numeric_grad(&lw, |v| refp(v, &lb, &gw, &gb, &hw, &x, &ctx)),
+    );
+    assert_close(
+        "csl d lin.b",
+        &grad[o_lb..o_gw],
+        &numeric_grad(&lb, |v| refp(&lw, v, &gw, &gb, &hw, &x, &ctx)),
+    );
+    assert_close(
+        "csl d gate.w",
+        &grad[o_gw..o_gb],
+        &numeric_grad(&gw, |v| refp(&lw, &lb, v, &gb, &hw, &x, &ctx)),
+    );
+    assert_close(
+        "csl d gate.b",
+        &grad[o_gb..o_hw],
+        &numeric_grad(&gb, |v| refp(&lw, &lb, &gw, v, &hw, &x, &ctx)),
+    );
+    assert_close(
+        "csl d hyper.w",
+        &grad[o_hw..],
+        &numeric_grad(&hw, |v| refp(&lw, &lb, &gw, &gb, v, &x, &ctx)),
+    );
+    assert_close(
+        "csl dx",
+        &dx,
+        &numeric_grad(&x, |v| refp(&lw, &lb, &gw, &gb, &hw, v, &ctx)),
+    );
+    assert_close(
+        "csl dctx",
+        &dctx,
+        &numeric_grad(&ctx, |v| refp(&lw, &lb, &gw, &gb, &hw, &x, v)),
+    );
 }
 
 // ---------------------------------------------------------------- whole model
@@ -293,12 +393,26 @@ struct RefModel<'a> {
 
 impl RefModel<'_> {
     fn get<'p>(&self, p: &'p [f64], name: &str) -> &'p [f64] {
-        let slot = self.tok.layout.tensors.iter().find(|s| s.name == name).expect("tensor");
+        let slot = self
+            .tok
+            .layout
+            .tensors
+            .iter()
+            .find(|s| s.name == name)
+            .expect("tensor");
         &p[slot.offset..slot.offset + slot.shape.iter().product::<usize>()]
     }
 
     /// The training loss of Luo & Hu, in f64, from the flat parameters.
-    fn loss(&self, p: &[f64], x0: &[f64], batch: usize, n: usize, t: &[usize], noise: &[f64]) -> f64 {
+    fn loss(
+        &self,
+        p: &[f64],
+        x0: &[f64],
+        batch: usize,
+        n: usize,
+        t: &[usize],
+        noise: &[f64],
+    ) -> f64 {
         let cfg = &self.tok.config;
         // Encoder: per-point MLP with ReLU after all but the last layer.
         let mut h = x0.to_vec();
@@ -358,7 +472,10 @@ impl RefModel<'_> {
             inp = w;
         }
         let m = (batch * n * 3) as f64;
-        (0..batch * n * 3).map(|i| (xt[i] + a[i] - noise[i]).powi(2)).sum::<f64>() / m
+        (0..batch * n * 3)
+            .map(|i| (xt[i] + a[i] - noise[i]).powi(2))
+            .sum::<f64>()
+            / m
     }
 }
 
@@ -387,13 +504,20 @@ fn training_loss_gradient_matches_finite_differences() {
     let p: Vec<f64> = tok.params.iter().map(|&v| v as f64).collect();
     let r = RefModel { tok: &tok };
     let want = r.loss(&p, &x0, batch, n, &t, &noise);
-    assert!((loss as f64 - want).abs() < 1e-5 * want.max(1.0), "loss {loss} vs reference {want}");
+    assert!(
+        (loss as f64 - want).abs() < 1e-5 * want.max(1.0),
+        "loss {loss} vs reference {want}"
+    );
     let num = numeric_grad(&p, |p| r.loss(p, &x0, batch, n, &t, &noise));
     for slot in &tok.layout.tensors {
         assert_close(&slot.name, &grad[slot.range()], &num[slot.range()]);
     }
     // Every tensor receives gradient (none is cut off by a wiring mistake).
     for slot in &tok.layout.tensors {
-        assert!(grad[slot.range()].iter().any(|&g| g != 0.0), "no gradient reaches {}", slot.name);
+        assert!(
+            grad[slot.range()].iter().any(|&g| g != 0.0),
+            "no gradient reaches {}",
+            slot.name
+        );
     }
 }
