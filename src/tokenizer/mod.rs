@@ -142,6 +142,11 @@ impl Tokenizer {
             params.len(),
             layout.len
         );
+        ensure!(
+            affine.scale.iter().all(|s| s.is_finite() && *s > 0.0)
+                && affine.shift.iter().all(|s| s.is_finite()),
+            "tokenizer affine needs finite positive scales and finite shifts, got {affine:?}"
+        );
         Ok(Tokenizer {
             config,
             layout,
