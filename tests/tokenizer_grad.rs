@@ -247,20 +247,62 @@ fn leaky_relu_backward_matches_finite_differences() {
 }
 
 #[test]
-fn max_pool_backward_matches_finite_differences() {
+fn max_pool_of_linear_backward_matches_finite_differences() {
     let mut rng = Rng::new(5);
-    let (batch, n, c) = (3, 6, 4);
-    // Normal draws are distinct almost surely and far apart relative to H.
-    let x = rounded(rand_vec(&mut rng, batch * n * c, 1.0));
+    let (batch, n, inp, c) = (3, 6, 4, 5);
+    let w = rounded(rand_vec(&mut rng, c * inp, 0.5));
+    let b = rounded(rand_vec(&mut rng, c, 0.5));
+    // Normal draws give distinct maxima, far apart relative to H.
+    let x = rounded(rand_vec(&mut rng, batch * n * inp, 1.0));
     let dy = rounded(rand_vec(&mut rng, batch * c, 1.0));
+    let mut params = f32s(&w);
+    params.extend(f32s(&b));
+    let l = Lin {
+        w: 0,
+        b: Some(c * inp),
+        out: c,
+        inp,
+    };
+    let f = |w: &[f64], b: &[f64], x: &[f64]| {
+        let h = ref_linear(w, Some(b), x, batch * n, inp, c);
+        dot(&dy, &ref_max_pool(&h, batch, n, c))
+    };
+    let mut h = vec![0.0f32; batch * n * c];
+    ops::linear(&params, l, &f32s(&x), &mut h, batch * n);
     let mut y = vec![0.0f32; batch * c];
     let mut arg = vec![0u32; batch * c];
-    ops::max_pool(&f32s(&x), batch, n, c, &mut y, &mut arg);
-    assert_close("max_pool forward", &y, &ref_max_pool(&x, batch, n, c));
-    let mut dx = vec![7.0f32; batch * n * c];
-    ops::max_pool_backward(&f32s(&dy), &arg, batch, n, c, &mut dx);
-    let nx = numeric_grad(&x, |x| dot(&dy, &ref_max_pool(x, batch, n, c)));
-    assert_close("max_pool dx", &dx, &nx);
+    ops::max_pool(&h, batch, n, c, &mut y, &mut arg);
+    let want = ref_max_pool(
+        &ref_linear(&w, Some(&b), &x, batch * n, inp, c),
+        batch,
+        n,
+        c,
+    );
+    assert_close("max_pool forward", &y, &want);
+    let mut grad = vec![0.0f32; params.len()];
+    let mut dx = vec![0.0f32; x.len()];
+    ops::linear_max_pool_backward(
+        &params,
+        l,
+        &f32s(&x),
+        &arg,
+        &f32s(&dy),
+        batch,
+        n,
+        &mut grad,
+        Some(&mut dx),
+    );
+    assert_close(
+        "pool dW",
+        &grad[..c * inp],
+        &numeric_grad(&w, |v| f(v, &b, &x)),
+    );
+    assert_close(
+        "pool db",
+        &grad[c * inp..],
+        &numeric_grad(&b, |v| f(&w, v, &x)),
+    );
+    assert_close("pool dx", &dx, &numeric_grad(&x, |v| f(&w, &b, v)));
 }
 
 #[test]
@@ -479,11 +521,10 @@ impl RefModel<'_> {
     }
 }
 
-#[test]
-fn training_loss_gradient_matches_finite_differences() {
+fn check_training_loss(encoder_mlp: Vec<usize>, encoder_head: Vec<usize>) {
     let cfg = TokenizerConfig {
-        encoder_mlp: vec![8, 6],
-        encoder_head: vec![5],
+        encoder_mlp,
+        encoder_head,
         z: 4,
         points: 5,
         decoder: vec![8, 6],
@@ -520,4 +561,15 @@ fn training_loss_gradient_matches_finite_differences() {
             slot.name
         );
     }
+}
+
+#[test]
+fn training_loss_gradient_matches_finite_differences() {
+    check_training_loss(vec![8, 6], vec![5]);
+}
+
+/// One per-point layer (the pooled linear sees the points) and one head layer.
+#[test]
+fn training_loss_gradient_with_shallow_encoder_matches_finite_differences() {
+    check_training_loss(vec![7], vec![]);
 }

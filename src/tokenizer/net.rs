@@ -100,17 +100,32 @@ pub fn encoder_backward(
         dy = dx;
     }
     let rows = batch * n;
-    let c = lay.mlp.last().expect("at least one mlp layer").out;
-    let mut dpt = vec![0.0; rows * c];
-    ops::max_pool_backward(&dy, &acts.arg, batch, n, c, &mut dpt);
-    for j in (0..lay.mlp.len()).rev() {
+    let last = lay.mlp.len() - 1;
+    let input = if last == 0 { x } else { &acts.mlp[last - 1] };
+    if last == 0 {
+        // The points are data: their gradient is not needed.
+        ops::linear_max_pool_backward(
+            params, lay.mlp[0], input, &acts.arg, &dy, batch, n, grad, None,
+        );
+        return;
+    }
+    let mut dpt = vec![0.0; rows * lay.mlp[last].inp];
+    ops::linear_max_pool_backward(
+        params,
+        lay.mlp[last],
+        input,
+        &acts.arg,
+        &dy,
+        batch,
+        n,
+        grad,
+        Some(&mut dpt),
+    );
+    for j in (0..last).rev() {
         let l = lay.mlp[j];
-        if j + 1 < lay.mlp.len() {
-            ops::relu_backward(&acts.mlp[j], &mut dpt);
-        }
+        ops::relu_backward(&acts.mlp[j], &mut dpt);
         let input = if j == 0 { x } else { &acts.mlp[j - 1] };
         if j == 0 {
-            // The points are data: their gradient is not needed.
             ops::linear_backward(params, l, input, &dpt, rows, grad, None);
         } else {
             let mut dx = vec![0.0; rows * l.inp];

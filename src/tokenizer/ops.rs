@@ -135,21 +135,45 @@ pub fn max_pool(x: &[f32], batch: usize, n: usize, c: usize, y: &mut [f32], arg:
     }
 }
 
-/// Backward of [`max_pool`]: `dx` (`[batch, n, c]`) is overwritten with `dy`
-/// routed to the winning points and zeros elsewhere.
-pub fn max_pool_backward(
-    dy: &[f32],
+/// Backward of `max_pool(linear(x))`, the end of the per-point MLP: the pool
+/// passes each cloud's gradient to one point per channel, so instead of a
+/// dense `[batch·n, out]` gradient that is almost all zeros and two full
+/// gemms, only the winning rows are touched: for channel `c` of cloud `b`
+/// won by point `p`, `db[c] += g`, `dW[c, :] += g · x[b, p, :]` and
+/// `dx[b, p, :] += g · W[c, :]`, with `g = dy[b, c]`. That is the same
+/// gradient in `batch·out·inp` instead of `2·batch·n·out·inp` multiply-adds.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_max_pool_backward(
+    params: &[f32],
+    l: Lin,
+    x: &[f32],
     arg: &[u32],
+    dy: &[f32],
     batch: usize,
     n: usize,
-    c: usize,
-    dx: &mut [f32],
+    grad: &mut [f32],
+    mut dx: Option<&mut [f32]>,
 ) {
-    dx.fill(0.0);
+    let (inp, out) = (l.inp, l.out);
+    debug_assert_eq!(x.len(), batch * n * inp);
+    debug_assert_eq!(dy.len(), batch * out);
     for b in 0..batch {
-        for ch in 0..c {
-            let p = arg[b * c + ch] as usize;
-            dx[(b * n + p) * c + ch] = dy[b * c + ch];
+        for c in 0..out {
+            let g = dy[b * out + c];
+            let row = b * n + arg[b * out + c] as usize;
+            if let Some(bo) = l.b {
+                grad[bo + c] += g;
+            }
+            let xr = &x[row * inp..(row + 1) * inp];
+            for (dw, &xv) in grad[l.w + c * inp..l.w + (c + 1) * inp].iter_mut().zip(xr) {
+                *dw += g * xv;
+            }
+            if let Some(dx) = dx.as_deref_mut() {
+                let w = &params[l.w + c * inp..l.w + (c + 1) * inp];
+                for (d, &wv) in dx[row * inp..(row + 1) * inp].iter_mut().zip(w) {
+                    *d += g * wv;
+                }
+            }
         }
     }
 }
