@@ -25,6 +25,7 @@ pub mod rng;
 pub mod sampler;
 pub mod schedule;
 pub mod tensors;
+pub mod tokenizer;
 pub mod train;
 
 pub use error::{Error, Result};
