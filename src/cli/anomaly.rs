@@ -12,8 +12,23 @@ pub struct Args {
     #[arg(long)]
     checkpoint: PathBuf,
     /// Tensors `x [B,T,D]` and optional `noise [B,T,D]` (ε of every entry, reused at every level).
+    #[arg(long, required_unless_present = "dataset", conflicts_with = "dataset")]
+    input: Option<PathBuf>,
+    /// Windows from a dataset config instead of --input (raw units, normalised by the checkpoint).
     #[arg(long)]
-    input: PathBuf,
+    dataset: Option<PathBuf>,
+    /// Point cloud tokenizer for --dataset point cloud modalities.
+    #[arg(long, requires = "dataset")]
+    tokenizer: Option<PathBuf>,
+    /// Window length with --dataset.
+    #[arg(long, default_value_t = 10)]
+    window: usize,
+    /// Window start every this many ticks with --dataset (default: the window length).
+    #[arg(long, requires = "dataset")]
+    stride: Option<usize>,
+    /// Also write the scores as ROS 2 messages on /forcing/anomaly.
+    #[arg(long)]
+    output_mcap: Option<PathBuf>,
     /// Tensors `score [B,T,M]` (f32) and `argmax [B,2]` (i32: t, m).
     #[arg(long)]
     output: PathBuf,
@@ -53,10 +68,26 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         seed: a.seed,
     };
     opts.validate(c.levels)?;
-    let mut file = TensorFile::read(&a.input)?;
-    let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
-    let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
-    inputs::no_extra(&file)?;
+    let (b, t, x, noise, stamps) = if let Some(ds) = &a.dataset {
+        let w = inputs::from_dataset(
+            ds,
+            a.tokenizer.as_deref(),
+            &model,
+            a.window,
+            a.stride.unwrap_or(a.window),
+        )?;
+        (w.batch, w.steps, w.x, None, Some(w.stamps))
+    } else {
+        let input = a
+            .input
+            .as_ref()
+            .expect("clap requires --input or --dataset");
+        let mut file = TensorFile::read(input)?;
+        let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
+        let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
+        inputs::no_extra(&file)?;
+        (b, t, x, noise, None)
+    };
     let start = std::time::Instant::now();
     let scores = engine.anomaly(&x, b, t, noise.as_deref(), &opts)?;
     if verbose {
@@ -65,6 +96,13 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
             a.mode,
             start.elapsed().as_secs_f64() * 1e3
         );
+    }
+    if let Some(path) = &a.output_mcap {
+        let stamps = stamps.unwrap_or_else(|| inputs::synthetic_stamps(b, t));
+        let names: Vec<String> = c.modalities.iter().map(|m| m.name.clone()).collect();
+        let mut mc = crate::data::McapOut::new()?;
+        mc.anomaly(&names, &stamps, t, &scores.score)?;
+        mc.finish(path)?;
     }
     let argmax: Vec<i32> = scores
         .argmax

@@ -96,3 +96,61 @@ pub fn no_extra(file: &TensorFile) -> Result<()> {
     }
     Ok(())
 }
+
+/// Windows read from a dataset config, in the model's normalised units.
+pub struct FromDataset {
+    pub x: Vec<f32>,
+    pub batch: usize,
+    pub steps: usize,
+    pub stamps: Vec<u64>,
+}
+
+/// Windows of `steps` ticks every `stride` from a dataset, point clouds
+/// encoded by the tokenizer when given, normalised by the model's stats.
+pub fn from_dataset(
+    path: &Path,
+    tokenizer: Option<&Path>,
+    model: &Denoiser,
+    steps: usize,
+    stride: usize,
+) -> Result<FromDataset> {
+    let ds = crate::data::Dataset::load(path)?;
+    let tok = tokenizer
+        .map(crate::tokenizer::Tokenizer::load)
+        .transpose()?;
+    crate::prepare::check_modalities(
+        &model.config.modalities,
+        &crate::prepare::model_modalities(&ds, tok.as_ref()),
+    )?;
+    let w = ds.windows(steps, stride)?;
+    let mut x = crate::prepare::features(&ds, &w, tok.as_ref())?;
+    model.stats.normalize(&mut x);
+    Ok(FromDataset {
+        x,
+        batch: w.batch,
+        steps: w.steps,
+        stamps: w.stamps,
+    })
+}
+
+/// Tick times for outputs of `--input` files, which carry none: 10 Hz,
+/// windows laid end to end.
+pub fn synthetic_stamps(batch: usize, steps: usize) -> Vec<u64> {
+    (0..(batch * steps) as u64)
+        .map(|i| i * 100_000_000)
+        .collect()
+}
+
+/// The model's modalities as the MCAP writer sees them (features, not raw clouds).
+pub fn out_modalities(model: &Denoiser) -> Vec<crate::data::OutModality> {
+    model
+        .config
+        .modalities
+        .iter()
+        .map(|m| crate::data::OutModality {
+            name: m.name.clone(),
+            dim: m.dim,
+            points: false,
+        })
+        .collect()
+}

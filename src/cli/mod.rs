@@ -3,11 +3,15 @@
 //! succeeded (outputs go through a temporary file and a rename).
 
 mod anomaly;
+mod data;
 mod demo;
 mod eval;
 mod inputs;
 mod inspect;
+mod progress;
 mod sample;
+mod tokenizer;
+mod train;
 
 use crate::error::Result;
 use clap::{Parser, Subcommand};
@@ -55,6 +59,14 @@ enum Command {
         #[arg(long, default_value_t = 200)]
         steps: usize,
     },
+    /// Train a denoiser on a dataset config (MDF objective, AdamW, EMA).
+    Train(train::Args),
+    /// Read ROS 2 MCAP datasets: inspect what a config reads, or its statistics.
+    #[command(subcommand)]
+    Data(data::Command),
+    /// The point cloud tokenizer: train, encode, decode.
+    #[command(subcommand)]
+    Tokenizer(tokenizer::Command),
     /// Initialise a small model and show a policy sample and an anomaly sweep.
     Demo(demo::Args),
 }
@@ -107,6 +119,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Sample(a) => sample::run(a, verbose),
         Command::Anomaly(a) => anomaly::run(a, verbose),
         Command::Schedule { levels, steps } => inspect::schedule(levels, steps),
+        Command::Train(a) => train::run(a),
+        Command::Data(c) => data::run(c),
+        Command::Tokenizer(c) => tokenizer::run(c),
         Command::Demo(a) => demo::run(a, verbose),
     }
 }

@@ -15,11 +15,24 @@ pub struct Args {
     /// Tensors `x [B,T,D]` (condition values), `block [B,T,M]` (i32: 0
     /// condition, 1 target, 2 discard; not with --mode), optional `levels
     /// [B,T,M]` (condition levels) and `noise [B,T,D]`.
-    #[arg(long)]
-    input: PathBuf,
-    /// Tensor `x [B,T,D]`.
+    #[arg(long, required_unless_present = "dataset", conflicts_with = "dataset")]
+    input: Option<PathBuf>,
+    /// Windows from a dataset config instead of --input (needs --mode; raw
+    /// units in and out through the checkpoint's statistics).
+    #[arg(long, requires = "mode")]
+    dataset: Option<PathBuf>,
+    /// Point cloud tokenizer for --dataset point cloud modalities.
+    #[arg(long, requires = "dataset")]
+    tokenizer: Option<PathBuf>,
+    /// Window start every this many ticks with --dataset (default: T).
+    #[arg(long, requires = "dataset")]
+    stride: Option<usize>,
+    /// Tensor `x [B,T,D]` (normalised units; raw units with --dataset).
     #[arg(long)]
     output: PathBuf,
+    /// Also write the samples as ROS 2 messages on /forcing/prediction/{modality}.
+    #[arg(long)]
+    output_mcap: Option<PathBuf>,
     /// S, the number of DDIM steps.
     #[arg(long)]
     steps: usize,
@@ -72,50 +85,88 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         seed: a.seed,
     };
     model.schedule.trailing_steps(opts.steps)?;
-    let mut file = TensorFile::read(&a.input)?;
-    let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
     let m_count = c.n_modalities();
-    let cond_levels = if file.has("levels") {
-        Some(inputs::read_bt_m(&mut file, "levels", b, t, m_count)?)
+    let mode_plan = |t: usize| -> Result<Option<Blocks>> {
+        let Some(name) = &a.mode else { return Ok(None) };
+        let mode = Mode::parse(name)?;
+        let history = a.history.unwrap_or(t.min(1));
+        let future = a.future.unwrap_or(t.saturating_sub(history));
+        let mut spec = ModeSpec::new(mode, history, future);
+        spec.missing = a.missing.clone();
+        spec.targets = a.targets.clone();
+        Ok(Some(spec.plan(c)?))
+    };
+    let (b, t, x, blocks, noise, stamps) = if let Some(ds) = &a.dataset {
+        let (Some(h), Some(f)) = (a.history, a.future) else {
+            bail!("--dataset needs --history and --future (the window is history + future steps)");
+        };
+        let w = inputs::from_dataset(
+            ds,
+            a.tokenizer.as_deref(),
+            &model,
+            h + f,
+            a.stride.unwrap_or(h + f),
+        )?;
+        let plan = mode_plan(w.steps)?.expect("--dataset requires --mode");
+        (
+            w.batch,
+            w.steps,
+            w.x,
+            plan.repeat(w.batch),
+            None,
+            Some(w.stamps),
+        )
     } else {
-        None
-    };
-    let blocks = match &a.mode {
-        Some(name) => {
-            ensure!(
-                !file.has("block"),
-                "{}: has a 'block' tensor and --mode was given; use one",
-                file.path
-            );
-            let mode = Mode::parse(name)?;
-            let history = a.history.unwrap_or(t.min(1));
-            let future = a.future.unwrap_or(t.saturating_sub(history));
-            ensure!(
-                history + future == t,
-                "--history {history} + --future {future} must equal the input's T = {t}"
-            );
-            let mut spec = ModeSpec::new(mode, history, future);
-            spec.missing = a.missing.clone();
-            spec.targets = a.targets.clone();
-            let plan = spec.plan(c)?.repeat(b);
-            match &cond_levels {
-                Some(l) => Blocks::from_codes([b, t, m_count], &plan.codes(), Some(l), c.levels)?,
-                None => plan,
+        let input = a
+            .input
+            .as_ref()
+            .expect("clap requires --input or --dataset");
+        let mut file = TensorFile::read(input)?;
+        let (b, t, x) = inputs::read_x(&mut file, &model, "x")?;
+        let cond_levels = if file.has("levels") {
+            Some(inputs::read_bt_m(&mut file, "levels", b, t, m_count)?)
+        } else {
+            None
+        };
+        let blocks = match mode_plan(t)? {
+            Some(plan) => {
+                ensure!(
+                    !file.has("block"),
+                    "{}: has a 'block' tensor and --mode was given; use one",
+                    file.path
+                );
+                let (h, f) = (
+                    a.history.unwrap_or(t.min(1)),
+                    a.future
+                        .unwrap_or(t.saturating_sub(a.history.unwrap_or(t.min(1)))),
+                );
+                ensure!(
+                    h + f == t,
+                    "--history {h} + --future {f} must equal the input's T = {t}"
+                );
+                let plan = plan.repeat(b);
+                match &cond_levels {
+                    Some(l) => {
+                        Blocks::from_codes([b, t, m_count], &plan.codes(), Some(l), c.levels)?
+                    }
+                    None => plan,
+                }
             }
-        }
-        None => {
-            if !file.has("block") {
-                bail!("{}: missing tensor 'block' (or give --mode)", file.path);
+            None => {
+                if !file.has("block") {
+                    bail!("{}: missing tensor 'block' (or give --mode)", file.path);
+                }
+                let codes = inputs::read_bt_m(&mut file, "block", b, t, m_count)?;
+                Blocks::from_codes([b, t, m_count], &codes, cond_levels.as_deref(), c.levels)
+                    .map_err(|e| Error::Msg(format!("{}: {e}", file.path)))?
             }
-            let codes = inputs::read_bt_m(&mut file, "block", b, t, m_count)?;
-            Blocks::from_codes([b, t, m_count], &codes, cond_levels.as_deref(), c.levels)
-                .map_err(|e| Error::Msg(format!("{}: {e}", file.path)))?
-        }
+        };
+        let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
+        inputs::no_extra(&file)?;
+        (b, t, x, blocks, noise, None)
     };
-    let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
-    inputs::no_extra(&file)?;
     let start = std::time::Instant::now();
-    let out = engine.sample(&x, &blocks, noise.as_deref(), &opts)?;
+    let mut out = engine.sample(&x, &blocks, noise.as_deref(), &opts)?;
     if verbose {
         let ms = start.elapsed().as_secs_f64() * 1e3;
         eprintln!(
@@ -123,6 +174,15 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
             a.steps,
             ms / a.steps as f64
         );
+    }
+    if a.dataset.is_some() {
+        model.stats.denormalize(&mut out);
+    }
+    if let Some(path) = &a.output_mcap {
+        let stamps = stamps.unwrap_or_else(|| inputs::synthetic_stamps(b, t));
+        let mut mc = crate::data::McapOut::new()?;
+        mc.predictions(&inputs::out_modalities(&model), &stamps, t, &out)?;
+        mc.finish(path)?;
     }
     tensors::write(
         &a.output,

@@ -1,0 +1,165 @@
+//! `forcing tokenizer train|encode|decode` (SPEC §5).
+
+use crate::data::Dataset;
+use crate::error::{Error, Result};
+use crate::tensors::{self, Out, TensorFile};
+use crate::tokenizer::{Tokenizer, TokenizerConfig};
+use crate::{bail, ensure};
+use std::path::PathBuf;
+
+#[derive(clap::Subcommand)]
+pub enum Command {
+    /// Train a PointNet + diffusion-decoder autoencoder on a dataset's point clouds.
+    Train {
+        #[arg(long)]
+        dataset: PathBuf,
+        /// The point cloud modality to learn from (default: every point cloud modality).
+        #[arg(long)]
+        modality: Option<String>,
+        /// Tokenizer config JSON (widths, z, points); defaults of docs/tokenizer.md otherwise.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        output: PathBuf,
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+        #[arg(long, default_value_t = 16)]
+        batch: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Encode point clouds `points [B,N,3]` (raw units) into latents `z [B,Z]`.
+    Encode {
+        #[arg(long)]
+        tokenizer: PathBuf,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+    },
+    /// DDPM-sample point clouds `points [B,N,3]` from latents `z [B,Z]`.
+    Decode {
+        #[arg(long)]
+        tokenizer: PathBuf,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        /// Points per cloud (default: the tokenizer's `points`).
+        #[arg(long)]
+        points: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+pub fn run(c: Command) -> Result<()> {
+    match c {
+        Command::Train {
+            dataset,
+            modality,
+            config,
+            output,
+            steps,
+            batch,
+            lr,
+            seed,
+        } => {
+            let ds = Dataset::load(&dataset)?;
+            let outs = ds.out_modalities();
+            let picked: Vec<usize> = (0..outs.len())
+                .filter(|&i| outs[i].points && modality.as_ref().is_none_or(|m| *m == outs[i].name))
+                .collect();
+            if picked.is_empty() {
+                match &modality {
+                    Some(m) => bail!("{}: no point cloud modality named '{m}'", dataset.display()),
+                    None => bail!(
+                        "{}: the dataset has no point cloud modality",
+                        dataset.display()
+                    ),
+                }
+            }
+            let n = outs[picked[0]].dim / 3;
+            ensure!(
+                picked.iter().all(|&i| outs[i].dim / 3 == n),
+                "point cloud modalities keep different point counts; pick one with --modality"
+            );
+            let mut cfg = match config {
+                Some(p) => {
+                    let text = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
+                    TokenizerConfig::from_json(&text)
+                        .map_err(|e| Error::Msg(format!("{}: {e}", p.display())))?
+                }
+                None => TokenizerConfig::default(),
+            };
+            cfg.points = n;
+            let w = ds.windows(1, 1)?;
+            let mut clouds = Vec::new();
+            let mut offsets = Vec::new();
+            let mut at = 0;
+            for o in &outs {
+                offsets.push(at);
+                at += o.dim;
+            }
+            for r in 0..w.batch {
+                for &i in &picked {
+                    clouds.extend_from_slice(&w.data[r * w.dim + offsets[i]..][..outs[i].dim]);
+                }
+            }
+            let count = w.batch * picked.len();
+            let mut tok = Tokenizer::init(cfg, seed)?;
+            tok.fit_affine(&clouds, count, n)?;
+            let bar = super::progress::bar(steps as u64, "tokenizer");
+            tok.train(&clouds, count, n, steps, batch, lr, seed, |step, loss| {
+                bar.set_position(step as u64);
+                bar.set_message(format!("loss {loss:.4}"));
+            })?;
+            bar.finish();
+            tok.save(&output)?;
+            eprintln!("wrote {} ({count} clouds of {n} points)", output.display());
+        }
+        Command::Encode {
+            tokenizer,
+            input,
+            output,
+        } => {
+            let tok = Tokenizer::load(&tokenizer)?;
+            let mut f = TensorFile::read(&input)?;
+            let (shape, pts) = f.take_f32("points", &[None, None, Some(3)])?;
+            super::inputs::no_extra(&f)?;
+            let z = tok.encode(&pts, shape[0], shape[1])?;
+            tensors::write(
+                &output,
+                &[("z".into(), vec![shape[0], tok.config.z], Out::F32(&z))],
+                None,
+            )?;
+        }
+        Command::Decode {
+            tokenizer,
+            input,
+            output,
+            points,
+            seed,
+        } => {
+            let tok = Tokenizer::load(&tokenizer)?;
+            let mut f = TensorFile::read(&input)?;
+            let (shape, z) = f.take_f32("z", &[None, Some(tok.config.z)])?;
+            super::inputs::no_extra(&f)?;
+            let n = points.unwrap_or(tok.config.points);
+            let bar = super::progress::spinner(format!(
+                "decoding {} clouds of {n} points (200 DDPM steps)",
+                shape[0]
+            ));
+            let pts = tok.decode(&z, shape[0], n, seed)?;
+            bar.finish_and_clear();
+            tensors::write(
+                &output,
+                &[("points".into(), vec![shape[0], n, 3], Out::F32(&pts))],
+                None,
+            )?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,91 @@
+//! From a dataset to the model's feature space: point cloud modalities are
+//! encoded by a frozen tokenizer into latents (SPEC §5: "the encoder is
+//! frozen while the denoiser trains"), every other modality passes through.
+//! Normalisation by the checkpoint's statistics happens after this.
+
+use crate::config::Modality;
+use crate::data::{Dataset, Windows};
+use crate::ensure;
+use crate::error::Result;
+use crate::model::Stats;
+use crate::tokenizer::Tokenizer;
+
+/// The modalities the model sees: a point cloud becomes `z` latent features
+/// when a tokenizer is given, and stays raw xyz (3 · points) otherwise.
+pub fn model_modalities(ds: &Dataset, tok: Option<&Tokenizer>) -> Vec<Modality> {
+    ds.modalities()
+        .into_iter()
+        .zip(ds.out_modalities())
+        .map(|(mut m, out)| {
+            if let (true, Some(t)) = (out.points, tok) {
+                m.dim = t.config.z;
+            }
+            m
+        })
+        .collect()
+}
+
+/// `[N, T, D_model]` features of dataset windows (raw units, latents as
+/// encoded), encoding each step's point clouds once per window.
+pub fn features(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>) -> Result<Vec<f32>> {
+    let outs = ds.out_modalities();
+    let Some(tok) = tok.filter(|_| outs.iter().any(|o| o.points)) else {
+        return Ok(w.data.clone());
+    };
+    let model = model_modalities(ds, Some(tok));
+    let d_model: usize = model.iter().map(|m| m.dim).sum();
+    let rows = w.batch * w.steps;
+    let mut out = vec![0.0f32; rows * d_model];
+    let (mut src, mut dst) = (0, 0);
+    for (o, m) in outs.iter().zip(&model) {
+        if o.points {
+            let n = o.dim / 3;
+            let mut clouds = Vec::with_capacity(rows * o.dim);
+            for r in 0..rows {
+                clouds.extend_from_slice(&w.data[r * w.dim + src..r * w.dim + src + o.dim]);
+            }
+            let z = tok.encode(&clouds, rows, n)?;
+            for r in 0..rows {
+                out[r * d_model + dst..r * d_model + dst + m.dim]
+                    .copy_from_slice(&z[r * m.dim..(r + 1) * m.dim]);
+            }
+        } else {
+            for r in 0..rows {
+                out[r * d_model + dst..r * d_model + dst + m.dim]
+                    .copy_from_slice(&w.data[r * w.dim + src..r * w.dim + src + o.dim]);
+            }
+        }
+        src += o.dim;
+        dst += m.dim;
+    }
+    Ok(out)
+}
+
+/// Per-feature statistics over every step of `[N, T, D]` features, with the
+/// dataset reader's floor for constant features.
+pub fn stats(features: &[f32], dim: usize) -> Stats {
+    crate::data::window::stats(features.chunks_exact(dim), dim)
+}
+
+/// Checks that a model's modalities are the dataset's (after tokenizing).
+pub fn check_modalities(model: &[Modality], data: &[Modality]) -> Result<()> {
+    ensure!(
+        model.len() == data.len(),
+        "the model has {} modalities, the dataset {}",
+        model.len(),
+        data.len()
+    );
+    for (m, d) in model.iter().zip(data) {
+        ensure!(
+            m.name == d.name && m.dim == d.dim && m.role == d.role,
+            "model modality '{}' (dim {}, {:?}) does not match dataset modality '{}' (dim {}, {:?})",
+            m.name,
+            m.dim,
+            m.role,
+            d.name,
+            d.dim,
+            d.role
+        );
+    }
+    Ok(())
+}
