@@ -230,8 +230,24 @@ pub fn to_bytes(
             )
         })
         .collect();
-    safetensors::serialize(views, metadata)
-        .map_err(|e| Error::Msg(format!("cannot serialise tensors: {e}")))
+    let mut bytes = safetensors::serialize(views, metadata)
+        .map_err(|e| Error::Msg(format!("cannot serialise tensors: {e}")))?;
+    sort_header(&mut bytes);
+    Ok(bytes)
+}
+
+/// Rewrites the JSON header with its keys sorted. safetensors writes
+/// `__metadata__` in `HashMap` order, which changes from run to run; sorted,
+/// the same tensors give the same bytes (and checksums) every time.
+fn sort_header(bytes: &mut [u8]) {
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8-byte length")) as usize;
+    let value: serde_json::Value =
+        serde_json::from_slice(&bytes[8..8 + n]).expect("safetensors wrote valid JSON");
+    // serde_json's map is a BTreeMap: serialising sorts every object.
+    let sorted = serde_json::to_string(&value).expect("JSON serialises");
+    debug_assert!(sorted.len() <= n, "same keys, same length");
+    bytes[8..8 + sorted.len()].copy_from_slice(sorted.as_bytes());
+    bytes[8 + sorted.len()..8 + n].fill(b' ');
 }
 
 /// Writes bytes to `path` through a temporary file in the same folder and a

@@ -1,0 +1,271 @@
+//! The dataset-driven commands end to end on the committed MCAP fixtures:
+//! `data inspect`, `train` (with a bit-for-bit `--resume`), `tokenizer`,
+//! and `sample`/`anomaly` with `--dataset` and `--output-mcap`.
+
+mod common;
+
+use common::*;
+use forcing::tensors::{self, Out, TensorFile};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn forcing(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).to_string(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
+}
+
+fn ok(args: &[&str]) -> String {
+    let (code, out, err) = forcing(args);
+    assert_eq!(code, 0, "{args:?}: {err}");
+    out
+}
+
+fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("forcing-clidata-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn fixture() -> String {
+    format!("{}/tests/fixtures/fixture.toml", env!("CARGO_MANIFEST_DIR"))
+}
+
+const CFG: &str =
+    r#"{"d_model":16,"n_layers":1,"n_heads":2,"mlp_ratio":2,"level_embed_dim":8,"max_len":4}"#;
+
+#[test]
+fn inspect_prints_the_issue_keys() {
+    let v: serde_json::Value =
+        serde_json::from_str(&ok(&["data", "inspect", "--dataset", &fixture()])).unwrap();
+    assert_eq!(v["episodes"], 3);
+    assert!(v["steps"].as_u64().unwrap() > 0);
+    for m in v["modalities"].as_array().unwrap() {
+        for k in ["name", "topic", "type", "dim", "messages", "gaps"] {
+            assert!(m.get(k).is_some(), "{k} missing in {m}");
+        }
+    }
+    let st: serde_json::Value =
+        serde_json::from_str(&ok(&["data", "stats", "--dataset", &fixture()])).unwrap();
+    assert_eq!(st["modalities"][0]["mean"].as_array().unwrap().len(), 6);
+}
+
+#[test]
+fn train_resume_is_bit_for_bit_and_the_checkpoint_samples() {
+    let d = tmp("train");
+    let cfg = d.join("cfg.json");
+    std::fs::write(&cfg, CFG).unwrap();
+    let (one, two) = (d.join("one.safetensors"), d.join("two.safetensors"));
+    let base = [
+        "train",
+        "--dataset",
+        &fixture(),
+        "--config",
+        s(&cfg),
+        "--steps",
+        "12",
+        "--batch",
+        "4",
+        "--window",
+        "3",
+        "--save-every",
+        "5",
+        "--seed",
+        "7",
+    ];
+    let with = |out: &Path, extra: &[&str]| {
+        let mut a: Vec<&str> = base.to_vec();
+        a.extend(["--output", s(out)]);
+        a.extend(extra);
+        ok(&a);
+    };
+    with(&one, &[]);
+    with(&two, &["--stop-after", "6"]);
+    assert!(std::fs::read(&one).unwrap() != std::fs::read(&two).unwrap());
+    with(&two, &["--resume"]);
+    assert!(
+        std::fs::read(&one).unwrap() == std::fs::read(&two).unwrap(),
+        "resumed checkpoint differs"
+    );
+    let csv = std::fs::read_to_string(d.join("two.loss.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 13, "{csv}");
+    assert_eq!(
+        csv,
+        std::fs::read_to_string(d.join("one.loss.csv")).unwrap()
+    );
+    assert!(std::fs::read(d.join("one.loss.png"))
+        .unwrap()
+        .starts_with(b"\x89PNG"));
+
+    // The trained checkpoint runs on the dataset's own windows.
+    let out = d.join("s.safetensors");
+    let mcap = d.join("s.mcap");
+    ok(&[
+        "sample",
+        "--checkpoint",
+        s(&one),
+        "--dataset",
+        &fixture(),
+        "--mode",
+        "inverse-dynamics",
+        "--history",
+        "3",
+        "--future",
+        "0",
+        "--steps",
+        "5",
+        "--output",
+        s(&out),
+        "--output-mcap",
+        s(&mcap),
+    ]);
+    let mut f = TensorFile::read(&out).unwrap();
+    let (shape, x) = f32s(&mut f, "x");
+    assert_eq!(shape[1..], [3, 32]);
+    assert!(x.iter().all(|v| v.is_finite()));
+    assert!(std::fs::read(&mcap).unwrap().starts_with(b"\x89MCAP0\r\n"));
+    let out = d.join("a.safetensors");
+    ok(&[
+        "anomaly",
+        "--checkpoint",
+        s(&one),
+        "--dataset",
+        &fixture(),
+        "--window",
+        "3",
+        "--levels",
+        "20,100",
+        "--output",
+        s(&out),
+        "--output-mcap",
+        s(&mcap),
+    ]);
+    let (shape, _) = f32s(&mut TensorFile::read(&out).unwrap(), "score");
+    assert_eq!(shape[1..], [3, 6]);
+
+    // A model for other modalities is refused with the mismatch named.
+    let (code, _, err) = forcing(&[
+        "anomaly",
+        "--checkpoint",
+        s(&golden("denoiser.safetensors")),
+        "--dataset",
+        &fixture(),
+        "--window",
+        "3",
+        "--output",
+        s(&out),
+    ]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("modalities") || err.contains("does not match"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn tokenizer_trains_encodes_decodes_and_feeds_training() {
+    let d = tmp("tok");
+    let tcfg = d.join("tok.json");
+    std::fs::write(
+        &tcfg,
+        r#"{"encoder_mlp":[16,16],"encoder_head":[8],"z":5,"decoder":[16,16]}"#,
+    )
+    .unwrap();
+    let tok = d.join("tok.safetensors");
+    ok(&[
+        "tokenizer",
+        "train",
+        "--dataset",
+        &fixture(),
+        "--config",
+        s(&tcfg),
+        "--output",
+        s(&tok),
+        "--steps",
+        "5",
+        "--batch",
+        "2",
+    ]);
+    let pts: Vec<f32> = (0..2 * 4 * 3).map(|i| (i as f32 * 0.3).sin()).collect();
+    let inp = d.join("pts.safetensors");
+    tensors::write(
+        &inp,
+        &[("points".into(), vec![2, 4, 3], Out::F32(&pts))],
+        None,
+    )
+    .unwrap();
+    let z = d.join("z.safetensors");
+    ok(&[
+        "tokenizer",
+        "encode",
+        "--tokenizer",
+        s(&tok),
+        "--input",
+        s(&inp),
+        "--output",
+        s(&z),
+    ]);
+    let (shape, _) = TensorFile::read(&z)
+        .unwrap()
+        .take_f32("z", &[None, None])
+        .unwrap();
+    assert_eq!(shape, vec![2, 5]);
+    let back = d.join("back.safetensors");
+    ok(&[
+        "tokenizer",
+        "decode",
+        "--tokenizer",
+        s(&tok),
+        "--input",
+        s(&z),
+        "--output",
+        s(&back),
+        "--points",
+        "7",
+    ]);
+    let (shape, _) = TensorFile::read(&back)
+        .unwrap()
+        .take_f32("points", &[None, None, None])
+        .unwrap();
+    assert_eq!(shape, vec![2, 7, 3]);
+
+    let cfg = d.join("cfg.json");
+    std::fs::write(&cfg, CFG).unwrap();
+    let ck = d.join("m.safetensors");
+    ok(&[
+        "train",
+        "--dataset",
+        &fixture(),
+        "--config",
+        s(&cfg),
+        "--tokenizer",
+        s(&tok),
+        "--output",
+        s(&ck),
+        "--steps",
+        "3",
+        "--batch",
+        "2",
+        "--window",
+        "2",
+    ]);
+    let info = ok(&["inspect", s(&ck)]);
+    let cloud = info
+        .lines()
+        .find(|l| l.trim_start().starts_with("cloud"))
+        .unwrap();
+    assert!(cloud.contains(" 5 "), "cloud latent of 5: {cloud}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
