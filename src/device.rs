@@ -1,10 +1,16 @@
 //! Choosing where a model runs: `cpu`, `gpu` or `auto`.
+//!
+//! `gpu` takes the best adapter there is, software ones (lavapipe) included,
+//! and fails with one line when there is none. `auto` takes a hardware GPU
+//! and otherwise the CPU; it accepts a software adapter only when
+//! `FORCING_GPU_ALLOW_SOFTWARE=1`, since lavapipe is far slower than the CPU path.
 
 use crate::backend::Engine;
+use crate::bail;
 use crate::cpu::CpuDenoiser;
 use crate::error::Result;
+use crate::gpu::{Gpu, GpuDenoiser};
 use crate::model::Denoiser;
-use crate::bail;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DeviceChoice {
@@ -24,11 +30,17 @@ impl DeviceChoice {
     }
 }
 
-/// Loads the model onto the chosen device. `auto` uses the CPU until the
-/// GPU backend lands.
+/// Loads the model onto the chosen device.
 pub fn open(model: Denoiser, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
     match choice {
-        DeviceChoice::Cpu | DeviceChoice::Auto => Ok(Box::new(CpuDenoiser::new(model))),
-        DeviceChoice::Gpu => bail!("--device gpu: the GPU backend is not available in this build yet; use --device cpu"),
+        DeviceChoice::Cpu => Ok(Box::new(CpuDenoiser::new(model))),
+        DeviceChoice::Gpu => match Gpu::open(true) {
+            Ok(gpu) => Ok(Box::new(GpuDenoiser::new(model, gpu)?)),
+            Err(e) => bail!("--device gpu: {e}; use --device cpu"),
+        },
+        DeviceChoice::Auto => match Gpu::open(crate::gpu::software_allowed_by_env()) {
+            Ok(gpu) => Ok(Box::new(GpuDenoiser::new(model, gpu)?)),
+            Err(_) => Ok(Box::new(CpuDenoiser::new(model))),
+        },
     }
 }

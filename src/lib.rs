@@ -14,6 +14,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod cpu;
 pub mod device;
+pub mod gpu;
 pub mod level;
 pub mod model;
 pub mod prediction;

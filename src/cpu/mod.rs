@@ -3,6 +3,7 @@
 //! multiversioned for AVX-512 / AVX2.
 
 pub mod ops;
+pub mod pointnet;
 pub mod simd;
 
 use crate::backend::{Engine, Forward};

@@ -1,0 +1,71 @@
+// Level embedding and input assembly (SPEC §3 steps 1–2):
+// u[row] = concat_m [x[row, span_m], emb(L[row, m])], one thread per value.
+// The level of each entry comes from its block (SPEC §4): a condition is fed
+// at its own level, a target at the step's level, a discard at K; a plain
+// forward uploads its levels as conditions. The embeddings are a [K+1, E]
+// table uploaded once, so this is a gather.
+
+struct Params {
+    rows: u32,
+    din: u32,
+    dx: u32,
+    m: u32,
+    e: u32,
+    k: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+// One sampling step; bound at a dynamic offset, so all steps live in one
+// buffer written once per call.
+struct Step {
+    target_level: u32,
+    z_off: u32,
+    _pad0: u32,
+    _pad1: u32,
+    sqrt_a: f32,
+    sqrt_1ma: f32,
+    c_x0: f32,
+    c_eps: f32,
+    sigma: f32,
+    _pad2: f32,
+    _pad3: f32,
+    _pad4: f32,
+}
+
+// colmap[c] = (modality, source): source is a feature index of x, or an
+// embedding index when EMB is set.
+const EMB: u32 = 0x80000000u;
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<uniform> st: Step;
+@group(0) @binding(2) var<storage, read> colmap: array<vec2<u32>>;
+@group(0) @binding(3) var<storage, read> table: array<f32>;
+@group(0) @binding(4) var<storage, read> x: array<f32>;
+@group(0) @binding(5) var<storage, read> codes: array<u32>;
+@group(0) @binding(6) var<storage, read> cond: array<u32>;
+@group(0) @binding(7) var<storage, read_write> u: array<f32>;
+
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = gid.x + gid.y * nwg.x * 256u;
+    if (idx >= p.rows * p.din) {
+        return;
+    }
+    let row = idx / p.din;
+    let cm = colmap[idx % p.din];
+    let src = cm.y & ~EMB;
+    if ((cm.y & EMB) == 0u) {
+        u[idx] = x[row * p.dx + src];
+        return;
+    }
+    let entry = row * p.m + cm.x;
+    let code = codes[entry];
+    var level = p.k;
+    if (code == 0u) {
+        level = cond[entry];
+    } else if (code == 1u) {
+        level = st.target_level;
+    }
+    u[idx] = table[level * p.e + src];
+}

@@ -1,0 +1,543 @@
+//! The GPU backend through wgpu: WGSL kernels from `shaders/` (embedded at
+//! build time), one device context shared by the denoiser and the PointNet
+//! encoder, and small helpers that create buffers and bind groups. Design
+//! notes (dispatch counts, buffer reuse, environment variables) are in
+//! `docs/gpu.md`.
+
+mod denoiser;
+pub mod ops;
+mod pointnet;
+
+pub use denoiser::{GpuDenoiser, StepCoeffs};
+pub use pointnet::GpuPointNet;
+
+use crate::bail;
+use crate::error::Result;
+use std::sync::Arc;
+use wgpu::util::DeviceExt;
+
+/// Every kernel family, one WGSL file each (validated by naga in
+/// `tests/gpu_shaders.rs`).
+pub const SHADER_FILES: [&str; 8] = [
+    "assemble.wgsl",
+    "attention.wgsl",
+    "ddim.wgsl",
+    "kl.wgsl",
+    "layernorm.wgsl",
+    "matmul.wgsl",
+    "noise.wgsl",
+    "pointnet.wgsl",
+];
+
+/// Set to 1 to let `--device auto` use a software adapter (lavapipe,
+/// SwiftShader, WARP); `--device gpu` always may.
+pub const ALLOW_SOFTWARE_ENV: &str = "FORCING_GPU_ALLOW_SOFTWARE";
+
+/// The longest window the fused attention kernel takes (its T×T scores live
+/// in workgroup memory; `attention.wgsl`, MAX_T).
+pub const MAX_STEPS: usize = 48;
+
+/// What a binding of a kernel is.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Slot {
+    /// Constant per dispatch, written when the dispatch is built.
+    Uniform,
+    /// One `Step` record per sampling step, bound at a dynamic offset.
+    Step,
+    Read,
+    Write,
+}
+
+/// Bytes of one `Step` record in `assemble.wgsl` / `ddim.wgsl`.
+const STEP_BYTES: u64 = 48;
+
+/// A compute pipeline with its explicit bind group layout.
+pub(crate) struct Kernel {
+    pipeline: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+    slots: &'static [Slot],
+    /// Threads per workgroup along x, for the element-wise grid helper.
+    width: u32,
+}
+
+pub(crate) struct Kernels {
+    matmul: Kernel,
+    layernorm: Kernel,
+    attention: Kernel,
+    assemble: Kernel,
+    ddim: Kernel,
+    noise: Kernel,
+    kl: Kernel,
+    accumulate: Kernel,
+    pool: Kernel,
+}
+
+/// An open device with every pipeline built.
+pub struct Gpu {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    kernels: Kernels,
+    /// Stride of `Step` records: the device's dynamic uniform offset alignment.
+    step_stride: u64,
+}
+
+fn is_software(info: &wgpu::AdapterInfo) -> bool {
+    info.device_type == wgpu::DeviceType::Cpu
+}
+
+/// Hardware first: discrete, integrated, virtual, other, then software.
+fn rank(info: &wgpu::AdapterInfo) -> u8 {
+    match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+/// Whether the environment lets `auto` take a software adapter.
+pub fn software_allowed_by_env() -> bool {
+    std::env::var(ALLOW_SOFTWARE_ENV).is_ok_and(|v| v == "1")
+}
+
+impl Gpu {
+    /// Opens the best adapter; software adapters only with `allow_software`.
+    pub fn open(allow_software: bool) -> Result<Arc<Gpu>> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle());
+        let mut adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+        let seen: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
+        adapters.retain(|a| allow_software || !is_software(&a.get_info()));
+        adapters.sort_by_key(|a| rank(&a.get_info()));
+        let Some(adapter) = adapters.into_iter().next() else {
+            if seen.is_empty() {
+                bail!("no GPU adapter found (no Vulkan, Metal or DX12 device; on Linux install a driver, e.g. mesa-vulkan-drivers)");
+            }
+            bail!(
+                "no hardware GPU adapter found (only software: {}); pass --device gpu or set {ALLOW_SOFTWARE_ENV}=1 to use it",
+                seen.join(", ")
+            );
+        };
+        let info = adapter.get_info();
+        // The adapter's own limits: large sweeps need more than the
+        // WebGPU defaults' 128 MiB per storage binding.
+        let limits = adapter.limits();
+        ensure_limits(&limits, &info)?;
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("forcing"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            ..Default::default()
+        };
+        let (device, queue) = match pollster::block_on(adapter.request_device(&desc)) {
+            Ok(dq) => dq,
+            Err(e) => bail!("cannot open GPU '{}': {e}", info.name),
+        };
+        let align = limits.min_uniform_buffer_offset_alignment as u64;
+        let step_stride = STEP_BYTES.div_ceil(align) * align;
+        let kernels = Kernels::new(&device);
+        Ok(Arc::new(Gpu {
+            device,
+            queue,
+            info,
+            kernels,
+            step_stride,
+        }))
+    }
+
+    /// "NVIDIA H100 (Vulkan, discrete)", "llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, software)".
+    pub fn name(&self) -> String {
+        let kind = match self.info.device_type {
+            wgpu::DeviceType::DiscreteGpu => "discrete",
+            wgpu::DeviceType::IntegratedGpu => "integrated",
+            wgpu::DeviceType::VirtualGpu => "virtual",
+            wgpu::DeviceType::Other => "other",
+            wgpu::DeviceType::Cpu => "software",
+        };
+        format!("{} ({:?}, {kind})", self.info.name, self.info.backend)
+    }
+
+    pub fn is_software(&self) -> bool {
+        is_software(&self.info)
+    }
+
+    fn max_binding(&self) -> u64 {
+        let l = self.device.limits();
+        l.max_storage_buffer_binding_size.min(l.max_buffer_size)
+    }
+
+    /// Fails with one line when a buffer of `bytes` cannot be bound.
+    fn check_size(&self, what: &str, bytes: u64) -> Result<()> {
+        if bytes > self.max_binding() {
+            bail!(
+                "{what} needs a {} MiB GPU buffer; '{}' binds at most {} MiB (use a smaller batch or --device cpu)",
+                bytes >> 20,
+                self.info.name,
+                self.max_binding() >> 20
+            );
+        }
+        Ok(())
+    }
+
+    /// A storage buffer holding `data` (at least 16 bytes: empty bindings are invalid).
+    fn upload(&self, label: &str, data: &[u8]) -> wgpu::Buffer {
+        let mut bytes = data.to_vec();
+        bytes.resize(data.len().max(16).next_multiple_of(4), 0);
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: &bytes,
+                usage: wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_DST
+                    | wgpu::BufferUsages::COPY_SRC,
+            })
+    }
+
+    /// An uninitialised storage buffer of `floats` 4-byte values.
+    fn scratch(&self, label: &str, floats: usize) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: (floats.max(4) * 4) as u64,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        })
+    }
+
+    fn uniform(&self, label: &str, words: &[u32]) -> wgpu::Buffer {
+        let mut w = words.to_vec();
+        w.resize(words.len().next_multiple_of(4).max(4), 0);
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: bytemuck::cast_slice(&w),
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            })
+    }
+
+    /// A buffer the host maps to read results.
+    fn staging(&self, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes.max(16),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// A bind group for `kernel`, buffers in binding order.
+    fn bind(&self, kernel: &Kernel, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+        assert_eq!(buffers.len(), kernel.slots.len(), "bindings of a kernel");
+        let entries: Vec<wgpu::BindGroupEntry> = buffers
+            .iter()
+            .zip(kernel.slots)
+            .enumerate()
+            .map(|(i, (b, slot))| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: if *slot == Slot::Step {
+                    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: b,
+                        offset: 0,
+                        size: wgpu::BufferSize::new(STEP_BYTES),
+                    })
+                } else {
+                    b.as_entire_binding()
+                },
+            })
+            .collect();
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &kernel.layout,
+            entries: &entries,
+        })
+    }
+
+    /// Copies `bytes` of `src` into `staging` and waits for the queue; then
+    /// returns the staged bytes. The only host–device synchronisation point.
+    fn finish_and_read(
+        &self,
+        mut enc: wgpu::CommandEncoder,
+        src: &wgpu::Buffer,
+        staging: &wgpu::Buffer,
+        bytes: u64,
+    ) -> Result<Vec<u8>> {
+        enc.copy_buffer_to_buffer(src, 0, staging, 0, bytes);
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..bytes);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        if let Err(e) = self.device.poll(wgpu::PollType::wait_indefinitely()) {
+            bail!(
+                "GPU '{}' failed while waiting for results: {e}",
+                self.info.name
+            );
+        }
+        match rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => bail!("GPU '{}': reading results back failed: {e}", self.info.name),
+            Err(_) => bail!("GPU '{}': the result mapping was dropped", self.info.name),
+        }
+        let out = match slice.get_mapped_range() {
+            Ok(view) => view.to_vec(),
+            Err(e) => bail!("GPU '{}': reading results back failed: {e}", self.info.name),
+        };
+        staging.unmap();
+        Ok(out)
+    }
+
+    fn encoder(&self) -> wgpu::CommandEncoder {
+        self.device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+    }
+}
+
+fn ensure_limits(l: &wgpu::Limits, info: &wgpu::AdapterInfo) -> Result<()> {
+    // kl.wgsl binds 8 storage buffers, attention.wgsl keeps 9 KiB of scores
+    // in workgroup memory, matmul.wgsl runs 256 threads per workgroup.
+    if l.max_storage_buffers_per_shader_stage < 8
+        || l.max_compute_workgroup_storage_size < 9216
+        || l.max_compute_invocations_per_workgroup < 256
+    {
+        bail!("GPU '{}' lacks the compute limits the kernels need (8 storage buffers, 9 KiB workgroup memory, 256 threads)", info.name);
+    }
+    Ok(())
+}
+
+impl Kernels {
+    fn new(device: &wgpu::Device) -> Kernels {
+        use Slot::*;
+        let make =
+            |file: &str, src: &str, entry: &str, slots: &'static [Slot], width: u32| -> Kernel {
+                let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(file),
+                    source: wgpu::ShaderSource::Wgsl(src.into()),
+                });
+                let entries: Vec<wgpu::BindGroupLayoutEntry> = slots
+                    .iter()
+                    .enumerate()
+                    .map(|(i, s)| wgpu::BindGroupLayoutEntry {
+                        binding: i as u32,
+                        visibility: wgpu::ShaderStages::COMPUTE,
+                        ty: wgpu::BindingType::Buffer {
+                            ty: match s {
+                                Uniform | Step => wgpu::BufferBindingType::Uniform,
+                                Read => wgpu::BufferBindingType::Storage { read_only: true },
+                                Write => wgpu::BufferBindingType::Storage { read_only: false },
+                            },
+                            has_dynamic_offset: *s == Step,
+                            min_binding_size: None,
+                        },
+                        count: None,
+                    })
+                    .collect();
+                let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                    label: Some(entry),
+                    entries: &entries,
+                });
+                let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                    label: Some(entry),
+                    bind_group_layouts: &[Some(&layout)],
+                    immediate_size: 0,
+                });
+                let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(file),
+                    layout: Some(&pl),
+                    module: &module,
+                    entry_point: Some(entry),
+                    compilation_options: Default::default(),
+                    cache: None,
+                });
+                Kernel {
+                    pipeline,
+                    layout,
+                    slots,
+                    width,
+                }
+            };
+        const LINEAR: &[Slot] = &[Slot::Uniform, Slot::Read, Slot::Read, Slot::Write];
+        let kl_src = include_str!("../../shaders/kl.wgsl");
+        Kernels {
+            matmul: make(
+                "matmul.wgsl",
+                include_str!("../../shaders/matmul.wgsl"),
+                "main",
+                LINEAR,
+                16,
+            ),
+            layernorm: make(
+                "layernorm.wgsl",
+                include_str!("../../shaders/layernorm.wgsl"),
+                "main",
+                LINEAR,
+                64,
+            ),
+            attention: make(
+                "attention.wgsl",
+                include_str!("../../shaders/attention.wgsl"),
+                "main",
+                &[Uniform, Read, Write],
+                64,
+            ),
+            assemble: make(
+                "assemble.wgsl",
+                include_str!("../../shaders/assemble.wgsl"),
+                "main",
+                &[Uniform, Step, Read, Read, Read, Read, Read, Write],
+                256,
+            ),
+            ddim: make(
+                "ddim.wgsl",
+                include_str!("../../shaders/ddim.wgsl"),
+                "main",
+                &[Uniform, Step, Read, Read, Read, Read, Write],
+                256,
+            ),
+            noise: make(
+                "noise.wgsl",
+                include_str!("../../shaders/noise.wgsl"),
+                "main",
+                &[Uniform, Read, Read, Read, Read, Read, Write, Write],
+                256,
+            ),
+            kl: make(
+                "kl.wgsl",
+                kl_src,
+                "kl",
+                &[Uniform, Read, Read, Read, Read, Read, Read, Write, Write],
+                256,
+            ),
+            accumulate: make(
+                "kl.wgsl",
+                kl_src,
+                "accumulate",
+                &[Uniform, Read, Read, Read, Read, Read, Read, Write, Write],
+                256,
+            ),
+            pool: make(
+                "pointnet.wgsl",
+                include_str!("../../shaders/pointnet.wgsl"),
+                "main",
+                LINEAR,
+                64,
+            ),
+        }
+    }
+}
+
+/// One recorded dispatch: pipeline, bind group (made once) and grid.
+struct Dispatch {
+    kernel: KernelId,
+    bind: wgpu::BindGroup,
+    groups: (u32, u32),
+}
+
+#[derive(Clone, Copy)]
+enum KernelId {
+    Matmul,
+    LayerNorm,
+    Attention,
+    Assemble,
+    Ddim,
+    Noise,
+    Kl,
+    Accumulate,
+    Pool,
+}
+
+impl Kernels {
+    fn get(&self, id: KernelId) -> &Kernel {
+        match id {
+            KernelId::Matmul => &self.matmul,
+            KernelId::LayerNorm => &self.layernorm,
+            KernelId::Attention => &self.attention,
+            KernelId::Assemble => &self.assemble,
+            KernelId::Ddim => &self.ddim,
+            KernelId::Noise => &self.noise,
+            KernelId::Kl => &self.kl,
+            KernelId::Accumulate => &self.accumulate,
+            KernelId::Pool => &self.pool,
+        }
+    }
+}
+
+/// A grid of `groups` workgroups folded into two dimensions, since one
+/// dimension holds at most 65535; the kernels unfold it with num_workgroups.
+fn fold(groups: usize) -> (u32, u32) {
+    let g = groups.max(1);
+    let x = g.min(65535);
+    (x as u32, g.div_ceil(x) as u32)
+}
+
+impl Gpu {
+    fn dispatch(&self, id: KernelId, buffers: &[&wgpu::Buffer], groups: (u32, u32)) -> Dispatch {
+        Dispatch {
+            kernel: id,
+            bind: self.bind(self.kernels.get(id), buffers),
+            groups,
+        }
+    }
+
+    /// An element-wise dispatch over `threads` threads.
+    fn dispatch_threads(
+        &self,
+        id: KernelId,
+        buffers: &[&wgpu::Buffer],
+        threads: usize,
+    ) -> Dispatch {
+        let width = self.kernels.get(id).width as usize;
+        self.dispatch(id, buffers, fold(threads.div_ceil(width)))
+    }
+
+    /// Records `dispatches` into one compute pass; kernels with a `Step`
+    /// binding read step record `step`.
+    fn record(&self, pass: &mut wgpu::ComputePass, dispatches: &[Dispatch], step: u32) {
+        for d in dispatches {
+            let k = self.kernels.get(d.kernel);
+            pass.set_pipeline(&k.pipeline);
+            if k.slots.contains(&Slot::Step) {
+                pass.set_bind_group(0, &d.bind, &[step * self.step_stride as u32]);
+            } else {
+                pass.set_bind_group(0, &d.bind, &[]);
+            }
+            pass.dispatch_workgroups(d.groups.0, d.groups.1, 1);
+        }
+    }
+}
+
+/// The parameter block of one `matmul.wgsl` dispatch.
+#[allow(clippy::too_many_arguments)]
+fn matmul_params(
+    rows: usize,
+    lin: crate::model::Linear,
+    flags: u32,
+    steps: usize,
+    pos: usize,
+) -> [u32; 8] {
+    [
+        rows as u32,
+        lin.inp as u32,
+        lin.out as u32,
+        lin.w as u32,
+        lin.b as u32,
+        flags,
+        steps.max(1) as u32,
+        pos as u32,
+    ]
+}
+
+fn matmul_groups(rows: usize, out: usize) -> (u32, u32) {
+    (out.div_ceil(64) as u32, rows.div_ceil(32) as u32)
+}
+
+/// Epilogue flags of `matmul.wgsl`.
+pub mod epilogue {
+    pub const BIAS: u32 = 1;
+    pub const GELU: u32 = 2;
+    pub const RELU: u32 = 4;
+    pub const POS: u32 = 8;
+    pub const RESIDUAL: u32 = 16;
+}

@@ -1,0 +1,449 @@
+//! Each kernel on its own: upload the inputs, keep the caller's initial
+//! output contents (poison, or the residual stream), run one dispatch and
+//! read the outputs back. The denoiser records the same kernels with the
+//! same parameter blocks; these entry points exist so every kernel can be
+//! checked against the CPU reference in isolation (`tests/gpu_kernels.rs`).
+
+use super::denoiser::{column_map, feature_modality, prediction_code, span_table, StepCoeffs};
+use super::{fold, matmul_groups, matmul_params, Gpu, KernelId, Slot};
+use crate::config::{Config, Prediction};
+use crate::error::Result;
+use crate::model::{Linear, Norm};
+use crate::{bail, ensure};
+
+/// One binding of a single-dispatch run.
+enum Arg<'a> {
+    Uniform(&'a [u32]),
+    Step(StepCoeffs),
+    F32(&'a [f32]),
+    U32(&'a [u32]),
+    OutF32(&'a mut [f32]),
+    OutU32(&'a mut [u32]),
+}
+
+fn run(gpu: &Gpu, id: KernelId, args: &mut [Arg], groups: (u32, u32)) -> Result<()> {
+    let slots = gpu.kernels.get(id).slots;
+    ensure!(
+        slots.len() == args.len(),
+        "kernel takes {} bindings, got {}",
+        slots.len(),
+        args.len()
+    );
+    let buffers: Vec<wgpu::Buffer> = args
+        .iter()
+        .map(|a| match a {
+            Arg::Uniform(w) => gpu.uniform("params", w),
+            Arg::Step(s) => gpu.uniform("step", &s.words()),
+            Arg::F32(v) => gpu.upload("in", bytemuck::cast_slice(v)),
+            Arg::U32(v) => gpu.upload("in", bytemuck::cast_slice(v)),
+            Arg::OutF32(v) => gpu.upload("out", bytemuck::cast_slice(v)),
+            Arg::OutU32(v) => gpu.upload("out", bytemuck::cast_slice(v)),
+        })
+        .collect();
+    for (a, s) in args.iter().zip(slots) {
+        let ok = match a {
+            Arg::Uniform(_) => *s == Slot::Uniform,
+            Arg::Step(_) => *s == Slot::Step,
+            Arg::F32(_) | Arg::U32(_) => *s == Slot::Read,
+            Arg::OutF32(_) | Arg::OutU32(_) => *s == Slot::Write,
+        };
+        ensure!(ok, "binding kinds do not match the kernel");
+    }
+    let refs: Vec<&wgpu::Buffer> = buffers.iter().collect();
+    let d = gpu.dispatch(id, &refs, groups);
+    let mut enc = gpu.encoder();
+    {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        gpu.record(&mut pass, std::slice::from_ref(&d), 0);
+    }
+    gpu.queue.submit([enc.finish()]);
+    for (a, b) in args.iter_mut().zip(&buffers) {
+        let bytes = match a {
+            Arg::OutF32(v) => v.len() * 4,
+            Arg::OutU32(v) => v.len() * 4,
+            _ => continue,
+        };
+        let staging = gpu.staging(bytes as u64);
+        let data = gpu.finish_and_read(gpu.encoder(), b, &staging, bytes as u64)?;
+        match a {
+            Arg::OutF32(v) => v.copy_from_slice(bytemuck::cast_slice(&data)),
+            Arg::OutU32(v) => v.copy_from_slice(bytemuck::cast_slice(&data)),
+            _ => unreachable!("only outputs are read"),
+        }
+    }
+    Ok(())
+}
+
+fn threads(gpu: &Gpu, id: KernelId, n: usize) -> (u32, u32) {
+    fold(n.div_ceil(gpu.kernels.get(id).width as usize))
+}
+
+/// `matmul.wgsl`: `y (+)= act(x Wᵀ + b) (+ pos)` with the `epilogue` flags;
+/// `pos` is (offset of `[T, out]` in `params`, T). `y` holds the initial
+/// contents (the residual stream, or poison) and receives the result.
+#[allow(clippy::too_many_arguments)]
+pub fn linear(
+    gpu: &Gpu,
+    params: &[f32],
+    lin: Linear,
+    x: &[f32],
+    rows: usize,
+    flags: u32,
+    pos: Option<(usize, usize)>,
+    y: &mut [f32],
+) -> Result<()> {
+    ensure!(
+        x.len() == rows * lin.inp && y.len() == rows * lin.out,
+        "linear: x or y has the wrong size"
+    );
+    let (pos_off, steps) = pos.unwrap_or((0, 1));
+    let p = matmul_params(rows, lin, flags, steps, pos_off);
+    run(
+        gpu,
+        KernelId::Matmul,
+        &mut [
+            Arg::Uniform(&p),
+            Arg::F32(params),
+            Arg::F32(x),
+            Arg::OutF32(y),
+        ],
+        matmul_groups(rows, lin.out),
+    )
+}
+
+/// `layernorm.wgsl` over rows of width `norm.dim`.
+pub fn layer_norm(gpu: &Gpu, params: &[f32], norm: Norm, x: &[f32], y: &mut [f32]) -> Result<()> {
+    ensure!(
+        x.len() % norm.dim == 0 && y.len() == x.len(),
+        "layer_norm: x or y has the wrong size"
+    );
+    let rows = x.len() / norm.dim;
+    let p = [rows as u32, norm.dim as u32, norm.w as u32, norm.b as u32];
+    run(
+        gpu,
+        KernelId::LayerNorm,
+        &mut [
+            Arg::Uniform(&p),
+            Arg::F32(params),
+            Arg::F32(x),
+            Arg::OutF32(y),
+        ],
+        fold(rows),
+    )
+}
+
+/// `attention.wgsl` over `qkv [B·T, 3d]` into `out [B·T, d]`.
+pub fn attention(
+    gpu: &Gpu,
+    qkv: &[f32],
+    batch: usize,
+    steps: usize,
+    d: usize,
+    heads: usize,
+    out: &mut [f32],
+) -> Result<()> {
+    ensure!(
+        steps <= super::MAX_STEPS,
+        "attention: at most {} steps",
+        super::MAX_STEPS
+    );
+    ensure!(
+        d % heads == 0 && qkv.len() == batch * steps * 3 * d && out.len() == batch * steps * d,
+        "attention: bad shapes"
+    );
+    let dh = d / heads;
+    let p = [
+        batch as u32,
+        steps as u32,
+        d as u32,
+        heads as u32,
+        dh as u32,
+        (1.0 / (dh as f32).sqrt()).to_bits(),
+    ];
+    run(
+        gpu,
+        KernelId::Attention,
+        &mut [Arg::Uniform(&p), Arg::F32(qkv), Arg::OutF32(out)],
+        fold(batch * heads),
+    )
+}
+
+/// `assemble.wgsl`: the tokens `u [rows, D_in]` of `x [rows, D]` with the
+/// levels given by block `codes` (condition levels `cond`, targets at
+/// `target_level`, discards at K) and the embedding `table [K+1, E]`.
+#[allow(clippy::too_many_arguments)]
+pub fn assemble(
+    gpu: &Gpu,
+    cfg: &Config,
+    table: &[f32],
+    x: &[f32],
+    codes: &[u32],
+    cond: &[u32],
+    target_level: u32,
+    u: &mut [f32],
+) -> Result<()> {
+    let (dx, m, din) = (cfg.feature_dim(), cfg.n_modalities(), cfg.token_dim());
+    let rows = x.len() / dx;
+    ensure!(
+        x.len() == rows * dx
+            && codes.len() == rows * m
+            && cond.len() == rows * m
+            && u.len() == rows * din,
+        "assemble: bad shapes"
+    );
+    ensure!(
+        table.len() == (cfg.levels + 1) * cfg.level_embed_dim,
+        "assemble: the table is not [K+1, E]"
+    );
+    if codes.iter().any(|&c| c > 2)
+        || cond
+            .iter()
+            .chain([&target_level])
+            .any(|&l| l as usize > cfg.levels)
+    {
+        bail!("assemble: a block code or level is out of range");
+    }
+    let p = [
+        rows as u32,
+        din as u32,
+        dx as u32,
+        m as u32,
+        cfg.level_embed_dim as u32,
+        cfg.levels as u32,
+    ];
+    let colmap: Vec<u32> = column_map(cfg).concat();
+    let step = StepCoeffs {
+        target_level,
+        ..Default::default()
+    };
+    let groups = threads(gpu, KernelId::Assemble, rows * din);
+    let mut args = [
+        Arg::Uniform(&p),
+        Arg::Step(step),
+        Arg::U32(&colmap),
+        Arg::F32(table),
+        Arg::F32(x),
+        Arg::U32(codes),
+        Arg::U32(cond),
+        Arg::OutF32(u),
+    ];
+    run(gpu, KernelId::Assemble, &mut args, groups)
+}
+
+/// `ddim.wgsl`: one DDIM step of the target entries of `cur [rows, D]`
+/// (in place) given the head output `o` and, when `step.sigma > 0`, `z`.
+#[allow(clippy::too_many_arguments)]
+pub fn ddim(
+    gpu: &Gpu,
+    cfg: &Config,
+    step: StepCoeffs,
+    clip: Option<f32>,
+    codes: &[u32],
+    o: &[f32],
+    z: &[f32],
+    cur: &mut [f32],
+) -> Result<()> {
+    let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
+    let n = cur.len();
+    ensure!(
+        n % dx == 0 && codes.len() == n / dx * m && o.len() == n,
+        "ddim: bad shapes"
+    );
+    ensure!(
+        step.sigma <= 0.0 || z.len() >= step.z_off as usize + n,
+        "ddim: z is too short"
+    );
+    let p = [
+        n as u32,
+        dx as u32,
+        m as u32,
+        prediction_code(cfg.prediction()),
+        clip.is_some() as u32,
+        clip.unwrap_or(0.0).to_bits(),
+    ];
+    let fm = feature_modality(cfg);
+    let groups = threads(gpu, KernelId::Ddim, n);
+    let mut args = [
+        Arg::Uniform(&p),
+        Arg::Step(step),
+        Arg::U32(&fm),
+        Arg::U32(codes),
+        Arg::F32(o),
+        Arg::F32(z),
+        Arg::OutF32(cur),
+    ];
+    run(gpu, KernelId::Ddim, &mut args, groups)
+}
+
+/// The corruption jobs of an anomaly chunk (see `noise.wgsl`).
+#[derive(Clone, Copy, Debug)]
+pub struct Jobs {
+    /// Windows in the chunk.
+    pub windows: usize,
+    /// B, the clean windows.
+    pub batch: usize,
+    pub sweep: bool,
+    /// The first job of the chunk and the number of jobs in all.
+    pub job0: usize,
+    pub jobs: usize,
+}
+
+fn job_params(
+    cfg: &Config,
+    steps: usize,
+    j: Jobs,
+    prediction: Prediction,
+    n_levels: usize,
+) -> [u32; 12] {
+    [
+        j.windows as u32,
+        steps as u32,
+        cfg.feature_dim() as u32,
+        cfg.n_modalities() as u32,
+        j.batch as u32,
+        (!j.sweep) as u32,
+        j.job0 as u32,
+        j.jobs as u32,
+        prediction_code(prediction),
+        n_levels as u32,
+        0,
+        0,
+    ]
+}
+
+/// (level, weight) pairs as `noise.wgsl` and `kl.wgsl` read them.
+fn level_table(levels: &[(u32, f32)]) -> Vec<u32> {
+    levels.iter().flat_map(|&(l, w)| [l, w.to_bits()]).collect()
+}
+
+/// `noise.wgsl`: the corrupted windows `xn [W, T, D]` and their level
+/// matrix `cond [W, T, M]` from clean `x0` and `eps` (`[B, T, D]`).
+#[allow(clippy::too_many_arguments)]
+pub fn noise(
+    gpu: &Gpu,
+    cfg: &Config,
+    abar: &[f32],
+    steps: usize,
+    jobs: Jobs,
+    levels: &[(u32, f32)],
+    x0: &[f32],
+    eps: &[f32],
+    xn: &mut [f32],
+    cond: &mut [u32],
+) -> Result<()> {
+    let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
+    ensure!(
+        x0.len() == jobs.batch * steps * dx && eps.len() == x0.len(),
+        "noise: bad shapes"
+    );
+    ensure!(
+        xn.len() == jobs.windows * steps * dx && cond.len() == jobs.windows * steps * m,
+        "noise: bad output shapes"
+    );
+    ensure!(
+        levels.iter().all(|&(l, _)| (l as usize) < abar.len()),
+        "noise: level outside the schedule"
+    );
+    let p = job_params(cfg, steps, jobs, cfg.prediction(), levels.len());
+    let lv = level_table(levels);
+    let fm = feature_modality(cfg);
+    let groups = threads(gpu, KernelId::Noise, xn.len());
+    let mut args = [
+        Arg::Uniform(&p),
+        Arg::F32(abar),
+        Arg::U32(&lv),
+        Arg::U32(&fm),
+        Arg::F32(x0),
+        Arg::F32(eps),
+        Arg::OutF32(xn),
+        Arg::OutU32(cond),
+    ];
+    run(gpu, KernelId::Noise, &mut args, groups)
+}
+
+/// `kl.wgsl` `kl`: the weighted KL terms of a chunk's jobs into
+/// `contrib [|I|, B, T, M]` (other slots keep their contents).
+#[allow(clippy::too_many_arguments)]
+pub fn kl(
+    gpu: &Gpu,
+    cfg: &Config,
+    abar: &[f32],
+    steps: usize,
+    jobs: Jobs,
+    levels: &[(u32, f32)],
+    xn: &[f32],
+    o: &[f32],
+    eps: &[f32],
+    contrib: &mut [f32],
+) -> Result<()> {
+    let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
+    ensure!(
+        xn.len() == jobs.windows * steps * dx
+            && o.len() == xn.len()
+            && eps.len() == jobs.batch * steps * dx,
+        "kl: bad shapes"
+    );
+    ensure!(
+        contrib.len() == levels.len() * jobs.batch * steps * m,
+        "kl: contrib is not [|I|, B, T, M]"
+    );
+    let p = job_params(cfg, steps, jobs, cfg.prediction(), levels.len());
+    let lv = level_table(levels);
+    let sp: Vec<u32> = span_table(cfg).concat();
+    let per = if jobs.sweep { 1 } else { steps * m };
+    let groups = threads(gpu, KernelId::Kl, jobs.windows * per);
+    let mut score = [0f32; 4];
+    let mut args = [
+        Arg::Uniform(&p),
+        Arg::F32(abar),
+        Arg::U32(&lv),
+        Arg::U32(&sp),
+        Arg::F32(xn),
+        Arg::F32(o),
+        Arg::F32(eps),
+        Arg::OutF32(contrib),
+        Arg::OutF32(&mut score),
+    ];
+    run(gpu, KernelId::Kl, &mut args, groups)
+}
+
+/// `kl.wgsl` `accumulate`: `score [B, T, M] += Σ_l contrib[l]`.
+pub fn accumulate(
+    gpu: &Gpu,
+    cfg: &Config,
+    steps: usize,
+    batch: usize,
+    n_levels: usize,
+    contrib: &[f32],
+    score: &mut [f32],
+) -> Result<()> {
+    let m = cfg.n_modalities();
+    ensure!(
+        contrib.len() == n_levels * batch * steps * m && score.len() == batch * steps * m,
+        "accumulate: bad shapes"
+    );
+    let jobs = Jobs {
+        windows: 0,
+        batch,
+        sweep: true,
+        job0: 0,
+        jobs: 0,
+    };
+    let p = job_params(cfg, steps, jobs, cfg.prediction(), n_levels);
+    let mut contrib = contrib.to_vec();
+    let empty = [0f32; 4];
+    let empty_u = [0u32; 4];
+    let groups = threads(gpu, KernelId::Accumulate, score.len());
+    let mut args = [
+        Arg::Uniform(&p),
+        Arg::F32(&empty),
+        Arg::U32(&empty_u),
+        Arg::U32(&empty_u),
+        Arg::F32(&empty),
+        Arg::F32(&empty),
+        Arg::F32(&empty),
+        Arg::OutF32(&mut contrib),
+        Arg::OutF32(score),
+    ];
+    run(gpu, KernelId::Accumulate, &mut args, groups)
+}
