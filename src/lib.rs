@@ -10,6 +10,7 @@ pub mod error;
 
 pub mod anomaly;
 pub mod backend;
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod cpu;

@@ -23,15 +23,15 @@ const PREDICTIONS: [Prediction; 3] = [
     Prediction::Sample,
 ];
 
-fn pair(prediction: Prediction, seed: u64) -> (CpuDenoiser, Option<GpuDenoiser>) {
+fn pair(test: &str, prediction: Prediction, seed: u64) -> (CpuDenoiser, Option<GpuDenoiser>) {
     let model = Denoiser::init(tiny_config(Some(prediction)), seed).unwrap();
-    let gpu = gpu("gpu engine").map(|g| GpuDenoiser::new(model.clone(), g).unwrap());
+    let gpu = gpu(test).map(|g| GpuDenoiser::new(model.clone(), g).unwrap());
     (CpuDenoiser::new(model), gpu)
 }
 
 #[test]
 fn gpu_forward_matches_cpu() {
-    let (mut cpu, Some(mut gpu)) = pair(Prediction::Epsilon, 11) else {
+    let (mut cpu, Some(mut gpu)) = pair("gpu_forward_matches_cpu", Prediction::Epsilon, 11) else {
         return;
     };
     let cfg = cpu.model().config.clone();
@@ -53,7 +53,7 @@ fn gpu_forward_matches_cpu() {
 
 #[test]
 fn gpu_forward_rejects_bad_input() {
-    let (_, Some(mut gpu)) = pair(Prediction::Epsilon, 13) else {
+    let (_, Some(mut gpu)) = pair("gpu_forward_rejects_bad_input", Prediction::Epsilon, 13) else {
         return;
     };
     let cfg = gpu.model().config.clone();
@@ -89,7 +89,8 @@ fn gpu_forward_rejects_bad_input() {
 #[test]
 fn gpu_sample_matches_cpu() {
     for (pi, prediction) in PREDICTIONS.into_iter().enumerate() {
-        let (mut cpu, Some(mut gpu)) = pair(prediction, 20 + pi as u64) else {
+        let (mut cpu, Some(mut gpu)) = pair("gpu_sample_matches_cpu", prediction, 20 + pi as u64)
+        else {
             return;
         };
         let cfg = cpu.model().config.clone();
@@ -130,7 +131,11 @@ fn gpu_sample_matches_cpu() {
 
 #[test]
 fn gpu_sample_rejects_bad_options() {
-    let (_, Some(mut gpu)) = pair(Prediction::VPrediction, 31) else {
+    let (_, Some(mut gpu)) = pair(
+        "gpu_sample_rejects_bad_options",
+        Prediction::VPrediction,
+        31,
+    ) else {
         return;
     };
     let cfg = gpu.model().config.clone();
@@ -151,7 +156,8 @@ fn gpu_sample_rejects_bad_options() {
 #[test]
 fn gpu_anomaly_matches_cpu() {
     for (pi, prediction) in PREDICTIONS.into_iter().enumerate() {
-        let (mut cpu, Some(mut gpu)) = pair(prediction, 40 + pi as u64) else {
+        let (mut cpu, Some(mut gpu)) = pair("gpu_anomaly_matches_cpu", prediction, 40 + pi as u64)
+        else {
             return;
         };
         let cfg = cpu.model().config.clone();
@@ -211,7 +217,11 @@ fn gpu_device_choice() {
 fn gpu_anomaly_sweep_in_chunks_matches_cpu() {
     // 30 windows × 3 levels × 4 steps × 3 modalities = 1080 corruptions:
     // two chunks of at most 1024, the second one partly padding.
-    let (mut cpu, Some(mut gpu)) = pair(Prediction::VPrediction, 70) else {
+    let (mut cpu, Some(mut gpu)) = pair(
+        "gpu_anomaly_sweep_in_chunks_matches_cpu",
+        Prediction::VPrediction,
+        70,
+    ) else {
         return;
     };
     let cfg = cpu.model().config.clone();

@@ -251,15 +251,13 @@ fn gpu_ddim_step_matches_reference() {
     }
 }
 
-/// The level of entry (t, m) of corruption window `w` and its source batch element.
+/// The level of entry (t, m) of corruption job `w` and its source batch
+/// element, for `shape` = (B, T, M).
 fn job_level(
     sweep: bool,
     w: usize,
-    t: usize,
-    mi: usize,
-    batch: usize,
-    steps: usize,
-    m: usize,
+    (t, mi): (usize, usize),
+    (batch, steps, m): (usize, usize, usize),
     levels: &[(u32, f32)],
 ) -> (u32, usize) {
     let tm = steps * m;
@@ -307,7 +305,7 @@ fn gpu_noise_matches_reference() {
                     let job = job0 + w;
                     // Padding windows past the last job copy the last job's clean window.
                     let (lvl, b) = if job < jobs {
-                        job_level(sweep, job, t, mi, batch, steps, m, &levels)
+                        job_level(sweep, job, (t, mi), (batch, steps, m), &levels)
                     } else {
                         (0, batch - 1)
                     };

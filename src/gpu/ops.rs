@@ -29,6 +29,15 @@ fn run(gpu: &Gpu, id: KernelId, args: &mut [Arg], groups: (u32, u32)) -> Result<
         slots.len(),
         args.len()
     );
+    for (a, s) in args.iter().zip(slots) {
+        let ok = match a {
+            Arg::Uniform(_) => *s == Slot::Uniform,
+            Arg::Step(_) => *s == Slot::Step,
+            Arg::F32(_) | Arg::U32(_) => *s == Slot::Read,
+            Arg::OutF32(_) | Arg::OutU32(_) => *s == Slot::Write,
+        };
+        ensure!(ok, "binding kinds do not match the kernel");
+    }
     let buffers: Vec<wgpu::Buffer> = args
         .iter()
         .map(|a| match a {
@@ -40,15 +49,6 @@ fn run(gpu: &Gpu, id: KernelId, args: &mut [Arg], groups: (u32, u32)) -> Result<
             Arg::OutU32(v) => gpu.upload("out", bytemuck::cast_slice(v)),
         })
         .collect();
-    for (a, s) in args.iter().zip(slots) {
-        let ok = match a {
-            Arg::Uniform(_) => *s == Slot::Uniform,
-            Arg::Step(_) => *s == Slot::Step,
-            Arg::F32(_) | Arg::U32(_) => *s == Slot::Read,
-            Arg::OutF32(_) | Arg::OutU32(_) => *s == Slot::Write,
-        };
-        ensure!(ok, "binding kinds do not match the kernel");
-    }
     let refs: Vec<&wgpu::Buffer> = buffers.iter().collect();
     let d = gpu.dispatch(id, &refs, groups);
     let mut enc = gpu.encoder();

@@ -1,0 +1,273 @@
+//! `forcing bench`: one forward and a whole policy sample (200 DDIM steps
+//! by default) at B = 1 and B = 60 for the small and base configs, on the
+//! chosen device and, when that is a GPU, on the CPU for comparison.
+//! Prints per-step time, dispatches per step and host encode time per step.
+
+use crate::backend::Engine;
+use crate::config::{Config, Modality, Role};
+use crate::cpu::CpuDenoiser;
+use crate::device::DeviceChoice;
+use crate::error::Result;
+use crate::gpu::{Gpu, GpuDenoiser};
+use crate::level::{Mode, ModeSpec};
+use crate::model::Denoiser;
+use crate::rng::Rng;
+use crate::sampler::SampleOptions;
+use crate::{bail, ensure};
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+/// The two benchmark models (E = 32, T = 10, the six modalities below).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BenchModel {
+    /// d = 128, 4 layers, 4 heads.
+    Small,
+    /// d = 256, 8 layers, 8 heads.
+    Base,
+}
+
+impl BenchModel {
+    pub fn name(self) -> &'static str {
+        match self {
+            BenchModel::Small => "small",
+            BenchModel::Base => "base",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<BenchModel> {
+        match s {
+            "small" => Ok(BenchModel::Small),
+            "base" => Ok(BenchModel::Base),
+            _ => bail!("unknown bench model '{s}' (expected small or base)"),
+        }
+    }
+
+    pub fn config(self) -> Config {
+        let (d, layers, heads) = match self {
+            BenchModel::Small => (128, 4, 4),
+            BenchModel::Base => (256, 8, 8),
+        };
+        let m = |name: &str, dim, role| Modality {
+            name: name.into(),
+            dim,
+            role,
+        };
+        Config {
+            modalities: vec![
+                m("pc_partial", 64, Role::Observation),
+                m("pc_full", 64, Role::Privileged),
+                m("wrench", 6, Role::Observation),
+                m("action", 7, Role::Action),
+                m("proprio", 7, Role::Observation),
+                m("reward", 1, Role::Reward),
+            ],
+            d_model: d,
+            n_layers: layers,
+            n_heads: heads,
+            mlp_ratio: 4.0,
+            level_embed_dim: 32,
+            max_len: BENCH_STEPS,
+            levels: 1000,
+            prediction: None,
+            extra: Default::default(),
+        }
+    }
+}
+
+/// T, the window of every benchmark (2 history + 8 future steps).
+pub const BENCH_STEPS: usize = 10;
+const HISTORY: usize = 2;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct BenchOptions {
+    pub models: Vec<BenchModel>,
+    pub batches: Vec<usize>,
+    /// DDIM steps S of the policy sample.
+    pub ddim_steps: usize,
+    /// Timed calls per measurement after one warm-up; the fastest counts.
+    pub repeats: usize,
+}
+
+impl Default for BenchOptions {
+    /// The benchmark: small and base, B = 1 and 60, 200 steps.
+    fn default() -> Self {
+        BenchOptions {
+            models: vec![BenchModel::Small, BenchModel::Base],
+            batches: vec![1, 60],
+            ddim_steps: 200,
+            repeats: 3,
+        }
+    }
+}
+
+/// One line of the table.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BenchRow {
+    pub device: String,
+    pub model: &'static str,
+    pub batch: usize,
+    /// One forward, inputs written and output read back.
+    pub forward: Duration,
+    /// The whole policy sample of `ddim_steps` steps.
+    pub sample: Duration,
+    pub per_step: Duration,
+    /// GPU only: kernel dispatches per denoising step.
+    pub dispatches_per_step: Option<usize>,
+    /// GPU only: host time recording commands, per step.
+    pub encode_per_step: Option<Duration>,
+}
+
+enum Bench {
+    Cpu(CpuDenoiser),
+    Gpu(GpuDenoiser),
+}
+
+impl Bench {
+    fn engine(&mut self) -> &mut dyn Engine {
+        match self {
+            Bench::Cpu(c) => c,
+            Bench::Gpu(g) => g,
+        }
+    }
+}
+
+fn fastest(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<Duration> {
+    f()?;
+    let mut best = Duration::MAX;
+    for _ in 0..repeats.max(1) {
+        let t0 = Instant::now();
+        f()?;
+        best = best.min(t0.elapsed());
+    }
+    Ok(best)
+}
+
+fn measure(
+    bench: &mut Bench,
+    model: BenchModel,
+    batch: usize,
+    opts: &BenchOptions,
+) -> Result<BenchRow> {
+    let cfg = bench.engine().model().config.clone();
+    let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
+    let mut rng = Rng::new(batch as u64);
+    let x: Vec<f32> = (0..batch * BENCH_STEPS * dx)
+        .map(|_| rng.normal() as f32)
+        .collect();
+    let levels: Vec<u32> = (0..batch * BENCH_STEPS * m)
+        .map(|_| rng.below(cfg.levels as u64 + 1) as u32)
+        .collect();
+    let mut out = vec![0.0; x.len()];
+    let forward = fastest(opts.repeats, || {
+        bench
+            .engine()
+            .forward(&x, &levels, batch, BENCH_STEPS, &mut out)
+    })?;
+    let blocks = ModeSpec::new(Mode::Policy, HISTORY, BENCH_STEPS - HISTORY)
+        .plan(&cfg)?
+        .repeat(batch);
+    let sopts = SampleOptions::defaults(cfg.prediction(), opts.ddim_steps);
+    let sample = fastest(opts.repeats, || {
+        bench.engine().sample(&x, &blocks, None, &sopts).map(|_| ())
+    })?;
+    let s = opts.ddim_steps as u32;
+    let (dispatches_per_step, encode_per_step) = match bench {
+        Bench::Cpu(_) => (None, None),
+        Bench::Gpu(g) => (
+            Some(g.dispatches_per_step()),
+            Some(g.last_encode_time() / s),
+        ),
+    };
+    Ok(BenchRow {
+        device: bench.engine().device_name(),
+        model: model.name(),
+        batch,
+        forward,
+        sample,
+        per_step: sample / s,
+        dispatches_per_step,
+        encode_per_step,
+    })
+}
+
+fn ms(d: Duration) -> String {
+    format!("{:.3}", d.as_secs_f64() * 1e3)
+}
+
+/// Runs the benchmark on `device` (and on the CPU too when that is a GPU),
+/// writing a table to `out` as rows finish; returns the rows.
+pub fn run(
+    device: DeviceChoice,
+    opts: &BenchOptions,
+    out: &mut dyn Write,
+) -> Result<Vec<BenchRow>> {
+    ensure!(
+        !opts.models.is_empty() && !opts.batches.is_empty(),
+        "bench: no models or batch sizes given"
+    );
+    ensure!(
+        opts.batches.iter().all(|&b| b >= 1),
+        "bench: batch sizes must be at least 1"
+    );
+    let gpu = match device {
+        DeviceChoice::Cpu => None,
+        DeviceChoice::Gpu => Some(Gpu::open(true)?),
+        DeviceChoice::Auto => Gpu::open(crate::gpu::software_allowed_by_env()).ok(),
+    };
+    let io = |e: std::io::Error| {
+        crate::error::Error::Msg(format!("bench: writing the table failed: {e}"))
+    };
+    if let Some(g) = &gpu {
+        writeln!(out, "GPU: {}", g.name()).map_err(io)?;
+    }
+    writeln!(
+        out,
+        "CPU: {}",
+        CpuDenoiser::new(Denoiser::init(BenchModel::Small.config(), 0)?).device_name()
+    )
+    .map_err(io)?;
+    writeln!(out, "policy sample: T = {BENCH_STEPS} ({HISTORY} history), S = {} DDIM steps; fastest of {} calls", opts.ddim_steps, opts.repeats.max(1))
+        .map_err(io)?;
+    writeln!(
+        out,
+        "{:<6} {:<5} {:>4} {:>12} {:>12} {:>12} {:>10} {:>14}",
+        "device", "model", "B", "forward ms", "sample ms", "ms/step", "disp/step", "encode us/step"
+    )
+    .map_err(io)?;
+    let mut rows = Vec::new();
+    for &model in &opts.models {
+        let weights = Denoiser::init(model.config(), 1)?;
+        let mut benches = Vec::new();
+        if let Some(g) = &gpu {
+            benches.push(Bench::Gpu(GpuDenoiser::new(weights.clone(), g.clone())?));
+        }
+        benches.push(Bench::Cpu(CpuDenoiser::new(weights)));
+        for bench in &mut benches {
+            for &batch in &opts.batches {
+                let row = measure(bench, model, batch, opts)?;
+                let kind = if row.dispatches_per_step.is_some() {
+                    "gpu"
+                } else {
+                    "cpu"
+                };
+                writeln!(
+                    out,
+                    "{:<6} {:<5} {:>4} {:>12} {:>12} {:>12} {:>10} {:>14}",
+                    kind,
+                    row.model,
+                    row.batch,
+                    ms(row.forward),
+                    ms(row.sample),
+                    ms(row.per_step),
+                    row.dispatches_per_step
+                        .map_or("-".into(), |d| d.to_string()),
+                    row.encode_per_step
+                        .map_or("-".into(), |d| format!("{:.1}", d.as_secs_f64() * 1e6)),
+                )
+                .map_err(io)?;
+                rows.push(row);
+            }
+        }
+    }
+    Ok(rows)
+}
