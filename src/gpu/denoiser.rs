@@ -659,6 +659,13 @@ impl GpuDenoiser {
             blocks.modalities
         );
         self.check_inputs(x, None, batch, steps)?;
+        let entries = batch * steps * m;
+        ensure!(
+            blocks.block.len() == entries && blocks.cond_level.len() == entries,
+            "blocks hold {} codes and {} levels, expected B·T·M = {entries}",
+            blocks.block.len(),
+            blocks.cond_level.len()
+        );
         ensure!(
             opts.eta >= 0.0 && opts.eta.is_finite(),
             "eta must be a finite number ≥ 0, got {}",
