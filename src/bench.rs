@@ -4,7 +4,7 @@
 //! Prints per-step time, dispatches per step and host encode time per step.
 
 use crate::backend::Engine;
-use crate::config::{Config, Modality, Role};
+use crate::config::Config;
 use crate::cpu::CpuDenoiser;
 use crate::device::DeviceChoice;
 use crate::error::Result;
@@ -17,7 +17,8 @@ use crate::{bail, ensure};
 use std::io::Write;
 use std::time::{Duration, Instant};
 
-/// The two benchmark models (E = 32, T = 10, the six modalities below).
+/// The two benchmark models (`presets`: E = 32, six modalities, mlp_ratio 4),
+/// run on windows of T = 10.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BenchModel {
     /// d = 128, 4 layers, 4 heads.
@@ -42,34 +43,11 @@ impl BenchModel {
         }
     }
 
+    /// The preset of the core engine (`presets::small` / `presets::base`).
     pub fn config(self) -> Config {
-        let (d, layers, heads) = match self {
-            BenchModel::Small => (128, 4, 4),
-            BenchModel::Base => (256, 8, 8),
-        };
-        let m = |name: &str, dim, role| Modality {
-            name: name.into(),
-            dim,
-            role,
-        };
-        Config {
-            modalities: vec![
-                m("pc_partial", 64, Role::Observation),
-                m("pc_full", 64, Role::Privileged),
-                m("wrench", 6, Role::Observation),
-                m("action", 7, Role::Action),
-                m("proprio", 7, Role::Observation),
-                m("reward", 1, Role::Reward),
-            ],
-            d_model: d,
-            n_layers: layers,
-            n_heads: heads,
-            mlp_ratio: 4.0,
-            level_embed_dim: 32,
-            max_len: BENCH_STEPS,
-            levels: 1000,
-            prediction: None,
-            extra: Default::default(),
+        match self {
+            BenchModel::Small => crate::presets::small(),
+            BenchModel::Base => crate::presets::base(),
         }
     }
 }

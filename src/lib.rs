@@ -8,6 +8,8 @@
 
 pub mod error;
 
+pub mod cli;
+
 pub mod anomaly;
 pub mod backend;
 pub mod bench;
@@ -19,9 +21,11 @@ pub mod gpu;
 pub mod level;
 pub mod model;
 pub mod prediction;
+pub mod presets;
 pub mod rng;
 pub mod sampler;
 pub mod schedule;
 pub mod tensors;
+pub mod train;
 
 pub use error::{Error, Result};

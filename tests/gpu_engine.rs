@@ -1,10 +1,12 @@
 //! The GPU engine end to end against the CPU path on tiny random models:
 //! one forward (eval), whole DDIM sampling calls and anomaly sweeps, for
-//! every prediction type, plus the device choice and input errors.
+//! every prediction type, plus the device choice and input errors. Seeds are
+//! fixed here: an `epsilon` sample divides by sqrt(ᾱ(K)) ≈ 5e-5 at its
+//! first step, so an unclipped x̂0 can amplify last-bit differences, and a
+//! fixed seed keeps that from making the test flaky.
 
-mod common;
+mod gpu_common;
 
-use common::*;
 use forcing::anomaly::{AnomalyOptions, Scoring};
 use forcing::backend::{Engine, Forward};
 use forcing::config::Prediction;
@@ -15,6 +17,7 @@ use forcing::level::{Mode, ModeSpec};
 use forcing::model::Denoiser;
 use forcing::rng::Rng;
 use forcing::sampler::SampleOptions;
+use gpu_common::*;
 
 const TOL: f32 = 1e-4;
 const PREDICTIONS: [Prediction; 3] = [

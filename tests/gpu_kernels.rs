@@ -1,11 +1,11 @@
-//! Every kernel against its CPU reference: fresh random inputs, outputs
+//! Every kernel against its CPU reference: fresh random inputs each run
+//! (seed printed; `FORCING_TEST_SEED` replays), outputs
 //! poisoned with NaN before the run (an unwritten value fails), relative
 //! error below 1e-4. Shapes are tiny and ragged (not multiples of the tile
 //! sizes) so the bounds checks are exercised.
 
-mod common;
+mod gpu_common;
 
-use common::*;
 use forcing::config::Prediction;
 use forcing::cpu::ops;
 use forcing::cpu::pointnet::PointNetEncoder;
@@ -14,6 +14,7 @@ use forcing::model::{Linear, Norm};
 use forcing::prediction::{eps_hat, x0_hat, LevelCoeffs};
 use forcing::rng::Rng;
 use forcing::schedule::Schedule;
+use gpu_common::*;
 
 const TOL: f32 = 1e-4;
 
@@ -22,7 +23,7 @@ fn gpu_matmul_epilogues_match_cpu() {
     let Some(g) = gpu("gpu_matmul_epilogues_match_cpu") else {
         return;
     };
-    let mut rng = Rng::new(1);
+    let mut rng = Rng::new(fresh_seed("gpu_matmul_epilogues_match_cpu"));
     // rows, inp, out: ragged against the 32×64×16 tiles.
     for &(rows, inp, out) in &[(5, 7, 3), (37, 19, 70), (10, 48, 65)] {
         let lin = Linear {
@@ -49,7 +50,10 @@ fn gpu_matmul_epilogues_match_cpu() {
             } else {
                 vec![0.0; rows * out]
             };
-            ops::linear(&params, lin, &x, &mut want, rows, residual);
+            let wt = ops::transposed_weights(&params, &[lin])
+                .remove(&lin.w)
+                .unwrap();
+            ops::linear(&params, &wt, lin, &x, &mut want, rows, residual, None);
             if flags & ep::GELU != 0 {
                 ops::gelu(&mut want);
             }
@@ -94,7 +98,7 @@ fn gpu_layernorm_matches_cpu() {
     let Some(g) = gpu("gpu_layernorm_matches_cpu") else {
         return;
     };
-    let mut rng = Rng::new(2);
+    let mut rng = Rng::new(fresh_seed("gpu_layernorm_matches_cpu"));
     for &(rows, dim) in &[(3, 16), (7, 100), (2, 257)] {
         let norm = Norm { w: 0, b: dim, dim };
         let params = randn(&mut rng, 2 * dim, 1.0);
@@ -116,7 +120,7 @@ fn gpu_attention_matches_cpu() {
     let Some(g) = gpu("gpu_attention_matches_cpu") else {
         return;
     };
-    let mut rng = Rng::new(3);
+    let mut rng = Rng::new(fresh_seed("gpu_attention_matches_cpu"));
     for &(batch, steps, d, heads) in &[(1, 1, 8, 2), (3, 10, 16, 2), (2, 13, 24, 3), (1, 48, 8, 1)]
     {
         let qkv = randn(&mut rng, batch * steps * 3 * d, 1.5);
@@ -158,7 +162,7 @@ fn gpu_assemble_matches_reference() {
     );
     let k = cfg.levels as u32;
     let table = ops::level_embedding_table(cfg.levels, e);
-    let mut rng = Rng::new(4);
+    let mut rng = Rng::new(fresh_seed("gpu_assemble_matches_reference"));
     let rows = 7;
     let x = randn(&mut rng, rows * dx, 1.0);
     let codes: Vec<u32> = (0..rows * m).map(|_| rng.below(3) as u32).collect();
@@ -194,7 +198,7 @@ fn gpu_ddim_step_matches_reference() {
         return;
     };
     let s = Schedule::cosine(1000);
-    let mut rng = Rng::new(5);
+    let mut rng = Rng::new(fresh_seed("gpu_ddim_step_matches_reference"));
     for prediction in [
         Prediction::Epsilon,
         Prediction::VPrediction,
@@ -279,7 +283,7 @@ fn gpu_noise_matches_reference() {
     let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
     let (batch, steps) = (2, 3);
     let levels = [(2u32, 0.0f32), (500, 0.0), (1000, 0.0)];
-    let mut rng = Rng::new(6);
+    let mut rng = Rng::new(fresh_seed("gpu_noise_matches_reference"));
     let x0 = randn(&mut rng, batch * steps * dx, 1.0);
     let eps = randn(&mut rng, batch * steps * dx, 1.0);
     for sweep in [true, false] {
@@ -347,7 +351,7 @@ fn gpu_kl_and_accumulate_match_reference() {
     let Some(g) = gpu("gpu_kl_and_accumulate_match_reference") else {
         return;
     };
-    let mut rng = Rng::new(7);
+    let mut rng = Rng::new(fresh_seed("gpu_kl_and_accumulate_match_reference"));
     for prediction in [
         Prediction::Epsilon,
         Prediction::VPrediction,
@@ -428,12 +432,12 @@ fn gpu_pointnet_matches_cpu() {
     let Some(g) = gpu("gpu_pointnet_matches_cpu") else {
         return;
     };
-    let mut rng = Rng::new(8);
+    let mut rng = Rng::new(fresh_seed("gpu_pointnet_matches_cpu"));
     for (mlp, head) in [
         (vec![16usize], vec![8usize]),
         (vec![12, 20, 33], vec![17, 9]),
     ] {
-        let enc = PointNetEncoder::init(&mlp, &head, 9).unwrap();
+        let enc = PointNetEncoder::init(&mlp, &head, rng.next_u64()).unwrap();
         let (clouds, points) = (3, 50);
         let pts = randn(&mut rng, clouds * points * 3, 1.0);
         let want = enc.encode(&pts, clouds, points).unwrap();

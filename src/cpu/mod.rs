@@ -2,9 +2,11 @@
 //! machines without a GPU. Matmuls go through faer; element-wise kernels are
 //! multiversioned for AVX-512 / AVX2.
 
+pub mod gemm;
 pub mod ops;
 pub mod pointnet;
 pub mod simd;
+pub mod team;
 
 use crate::backend::{Engine, Forward};
 use crate::ensure;
@@ -49,15 +51,23 @@ pub struct CpuDenoiser {
     model: Denoiser,
     /// `[K+1, E]` level embeddings, so token assembly is a copy.
     embedding: Vec<f32>,
+    /// Linear weights transposed to `[inp, out]`, by weight offset.
+    wt: std::collections::HashMap<usize, Vec<f32>>,
+    /// Two threads for the short products of small batches.
+    team: Option<team::Team>,
     ws: Option<Workspace>,
 }
 
 impl CpuDenoiser {
     pub fn new(model: Denoiser) -> CpuDenoiser {
-        let embedding = ops::level_embedding_table(model.config.levels, model.config.level_embed_dim);
+        let embedding =
+            ops::level_embedding_table(model.config.levels, model.config.level_embed_dim);
+        let wt = ops::transposed_weights(&model.params, &model.layout.linears());
         CpuDenoiser {
             model,
             embedding,
+            wt,
+            team: team::Team::new(),
             ws: None,
         }
     }
@@ -72,7 +82,11 @@ impl CpuDenoiser {
         let (dx, m_count, e) = (c.feature_dim(), c.n_modalities(), c.level_embed_dim);
         let spans = c.spans();
         let din = c.token_dim();
-        for ((xr, lr), ur) in x.chunks_exact(dx).zip(levels.chunks_exact(m_count)).zip(u.chunks_exact_mut(din)) {
+        for ((xr, lr), ur) in x
+            .chunks_exact(dx)
+            .zip(levels.chunks_exact(m_count))
+            .zip(u.chunks_exact_mut(din))
+        {
             let mut at = 0;
             for (span, &lvl) in spans.iter().zip(lr) {
                 let n = span.len();
@@ -91,13 +105,39 @@ impl Forward for CpuDenoiser {
         &self.model
     }
 
-    fn forward(&mut self, x: &[f32], levels: &[u32], batch: usize, steps: usize, out: &mut [f32]) -> Result<()> {
+    fn forward(
+        &mut self,
+        x: &[f32],
+        levels: &[u32],
+        batch: usize,
+        steps: usize,
+        out: &mut [f32],
+    ) -> Result<()> {
         let c = &self.model.config;
         let (dx, m_count) = (c.feature_dim(), c.n_modalities());
-        ensure!(steps >= 1 && steps <= c.max_len, "window of {steps} steps: the model takes 1 to {}", c.max_len);
-        ensure!(x.len() == batch * steps * dx, "x has {} values, expected B·T·D = {}", x.len(), batch * steps * dx);
-        ensure!(levels.len() == batch * steps * m_count, "levels has {} values, expected B·T·M = {}", levels.len(), batch * steps * m_count);
-        ensure!(out.len() == batch * steps * dx, "output has {} values, expected {}", out.len(), batch * steps * dx);
+        ensure!(
+            steps >= 1 && steps <= c.max_len,
+            "window of {steps} steps: the model takes 1 to {}",
+            c.max_len
+        );
+        ensure!(
+            x.len() == batch * steps * dx,
+            "x has {} values, expected B·T·D = {}",
+            x.len(),
+            batch * steps * dx
+        );
+        ensure!(
+            levels.len() == batch * steps * m_count,
+            "levels has {} values, expected B·T·M = {}",
+            levels.len(),
+            batch * steps * m_count
+        );
+        ensure!(
+            out.len() == batch * steps * dx,
+            "output has {} values, expected {}",
+            out.len(),
+            batch * steps * dx
+        );
         if let Some(&bad) = levels.iter().find(|&&l| l as usize > c.levels) {
             crate::bail!("level {bad} is outside 0..={}", c.levels);
         }
@@ -120,12 +160,24 @@ impl CpuDenoiser {
         let (rows, d, steps) = (ws.batch * ws.steps, c.d_model, ws.steps);
         let hidden = c.mlp_hidden();
         let mlp = &mut ws.mlp[..rows * hidden.max(d)];
+        let linear = |lin: crate::model::Linear, x: &[f32], y: &mut [f32], residual: bool| {
+            ops::linear(
+                p,
+                &self.wt[&lin.w],
+                lin,
+                x,
+                y,
+                rows,
+                residual,
+                self.team.as_ref(),
+            )
+        };
 
         // Embed: h_t = fc2(gelu(fc1(u_t))) + pos[t].
         let e1 = &mut mlp[..rows * d];
-        ops::linear(p, l.embed_fc1, &ws.u, e1, rows, false);
+        linear(l.embed_fc1, &ws.u, e1, false);
         ops::gelu(e1);
-        ops::linear(p, l.embed_fc2, e1, &mut ws.h, rows, false);
+        linear(l.embed_fc2, e1, &mut ws.h, false);
         let pos = &p[l.pos..l.pos + steps * d];
         for seq in ws.h.chunks_exact_mut(steps * d) {
             simd::add_assign(seq, pos);
@@ -134,20 +186,28 @@ impl CpuDenoiser {
         for blk in &l.blocks {
             // h = h + proj(attn(norm1(h)))
             ops::layer_norm(p, blk.norm1, &ws.h, &mut ws.hn);
-            ops::linear(p, blk.qkv, &ws.hn, &mut ws.qkv, rows, false);
-            ops::attention(&ws.qkv, &mut ws.att, ws.batch, steps, d, c.n_heads, &mut ws.scores);
-            ops::linear(p, blk.proj, &ws.att, &mut ws.h, rows, true);
+            linear(blk.qkv, &ws.hn, &mut ws.qkv, false);
+            ops::attention(
+                &ws.qkv,
+                &mut ws.att,
+                ws.batch,
+                steps,
+                d,
+                c.n_heads,
+                &mut ws.scores,
+            );
+            linear(blk.proj, &ws.att, &mut ws.h, true);
             // h = h + fc2(gelu(fc1(norm2(h))))
             ops::layer_norm(p, blk.norm2, &ws.h, &mut ws.hn);
             let m1 = &mut mlp[..rows * hidden];
-            ops::linear(p, blk.fc1, &ws.hn, m1, rows, false);
+            linear(blk.fc1, &ws.hn, m1, false);
             ops::gelu(m1);
-            ops::linear(p, blk.fc2, m1, &mut ws.h, rows, true);
+            linear(blk.fc2, m1, &mut ws.h, true);
         }
 
         // Head: o_t = out(norm(h_t)).
         ops::layer_norm(p, l.head_norm, &ws.h, &mut ws.hn);
-        ops::linear(p, l.head_out, &ws.hn, out, rows, false);
+        linear(l.head_out, &ws.hn, out, false);
     }
 }
 
@@ -157,6 +217,10 @@ impl Engine for CpuDenoiser {
     }
 
     fn device_name(&self) -> String {
-        format!("cpu (faer, {:?}, {} threads)", simd::isa(), rayon::current_num_threads())
+        format!(
+            "cpu (faer, {:?}, {} threads)",
+            simd::isa(),
+            rayon::current_num_threads()
+        )
     }
 }

@@ -500,11 +500,7 @@ impl GpuDenoiser {
         let c = self.model.config.clone();
         let (dx, m, k) = (c.feature_dim(), c.n_modalities(), c.levels);
         self.check_inputs(x, None, batch, steps)?;
-        ensure!(!opts.levels.is_empty(), "no anomaly levels given");
-        for &i in &opts.levels {
-            ensure!((2..=k).contains(&i), "anomaly level {i} is outside 2..={k}");
-        }
-        ensure!(opts.samples >= 1, "samples must be at least 1");
+        opts.validate(k)?;
         if let Some(n) = noise {
             ensure!(
                 n.len() == x.len(),

@@ -105,6 +105,7 @@ pub fn software_allowed_by_env() -> bool {
 impl Gpu {
     /// Opens the best adapter; software adapters only with `allow_software`.
     pub fn open(allow_software: bool) -> Result<Arc<Gpu>> {
+        quiet_device_select();
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle());
         let mut adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
         let seen: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
@@ -293,6 +294,22 @@ impl Gpu {
         self.device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
     }
+}
+
+/// Mesa's implicit `VK_LAYER_MESA_device_select` layer (installed with
+/// mesa-vulkan-drivers) connects to Wayland/X11 to find a default device and
+/// prints "error: XDG_RUNTIME_DIR is invalid" on stderr on headless machines,
+/// breaking the CLI's one-line errors. We rank adapters ourselves, so the
+/// layer is switched off (its documented `NODEVICE_SELECT=1`) unless the
+/// user set the variable. Done once, before the first Vulkan instance
+/// exists, so no Vulkan thread reads the environment meanwhile.
+fn quiet_device_select() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("NODEVICE_SELECT").is_none() {
+            std::env::set_var("NODEVICE_SELECT", "1");
+        }
+    });
 }
 
 fn ensure_limits(l: &wgpu::Limits, info: &wgpu::AdapterInfo) -> Result<()> {

@@ -1,77 +1,116 @@
-//! Shared by the GPU tests: one device per test binary, and the skip rule.
-//! With no adapter at all a test prints a notice and returns; with
-//! `FORCING_REQUIRE_GPU=1` (CI, after installing mesa-vulkan-drivers) it fails.
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
 
-#![allow(dead_code)] // each test binary uses part of this module
+pub mod reference;
 
-use forcing::config::{Config, Modality, Role};
-use forcing::gpu::Gpu;
-use forcing::rng::Rng;
-use std::sync::{Arc, OnceLock};
+use forcing::tensors::TensorFile;
+use std::path::PathBuf;
 
-pub fn gpu(test: &str) -> Option<Arc<Gpu>> {
-    static GPU: OnceLock<Result<Arc<Gpu>, String>> = OnceLock::new();
-    match GPU.get_or_init(|| Gpu::open(true).map_err(|e| e.to_string())) {
-        Ok(g) => Some(g.clone()),
-        Err(e) => {
-            if std::env::var("FORCING_REQUIRE_GPU").is_ok_and(|v| v == "1") {
-                panic!("{test}: FORCING_REQUIRE_GPU=1 but no GPU: {e}");
-            }
-            eprintln!("SKIPPED {test}: no GPU adapter ({e}); set FORCING_REQUIRE_GPU=1 to make this a failure");
-            None
-        }
-    }
+/// `../shared/golden/NAME` from the crate root.
+pub fn golden(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/golden")
+        .join(name)
 }
 
-pub fn randn(rng: &mut Rng, n: usize, scale: f32) -> Vec<f32> {
-    (0..n).map(|_| rng.normal() as f32 * scale).collect()
+pub fn read(name: &str) -> TensorFile {
+    TensorFile::read(&golden(name)).unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// max |a − b| / max(1, max |b|): relative to the reference's magnitude.
-pub fn rel_err(got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len());
-    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
-    let mut worst = 0f32;
-    for (g, w) in got.iter().zip(want) {
-        let e = (g - w).abs();
-        // NaN (an unwritten, poisoned value) must fail.
-        if e.is_nan() {
-            return f32::INFINITY;
-        }
-        worst = worst.max(e);
-    }
-    worst / scale
+pub fn f32s(file: &mut TensorFile, name: &str) -> (Vec<usize>, Vec<f32>) {
+    file.take_f32(name, &[None, None, None]).unwrap()
 }
 
-pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
-    let e = rel_err(got, want);
-    assert!(e < tol, "{what}: relative error {e:e} ≥ {tol:e}");
+pub fn i32s(file: &mut TensorFile, name: &str) -> (Vec<usize>, Vec<i32>) {
+    file.take_i32(name, &[None, None, None]).unwrap()
 }
 
-/// A tiny model: three modalities of 3, 2 and 4 features (one per role
-/// the modes use), d = 16, 2 blocks, 2 heads, E = 8, K = 1000.
-pub fn tiny_config(prediction: Option<forcing::config::Prediction>) -> Config {
-    let m = |name: &str, dim, role| Modality {
-        name: name.into(),
-        dim,
-        role,
+/// ‖a − b‖ / ‖b‖ in f64.
+pub fn rel_err(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum();
+    let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+    (num / den.max(1e-300)).sqrt()
+}
+
+pub fn rel_err64(a: &[f32], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (*x as f64 - y).powi(2)).sum();
+    let den: f64 = b.iter().map(|y| y.powi(2)).sum();
+    (num / den.max(1e-300)).sqrt()
+}
+
+/// A fresh seed per run, printed so a failure can be replayed with
+/// `FORCING_TEST_SEED`.
+pub fn fresh_seed(tag: &str) -> u64 {
+    let seed = match std::env::var("FORCING_TEST_SEED") {
+        Ok(s) => s.parse().expect("FORCING_TEST_SEED is a u64"),
+        Err(_) => std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_nanos() as u64,
     };
+    eprintln!("{tag}: seed {seed} (replay with FORCING_TEST_SEED={seed})");
+    seed
+}
+
+use forcing::config::{Config, Modality, Prediction, Role};
+use forcing::rng::Rng;
+
+/// A random small config: 1–4 modalities of random roles and sizes, d_head
+/// 2–8, 1–3 layers, mlp_ratio 1–4, E 2–16, K 10–1000.
+pub fn random_config(rng: &mut Rng, prediction: Prediction) -> Config {
+    let roles = [
+        Role::Observation,
+        Role::Privileged,
+        Role::Action,
+        Role::Reward,
+    ];
+    let n_mod = 1 + rng.below(4) as usize;
+    let modalities = (0..n_mod)
+        .map(|i| Modality {
+            name: format!("m{i}"),
+            dim: 1 + rng.below(7) as usize,
+            role: roles[rng.below(4) as usize],
+        })
+        .collect();
+    let n_heads = 1 + rng.below(3) as usize;
+    let d_head = 2 + rng.below(7) as usize;
     Config {
-        modalities: vec![
-            m("obs", 3, Role::Observation),
-            m("priv", 2, Role::Privileged),
-            m("act", 4, Role::Action),
-        ],
-        d_model: 16,
-        n_layers: 2,
-        n_heads: 2,
-        mlp_ratio: 2.0,
-        level_embed_dim: 8,
-        max_len: 8,
-        levels: 1000,
-        prediction,
+        modalities,
+        d_model: n_heads * d_head,
+        n_layers: 1 + rng.below(3) as usize,
+        n_heads,
+        mlp_ratio: (1 + rng.below(4)) as f64,
+        level_embed_dim: 2 * (1 + rng.below(8) as usize),
+        max_len: 2 + rng.below(10) as usize,
+        levels: [10, 100, 1000][rng.below(3) as usize],
+        prediction: Some(prediction),
         extra: Default::default(),
     }
 }
 
-pub const POISON: f32 = f32::NAN;
+/// A model with random weights whose outputs are O(1): the documented init
+/// plus random LayerNorm affines and position embeddings of size ~0.5.
+pub fn random_model(cfg: Config, seed: u64) -> forcing::model::Denoiser {
+    let mut m = forcing::model::Denoiser::init(cfg, seed).unwrap();
+    let mut rng = Rng::new(seed ^ 0xabcdef);
+    for n in m.layout.norms() {
+        for v in &mut m.params[n.w..n.w + 2 * n.dim] {
+            *v += 0.3 * rng.normal() as f32;
+        }
+    }
+    let pos = m.layout.pos;
+    for v in &mut m.params[pos..pos + m.config.max_len * m.config.d_model] {
+        *v = 0.5 * rng.normal() as f32;
+    }
+    m
+}
+
+pub fn to_f64(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
