@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 
 echo "== $(date -u +%Y-%m-%d) $(command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,driver_version --format=csv,noheader || true)"
 cargo build --release --all-targets
-FORCING_REQUIRE_GPU=1 cargo test --release --test gpu_shaders --test gpu_kernels --test gpu_engine
+FORCING_REQUIRE_GPU=1 cargo test --release --test gpu_shaders --test gpu_kernels --test gpu_engine --test gpu_golden
 
 # `auto` takes hardware adapters only: a machine with just lavapipe would
 # spend hours on the base config at ~1 GFLOP/s, so stop here instead.
