@@ -242,3 +242,26 @@ fn gpu_anomaly_sweep_in_chunks_matches_cpu() {
     assert_close("chunked sweep", &got.score, &want.score, TOL);
     assert_eq!(got.argmax, want.argmax);
 }
+
+#[test]
+fn gpu_forward_matches_cpu_on_the_small_preset() {
+    // Realistic widths: D = 149, D_in = 341, d = 128, 4 heads of 32, MLP 512.
+    let Some(g) = gpu("gpu_forward_matches_cpu_on_the_small_preset") else {
+        return;
+    };
+    let model = Denoiser::init(forcing::presets::small(), 80).unwrap();
+    let cfg = model.config.clone();
+    let mut gpu = GpuDenoiser::new(model.clone(), g).unwrap();
+    let mut cpu = CpuDenoiser::new(model);
+    let (batch, steps) = (2, 10);
+    let mut rng = Rng::new(81);
+    let x = randn(&mut rng, batch * steps * cfg.feature_dim(), 1.0);
+    let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities())
+        .map(|_| rng.below(cfg.levels as u64 + 1) as u32)
+        .collect();
+    let mut want = vec![0.0; x.len()];
+    cpu.forward(&x, &levels, batch, steps, &mut want).unwrap();
+    let mut got = vec![f32::NAN; x.len()];
+    gpu.forward(&x, &levels, batch, steps, &mut got).unwrap();
+    assert_close("small preset forward", &got, &want, TOL);
+}

@@ -428,15 +428,28 @@ impl GpuDenoiser {
         });
     }
 
-    fn ensure_anomaly_res(&mut self, pi: usize, batch: usize, n_levels: usize, scoring: Scoring) {
+    fn ensure_anomaly_res(
+        &mut self,
+        pi: usize,
+        batch: usize,
+        n_levels: usize,
+        scoring: Scoring,
+    ) -> Result<()> {
         let g = self.gpu.clone();
         let c = &self.model.config;
         let plan = &mut self.plans[pi];
         let key = (batch, n_levels, scoring);
         if plan.anomaly.as_ref().is_some_and(|a| a.key == key) {
-            return;
+            return Ok(());
         }
         let (steps, dx, m) = (plan.steps, c.feature_dim(), c.n_modalities());
+        let clean = (batch * steps * dx * 4) as u64;
+        g.check_size(&format!("anomaly scores of {batch} windows"), clean)?;
+        let terms = (n_levels * batch * steps * m * 4) as u64;
+        g.check_size(
+            &format!("{n_levels} anomaly levels of {batch} windows"),
+            terms,
+        )?;
         let params = g.uniform("anomaly", &[0; 12]);
         let levels = g.scratch("anomaly levels", 2 * n_levels);
         let x0 = g.scratch("x0", batch * steps * dx);
@@ -487,6 +500,7 @@ impl GpuDenoiser {
             kl,
             accumulate,
         });
+        Ok(())
     }
 
     fn anomaly_gpu(
@@ -522,7 +536,7 @@ impl GpuDenoiser {
             Scoring::Global => (batch * n_levels, batch * n_levels),
         };
         let pi = self.plan(windows, steps)?;
-        self.ensure_anomaly_res(pi, batch, n_levels, opts.scoring);
+        self.ensure_anomaly_res(pi, batch, n_levels, opts.scoring)?;
         let g = self.gpu.clone();
         let plan = &self.plans[pi];
         let res = plan
