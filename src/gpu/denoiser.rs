@@ -223,7 +223,9 @@ impl GpuDenoiser {
             .iter()
             .position(|p| p.batch == batch && p.steps == steps)
         {
-            return Ok(i);
+            // Most recently used first, so the pool drops the oldest shape.
+            self.plans[..=i].rotate_right(1);
+            return Ok(0);
         }
         let plan = self.build_plan(batch, steps)?;
         if self.plans.len() == POOL {
