@@ -14,7 +14,8 @@ FORCING_REQUIRE_GPU=1 cargo test --release --test gpu_shaders --test gpu_kernels
 
 # `auto` takes hardware adapters only: a machine with just lavapipe would
 # spend hours on the base config at ~1 GFLOP/s, so stop here instead.
-if ! cargo bench --bench gpu -- --device auto --models small --batches 1 --steps 1 --repeats 1 | grep -q '^GPU:'; then
+probe=$(cargo bench --bench gpu -- --device auto --models small --batches 1 --steps 1 --repeats 1)
+if ! grep -q '^GPU:' <<<"$probe"; then
     echo "gpu-check: no hardware GPU adapter; the GPU tests passed, the benchmark needs a real GPU" >&2
     exit 1
 fi
