@@ -12,11 +12,13 @@ pub mod cli;
 
 pub mod anomaly;
 pub mod backend;
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod cpu;
 pub mod data;
 pub mod device;
+pub mod gpu;
 pub mod level;
 pub mod model;
 pub mod plot;

@@ -4,6 +4,7 @@
 
 pub mod gemm;
 pub mod ops;
+pub mod pointnet;
 pub mod simd;
 pub mod team;
 
