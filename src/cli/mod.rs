@@ -3,6 +3,7 @@
 //! succeeded (outputs go through a temporary file and a rename).
 
 mod anomaly;
+mod bench;
 mod data;
 mod demo;
 mod eval;
@@ -67,6 +68,8 @@ enum Command {
     /// The point cloud tokenizer: train, encode, decode.
     #[command(subcommand)]
     Tokenizer(tokenizer::Command),
+    /// Time a forward and a 200-step policy sample, GPU against CPU.
+    Bench(bench::Args),
     /// Initialise a small model and show a policy sample and an anomaly sweep.
     Demo(demo::Args),
 }
@@ -122,6 +125,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => train::run(a),
         Command::Data(c) => data::run(c),
         Command::Tokenizer(c) => tokenizer::run(c),
+        Command::Bench(a) => bench::run(a),
         Command::Demo(a) => demo::run(a, verbose),
     }
 }

@@ -121,6 +121,7 @@ fn helper(s: &Shared) {
     let mut seen = 0u64;
     loop {
         let start = Instant::now();
+        let mut spins = 0u32;
         let gen = loop {
             let gen = s.range.load(Ordering::Acquire) >> 32;
             if gen != seen {
@@ -129,7 +130,9 @@ fn helper(s: &Shared) {
             if s.stop.load(Ordering::Relaxed) {
                 return;
             }
-            if start.elapsed() < SPIN {
+            spins = spins.wrapping_add(1);
+            // Reading the clock costs more than a spin: look every 256.
+            if spins % 256 != 0 || start.elapsed() < SPIN {
                 std::hint::spin_loop();
             } else {
                 std::thread::park_timeout(Duration::from_millis(10));
