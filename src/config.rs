@@ -105,7 +105,7 @@ impl Config {
         ensure!(self.n_layers > 0, "bad config: n_layers must be positive");
         ensure!(self.n_heads > 0, "bad config: n_heads must be positive");
         ensure!(
-            self.d_model % self.n_heads == 0,
+            self.d_model.is_multiple_of(self.n_heads),
             "bad config: d_model {} is not divisible by n_heads {}",
             self.d_model,
             self.n_heads
@@ -118,7 +118,7 @@ impl Config {
             self.d_model
         );
         ensure!(
-            self.level_embed_dim > 0 && self.level_embed_dim % 2 == 0,
+            self.level_embed_dim > 0 && self.level_embed_dim.is_multiple_of(2),
             "bad config: level_embed_dim must be even and positive, got {}",
             self.level_embed_dim
         );

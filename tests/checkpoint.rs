@@ -72,7 +72,7 @@ fn half_precision_tensors_are_accepted() {
         ("bf16", safetensors::Dtype::BF16),
     ] {
         let t = tensors_of(&m, "");
-        let views: Vec<(String, safetensors::tensor::TensorView<'_>)>;
+
         let mut bufs: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
         for (name, shape, data) in &t {
             let Out::F32(v) = data else { unreachable!() };
@@ -85,7 +85,7 @@ fn half_precision_tensors_are_accepted() {
                 .collect();
             bufs.push((name.clone(), shape.clone(), bytes));
         }
-        views = bufs
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bufs
             .iter()
             .map(|(n, s, b)| {
                 (

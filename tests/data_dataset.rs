@@ -146,7 +146,7 @@ fn jittered_and_missing_messages_match_brute_force() {
     let mut sent: Vec<(usize, u64, f64)> = vec![];
     for i in 0..300u64 {
         for (m, period) in [(0usize, 10 * MS), (1, 33 * MS)] {
-            if rng.next() % 7 == 0 {
+            if rng.next().is_multiple_of(7) {
                 continue; // dropped
             }
             if i * period > 3 * S {

@@ -25,8 +25,15 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let device = DeviceChoice::parse(&a.device)?;
-    let models = a.models.iter().map(|m| BenchModel::parse(m)).collect::<Result<Vec<_>>>()?;
-    crate::ensure!(a.batches.iter().all(|&b| b >= 1), "--batches must all be at least 1");
+    let models = a
+        .models
+        .iter()
+        .map(|m| BenchModel::parse(m))
+        .collect::<Result<Vec<_>>>()?;
+    crate::ensure!(
+        a.batches.iter().all(|&b| b >= 1),
+        "--batches must all be at least 1"
+    );
     let opts = BenchOptions {
         models,
         batches: a.batches,

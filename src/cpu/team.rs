@@ -132,7 +132,7 @@ fn helper(s: &Shared) {
             }
             spins = spins.wrapping_add(1);
             // Reading the clock costs more than a spin: look every 256.
-            if spins % 256 != 0 || start.elapsed() < SPIN {
+            if !spins.is_multiple_of(256) || start.elapsed() < SPIN {
                 std::hint::spin_loop();
             } else {
                 std::thread::park_timeout(Duration::from_millis(10));

@@ -185,7 +185,7 @@ impl McapOut {
     /// One raw point cloud (`xyz` = x y z per point) on `topic`.
     pub fn point_cloud(&mut self, topic: &str, stamp: u64, xyz: &[f32]) -> Result<()> {
         ensure!(
-            xyz.len() % 3 == 0,
+            xyz.len().is_multiple_of(3),
             "point cloud of {} values is not x y z triples",
             xyz.len()
         );
@@ -205,7 +205,7 @@ impl McapOut {
 /// returns the batch.
 fn shape(stamps: &[u64], steps: usize, values: &[f32], d: usize, what: &str) -> Result<usize> {
     ensure!(steps > 0, "{what}: steps must be positive");
-    if stamps.len() % steps != 0 || values.len() != stamps.len() * d {
+    if !stamps.len().is_multiple_of(steps) || values.len() != stamps.len() * d {
         bail!(
             "{what}: {} values and {} stamps do not make [batch, {steps}, {d}]",
             values.len(),

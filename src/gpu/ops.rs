@@ -114,7 +114,7 @@ pub fn linear(
 /// `layernorm.wgsl` over rows of width `norm.dim`.
 pub fn layer_norm(gpu: &Gpu, params: &[f32], norm: Norm, x: &[f32], y: &mut [f32]) -> Result<()> {
     ensure!(
-        x.len() % norm.dim == 0 && y.len() == x.len(),
+        x.len().is_multiple_of(norm.dim) && y.len() == x.len(),
         "layer_norm: x or y has the wrong size"
     );
     let rows = x.len() / norm.dim;
@@ -148,7 +148,9 @@ pub fn attention(
         super::MAX_STEPS
     );
     ensure!(
-        d % heads == 0 && qkv.len() == batch * steps * 3 * d && out.len() == batch * steps * d,
+        d.is_multiple_of(heads)
+            && qkv.len() == batch * steps * 3 * d
+            && out.len() == batch * steps * d,
         "attention: bad shapes"
     );
     let dh = d / heads;
@@ -246,7 +248,7 @@ pub fn ddim(
     let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
     let n = cur.len();
     ensure!(
-        n % dx == 0 && codes.len() == n / dx * m && o.len() == n,
+        n.is_multiple_of(dx) && codes.len() == n / dx * m && o.len() == n,
         "ddim: bad shapes"
     );
     ensure!(
