@@ -26,6 +26,7 @@ pub mod prediction;
 pub mod prepare;
 pub mod presets;
 pub mod rng;
+pub mod runtime;
 pub mod sampler;
 pub mod schedule;
 pub mod tensors;

@@ -1,0 +1,310 @@
+//! The streaming policy runtime: load a checkpoint (and tokenizer) once, feed
+//! observations one control step at a time, and get actions back. A rolling
+//! history (its length chosen at run time) conditions a policy-mode sample of
+//! an action chunk; a configurable number of its actions is executed before
+//! replanning (receding horizon). A missing sensor becomes a discard block;
+//! each point cloud is encoded once and its latent kept in the history.
+//!
+//! Window convention (the dataset's): row t holds the observations of step t
+//! and the action taken after them. With h history rows the last one is the
+//! current step, so its action is not known yet: it is a target, as are the
+//! f future actions. The plan yields f + 1 actions, the first for now.
+
+use crate::backend::Engine;
+use crate::config::Role;
+use crate::device::{self, DeviceChoice};
+use crate::error::Result;
+use crate::level::{Block, Blocks, Mode, ModeSpec};
+use crate::model::Denoiser;
+use crate::sampler::SampleOptions;
+use crate::tokenizer::Tokenizer;
+use crate::{bail, ensure};
+use std::collections::VecDeque;
+use std::time::Instant;
+
+/// What one sensor gave at a control step.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Reading {
+    /// Feature values in raw units (`d_m` of them).
+    Features(Vec<f32>),
+    /// Raw xyz points `[N, 3]`, encoded by the tokenizer into the modality's latent.
+    Points(Vec<f32>),
+    /// Nothing this step (sensor down or dropped): the entry is discarded.
+    Missing,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct RuntimeOptions {
+    /// History rows h (current step included); fewer are used until the episode has them.
+    pub history: usize,
+    /// Future action rows f beyond the current step.
+    pub future: usize,
+    /// Actions executed from each plan before replanning (1..=f+1).
+    pub execute: usize,
+    /// DDIM steps per plan.
+    pub steps: usize,
+    /// Seed of the first plan; plan i uses seed + i.
+    pub seed: u64,
+}
+
+impl Default for RuntimeOptions {
+    fn default() -> Self {
+        RuntimeOptions {
+            history: 2,
+            future: 7,
+            execute: 4,
+            steps: 20,
+            seed: 0,
+        }
+    }
+}
+
+/// Plan latency percentiles in milliseconds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Latency {
+    pub plans: usize,
+    pub p50: f64,
+    pub p99: f64,
+}
+
+/// One step of history: normalised features and which modalities were present.
+struct Row {
+    x: Vec<f32>,
+    present: Vec<bool>,
+    /// The action executed at this step (normalised), once known.
+    action: Option<Vec<f32>>,
+}
+
+pub struct PolicyRuntime {
+    engine: Box<dyn Engine>,
+    model: Denoiser,
+    tokenizer: Option<Tokenizer>,
+    opts: RuntimeOptions,
+    action: usize,
+    rows: VecDeque<Row>,
+    queue: VecDeque<Vec<f32>>,
+    plans: u64,
+    latencies: Vec<f64>,
+}
+
+impl PolicyRuntime {
+    pub fn new(
+        model: Denoiser,
+        tokenizer: Option<Tokenizer>,
+        device: DeviceChoice,
+        opts: RuntimeOptions,
+    ) -> Result<PolicyRuntime> {
+        let c = &model.config;
+        let action = match c.modalities.iter().position(|m| m.role == Role::Action) {
+            Some(a) => a,
+            None => bail!("the model has no action modality, so it cannot act as a policy"),
+        };
+        ensure!(
+            c.modalities
+                .iter()
+                .filter(|m| m.role == Role::Action)
+                .count()
+                == 1,
+            "the runtime drives one action modality; the model has several"
+        );
+        ensure!(
+            opts.history >= 1,
+            "history must be at least 1 (the current step)"
+        );
+        ensure!(
+            opts.history + opts.future <= c.max_len,
+            "history {} + future {} exceeds the model's max_len {}",
+            opts.history,
+            opts.future,
+            c.max_len
+        );
+        ensure!(
+            (1..=opts.future + 1).contains(&opts.execute),
+            "execute must be between 1 and future + 1 = {}",
+            opts.future + 1
+        );
+        model.schedule.trailing_steps(opts.steps)?;
+        let engine = device::open(model.clone(), device)?;
+        Ok(PolicyRuntime {
+            engine,
+            model,
+            tokenizer,
+            opts,
+            action,
+            rows: VecDeque::new(),
+            queue: VecDeque::new(),
+            plans: 0,
+            latencies: Vec::new(),
+        })
+    }
+
+    pub fn device_name(&self) -> String {
+        self.engine.device_name()
+    }
+
+    /// Starts a new episode: history and pending actions are dropped.
+    pub fn reset(&mut self) {
+        self.rows.clear();
+        self.queue.clear();
+    }
+
+    /// Feeds the observations of the current control step, one reading per
+    /// modality in config order (the action's reading is ignored).
+    pub fn observe(&mut self, readings: &[Reading]) -> Result<()> {
+        let c = &self.model.config;
+        ensure!(
+            readings.len() == c.n_modalities(),
+            "observation has {} readings, the model has {} modalities",
+            readings.len(),
+            c.n_modalities()
+        );
+        let mut x = vec![0.0f32; c.feature_dim()];
+        let mut present = vec![false; c.n_modalities()];
+        for (m, (r, span)) in readings.iter().zip(c.spans()).enumerate() {
+            if m == self.action {
+                continue;
+            }
+            let name = &c.modalities[m].name;
+            let values = match r {
+                Reading::Missing => continue,
+                Reading::Features(v) => {
+                    ensure!(
+                        v.len() == span.len(),
+                        "modality '{name}': {} values, expected {}",
+                        v.len(),
+                        span.len()
+                    );
+                    v.clone()
+                }
+                Reading::Points(p) => {
+                    let Some(tok) = &self.tokenizer else {
+                        bail!("modality '{name}': point clouds need a tokenizer");
+                    };
+                    ensure!(
+                        p.len() % 3 == 0 && !p.is_empty(),
+                        "modality '{name}': points are not x y z triples"
+                    );
+                    let z = tok.encode(p, 1, p.len() / 3)?;
+                    ensure!(
+                        z.len() == span.len(),
+                        "modality '{name}': the tokenizer gives {} latents, the model expects {}",
+                        z.len(),
+                        span.len()
+                    );
+                    z
+                }
+            };
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                bail!("modality '{name}': value {i} is not finite");
+            }
+            x[span.clone()].copy_from_slice(&values);
+            present[m] = true;
+        }
+        // Normalise the present entries; absent ones stay 0 and are discarded.
+        let mut norm = x.clone();
+        self.model.stats.normalize(&mut norm);
+        for (m, span) in c.spans().into_iter().enumerate() {
+            if !present[m] {
+                norm[span].fill(0.0);
+            }
+        }
+        self.rows.push_back(Row {
+            x: norm,
+            present,
+            action: None,
+        });
+        while self.rows.len() > self.opts.history {
+            self.rows.pop_front();
+        }
+        Ok(())
+    }
+
+    /// The action for the current step (raw units), replanning when the
+    /// executed part of the last plan is used up.
+    pub fn act(&mut self) -> Result<Vec<f32>> {
+        ensure!(!self.rows.is_empty(), "act called before any observation");
+        ensure!(
+            self.rows.back().is_some_and(|r| r.action.is_none()),
+            "act called twice for one observation"
+        );
+        if self.queue.is_empty() {
+            self.plan()?;
+        }
+        let a = self
+            .queue
+            .pop_front()
+            .expect("a plan yields at least one action");
+        self.rows.back_mut().expect("checked above").action = Some(a.clone());
+        let span = self.model.config.span(self.action);
+        let mut raw = a;
+        for ((v, m), s) in raw
+            .iter_mut()
+            .zip(&self.model.stats.mean[span.clone()])
+            .zip(&self.model.stats.std[span])
+        {
+            *v = *v * s + m;
+        }
+        Ok(raw)
+    }
+
+    fn plan(&mut self) -> Result<()> {
+        let c = &self.model.config;
+        let (h, f) = (self.rows.len(), self.opts.future);
+        let t_len = h + f;
+        let dx = c.feature_dim();
+        let m_count = c.n_modalities();
+        let mut plan: Blocks = ModeSpec::new(Mode::Policy, h, f).plan(c)?;
+        let mut x = vec![0.0f32; t_len * dx];
+        let a_span = c.span(self.action);
+        for (t, row) in self.rows.iter().enumerate() {
+            x[t * dx..(t + 1) * dx].copy_from_slice(&row.x);
+            for m in 0..m_count {
+                let b = &mut plan.block[t * m_count + m];
+                if m == self.action {
+                    match &row.action {
+                        Some(a) => x[t * dx + a_span.start..t * dx + a_span.end].copy_from_slice(a),
+                        None => *b = Block::Target,
+                    }
+                } else if *b == Block::Condition && !row.present[m] {
+                    *b = Block::Discard;
+                }
+            }
+        }
+        let opts = SampleOptions {
+            seed: self.opts.seed.wrapping_add(self.plans),
+            ..SampleOptions::defaults(c.prediction(), self.opts.steps)
+        };
+        let start = Instant::now();
+        let out = self.engine.sample(&x, &plan, None, &opts)?;
+        self.latencies.push(start.elapsed().as_secs_f64() * 1e3);
+        self.plans += 1;
+        for t in (h - 1)..(h - 1 + self.opts.execute) {
+            self.queue
+                .push_back(out[t * dx + a_span.start..t * dx + a_span.end].to_vec());
+        }
+        Ok(())
+    }
+
+    pub fn latency(&self) -> Latency {
+        percentiles(&self.latencies)
+    }
+}
+
+/// p50 and p99 (nearest rank) of plan times.
+pub fn percentiles(ms: &[f64]) -> Latency {
+    if ms.is_empty() {
+        return Latency {
+            plans: 0,
+            p50: 0.0,
+            p99: 0.0,
+        };
+    }
+    let mut v = ms.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    let rank = |p: f64| v[((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+    Latency {
+        plans: v.len(),
+        p50: rank(0.5),
+        p99: rank(0.99),
+    }
+}

@@ -1,0 +1,226 @@
+//! The streaming policy runtime against hand-built windows and plans.
+
+mod common;
+
+use common::*;
+use forcing::config::{Config, Modality, Prediction, Role};
+use forcing::cpu::CpuDenoiser;
+use forcing::device::DeviceChoice;
+use forcing::level::{Block, Blocks};
+use forcing::rng::Rng;
+use forcing::runtime::{percentiles, PolicyRuntime, Reading, RuntimeOptions};
+use forcing::sampler::{sample, SampleOptions};
+
+fn cfg() -> Config {
+    let m = |name: &str, dim, role| Modality {
+        name: name.into(),
+        dim,
+        role,
+    };
+    Config {
+        modalities: vec![
+            m("wrench", 3, Role::Observation),
+            m("action", 2, Role::Action),
+            m("proprio", 2, Role::Observation),
+        ],
+        d_model: 16,
+        n_layers: 1,
+        n_heads: 2,
+        mlp_ratio: 2.0,
+        level_embed_dim: 4,
+        max_len: 8,
+        levels: 100,
+        prediction: Some(Prediction::VPrediction),
+        extra: Default::default(),
+    }
+}
+
+fn model(seed: u64) -> forcing::model::Denoiser {
+    let mut m = random_model(cfg(), seed);
+    // Non-trivial statistics so normalisation is exercised.
+    m.stats.mean = (0..7).map(|i| i as f32 * 0.5 - 1.0).collect();
+    m.stats.std = (0..7).map(|i| 0.5 + i as f32 * 0.25).collect();
+    m
+}
+
+#[test]
+fn actions_equal_a_hand_built_policy_sample_with_a_missing_sensor() {
+    let mut rng = Rng::new(fresh_seed("runtime"));
+    let seed = rng.next_u64();
+    let opts = RuntimeOptions {
+        history: 3,
+        future: 2,
+        execute: 2,
+        steps: 6,
+        seed,
+    };
+    let mut rt = PolicyRuntime::new(model(seed), None, DeviceChoice::Cpu, opts.clone()).unwrap();
+    let m = model(seed);
+    let obs: Vec<(Vec<f32>, Vec<f32>)> = (0..4).map(|_| (rng.normals(3), rng.normals(2))).collect();
+    let mut actions = Vec::new();
+    for (t, (w, p)) in obs.iter().enumerate() {
+        // The proprio sensor drops out at step 2.
+        let prop = if t == 2 {
+            Reading::Missing
+        } else {
+            Reading::Features(p.clone())
+        };
+        rt.observe(&[Reading::Features(w.clone()), Reading::Missing, prop])
+            .unwrap();
+        actions.push(rt.act().unwrap());
+    }
+    assert_eq!(
+        rt.latency().plans,
+        2,
+        "execute 2 of each plan: plans at steps 0 and 2"
+    );
+
+    // The second plan, by hand: history rows 0..3 (steps 0, 1, 2), 2 future rows.
+    let norm = |v: &[f32], off: usize| -> Vec<f32> {
+        v.iter()
+            .enumerate()
+            .map(|(j, x)| (x - m.stats.mean[off + j]) / m.stats.std[off + j])
+            .collect()
+    };
+    let (t_len, dx) = (5, 7);
+    let mut x = vec![0.0f32; t_len * dx];
+    let mut codes = vec![2i32; t_len * 3];
+    for t in 0..3 {
+        x[t * dx..t * dx + 3].copy_from_slice(&norm(&obs[t].0, 0));
+        codes[t * 3] = 0;
+        if t != 2 {
+            x[t * dx + 5..t * dx + 7].copy_from_slice(&norm(&obs[t].1, 5));
+            codes[t * 3 + 2] = 0;
+        }
+    }
+    // Actions of steps 0 and 1 are known (normalised back from what was returned).
+    for t in 0..2 {
+        x[t * dx + 3..t * dx + 5].copy_from_slice(&norm(&actions[t], 3));
+        codes[t * 3 + 1] = 0;
+    }
+    for t in 2..5 {
+        codes[t * 3 + 1] = 1;
+    }
+    let blocks = Blocks::from_codes([1, t_len, 3], &codes, None, 100).unwrap();
+    let mut cpu = CpuDenoiser::new(m.clone());
+    let so = SampleOptions {
+        seed: seed.wrapping_add(1),
+        ..SampleOptions::defaults(Prediction::VPrediction, 6)
+    };
+    let out = sample(&mut cpu, &x, &blocks, None, &so).unwrap();
+    for (k, t) in [(2usize, 2usize), (3, 3)] {
+        let want: Vec<f32> = (0..2)
+            .map(|j| out[t * dx + 3 + j] * m.stats.std[3 + j] + m.stats.mean[3 + j])
+            .collect();
+        let e = rel_err(&actions[k], &want);
+        assert!(
+            e < 1e-5,
+            "step {k}: {:?} vs {want:?} (rel err {e})",
+            actions[k]
+        );
+    }
+    assert_eq!(
+        blocks.count(Block::Discard),
+        5,
+        "future observations and the dropped proprio"
+    );
+}
+
+#[test]
+fn runtime_is_seeded_and_refuses_misuse() {
+    let run = |seed| {
+        let opts = RuntimeOptions {
+            history: 2,
+            future: 3,
+            execute: 1,
+            steps: 4,
+            seed,
+        };
+        let mut rt = PolicyRuntime::new(model(1), None, DeviceChoice::Cpu, opts).unwrap();
+        (0..3)
+            .flat_map(|t| {
+                rt.observe(&[
+                    Reading::Features(vec![t as f32; 3]),
+                    Reading::Missing,
+                    Reading::Features(vec![0.5; 2]),
+                ])
+                .unwrap();
+                rt.act().unwrap()
+            })
+            .collect::<Vec<f32>>()
+    };
+    assert_eq!(run(3), run(3));
+    assert_ne!(run(3), run(4));
+    let mut rt = PolicyRuntime::new(
+        model(1),
+        None,
+        DeviceChoice::Cpu,
+        RuntimeOptions {
+            history: 2,
+            future: 3,
+            execute: 2,
+            steps: 4,
+            seed: 0,
+        },
+    )
+    .unwrap();
+    assert!(rt
+        .act()
+        .unwrap_err()
+        .to_string()
+        .contains("before any observation"));
+    assert!(rt
+        .observe(&[Reading::Missing])
+        .unwrap_err()
+        .to_string()
+        .contains("3 modalities"));
+    assert!(rt
+        .observe(&[
+            Reading::Features(vec![1.0; 2]),
+            Reading::Missing,
+            Reading::Missing
+        ])
+        .unwrap_err()
+        .to_string()
+        .contains("'wrench'"));
+    assert!(rt
+        .observe(&[
+            Reading::Points(vec![1.0; 6]),
+            Reading::Missing,
+            Reading::Missing
+        ])
+        .unwrap_err()
+        .to_string()
+        .contains("tokenizer"));
+    rt.observe(&[Reading::Missing, Reading::Missing, Reading::Missing])
+        .unwrap();
+    rt.act().unwrap();
+    assert!(rt.act().unwrap_err().to_string().contains("twice"));
+    let bad = |o: RuntimeOptions| {
+        PolicyRuntime::new(model(1), None, DeviceChoice::Cpu, o)
+            .err()
+            .unwrap()
+            .to_string()
+    };
+    assert!(bad(RuntimeOptions {
+        history: 6,
+        future: 3,
+        ..Default::default()
+    })
+    .contains("max_len"));
+    assert!(bad(RuntimeOptions {
+        history: 2,
+        future: 3,
+        execute: 5,
+        ..Default::default()
+    })
+    .contains("execute"));
+}
+
+#[test]
+fn latency_percentiles_use_nearest_rank() {
+    let v: Vec<f64> = (1..=100).map(|i| i as f64).collect();
+    let l = percentiles(&v);
+    assert_eq!((l.plans, l.p50, l.p99), (100, 50.0, 99.0));
+    assert_eq!(percentiles(&[]).plans, 0);
+}
