@@ -96,3 +96,26 @@ fn forward_rejects_bad_shapes_and_levels() {
         .unwrap_err();
     assert!(err.to_string().contains("x has"), "{err}");
 }
+
+#[test]
+fn large_batches_agree_with_one_window_at_a_time() {
+    // B = 60 runs the thread-pool paths (faer's packed gemm on both cores,
+    // parallel GELU, LayerNorm and attention); B = 1 runs the short-product
+    // kernel. Both must give the same windows.
+    let seed = fresh_seed("forward-large-batch");
+    let mut rng = Rng::new(seed);
+    let cfg = forcing::presets::small();
+    let mut cpu = CpuDenoiser::new(random_model(cfg.clone(), seed));
+    let (batch, steps, dx) = (60, 10, cfg.feature_dim());
+    let x = rng.normals(batch * steps * dx);
+    let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities()).map(|_| rng.below(1001) as u32).collect();
+    let mut all = vec![f32::NAN; x.len()];
+    cpu.forward(&x, &levels, batch, steps, &mut all).unwrap();
+    let m = cfg.n_modalities();
+    for b in (0..batch).step_by(7) {
+        let mut one = vec![f32::NAN; steps * dx];
+        cpu.forward(&x[b * steps * dx..(b + 1) * steps * dx], &levels[b * steps * m..(b + 1) * steps * m], 1, steps, &mut one).unwrap();
+        let e = rel_err(&all[b * steps * dx..(b + 1) * steps * dx], &one);
+        assert!(e < 1e-5, "window {b}: rel err {e}");
+    }
+}

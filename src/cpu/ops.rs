@@ -53,18 +53,38 @@ pub fn transposed_weights(
         .collect()
 }
 
+/// Element-wise work above this many values is split across the thread
+/// pool (at B = 60 a GELU pass is 300k values; at B = 1 it is 5k).
+const PAR_MIN_VALUES: usize = 1 << 16;
+
+/// Rows of `width` per parallel chunk, so every chunk holds whole rows.
+fn chunk_rows(len: usize, width: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    (len / width).div_ceil(threads).max(1) * width
+}
+
 pub fn layer_norm(params: &[f32], norm: Norm, x: &[f32], y: &mut [f32]) {
     let d = norm.dim;
-    simd::layer_norm(
-        x,
-        &params[norm.w..norm.w + d],
-        &params[norm.b..norm.b + d],
-        y,
-    );
+    let (w, b) = (&params[norm.w..norm.w + d], &params[norm.b..norm.b + d]);
+    if x.len() >= PAR_MIN_VALUES && rayon::current_num_threads() > 1 {
+        use rayon::prelude::*;
+        let chunk = chunk_rows(x.len(), d);
+        x.par_chunks(chunk)
+            .zip(y.par_chunks_mut(chunk))
+            .for_each(|(xc, yc)| simd::layer_norm(xc, w, b, yc));
+    } else {
+        simd::layer_norm(x, w, b, y);
+    }
 }
 
 pub fn gelu(x: &mut [f32]) {
-    simd::gelu(x);
+    if x.len() >= PAR_MIN_VALUES && rayon::current_num_threads() > 1 {
+        use rayon::prelude::*;
+        let chunk = x.len().div_ceil(rayon::current_num_threads());
+        x.par_chunks_mut(chunk).for_each(simd::gelu);
+    } else {
+        simd::gelu(x);
+    }
 }
 
 /// Bidirectional multi-head attention over `qkv: [B·T, 3d]` (`[q | k | v]`,
