@@ -108,13 +108,22 @@ fn large_batches_agree_with_one_window_at_a_time() {
     let mut cpu = CpuDenoiser::new(random_model(cfg.clone(), seed));
     let (batch, steps, dx) = (60, 10, cfg.feature_dim());
     let x = rng.normals(batch * steps * dx);
-    let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities()).map(|_| rng.below(1001) as u32).collect();
+    let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities())
+        .map(|_| rng.below(1001) as u32)
+        .collect();
     let mut all = vec![f32::NAN; x.len()];
     cpu.forward(&x, &levels, batch, steps, &mut all).unwrap();
     let m = cfg.n_modalities();
     for b in (0..batch).step_by(7) {
         let mut one = vec![f32::NAN; steps * dx];
-        cpu.forward(&x[b * steps * dx..(b + 1) * steps * dx], &levels[b * steps * m..(b + 1) * steps * m], 1, steps, &mut one).unwrap();
+        cpu.forward(
+            &x[b * steps * dx..(b + 1) * steps * dx],
+            &levels[b * steps * m..(b + 1) * steps * m],
+            1,
+            steps,
+            &mut one,
+        )
+        .unwrap();
         let e = rel_err(&all[b * steps * dx..(b + 1) * steps * dx], &one);
         assert!(e < 1e-5, "window {b}: rel err {e}");
     }

@@ -16,6 +16,16 @@ const PANEL: usize = 64;
 const TILE: usize = 6;
 /// Below this many multiply-adds a product stays on one thread.
 const PAR_MIN_MACS: usize = 1 << 21;
+/// The parallelism for a faer product of `macs` multiply-adds: one thread
+/// below `PAR_MIN_MACS`, where splitting costs more than it saves.
+pub fn par_for(macs: usize) -> Par {
+    if macs >= PAR_MIN_MACS && rayon::current_num_threads() > 1 {
+        Par::rayon(0)
+    } else {
+        Par::Seq
+    }
+}
+
 /// Above this many rows faer's packed kernels are as fast or faster.
 const SHORT_ROWS: usize = 48;
 
@@ -58,8 +68,7 @@ pub fn gemm_add(
     let w = MatRef::from_row_major_slice(wt, inp, out);
     let x = MatRef::from_row_major_slice(x, rows, inp);
     let y = MatMut::from_row_major_slice_mut(y, rows, out);
-    let par = if parallel { Par::rayon(0) } else { Par::Seq };
-    faer::linalg::matmul::matmul(y, Accum::Add, x, w, 1.0f32, par);
+    faer::linalg::matmul::matmul(y, Accum::Add, x, w, 1.0f32, par_for(rows * inp * out));
 }
 
 struct SendPtr(*mut f32);

@@ -7,23 +7,13 @@
 
 use super::layout::{Csl, Lin};
 use crate::cpu::simd;
-use faer::{Accum, MatMut, MatRef, Par};
+use faer::{Accum, MatMut, MatRef};
 
 /// LeakyReLU's negative slope between decoder layers (PyTorch's default,
 /// Luo & Hu's `F.leaky_relu`).
 pub const LEAKY_SLOPE: f32 = 0.01;
 
-/// Below this many multiply-adds a matmul stays on one thread: splitting it
-/// costs more than it saves.
-const PAR_MIN_MACS: usize = 1 << 21;
-
-fn par_for(macs: usize) -> Par {
-    if macs >= PAR_MIN_MACS && rayon::current_num_threads() > 1 {
-        Par::rayon(0)
-    } else {
-        Par::Seq
-    }
-}
+use crate::cpu::gemm::par_for;
 
 /// `y = x Wᵀ + b` for `x: [rows, inp]`, `y: [rows, out]` (overwritten).
 pub fn linear(params: &[f32], l: Lin, x: &[f32], y: &mut [f32], rows: usize) {

@@ -8,20 +8,10 @@
 use super::kernels;
 use crate::cpu::simd;
 use crate::model::{Linear, Norm};
-use faer::{Accum, MatMut, MatRef, Par};
+use faer::{Accum, MatMut, MatRef};
 use std::ops::Range;
 
-/// Below this many multiply-adds a matmul stays on one thread (as in
-/// `cpu::ops`): splitting it costs more than it saves.
-const PAR_MIN_MACS: usize = 1 << 21;
-
-fn par_for(macs: usize) -> Par {
-    if macs >= PAR_MIN_MACS && rayon::current_num_threads() > 1 {
-        Par::rayon(0)
-    } else {
-        Par::Seq
-    }
-}
+use crate::cpu::gemm::par_for;
 
 /// `y = x Wᵀ + b` for `x: [rows, inp]`, `y: [rows, out]`.
 pub fn linear_forward(p: &[f32], lin: Linear, x: &[f32], y: &mut [f32], rows: usize) {
