@@ -288,6 +288,11 @@ impl PolicyRuntime {
     pub fn latency(&self) -> Latency {
         percentiles(&self.latencies)
     }
+
+    /// The plan times so far (ms), leaving none behind.
+    pub fn take_latencies(&mut self) -> Vec<f64> {
+        std::mem::take(&mut self.latencies)
+    }
 }
 
 /// p50 and p99 (nearest rank) of plan times.
