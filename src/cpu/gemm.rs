@@ -9,11 +9,6 @@ use super::simd::{isa, Isa};
 use super::team::Team;
 use faer::{Accum, MatMut, MatRef, Par};
 
-/// Columns per panel: four AVX-512 registers.
-const PANEL: usize = 64;
-/// Rows per register tile: 6 × 4 accumulators + 4 weights + 1 broadcast
-/// fit the 32 vector registers.
-const TILE: usize = 6;
 /// Below this many multiply-adds a product stays on one thread.
 const PAR_MIN_MACS: usize = 1 << 21;
 /// The parallelism for a faer product of `macs` multiply-adds: one thread
@@ -40,20 +35,23 @@ pub fn gemm_add(
     out: usize,
     team: Option<&Team>,
 ) {
-    debug_assert_eq!(x.len(), rows * inp);
-    debug_assert_eq!(wt.len(), inp * out);
-    debug_assert_eq!(y.len(), rows * out);
+    // Real checks: the AVX-512 kernel below reads and writes through raw
+    // pointers sized by these lengths.
+    assert_eq!(x.len(), rows * inp, "gemm_add: x");
+    assert_eq!(wt.len(), inp * out, "gemm_add: wt");
+    assert_eq!(y.len(), rows * out, "gemm_add: y");
     let parallel = rows * inp * out >= PAR_MIN_MACS && rayon::current_num_threads() > 1;
     #[cfg(target_arch = "x86_64")]
     if isa() == Isa::Avx512 && rows <= SHORT_ROWS {
-        let panels = out.div_ceil(PANEL);
+        let width = avx512::panel_width(rows);
+        let panels = out.div_ceil(width);
         let y_ptr = SendPtr(y.as_mut_ptr());
         let run = |p: usize| {
             let y_ptr = &y_ptr;
             // SAFETY: AVX-512 is present (checked by `isa`); every panel
             // writes only its own columns of y, and all indices stay inside
             // the slices whose lengths are asserted above.
-            unsafe { avx512::panel(x, wt, y_ptr.0, rows, inp, out, p * PANEL) }
+            unsafe { avx512::panel(x, wt, y_ptr.0, rows, inp, out, p * width) }
         };
         if let (Some(team), true) = (team, panels > 1) {
             team.run(panels, &run);
@@ -78,10 +76,21 @@ unsafe impl Send for SendPtr {}
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{PANEL, TILE};
     use std::arch::x86_64::*;
 
-    /// Columns `c0 .. c0 + 64` (masked at the right edge) for all rows.
+    /// The register tiling of a product with `rows` rows: up to 12 rows take
+    /// one tile of all rows × 2 vectors (so every weight is loaded once per
+    /// call), taller products tiles of 6 rows × 4 vectors. Returns the panel
+    /// width in columns.
+    pub fn panel_width(rows: usize) -> usize {
+        if rows <= 12 {
+            32
+        } else {
+            64
+        }
+    }
+
+    /// Columns `c0 .. c0 + panel_width` (masked at the right edge) for all rows.
     #[target_feature(enable = "avx512f")]
     pub unsafe fn panel(
         x: &[f32],
@@ -92,7 +101,7 @@ mod avx512 {
         out: usize,
         c0: usize,
     ) {
-        let width = (out - c0).min(PANEL);
+        let width = (out - c0).min(panel_width(rows));
         let mut masks = [0u16; 4];
         for (v, m) in masks.iter_mut().enumerate() {
             let lanes = width.saturating_sub(16 * v).min(16);
@@ -102,25 +111,38 @@ mod avx512 {
                 (1u16 << lanes) - 1
             };
         }
+        macro_rules! one_tile {
+            ($($r:literal)*) => {
+                match rows {
+                    $($r => tile::<$r, 2>(x, wt, y, inp, out, c0, 0, &masks),)*
+                    _ => unreachable!("rows ≤ 12 here"),
+                }
+            };
+        }
+        if rows <= 12 {
+            one_tile!(1 2 3 4 5 6 7 8 9 10 11 12);
+            return;
+        }
         let mut r0 = 0;
         while r0 < rows {
-            let rt = (rows - r0).min(TILE);
+            let rt = (rows - r0).min(6);
             match rt {
-                6 => tile::<6>(x, wt, y, inp, out, c0, r0, &masks),
-                5 => tile::<5>(x, wt, y, inp, out, c0, r0, &masks),
-                4 => tile::<4>(x, wt, y, inp, out, c0, r0, &masks),
-                3 => tile::<3>(x, wt, y, inp, out, c0, r0, &masks),
-                2 => tile::<2>(x, wt, y, inp, out, c0, r0, &masks),
-                _ => tile::<1>(x, wt, y, inp, out, c0, r0, &masks),
+                6 => tile::<6, 4>(x, wt, y, inp, out, c0, r0, &masks),
+                5 => tile::<5, 4>(x, wt, y, inp, out, c0, r0, &masks),
+                4 => tile::<4, 4>(x, wt, y, inp, out, c0, r0, &masks),
+                3 => tile::<3, 4>(x, wt, y, inp, out, c0, r0, &masks),
+                2 => tile::<2, 4>(x, wt, y, inp, out, c0, r0, &masks),
+                _ => tile::<1, 4>(x, wt, y, inp, out, c0, r0, &masks),
             }
             r0 += rt;
         }
     }
 
-    /// R rows × 64 columns held in registers across the whole k loop.
+    /// R rows × V·16 columns held in registers across the whole k loop
+    /// (R·V accumulators + V weights + 1 broadcast ≤ 32 registers).
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const R: usize>(
+    unsafe fn tile<const R: usize, const V: usize>(
         x: &[f32],
         wt: &[f32],
         y: *mut f32,
@@ -130,7 +152,7 @@ mod avx512 {
         r0: usize,
         masks: &[u16; 4],
     ) {
-        let mut acc = [[_mm512_setzero_ps(); 4]; R];
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
         for (r, a) in acc.iter_mut().enumerate() {
             for (v, av) in a.iter_mut().enumerate() {
                 *av = _mm512_maskz_loadu_ps(masks[v], y.add((r0 + r) * out + c0 + 16 * v));
@@ -140,15 +162,13 @@ mod avx512 {
         let wp = wt.as_ptr().add(c0);
         for k in 0..inp {
             let wk = wp.add(k * out);
-            let w = [
-                _mm512_maskz_loadu_ps(masks[0], wk),
-                _mm512_maskz_loadu_ps(masks[1], wk.add(16)),
-                _mm512_maskz_loadu_ps(masks[2], wk.add(32)),
-                _mm512_maskz_loadu_ps(masks[3], wk.add(48)),
-            ];
+            let mut w = [_mm512_setzero_ps(); V];
+            for (v, wv) in w.iter_mut().enumerate() {
+                *wv = _mm512_maskz_loadu_ps(masks[v], wk.add(16 * v));
+            }
             for (r, a) in acc.iter_mut().enumerate() {
                 let xb = _mm512_set1_ps(*xp.add(r * inp + k));
-                for v in 0..4 {
+                for v in 0..V {
                     a[v] = _mm512_fmadd_ps(xb, w[v], a[v]);
                 }
             }
