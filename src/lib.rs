@@ -24,6 +24,7 @@ pub mod presets;
 pub mod rng;
 pub mod sampler;
 pub mod schedule;
+pub mod task;
 pub mod tensors;
 pub mod tokenizer;
 pub mod train;

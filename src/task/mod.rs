@@ -1,0 +1,14 @@
+//! The contact-rich insertion task (`docs/task.md`): peg-in-hole physics
+//! (`physics`), the camera (`sensors`), the closed-loop simulator (`sim`),
+//! the scripted force-feedback expert (`expert`) and dataset generation
+//! with labelled anomalies (`generate`).
+
+pub mod expert;
+pub mod generate;
+pub mod physics;
+pub mod sensors;
+pub mod sim;
+
+pub use expert::Expert;
+pub use generate::{generate, read_anomaly_labels, AnomalyLabel};
+pub use sim::{Observation, SimOptions, Simulator, Step};
