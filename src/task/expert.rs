@@ -4,7 +4,9 @@
 //! sees (the observation) plus the block's CAD model (its height, the hole
 //! at its centre).
 
-use super::physics::{BLOCK_HALF, BLOCK_HEIGHT, CHAMFER, INSERT_DEPTH, MAX_DELTA, MAX_DYAW, STIFFNESS};
+use super::physics::{
+    BLOCK_HALF, BLOCK_HEIGHT, CHAMFER, INSERT_DEPTH, MAX_DELTA, MAX_DYAW, STIFFNESS,
+};
 use super::sim::Observation;
 
 /// Observations averaged for the hole estimate, and the least top-face
@@ -87,7 +89,11 @@ fn square_fit(pts: &[[f64; 2]]) -> ([f64; 2], [f64; 2]) {
         let area = (hi[0] - lo[0]) * (hi[1] - lo[1]);
         if area < best.0 {
             let (u, v) = (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]));
-            best = (area, [c * u - s * v, s * u + c * v], [hi[0] - lo[0], hi[1] - lo[1]]);
+            best = (
+                area,
+                [c * u - s * v, s * u + c * v],
+                [hi[0] - lo[0], hi[1] - lo[1]],
+            );
         }
     }
     (best.1, best.2)
@@ -184,7 +190,9 @@ impl Expert {
             Phase::Approach => {
                 let h = self.hole.expect("estimated before approaching");
                 target = [h[0], h[1], BLOCK_HEIGHT + HOVER];
-                let err = (0..3).map(|i| (target[i] - tip[i]).abs()).fold(0.0, f64::max);
+                let err = (0..3)
+                    .map(|i| (target[i] - tip[i]).abs())
+                    .fold(0.0, f64::max);
                 if err < 0.0015 {
                     self.phase = Phase::Descend;
                 }
@@ -247,8 +255,8 @@ impl Expert {
         } else {
             (-self.yaw_setpoint).clamp(-MAX_DYAW, MAX_DYAW)
         };
-        for i in 0..3 {
-            self.setpoint[i] += d[i];
+        for (sp, di) in self.setpoint.iter_mut().zip(d) {
+            *sp += di;
         }
         self.yaw_setpoint += dyaw;
         [d[0] as f32, d[1] as f32, d[2] as f32, dyaw as f32]

@@ -5,8 +5,8 @@ use super::expert::Expert;
 use super::sensors::{FULL_POINTS, PARTIAL_POINTS};
 use super::sim::{Observation, SimOptions, Simulator};
 use crate::data::msgs::{
-    Float32MultiArray, Header, JointState, Msg, MultiArrayDimension, PointCloud2,
-    PoseStamped, Time, WrenchStamped,
+    Float32MultiArray, Header, JointState, Msg, MultiArrayDimension, PointCloud2, PoseStamped,
+    Time, WrenchStamped,
 };
 use crate::data::schema;
 use crate::error::{Error, Result};
@@ -102,32 +102,28 @@ pub fn rollout(seed: u64, anomalies: bool) -> Result<Rollout> {
     let (mut done, mut success) = (false, false);
     loop {
         let tick = obs.step;
-        match planned {
+        let label = match planned {
             Some((at, true)) if at == tick => {
-                if corrupt_points(&mut obs, &mut arng) {
-                    labels.push(AnomalyLabel {
-                        step: tick,
-                        modality: "pc_partial".into(),
-                        kind: "extra_points".into(),
-                    });
-                }
+                corrupt_points(&mut obs, &mut arng).then_some(("pc_partial", "extra_points"))
             }
             Some((at, false)) if at == tick => {
-                if corrupt_wrench(&mut obs, &mut arng) {
-                    labels.push(AnomalyLabel {
-                        step: tick,
-                        modality: "wrench".into(),
-                        kind: "push".into(),
-                    });
-                }
+                corrupt_wrench(&mut obs, &mut arng).then_some(("wrench", "push"))
             }
             // The push acts during the period that ends at the labelled
             // tick, whose wrench measures it.
             Some((at, false)) if at == tick + 1 && !done => {
                 let a = 2.0 * std::f64::consts::PI * arng.uniform();
                 sim.push_next([PUSH_FORCE * a.cos(), PUSH_FORCE * a.sin(), 0.0]);
+                None
             }
-            _ => {}
+            _ => None,
+        };
+        if let Some((modality, kind)) = label {
+            labels.push(AnomalyLabel {
+                step: tick,
+                modality: modality.into(),
+                kind: kind.into(),
+            });
         }
         if done {
             ticks.push(Tick {
@@ -260,7 +256,11 @@ impl Writer {
                     None => {
                         let s = self
                             .w
-                            .add_schema(ty.name(), schema::ENCODING, schema::definition(ty).as_bytes())
+                            .add_schema(
+                                ty.name(),
+                                schema::ENCODING,
+                                schema::definition(ty).as_bytes(),
+                            )
                             .map_err(mcap_err)?;
                         self.schemas.insert(ty.name(), s);
                         s
@@ -364,7 +364,8 @@ fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Result<Vec<u8>
         w.write(TOPIC_REWARD, stamp, &Msg::Float32(o.progress))?;
     }
     if let Some(labels) = labels {
-        let json = serde_json::to_string(labels).map_err(|e| Error::Msg(format!("anomaly labels: {e}")))?;
+        let json = serde_json::to_string(labels)
+            .map_err(|e| Error::Msg(format!("anomaly labels: {e}")))?;
         w.w.write_metadata(&mcap::records::Metadata {
             name: ANOMALY_METADATA.to_string(),
             metadata: BTreeMap::from([(ANOMALY_KEY.to_string(), json)]),

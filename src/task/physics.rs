@@ -20,6 +20,9 @@ pub const CHAMFER: f64 = 0.001;
 pub const HOLE_DEPTH: f64 = 0.035;
 pub const PEG_RADIUS: f64 = 0.010;
 pub const PEG_LENGTH: f64 = 0.08;
+/// How far the peg's axis may be off the hole's beyond the clearance and
+/// still be in the bore: the wall's compliance under the largest forces.
+const BORE_SLACK: f64 = 0.0003;
 /// Depth of the tip below the block top that counts as fully inserted.
 pub const INSERT_DEPTH: f64 = 0.03;
 
@@ -45,7 +48,7 @@ const YAW_DAMPING: f64 = 0.4; // 2·sqrt(YAW_STIFFNESS · YAW_INERTIA)
 
 /// Total contact stiffness (N/m) and damping (N·s/m) of one face, shared
 /// among the bottom-face samples.
-const CONTACT_K: f64 = 5.0e4;
+const CONTACT_K: f64 = 2.0e5;
 const CONTACT_C: f64 = 50.0;
 const MU: f64 = 0.3;
 
@@ -125,6 +128,11 @@ pub struct Physics {
     samples: Vec<[f64; 2]>,
 }
 
+/// Whether a peg whose axis is `d` off the hole's axis fits the bore.
+fn fits_bore(d: f64) -> bool {
+    d < HOLE_RADIUS - PEG_RADIUS + BORE_SLACK
+}
+
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
@@ -166,9 +174,9 @@ impl Physics {
     }
 
     /// Insertion progress in [0, 1]: the tip's depth below the block top over
-    /// INSERT_DEPTH, counted only with the peg's axis inside the bore.
+    /// INSERT_DEPTH, counted only with the peg inside the bore.
     pub fn progress(&self) -> f64 {
-        if self.axis_offset() >= HOLE_RADIUS {
+        if !fits_bore(self.axis_offset()) {
             return 0.0;
         }
         ((BLOCK_HEIGHT - self.state.tip[2]) / INSERT_DEPTH).clamp(0.0, 1.0)
@@ -207,7 +215,7 @@ impl Physics {
         let (lx, ly) = self.block.to_local(tip[0], tip[1]);
         let d = lx.hypot(ly);
         let top = BLOCK_HEIGHT;
-        let in_bore = tip[2] < top - CHAMFER && d < HOLE_RADIUS;
+        let in_bore = tip[2] < top - CHAMFER && fits_bore(d);
         let k = CONTACT_K / self.samples.len() as f64;
         let c = CONTACT_C / self.samples.len() as f64;
         for s in &self.samples {
@@ -267,12 +275,10 @@ impl Physics {
         let mut max_penetration: f64 = 0.0;
         for _ in 0..SUBSTEPS {
             let st = self.state;
-            let mut f_cmd = [0.0; 3];
-            for i in 0..3 {
-                f_cmd[i] = STIFFNESS * (self.setpoint[i] - st.tip[i]) - DAMPING * st.vel[i];
-            }
-            let tau_cmd =
-                YAW_STIFFNESS * (self.yaw_setpoint - st.yaw) - YAW_DAMPING * st.yaw_rate;
+            let f_cmd: [f64; 3] = std::array::from_fn(|i| {
+                STIFFNESS * (self.setpoint[i] - st.tip[i]) - DAMPING * st.vel[i]
+            });
+            let tau_cmd = YAW_STIFFNESS * (self.yaw_setpoint - st.yaw) - YAW_DAMPING * st.yaw_rate;
             commanded = [f_cmd[0], f_cmd[1], f_cmd[2], 0.0, 0.0, tau_cmd];
             let contacts = self.contacts(st.tip, st.vel);
             let wrist = [st.tip[0], st.tip[1], st.tip[2] + PEG_LENGTH];
@@ -334,9 +340,9 @@ impl Physics {
                 }
             }
             let s = &mut self.state;
-            for i in 0..3 {
-                s.vel[i] = v[i];
-                s.tip[i] += DT * v[i];
+            s.vel = v;
+            for (p, vi) in s.tip.iter_mut().zip(v) {
+                *p += DT * vi;
             }
             s.yaw_rate += DT / YAW_INERTIA * tau_cmd;
             s.yaw += DT * s.yaw_rate;

@@ -2,7 +2,9 @@
 //! visible ones (facing the camera, no occluder on the ray to it) as the
 //! noisy partial cloud, all of them as the privileged full cloud.
 
-use super::physics::{Block, PegState, BLOCK_HALF, BLOCK_HEIGHT, HOLE_RADIUS, PEG_LENGTH, PEG_RADIUS};
+use super::physics::{
+    Block, PegState, BLOCK_HALF, BLOCK_HEIGHT, HOLE_RADIUS, PEG_LENGTH, PEG_RADIUS,
+};
 use crate::rng::Rng;
 use std::f64::consts::PI;
 
@@ -151,7 +153,10 @@ impl Surfaces {
         while block.len() < BLOCK_CANDIDATES {
             let u = rng.uniform() * block_area;
             if u < top_area {
-                let (x, y) = (a * (2.0 * rng.uniform() - 1.0), a * (2.0 * rng.uniform() - 1.0));
+                let (x, y) = (
+                    a * (2.0 * rng.uniform() - 1.0),
+                    a * (2.0 * rng.uniform() - 1.0),
+                );
                 if x.hypot(y) > HOLE_RADIUS {
                     block.push(Sample {
                         p: [x, y, h],

@@ -212,7 +212,9 @@ impl Simulator {
         // Sensor noise comes from its own stream and corruptions from
         // another, so turning an option on leaves the clean readings as
         // they were.
-        let mut pc = self.surfaces.partial_cloud(&block, &st, &mut self.sensor_rng);
+        let mut pc = self
+            .surfaces
+            .partial_cloud(&block, &st, &mut self.sensor_rng);
         let rng = &mut self.sensor_rng;
         let mut wrench = [0f32; 6];
         for (i, w) in wrench.iter_mut().enumerate() {
@@ -242,7 +244,13 @@ impl Simulator {
         let contact = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
         let half = 0.5 * st.yaw;
         let proprio = [
-            st.tip[0], st.tip[1], st.tip[2], 0.0, 0.0, half.sin(), half.cos(),
+            st.tip[0],
+            st.tip[1],
+            st.tip[2],
+            0.0,
+            0.0,
+            half.sin(),
+            half.cos(),
         ]
         .map(|v| v as f32);
         Observation {
@@ -251,7 +259,10 @@ impl Simulator {
             pc_full: self.surfaces.full_cloud(&block, &st),
             wrench: (!self.opts.no_wrench).then_some(wrench),
             proprio,
-            gripper: [GRIP_OPENING as f32, (GRIP_FORCE + GRIP_GAIN * contact) as f32],
+            gripper: [
+                GRIP_OPENING as f32,
+                (GRIP_FORCE + GRIP_GAIN * contact) as f32,
+            ],
             commanded_wrench: out.commanded.map(|v| v as f32),
             progress: self.phys.progress() as f32,
         }

@@ -1,0 +1,121 @@
+//! Generated episodes load through `Dataset::load` with the simulator's
+//! feature layout, and anomaly labels round-trip.
+
+use forcing::data::Dataset;
+use forcing::task::generate::{episode_seeds, rollout, ANOMALY_SIDECAR};
+use forcing::task::{generate, read_anomaly_labels, Expert, SimOptions, Simulator};
+use std::path::PathBuf;
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("forcing_task_{name}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn dataset_matches_simulator_observations() {
+    let dir = scratch("load");
+    let ok = generate(2, 42, &dir, false).unwrap();
+    assert_eq!(ok, 2);
+    let ds = Dataset::load(&dir.join("dataset.toml")).unwrap();
+    let names: Vec<(String, usize)> = ds
+        .modalities()
+        .into_iter()
+        .map(|m| (m.name, m.dim))
+        .collect();
+    let want = [
+        ("pc_partial", 384),
+        ("pc_full", 384),
+        ("wrench", 6),
+        ("proprio", 7),
+        ("action", 4),
+        ("reward", 1),
+    ];
+    assert_eq!(names, want.map(|(n, d)| (n.to_string(), d)));
+    assert_eq!(ds.episodes().len(), 2);
+    let d = ds.dim();
+    for (ep, seed) in ds.episodes().iter().zip(episode_seeds(42, 2)) {
+        // Replay the expert in the simulator: every tick's features equal
+        // the loaded row, in the documented layout.
+        let mut sim = Simulator::new(SimOptions::default()).unwrap();
+        let mut obs = sim.reset(seed);
+        let mut expert = Expert::new(&obs);
+        assert!(ep.ticks.len() > 10);
+        for (k, row) in ep.data.chunks_exact(d).enumerate() {
+            let action = if k + 1 == ep.ticks.len() {
+                [0.0; 4]
+            } else {
+                expert.act(&obs)
+            };
+            let mut want = vec![];
+            want.extend_from_slice(obs.pc_partial.as_ref().unwrap());
+            want.extend_from_slice(&obs.pc_full);
+            want.extend_from_slice(&obs.wrench.unwrap());
+            want.extend_from_slice(&obs.proprio);
+            want.extend_from_slice(&action);
+            want.push(obs.progress);
+            assert_eq!(row, want.as_slice(), "tick {k}");
+            if k + 1 < ep.ticks.len() {
+                obs = sim.step(action).unwrap().obs;
+            }
+        }
+        assert_eq!(obs.progress, 1.0);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn anomaly_labels_round_trip() {
+    let dir = scratch("anom");
+    let n = 8;
+    generate(n, 5, &dir, true).unwrap();
+    let side: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join(ANOMALY_SIDECAR)).unwrap()).unwrap();
+    let eps = side["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), n);
+    let mut kinds = vec![];
+    for (i, (e, seed)) in eps.iter().zip(episode_seeds(5, n)).enumerate() {
+        let file = dir.join(format!("episode_{i:04}.mcap"));
+        let labels = read_anomaly_labels(&file).unwrap();
+        let json: Vec<forcing::task::AnomalyLabel> =
+            serde_json::from_value(e["anomalies"].clone()).unwrap();
+        assert_eq!(labels, json);
+        let clean = rollout(seed, false).unwrap();
+        let dirty = rollout(seed, true).unwrap();
+        assert_eq!(dirty.anomalies, labels);
+        for l in &labels {
+            kinds.push(l.modality.clone());
+            // Before the labelled tick the episode is the clean one; at it
+            // the labelled modality differs.
+            let (c, d) = (&clean.ticks[l.step].obs, &dirty.ticks[l.step].obs);
+            assert_eq!(clean.ticks[l.step - 1].obs, dirty.ticks[l.step - 1].obs);
+            match l.modality.as_str() {
+                "pc_partial" => assert_ne!(c.pc_partial, d.pc_partial),
+                "wrench" => {
+                    let dw = c
+                        .wrench
+                        .unwrap()
+                        .iter()
+                        .zip(&d.wrench.unwrap())
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0.0, f32::max);
+                    assert!(dw > 1.0, "wrench moved only {dw}");
+                }
+                m => panic!("unexpected modality {m}"),
+            }
+        }
+    }
+    assert!(
+        kinds.contains(&"pc_partial".to_string()) && kinds.contains(&"wrench".to_string()),
+        "{kinds:?}"
+    );
+    // A clean dataset has no labels: a one-line error.
+    let clean_dir = scratch("clean");
+    generate(1, 5, &clean_dir, false).unwrap();
+    let e = read_anomaly_labels(&clean_dir.join("episode_0000.mcap"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no 'forcing.anomalies'"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(&clean_dir).unwrap();
+}
