@@ -5,7 +5,7 @@
 //! at its centre).
 
 use super::physics::{
-    BLOCK_HALF, BLOCK_HEIGHT, CHAMFER, INSERT_DEPTH, MAX_DELTA, MAX_DYAW, STIFFNESS,
+    BLOCK_HALF, BLOCK_HEIGHT, CHAMFER, INSERT_DEPTH, MAX_DELTA, MAX_DYAW, PEG_LENGTH, STIFFNESS,
 };
 use super::sim::Observation;
 
@@ -13,9 +13,13 @@ use super::sim::Observation;
 /// points that make one.
 const PERCEIVE_STEPS: usize = 5;
 const MIN_TOP_POINTS: usize = 20;
-/// A partial cloud point within this of the block's top height is taken as
-/// a top-face point (three times the depth noise).
+/// Half-width of the height band taken as the top face (three times the
+/// depth noise), and the margin below the tip that excludes peg points.
 const TOP_BAND: f64 = 0.003;
+const PEG_MARGIN: f64 = 0.005;
+/// A top-face point needs another within this distance (m); isolated
+/// points are clutter.
+const NEIGHBOUR: f64 = 0.01;
 /// Hover height of the tip above the block top before descending.
 const HOVER: f64 = 0.01;
 const APPROACH_STEP: f64 = 0.008;
@@ -29,6 +33,12 @@ const INSERT_FORCE: f64 = 8.0;
 const PITCH: f64 = 0.0012;
 const ARC_STEP: f64 = 0.0012;
 const MAX_RADIUS: f64 = 0.008;
+/// A centre of pressure farther than this from the tip's axis (m) points
+/// away from the hole; the peg then slides this far against it per step.
+const COP_MIN: f64 = 0.002;
+const GUIDE_STEP: f64 = 0.003;
+/// The least upward force (N) for a meaningful centre of pressure.
+const COP_FORCE: f64 = 1.0;
 /// Steps the perception may take in all before the expert gives up.
 const PERCEIVE_PATIENCE: usize = 40;
 /// A fitted top face whose sides are off the block's by more than this is
@@ -53,6 +63,8 @@ pub struct Expert {
     phase: Phase,
     /// Top-face points (x, y) seen while perceiving.
     top: Vec<[f64; 2]>,
+    /// Partial cloud points below the peg seen while perceiving.
+    low: Vec<[f64; 3]>,
     perceived_steps: usize,
     total_perceive_steps: usize,
     /// Where the peg goes to clear the view, once chosen (only once).
@@ -62,10 +74,41 @@ pub struct Expert {
     setpoint: [f64; 3],
     yaw_setpoint: f64,
     spiral_angle: f64,
+    search_centre: [f64; 2],
 }
 
 fn clamp3(d: [f64; 3], lim: f64) -> [f64; 3] {
     d.map(|v| v.clamp(-lim, lim))
+}
+
+/// The top face's points (x, y): the height band of width 2·TOP_BAND with
+/// the most points (the horizontal face; the sides spread over the whole
+/// height), found from the data so a calibration offset in z does not lose
+/// it, less points with no neighbour within NEIGHBOUR.
+fn top_face(low: &[[f64; 3]]) -> Vec<[f64; 2]> {
+    let mut z: Vec<f64> = low.iter().map(|p| p[2]).collect();
+    z.sort_by(f64::total_cmp);
+    let (mut best, mut best_z, mut j) = (0, 0.0, 0);
+    for i in 0..z.len() {
+        while z[i] - z[j] > 2.0 * TOP_BAND {
+            j += 1;
+        }
+        if i + 1 - j > best {
+            best = i + 1 - j;
+            best_z = 0.5 * (z[i] + z[j]);
+        }
+    }
+    let band: Vec<[f64; 2]> = low
+        .iter()
+        .filter(|p| (p[2] - best_z).abs() <= TOP_BAND)
+        .map(|p| [p[0], p[1]])
+        .collect();
+    let near = |a: &[f64; 2], b: &[f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]) < NEIGHBOUR;
+    band.iter()
+        .enumerate()
+        .filter(|&(i, a)| band.iter().enumerate().any(|(j, b)| i != j && near(a, b)))
+        .map(|(_, a)| *a)
+        .collect()
 }
 
 /// The centre of the smallest bounding square-ish box of the top-face
@@ -99,6 +142,19 @@ fn square_fit(pts: &[[f64; 2]]) -> ([f64; 2], [f64; 2]) {
     (best.1, best.2)
 }
 
+/// The centre of pressure of the bottom face's contact relative to the tip,
+/// from a wrench about the wrist: every bottom contact lies in the tip's
+/// plane, PEG_LENGTH below the wrist, so τ = (r − L·ẑ) × F gives r. None
+/// without a firm upward force.
+fn pressure_centre(w: &[f32; 6]) -> Option<[f64; 2]> {
+    let w = w.map(|v| v as f64);
+    if w[2] < COP_FORCE {
+        return None;
+    }
+    let l = PEG_LENGTH;
+    Some([-(w[4] + l * w[0]) / w[2], (w[3] - l * w[1]) / w[2]])
+}
+
 impl Expert {
     /// Starts from the episode's first observation (the controller's
     /// setpoint starts at the peg's pose).
@@ -107,6 +163,7 @@ impl Expert {
         Expert {
             phase: Phase::Perceive,
             top: vec![],
+            low: vec![],
             perceived_steps: 0,
             total_perceive_steps: 0,
             view: None,
@@ -114,6 +171,7 @@ impl Expert {
             setpoint: [p[0] as f64, p[1] as f64, p[2] as f64],
             yaw_setpoint: 2.0 * (p[5] as f64).atan2(p[6] as f64),
             spiral_angle: 0.0,
+            search_centre: [0.0; 2],
         }
     }
 
@@ -143,16 +201,20 @@ impl Expert {
         let mut target = self.setpoint;
         match self.phase {
             Phase::Perceive => {
+                // Only ticks with a cloud count towards the estimate.
                 if let Some(pc) = &obs.pc_partial {
+                    self.perceived_steps += 1;
                     for p in pc.chunks_exact(3) {
-                        if (p[2] as f64 - BLOCK_HEIGHT).abs() < TOP_BAND {
-                            self.top.push([p[0] as f64, p[1] as f64]);
+                        let p = [p[0] as f64, p[1] as f64, p[2] as f64];
+                        // Below the peg: block, table clutter.
+                        if p[2] < tip[2] - PEG_MARGIN {
+                            self.low.push(p);
                         }
                     }
                 }
-                self.perceived_steps += 1;
                 self.total_perceive_steps += 1;
                 if self.perceived_steps >= PERCEIVE_STEPS {
+                    self.top = top_face(&self.low);
                     let (centre, sides) = square_fit(&self.top);
                     let whole = self.top.len() >= MIN_TOP_POINTS
                         && sides
@@ -182,7 +244,7 @@ impl Expert {
                 target = v;
                 let err = (0..3).map(|i| (v[i] - tip[i]).abs()).fold(0.0, f64::max);
                 if err < 0.002 {
-                    self.top.clear();
+                    self.low.clear();
                     self.perceived_steps = 0;
                     self.phase = Phase::Perceive;
                 }
@@ -202,6 +264,7 @@ impl Expert {
                     self.phase = Phase::Insert;
                 } else if fz > CONTACT_FORCE {
                     self.phase = Phase::Search;
+                    self.search_centre = self.hole.expect("estimated before descending");
                     self.spiral_angle = 0.0;
                 } else {
                     target[2] -= DESCEND_STEP;
@@ -211,14 +274,33 @@ impl Expert {
                 if in_bore {
                     self.phase = Phase::Insert;
                 } else {
-                    let h = self.hole.expect("estimated before searching");
-                    let r = PITCH * self.spiral_angle / (2.0 * std::f64::consts::PI);
-                    self.spiral_angle += ARC_STEP / r.max(ARC_STEP);
-                    if r > MAX_RADIUS {
-                        self.spiral_angle = 0.0;
+                    // Press with PRESS_FORCE: an admittance loop on the
+                    // measured force moves the setpoint's height.
+                    let dz = (0.5 * (fz - PRESS_FORCE) / STIFFNESS).clamp(-0.002, 0.002);
+                    target[2] = self.setpoint[2] + dz;
+                    match obs.wrench.and_then(|w| pressure_centre(&w)) {
+                        // On the rim the bottom face touches on the side away
+                        // from the hole: slide the other way, and search
+                        // from there if the guidance fades.
+                        Some(r) if r[0].hypot(r[1]) > COP_MIN => {
+                            let n = r[0].hypot(r[1]);
+                            target[0] = tip[0] - GUIDE_STEP * r[0] / n;
+                            target[1] = tip[1] - GUIDE_STEP * r[1] / n;
+                            self.search_centre = [tip[0], tip[1]];
+                            self.spiral_angle = 0.0;
+                        }
+                        _ => {
+                            let h = self.search_centre;
+                            let r = PITCH * self.spiral_angle / (2.0 * std::f64::consts::PI);
+                            self.spiral_angle += ARC_STEP / r.max(ARC_STEP);
+                            if r > MAX_RADIUS {
+                                self.spiral_angle = 0.0;
+                            }
+                            let (s, c) = self.spiral_angle.sin_cos();
+                            target[0] = h[0] + r * c;
+                            target[1] = h[1] + r * s;
+                        }
                     }
-                    let (s, c) = self.spiral_angle.sin_cos();
-                    target = [h[0] + r * c, h[1] + r * s, tip[2] - PRESS_FORCE / STIFFNESS];
                 }
             }
             Phase::Insert => {
