@@ -184,3 +184,41 @@ fn options_corrupt_only_what_they_name() {
     }
     assert!(shift.iter().any(|s| s.abs() > 1e-4));
 }
+
+#[test]
+fn side_walls_and_table_stop_the_peg() {
+    // Beside the block (yaw 0 here), low, driven sideways into it.
+    let b = Block {
+        x: 0.5,
+        y: 0.0,
+        yaw: 0.0,
+    };
+    let start_x = 0.5 - 0.04 - 0.02;
+    let mut p = Physics::new(b, [start_x, 0.0, 0.02], 0.0);
+    let mut fx: f64 = 0.0;
+    let mut z_max: f64 = 0.0;
+    for _ in 0..40 {
+        fx = p.step([0.01, 0.0, 0.0, 0.0], [0.0; 3]).wrench[0];
+        z_max = z_max.max(p.state.tip[2]);
+    }
+    let wall = 0.5 - 0.04;
+    let x = p.state.tip[0];
+    assert!(
+        x + 0.010 < wall + 0.0005,
+        "the peg went into the wall: axis at {x}"
+    );
+    assert!(
+        x + 0.010 > wall - 0.0005,
+        "the peg stopped short of the wall: axis at {x}"
+    );
+    // The wall pushes back with the controller's 30 mm × 1000 N/m, and
+    // does not throw the peg up.
+    assert!((fx + 30.0).abs() < 2.0, "wall force {fx}");
+    assert!(z_max < 0.0201, "rose to {z_max}");
+    // Driven down onto the table: it stops at z = 0.
+    for _ in 0..20 {
+        p.step([0.0, 0.0, -0.01, 0.0], [0.0; 3]);
+    }
+    let z = p.state.tip[2];
+    assert!(z < 0.0 && z > -0.0005, "tip at {z} on the table");
+}

@@ -21,8 +21,11 @@ pub const HOLE_DEPTH: f64 = 0.035;
 pub const PEG_RADIUS: f64 = 0.010;
 pub const PEG_LENGTH: f64 = 0.08;
 /// How far the peg's axis may be off the hole's beyond the clearance and
-/// still be in the bore: the wall's compliance under the largest forces.
+/// still enter the bore: the chamfer's contact compliance.
 const BORE_SLACK: f64 = 0.0003;
+/// Below the top by more than this (and not in the bore) the peg is beside
+/// the block: more than the top face lets it sink under the largest forces.
+const SIDE_DEPTH: f64 = 0.003;
 /// Depth of the tip below the block top that counts as fully inserted.
 pub const INSERT_DEPTH: f64 = 0.03;
 
@@ -120,9 +123,24 @@ struct Contact {
     depth: f64,
 }
 
+/// Where the peg's tip is relative to the block, which decides the surfaces
+/// it can meet. Kept as state: a peg that entered the bore stays in it
+/// (the wall holds it) until it rises out, and one that got below the top
+/// beside the block meets the side walls, not the top.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Region {
+    /// At or above the top face's level (less its compliance).
+    Above,
+    /// Below the chamfer, inside the hole.
+    Bore,
+    /// Below the top face's level, outside the block.
+    Beside,
+}
+
 pub struct Physics {
     pub block: Block,
     pub state: PegState,
+    region: Region,
     setpoint: [f64; 3],
     yaw_setpoint: f64,
     samples: Vec<[f64; 2]>,
@@ -156,10 +174,28 @@ impl Physics {
                 yaw,
                 yaw_rate: 0.0,
             },
+            region: Region::Above,
             setpoint: tip,
             yaw_setpoint: yaw,
             samples: bottom_samples(),
         }
+    }
+
+    pub fn region(&self) -> Region {
+        self.region
+    }
+
+    /// The region after a move of the tip (see `Region`).
+    fn update_region(&mut self) {
+        let z = self.state.tip[2];
+        let top = BLOCK_HEIGHT;
+        self.region = match self.region {
+            Region::Above if z < top - CHAMFER && fits_bore(self.axis_offset()) => Region::Bore,
+            Region::Above if z < top - SIDE_DEPTH => Region::Beside,
+            Region::Bore if z >= top - CHAMFER => Region::Above,
+            Region::Beside if z >= top - SIDE_DEPTH => Region::Above,
+            r => r,
+        };
     }
 
     /// The controller's setpoint (position, yaw).
@@ -176,7 +212,7 @@ impl Physics {
     /// Insertion progress in [0, 1]: the tip's depth below the block top over
     /// INSERT_DEPTH, counted only with the peg inside the bore.
     pub fn progress(&self) -> f64 {
-        if !fits_bore(self.axis_offset()) {
+        if self.region != Region::Bore {
             return 0.0;
         }
         ((BLOCK_HEIGHT - self.state.tip[2]) / INSERT_DEPTH).clamp(0.0, 1.0)
@@ -209,17 +245,61 @@ impl Physics {
         }
     }
 
+    fn over_block(&self, x: f64, y: f64) -> bool {
+        let (lx, ly) = self.block.to_local(x, y);
+        lx.abs() <= BLOCK_HALF && ly.abs() <= BLOCK_HALF
+    }
+
+    /// The peg's side against the block's side walls, for a peg beside the
+    /// block (axis at (lx, ly) in the block's frame): depth from the nearest
+    /// point of the footprint square, or, for an axis inside it (pushed
+    /// through), from the nearest edge, pushing the peg out.
+    fn side_wall(&self, tip: [f64; 3], vel: [f64; 3], lx: f64, ly: f64) -> Option<Contact> {
+        let a = BLOCK_HALF;
+        let (cx, cy) = (lx.clamp(-a, a), ly.clamp(-a, a));
+        let (dist, nl) = if (cx, cy) != (lx, ly) {
+            let d = (lx - cx).hypot(ly - cy);
+            (d, [(lx - cx) / d, (ly - cy) / d])
+        } else if a - lx.abs() < a - ly.abs() {
+            (-(a - lx.abs()), [lx.signum(), 0.0])
+        } else {
+            (-(a - ly.abs()), [0.0, ly.signum()])
+        };
+        let depth = PEG_RADIUS - dist;
+        if depth <= 0.0 {
+            return None;
+        }
+        let (s, c) = self.block.yaw.sin_cos();
+        let n = [c * nl[0] - s * nl[1], s * nl[0] + c * nl[1], 0.0];
+        let force = (CONTACT_K * depth - CONTACT_C * dot(vel, n)).max(0.0);
+        let z_mid = 0.5 * (tip[2] + BLOCK_HEIGHT.min(tip[2] + PEG_LENGTH));
+        Some(Contact {
+            point: [
+                tip[0] - n[0] * PEG_RADIUS,
+                tip[1] - n[1] * PEG_RADIUS,
+                z_mid,
+            ],
+            normal: n,
+            force,
+            depth,
+        })
+    }
+
     /// Every contact of the peg at `tip` moving at `vel`.
     fn contacts(&self, tip: [f64; 3], vel: [f64; 3]) -> Vec<Contact> {
         let mut out = vec![];
         let (lx, ly) = self.block.to_local(tip[0], tip[1]);
         let d = lx.hypot(ly);
         let top = BLOCK_HEIGHT;
-        let in_bore = tip[2] < top - CHAMFER && fits_bore(d);
+        let in_bore = self.region == Region::Bore;
+        let beside = self.region == Region::Beside;
         let k = CONTACT_K / self.samples.len() as f64;
         let c = CONTACT_C / self.samples.len() as f64;
         for s in &self.samples {
             let (x, y) = (tip[0] + s[0], tip[1] + s[1]);
+            if beside && self.over_block(x, y) {
+                continue;
+            }
             let (h, n) = self.surface(x, y, in_bore);
             let gap = h - tip[2];
             if gap <= 0.0 {
@@ -234,6 +314,11 @@ impl Physics {
                 force,
                 depth,
             });
+        }
+        if beside {
+            if let Some(ct) = self.side_wall(tip, vel, lx, ly) {
+                out.push(ct);
+            }
         }
         if in_bore {
             // The peg's side against the bore wall, along the inserted length.
@@ -346,6 +431,7 @@ impl Physics {
             }
             s.yaw_rate += DT / YAW_INERTIA * tau_cmd;
             s.yaw += DT * s.yaw_rate;
+            self.update_region();
             for i in 0..6 {
                 sum[i] += measured[i];
             }
