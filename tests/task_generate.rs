@@ -61,6 +61,35 @@ fn dataset_matches_simulator_observations() {
         }
         assert_eq!(obs.progress, 1.0);
     }
+    // The senses recorded for later use load too: the gripper's opening and
+    // effort, and the controller's commanded wrench.
+    let senses = dir.join("senses.toml");
+    std::fs::write(
+        &senses,
+        r#"rate_hz = 10.0
+episodes = ["episode_*.mcap"]
+[[modality]]
+name = "gripper"
+role = "observation"
+topic = "/gripper/joint_states"
+fields = ["position", "effort"]
+[[modality]]
+name = "commanded"
+role = "observation"
+topic = "/controller/commanded_wrench"
+"#,
+    )
+    .unwrap();
+    let ds = Dataset::load(&senses).unwrap();
+    let ep = &ds.episodes()[0];
+    let mut sim = Simulator::new(SimOptions::default()).unwrap();
+    let mut obs = sim.reset(episode_seeds(42, 1)[0]);
+    let mut expert = Expert::new(&obs);
+    for row in ep.data.chunks_exact(8).take(ep.ticks.len() - 1) {
+        assert_eq!(&row[..2], &obs.gripper);
+        assert_eq!(&row[2..], &obs.commanded_wrench);
+        obs = sim.step(expert.act(&obs)).unwrap().obs;
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -118,4 +147,19 @@ fn anomaly_labels_round_trip() {
     assert!(e.contains("no 'forcing.anomalies'"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
     std::fs::remove_dir_all(&clean_dir).unwrap();
+}
+
+#[test]
+fn bad_arguments_are_one_line_errors() {
+    let dir = scratch("bad");
+    let e = generate(0, 1, &dir, false).unwrap_err().to_string();
+    assert!(e.contains("--episodes must be positive"), "{e}");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("a_file");
+    std::fs::write(&file, b"x").unwrap();
+    let e = generate(1, 1, &file, false).unwrap_err().to_string();
+    assert!(e.contains("a_file") && !e.contains('\n'), "{e}");
+    let e = read_anomaly_labels(&file).unwrap_err().to_string();
+    assert!(e.contains("a_file") && e.contains("MCAP"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -113,7 +113,7 @@ pub fn rollout(seed: u64, anomalies: bool) -> Result<Rollout> {
             // tick, whose wrench measures it.
             Some((at, false)) if at == tick + 1 && !done => {
                 let a = 2.0 * std::f64::consts::PI * arng.uniform();
-                sim.push_next([PUSH_FORCE * a.cos(), PUSH_FORCE * a.sin(), 0.0]);
+                sim.push_next([PUSH_FORCE * a.cos(), PUSH_FORCE * a.sin(), 0.0])?;
                 None
             }
             _ => None,

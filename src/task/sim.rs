@@ -179,9 +179,15 @@ impl Simulator {
         &self.phys
     }
 
-    /// An external force (N) on the peg during the next step only.
-    pub fn push_next(&mut self, force: [f64; 3]) {
+    /// An external force (N, world axes) on the peg's middle during the
+    /// next step only.
+    pub fn push_next(&mut self, force: [f64; 3]) -> Result<()> {
+        ensure!(
+            force.iter().all(|v| v.is_finite()),
+            "push force {force:?} is not finite"
+        );
         self.push = force;
+        Ok(())
     }
 
     /// Clamps the action (dx, dy, dz in m, dyaw in rad) to the controller's
