@@ -29,6 +29,7 @@ pub mod rng;
 pub mod runtime;
 pub mod sampler;
 pub mod schedule;
+pub mod task;
 pub mod tensors;
 pub mod tokenizer;
 pub mod train;
