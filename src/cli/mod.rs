@@ -11,6 +11,7 @@ mod inputs;
 mod inspect;
 mod progress;
 mod sample;
+mod task;
 mod tokenizer;
 mod train;
 
@@ -68,6 +69,9 @@ enum Command {
     /// The point cloud tokenizer: train, encode, decode.
     #[command(subcommand)]
     Tokenizer(tokenizer::Command),
+    /// The peg-in-hole insertion task: generate demonstrations, evaluate policies and anomaly scores.
+    #[command(subcommand)]
+    Task(task::Command),
     /// Time a forward and a 200-step policy sample, GPU against CPU.
     Bench(bench::Args),
     /// Initialise a small model and show a policy sample and an anomaly sweep.
@@ -125,6 +129,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => train::run(a),
         Command::Data(c) => data::run(c),
         Command::Tokenizer(c) => tokenizer::run(c),
+        Command::Task(c) => task::run(c),
         Command::Bench(a) => bench::run(a),
         Command::Demo(a) => demo::run(a, verbose),
     }

@@ -1,0 +1,155 @@
+//! `forcing task generate|eval|anomaly-bench`: the insertion task, its
+//! expert demonstrations, and the MDF paper's two benchmarks on it.
+
+use super::progress;
+use crate::checkpoint;
+use crate::device::DeviceChoice;
+use crate::error::Result;
+use crate::evaluate;
+use crate::runtime::RuntimeOptions;
+use crate::task::sim::SimOptions;
+use crate::tokenizer::Tokenizer;
+use std::path::PathBuf;
+
+#[derive(clap::Subcommand)]
+pub enum Command {
+    /// Scripted-expert demonstrations as ROS 2 MCAP episodes plus dataset.toml.
+    Generate {
+        #[arg(long)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        output: PathBuf,
+        /// Inject labelled anomalies (extra points, pushes) in half the episodes.
+        #[arg(long)]
+        anomalies: bool,
+    },
+    /// Closed-loop success rate of a policy over random configurations (MDF Table I).
+    Eval(EvalArgs),
+    /// Anomaly localisation on 10-step windows with one injected anomaly each (MDF Table II).
+    AnomalyBench(BenchArgs),
+}
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Episode seeds are drawn from this seed (as `task generate` does).
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    /// Std (m) of a random translation of the point cloud per episode.
+    #[arg(long, default_value_t = 0.0)]
+    pc_noise: f64,
+    /// Clutter points replacing part of each point cloud.
+    #[arg(long, default_value_t = 0)]
+    pc_distractors: usize,
+    /// Per-step probability that the point cloud drops out for a stretch.
+    #[arg(long, default_value_t = 0.0)]
+    pc_occlusion: f64,
+    /// The wrench is discarded.
+    #[arg(long)]
+    no_wrench: bool,
+    #[arg(long, default_value_t = 2)]
+    history: usize,
+    #[arg(long, default_value_t = 7)]
+    future: usize,
+    /// Actions executed per plan before replanning.
+    #[arg(long, default_value_t = 4)]
+    execute: usize,
+    /// DDIM steps per plan.
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// Print `{"episodes", "success_rate", "plan_latency_ms": {"p50", "p99"}}`.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    /// Labelled windows to score.
+    #[arg(long, default_value_t = 40)]
+    windows: usize,
+    #[arg(long, default_value_t = 10)]
+    window: usize,
+    #[arg(long, default_value = "50,150,300")]
+    levels: String,
+    #[arg(long, default_value_t = 1)]
+    samples: usize,
+    #[arg(long, default_value_t = 2000)]
+    seed: u64,
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// Print `{"chance", "sweep": {kind: {"time", "time_mod"}}, "global": {…}}`.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(c: Command) -> Result<()> {
+    match c {
+        Command::Generate { episodes, seed, output, anomalies } => {
+            let ok = crate::task::generate::generate(episodes, seed, &output, anomalies)?;
+            eprintln!("wrote {episodes} episodes ({ok} inserted by the expert) and dataset.toml to {}", output.display());
+        }
+        Command::Eval(a) => eval(a)?,
+        Command::AnomalyBench(a) => bench(a)?,
+    }
+    Ok(())
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    let model = checkpoint::load(&a.checkpoint)?;
+    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let sim = SimOptions { pc_noise: a.pc_noise, pc_distractors: a.pc_distractors, pc_occlusion: a.pc_occlusion, no_wrench: a.no_wrench, ..SimOptions::default() };
+    let rt = RuntimeOptions { history: a.history, future: a.future, execute: a.execute, steps: a.steps, seed: a.seed };
+    let bar = progress::bar(a.episodes as u64, "episodes");
+    let mut ok = 0;
+    let r = evaluate::closed_loop(&model, tok.as_ref(), DeviceChoice::parse(&a.device)?, a.episodes, a.seed, sim, rt, |done, success| {
+        ok += success as usize;
+        bar.set_position(done as u64);
+        bar.set_message(format!("{ok}/{done} inserted"));
+    })?;
+    bar.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::json!({"episodes": r.episodes, "success_rate": r.success_rate, "plan_latency_ms": {"p50": r.latency.p50, "p99": r.latency.p99}}));
+    } else {
+        println!("episodes      {}", r.episodes);
+        println!("success rate  {:.1}% ({} inserted)", 100.0 * r.success_rate, r.successes);
+        println!("steps / ep    {:.1}", r.mean_steps);
+        println!("plan latency  p50 {:.2} ms, p99 {:.2} ms over {} plans", r.latency.p50, r.latency.p99, r.latency.plans);
+    }
+    Ok(())
+}
+
+fn bench(a: BenchArgs) -> Result<()> {
+    let model = checkpoint::load(&a.checkpoint)?;
+    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let levels = super::anomaly::parse_levels(&a.levels)?;
+    let spinner = progress::spinner(format!("rolling out {} anomalous windows", a.windows));
+    let windows = evaluate::anomaly_windows(&model, tok.as_ref(), a.window, a.windows, a.seed)?;
+    spinner.finish_and_clear();
+    let r = evaluate::anomaly_bench(&model, &windows, DeviceChoice::parse(&a.device)?, &levels, a.samples, a.seed)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&r).expect("JSON"));
+    } else {
+        println!("anomaly localisation, {} windows of {} steps × {} modalities (chance {:.2}%)", windows.len(), a.window, model.config.n_modalities(), 100.0 * r.chance);
+        println!("| scoring | anomaly | windows | Time | Time-Mod |");
+        println!("| --- | --- | --- | --- | --- |");
+        for (name, acc) in [("sweep", &r.sweep), ("global", &r.global)] {
+            for (kind, v) in acc {
+                println!("| {name} | {kind} | {} | {:.1}% | {:.1}% |", v.windows, 100.0 * v.time, 100.0 * v.time_mod);
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,224 @@
+//! The MDF paper's two benchmarks on the insertion task (MDF §V): closed-loop
+//! success of a policy (Table I) and anomaly localisation (Table II).
+
+use crate::anomaly::{AnomalyOptions, Scoring};
+use crate::config::Config;
+use crate::device::{self, DeviceChoice};
+use crate::error::Result;
+use crate::model::Denoiser;
+use crate::rng::Rng;
+use crate::runtime::{percentiles, Latency, PolicyRuntime, Reading, RuntimeOptions};
+use crate::task::generate::{episode_seeds, rollout, Tick};
+use crate::task::sim::{Observation, SimOptions, Simulator};
+use crate::tokenizer::Tokenizer;
+use crate::{bail, ensure};
+
+/// A reading of one modality at run time. Privileged modalities, actions and
+/// the reward are not sensed, so they are missing (the policy discards them).
+fn reading(name: &str, obs: &Observation, dim: usize, tok: Option<&Tokenizer>) -> Result<Reading> {
+    let cloud = |pts: &[f32]| -> Reading {
+        if tok.is_some() && pts.len() != dim {
+            Reading::Points(pts.to_vec())
+        } else {
+            Reading::Features(pts.to_vec())
+        }
+    };
+    Ok(match name {
+        "pc_partial" => obs.pc_partial.as_deref().map_or(Reading::Missing, cloud),
+        "wrench" => obs.wrench.map_or(Reading::Missing, |w| Reading::Features(w.to_vec())),
+        "proprio" => Reading::Features(obs.proprio.to_vec()),
+        "pc_full" | "action" | "reward" => Reading::Missing,
+        other => bail!("the insertion task has no sensor for modality '{other}'"),
+    })
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClosedLoopReport {
+    pub episodes: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    pub latency: Latency,
+    pub mean_steps: f64,
+}
+
+/// Runs the policy on `episodes` random configurations (episode i uses the
+/// i-th seed of `seed`, as `task generate` does) and counts insertions.
+pub fn closed_loop(
+    model: &Denoiser,
+    tok: Option<&Tokenizer>,
+    device: DeviceChoice,
+    episodes: usize,
+    seed: u64,
+    sim_opts: SimOptions,
+    rt_opts: RuntimeOptions,
+    mut progress: impl FnMut(usize, bool),
+) -> Result<ClosedLoopReport> {
+    ensure!(episodes > 0, "--episodes must be positive");
+    let cfg = &model.config;
+    let mut rt = PolicyRuntime::new(model.clone(), tok.cloned(), device, rt_opts)?;
+    let mut sim = Simulator::new(sim_opts)?;
+    let (mut successes, mut steps) = (0, 0usize);
+    let mut latencies = Vec::new();
+    for (e, s) in episode_seeds(seed, episodes).into_iter().enumerate() {
+        rt.reset();
+        let mut obs = sim.reset(s);
+        let success = loop {
+            let readings = cfg
+                .modalities
+                .iter()
+                .map(|m| reading(&m.name, &obs, m.dim, tok))
+                .collect::<Result<Vec<_>>>()?;
+            rt.observe(&readings)?;
+            let a = rt.act()?;
+            ensure!(a.len() == 4, "the policy's action has {} values; the task takes 4 (dx dy dz dyaw)", a.len());
+            let step = sim.step([a[0], a[1], a[2], a[3]])?;
+            steps += 1;
+            obs = step.obs;
+            if step.done {
+                break step.success;
+            }
+        };
+        successes += success as usize;
+        progress(e + 1, success);
+        latencies.extend(rt.take_latencies());
+    }
+    Ok(ClosedLoopReport {
+        episodes,
+        successes,
+        success_rate: successes as f64 / episodes as f64,
+        latency: percentiles(&latencies),
+        mean_steps: steps as f64 / episodes as f64,
+    })
+}
+
+/// The model features of one recorded tick, in config order (raw units);
+/// point clouds go through the tokenizer when the model takes latents. A
+/// tick without a partial cloud keeps the last one, as dataset alignment does.
+pub fn tick_features(cfg: &Config, tick: &Tick, last_cloud: &mut Option<Vec<f32>>, tok: Option<&Tokenizer>) -> Result<Vec<f32>> {
+    let mut out = Vec::with_capacity(cfg.feature_dim());
+    for m in &cfg.modalities {
+        let values: Vec<f32> = match m.name.as_str() {
+            "pc_partial" | "pc_full" => {
+                let pts = if m.name == "pc_full" {
+                    tick.obs.pc_full.clone()
+                } else {
+                    if let Some(p) = &tick.obs.pc_partial {
+                        *last_cloud = Some(p.clone());
+                    }
+                    match last_cloud {
+                        Some(p) => p.clone(),
+                        None => bail!("step {}: no partial point cloud yet", tick.obs.step),
+                    }
+                };
+                match tok {
+                    Some(t) if pts.len() != m.dim => t.encode(&pts, 1, pts.len() / 3)?,
+                    _ => pts,
+                }
+            }
+            "wrench" => tick.obs.wrench.map_or(vec![0.0; 6], |w| w.to_vec()),
+            "proprio" => tick.obs.proprio.to_vec(),
+            "action" => tick.action.to_vec(),
+            "reward" => vec![tick.obs.progress],
+            other => bail!("the insertion task has no modality '{other}'"),
+        };
+        ensure!(values.len() == m.dim, "modality '{}': the task gives {} values, the model takes {}", m.name, values.len(), m.dim);
+        out.extend(values);
+    }
+    Ok(out)
+}
+
+/// One labelled window of the anomaly benchmark.
+pub struct LabelledWindow {
+    /// `[T, D]` normalised features.
+    pub x: Vec<f32>,
+    pub t: usize,
+    pub m: usize,
+    /// `point_cloud` or `wrench`.
+    pub kind: &'static str,
+}
+
+/// `count` windows of `steps` steps from anomalous expert episodes, each
+/// holding one injected anomaly at a random position.
+pub fn anomaly_windows(model: &Denoiser, tok: Option<&Tokenizer>, steps: usize, count: usize, seed: u64) -> Result<Vec<LabelledWindow>> {
+    let cfg = &model.config;
+    ensure!(steps <= cfg.max_len, "window of {steps} steps exceeds the model's max_len {}", cfg.max_len);
+    let mut rng = Rng::new(seed ^ 0xBE4C);
+    let mut out = Vec::new();
+    let mut tried = 0;
+    for s in episode_seeds(seed, usize::MAX.min(count * 20)) {
+        if out.len() == count {
+            break;
+        }
+        tried += 1;
+        let r = rollout(s, true)?;
+        let [label] = r.anomalies.as_slice() else { continue };
+        let Ok(m) = cfg.modality_index(&label.modality) else { continue };
+        if r.ticks.len() < steps || label.step >= r.ticks.len() {
+            continue;
+        }
+        let lo = label.step.saturating_sub(steps - 1);
+        let hi = label.step.min(r.ticks.len() - steps);
+        let start = lo + rng.below((hi - lo + 1) as u64) as usize;
+        let mut last = None;
+        for tick in &r.ticks[..start] {
+            if let Some(p) = &tick.obs.pc_partial {
+                last = Some(p.clone());
+            }
+        }
+        let mut x = Vec::with_capacity(steps * cfg.feature_dim());
+        for tick in &r.ticks[start..start + steps] {
+            x.extend(tick_features(cfg, tick, &mut last, tok)?);
+        }
+        model.stats.normalize(&mut x);
+        let kind = if label.modality == "wrench" { "wrench" } else { "point_cloud" };
+        out.push(LabelledWindow { x, t: label.step - start, m, kind });
+    }
+    ensure!(out.len() == count, "only {} of {count} anomalous windows found in {tried} episodes", out.len());
+    Ok(out)
+}
+
+/// Localisation accuracy of one scoring method per anomaly kind.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Accuracy {
+    pub time: f64,
+    pub time_mod: f64,
+    pub windows: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct AnomalyBench {
+    pub chance: f64,
+    pub sweep: std::collections::BTreeMap<String, Accuracy>,
+    pub global: std::collections::BTreeMap<String, Accuracy>,
+}
+
+/// Scores every window with sweep and global scoring and counts how often
+/// the argmax hits the anomalous step (Time) and step and modality (Time-Mod).
+pub fn anomaly_bench(model: &Denoiser, windows: &[LabelledWindow], device: DeviceChoice, levels: &[usize], samples: usize, seed: u64) -> Result<AnomalyBench> {
+    ensure!(!windows.is_empty(), "no windows to score");
+    let cfg = &model.config;
+    let steps = windows[0].x.len() / cfg.feature_dim();
+    let mut engine = device::open(model.clone(), device)?;
+    let batch: Vec<f32> = windows.iter().flat_map(|w| w.x.iter().copied()).collect();
+    let mut result = |scoring| -> Result<std::collections::BTreeMap<String, Accuracy>> {
+        let opts = AnomalyOptions { levels: levels.to_vec(), scoring, samples, seed };
+        let scores = engine.anomaly(&batch, windows.len(), steps, None, &opts)?;
+        let mut acc: std::collections::BTreeMap<String, Accuracy> = Default::default();
+        for (w, &(t, m)) in windows.iter().zip(&scores.argmax) {
+            let a = acc.entry(w.kind.to_string()).or_default();
+            a.windows += 1;
+            a.time += (t == w.t) as usize as f64;
+            a.time_mod += (t == w.t && m == w.m) as usize as f64;
+        }
+        for a in acc.values_mut() {
+            a.time /= a.windows as f64;
+            a.time_mod /= a.windows as f64;
+        }
+        Ok(acc)
+    };
+    Ok(AnomalyBench {
+        chance: 1.0 / (steps * cfg.n_modalities()) as f64,
+        sweep: result(Scoring::Sweep)?,
+        global: result(Scoring::Global)?,
+    })
+}
