@@ -25,7 +25,8 @@ pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Denoiser> {
     from_file(TensorFile::parse(bytes, name)?)
 }
 
-fn from_file(mut file: TensorFile) -> Result<Denoiser> {
+/// A `denoiser/1` model from a parsed file, which must hold nothing else.
+pub(crate) fn from_file(mut file: TensorFile) -> Result<Denoiser> {
     let path = file.path.clone();
     let format = file.metadata.get(FORMAT_KEY).cloned();
     match format.as_deref() {
@@ -39,10 +40,22 @@ fn from_file(mut file: TensorFile) -> Result<Denoiser> {
         bail!("{path}: no '{CONFIG_KEY}' in the metadata");
     };
     let config = Config::from_json(&cfg_text).map_err(|e| Error::Msg(format!("{path}: {e}")))?;
+    let model = take_denoiser(&mut file, config, "")?;
+    if let Some(extra) = file.remaining().first() {
+        bail!("{path}: unexpected tensor '{extra}' for this config");
+    }
+    Ok(model)
+}
+
+/// Takes the tensors of a denoiser with `config` out of `file`, every name
+/// under `prefix` ("" for `denoiser/1`, "base." inside `fdp/1`), stats
+/// included. Tensors it does not name stay in `file` for the caller.
+pub(crate) fn take_denoiser(file: &mut TensorFile, config: Config, prefix: &str) -> Result<Denoiser> {
+    let path = file.path.clone();
     let layout = Layout::denoiser(&config);
     let mut params = vec![0.0f32; layout.len];
     for slot in &layout.tensors {
-        let v = take_float(&mut file, &slot.name, &slot.shape)?;
+        let v = take_float(file, &format!("{prefix}{}", slot.name), &slot.shape)?;
         params[slot.range()].copy_from_slice(&v);
     }
     let mut stats = Stats {
@@ -50,23 +63,20 @@ fn from_file(mut file: TensorFile) -> Result<Denoiser> {
         std: Vec::with_capacity(config.feature_dim()),
     };
     for m in &config.modalities {
-        let mean = take_float(&mut file, &format!("stats.{}.mean", m.name), &[m.dim])?;
-        let std_name = format!("stats.{}.std", m.name);
-        let std = take_float(&mut file, &std_name, &[m.dim])?;
+        let mean = take_float(file, &format!("{prefix}stats.{}.mean", m.name), &[m.dim])?;
+        let std_name = format!("{prefix}stats.{}.std", m.name);
+        let std = take_float(file, &std_name, &[m.dim])?;
         if let Some(i) = std.iter().position(|&s| s <= 0.0) {
             bail!("{path}: tensor '{std_name}' has a non-positive value at index {i}");
         }
         stats.mean.extend(mean);
         stats.std.extend(std);
     }
-    if let Some(extra) = file.remaining().first() {
-        bail!("{path}: unexpected tensor '{extra}' for this config");
-    }
     Denoiser::from_parts(config, params, stats)
 }
 
 /// A float tensor of an exact shape; F32, F16 and BF16 are accepted.
-fn take_float(file: &mut TensorFile, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+pub(crate) fn take_float(file: &mut TensorFile, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
     let path = file.path.clone();
     let Some(t) = file.tensors.remove(name) else {
         bail!("{path}: missing tensor '{name}'");

@@ -17,6 +17,7 @@ pub mod config;
 pub mod cpu;
 pub mod data;
 pub mod device;
+pub mod fdp;
 pub mod level;
 pub mod model;
 pub mod prediction;

@@ -68,13 +68,22 @@ pub struct Layout {
     pub len: usize,
 }
 
-struct Builder {
-    tensors: Vec<TensorSlot>,
-    len: usize,
+/// Lays tensors out one after another; shared with other layouts built from
+/// the same pieces (the FDP residual trunk).
+pub(crate) struct Builder {
+    pub(crate) tensors: Vec<TensorSlot>,
+    pub(crate) len: usize,
 }
 
 impl Builder {
-    fn push(&mut self, name: String, shape: Vec<usize>) -> usize {
+    pub(crate) fn new() -> Builder {
+        Builder {
+            tensors: Vec::new(),
+            len: 0,
+        }
+    }
+
+    pub(crate) fn push(&mut self, name: String, shape: Vec<usize>) -> usize {
         let offset = self.len;
         self.len += shape.iter().product::<usize>();
         self.tensors.push(TensorSlot {
@@ -85,16 +94,28 @@ impl Builder {
         offset
     }
 
-    fn linear(&mut self, prefix: &str, out: usize, inp: usize) -> Linear {
+    pub(crate) fn linear(&mut self, prefix: &str, out: usize, inp: usize) -> Linear {
         let w = self.push(format!("{prefix}.weight"), vec![out, inp]);
         let b = self.push(format!("{prefix}.bias"), vec![out]);
         Linear { w, b, out, inp }
     }
 
-    fn norm(&mut self, prefix: &str, dim: usize) -> Norm {
+    pub(crate) fn norm(&mut self, prefix: &str, dim: usize) -> Norm {
         let w = self.push(format!("{prefix}.weight"), vec![dim]);
         let b = self.push(format!("{prefix}.bias"), vec![dim]);
         Norm { w, b, dim }
+    }
+
+    /// The tensors of one block under `prefix` (`blocks.{i}`).
+    pub(crate) fn block(&mut self, prefix: &str, d: usize, hidden: usize) -> BlockSlots {
+        BlockSlots {
+            norm1: self.norm(&format!("{prefix}.norm1"), d),
+            qkv: self.linear(&format!("{prefix}.attn.qkv"), 3 * d, d),
+            proj: self.linear(&format!("{prefix}.attn.proj"), d, d),
+            norm2: self.norm(&format!("{prefix}.norm2"), d),
+            fc1: self.linear(&format!("{prefix}.mlp.fc1"), hidden, d),
+            fc2: self.linear(&format!("{prefix}.mlp.fc2"), d, hidden),
+        }
     }
 }
 
@@ -108,25 +129,12 @@ impl Layout {
     pub fn with_prefix(cfg: &Config, prefix: &str) -> Layout {
         let d = cfg.d_model;
         let hidden = cfg.mlp_hidden();
-        let mut b = Builder {
-            tensors: Vec::new(),
-            len: 0,
-        };
+        let mut b = Builder::new();
         let embed_fc1 = b.linear(&format!("{prefix}embed.fc1"), d, cfg.token_dim());
         let embed_fc2 = b.linear(&format!("{prefix}embed.fc2"), d, d);
         let pos = b.push(format!("{prefix}embed.pos"), vec![cfg.max_len, d]);
         let blocks = (0..cfg.n_layers)
-            .map(|i| {
-                let p = format!("{prefix}blocks.{i}");
-                BlockSlots {
-                    norm1: b.norm(&format!("{p}.norm1"), d),
-                    qkv: b.linear(&format!("{p}.attn.qkv"), 3 * d, d),
-                    proj: b.linear(&format!("{p}.attn.proj"), d, d),
-                    norm2: b.norm(&format!("{p}.norm2"), d),
-                    fc1: b.linear(&format!("{p}.mlp.fc1"), hidden, d),
-                    fc2: b.linear(&format!("{p}.mlp.fc2"), d, hidden),
-                }
-            })
+            .map(|i| b.block(&format!("{prefix}blocks.{i}"), d, hidden))
             .collect();
         let head_norm = b.norm(&format!("{prefix}head.norm"), d);
         let head_out = b.linear(&format!("{prefix}head.out"), cfg.feature_dim(), d);

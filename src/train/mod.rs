@@ -12,4 +12,4 @@ pub mod trainer;
 
 pub use net::{Net, Workspace};
 pub use optim::AdamWConfig;
-pub use trainer::{loss_and_grad, StepStats, TrainConfig, Trainer};
+pub use trainer::{loss_and_grad, loss_and_grad_masked, StepStats, TrainConfig, Trainer};

@@ -91,16 +91,36 @@ pub fn mse_loss(
     out: &[f32],
     d_out: &mut [f32],
 ) -> f32 {
+    mse_loss_masked(cfg, schedule, prediction, x0, noise, levels, &[], out, d_out)
+}
+
+/// `mse_loss` without the modalities flagged in `hidden` (one flag per
+/// modality; an empty slice hides none): they add nothing to the loss or
+/// to the count it is averaged over, and get a zero gradient.
+#[allow(clippy::too_many_arguments)]
+pub fn mse_loss_masked(
+    cfg: &Config,
+    schedule: &Schedule,
+    prediction: Prediction,
+    x0: &[f32],
+    noise: &[f32],
+    levels: &[u32],
+    hidden: &[bool],
+    out: &[f32],
+    d_out: &mut [f32],
+) -> f32 {
     let (dx, m_count) = (cfg.feature_dim(), cfg.n_modalities());
     let spans = cfg.spans();
+    let counted = |m: usize, lvl: u32| lvl >= 1 && !hidden.get(m).copied().unwrap_or(false);
     let count: usize = levels
         .chunks_exact(m_count)
         .map(|lr| {
             spans
                 .iter()
                 .zip(lr)
-                .filter(|(_, &l)| l >= 1)
-                .map(|(s, _)| s.len())
+                .enumerate()
+                .filter(|&(m, (_, &l))| counted(m, l))
+                .map(|(_, (s, _))| s.len())
                 .sum::<usize>()
         })
         .sum();
@@ -118,8 +138,8 @@ pub fn mse_loss(
         .zip(out.chunks_exact(dx))
         .zip(d_out.chunks_exact_mut(dx))
     {
-        for (span, &lvl) in spans.iter().zip(lr) {
-            if lvl == 0 {
+        for (m, (span, &lvl)) in spans.iter().zip(lr).enumerate() {
+            if !counted(m, lvl) {
                 continue;
             }
             let c = LevelCoeffs::new(schedule.abar[lvl as usize]);

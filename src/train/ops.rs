@@ -54,14 +54,24 @@ pub fn linear_backward(
     let par = par_for(rows * inp * out);
     let dy_m = MatRef::from_row_major_slice(dy, rows, out);
     if let Some(dx) = dx {
-        let w = MatRef::from_row_major_slice(&p[lin.w..lin.w + out * inp], out, inp);
-        let dx = MatMut::from_row_major_slice_mut(dx, rows, inp);
-        faer::linalg::matmul::matmul(dx, Accum::Replace, dy_m, w, 1.0f32, par);
+        linear_backward_input(p, lin, dy, dx, rows);
     }
     let x_m = MatRef::from_row_major_slice(x, rows, inp);
     let dw = MatMut::from_row_major_slice_mut(&mut g[lin.w..lin.w + out * inp], out, inp);
     faer::linalg::matmul::matmul(dw, Accum::Add, dy_m.transpose(), x_m, 1.0f32, par);
     kernels::sum_rows(dy, &mut g[lin.b..lin.b + out]);
+}
+
+/// The input gradient of `y = x Wᵀ + b` alone, `dx = dy W` (overwritten),
+/// for a frozen linear whose parameters get no gradient.
+pub fn linear_backward_input(p: &[f32], lin: Linear, dy: &[f32], dx: &mut [f32], rows: usize) {
+    let (inp, out) = (lin.inp, lin.out);
+    debug_assert_eq!(dy.len(), rows * out);
+    debug_assert_eq!(dx.len(), rows * inp);
+    let dy = MatRef::from_row_major_slice(dy, rows, out);
+    let w = MatRef::from_row_major_slice(&p[lin.w..lin.w + out * inp], out, inp);
+    let dx = MatMut::from_row_major_slice_mut(dx, rows, inp);
+    faer::linalg::matmul::matmul(dx, Accum::Replace, dy, w, 1.0f32, par_for(rows * inp * out));
 }
 
 /// LayerNorm (eps 1e-5, affine) over rows of width `norm.dim`, saving the

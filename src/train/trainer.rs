@@ -4,7 +4,7 @@
 //! continues bit for bit.
 
 use super::net::{Net, Workspace};
-use super::objective::{mse_loss, noise_batch, sample_levels};
+use super::objective::{mse_loss_masked, noise_batch, sample_levels};
 use super::optim::{self, AdamWConfig};
 use crate::config::Config;
 use crate::cpu::ops::level_embedding_table;
@@ -37,6 +37,10 @@ pub struct TrainConfig {
     /// Fraction of windows with structured levels (`objective::sample_levels`).
     pub structured_rate: f64,
     pub seed: u64,
+    /// Modalities the model never sees (FDP's base, SPEC §8): fed as zeros
+    /// at level K and left out of the loss. Empty: the ordinary objective.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub hide: Vec<String>,
 }
 
 impl Default for TrainConfig {
@@ -52,6 +56,7 @@ impl Default for TrainConfig {
             ema_decay: 0.999,
             structured_rate: 0.5,
             seed: 0,
+            hide: Vec::new(),
         }
     }
 }
@@ -135,15 +140,35 @@ pub fn loss_and_grad(
     d_out: &mut [f32],
     grads: &mut [f32],
 ) -> f32 {
+    loss_and_grad_masked(model, table, ws, x, levels, x0, noise, &[], d_out, grads)
+}
+
+/// `loss_and_grad` with the modalities flagged in `hidden` (one flag per
+/// modality, or empty for none) left out of the loss
+/// (`objective::mse_loss_masked`).
+#[allow(clippy::too_many_arguments)]
+pub fn loss_and_grad_masked(
+    model: &Denoiser,
+    table: &[f32],
+    ws: &mut Workspace,
+    x: &[f32],
+    levels: &[u32],
+    x0: &[f32],
+    noise: &[f32],
+    hidden: &[bool],
+    d_out: &mut [f32],
+    grads: &mut [f32],
+) -> f32 {
     let net = Net::of(model, table);
     net.forward(ws, x, levels);
-    let loss = mse_loss(
+    let loss = mse_loss_masked(
         &model.config,
         &model.schedule,
         model.config.prediction(),
         x0,
         noise,
         levels,
+        hidden,
         &ws.out,
         d_out,
     );
@@ -152,18 +177,32 @@ pub fn loss_and_grad(
 }
 
 pub const STATE_FORMAT: &str = "train-state/1";
-const KEY_FORMAT: &str = "forcing.format";
-const KEY_CONFIG: &str = "forcing.config";
-const KEY_TRAIN: &str = "forcing.train";
-const KEY_STEP: &str = "forcing.step";
-const KEY_RNG: &str = "forcing.rng";
-const KEY_DATA: &str = "forcing.data_shape";
+pub(crate) const KEY_FORMAT: &str = "forcing.format";
+pub(crate) const KEY_CONFIG: &str = "forcing.config";
+pub(crate) const KEY_TRAIN: &str = "forcing.train";
+pub(crate) const KEY_STEP: &str = "forcing.step";
+pub(crate) const KEY_RNG: &str = "forcing.rng";
+pub(crate) const KEY_DATA: &str = "forcing.data_shape";
 
 #[derive(Serialize, Deserialize)]
-struct RngState {
+pub(crate) struct RngState {
     s: [u64; 4],
     /// The cached Box–Muller normal as f64 bits, so it survives JSON exactly.
     spare: Option<u64>,
+}
+
+impl RngState {
+    pub(crate) fn of(rng: &Rng) -> RngState {
+        let (s, spare) = rng.state();
+        RngState {
+            s,
+            spare: spare.map(f64::to_bits),
+        }
+    }
+
+    pub(crate) fn rng(&self) -> Rng {
+        Rng::from_state(self.s, self.spare.map(f64::from_bits))
+    }
 }
 
 pub struct Trainer {
@@ -174,6 +213,8 @@ pub struct Trainer {
     adam_v: Vec<f32>,
     grads: Vec<f32>,
     decay: Vec<bool>,
+    /// Per modality, hidden by `cfg.hide`; empty when nothing is hidden.
+    hidden: Vec<bool>,
     table: Vec<f32>,
     windows: Vec<f32>,
     shape: [usize; 3],
@@ -226,30 +267,13 @@ impl Trainer {
     ) -> Result<Trainer> {
         cfg.validate()?;
         let c = &model.config;
-        let [n, t, d] = shape;
-        ensure!(n >= 1, "no training windows");
-        ensure!(
-            t >= 1 && t <= c.max_len,
-            "training window of {t} steps: the model's max_len is {}",
-            c.max_len
-        );
-        ensure!(
-            d == c.feature_dim(),
-            "windows have {d} features per step, the model has D = {}",
-            c.feature_dim()
-        );
-        ensure!(
-            windows.len() == n * t * d,
-            "windows hold {} values, expected N·T·D = {}",
-            windows.len(),
-            n * t * d
-        );
-        if let Some(i) = windows.iter().position(|v| !v.is_finite()) {
-            bail!(
-                "training windows: value {i} (window {}) is not finite",
-                i / (t * d)
-            );
-        }
+        check_windows(c, &windows, shape)?;
+        let [_, t, d] = shape;
+        let hidden = if cfg.hide.is_empty() {
+            Vec::new()
+        } else {
+            crate::fdp::hidden_mask(c, &cfg.hide).map_err(|e| Error::Msg(format!("hide: {e}")))?
+        };
         let rows = cfg.batch * t;
         let ws = Workspace::new(c, cfg.batch, t);
         let table = level_embedding_table(c.levels, c.level_embed_dim);
@@ -259,6 +283,7 @@ impl Trainer {
         Ok(Trainer {
             grads: vec![0.0; len],
             decay,
+            hidden,
             table,
             windows,
             shape,
@@ -305,8 +330,11 @@ impl Trainer {
             &self.levels,
             &mut self.x,
         );
+        if !self.hidden.is_empty() {
+            crate::fdp::apply_base_view(c, &self.hidden, &mut self.x, &mut self.levels);
+        }
         self.grads.fill(0.0);
-        let loss = loss_and_grad(
+        let loss = loss_and_grad_masked(
             &self.model,
             &self.table,
             &mut self.ws,
@@ -314,6 +342,7 @@ impl Trainer {
             &self.levels,
             &self.x0,
             &self.noise,
+            &self.hidden,
             &mut self.d_out,
             &mut self.grads,
         );
@@ -402,11 +431,7 @@ impl Trainer {
             ("stats.mean".to_string(), vec![d], Out::F32(&st.mean)),
             ("stats.std".to_string(), vec![d], Out::F32(&st.std)),
         ];
-        let (s, spare) = self.rng.state();
-        let rng = RngState {
-            s,
-            spare: spare.map(f64::to_bits),
-        };
+        let rng = RngState::of(&self.rng);
         let meta = HashMap::from([
             (KEY_FORMAT.to_string(), STATE_FORMAT.to_string()),
             (KEY_CONFIG.to_string(), self.model.config.to_json()),
@@ -451,16 +476,45 @@ impl Trainer {
             std: take("stats.std", d)?,
         };
         let model = Denoiser::from_parts(config, params, stats)?;
-        let rng = Rng::from_state(rng.s, rng.spare.map(f64::from_bits));
+        let rng = rng.rng();
         Self::assemble(model, windows, shape, cfg, ema, adam_m, adam_v, step, rng)
     }
 }
 
-fn to_json<T: Serialize>(v: &T) -> String {
+/// Refuses training windows `[N, T, D]` that do not fit the model `c`.
+pub(crate) fn check_windows(c: &Config, windows: &[f32], shape: [usize; 3]) -> Result<()> {
+    let [n, t, d] = shape;
+    ensure!(n >= 1, "no training windows");
+    ensure!(
+        t >= 1 && t <= c.max_len,
+        "training window of {t} steps: the model's max_len is {}",
+        c.max_len
+    );
+    ensure!(
+        d == c.feature_dim(),
+        "windows have {d} features per step, the model has D = {}",
+        c.feature_dim()
+    );
+    ensure!(
+        windows.len() == n * t * d,
+        "windows hold {} values, expected N·T·D = {}",
+        windows.len(),
+        n * t * d
+    );
+    if let Some(i) = windows.iter().position(|v| !v.is_finite()) {
+        bail!(
+            "training windows: value {i} (window {}) is not finite",
+            i / (t * d)
+        );
+    }
+    Ok(())
+}
+
+pub(crate) fn to_json<T: Serialize>(v: &T) -> String {
     serde_json::to_string(v).expect("plain data serialises")
 }
 
-fn meta_text(file: &TensorFile, key: &str) -> Result<String> {
+pub(crate) fn meta_text(file: &TensorFile, key: &str) -> Result<String> {
     match file.metadata.get(key) {
         Some(v) => Ok(v.clone()),
         None => bail!(
@@ -470,7 +524,7 @@ fn meta_text(file: &TensorFile, key: &str) -> Result<String> {
     }
 }
 
-fn meta_json<T: serde::de::DeserializeOwned>(file: &TensorFile, key: &str) -> Result<T> {
+pub(crate) fn meta_json<T: serde::de::DeserializeOwned>(file: &TensorFile, key: &str) -> Result<T> {
     let text = meta_text(file, key)?;
     serde_json::from_str(&text)
         .map_err(|e| Error::Msg(format!("{}: bad '{key}' in the metadata: {e}", file.path)))

@@ -1,0 +1,213 @@
+//! Factorized Diffusion Policies (SPEC §8, seed 001): a frozen base denoiser
+//! that sees only the prioritised modalities, and a residual trunk over all
+//! modalities that corrects the base block by block through zero-initialised
+//! linears `Z_i`. At initialisation the composed model is the base.
+//!
+//! - `layout`: the residual's flat parameter layout;
+//! - `format`: the `fdp/1` file, and `load_any` for either model format;
+//! - `cpu`: the composed forward (`CpuFdp`: `Forward` + `Engine`);
+//! - `train`: the composed training forward/backward and `FdpTrainer`;
+//! - `baselines`: score composition (PoCo) and modality-level guidance.
+
+pub mod baselines;
+pub mod cpu;
+pub mod format;
+pub mod layout;
+pub mod train;
+
+pub use baselines::{BaseView, ModalityGuidance, ScoreComposition};
+pub use cpu::CpuFdp;
+pub use format::{load_any, AnyModel};
+pub use layout::ResidualLayout;
+pub use train::FdpTrainer;
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::model::Denoiser;
+use crate::rng::Rng;
+use crate::{bail, ensure};
+use serde::{Deserialize, Serialize};
+
+/// The config key that holds `FdpConfig` inside an `fdp/1` file's config.
+pub const CONFIG_KEY: &str = "fdp";
+
+/// The residual trunk's own widths; it shares the base's `n_layers`,
+/// `level_embed_dim` and `max_len`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ResidualConfig {
+    pub d_model: usize,
+    pub n_heads: usize,
+    pub mlp_ratio: f64,
+}
+
+/// `"fdp": {"hidden": [...], "residual": {...}}` of SPEC §8.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FdpConfig {
+    /// The de-prioritised modalities, which the base never sees.
+    pub hidden: Vec<String>,
+    pub residual: ResidualConfig,
+}
+
+/// Per modality of `cfg`, whether it is in `names`. Refuses an unknown or
+/// repeated name, an empty list and a list that hides every modality (the
+/// base would see nothing).
+pub fn hidden_mask(cfg: &Config, names: &[String]) -> Result<Vec<bool>> {
+    ensure!(!names.is_empty(), "no hidden modality given");
+    let mut mask = vec![false; cfg.n_modalities()];
+    for name in names {
+        let m = cfg.modality_index(name)?;
+        ensure!(!mask[m], "hidden modality '{name}' is listed twice");
+        mask[m] = true;
+    }
+    ensure!(
+        mask.iter().any(|&h| !h),
+        "every modality is hidden; the base must see at least one"
+    );
+    Ok(mask)
+}
+
+/// The base view (SPEC §8): `x` and `levels` with every hidden modality's
+/// features set to 0 and its level set to K, into `xb`, `lb`.
+pub fn base_view(
+    cfg: &Config,
+    hidden: &[bool],
+    x: &[f32],
+    levels: &[u32],
+    xb: &mut [f32],
+    lb: &mut [u32],
+) {
+    xb.copy_from_slice(x);
+    lb.copy_from_slice(levels);
+    apply_base_view(cfg, hidden, xb, lb);
+}
+
+/// `base_view` in place over `x: [.., D]` and `levels: [.., M]`.
+pub fn apply_base_view(cfg: &Config, hidden: &[bool], x: &mut [f32], levels: &mut [u32]) {
+    let (dx, m_count, k) = (cfg.feature_dim(), cfg.n_modalities(), cfg.levels as u32);
+    let spans = cfg.spans();
+    for (xr, lr) in x.chunks_exact_mut(dx).zip(levels.chunks_exact_mut(m_count)) {
+        for ((span, l), &h) in spans.iter().zip(lr.iter_mut()).zip(hidden) {
+            if h {
+                xr[span.clone()].fill(0.0);
+                *l = k;
+            }
+        }
+    }
+}
+
+/// A composed model: the frozen base, the residual trunk and the `Z_i`.
+#[derive(Clone, Debug)]
+pub struct Fdp {
+    pub base: Denoiser,
+    pub fdp: FdpConfig,
+    /// Per modality of the base config: hidden from the base or not.
+    pub hidden: Vec<bool>,
+    /// The residual trunk as a denoiser config: the base's with the
+    /// residual's `d_model`, `n_heads` and `mlp_ratio`.
+    pub residual_config: Config,
+    pub layout: ResidualLayout,
+    pub params: Vec<f32>,
+}
+
+impl Fdp {
+    /// Assembles a model from validated parts (`params` in `layout` order).
+    pub fn from_parts(base: Denoiser, fdp: FdpConfig, params: Vec<f32>) -> Result<Fdp> {
+        let (hidden, residual_config, layout) = Self::check(&base.config, &fdp)?;
+        ensure!(
+            params.len() == layout.len,
+            "residual parameter buffer has {} values, the config needs {}",
+            params.len(),
+            layout.len
+        );
+        Ok(Fdp {
+            base,
+            fdp,
+            hidden,
+            residual_config,
+            layout,
+            params,
+        })
+    }
+
+    /// Validates `fdp` against the base config: the hidden mask, the
+    /// residual's config and its layout.
+    pub(crate) fn check(
+        base: &Config,
+        fdp: &FdpConfig,
+    ) -> Result<(Vec<bool>, Config, ResidualLayout)> {
+        let hidden = hidden_mask(base, &fdp.hidden)
+            .map_err(|e| Error::Msg(format!("bad config: fdp.hidden: {e}")))?;
+        let r = &fdp.residual;
+        let cfg = Config {
+            d_model: r.d_model,
+            n_heads: r.n_heads,
+            mlp_ratio: r.mlp_ratio,
+            extra: Default::default(),
+            ..base.clone()
+        };
+        if let Err(e) = cfg.validate() {
+            bail!("fdp.residual: {e}");
+        }
+        let layout = ResidualLayout::new(&cfg, base.d_model);
+        Ok((hidden, cfg, layout))
+    }
+
+    /// A fresh residual over `base` hiding `hidden`: the trunk initialised as
+    /// `Denoiser::init` does (nn.Linear's uniform ±1/sqrt(fan_in), LayerNorm
+    /// 1 and 0, positions N(0, 0.02²), drawn tensor by tensor in file order
+    /// from `seed`) and every `Z_i` zero, so the composed model is the base.
+    pub fn init(
+        base: Denoiser,
+        hidden: &[String],
+        residual: ResidualConfig,
+        seed: u64,
+    ) -> Result<Fdp> {
+        let fdp = FdpConfig {
+            hidden: hidden.to_vec(),
+            residual,
+        };
+        let (_, _, layout) = Self::check(&base.config, &fdp)?;
+        let mut params = vec![0.0f32; layout.len];
+        let mut rng = Rng::new(seed);
+        let fan_in: std::collections::HashMap<usize, usize> = layout
+            .trunk_linears()
+            .iter()
+            .flat_map(|l| [(l.w, l.inp), (l.b, l.inp)])
+            .collect();
+        let norm_weights: Vec<usize> = layout.norms().iter().map(|n| n.w).collect();
+        for slot in &layout.tensors {
+            let dst = &mut params[slot.range()];
+            if let Some(&inp) = fan_in.get(&slot.offset) {
+                let bound = 1.0 / (inp as f64).sqrt();
+                for v in dst {
+                    *v = ((2.0 * rng.uniform() - 1.0) * bound) as f32;
+                }
+            } else if slot.offset == layout.pos {
+                for v in dst {
+                    *v = (0.02 * rng.normal()) as f32;
+                }
+            } else if norm_weights.contains(&slot.offset) {
+                dst.fill(1.0);
+            } else {
+                // Biases of the trunk's norms and the whole of every Z_i.
+                dst.fill(0.0);
+            }
+        }
+        Fdp::from_parts(base, fdp, params)
+    }
+
+    /// The `fdp/1` config: the base's plus the `fdp` key.
+    pub fn config(&self) -> Config {
+        let mut cfg = self.base.config.clone();
+        cfg.extra.insert(
+            CONFIG_KEY.to_string(),
+            serde_json::to_value(&self.fdp).expect("fdp config serialises"),
+        );
+        cfg
+    }
+
+    /// Residual parameters (trunk and `Z_i`).
+    pub fn residual_param_count(&self) -> usize {
+        self.layout.len
+    }
+}
