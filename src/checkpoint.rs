@@ -50,7 +50,11 @@ pub(crate) fn from_file(mut file: TensorFile) -> Result<Denoiser> {
 /// Takes the tensors of a denoiser with `config` out of `file`, every name
 /// under `prefix` ("" for `denoiser/1`, "base." inside `fdp/1`), stats
 /// included. Tensors it does not name stay in `file` for the caller.
-pub(crate) fn take_denoiser(file: &mut TensorFile, config: Config, prefix: &str) -> Result<Denoiser> {
+pub(crate) fn take_denoiser(
+    file: &mut TensorFile,
+    config: Config,
+    prefix: &str,
+) -> Result<Denoiser> {
     let path = file.path.clone();
     let layout = Layout::denoiser(&config);
     let mut params = vec![0.0f32; layout.len];

@@ -91,7 +91,17 @@ pub fn mse_loss(
     out: &[f32],
     d_out: &mut [f32],
 ) -> f32 {
-    mse_loss_masked(cfg, schedule, prediction, x0, noise, levels, &[], out, d_out)
+    mse_loss_masked(
+        cfg,
+        schedule,
+        prediction,
+        x0,
+        noise,
+        levels,
+        &[],
+        out,
+        d_out,
+    )
 }
 
 /// `mse_loss` without the modalities flagged in `hidden` (one flag per
