@@ -19,6 +19,7 @@ pub mod cpu;
 pub mod data;
 pub mod device;
 pub mod evaluate;
+pub mod fdp;
 pub mod gpu;
 pub mod level;
 pub mod model;
