@@ -25,7 +25,9 @@ fn reading(name: &str, obs: &Observation, dim: usize, tok: Option<&Tokenizer>) -
     };
     Ok(match name {
         "pc_partial" => obs.pc_partial.as_deref().map_or(Reading::Missing, cloud),
-        "wrench" => obs.wrench.map_or(Reading::Missing, |w| Reading::Features(w.to_vec())),
+        "wrench" => obs
+            .wrench
+            .map_or(Reading::Missing, |w| Reading::Features(w.to_vec())),
         "proprio" => Reading::Features(obs.proprio.to_vec()),
         "pc_full" | "action" | "reward" => Reading::Missing,
         other => bail!("the insertion task has no sensor for modality '{other}'"),
@@ -70,7 +72,11 @@ pub fn closed_loop(
                 .collect::<Result<Vec<_>>>()?;
             rt.observe(&readings)?;
             let a = rt.act()?;
-            ensure!(a.len() == 4, "the policy's action has {} values; the task takes 4 (dx dy dz dyaw)", a.len());
+            ensure!(
+                a.len() == 4,
+                "the policy's action has {} values; the task takes 4 (dx dy dz dyaw)",
+                a.len()
+            );
             let step = sim.step([a[0], a[1], a[2], a[3]])?;
             steps += 1;
             obs = step.obs;
@@ -94,7 +100,12 @@ pub fn closed_loop(
 /// The model features of one recorded tick, in config order (raw units);
 /// point clouds go through the tokenizer when the model takes latents. A
 /// tick without a partial cloud keeps the last one, as dataset alignment does.
-pub fn tick_features(cfg: &Config, tick: &Tick, last_cloud: &mut Option<Vec<f32>>, tok: Option<&Tokenizer>) -> Result<Vec<f32>> {
+pub fn tick_features(
+    cfg: &Config,
+    tick: &Tick,
+    last_cloud: &mut Option<Vec<f32>>,
+    tok: Option<&Tokenizer>,
+) -> Result<Vec<f32>> {
     let mut out = Vec::with_capacity(cfg.feature_dim());
     for m in &cfg.modalities {
         let values: Vec<f32> = match m.name.as_str() {
@@ -121,7 +132,13 @@ pub fn tick_features(cfg: &Config, tick: &Tick, last_cloud: &mut Option<Vec<f32>
             "reward" => vec![tick.obs.progress],
             other => bail!("the insertion task has no modality '{other}'"),
         };
-        ensure!(values.len() == m.dim, "modality '{}': the task gives {} values, the model takes {}", m.name, values.len(), m.dim);
+        ensure!(
+            values.len() == m.dim,
+            "modality '{}': the task gives {} values, the model takes {}",
+            m.name,
+            values.len(),
+            m.dim
+        );
         out.extend(values);
     }
     Ok(out)
@@ -139,9 +156,19 @@ pub struct LabelledWindow {
 
 /// `count` windows of `steps` steps from anomalous expert episodes, each
 /// holding one injected anomaly at a random position.
-pub fn anomaly_windows(model: &Denoiser, tok: Option<&Tokenizer>, steps: usize, count: usize, seed: u64) -> Result<Vec<LabelledWindow>> {
+pub fn anomaly_windows(
+    model: &Denoiser,
+    tok: Option<&Tokenizer>,
+    steps: usize,
+    count: usize,
+    seed: u64,
+) -> Result<Vec<LabelledWindow>> {
     let cfg = &model.config;
-    ensure!(steps <= cfg.max_len, "window of {steps} steps exceeds the model's max_len {}", cfg.max_len);
+    ensure!(
+        steps <= cfg.max_len,
+        "window of {steps} steps exceeds the model's max_len {}",
+        cfg.max_len
+    );
     let mut rng = Rng::new(seed ^ 0xBE4C);
     let mut out = Vec::new();
     let mut tried = 0;
@@ -151,8 +178,12 @@ pub fn anomaly_windows(model: &Denoiser, tok: Option<&Tokenizer>, steps: usize, 
         }
         tried += 1;
         let r = rollout(s, true)?;
-        let [label] = r.anomalies.as_slice() else { continue };
-        let Ok(m) = cfg.modality_index(&label.modality) else { continue };
+        let [label] = r.anomalies.as_slice() else {
+            continue;
+        };
+        let Ok(m) = cfg.modality_index(&label.modality) else {
+            continue;
+        };
         if r.ticks.len() < steps || label.step >= r.ticks.len() {
             continue;
         }
@@ -170,10 +201,23 @@ pub fn anomaly_windows(model: &Denoiser, tok: Option<&Tokenizer>, steps: usize, 
             x.extend(tick_features(cfg, tick, &mut last, tok)?);
         }
         model.stats.normalize(&mut x);
-        let kind = if label.modality == "wrench" { "wrench" } else { "point_cloud" };
-        out.push(LabelledWindow { x, t: label.step - start, m, kind });
+        let kind = if label.modality == "wrench" {
+            "wrench"
+        } else {
+            "point_cloud"
+        };
+        out.push(LabelledWindow {
+            x,
+            t: label.step - start,
+            m,
+            kind,
+        });
     }
-    ensure!(out.len() == count, "only {} of {count} anomalous windows found in {tried} episodes", out.len());
+    ensure!(
+        out.len() == count,
+        "only {} of {count} anomalous windows found in {tried} episodes",
+        out.len()
+    );
     Ok(out)
 }
 
@@ -194,14 +238,26 @@ pub struct AnomalyBench {
 
 /// Scores every window with sweep and global scoring and counts how often
 /// the argmax hits the anomalous step (Time) and step and modality (Time-Mod).
-pub fn anomaly_bench(model: &Denoiser, windows: &[LabelledWindow], device: DeviceChoice, levels: &[usize], samples: usize, seed: u64) -> Result<AnomalyBench> {
+pub fn anomaly_bench(
+    model: &Denoiser,
+    windows: &[LabelledWindow],
+    device: DeviceChoice,
+    levels: &[usize],
+    samples: usize,
+    seed: u64,
+) -> Result<AnomalyBench> {
     ensure!(!windows.is_empty(), "no windows to score");
     let cfg = &model.config;
     let steps = windows[0].x.len() / cfg.feature_dim();
     let mut engine = device::open(model.clone(), device)?;
     let batch: Vec<f32> = windows.iter().flat_map(|w| w.x.iter().copied()).collect();
     let mut result = |scoring| -> Result<std::collections::BTreeMap<String, Accuracy>> {
-        let opts = AnomalyOptions { levels: levels.to_vec(), scoring, samples, seed };
+        let opts = AnomalyOptions {
+            levels: levels.to_vec(),
+            scoring,
+            samples,
+            seed,
+        };
         let scores = engine.anomaly(&batch, windows.len(), steps, None, &opts)?;
         let mut acc: std::collections::BTreeMap<String, Accuracy> = Default::default();
         for (w, &(t, m)) in windows.iter().zip(&scores.argmax) {

@@ -269,3 +269,97 @@ fn tokenizer_trains_encodes_decodes_and_feeds_training() {
     assert!(cloud.contains(" 5 "), "cloud latent of 5: {cloud}");
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+#[test]
+fn fdp_trains_over_a_hidden_base_and_samples_like_any_model() {
+    let d = tmp("fdp");
+    let cfg = d.join("cfg.json");
+    std::fs::write(&cfg, CFG).unwrap();
+    let base = d.join("base.safetensors");
+    let common = [
+        "--dataset",
+        &fixture(),
+        "--steps",
+        "4",
+        "--batch",
+        "4",
+        "--window",
+        "3",
+        "--seed",
+        "2",
+    ];
+    let mut a = vec![
+        "train",
+        "--config",
+        s(&cfg),
+        "--output",
+        s(&base),
+        "--hide",
+        "cloud",
+    ];
+    a.extend(common);
+    ok(&a);
+    let fdp = d.join("fdp.safetensors");
+    let mut a = vec![
+        "train-residual",
+        "--base",
+        s(&base),
+        "--hide",
+        "cloud",
+        "--residual-d-model",
+        "8",
+        "--residual-heads",
+        "2",
+        "--output",
+        s(&fdp),
+    ];
+    a.extend(common);
+    ok(&a);
+    assert!(ok(&["inspect", s(&base)]).contains("denoiser/1"));
+    let out = d.join("s.safetensors");
+    let fx = fixture();
+    let sample = |extra: &[&str]| {
+        let mut a = vec![
+            "sample",
+            "--checkpoint",
+            s(&fdp),
+            "--dataset",
+            &fx,
+            "--mode",
+            "policy",
+            "--history",
+            "2",
+            "--future",
+            "1",
+            "--steps",
+            "4",
+            "--output",
+            s(&out),
+        ];
+        a.extend(extra);
+        ok(&a);
+        f32s(&mut TensorFile::read(&out).unwrap(), "x").1
+    };
+    let plain = sample(&[]);
+    assert!(plain.iter().all(|v| v.is_finite()));
+    let composed = sample(&["--compose", s(&base), "--lambda", "0.1"]);
+    let guided = sample(&["--guide", "cloud", "--guidance-w", "1.5"]);
+    assert_ne!(plain, composed);
+    assert_ne!(plain, guided);
+    let (code, _, err) = forcing(&[
+        "train-residual",
+        "--base",
+        s(&base),
+        "--output",
+        s(&fdp),
+        "--dataset",
+        &fixture(),
+        "--steps",
+        "2",
+        "--window",
+        "3",
+    ]);
+    assert_ne!(code, 0);
+    assert!(err.contains("--hide"), "{err}");
+    std::fs::remove_dir_all(&d).unwrap();
+}

@@ -2,7 +2,6 @@
 //! a device and reading `x [B, T, D]`-shaped inputs against its config.
 
 use crate::backend::Engine;
-use crate::checkpoint;
 use crate::device::{self, DeviceChoice};
 use crate::ensure;
 use crate::error::Result;
@@ -10,10 +9,25 @@ use crate::model::Denoiser;
 use crate::tensors::TensorFile;
 use std::path::Path;
 
+/// Loads a `denoiser/1` or `fdp/1` checkpoint onto the device. The returned
+/// denoiser describes inputs and outputs (an FDP's base: same modalities,
+/// statistics and prediction type). FDP models run on the CPU.
 pub fn open(checkpoint: &Path, device: &str, verbose: bool) -> Result<(Denoiser, Box<dyn Engine>)> {
     let choice = DeviceChoice::parse(device)?;
-    let model = checkpoint::load(checkpoint)?;
-    let engine = device::open(model.clone(), choice)?;
+    let (model, engine) = match crate::fdp::load_any(checkpoint)? {
+        crate::fdp::AnyModel::Denoiser(model) => {
+            let engine = device::open(model.clone(), choice)?;
+            (model, engine)
+        }
+        any @ crate::fdp::AnyModel::Fdp(_) => {
+            crate::ensure!(
+                choice != DeviceChoice::Gpu,
+                "{}: fdp/1 models run on the CPU in this version; use --device cpu or auto",
+                checkpoint.display()
+            );
+            (any.denoiser().clone(), any.into_cpu())
+        }
+    };
     if verbose {
         eprintln!("device: {}", engine.device_name());
     }

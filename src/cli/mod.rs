@@ -63,6 +63,8 @@ enum Command {
     },
     /// Train a denoiser on a dataset config (MDF objective, AdamW, EMA).
     Train(train::Args),
+    /// Train an FDP residual trunk over a frozen base (SPEC §8); writes an fdp/1 file.
+    TrainResidual(train::ResidualArgs),
     /// Read ROS 2 MCAP datasets: inspect what a config reads, or its statistics.
     #[command(subcommand)]
     Data(data::Command),
@@ -127,6 +129,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Anomaly(a) => anomaly::run(a, verbose),
         Command::Schedule { levels, steps } => inspect::schedule(levels, steps),
         Command::Train(a) => train::run(a),
+        Command::TrainResidual(a) => train::run_residual(a),
         Command::Data(c) => data::run(c),
         Command::Tokenizer(c) => tokenizer::run(c),
         Command::Task(c) => task::run(c),

@@ -58,6 +58,18 @@ pub struct Args {
     /// Modalities to treat as missing (discarded), comma-separated.
     #[arg(long, value_delimiter = ',', requires = "mode")]
     missing: Vec<String>,
+    /// FDP baseline, score composition (PoCo): ε̂ = ε̂(this) + λ·ε̂(OTHER).
+    #[arg(long, value_name = "OTHER_CK")]
+    compose: Option<PathBuf>,
+    /// λ of --compose.
+    #[arg(long, default_value_t = 0.1, requires = "compose")]
+    lambda: f32,
+    /// FDP baseline, modality-level guidance: ε̂ = ε̂(these discarded) + w·(ε̂(all) − ε̂(these discarded)).
+    #[arg(long, value_delimiter = ',', conflicts_with = "compose")]
+    guide: Vec<String>,
+    /// w of --guide.
+    #[arg(long, default_value_t = 1.0)]
+    guidance_w: f32,
     /// Extra modalities to sample as targets, comma-separated.
     #[arg(long = "target", value_delimiter = ',', requires = "mode")]
     targets: Vec<String>,
@@ -75,13 +87,29 @@ pub fn parse_clip(arg: Option<&str>, default: Option<f32>) -> Result<Option<f32>
 }
 
 pub fn run(a: Args, verbose: bool) -> Result<()> {
-    let (model, mut engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
+    let (model, engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
+    let mut engine: Box<dyn crate::backend::Engine> = if let Some(other) = &a.compose {
+        let (o, other) = inputs::open(other, &a.device, verbose)?;
+        crate::prepare::check_modalities(&model.config.modalities, &o.config.modalities)?;
+        Box::new(crate::fdp::ScoreComposition::new(engine, other, a.lambda)?)
+    } else if !a.guide.is_empty() {
+        Box::new(crate::fdp::ModalityGuidance::new(
+            engine,
+            &a.guide,
+            a.guidance_w,
+            a.seed,
+        )?)
+    } else {
+        engine
+    };
     let c = &model.config;
+    // A baseline answers as an epsilon model (its ε̂): defaults follow it.
+    let prediction = engine.model().config.prediction();
     // Flags first, so a bad flag is reported before any file is read.
     let opts = SampleOptions {
         steps: a.steps,
         eta: a.eta,
-        clip: parse_clip(a.clip.as_deref(), default_clip(c.prediction()))?,
+        clip: parse_clip(a.clip.as_deref(), default_clip(prediction))?,
         seed: a.seed,
     };
     model.schedule.trailing_steps(opts.steps)?;

@@ -97,9 +97,17 @@ pub struct BenchArgs {
 
 pub fn run(c: Command) -> Result<()> {
     match c {
-        Command::Generate { episodes, seed, output, anomalies } => {
+        Command::Generate {
+            episodes,
+            seed,
+            output,
+            anomalies,
+        } => {
             let ok = crate::task::generate::generate(episodes, seed, &output, anomalies)?;
-            eprintln!("wrote {episodes} episodes ({ok} inserted by the expert) and dataset.toml to {}", output.display());
+            eprintln!(
+                "wrote {episodes} episodes ({ok} inserted by the expert) and dataset.toml to {}",
+                output.display()
+            );
         }
         Command::Eval(a) => eval(a)?,
         Command::AnomalyBench(a) => bench(a)?,
@@ -110,23 +118,54 @@ pub fn run(c: Command) -> Result<()> {
 fn eval(a: EvalArgs) -> Result<()> {
     let model = checkpoint::load(&a.checkpoint)?;
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
-    let sim = SimOptions { pc_noise: a.pc_noise, pc_distractors: a.pc_distractors, pc_occlusion: a.pc_occlusion, no_wrench: a.no_wrench, ..SimOptions::default() };
-    let rt = RuntimeOptions { history: a.history, future: a.future, execute: a.execute, steps: a.steps, seed: a.seed };
+    let sim = SimOptions {
+        pc_noise: a.pc_noise,
+        pc_distractors: a.pc_distractors,
+        pc_occlusion: a.pc_occlusion,
+        no_wrench: a.no_wrench,
+        ..SimOptions::default()
+    };
+    let rt = RuntimeOptions {
+        history: a.history,
+        future: a.future,
+        execute: a.execute,
+        steps: a.steps,
+        seed: a.seed,
+    };
     let bar = progress::bar(a.episodes as u64, "episodes");
     let mut ok = 0;
-    let r = evaluate::closed_loop(&model, tok.as_ref(), DeviceChoice::parse(&a.device)?, a.episodes, a.seed, sim, rt, |done, success| {
-        ok += success as usize;
-        bar.set_position(done as u64);
-        bar.set_message(format!("{ok}/{done} inserted"));
-    })?;
+    let r = evaluate::closed_loop(
+        &model,
+        tok.as_ref(),
+        DeviceChoice::parse(&a.device)?,
+        a.episodes,
+        a.seed,
+        sim,
+        rt,
+        |done, success| {
+            ok += success as usize;
+            bar.set_position(done as u64);
+            bar.set_message(format!("{ok}/{done} inserted"));
+        },
+    )?;
     bar.finish_and_clear();
     if a.json {
-        println!("{}", serde_json::json!({"episodes": r.episodes, "success_rate": r.success_rate, "plan_latency_ms": {"p50": r.latency.p50, "p99": r.latency.p99}}));
+        println!(
+            "{}",
+            serde_json::json!({"episodes": r.episodes, "success_rate": r.success_rate, "plan_latency_ms": {"p50": r.latency.p50, "p99": r.latency.p99}})
+        );
     } else {
         println!("episodes      {}", r.episodes);
-        println!("success rate  {:.1}% ({} inserted)", 100.0 * r.success_rate, r.successes);
+        println!(
+            "success rate  {:.1}% ({} inserted)",
+            100.0 * r.success_rate,
+            r.successes
+        );
         println!("steps / ep    {:.1}", r.mean_steps);
-        println!("plan latency  p50 {:.2} ms, p99 {:.2} ms over {} plans", r.latency.p50, r.latency.p99, r.latency.plans);
+        println!(
+            "plan latency  p50 {:.2} ms, p99 {:.2} ms over {} plans",
+            r.latency.p50, r.latency.p99, r.latency.plans
+        );
     }
     Ok(())
 }
@@ -138,16 +177,34 @@ fn bench(a: BenchArgs) -> Result<()> {
     let spinner = progress::spinner(format!("rolling out {} anomalous windows", a.windows));
     let windows = evaluate::anomaly_windows(&model, tok.as_ref(), a.window, a.windows, a.seed)?;
     spinner.finish_and_clear();
-    let r = evaluate::anomaly_bench(&model, &windows, DeviceChoice::parse(&a.device)?, &levels, a.samples, a.seed)?;
+    let r = evaluate::anomaly_bench(
+        &model,
+        &windows,
+        DeviceChoice::parse(&a.device)?,
+        &levels,
+        a.samples,
+        a.seed,
+    )?;
     if a.json {
         println!("{}", serde_json::to_string(&r).expect("JSON"));
     } else {
-        println!("anomaly localisation, {} windows of {} steps × {} modalities (chance {:.2}%)", windows.len(), a.window, model.config.n_modalities(), 100.0 * r.chance);
+        println!(
+            "anomaly localisation, {} windows of {} steps × {} modalities (chance {:.2}%)",
+            windows.len(),
+            a.window,
+            model.config.n_modalities(),
+            100.0 * r.chance
+        );
         println!("| scoring | anomaly | windows | Time | Time-Mod |");
         println!("| --- | --- | --- | --- | --- |");
         for (name, acc) in [("sweep", &r.sweep), ("global", &r.global)] {
             for (kind, v) in acc {
-                println!("| {name} | {kind} | {} | {:.1}% | {:.1}% |", v.windows, 100.0 * v.time, 100.0 * v.time_mod);
+                println!(
+                    "| {name} | {kind} | {} | {:.1}% | {:.1}% |",
+                    v.windows,
+                    100.0 * v.time,
+                    100.0 * v.time_mod
+                );
             }
         }
     }

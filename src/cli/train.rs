@@ -7,7 +7,8 @@ use crate::checkpoint;
 use crate::config::Config;
 use crate::data::Dataset;
 use crate::error::{Error, Result};
-use crate::model::Denoiser;
+use crate::fdp::{FdpTrainer, ResidualConfig};
+use crate::model::{Denoiser, Stats};
 use crate::prepare;
 use crate::tokenizer::Tokenizer;
 use crate::train::{StepStats, TrainConfig, Trainer};
@@ -18,10 +19,10 @@ use std::path::{Path, PathBuf};
 pub struct Args {
     #[arg(long)]
     dataset: PathBuf,
-    /// Model config JSON. `modalities` may be left out (taken from the
-    /// dataset); `prediction` defaults to `v_prediction` here (SPEC §3).
+    /// Model config JSON (required by `train`). `modalities` may be left out
+    /// (taken from the dataset); `prediction` defaults to `v_prediction` here (SPEC §3).
     #[arg(long)]
-    config: PathBuf,
+    config: Option<PathBuf>,
     /// The checkpoint (EMA weights). Beside it: `NAME.state.safetensors`
     /// (everything `--resume` needs), `NAME.loss.csv`, `NAME.loss.png`.
     #[arg(long)]
@@ -53,6 +54,29 @@ pub struct Args {
     /// Write the checkpoint, state and logs every this many steps.
     #[arg(long, default_value_t = 500)]
     save_every: u64,
+    /// Modalities the model never sees (zeros at level K, no loss): an FDP
+    /// base on the prioritised modalities (SPEC §8).
+    #[arg(long, value_delimiter = ',')]
+    hide: Vec<String>,
+}
+
+/// `forcing train-residual`: the FDP residual trunk over a frozen base.
+#[derive(clap::Args)]
+pub struct ResidualArgs {
+    /// The frozen base (`denoiser/1`, usually trained with `--hide`).
+    #[arg(long)]
+    base: PathBuf,
+    /// Residual trunk width d_r.
+    #[arg(long, default_value_t = 64)]
+    residual_d_model: usize,
+    #[arg(long, default_value_t = 4)]
+    residual_heads: usize,
+    #[arg(long, default_value_t = 4.0)]
+    residual_mlp_ratio: f64,
+    /// Everything `forcing train` takes; `--hide` names the de-prioritised
+    /// modalities the base does not see, and the base's config is used.
+    #[command(flatten)]
+    common: Args,
 }
 
 /// `dir/NAME.ext` → `dir/NAME.<suffix>`.
@@ -83,10 +107,70 @@ fn model_config(path: &Path, ds: &Dataset, tok: Option<&Tokenizer>) -> Result<Co
     Ok(cfg)
 }
 
-pub fn run(a: Args) -> Result<()> {
-    let ds = Dataset::load(&a.dataset)?;
-    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
-    let cfg = model_config(&a.config, &ds, tok.as_ref())?;
+/// What the loop needs of a trainer (`Trainer` and `FdpTrainer` alike).
+trait Run {
+    fn steps_done(&self) -> u64;
+    fn total(&self) -> u64;
+    fn batch(&self) -> usize;
+    fn params(&self) -> usize;
+    fn advance(&mut self, n: u64, progress: &mut dyn FnMut(&StepStats)) -> Result<()>;
+    /// Saves the EMA weights to `ck` and everything `--resume` needs to `state`.
+    fn save(&self, ck: &Path, state: &Path) -> Result<()>;
+}
+
+impl Run for Trainer {
+    fn steps_done(&self) -> u64 {
+        self.step_count()
+    }
+    fn total(&self) -> u64 {
+        self.config().total_steps
+    }
+    fn batch(&self) -> usize {
+        self.config().batch
+    }
+    fn params(&self) -> usize {
+        self.model().param_count()
+    }
+    fn advance(&mut self, n: u64, progress: &mut dyn FnMut(&StepStats)) -> Result<()> {
+        self.train(n, progress)
+    }
+    fn save(&self, ck: &Path, state: &Path) -> Result<()> {
+        checkpoint::save(&self.ema_model(), ck)?;
+        Trainer::save(self, state)
+    }
+}
+
+impl Run for FdpTrainer {
+    fn steps_done(&self) -> u64 {
+        self.step_count()
+    }
+    fn total(&self) -> u64 {
+        self.config().total_steps
+    }
+    fn batch(&self) -> usize {
+        self.config().batch
+    }
+    fn params(&self) -> usize {
+        self.model().residual_param_count()
+    }
+    fn advance(&mut self, n: u64, progress: &mut dyn FnMut(&StepStats)) -> Result<()> {
+        self.train(n, progress)
+    }
+    fn save(&self, ck: &Path, state: &Path) -> Result<()> {
+        crate::fdp::format::save(&self.ema_model(), ck)?;
+        FdpTrainer::save(self, state)
+    }
+}
+
+/// Dataset windows in model units for `cfg`, and the statistics they were
+/// normalised with (the dataset's own, or `stats` when given).
+fn windows(
+    a: &Args,
+    cfg: &Config,
+    ds: &Dataset,
+    tok: Option<&Tokenizer>,
+    stats: Option<&Stats>,
+) -> Result<(Vec<f32>, [usize; 3], Stats)> {
     ensure!(
         a.window <= cfg.max_len,
         "--window {} exceeds the config's max_len {}",
@@ -94,88 +178,128 @@ pub fn run(a: Args) -> Result<()> {
         cfg.max_len
     );
     let w = ds.windows(a.window, a.stride)?;
-    let mut x = prepare::features(&ds, &w, tok.as_ref())?;
+    let mut x = prepare::features(ds, &w, tok)?;
     let d = cfg.feature_dim();
-    let stats = prepare::stats(&x, d);
+    let stats = stats.cloned().unwrap_or_else(|| prepare::stats(&x, d));
     stats.normalize(&mut x);
-    let shape = [w.batch, w.steps, d];
-    let state_path = beside(&a.output, "state.safetensors");
-    let csv_path = beside(&a.output, "loss.csv");
-    let png_path = beside(&a.output, "loss.png");
+    Ok((x, [w.batch, w.steps, d], stats))
+}
+
+fn train_config(a: &Args) -> TrainConfig {
+    TrainConfig {
+        batch: a.batch,
+        total_steps: a.steps,
+        lr: a.lr,
+        warmup_steps: (a.steps / 10).min(200),
+        seed: a.seed,
+        hide: a.hide.clone(),
+        ..TrainConfig::default()
+    }
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let ds = Dataset::load(&a.dataset)?;
+    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let Some(config) = &a.config else {
+        bail!("forcing train needs --config CFG.json");
+    };
+    let cfg = model_config(config, &ds, tok.as_ref())?;
+    let (x, shape, stats) = windows(&a, &cfg, &ds, tok.as_ref(), None)?;
+    let state = beside(&a.output, "state.safetensors");
     let mut trainer = if a.resume {
-        let t = Trainer::resume(&state_path, x, shape)?;
+        let t = Trainer::resume(&state, x, shape)?;
         ensure!(
             t.model().config == cfg,
             "{}: saved for another model config",
-            state_path.display()
+            state.display()
         );
         t
     } else {
         let mut model = Denoiser::init(cfg, a.seed)?;
         model.stats = stats;
-        let tc = TrainConfig {
-            batch: a.batch,
-            total_steps: a.steps,
-            lr: a.lr,
-            warmup_steps: (a.steps / 10).min(200),
-            seed: a.seed,
-            ..TrainConfig::default()
-        };
-        Trainer::new(model, x, shape, tc)?
+        Trainer::new(model, x, shape, train_config(&a))?
     };
-    let total = trainer.config().total_steps;
+    drive(&mut trainer, &a, &state)
+}
+
+pub fn run_residual(r: ResidualArgs) -> Result<()> {
+    let a = &r.common;
+    let ds = Dataset::load(&a.dataset)?;
+    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let base = checkpoint::load(&r.base)?;
+    prepare::check_modalities(
+        &base.config.modalities,
+        &prepare::model_modalities(&ds, tok.as_ref()),
+    )
+    .map_err(|e| Error::Msg(format!("{}: {e}", r.base.display())))?;
+    // The base's statistics, so the residual sees the units the base was trained in.
+    let (x, shape, _) = windows(a, &base.config, &ds, tok.as_ref(), Some(&base.stats))?;
+    let state = beside(&a.output, "state.safetensors");
+    let mut trainer = if a.resume {
+        FdpTrainer::resume(&state, x, shape)?
+    } else {
+        let residual = ResidualConfig {
+            d_model: r.residual_d_model,
+            n_heads: r.residual_heads,
+            mlp_ratio: r.residual_mlp_ratio,
+        };
+        ensure!(
+            !a.hide.is_empty(),
+            "train-residual needs --hide NAME[,NAME]: the modalities the base does not see"
+        );
+        FdpTrainer::new(base, &a.hide, residual, x, shape, train_config(a))?
+    };
+    drive(&mut trainer, a, &state)
+}
+
+/// The training loop shared by `train` and `train-residual`.
+fn drive(trainer: &mut dyn Run, a: &Args, state: &Path) -> Result<()> {
+    let csv_path = beside(&a.output, "loss.csv");
+    let png_path = beside(&a.output, "loss.png");
+    let total = trainer.total();
     let until = a.stop_after.unwrap_or(total).min(total);
     ensure!(a.save_every >= 1, "--save-every must be at least 1");
-    let mut log = read_log(&csv_path, trainer.step_count(), a.resume)?;
+    let mut log = read_log(&csv_path, trainer.steps_done(), a.resume)?;
     eprintln!(
-        "training on {} windows of T = {} (D = {}), {} parameters, {} steps, batch {}",
-        w.batch,
-        w.steps,
-        d,
-        trainer.model().param_count(),
-        total,
-        trainer.config().batch
+        "training {} parameters for {total} steps, batch {}",
+        trainer.params(),
+        trainer.batch()
     );
     let bar = progress::bar(total, "train");
-    bar.set_position(trainer.step_count());
+    bar.set_position(trainer.steps_done());
     let start = std::time::Instant::now();
-    let first = trainer.step_count();
-    while trainer.step_count() < until {
-        let chunk =
-            (until - trainer.step_count()).min(a.save_every - trainer.step_count() % a.save_every);
-        let batch = trainer.config().batch as f64;
-        trainer.train(chunk, |s: &StepStats| {
+    let first = trainer.steps_done();
+    let batch = trainer.batch() as f64;
+    let save = |t: &dyn Run, log: &[StepStats]| -> Result<()> {
+        t.save(&a.output, state)?;
+        write_log(&csv_path, &png_path, log)
+    };
+    while trainer.steps_done() < until {
+        let done = trainer.steps_done();
+        let chunk = (until - done).min(a.save_every - done % a.save_every);
+        trainer.advance(chunk, &mut |s: &StepStats| {
             log.push(*s);
             let rate = (s.step - first) as f64 * batch / start.elapsed().as_secs_f64().max(1e-9);
             bar.set_position(s.step);
             bar.set_message(format!("loss {:.4} · {rate:.0} windows/s", s.loss));
         })?;
-        save_all(&trainer, &a.output, &state_path, &csv_path, &png_path, &log)?;
+        save(&*trainer, &log)?;
     }
     bar.finish();
-    if trainer.step_count() == first {
-        save_all(&trainer, &a.output, &state_path, &csv_path, &png_path, &log)?;
+    if trainer.steps_done() == first {
+        save(&*trainer, &log)?;
     }
     eprintln!(
         "wrote {} (EMA weights at step {}), {}, {}",
         a.output.display(),
-        trainer.step_count(),
+        trainer.steps_done(),
         csv_path.display(),
         png_path.display()
     );
     Ok(())
 }
 
-fn save_all(
-    t: &Trainer,
-    ck: &Path,
-    state: &Path,
-    csv: &Path,
-    png: &Path,
-    log: &[StepStats],
-) -> Result<()> {
-    checkpoint::save(&t.ema_model(), ck)?;
-    t.save(state)?;
+fn write_log(csv: &Path, png: &Path, log: &[StepStats]) -> Result<()> {
     let mut text = String::from("step,loss,grad_norm,lr\n");
     for s in log {
         text.push_str(&format!("{},{},{},{}\n", s.step, s.loss, s.grad_norm, s.lr));
