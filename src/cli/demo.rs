@@ -1,128 +1,159 @@
-//! `forcing demo`: a small model on the shipped defaults, one policy sample
-//! and one anomaly sweep, with timings.
+//! `forcing demo`: the shipped insertion-task models end to end — a few
+//! closed-loop episodes, an anomaly localisation run and a world-action
+//! prediction — with a summary table and a report folder (heatmap PNG,
+//! summary, an MCAP of inputs, predictions and scores for Foxglove).
 
 use crate::anomaly::{AnomalyOptions, Scoring};
+use crate::checkpoint;
+use crate::data::{McapOut, OutModality};
 use crate::device::{self, DeviceChoice};
-use crate::error::Result;
-use crate::level::{Block, Mode, ModeSpec};
-use crate::model::Denoiser;
-use crate::presets;
-use crate::rng::Rng;
+use crate::error::{Error, Result};
+use crate::evaluate;
+use crate::level::{Mode, ModeSpec};
+use crate::runtime::RuntimeOptions;
 use crate::sampler::SampleOptions;
+use crate::task::generate::{episode_seeds, rollout};
+use crate::task::sim::SimOptions;
+use crate::tokenizer::Tokenizer;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// Folder with denoiser.safetensors and tokenizer.safetensors.
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    /// Where the report goes.
+    #[arg(long, default_value = "demo-report")]
+    report: PathBuf,
+    #[arg(long, default_value_t = 3)]
+    episodes: usize,
+    #[arg(long, default_value_t = 20)]
+    windows: usize,
     #[arg(long, default_value = "auto")]
     device: String,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 7)]
     seed: u64,
-    /// DDIM steps of the policy sample.
-    #[arg(long, default_value_t = 200)]
-    steps: usize,
+}
+
+fn assets_dir(a: &Option<PathBuf>) -> PathBuf {
+    match a {
+        Some(p) => p.clone(),
+        None => {
+            let local = PathBuf::from("assets/demo");
+            if local.join("denoiser.safetensors").exists() {
+                local
+            } else {
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo")
+            }
+        }
+    }
 }
 
 pub fn run(a: Args, _verbose: bool) -> Result<()> {
-    let cfg = presets::small();
-    let model = Denoiser::init(cfg.clone(), a.seed)?;
-    let mut engine = device::open(model, DeviceChoice::parse(&a.device)?)?;
-    println!("forcing demo: a randomly initialised *small* MDF denoiser");
+    let dir = assets_dir(&a.assets);
+    let model = checkpoint::load(&dir.join("denoiser.safetensors"))?;
+    let tok = Tokenizer::load(&dir.join("tokenizer.safetensors"))?;
+    let device = DeviceChoice::parse(&a.device)?;
+    let cfg = model.config.clone();
+    std::fs::create_dir_all(&a.report).map_err(|e| Error::io(&a.report, e))?;
+    let t0 = Instant::now();
+    println!("forcing demo: MDF on the peg-in-hole insertion task ({})", dir.display());
     println!(
-        "  d_model {}, {} layers, {} heads, {} parameters, K = {}, prediction {}",
+        "  model d_model {}, {} layers, {} parameters, prediction {}; tokenizer z = {}",
         cfg.d_model,
         cfg.n_layers,
-        cfg.n_heads,
-        engine.model().param_count(),
-        cfg.levels,
-        cfg.prediction().name()
-    );
-    println!("  device: {}", engine.device_name());
-    println!(
-        "  (random weights: the numbers show the machinery and its speed, not a trained policy)\n"
+        model.param_count(),
+        cfg.prediction().name(),
+        tok.config.z
     );
 
-    // A policy over 2 history and 8 future steps: observations and past
-    // actions are conditions, future actions targets, the rest discarded.
-    let (history, future) = (2, 8);
-    let spec = ModeSpec::new(Mode::Policy, history, future);
-    let plan = spec.plan(&cfg)?;
-    let steps = spec.steps();
-    let mut rng = Rng::new(a.seed ^ 0x5eed);
-    let x = rng.normals(steps * cfg.feature_dim());
-    println!("policy mode, window T = {steps} (history {history}, future {future}):");
-    print_plan(&cfg, &plan.block, steps);
-    let opts = SampleOptions {
-        steps: a.steps,
-        ..SampleOptions::defaults(cfg.prediction(), a.steps)
-    };
-    engine.sample(&x, &plan, None, &opts)?; // warm-up: workspaces, caches
-    let start = Instant::now();
-    let out = engine.sample(&x, &plan, None, &opts)?;
-    let ms = start.elapsed().as_secs_f64() * 1e3;
-    println!(
-        "  {} DDIM steps in {ms:.1} ms ({:.3} ms per step, {:.0} Hz planning)",
-        a.steps,
-        ms / a.steps as f64,
-        1e3 / ms
-    );
-    let action = cfg.modality_index("action")?;
-    let span = cfg.span(action);
-    println!("  sampled actions (normalised units):");
-    for t in history..steps {
-        let row: Vec<String> = out[t * cfg.feature_dim()..][span.clone()]
-            .iter()
-            .map(|v| format!("{v:+.2}"))
-            .collect();
-        println!("    t={t}  [{}]", row.join(" "));
-    }
+    // 1. Closed loop: the streaming policy on fresh scenes.
+    let rt = RuntimeOptions { seed: a.seed, ..RuntimeOptions::default() };
+    let closed = evaluate::closed_loop(&model, Some(&tok), device, a.episodes, a.seed, SimOptions::default(), rt, |i, ok| {
+        println!("  episode {i}: {}", if ok { "inserted" } else { "not inserted" });
+    })?;
 
-    // An anomaly sweep over a window with a push injected into the wrench.
-    let mut window = rng.normals(steps * cfg.feature_dim());
-    let wrench = cfg.span(cfg.modality_index("wrench")?);
-    for j in wrench {
-        window[6 * cfg.feature_dim() + j] += 4.0;
-    }
-    let aopts = AnomalyOptions {
-        levels: vec![50, 150, 300],
-        scoring: Scoring::Sweep,
-        samples: 1,
-        seed: a.seed,
-    };
-    let start = Instant::now();
-    let scores = engine.anomaly(&window, 1, steps, None, &aopts)?;
-    let ms = start.elapsed().as_secs_f64() * 1e3;
-    let corruptions = steps * cfg.n_modalities() * aopts.levels.len();
-    println!(
-        "\nanomaly sweep, levels 50,150,300 ({corruptions} corruptions in one batch): {ms:.1} ms"
-    );
-    println!("  (a push of +4 std is injected into wrench at t=6)");
-    print!("  {:<12}", "t");
-    for t in 0..steps {
-        print!("{t:>8}");
-    }
-    println!();
-    for (m, modality) in cfg.modalities.iter().enumerate() {
-        print!("  {:<12}", modality.name);
-        for t in 0..steps {
-            print!("{:>8.3}", scores.score[t * cfg.n_modalities() + m]);
+    // 2. Anomaly localisation on labelled windows.
+    let windows = evaluate::anomaly_windows(&model, Some(&tok), 10, a.windows, a.seed)?;
+    let bench = evaluate::anomaly_bench(&model, &windows, device, &[50, 150, 300], 1, a.seed)?;
+    let mut engine = device::open(model.clone(), device)?;
+    let first = &windows[0];
+    let scores = engine.anomaly(&first.x, 1, 10, None, &AnomalyOptions { levels: vec![50, 150, 300], scoring: Scoring::Sweep, samples: 1, seed: a.seed })?;
+    let m_count = cfg.n_modalities();
+    let mut by_modality = vec![0.0f32; m_count * 10];
+    for t in 0..10 {
+        for m in 0..m_count {
+            by_modality[m * 10 + t] = scores.score[t * m_count + m];
         }
-        println!();
     }
-    let (t, m) = scores.argmax[0];
-    println!("  most anomalous entry: t={t}, {}", cfg.modalities[m].name);
-    Ok(())
-}
+    let heatmap = a.report.join("anomaly_heatmap.png");
+    crate::plot::heatmap(&by_modality, m_count, 10, 24, Some((first.m, first.t)), &heatmap)?;
 
-fn print_plan(cfg: &crate::config::Config, block: &[Block], steps: usize) {
-    for (m, modality) in cfg.modalities.iter().enumerate() {
-        let row: String = (0..steps)
-            .map(|t| match block[t * cfg.n_modalities() + m] {
-                Block::Condition => 'C',
-                Block::Target => 'T',
-                Block::Discard => '.',
-            })
-            .collect();
-        println!("    {:<12} {row}", modality.name);
+    // 3. World-action prediction on a recorded window.
+    let r = rollout(episode_seeds(a.seed ^ 0x77, 1)[0], false)?;
+    let (h, f) = (2, 8);
+    let mut last = None;
+    let mut x = Vec::new();
+    for tick in r.ticks.iter().take(h + f) {
+        x.extend(evaluate::tick_features(&cfg, tick, &mut last, Some(&tok))?);
     }
-    println!("    (C condition, T target, . discard)");
+    model.stats.normalize(&mut x);
+    let plan = ModeSpec::new(Mode::WorldAction, h, f).plan(&cfg)?;
+    let pred = engine.sample(&x, &plan, None, &SampleOptions { seed: a.seed, ..SampleOptions::defaults(cfg.prediction(), 50) })?;
+    let dx = cfg.feature_dim();
+    let mut wa_rows = Vec::new();
+    for (m, span) in cfg.spans().into_iter().enumerate() {
+        let mut se = 0.0f64;
+        let mut n = 0usize;
+        for t in h..h + f {
+            for j in span.clone() {
+                se += ((pred[t * dx + j] - x[t * dx + j]) as f64).powi(2);
+                n += 1;
+            }
+        }
+        wa_rows.push((cfg.modalities[m].name.clone(), se / n as f64));
+    }
+
+    // The MCAP: the recorded window, the prediction and the sweep scores.
+    let mut mc = McapOut::new()?;
+    let outs: Vec<OutModality> = cfg.modalities.iter().map(|m| OutModality { name: m.name.clone(), dim: m.dim, points: false }).collect();
+    let stamps: Vec<u64> = (0..(h + f) as u64).map(|i| i * 100_000_000).collect();
+    let mut raw_pred = pred.clone();
+    model.stats.denormalize(&mut raw_pred);
+    mc.predictions(&outs, &stamps, h + f, &raw_pred)?;
+    let names: Vec<String> = cfg.modalities.iter().map(|m| m.name.clone()).collect();
+    mc.anomaly(&names, &stamps, 10, &scores.score)?;
+    for (i, tick) in r.ticks.iter().take(h + f).enumerate() {
+        if let Some(p) = &tick.obs.pc_partial {
+            mc.point_cloud("/forcing/input/pc_partial", stamps[i], p)?;
+        }
+    }
+    let mcap = a.report.join("demo.mcap");
+    mc.finish(&mcap)?;
+
+    // Summary.
+    let mut md = String::from("# forcing demo report\n\n");
+    md.push_str(&format!(
+        "## Closed loop\n\n| episodes | success rate | plan latency p50 | p99 |\n| --- | --- | --- | --- |\n| {} | {:.0}% | {:.2} ms | {:.2} ms |\n\n",
+        closed.episodes,
+        100.0 * closed.success_rate,
+        closed.latency.p50,
+        closed.latency.p99
+    ));
+    md.push_str(&format!("## Anomaly localisation ({} windows, chance {:.2}%)\n\n| scoring | anomaly | Time | Time-Mod |\n| --- | --- | --- | --- |\n", windows.len(), 100.0 * bench.chance));
+    for (name, acc) in [("sweep", &bench.sweep), ("global", &bench.global)] {
+        for (kind, v) in acc {
+            md.push_str(&format!("| {name} | {kind} | {:.0}% | {:.0}% |\n", 100.0 * v.time, 100.0 * v.time_mod));
+        }
+    }
+    md.push_str("\n`anomaly_heatmap.png`: sweep scores of the first window (rows: modalities in config order, columns: steps; the framed cell is the injected anomaly).\n\n");
+    md.push_str("## World-action prediction (2 history, 8 future steps; MSE in normalised units)\n\n| modality | MSE |\n| --- | --- |\n");
+    for (name, mse) in &wa_rows {
+        md.push_str(&format!("| {name} | {mse:.3} |\n"));
+    }
+    crate::tensors::write_atomic(&a.report.join("summary.md"), md.as_bytes())?;
+    print!("\n{md}");
+    println!("report: {} (summary.md, anomaly_heatmap.png, demo.mcap) in {:.1} s", a.report.display(), t0.elapsed().as_secs_f64());
+    Ok(())
 }
