@@ -127,6 +127,7 @@ impl Config {
             self.levels >= 2,
             "bad config: levels (K) must be at least 2"
         );
+        crate::fusion::Fusion::resolve(self)?;
         Ok(())
     }
 
@@ -144,9 +145,14 @@ impl Config {
         self.modalities.iter().map(|m| m.dim).sum()
     }
 
-    /// D_in = Σ (d_m + E), the fused token width.
+    /// D_in = Σ (d_m + E), the fused token width; with a `fusion` block the
+    /// senses' share is replaced (SPEC §9). A malformed block, which
+    /// `validate` refuses, counts as none.
     pub fn token_dim(&self) -> usize {
-        self.feature_dim() + self.n_modalities() * self.level_embed_dim
+        match crate::fusion::Fusion::resolve(self) {
+            Ok(Some(f)) => f.token_dim(self),
+            _ => self.feature_dim() + self.n_modalities() * self.level_embed_dim,
+        }
     }
 
     pub fn d_head(&self) -> usize {

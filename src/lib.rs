@@ -18,6 +18,7 @@ pub mod config;
 pub mod cpu;
 pub mod data;
 pub mod device;
+pub mod fusion;
 pub mod gpu;
 pub mod level;
 pub mod model;

@@ -82,6 +82,7 @@ pub fn sample(
             "clip must be a positive number, got {c}"
         );
     }
+    crate::fusion::check_blocks(&f.model().layout, &cfg, blocks)?;
     let trail = schedule.trailing_steps(opts.steps)?;
     let mut rng = Rng::new(opts.seed);
     let drawn;

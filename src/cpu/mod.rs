@@ -25,6 +25,8 @@ struct Workspace {
     att: Vec<f32>,
     mlp: Vec<f32>,
     scores: Vec<f32>,
+    /// The fusion front-end's activations, for a fused model.
+    fusion: Option<crate::fusion::Cache>,
 }
 
 impl Workspace {
@@ -42,6 +44,11 @@ impl Workspace {
             att: vec![0.0; rows * d],
             mlp: vec![0.0; rows * c.mlp_hidden().max(d)],
             scores: vec![0.0; batch * steps * steps],
+            fusion: model
+                .layout
+                .fusion
+                .as_ref()
+                .map(|f| crate::fusion::Cache::new(f, c, batch, steps)),
         }
     }
 }
@@ -76,8 +83,24 @@ impl CpuDenoiser {
         self.model
     }
 
-    /// `u_t = concat_m [x_{t,m}, emb(L_{t,m})]` for every row.
-    fn assemble(&self, x: &[f32], levels: &[u32], u: &mut [f32]) {
+    /// `u_t = concat_m [x_{t,m}, emb(L_{t,m})]` for every row, or the fused
+    /// token of SPEC §9 when the model has a fusion front-end.
+    fn assemble(&self, x: &[f32], levels: &[u32], ws: &mut Workspace) {
+        let m = &self.model;
+        if let (Some(slots), Some(cache)) = (&m.layout.fusion, ws.fusion.as_mut()) {
+            crate::fusion::forward(
+                &m.params,
+                slots,
+                &m.config,
+                &self.embedding,
+                x,
+                levels,
+                cache,
+                &mut ws.u,
+            );
+            return;
+        }
+        let u = &mut ws.u;
         let c = &self.model.config;
         let (dx, m_count, e) = (c.feature_dim(), c.n_modalities(), c.level_embed_dim);
         let spans = c.spans();
@@ -145,7 +168,7 @@ impl Forward for CpuDenoiser {
             Some(ws) if ws.batch == batch && ws.steps == steps => ws,
             _ => Workspace::new(&self.model, batch, steps),
         };
-        self.assemble(x, levels, &mut ws.u);
+        self.assemble(x, levels, &mut ws);
         self.run(&mut ws, out);
         self.ws = Some(ws);
         Ok(())

@@ -178,6 +178,10 @@ impl GpuDenoiser {
     /// Uploads the model once.
     pub fn new(model: Denoiser, gpu: Arc<Gpu>) -> Result<GpuDenoiser> {
         let cfg = &model.config;
+        crate::ensure!(
+            model.layout.fusion.is_none(),
+            "the GPU backend has no fusion front-end yet; use --device cpu"
+        );
         gpu.check_size("the model's weights", (model.params.len() * 4) as u64)?;
         let table = crate::cpu::ops::level_embedding_table(cfg.levels, cfg.level_embed_dim);
         Ok(GpuDenoiser {

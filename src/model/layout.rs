@@ -63,6 +63,8 @@ pub struct Layout {
     pub blocks: Vec<BlockSlots>,
     pub head_norm: Norm,
     pub head_out: Linear,
+    /// The `fusion.*` tensors when the config has a `fusion` block (SPEC §9).
+    pub fusion: Option<crate::fusion::FusionSlots>,
     /// Every tensor in checkpoint order.
     pub tensors: Vec<TensorSlot>,
     pub len: usize,
@@ -130,6 +132,13 @@ impl Layout {
             .collect();
         let head_norm = b.norm(&format!("{prefix}head.norm"), d);
         let head_out = b.linear(&format!("{prefix}head.out"), cfg.feature_dim(), d);
+        // After every other tensor, so a plain model's layout is unchanged.
+        let fusion = crate::fusion::Fusion::resolve(cfg)
+            .ok()
+            .flatten()
+            .map(|f| {
+                crate::fusion::FusionSlots::build(f, cfg, prefix, &mut |n, o, i| b.linear(n, o, i))
+            });
         Layout {
             embed_fc1,
             embed_fc2,
@@ -137,6 +146,7 @@ impl Layout {
             blocks,
             head_norm,
             head_out,
+            fusion,
             tensors: b.tensors,
             len: b.len,
         }
@@ -149,6 +159,9 @@ impl Layout {
             out.extend([blk.qkv, blk.proj, blk.fc1, blk.fc2]);
         }
         out.push(self.head_out);
+        if let Some(f) = &self.fusion {
+            out.extend(f.linears());
+        }
         out
     }
 

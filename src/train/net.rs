@@ -51,6 +51,8 @@ pub struct Workspace {
     dscores: Vec<f32>,
     de: Vec<f32>,
     du: Vec<f32>,
+    /// The fusion front-end's activations, for a fused config (SPEC §9).
+    fusion: Option<crate::fusion::Cache>,
 }
 
 impl Workspace {
@@ -96,7 +98,15 @@ impl Workspace {
             dscores: z(probs),
             de: z(rows * d),
             du: z(rows * c.token_dim()),
+            fusion: crate::model::Layout::denoiser(c)
+                .fusion
+                .map(|f| crate::fusion::Cache::new(&f, c, batch, steps)),
         }
+    }
+
+    /// The fusion front-end's state after a forward of a fused model.
+    pub fn fusion(&self) -> Option<&crate::fusion::Cache> {
+        self.fusion.as_ref()
     }
 }
 
@@ -135,14 +145,19 @@ impl<'a> Net<'a> {
         let (c, l, p) = (self.config, self.layout, self.params);
         let rows = ws.batch * ws.steps;
         let d = c.d_model;
-        ops::fusion_forward(
-            self.table,
-            c.level_embed_dim,
-            &c.spans(),
-            x,
-            levels,
-            &mut ws.u,
-        );
+        match (&l.fusion, ws.fusion.as_mut()) {
+            (Some(slots), Some(cache)) => {
+                crate::fusion::forward(p, slots, c, self.table, x, levels, cache, &mut ws.u)
+            }
+            _ => ops::fusion_forward(
+                self.table,
+                c.level_embed_dim,
+                &c.spans(),
+                x,
+                levels,
+                &mut ws.u,
+            ),
+        }
         ops::linear_forward(p, l.embed_fc1, &ws.u, &mut ws.e_pre, rows);
         ops::gelu_forward(&ws.e_pre, &mut ws.e_act);
         ops::linear_forward(p, l.embed_fc2, &ws.e_act, &mut ws.h0, rows);
@@ -212,6 +227,7 @@ impl<'a> Net<'a> {
             dscores,
             de,
             du,
+            fusion,
             ..
         } = ws;
         dh.fill(0.0);
@@ -258,6 +274,12 @@ impl<'a> Net<'a> {
         ops::pos_backward(dh, &mut grads[l.pos..l.pos + c.max_len * d], ws.steps, d);
         ops::linear_backward(p, grads, l.embed_fc2, &ws.e_act, dh, Some(de), rows);
         ops::gelu_backward(&ws.e_pre, de);
+        if let (Some(slots), Some(cache)) = (&l.fusion, fusion.as_ref()) {
+            // The fusion front-end learns: the token gradient is always needed.
+            ops::linear_backward(p, grads, l.embed_fc1, &ws.u, de, Some(du), rows);
+            crate::fusion::backward(p, slots, c, cache, du, grads, dx);
+            return;
+        }
         match dx {
             Some(dx) => {
                 ops::linear_backward(p, grads, l.embed_fc1, &ws.u, de, Some(du), rows);

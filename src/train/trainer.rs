@@ -137,16 +137,24 @@ pub fn loss_and_grad(
 ) -> f32 {
     let net = Net::of(model, table);
     net.forward(ws, x, levels);
-    let loss = mse_loss(
+    // With fusion the senses get no diffusion loss and the total is
+    // λ1·L_diffusion + λ2·L_SSL + λ3·L_NORM (SPEC §9).
+    let fused = ws.fusion().zip(model.layout.fusion.as_ref());
+    let loss_levels = fused.map_or(levels, |(cache, _)| cache.diffusion_levels());
+    let mse = mse_loss(
         &model.config,
         &model.schedule,
         model.config.prediction(),
         x0,
         noise,
-        levels,
+        loss_levels,
         &ws.out,
         d_out,
     );
+    let loss = match fused {
+        Some((cache, slots)) => cache.total_loss(slots.fusion.spec.lambda, mse, d_out),
+        None => mse,
+    };
     net.backward(ws, d_out, grads, None);
     loss
 }
@@ -296,6 +304,9 @@ impl Trainer {
             self.cfg.structured_rate,
             &mut self.levels,
         );
+        if let Some(f) = &self.model.layout.fusion {
+            crate::fusion::drop_senses(&mut self.rng, &f.fusion, c.levels, t, &mut self.levels);
+        }
         self.rng.fill_normal(&mut self.noise);
         noise_batch(
             c,

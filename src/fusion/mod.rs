@@ -1,0 +1,62 @@
+//! Multisensory fusion (SPEC §9, seed 003 §2): with a `fusion` block in the
+//! config, the senses of the actor are not fed to the token raw. Each sense
+//! goes through its expert encoder and projection, is anchored channel-wise
+//! to the clean context of the anchor modality (eq. 1), the senses present
+//! at a step are fused channel-wise (eq. 2) and the result is set against the
+//! previous context by the relaxed hyperplane interaction (eq. 4). The token
+//! then carries `[y'_t, emb(L_t^senses)]` in the senses' place.
+//!
+//! `docs/fusion.md` has the math, the config keys and the ablation switches.
+
+mod backward;
+mod config;
+mod forward;
+pub mod ops;
+
+pub use backward::backward;
+pub use config::{Fuse, Fusion, FusionConfig, FusionSlots, Interaction};
+pub use forward::{forward, Cache};
+
+use crate::error::Result;
+use crate::level::{Block, Blocks};
+use crate::model::Layout;
+use crate::rng::Rng;
+
+/// Training: drops each sense of each window with probability `drop`
+/// (level K at every step, so it is fed as a discard) and makes the others
+/// clean conditions (level 0), the two ways the sampler feeds a sense.
+/// Randomness: one uniform per (window, sense), windows in order, senses in
+/// `senses` order.
+pub fn drop_senses(rng: &mut Rng, fusion: &Fusion, k: usize, steps: usize, levels: &mut [u32]) {
+    let mc = fusion.is_sense.len();
+    for win in levels.chunks_exact_mut(steps * mc) {
+        for &m in &fusion.senses {
+            let lv = if rng.uniform() < fusion.spec.drop {
+                k as u32
+            } else {
+                0
+            };
+            for row in win.chunks_exact_mut(mc) {
+                row[m] = lv;
+            }
+        }
+    }
+}
+
+/// Refuses blocks that make a sense a target: a sense is only ever given
+/// (condition) or missing (discard).
+pub fn check_blocks(layout: &Layout, cfg: &crate::config::Config, blocks: &Blocks) -> Result<()> {
+    let Some(slots) = &layout.fusion else {
+        return Ok(());
+    };
+    let mc = blocks.modalities;
+    for &m in &slots.fusion.senses {
+        if (0..blocks.block.len() / mc).any(|i| blocks.block[i * mc + m] == Block::Target) {
+            crate::bail!(
+                "modality '{}' is a fused sense: its entries may be condition or discard, never target",
+                cfg.modalities[m].name
+            );
+        }
+    }
+    Ok(())
+}
