@@ -39,7 +39,9 @@ pub fn open(model: Denoiser, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
             Err(e) => bail!("--device gpu: {e}; use --device cpu"),
         },
         // The GPU has no fusion front-end: a fused model runs on the CPU.
-        DeviceChoice::Auto if model.layout.fusion.is_some() => Ok(Box::new(CpuDenoiser::new(model))),
+        DeviceChoice::Auto if model.layout.fusion.is_some() => {
+            Ok(Box::new(CpuDenoiser::new(model)))
+        }
         DeviceChoice::Auto => match Gpu::open(crate::gpu::software_allowed_by_env()) {
             Ok(gpu) => Ok(Box::new(GpuDenoiser::new(model, gpu)?)),
             Err(_) => Ok(Box::new(CpuDenoiser::new(model))),

@@ -120,7 +120,7 @@ fn anchoring_backward_matches_fd() {
     let (cbar, z) = (randn(&mut rng, A, 0.8), randn(&mut rng, A, 1.0));
     let r = f64s(&randn(&mut rng, A, 1.0));
     let mut za = vec![0.0f32; A];
-    ops::anchor_forward(&cbar, &z, &mut za, &mut vec![0.0; A]);
+    ops::anchor_forward(&cbar, &z, &mut za, &mut [0.0; A]);
     check(
         "anchor forward",
         &za,
@@ -129,7 +129,7 @@ fn anchoring_backward_matches_fd() {
     );
     let (mut dz, mut dc) = (vec![0.0f32; A], vec![0.0f32; A]);
     let dza: Vec<f32> = r.iter().map(|&v| v as f32).collect();
-    ops::anchor_backward(&cbar, &z, &dza, &mut dz, &mut dc, &mut vec![0.0; 2 * A]);
+    ops::anchor_backward(&cbar, &z, &dza, &mut dz, &mut dc, &mut [0.0; 2 * A]);
     let both: Vec<f64> = f64s(&cbar).into_iter().chain(f64s(&z)).collect();
     let want = fd(&both, |v| {
         let (c, z) = split(v, A);

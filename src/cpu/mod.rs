@@ -25,8 +25,9 @@ struct Workspace {
     att: Vec<f32>,
     mlp: Vec<f32>,
     scores: Vec<f32>,
-    /// The fusion front-end's activations, for a fused model.
-    fusion: Option<crate::fusion::Cache>,
+    /// The fusion front-end's activations, for a fused model (boxed: the
+    /// workspace lives inside `CpuDenoiser`, which should stay small).
+    fusion: Option<Box<crate::fusion::Cache>>,
 }
 
 impl Workspace {
@@ -48,7 +49,7 @@ impl Workspace {
                 .layout
                 .fusion
                 .as_ref()
-                .map(|f| crate::fusion::Cache::new(f, c, batch, steps)),
+                .map(|f| Box::new(crate::fusion::Cache::new(f, c, batch, steps))),
         }
     }
 }

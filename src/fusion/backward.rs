@@ -96,7 +96,7 @@ pub fn backward(
             continue;
         }
         let b = r / steps;
-        for si in 0..s_count {
+        for (si, dzs) in dz.iter_mut().enumerate() {
             if !cache.present[r * s_count + si] {
                 // An absent sense has weight 0 and no gradient.
                 continue;
@@ -106,7 +106,7 @@ pub fn backward(
                 &cache.cbar[b * a..(b + 1) * a],
                 &cache.senses[si].z[r * a..(r + 1) * a],
                 &dza[o..o + a],
-                &mut dz[si][r * a..(r + 1) * a],
+                &mut dzs[r * a..(r + 1) * a],
                 &mut dcbar[b * a..(b + 1) * a],
                 &mut scratch,
             );
@@ -166,8 +166,13 @@ pub fn backward(
         let mut drec = vec![0.0f32; rows * d];
         for r in 0..rows {
             if cache.present[r * s_count + si] {
-                for i in r * d..(r + 1) * d {
-                    drec[i] = ssl_scale * (sa.rec[i] - sa.x[i]);
+                let rows_of = r * d..(r + 1) * d;
+                for ((o, &y), &x) in drec[rows_of.clone()]
+                    .iter_mut()
+                    .zip(&sa.rec[rows_of.clone()])
+                    .zip(&sa.x[rows_of])
+                {
+                    *o = ssl_scale * (y - x);
                 }
             }
         }

@@ -201,6 +201,7 @@ pub fn norm_term(yp: &[f32], c: &[f32], prev: &[f32]) -> (f32, f32) {
 /// Backward of `scale · norm_term`: `dyp += scale·2r·y'/‖y'‖`, `dc += −scale·2r·(c − prev)/‖c − prev‖`,
 /// `dprev −=` the same. A zero norm has no direction and passes nothing
 /// (at t = 0 `c − prev` is identically zero).
+#[allow(clippy::too_many_arguments)]
 pub fn norm_backward(
     yp: &[f32],
     c: &[f32],
