@@ -8,16 +8,12 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-/// Softmax over `l` of `cbar_i · z_l` into `p` (one row `i` of eq. 1).
+/// Softmax over `l` of `cbar_i · z_l` into `p` (one row `i` of eq. 1), with
+/// the vectorised kernel: eq. 1 takes a² exponentials per sense and step, and
+/// libm's `expf` made it 90% of a fused forward.
 fn anchor_row(ci: f32, z: &[f32], p: &mut [f32]) {
-    let max = z.iter().map(|&v| ci * v).fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0.0;
-    for (pl, &v) in p.iter_mut().zip(z) {
-        *pl = (ci * v - max).exp();
-        sum += *pl;
-    }
-    let inv = 1.0 / sum;
-    p.iter_mut().for_each(|v| *v *= inv);
+    p.iter_mut().zip(z).for_each(|(o, &v)| *o = ci * v);
+    crate::train::kernels::softmax(p);
 }
 
 /// Channel-wise anchoring (eq. 1): `za_j = z_j · s_j`, `s_j = Σ_i
