@@ -53,9 +53,6 @@ pub struct Cache {
     /// L_SSL and L_NORM of the last forward (means, before the λ's).
     pub ssl: f32,
     pub norm: f32,
-    /// The levels with every sense column at 0, so the diffusion loss
-    /// leaves the senses out.
-    pub(super) loss_levels: Vec<u32>,
 }
 
 impl Cache {
@@ -102,7 +99,6 @@ impl Cache {
             ssl_count: 0,
             ssl: 0.0,
             norm: 0.0,
-            loss_levels: vec![0; rows * cfg.n_modalities()],
         }
     }
 
@@ -117,10 +113,6 @@ impl Cache {
         &self.w
     }
 
-    /// The levels the diffusion loss should see: the senses at 0 (no loss).
-    pub fn diffusion_levels(&self) -> &[u32] {
-        &self.loss_levels
-    }
 
     /// `λ1·L_diffusion + λ2·L_SSL + λ3·L_NORM` for the diffusion loss `mse`
     /// of the last forward, scaling its gradient `d_out` by λ1 in place.
@@ -296,9 +288,5 @@ pub fn forward(
         at += width;
         let lv = if cache.any[r] { 0 } else { k as usize };
         ur[at..at + e].copy_from_slice(&table[lv * e..(lv + 1) * e]);
-        let ll = &mut cache.loss_levels[r * mc..(r + 1) * mc];
-        for (m, (o, &l)) in ll.iter_mut().zip(lr).enumerate() {
-            *o = if f.is_sense[m] { 0 } else { l };
-        }
     }
 }
