@@ -113,7 +113,6 @@ impl Cache {
         &self.w
     }
 
-
     /// `λ1·L_diffusion + λ2·L_SSL + λ3·L_NORM` for the diffusion loss `mse`
     /// of the last forward, scaling its gradient `d_out` by λ1 in place.
     pub fn total_loss(&self, lambda: [f32; 3], mse: f32, d_out: &mut [f32]) -> f32 {
