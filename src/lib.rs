@@ -20,6 +20,7 @@ pub mod data;
 pub mod device;
 pub mod evaluate;
 pub mod fdp;
+pub mod fusion;
 pub mod gpu;
 pub mod level;
 pub mod model;

@@ -161,7 +161,24 @@ pub fn loss_and_grad_masked(
 ) -> f32 {
     let net = Net::of(model, table);
     net.forward(ws, x, levels);
-    let loss = mse_loss_masked(
+    // With fusion the senses get no diffusion loss and the total is
+    // λ1·L_diffusion + λ2·L_SSL + λ3·L_NORM (SPEC §9).
+    let fusion = model.layout.fusion.as_ref();
+    let with_senses: Vec<bool>;
+    let hidden = match fusion {
+        Some(f) => {
+            with_senses = f
+                .fusion
+                .is_sense
+                .iter()
+                .enumerate()
+                .map(|(m, &s)| s || hidden.get(m).copied().unwrap_or(false))
+                .collect();
+            &with_senses[..]
+        }
+        None => hidden,
+    };
+    let mse = mse_loss_masked(
         &model.config,
         &model.schedule,
         model.config.prediction(),
@@ -172,6 +189,10 @@ pub fn loss_and_grad_masked(
         &ws.out,
         d_out,
     );
+    let loss = match (ws.fusion(), fusion) {
+        (Some(cache), Some(f)) => cache.total_loss(f.fusion.spec.lambda, mse, d_out),
+        _ => mse,
+    };
     net.backward(ws, d_out, grads, None);
     loss
 }
@@ -321,6 +342,9 @@ impl Trainer {
             self.cfg.structured_rate,
             &mut self.levels,
         );
+        if let Some(f) = &self.model.layout.fusion {
+            crate::fusion::drop_senses(&mut self.rng, &f.fusion, c.levels, t, &mut self.levels);
+        }
         self.rng.fill_normal(&mut self.noise);
         noise_batch(
             c,
