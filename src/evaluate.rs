@@ -43,18 +43,30 @@ pub struct ClosedLoopReport {
     pub mean_steps: f64,
 }
 
-/// Runs the policy on `episodes` random configurations (episode i uses the
-/// i-th seed of `seed`, as `task generate` does) and counts insertions.
+/// A closed-loop evaluation: episode i uses the i-th seed of `seed`, as
+/// `task generate` does.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClosedLoop {
+    pub episodes: usize,
+    pub seed: u64,
+    pub sim: SimOptions,
+    pub runtime: RuntimeOptions,
+}
+
+/// Runs the policy on random configurations and counts insertions.
 pub fn closed_loop(
     model: &Denoiser,
     tok: Option<&Tokenizer>,
     device: DeviceChoice,
-    episodes: usize,
-    seed: u64,
-    sim_opts: SimOptions,
-    rt_opts: RuntimeOptions,
+    run: &ClosedLoop,
     mut progress: impl FnMut(usize, bool),
 ) -> Result<ClosedLoopReport> {
+    let ClosedLoop {
+        episodes,
+        seed,
+        sim: sim_opts,
+        runtime: rt_opts,
+    } = run.clone();
     ensure!(episodes > 0, "--episodes must be positive");
     let cfg = &model.config;
     let mut rt = PolicyRuntime::new(model.clone(), tok.cloned(), device, rt_opts)?;
@@ -172,7 +184,7 @@ pub fn anomaly_windows(
     let mut rng = Rng::new(seed ^ 0xBE4C);
     let mut out = Vec::new();
     let mut tried = 0;
-    for s in episode_seeds(seed, usize::MAX.min(count * 20)) {
+    for s in episode_seeds(seed, count * 20) {
         if out.len() == count {
             break;
         }

@@ -520,12 +520,33 @@ fn bad_input_gives_one_line_and_a_nonzero_exit() {
 fn demo_runs_on_the_shipped_assets_and_writes_its_report() {
     let d = tmp("demo");
     let report = d.join("report");
-    let (code, out, err) = forcing(&["demo", "--episodes", "1", "--windows", "4", "--report", s(&report), "--device", "cpu"]);
+    let (code, out, err) = forcing(&[
+        "demo",
+        "--episodes",
+        "1",
+        "--windows",
+        "4",
+        "--report",
+        s(&report),
+        "--device",
+        "cpu",
+    ]);
     assert_eq!(code, 0, "{err}");
-    assert!(out.contains("Closed loop") && out.contains("Anomaly localisation") && out.contains("World-action"), "{out}");
-    assert!(std::fs::read(report.join("anomaly_heatmap.png")).unwrap().starts_with(b"\x89PNG"));
-    assert!(std::fs::read(report.join("demo.mcap")).unwrap().starts_with(b"\x89MCAP0\r\n"));
-    assert!(std::fs::read_to_string(report.join("summary.md")).unwrap().contains("success rate"));
+    assert!(
+        out.contains("Closed loop")
+            && out.contains("Anomaly localisation")
+            && out.contains("World-action"),
+        "{out}"
+    );
+    assert!(std::fs::read(report.join("anomaly_heatmap.png"))
+        .unwrap()
+        .starts_with(b"\x89PNG"));
+    assert!(std::fs::read(report.join("demo.mcap"))
+        .unwrap()
+        .starts_with(b"\x89MCAP0\r\n"));
+    assert!(std::fs::read_to_string(report.join("summary.md"))
+        .unwrap()
+        .contains("success rate"));
     fails(&["demo", "--assets", s(&d.join("nowhere"))], "nowhere");
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -58,7 +58,10 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     let cfg = model.config.clone();
     std::fs::create_dir_all(&a.report).map_err(|e| Error::io(&a.report, e))?;
     let t0 = Instant::now();
-    println!("forcing demo: MDF on the peg-in-hole insertion task ({})", dir.display());
+    println!(
+        "forcing demo: MDF on the peg-in-hole insertion task ({})",
+        dir.display()
+    );
     println!(
         "  model d_model {}, {} layers, {} parameters, prediction {}; tokenizer z = {}",
         cfg.d_model,
@@ -69,9 +72,21 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     );
 
     // 1. Closed loop: the streaming policy on fresh scenes.
-    let rt = RuntimeOptions { seed: a.seed, ..RuntimeOptions::default() };
-    let closed = evaluate::closed_loop(&model, Some(&tok), device, a.episodes, a.seed, SimOptions::default(), rt, |i, ok| {
-        println!("  episode {i}: {}", if ok { "inserted" } else { "not inserted" });
+    let rt = RuntimeOptions {
+        seed: a.seed,
+        ..RuntimeOptions::default()
+    };
+    let run = evaluate::ClosedLoop {
+        episodes: a.episodes,
+        seed: a.seed,
+        sim: SimOptions::default(),
+        runtime: rt,
+    };
+    let closed = evaluate::closed_loop(&model, Some(&tok), device, &run, |i, ok| {
+        println!(
+            "  episode {i}: {}",
+            if ok { "inserted" } else { "not inserted" }
+        );
     })?;
 
     // 2. Anomaly localisation on labelled windows.
@@ -79,7 +94,18 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     let bench = evaluate::anomaly_bench(&model, &windows, device, &[50, 150, 300], 1, a.seed)?;
     let mut engine = device::open(model.clone(), device)?;
     let first = &windows[0];
-    let scores = engine.anomaly(&first.x, 1, 10, None, &AnomalyOptions { levels: vec![50, 150, 300], scoring: Scoring::Sweep, samples: 1, seed: a.seed })?;
+    let scores = engine.anomaly(
+        &first.x,
+        1,
+        10,
+        None,
+        &AnomalyOptions {
+            levels: vec![50, 150, 300],
+            scoring: Scoring::Sweep,
+            samples: 1,
+            seed: a.seed,
+        },
+    )?;
     let m_count = cfg.n_modalities();
     let mut by_modality = vec![0.0f32; m_count * 10];
     for t in 0..10 {
@@ -88,7 +114,14 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         }
     }
     let heatmap = a.report.join("anomaly_heatmap.png");
-    crate::plot::heatmap(&by_modality, m_count, 10, 24, Some((first.m, first.t)), &heatmap)?;
+    crate::plot::heatmap(
+        &by_modality,
+        m_count,
+        10,
+        24,
+        Some((first.m, first.t)),
+        &heatmap,
+    )?;
 
     // 3. World-action prediction on a recorded window.
     let r = rollout(episode_seeds(a.seed ^ 0x77, 1)[0], false)?;
@@ -100,7 +133,15 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     }
     model.stats.normalize(&mut x);
     let plan = ModeSpec::new(Mode::WorldAction, h, f).plan(&cfg)?;
-    let pred = engine.sample(&x, &plan, None, &SampleOptions { seed: a.seed, ..SampleOptions::defaults(cfg.prediction(), 50) })?;
+    let pred = engine.sample(
+        &x,
+        &plan,
+        None,
+        &SampleOptions {
+            seed: a.seed,
+            ..SampleOptions::defaults(cfg.prediction(), 50)
+        },
+    )?;
     let dx = cfg.feature_dim();
     let mut wa_rows = Vec::new();
     for (m, span) in cfg.spans().into_iter().enumerate() {
@@ -117,7 +158,15 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
 
     // The MCAP: the recorded window, the prediction and the sweep scores.
     let mut mc = McapOut::new()?;
-    let outs: Vec<OutModality> = cfg.modalities.iter().map(|m| OutModality { name: m.name.clone(), dim: m.dim, points: false }).collect();
+    let outs: Vec<OutModality> = cfg
+        .modalities
+        .iter()
+        .map(|m| OutModality {
+            name: m.name.clone(),
+            dim: m.dim,
+            points: false,
+        })
+        .collect();
     let stamps: Vec<u64> = (0..(h + f) as u64).map(|i| i * 100_000_000).collect();
     let mut raw_pred = pred.clone();
     model.stats.denormalize(&mut raw_pred);
@@ -144,7 +193,11 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     md.push_str(&format!("## Anomaly localisation ({} windows, chance {:.2}%)\n\n| scoring | anomaly | Time | Time-Mod |\n| --- | --- | --- | --- |\n", windows.len(), 100.0 * bench.chance));
     for (name, acc) in [("sweep", &bench.sweep), ("global", &bench.global)] {
         for (kind, v) in acc {
-            md.push_str(&format!("| {name} | {kind} | {:.0}% | {:.0}% |\n", 100.0 * v.time, 100.0 * v.time_mod));
+            md.push_str(&format!(
+                "| {name} | {kind} | {:.0}% | {:.0}% |\n",
+                100.0 * v.time,
+                100.0 * v.time_mod
+            ));
         }
     }
     md.push_str("\n`anomaly_heatmap.png`: sweep scores of the first window (rows: modalities in config order, columns: steps; the framed cell is the injected anomaly).\n\n");
@@ -154,6 +207,10 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     }
     crate::tensors::write_atomic(&a.report.join("summary.md"), md.as_bytes())?;
     print!("\n{md}");
-    println!("report: {} (summary.md, anomaly_heatmap.png, demo.mcap) in {:.1} s", a.report.display(), t0.elapsed().as_secs_f64());
+    println!(
+        "report: {} (summary.md, anomaly_heatmap.png, demo.mcap) in {:.1} s",
+        a.report.display(),
+        t0.elapsed().as_secs_f64()
+    );
     Ok(())
 }

@@ -134,14 +134,17 @@ fn eval(a: EvalArgs) -> Result<()> {
     };
     let bar = progress::bar(a.episodes as u64, "episodes");
     let mut ok = 0;
+    let run = evaluate::ClosedLoop {
+        episodes: a.episodes,
+        seed: a.seed,
+        sim,
+        runtime: rt,
+    };
     let r = evaluate::closed_loop(
         &model,
         tok.as_ref(),
         DeviceChoice::parse(&a.device)?,
-        a.episodes,
-        a.seed,
-        sim,
-        rt,
+        &run,
         |done, success| {
             ok += success as usize;
             bar.set_position(done as u64);
