@@ -68,8 +68,49 @@ pub fn closed_loop(
         runtime: rt_opts,
     } = run.clone();
     ensure!(episodes > 0, "--episodes must be positive");
-    let cfg = &model.config;
-    let mut rt = PolicyRuntime::new(model.clone(), tok.cloned(), device, rt_opts)?;
+    let rt = PolicyRuntime::new(model.clone(), tok.cloned(), device, rt_opts)?;
+    run_episodes(
+        rt,
+        &model.config,
+        tok,
+        episodes,
+        seed,
+        sim_opts,
+        &mut progress,
+    )
+}
+
+/// The same evaluation over any engine (an `fdp/1` model, a baseline);
+/// `model` describes its inputs and outputs.
+pub fn closed_loop_with(
+    model: &Denoiser,
+    engine: Box<dyn crate::backend::Engine>,
+    tok: Option<&Tokenizer>,
+    run: &ClosedLoop,
+    mut progress: impl FnMut(usize, bool),
+) -> Result<ClosedLoopReport> {
+    ensure!(run.episodes > 0, "--episodes must be positive");
+    let rt = PolicyRuntime::with_engine(model.clone(), engine, tok.cloned(), run.runtime.clone())?;
+    run_episodes(
+        rt,
+        &model.config,
+        tok,
+        run.episodes,
+        run.seed,
+        run.sim.clone(),
+        &mut progress,
+    )
+}
+
+fn run_episodes(
+    mut rt: PolicyRuntime,
+    cfg: &Config,
+    tok: Option<&Tokenizer>,
+    episodes: usize,
+    seed: u64,
+    sim_opts: SimOptions,
+    progress: &mut dyn FnMut(usize, bool),
+) -> Result<ClosedLoopReport> {
     let mut sim = Simulator::new(sim_opts)?;
     let (mut successes, mut steps) = (0, 0usize);
     let mut latencies = Vec::new();

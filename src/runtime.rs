@@ -94,6 +94,18 @@ impl PolicyRuntime {
         device: DeviceChoice,
         opts: RuntimeOptions,
     ) -> Result<PolicyRuntime> {
+        let engine = device::open(model.clone(), device)?;
+        Self::with_engine(model, engine, tokenizer, opts)
+    }
+
+    /// A runtime over any engine (an FDP model, a baseline wrapper); `model`
+    /// describes its inputs and outputs (config, statistics, schedule).
+    pub fn with_engine(
+        model: Denoiser,
+        engine: Box<dyn Engine>,
+        tokenizer: Option<Tokenizer>,
+        opts: RuntimeOptions,
+    ) -> Result<PolicyRuntime> {
         let c = &model.config;
         let action = match c.modalities.iter().position(|m| m.role == Role::Action) {
             Some(a) => a,
@@ -124,7 +136,6 @@ impl PolicyRuntime {
             opts.future + 1
         );
         model.schedule.trailing_steps(opts.steps)?;
-        let engine = device::open(model.clone(), device)?;
         Ok(PolicyRuntime {
             engine,
             model,

@@ -4,6 +4,7 @@
 use super::progress;
 use crate::checkpoint;
 use crate::device::DeviceChoice;
+use crate::ensure;
 use crate::error::Result;
 use crate::evaluate;
 use crate::runtime::RuntimeOptions;
@@ -116,7 +117,6 @@ pub fn run(c: Command) -> Result<()> {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
-    let model = checkpoint::load(&a.checkpoint)?;
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
     let sim = SimOptions {
         pc_noise: a.pc_noise,
@@ -140,17 +140,25 @@ fn eval(a: EvalArgs) -> Result<()> {
         sim,
         runtime: rt,
     };
-    let r = evaluate::closed_loop(
-        &model,
-        tok.as_ref(),
-        DeviceChoice::parse(&a.device)?,
-        &run,
-        |done, success| {
-            ok += success as usize;
-            bar.set_position(done as u64);
-            bar.set_message(format!("{ok}/{done} inserted"));
-        },
-    )?;
+    let progress = |done: usize, success: bool| {
+        ok += success as usize;
+        bar.set_position(done as u64);
+        bar.set_message(format!("{ok}/{done} inserted"));
+    };
+    let device = DeviceChoice::parse(&a.device)?;
+    let r = match crate::fdp::load_any(&a.checkpoint)? {
+        crate::fdp::AnyModel::Denoiser(model) => {
+            evaluate::closed_loop(&model, tok.as_ref(), device, &run, progress)?
+        }
+        any => {
+            ensure!(
+                device != DeviceChoice::Gpu,
+                "fdp/1 models run on the CPU in this version; use --device cpu or auto"
+            );
+            let model = any.denoiser().clone();
+            evaluate::closed_loop_with(&model, any.into_cpu(), tok.as_ref(), &run, progress)?
+        }
+    };
     bar.finish_and_clear();
     if a.json {
         println!(
