@@ -60,6 +60,23 @@ pub struct AnomalyScores {
     pub argmax: Vec<(usize, usize)>,
 }
 
+/// `argmax_{t,m} D` of each batch element of `score [B, T, M]`: the first
+/// maximum in row-major (t, then m) order.
+pub fn localise(score: &[f32], steps: usize, m_count: usize) -> Vec<(usize, usize)> {
+    score
+        .chunks_exact(steps * m_count)
+        .map(|s| {
+            let mut best = 0;
+            for (i, &v) in s.iter().enumerate() {
+                if v > s[best] {
+                    best = i;
+                }
+            }
+            (best / m_count, best % m_count)
+        })
+        .collect()
+}
+
 /// The KL weight of level i: β(i)² / (2 β̃_i α(i) (1 − ᾱ(i))).
 pub fn kl_weight(s: &Schedule, i: usize) -> f64 {
     let beta = s.beta(i);
@@ -143,18 +160,7 @@ pub fn anomaly(
         }
     }
     let score: Vec<f32> = score.iter().map(|&v| v as f32).collect();
-    let argmax = score
-        .chunks_exact(steps * m_count)
-        .map(|s| {
-            let mut best = 0;
-            for (i, &v) in s.iter().enumerate() {
-                if v > s[best] {
-                    best = i;
-                }
-            }
-            (best / m_count, best % m_count)
-        })
-        .collect();
+    let argmax = localise(&score, steps, m_count);
     Ok(AnomalyScores {
         batch,
         steps,

@@ -637,18 +637,7 @@ impl GpuDenoiser {
         }
         self.last_encode = encode;
         let score = self.read_f32(g.encoder(), &res.score, &res.readback, batch * steps * m)?;
-        let argmax = score
-            .chunks_exact(steps * m)
-            .map(|s| {
-                let mut best = 0;
-                for (i, &v) in s.iter().enumerate() {
-                    if v > s[best] {
-                        best = i;
-                    }
-                }
-                (best / m, best % m)
-            })
-            .collect();
+        let argmax = crate::anomaly::localise(&score, steps, m);
         Ok(AnomalyScores {
             batch,
             steps,
