@@ -283,7 +283,8 @@ impl PolicyRuntime {
         }
         let opts = SampleOptions {
             seed: self.opts.seed.wrapping_add(self.plans),
-            ..SampleOptions::defaults(c.prediction(), self.opts.steps)
+            // The engine decides: a baseline wrapper answers as an epsilon model.
+            ..SampleOptions::defaults(self.engine.model().config.prediction(), self.opts.steps)
         };
         let start = Instant::now();
         let out = self.engine.sample(&x, &plan, None, &opts)?;

@@ -55,6 +55,12 @@ pub struct EvalArgs {
     /// The wrench is discarded.
     #[arg(long)]
     no_wrench: bool,
+    /// Modality-level guidance (SPEC §8): these modalities' influence scaled by --guidance-w.
+    #[arg(long, value_delimiter = ',')]
+    guide: Vec<String>,
+    /// w of --guide: 0 ignores the guided modalities, 1 is the plain model.
+    #[arg(long, default_value_t = 1.0)]
+    guidance_w: f32,
     #[arg(long, default_value_t = 2)]
     history: usize,
     #[arg(long, default_value_t = 7)]
@@ -146,19 +152,29 @@ fn eval(a: EvalArgs) -> Result<()> {
         bar.set_message(format!("{ok}/{done} inserted"));
     };
     let device = DeviceChoice::parse(&a.device)?;
-    let r = match crate::fdp::load_any(&a.checkpoint)? {
-        crate::fdp::AnyModel::Denoiser(model) => {
-            evaluate::closed_loop(&model, tok.as_ref(), device, &run, progress)?
-        }
+    let any = crate::fdp::load_any(&a.checkpoint)?;
+    let model = any.denoiser().clone();
+    let engine: Box<dyn crate::backend::Engine> = match any {
+        crate::fdp::AnyModel::Denoiser(m) => crate::device::open(m, device)?,
         any => {
             ensure!(
                 device != DeviceChoice::Gpu,
                 "fdp/1 models run on the CPU in this version; use --device cpu or auto"
             );
-            let model = any.denoiser().clone();
-            evaluate::closed_loop_with(&model, any.into_cpu(), tok.as_ref(), &run, progress)?
+            any.into_cpu()
         }
     };
+    let engine: Box<dyn crate::backend::Engine> = if a.guide.is_empty() {
+        engine
+    } else {
+        Box::new(crate::fdp::ModalityGuidance::new(
+            engine,
+            &a.guide,
+            a.guidance_w,
+            a.seed,
+        )?)
+    };
+    let r = evaluate::closed_loop_with(&model, engine, tok.as_ref(), &run, progress)?;
     bar.finish_and_clear();
     if a.json {
         println!(
