@@ -275,6 +275,18 @@ impl ModeSpec {
                 plan.block[t * m_count + m] = self.mode.block(modality.role, t, self.history);
             }
         }
+        // A fused sense is never predicted (SPEC §9): where a preset would
+        // make one a target, it is discarded instead.
+        if let Some(fusion) = crate::fusion::Fusion::resolve(cfg)? {
+            for &m in &fusion.senses {
+                for t in 0..steps {
+                    let b = &mut plan.block[t * m_count + m];
+                    if *b == Block::Target {
+                        *b = Block::Discard;
+                    }
+                }
+            }
+        }
         for name in &self.targets {
             let m = cfg.modality_index(name)?;
             for t in 0..steps {

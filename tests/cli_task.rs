@@ -38,6 +38,33 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
         "--anomalies",
     ]);
     let ds = d.join("dataset.toml");
+    // The senses view of the same episodes (for fusion, SPEC §9).
+    let senses: serde_json::Value = serde_json::from_str(&ok(&[
+        "data",
+        "inspect",
+        "--dataset",
+        s(&d.join("dataset_senses.toml")),
+    ]))
+    .unwrap();
+    let names: Vec<&str> = senses["modalities"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "pc_partial",
+            "pc_full",
+            "wrench",
+            "proprio",
+            "gripper",
+            "commanded",
+            "action",
+            "reward"
+        ]
+    );
     let cfg = d.join("cfg.json");
     std::fs::write(
         &cfg,

@@ -86,3 +86,24 @@ fn missing_and_extra_targets_and_run_time_horizons() {
         assert_eq!(Mode::parse(name).unwrap().name(), name);
     }
 }
+
+#[test]
+fn presets_discard_fused_senses_instead_of_targeting_them() {
+    let mut c = cfg();
+    c.extra.insert(
+        "fusion".into(),
+        serde_json::json!({"senses": ["obs"], "anchor": "priv", "hidden": 4, "latent": 2, "dim": 2}),
+    );
+    let plan = ModeSpec::new(Mode::Dynamics, 2, 3).plan(&c).unwrap();
+    let row: String = (0..5)
+        .map(|t| ['C', 'T', '.'][plan.block[t * 4] as usize])
+        .collect();
+    assert_eq!(
+        row, "CC...",
+        "future sense entries are discarded, not predicted"
+    );
+    let mut spec = ModeSpec::new(Mode::Dynamics, 2, 3);
+    spec.targets = vec!["obs".into()];
+    // An explicit target stays one; the sampler refuses it with a named error.
+    assert_eq!(spec.plan(&c).unwrap().block[4 * 4] as usize, 1);
+}

@@ -219,6 +219,32 @@ topic = "{TOPIC_REWARD}"
     )
 }
 
+/// The same episodes with the actor's senses as modalities of their own, for
+/// multisensory fusion (SPEC §9, seed 003): besides the wrench and the
+/// end-effector pose, the gripper's opening and grip effort, and the
+/// compliant controller's commanded wrench.
+pub fn dataset_senses_toml() -> String {
+    let base = dataset_toml();
+    let (head, tail) = base.split_at(
+        base.find("[[modality]]\nname = \"action\"")
+            .expect("the action table"),
+    );
+    format!(
+        r#"{head}[[modality]]
+name = "gripper"
+role = "observation"
+topic = "{TOPIC_GRIPPER}"
+fields = ["position", "effort"]
+
+[[modality]]
+name = "commanded"
+role = "observation"
+topic = "{TOPIC_COMMANDED}"
+
+{tail}"#
+    )
+}
+
 fn mcap_err(e: mcap::McapError) -> Error {
     Error::Msg(format!("writing MCAP: {e}"))
 }
@@ -409,6 +435,10 @@ pub fn generate(episodes: usize, seed: u64, out_dir: &Path, anomalies: bool) -> 
         });
     }
     crate::tensors::write_atomic(&out_dir.join("dataset.toml"), dataset_toml().as_bytes())?;
+    crate::tensors::write_atomic(
+        &out_dir.join("dataset_senses.toml"),
+        dataset_senses_toml().as_bytes(),
+    )?;
     if anomalies {
         let json = serde_json::to_string_pretty(&serde_json::json!({ "episodes": sidecar }))
             .map_err(|e| Error::Msg(format!("anomaly labels: {e}")))?;
