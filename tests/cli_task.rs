@@ -145,5 +145,77 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert!((v["chance"].as_f64().unwrap() - 1.0 / 60.0).abs() < 1e-12);
     assert!(v["sweep"].as_object().is_some_and(|m| !m.is_empty()));
+
+    // A fused model on the senses view, rolled out as a simulator.
+    let tok = d.join("tok.safetensors");
+    let tcfg = d.join("tok.json");
+    std::fs::write(
+        &tcfg,
+        r#"{"encoder_mlp":[16,16],"encoder_head":[8],"z":6,"decoder":[16,16]}"#,
+    )
+    .unwrap();
+    let senses = d.join("dataset_senses.toml");
+    ok(&[
+        "tokenizer",
+        "train",
+        "--dataset",
+        s(&senses),
+        "--config",
+        s(&tcfg),
+        "--output",
+        s(&tok),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+    ]);
+    let fcfg = d.join("fused.json");
+    std::fs::write(&fcfg, r#"{"d_model":16,"n_layers":1,"n_heads":2,"mlp_ratio":2,"level_embed_dim":8,"max_len":10,
+        "fusion":{"senses":["wrench","proprio","gripper","commanded"],"anchor":"pc_partial","hidden":8,"latent":4,"dim":4}}"#).unwrap();
+    let fused = d.join("fused.safetensors");
+    ok(&[
+        "train",
+        "--dataset",
+        s(&senses),
+        "--config",
+        s(&fcfg),
+        "--tokenizer",
+        s(&tok),
+        "--output",
+        s(&fused),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--window",
+        "8",
+    ]);
+    let mcap = d.join("sim.mcap");
+    let out = ok(&[
+        "simulate",
+        "--checkpoint",
+        s(&fused),
+        "--tokenizer",
+        s(&tok),
+        "--dataset",
+        s(&senses),
+        "--windows",
+        "2",
+        "--future",
+        "3",
+        "--steps",
+        "3",
+        "--output-mcap",
+        s(&mcap),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let steps = v["future"].as_array().unwrap();
+    assert_eq!(steps.len(), 3);
+    assert!(steps
+        .iter()
+        .all(|r| r["chamfer"].as_f64().unwrap() >= 0.0
+            && r["latent_mse"].as_f64().unwrap().is_finite()));
+    assert!(std::fs::read(&mcap).unwrap().starts_with(b"\x89MCAP0\r\n"));
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -11,6 +11,7 @@ mod inputs;
 mod inspect;
 mod progress;
 mod sample;
+mod simulate;
 mod task;
 mod tokenizer;
 mod train;
@@ -74,6 +75,8 @@ enum Command {
     /// The peg-in-hole insertion task: generate demonstrations, evaluate policies and anomaly scores.
     #[command(subcommand)]
     Task(task::Command),
+    /// Roll the model out as an action-conditioned simulator of point clouds (seed 003).
+    Simulate(simulate::Args),
     /// Time a forward and a 200-step policy sample, GPU against CPU.
     Bench(bench::Args),
     /// Initialise a small model and show a policy sample and an anomaly sweep.
@@ -133,6 +136,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Data(c) => data::run(c),
         Command::Tokenizer(c) => tokenizer::run(c),
         Command::Task(c) => task::run(c),
+        Command::Simulate(a) => simulate::run(a, verbose),
         Command::Bench(a) => bench::run(a),
         Command::Demo(a) => demo::run(a, verbose),
     }

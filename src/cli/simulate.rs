@@ -1,0 +1,152 @@
+//! `forcing simulate`: the model as an action-conditioned simulator (seed 003
+//! §3). Over held-out dataset windows, the `dynamics` mode predicts the
+//! future point cloud latents from the history and the recorded actions (a
+//! fused model's senses are discarded in the future, never predicted); the
+//! tokenizer decodes them, and the per-step latent MSE and Chamfer distance
+//! to the recorded clouds show how the prediction drifts (seed 003 Fig. 3b).
+
+use super::inputs;
+use crate::data::{Dataset, McapOut};
+use crate::error::Result;
+use crate::level::{Mode, ModeSpec};
+use crate::sampler::SampleOptions;
+use crate::tokenizer::{chamfer, Tokenizer};
+use crate::{bail, ensure, prepare};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    tokenizer: PathBuf,
+    #[arg(long)]
+    dataset: PathBuf,
+    /// The point cloud modality to predict (default: the first one).
+    #[arg(long)]
+    modality: Option<String>,
+    #[arg(long, default_value_t = 3)]
+    history: usize,
+    #[arg(long, default_value_t = 5)]
+    future: usize,
+    /// Windows to roll out (held out: the last ones of the dataset).
+    #[arg(long, default_value_t = 8)]
+    windows: usize,
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Predicted and recorded clouds as PointCloud2 on /forcing/simulate/{predicted,recorded}.
+    #[arg(long)]
+    output_mcap: Option<PathBuf>,
+    #[arg(long, default_value = "auto")]
+    device: String,
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args, verbose: bool) -> Result<()> {
+    let (model, mut engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
+    let tok = Tokenizer::load(&a.tokenizer)?;
+    let ds = Dataset::load(&a.dataset)?;
+    let c = &model.config;
+    prepare::check_modalities(&c.modalities, &prepare::model_modalities(&ds, Some(&tok)))?;
+    let outs = ds.out_modalities();
+    let m = match &a.modality {
+        Some(name) => c.modality_index(name)?,
+        None => match outs.iter().position(|o| o.points) {
+            Some(i) => i,
+            None => bail!(
+                "{}: the dataset has no point cloud modality",
+                a.dataset.display()
+            ),
+        },
+    };
+    ensure!(
+        outs[m].points,
+        "modality '{}' is not a point cloud",
+        c.modalities[m].name
+    );
+    ensure!(a.windows >= 1, "--windows must be at least 1");
+    let steps = a.history + a.future;
+    let all = ds.windows(steps, steps)?;
+    let take = a.windows.min(all.batch);
+    let first = all.batch - take;
+    let w = crate::data::Windows {
+        batch: take,
+        steps,
+        dim: all.dim,
+        data: all.data[first * steps * all.dim..].to_vec(),
+        stamps: all.stamps[first * steps..].to_vec(),
+        episode: all.episode[first..].to_vec(),
+    };
+    let mut x = prepare::features(&ds, &w, Some(&tok))?;
+    let truth_latent = x.clone();
+    model.stats.normalize(&mut x);
+    let plan = ModeSpec::new(Mode::Dynamics, a.history, a.future)
+        .plan(c)?
+        .repeat(take);
+    let opts = SampleOptions {
+        seed: a.seed,
+        ..SampleOptions::defaults(engine.model().config.prediction(), a.steps)
+    };
+    let mut pred = engine.sample(&x, &plan, None, &opts)?;
+    model.stats.denormalize(&mut pred);
+
+    let (dx, span) = (c.feature_dim(), c.span(m));
+    let raw_off: usize = outs[..m].iter().map(|o| o.dim).sum();
+    let n_points = outs[m].dim / 3;
+    let mut mc = a.output_mcap.as_ref().map(|_| McapOut::new()).transpose()?;
+    let bar = super::progress::bar((take * a.future) as u64, "decoding");
+    let mut rows = Vec::new();
+    for f in 0..a.future {
+        let t = a.history + f;
+        let (mut mse, mut cd) = (0.0f64, 0.0f64);
+        for b in 0..take {
+            let at = (b * steps + t) * dx;
+            let z = &pred[at + span.start..at + span.end];
+            let z_true = &truth_latent[at + span.start..at + span.end];
+            mse += z
+                .iter()
+                .zip(z_true)
+                .map(|(p, q)| ((p - q) as f64).powi(2))
+                .sum::<f64>()
+                / span.len() as f64;
+            let cloud = tok.decode(z, 1, n_points, a.seed.wrapping_add((b * steps + t) as u64))?;
+            let truth = &w.data[(b * steps + t) * w.dim + raw_off..][..outs[m].dim];
+            cd += chamfer(&cloud, n_points, truth, n_points)? as f64;
+            if let Some(mc) = mc.as_mut() {
+                let stamp = w.stamps[b * steps + t];
+                mc.point_cloud("/forcing/simulate/predicted", stamp, &cloud)?;
+                mc.point_cloud("/forcing/simulate/recorded", stamp, truth)?;
+            }
+            bar.inc(1);
+        }
+        rows.push((f + 1, mse / take as f64, cd / take as f64));
+    }
+    bar.finish_and_clear();
+    if let (Some(mc), Some(path)) = (mc, &a.output_mcap) {
+        mc.finish(path)?;
+    }
+    if a.json {
+        let v: Vec<serde_json::Value> = rows
+            .iter()
+            .map(|&(s, l, ch)| serde_json::json!({"step": s, "latent_mse": l, "chamfer": ch}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::json!({"windows": take, "modality": c.modalities[m].name, "future": v})
+        );
+    } else {
+        println!(
+            "action-conditioned simulation of '{}' over {take} held-out windows ({} history steps)",
+            c.modalities[m].name, a.history
+        );
+        println!("| future step | latent MSE | Chamfer |");
+        println!("| --- | --- | --- |");
+        for (s, l, ch) in rows {
+            println!("| {s} | {l:.4} | {ch:.5} |");
+        }
+    }
+    Ok(())
+}
