@@ -118,3 +118,34 @@ pub fn ema_update(ema: &mut [f32], params: &[f32], beta: f32) {
         *e = beta * *e + (1.0 - beta) * p;
     }
 }
+
+/// Moments and EMA of a run, beside the parameters they follow.
+pub struct OptState<'a> {
+    pub params: &'a mut [f32],
+    pub grads: &'a mut [f32],
+    pub adam_m: &'a mut [f32],
+    pub adam_v: &'a mut [f32],
+    pub ema: &'a mut [f32],
+    pub decay: &'a [bool],
+}
+
+/// The update after a backward pass, the same for every trainer: clip the
+/// gradient norm, take the learning rate of `step`, one AdamW step, then the
+/// EMA. Returns (gradient norm before clipping, learning rate); `step`
+/// advances by one.
+pub fn update(cfg: &super::TrainConfig, step: &mut u64, s: OptState<'_>) -> (f32, f32) {
+    let grad_norm = clip_grad_norm(s.grads, cfg.grad_clip);
+    let lr = lr_at(
+        *step,
+        cfg.lr,
+        cfg.warmup_steps,
+        cfg.total_steps,
+        cfg.min_lr_ratio,
+    );
+    *step += 1;
+    adamw_step(
+        &cfg.adamw, *step, lr, s.decay, s.params, s.grads, s.adam_m, s.adam_v,
+    );
+    ema_update(s.ema, s.params, ema_decay_at(cfg.ema_decay, *step));
+    (grad_norm, lr)
+}

@@ -375,29 +375,17 @@ impl Trainer {
             "step {}: the loss is not finite ({loss}); lower the learning rate",
             self.step + 1
         );
-        let grad_norm = optim::clip_grad_norm(&mut self.grads, self.cfg.grad_clip);
-        let lr = optim::lr_at(
-            self.step,
-            self.cfg.lr,
-            self.cfg.warmup_steps,
-            self.cfg.total_steps,
-            self.cfg.min_lr_ratio,
-        );
-        self.step += 1;
-        optim::adamw_step(
-            &self.cfg.adamw,
-            self.step,
-            lr,
-            &self.decay,
-            &mut self.model.params,
-            &self.grads,
-            &mut self.adam_m,
-            &mut self.adam_v,
-        );
-        optim::ema_update(
-            &mut self.ema,
-            &self.model.params,
-            optim::ema_decay_at(self.cfg.ema_decay, self.step),
+        let (grad_norm, lr) = optim::update(
+            &self.cfg,
+            &mut self.step,
+            optim::OptState {
+                params: &mut self.model.params,
+                grads: &mut self.grads,
+                adam_m: &mut self.adam_m,
+                adam_v: &mut self.adam_v,
+                ema: &mut self.ema,
+                decay: &self.decay,
+            },
         );
         Ok(StepStats {
             step: self.step,
