@@ -26,7 +26,10 @@ pub fn model_modalities(ds: &Dataset, tok: Option<&Tokenizer>) -> Vec<Modality> 
 }
 
 /// `[N, T, D_model]` features of dataset windows (raw units, latents as
-/// encoded), encoding each step's point clouds once per window.
+/// encoded). Overlapping windows share steps (stride 1 repeats every step T
+/// times), so each distinct (episode, tick) cloud is encoded once, in one
+/// batch per modality (the encoder treats clouds independently, so only f32
+/// rounding of the batched matmuls can differ).
 pub fn features(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>) -> Result<Vec<f32>> {
     let outs = ds.out_modalities();
     let Some(tok) = tok.filter(|_| outs.iter().any(|o| o.points)) else {
@@ -35,19 +38,30 @@ pub fn features(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>) -> Result<Ve
     let model = model_modalities(ds, Some(tok));
     let d_model: usize = model.iter().map(|m| m.dim).sum();
     let rows = w.batch * w.steps;
+    // The distinct steps among the rows, and which one each row is.
+    let mut first_row = Vec::new();
+    let mut unique_of = Vec::with_capacity(rows);
+    let mut seen = std::collections::HashMap::new();
+    for r in 0..rows {
+        let key = (w.episode[r / w.steps], w.stamps[r]);
+        let u = *seen.entry(key).or_insert_with(|| {
+            first_row.push(r);
+            first_row.len() - 1
+        });
+        unique_of.push(u);
+    }
     let mut out = vec![0.0f32; rows * d_model];
     let (mut src, mut dst) = (0, 0);
     for (o, m) in outs.iter().zip(&model) {
         if o.points {
-            let n = o.dim / 3;
-            let mut clouds = Vec::with_capacity(rows * o.dim);
-            for r in 0..rows {
+            let mut clouds = Vec::with_capacity(first_row.len() * o.dim);
+            for &r in &first_row {
                 clouds.extend_from_slice(&w.data[r * w.dim + src..r * w.dim + src + o.dim]);
             }
-            let z = tok.encode(&clouds, rows, n)?;
-            for r in 0..rows {
+            let z = tok.encode(&clouds, first_row.len(), o.dim / 3)?;
+            for (r, &u) in unique_of.iter().enumerate() {
                 out[r * d_model + dst..r * d_model + dst + m.dim]
-                    .copy_from_slice(&z[r * m.dim..(r + 1) * m.dim]);
+                    .copy_from_slice(&z[u * m.dim..(u + 1) * m.dim]);
             }
         } else {
             for r in 0..rows {
