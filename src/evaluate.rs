@@ -15,7 +15,12 @@ use crate::{bail, ensure};
 
 /// A reading of one modality at run time. Privileged modalities, actions and
 /// the reward are not sensed, so they are missing (the policy discards them).
-fn reading(name: &str, obs: &Observation, dim: usize, tok: Option<&Tokenizer>) -> Result<Reading> {
+pub fn reading(
+    name: &str,
+    obs: &Observation,
+    dim: usize,
+    tok: Option<&Tokenizer>,
+) -> Result<Reading> {
     let cloud = |pts: &[f32]| -> Reading {
         if tok.is_some() && pts.len() != dim {
             Reading::Points(pts.to_vec())

@@ -16,6 +16,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod cpu;
+pub mod dagger;
 pub mod data;
 pub mod device;
 pub mod evaluate;

@@ -251,7 +251,8 @@ fn sort_header(bytes: &mut [u8]) {
 }
 
 /// Writes bytes to `path` through a temporary file in the same folder and a
-/// rename, so a reader never sees a half-written file.
+/// rename, so a reader never sees a half-written file. A missing folder is
+/// created, as for any output path.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path
         .parent()
@@ -262,6 +263,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .map(|n| n.to_string_lossy().to_string())
         .unwrap_or_default();
     ensure!(!name.is_empty(), "{}: not a file path", path.display());
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
     std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| {

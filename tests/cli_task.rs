@@ -129,6 +129,49 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
         assert!((0.0..=1.0).contains(&r));
         assert!(v["plan_latency_ms"]["p50"].as_f64().unwrap() > 0.0);
     }
+    // DAgger: the base drives, the expert labels; the union trains.
+    let dag = d.join("dagger");
+    ok(&[
+        "task",
+        "dagger",
+        "--checkpoint",
+        s(&base),
+        "--episodes",
+        "2",
+        "--max-steps",
+        "12",
+        "--steps",
+        "2",
+        "--device",
+        "cpu",
+        "--demos",
+        "../episode_*.mcap",
+        "--output",
+        s(&dag),
+    ]);
+    let union: serde_json::Value = serde_json::from_str(&ok(&[
+        "data",
+        "inspect",
+        "--dataset",
+        s(&dag.join("dataset.toml")),
+    ]))
+    .unwrap();
+    assert_eq!(union["episodes"], 5, "3 demonstrations + 2 relabelled");
+    ok(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--dataset",
+        s(&dag.join("dataset.toml")),
+        "--output",
+        s(&dag.join("m.safetensors")),
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--mode-rate",
+        "0.5",
+    ]);
     let out = ok(&[
         "task",
         "anomaly-bench",

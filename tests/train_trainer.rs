@@ -2,9 +2,10 @@
 //! `Trainer`'s determinism, resume equivalence and input checks.
 
 use forcing::config::{Config, Modality, Role};
+use forcing::level::{Block, Mode, ModeSpec};
 use forcing::model::Denoiser;
 use forcing::rng::Rng;
-use forcing::train::objective::sample_levels;
+use forcing::train::objective::{sample_levels, sample_window_levels, MISSING_RATE};
 use forcing::train::optim::{adamw_step, clip_grad_norm, decay_mask, lr_at, AdamWConfig};
 use forcing::train::{TrainConfig, Trainer};
 
@@ -131,6 +132,85 @@ fn structured_levels_follow_the_documented_pattern() {
     assert!(lv.iter().all(|&l| l <= k as u32));
     let distinct: std::collections::BTreeSet<u32> = lv.iter().copied().collect();
     assert!(distinct.len() > 90, "uniform levels cover 0..=K");
+}
+
+#[test]
+fn mode_levels_are_the_samplers_noise_matrices() {
+    let c = config();
+    let (k, m, t, b) = (c.levels as u32, 2, 5, 4000);
+    // mode_rate 0 draws exactly what sample_levels draws.
+    let (mut a, mut z) = (vec![0u32; 64 * t * m], vec![0u32; 64 * t * m]);
+    sample_window_levels(&mut Rng::new(3), &c, t, 0.5, 0.0, &mut a).unwrap();
+    sample_levels(&mut Rng::new(3), c.levels, m, t, 0.5, &mut z);
+    assert_eq!(a, z);
+
+    let mut lv = vec![u32::MAX; b * t * m];
+    sample_window_levels(&mut Rng::new(11), &c, t, 0.5, 1.0, &mut lv).unwrap();
+    let mut seen = [0usize; 5];
+    let (mut missing, mut policy_checked) = (0usize, 0usize);
+    for w in lv.chunks(t * m) {
+        let noisy: std::collections::BTreeSet<u32> =
+            w.iter().copied().filter(|&l| l != 0 && l != k).collect();
+        assert!(noisy.len() <= 1, "targets share one level: {w:?}");
+        let s = noisy.into_iter().next();
+        let obs_missing = (0..t).all(|r| w[r * m] == k);
+        missing += obs_missing as usize;
+        // The window must be some mode's plan, with the observation column
+        // possibly all discarded and, in policy mode, the last past action a target.
+        let matches = |mode: Mode, h: usize| {
+            let plan = ModeSpec::new(mode, h, t - h).plan(&c).unwrap();
+            (0..t * m).all(|i| {
+                let (r, col) = (i / m, i % m);
+                let mut blk = plan.block[i];
+                if mode == Mode::Policy && col == 1 && r == h - 1 {
+                    blk = Block::Target;
+                }
+                let want = match blk {
+                    Block::Condition => 0,
+                    Block::Discard => k,
+                    Block::Target => s.unwrap_or(k),
+                };
+                w[i] == want || (col == 0 && obs_missing)
+            })
+        };
+        let hit: Vec<usize> = (0..5)
+            .filter(|&i| (1..t).any(|h| matches(Mode::ALL[i], h)))
+            .collect();
+        assert!(!hit.is_empty(), "not a mode's noise matrix: {w:?}");
+        for &i in &hit {
+            seen[i] += 1;
+        }
+        // Policy by hand (SPEC §4 table): past observations clean, future ones
+        // discarded; past actions clean except the current one, future actions targets.
+        if !obs_missing
+            && s.is_some_and(|s| s != k)
+            && w[0] == 0
+            && w[(t - 1) * m] == k
+            && w[(t - 1) * m + 1] != 0
+        {
+            let h = (0..t).take_while(|&r| w[r * m] == 0).count();
+            for r in 0..t {
+                assert_eq!(w[r * m], if r < h { 0 } else { k });
+                let want_act = if r + 1 < h { 0 } else { s.unwrap() };
+                assert_eq!(
+                    w[r * m + 1],
+                    want_act,
+                    "policy action at step {r}, h {h}: {w:?}"
+                );
+            }
+            policy_checked += 1;
+        }
+    }
+    for (i, &n) in seen.iter().enumerate() {
+        assert!(n > b / 10, "mode {:?} drawn {n} times of {b}", Mode::ALL[i]);
+    }
+    assert!(policy_checked > b / 20);
+    let rate = missing as f64 / b as f64;
+    // Missing on purpose, or discarded by a mode's own plan: at least MISSING_RATE.
+    assert!(
+        rate >= MISSING_RATE - 0.02,
+        "observations missing in {rate} of windows"
+    );
 }
 
 fn setup(seed: u64) -> (Denoiser, Vec<f32>, [usize; 3], TrainConfig) {

@@ -30,6 +30,41 @@ pub enum Command {
     Eval(EvalArgs),
     /// Anomaly localisation on 10-step windows with one injected anomaly each (MDF Table II).
     AnomalyBench(BenchArgs),
+    /// DAgger: policy-driven episodes relabelled by the expert, plus dataset.toml (docs/task.md).
+    Dagger(DaggerArgs),
+}
+
+#[derive(clap::Args)]
+pub struct DaggerArgs {
+    /// The policy that drives (`denoiser/1` or `fdp/1`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    #[arg(long)]
+    episodes: usize,
+    /// Episode seeds are drawn from this seed (keep it apart from the evaluation's 1000).
+    #[arg(long, default_value_t = 5000)]
+    seed: u64,
+    #[arg(long)]
+    output: PathBuf,
+    /// Demonstrations to train on beside the relabelled episodes: a glob
+    /// for dataset.toml, absolute or relative to --output.
+    #[arg(long)]
+    demos: Option<String>,
+    /// Control steps per episode at most (a lost policy's tail teaches little).
+    #[arg(long, default_value_t = 200)]
+    max_steps: usize,
+    #[arg(long, default_value_t = 2)]
+    history: usize,
+    #[arg(long, default_value_t = 7)]
+    future: usize,
+    #[arg(long, default_value_t = 4)]
+    execute: usize,
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    #[arg(long, default_value = "auto")]
+    device: String,
 }
 
 #[derive(clap::Args)]
@@ -118,7 +153,71 @@ pub fn run(c: Command) -> Result<()> {
         }
         Command::Eval(a) => eval(a)?,
         Command::AnomalyBench(a) => bench(a)?,
+        Command::Dagger(a) => dagger(a)?,
     }
+    Ok(())
+}
+
+/// The engine for a checkpoint of either format on the chosen device.
+fn engine_for(
+    any: crate::fdp::AnyModel,
+    device: DeviceChoice,
+) -> Result<Box<dyn crate::backend::Engine>> {
+    Ok(match any {
+        crate::fdp::AnyModel::Denoiser(m) => crate::device::open(m, device)?,
+        any => {
+            ensure!(
+                device != DeviceChoice::Gpu,
+                "fdp/1 models run on the CPU in this version; use --device cpu or auto"
+            );
+            any.into_cpu()
+        }
+    })
+}
+
+fn dagger(a: DaggerArgs) -> Result<()> {
+    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let any = crate::fdp::load_any(&a.checkpoint)?;
+    let model = any.denoiser().clone();
+    let engine = engine_for(any, DeviceChoice::parse(&a.device)?)?;
+    let opts = RuntimeOptions {
+        history: a.history,
+        future: a.future,
+        execute: a.execute,
+        steps: a.steps,
+        seed: a.seed,
+    };
+    let mut rt =
+        crate::runtime::PolicyRuntime::with_engine(model.clone(), engine, tok.clone(), opts)?;
+    let run = crate::dagger::DaggerRun {
+        episodes: a.episodes,
+        seed: a.seed,
+        sim: SimOptions {
+            max_steps: a.max_steps,
+            ..SimOptions::default()
+        },
+        demos: a.demos,
+    };
+    let bar = progress::bar(a.episodes as u64, "episodes");
+    let mut ok = 0;
+    let inserted = crate::dagger::write_relabelled(
+        &mut rt,
+        &model.config,
+        tok.as_ref(),
+        &run,
+        &a.output,
+        |done, success| {
+            ok += success as usize;
+            bar.set_position(done as u64);
+            bar.set_message(format!("{ok}/{done} inserted by the policy"));
+        },
+    )?;
+    bar.finish_and_clear();
+    eprintln!(
+        "wrote {} relabelled episodes ({inserted} inserted by the policy) and dataset.toml to {}",
+        a.episodes,
+        a.output.display()
+    );
     Ok(())
 }
 
@@ -151,19 +250,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         bar.set_position(done as u64);
         bar.set_message(format!("{ok}/{done} inserted"));
     };
-    let device = DeviceChoice::parse(&a.device)?;
     let any = crate::fdp::load_any(&a.checkpoint)?;
     let model = any.denoiser().clone();
-    let engine: Box<dyn crate::backend::Engine> = match any {
-        crate::fdp::AnyModel::Denoiser(m) => crate::device::open(m, device)?,
-        any => {
-            ensure!(
-                device != DeviceChoice::Gpu,
-                "fdp/1 models run on the CPU in this version; use --device cpu or auto"
-            );
-            any.into_cpu()
-        }
-    };
+    let engine = engine_for(any, DeviceChoice::parse(&a.device)?)?;
     let engine: Box<dyn crate::backend::Engine> = if a.guide.is_empty() {
         engine
     } else {

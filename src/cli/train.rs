@@ -58,6 +58,11 @@ pub struct Args {
     /// base on the prioritised modalities (SPEC §8).
     #[arg(long, value_delimiter = ',')]
     hide: Vec<String>,
+    /// Fraction of windows trained on a run-time mode's noise matrix
+    /// (policy, world-action, …; docs/training.md) instead of MDF's
+    /// independent levels.
+    #[arg(long, default_value_t = 0.0)]
+    mode_rate: f64,
 }
 
 /// `forcing train-residual`: the FDP residual trunk over a frozen base.
@@ -193,6 +198,7 @@ fn train_config(a: &Args) -> TrainConfig {
         warmup_steps: (a.steps / 10).min(200),
         seed: a.seed,
         hide: a.hide.clone(),
+        mode_rate: a.mode_rate,
         ..TrainConfig::default()
     }
 }

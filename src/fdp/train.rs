@@ -17,7 +17,7 @@ use crate::model::{BlockSlots, Linear, Norm};
 use crate::rng::Rng;
 use crate::tensors::{self, Out, TensorFile};
 use crate::train::kernels;
-use crate::train::objective::{mse_loss, noise_batch, sample_levels};
+use crate::train::objective::{mse_loss, noise_batch, sample_window_levels};
 use crate::train::ops::{self, AttnShape};
 use crate::train::optim;
 use crate::train::trainer::{
@@ -601,9 +601,8 @@ impl FdpTrainer {
         }
         let base = &self.model.base;
         let c = &base.config;
-        let rate = self.cfg.structured_rate;
-        let m_count = c.n_modalities();
-        sample_levels(&mut self.rng, c.levels, m_count, t, rate, &mut self.levels);
+        let (rate, mode_rate) = (self.cfg.structured_rate, self.cfg.mode_rate);
+        sample_window_levels(&mut self.rng, c, t, rate, mode_rate, &mut self.levels)?;
         self.rng.fill_normal(&mut self.noise);
         noise_batch(
             c,

@@ -39,6 +39,8 @@ const COP_MIN: f64 = 0.002;
 const GUIDE_STEP: f64 = 0.003;
 /// The least upward force (N) for a meaningful centre of pressure.
 const COP_FORCE: f64 = 1.0;
+/// A contact this close to the hole estimate (m) starts the search.
+const SEARCH_REACH: f64 = 0.015;
 /// Steps the perception may take in all before the expert gives up.
 const PERCEIVE_PATIENCE: usize = 40;
 /// A fitted top face whose sides are off the block's by more than this is
@@ -184,6 +186,14 @@ impl Expert {
         self.hole
     }
 
+    /// Takes the controller's actual setpoint, for labelling states that
+    /// another controller's actions reached (the expert otherwise tracks
+    /// the setpoint from its own commands).
+    pub fn sync_setpoint(&mut self, setpoint: [f64; 3], yaw_setpoint: f64) {
+        self.setpoint = setpoint;
+        self.yaw_setpoint = yaw_setpoint;
+    }
+
     /// The action (dx, dy, dz, dyaw) for this observation.
     pub fn act(&mut self, obs: &Observation) -> [f32; 4] {
         let tip = [
@@ -248,6 +258,18 @@ impl Expert {
                     self.perceived_steps = 0;
                     self.phase = Phase::Perceive;
                 }
+            }
+            Phase::Approach
+                if fz > CONTACT_FORCE
+                    && self
+                        .hole
+                        .is_some_and(|h| (h[0] - tip[0]).hypot(h[1] - tip[1]) < SEARCH_REACH) =>
+            {
+                // Only a state another controller reached: touching down
+                // near the hole, search from here rather than lift off.
+                self.phase = Phase::Search;
+                self.search_centre = [tip[0], tip[1]];
+                self.spiral_angle = 0.0;
             }
             Phase::Approach => {
                 let h = self.hole.expect("estimated before approaching");

@@ -179,10 +179,20 @@ fn corrupt_wrench(obs: &mut Observation, rng: &mut Rng) -> bool {
 
 /// The dataset config written next to the episodes (docs/data.md format).
 pub fn dataset_toml() -> String {
+    dataset_toml_over(&["episode_*.mcap"])
+}
+
+/// `dataset_toml` over other episode globs (relative to the TOML's folder).
+pub fn dataset_toml_over(globs: &[&str]) -> String {
+    let episodes = globs
+        .iter()
+        .map(|g| format!("{g:?}"))
+        .collect::<Vec<_>>()
+        .join(", ");
     format!(
-        r#"# forcing task: peg-in-hole expert demonstrations (docs/task.md).
+        r#"# forcing task: peg-in-hole episodes (docs/task.md).
 rate_hz = 10.0
-episodes = ["episode_*.mcap"]
+episodes = [{episodes}]
 
 [[modality]]
 name = "pc_partial"
@@ -336,7 +346,7 @@ fn wrench(stamp: u64, frame: &str, w: &[f32; 6]) -> Msg {
 
 /// The MCAP bytes of one rollout. `labels`: the metadata record, written
 /// when generating with anomalies (an empty list for a clean episode).
-fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Result<Vec<u8>> {
+pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Result<Vec<u8>> {
     let mut w = Writer::new()?;
     for (k, t) in r.ticks.iter().enumerate() {
         let stamp = START_NS + k as u64 * TICK_NS;

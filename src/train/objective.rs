@@ -2,7 +2,9 @@
 //! noising, and the mean squared error between the prediction type's target
 //! and the head output over the entries with level ≥ 1.
 
-use crate::config::{Config, Prediction};
+use crate::config::{Config, Prediction, Role};
+use crate::error::Result;
+use crate::level::{Block, Mode, ModeSpec};
 use crate::prediction::{target, LevelCoeffs};
 use crate::rng::Rng;
 use crate::schedule::Schedule;
@@ -44,6 +46,72 @@ pub fn sample_levels(
             }
         }
     }
+}
+
+/// Probability that an observation modality of a mode window is missing
+/// for the whole window (a discard), as a sensor that is down at run time.
+pub const MISSING_RATE: f64 = 0.1;
+
+/// Draws the level matrix `[B, T, M]` of a batch: each window is, with
+/// probability `mode_rate`, the noise matrix of a run-time mode
+/// (`mode_levels`), otherwise as `sample_levels` draws it. With
+/// `mode_rate = 0` no extra number is drawn, so the stream is
+/// `sample_levels`'s exactly.
+pub fn sample_window_levels(
+    rng: &mut Rng,
+    cfg: &Config,
+    steps: usize,
+    structured_rate: f64,
+    mode_rate: f64,
+    out: &mut [u32],
+) -> Result<()> {
+    let (k, m_count) = (cfg.levels, cfg.n_modalities());
+    for win in out.chunks_exact_mut(steps * m_count) {
+        if mode_rate > 0.0 && rng.uniform() < mode_rate {
+            mode_levels(rng, cfg, steps, win)?;
+        } else {
+            sample_levels(rng, k, m_count, steps, structured_rate, win);
+        }
+    }
+    Ok(())
+}
+
+/// One window's levels shaped as the sampler feeds a mode (SPEC §4): a mode
+/// uniform over the five, a history of 1..T−1 steps, conditions at 0,
+/// discards at K and the targets sharing one level uniform in 1..=K. In
+/// policy mode the last history step's action is a target too, as the
+/// runtime plans it (that action is not taken yet). Each observation
+/// modality is missing (discarded at every step) with `MISSING_RATE`.
+/// Draw order: mode, history, level, then one uniform per observation
+/// modality.
+pub fn mode_levels(rng: &mut Rng, cfg: &Config, steps: usize, out: &mut [u32]) -> Result<()> {
+    let m_count = cfg.n_modalities();
+    let mode = Mode::ALL[rng.below(Mode::ALL.len() as u64) as usize];
+    let history = (1 + rng.below((steps - 1).max(1) as u64) as usize).min(steps);
+    let mut plan = ModeSpec::new(mode, history, steps - history).plan(cfg)?;
+    if mode == Mode::Policy {
+        for (m, modality) in cfg.modalities.iter().enumerate() {
+            if modality.role == Role::Action {
+                plan.block[(history - 1) * m_count + m] = Block::Target;
+            }
+        }
+    }
+    let shared = 1 + rng.below(cfg.levels as u64) as u32;
+    for (m, modality) in cfg.modalities.iter().enumerate() {
+        if modality.role == Role::Observation && rng.uniform() < MISSING_RATE {
+            for t in 0..steps {
+                plan.block[t * m_count + m] = Block::Discard;
+            }
+        }
+    }
+    for (o, b) in out.iter_mut().zip(&plan.block) {
+        *o = match b {
+            Block::Condition => 0,
+            Block::Target => shared,
+            Block::Discard => cfg.levels as u32,
+        };
+    }
+    Ok(())
 }
 
 /// Forward noising (SPEC §2): `x = sqrt(ā)·x0 + sqrt(1 − ā)·ε` per entry at

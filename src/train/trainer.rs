@@ -4,7 +4,7 @@
 //! continues bit for bit.
 
 use super::net::{Net, Workspace};
-use super::objective::{mse_loss_masked, noise_batch, sample_levels};
+use super::objective::{mse_loss_masked, noise_batch, sample_window_levels};
 use super::optim::{self, AdamWConfig};
 use crate::config::Config;
 use crate::cpu::ops::level_embedding_table;
@@ -36,6 +36,10 @@ pub struct TrainConfig {
     pub ema_decay: f32,
     /// Fraction of windows with structured levels (`objective::sample_levels`).
     pub structured_rate: f64,
+    /// Fraction of windows shaped as a run-time mode's noise matrix
+    /// (`objective::mode_levels`), drawn before the structured/uniform choice.
+    #[serde(default)]
+    pub mode_rate: f64,
     pub seed: u64,
     /// Modalities the model never sees (FDP's base, SPEC §8): fed as zeros
     /// at level K and left out of the loss. Empty: the ordinary objective.
@@ -55,6 +59,7 @@ impl Default for TrainConfig {
             grad_clip: 1.0,
             ema_decay: 0.999,
             structured_rate: 0.5,
+            mode_rate: 0.0,
             seed: 0,
             hide: Vec::new(),
         }
@@ -109,6 +114,11 @@ impl TrainConfig {
             (0.0..=1.0).contains(&self.structured_rate),
             "structured_rate must be in [0, 1], got {}",
             self.structured_rate
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.mode_rate),
+            "mode_rate must be in [0, 1], got {}",
+            self.mode_rate
         );
         Ok(())
     }
@@ -334,14 +344,14 @@ impl Trainer {
             self.x0[b * win..(b + 1) * win].copy_from_slice(&self.windows[i * win..(i + 1) * win]);
         }
         let c = &self.model.config;
-        sample_levels(
+        sample_window_levels(
             &mut self.rng,
-            c.levels,
-            c.n_modalities(),
+            c,
             t,
             self.cfg.structured_rate,
+            self.cfg.mode_rate,
             &mut self.levels,
-        );
+        )?;
         if let Some(f) = &self.model.layout.fusion {
             crate::fusion::drop_senses(&mut self.rng, &f.fusion, c.levels, t, &mut self.levels);
         }
