@@ -34,6 +34,8 @@ pub fn reading(
             .wrench
             .map_or(Reading::Missing, |w| Reading::Features(w.to_vec())),
         "proprio" => Reading::Features(obs.proprio.to_vec()),
+        "gripper" => Reading::Features(obs.gripper.to_vec()),
+        "commanded" => Reading::Features(obs.commanded_wrench.to_vec()),
         "pc_full" | "action" | "reward" => Reading::Missing,
         other => bail!("the insertion task has no sensor for modality '{other}'"),
     })
@@ -186,6 +188,8 @@ pub fn tick_features(
             }
             "wrench" => tick.obs.wrench.map_or(vec![0.0; 6], |w| w.to_vec()),
             "proprio" => tick.obs.proprio.to_vec(),
+            "gripper" => tick.obs.gripper.to_vec(),
+            "commanded" => tick.obs.commanded_wrench.to_vec(),
             "action" => tick.action.to_vec(),
             "reward" => vec![tick.obs.progress],
             other => bail!("the insertion task has no modality '{other}'"),

@@ -41,6 +41,9 @@ const GUIDE_STEP: f64 = 0.003;
 const COP_FORCE: f64 = 1.0;
 /// A contact this close to the hole estimate (m) starts the search.
 const SEARCH_REACH: f64 = 0.015;
+/// The farthest (m) the tip may be from the hole estimate and be in the
+/// bore: the estimate's error (p90 2.3 mm) with margin.
+const BORE_REACH: f64 = 0.006;
 /// Steps the perception may take in all before the expert gives up.
 const PERCEIVE_PATIENCE: usize = 40;
 /// A fitted top face whose sides are off the block's by more than this is
@@ -207,7 +210,12 @@ impl Expert {
             Some(w) => w[2] as f64,
             None => STIFFNESS * (tip[2] - self.setpoint[2]),
         };
-        let in_bore = tip[2] < BLOCK_HEIGHT - 2.0 * CHAMFER;
+        // Low and near the hole: in the bore. (Low elsewhere is beside the
+        // block, a state only another controller's moves reach.)
+        let in_bore = tip[2] < BLOCK_HEIGHT - 2.0 * CHAMFER
+            && self
+                .hole
+                .is_some_and(|h| (h[0] - tip[0]).hypot(h[1] - tip[1]) < BORE_REACH);
         let mut target = self.setpoint;
         match self.phase {
             Phase::Perceive => {
@@ -289,7 +297,10 @@ impl Expert {
                     self.search_centre = self.hole.expect("estimated before descending");
                     self.spiral_angle = 0.0;
                 } else {
-                    target[2] -= DESCEND_STEP;
+                    // Over the estimate (where its own approach left the
+                    // setpoint; another controller's may not have).
+                    let h = self.hole.expect("estimated before descending");
+                    target = [h[0], h[1], self.setpoint[2] - DESCEND_STEP];
                 }
             }
             Phase::Search => {
