@@ -3,7 +3,8 @@
 // The level of each entry comes from its block (SPEC §4): a condition is fed
 // at its own level, a target at the step's level, a discard at K; a plain
 // forward uploads its levels as conditions. The embeddings are a [K+1, E]
-// table uploaded once, so this is a gather.
+// table uploaded once, so this is a gather. Each trunk has its own column
+// map: an FDP base sees its hidden modalities as 0 at level K (SPEC §8).
 
 struct Params {
     rows: u32,
@@ -33,9 +34,11 @@ struct Step {
     _pad4: f32,
 }
 
-// colmap[c] = (modality, source): source is a feature index of x, or an
-// embedding index when EMB is set.
+// colmap[c] = (modality, source | flags): source is a feature index of x,
+// or an embedding index when EMB is set. HIDE: the modality is hidden from
+// this trunk (value 0, level K).
 const EMB: u32 = 0x80000000u;
+const HIDE: u32 = 0x40000000u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<uniform> st: Step;
@@ -54,17 +57,22 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     let row = idx / p.din;
     let cm = colmap[idx % p.din];
-    let src = cm.y & ~EMB;
+    let hide = (cm.y & HIDE) != 0u;
+    let src = cm.y & ~(EMB | HIDE);
     if ((cm.y & EMB) == 0u) {
-        u[idx] = x[row * p.dx + src];
+        if (hide) {
+            u[idx] = 0.0;
+        } else {
+            u[idx] = x[row * p.dx + src];
+        }
         return;
     }
     let entry = row * p.m + cm.x;
     let code = codes[entry];
     var level = p.k;
-    if (code == 0u) {
+    if (!hide && code == 0u) {
         level = cond[entry];
-    } else if (code == 1u) {
+    } else if (!hide && code == 1u) {
         level = st.target_level;
     }
     u[idx] = table[level * p.e + src];

@@ -1,6 +1,7 @@
 // Tiled matmul with fused epilogues: y (+)= act(x · Wᵀ + b) (+ pos[t]).
-// x: [rows, inp] row-major, W: [out, inp] (PyTorch layout) inside the flat
-// weight buffer at w_off, b at b_off. One 16×16 workgroup computes a 32×64
+// x: rows of inp values, W: [out, inp] (PyTorch layout) inside the flat
+// weight buffer at w_off, b at b_off. x and y may be column ranges of wider
+// rows (x_off, x_stride; y_off, y_stride). One 16×16 workgroup computes a 32×64
 // tile of y (2×4 values per thread), stepping through inp in slices of 16
 // staged in workgroup memory, so each x and W value is read from global
 // memory once per tile instead of once per output.
@@ -15,6 +16,11 @@ struct Params {
     // Window length T and the offset of `embed.pos` [max_len, out], for POS.
     steps: u32,
     pos_off: u32,
+    // Value (r, k) of x is x[x_off + r * x_stride + k]; (r, c) of y likewise.
+    x_off: u32,
+    x_stride: u32,
+    y_off: u32,
+    y_stride: u32,
 }
 
 const BIAS: u32 = 1u;
@@ -58,7 +64,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             let gk = k0 + e % BK;
             var v = 0.0;
             if (gr < p.rows && gk < p.inp) {
-                v = x[gr * p.inp + gk];
+                v = x[p.x_off + gr * p.x_stride + gk];
             }
             xs[e] = v;
         }
@@ -89,6 +95,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
         for (var j = 0u; j < 4u; j++) {
             let c = col0 + lid.x + 16u * j;
             if (r < p.rows && c < p.outd) {
+                let at = p.y_off + r * p.y_stride + c;
                 var v = acc[i * 4u + j];
                 if ((p.flags & BIAS) != 0u) {
                     v += wts[p.b_off + c];
@@ -103,9 +110,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
                     v += wts[p.pos_off + (r % p.steps) * p.outd + c];
                 }
                 if ((p.flags & RESIDUAL) != 0u) {
-                    v += y[r * p.outd + c];
+                    v += y[at];
                 }
-                y[r * p.outd + c] = v;
+                y[at] = v;
             }
         }
     }

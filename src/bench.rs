@@ -1,13 +1,15 @@
 //! `forcing bench`: one forward and a whole policy sample (200 DDIM steps
-//! by default) at B = 1 and B = 60 for the small and base configs, on the
-//! chosen device and, when that is a GPU, on the CPU for comparison.
-//! Prints per-step time, dispatches per step and host encode time per step.
+//! by default) at B = 1 and B = 60 for the small and base configs (or one
+//! checkpoint of either format), on the chosen device and, when that is a
+//! GPU, on the CPU for comparison. Prints per-step time, dispatches per step
+//! and host encode time per step.
 
 use crate::backend::Engine;
 use crate::config::Config;
 use crate::cpu::CpuDenoiser;
 use crate::device::DeviceChoice;
 use crate::error::Result;
+use crate::fdp::AnyModel;
 use crate::gpu::{Gpu, GpuDenoiser};
 use crate::level::{Mode, ModeSpec};
 use crate::model::Denoiser;
@@ -59,6 +61,8 @@ const HISTORY: usize = 2;
 #[derive(Clone, Debug, PartialEq)]
 pub struct BenchOptions {
     pub models: Vec<BenchModel>,
+    /// A `denoiser/1` or `fdp/1` file to run instead of `models`.
+    pub checkpoint: Option<std::path::PathBuf>,
     pub batches: Vec<usize>,
     /// DDIM steps S of the policy sample.
     pub ddim_steps: usize,
@@ -71,6 +75,7 @@ impl Default for BenchOptions {
     fn default() -> Self {
         BenchOptions {
             models: vec![BenchModel::Small, BenchModel::Base],
+            checkpoint: None,
             batches: vec![1, 60],
             ddim_steps: 200,
             repeats: 3,
@@ -82,7 +87,8 @@ impl Default for BenchOptions {
 #[derive(Clone, Debug, PartialEq)]
 pub struct BenchRow {
     pub device: String,
-    pub model: &'static str,
+    /// The preset's name, or the checkpoint's file name.
+    pub model: String,
     pub batch: usize,
     /// One forward, inputs written and output read back.
     pub forward: Duration,
@@ -96,15 +102,15 @@ pub struct BenchRow {
 }
 
 enum Bench {
-    Cpu(CpuDenoiser),
-    Gpu(GpuDenoiser),
+    Cpu(Box<dyn Engine>),
+    Gpu(Box<GpuDenoiser>),
 }
 
 impl Bench {
     fn engine(&mut self) -> &mut dyn Engine {
         match self {
-            Bench::Cpu(c) => c,
-            Bench::Gpu(g) => g,
+            Bench::Cpu(c) => c.as_mut(),
+            Bench::Gpu(g) => g.as_mut(),
         }
     }
 }
@@ -120,12 +126,7 @@ fn fastest(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<Duration
     Ok(best)
 }
 
-fn measure(
-    bench: &mut Bench,
-    model: BenchModel,
-    batch: usize,
-    opts: &BenchOptions,
-) -> Result<BenchRow> {
+fn measure(bench: &mut Bench, model: &str, batch: usize, opts: &BenchOptions) -> Result<BenchRow> {
     let cfg = bench.engine().model().config.clone();
     let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
     let mut rng = Rng::new(batch as u64);
@@ -158,7 +159,7 @@ fn measure(
     };
     Ok(BenchRow {
         device: bench.engine().device_name(),
-        model: model.name(),
+        model: model.to_string(),
         batch,
         forward,
         sample,
@@ -180,9 +181,28 @@ pub fn run(
     out: &mut dyn Write,
 ) -> Result<Vec<BenchRow>> {
     ensure!(
-        !opts.models.is_empty() && !opts.batches.is_empty(),
+        (!opts.models.is_empty() || opts.checkpoint.is_some()) && !opts.batches.is_empty(),
         "bench: no models or batch sizes given"
     );
+    let subjects: Vec<(String, AnyModel)> = match &opts.checkpoint {
+        Some(path) => {
+            let name = path.file_name().map_or_else(
+                || path.display().to_string(),
+                |n| n.to_string_lossy().into_owned(),
+            );
+            vec![(name, crate::fdp::load_any(path)?)]
+        }
+        None => opts
+            .models
+            .iter()
+            .map(|m| {
+                Ok((
+                    m.name().to_string(),
+                    AnyModel::Denoiser(Denoiser::init(m.config(), 1)?),
+                ))
+            })
+            .collect::<Result<_>>()?,
+    };
     ensure!(
         opts.batches.iter().all(|&b| b >= 1),
         "bench: batch sizes must be at least 1"
@@ -213,16 +233,18 @@ pub fn run(
     )
     .map_err(io)?;
     let mut rows = Vec::new();
-    for &model in &opts.models {
-        let weights = Denoiser::init(model.config(), 1)?;
+    for (name, model) in subjects {
         let mut benches = Vec::new();
         if let Some(g) = &gpu {
-            benches.push(Bench::Gpu(GpuDenoiser::new(weights.clone(), g.clone())?));
+            benches.push(Bench::Gpu(Box::new(GpuDenoiser::from_any(
+                model.clone(),
+                g.clone(),
+            )?)));
         }
-        benches.push(Bench::Cpu(CpuDenoiser::new(weights)));
+        benches.push(Bench::Cpu(model.into_cpu()));
         for bench in &mut benches {
             for &batch in &opts.batches {
-                let row = measure(bench, model, batch, opts)?;
+                let row = measure(bench, &name, batch, opts)?;
                 let kind = if row.dispatches_per_step.is_some() {
                     "gpu"
                 } else {

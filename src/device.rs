@@ -3,12 +3,14 @@
 //! `gpu` takes the best adapter there is, software ones (lavapipe) included,
 //! and fails with one line when there is none. `auto` takes a hardware GPU
 //! and otherwise the CPU; it accepts a software adapter only when
-//! `FORCING_GPU_ALLOW_SOFTWARE=1`, since lavapipe is far slower than the CPU path.
+//! `FORCING_GPU_ALLOW_SOFTWARE=1`, since lavapipe is far slower than the CPU
+//! path. Both formats run on either device (a fused `denoiser/1` model only
+//! on the CPU).
 
 use crate::backend::Engine;
 use crate::bail;
-use crate::cpu::CpuDenoiser;
 use crate::error::Result;
+use crate::fdp::AnyModel;
 use crate::gpu::{Gpu, GpuDenoiser};
 use crate::model::Denoiser;
 
@@ -30,21 +32,26 @@ impl DeviceChoice {
     }
 }
 
-/// Loads the model onto the chosen device.
+/// Loads a `denoiser/1` model onto the chosen device.
 pub fn open(model: Denoiser, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
+    open_any(AnyModel::Denoiser(model), choice)
+}
+
+/// Loads a model of either format onto the chosen device. `auto` falls back
+/// to the CPU when no GPU opens or the GPU cannot take the model (a fused
+/// model, weights larger than one binding).
+pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
     match choice {
-        DeviceChoice::Cpu => Ok(Box::new(CpuDenoiser::new(model))),
+        DeviceChoice::Cpu => Ok(model.into_cpu()),
         DeviceChoice::Gpu => match Gpu::open(true) {
-            Ok(gpu) => Ok(Box::new(GpuDenoiser::new(model, gpu)?)),
+            Ok(gpu) => Ok(Box::new(GpuDenoiser::from_any(model, gpu)?)),
             Err(e) => bail!("--device gpu: {e}; use --device cpu"),
         },
-        // The GPU has no fusion front-end: a fused model runs on the CPU.
-        DeviceChoice::Auto if model.layout.fusion.is_some() => {
-            Ok(Box::new(CpuDenoiser::new(model)))
-        }
         DeviceChoice::Auto => match Gpu::open(crate::gpu::software_allowed_by_env()) {
-            Ok(gpu) => Ok(Box::new(GpuDenoiser::new(model, gpu)?)),
-            Err(_) => Ok(Box::new(CpuDenoiser::new(model))),
+            Ok(gpu) if GpuDenoiser::takes(&model, &gpu) => {
+                Ok(Box::new(GpuDenoiser::from_any(model, gpu)?))
+            }
+            _ => Ok(model.into_cpu()),
         },
     }
 }

@@ -2,8 +2,9 @@
 //! success of a policy (Table I) and anomaly localisation (Table II).
 
 use crate::anomaly::{AnomalyOptions, Scoring};
+use crate::backend::Engine;
 use crate::config::Config;
-use crate::device::{self, DeviceChoice};
+use crate::device::DeviceChoice;
 use crate::error::Result;
 use crate::model::Denoiser;
 use crate::rng::Rng;
@@ -289,20 +290,19 @@ pub struct AnomalyBench {
     pub global: std::collections::BTreeMap<String, Accuracy>,
 }
 
-/// Scores every window with sweep and global scoring and counts how often
-/// the argmax hits the anomalous step (Time) and step and modality (Time-Mod).
+/// Scores every window with sweep and global scoring on `engine` (any
+/// model, any device) and counts how often the argmax hits the anomalous
+/// step (Time) and step and modality (Time-Mod).
 pub fn anomaly_bench(
-    model: &Denoiser,
+    engine: &mut dyn Engine,
     windows: &[LabelledWindow],
-    device: DeviceChoice,
     levels: &[usize],
     samples: usize,
     seed: u64,
 ) -> Result<AnomalyBench> {
     ensure!(!windows.is_empty(), "no windows to score");
-    let cfg = &model.config;
+    let cfg = engine.model().config.clone();
     let steps = windows[0].x.len() / cfg.feature_dim();
-    let mut engine = device::open(model.clone(), device)?;
     let batch: Vec<f32> = windows.iter().flat_map(|w| w.x.iter().copied()).collect();
     let mut result = |scoring| -> Result<std::collections::BTreeMap<String, Accuracy>> {
         let opts = AnomalyOptions {

@@ -1,6 +1,9 @@
 //! The task commands end to end on a tiny generated dataset: generate,
 //! train a base blind to the point cloud plus an FDP residual, then run both
-//! closed loop and the anomaly benchmark from the CLI.
+//! closed loop and the anomaly benchmark from the CLI (the FDP model on the
+//! GPU too, when there is one; `FORCING_REQUIRE_GPU` as in the GPU tests).
+
+mod gpu_common;
 
 use std::path::Path;
 use std::process::Command;
@@ -145,6 +148,25 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert!((v["chance"].as_f64().unwrap() - 1.0 / 60.0).abs() < 1e-12);
     assert!(v["sweep"].as_object().is_some_and(|m| !m.is_empty()));
+    if gpu_common::gpu("generate_train_evaluate_and_bench_from_the_cli (gpu)").is_some() {
+        for cmd in ["eval", "anomaly-bench"] {
+            let mut a = vec![
+                "task",
+                cmd,
+                "--checkpoint",
+                s(&fdp),
+                "--device",
+                "gpu",
+                "--json",
+            ];
+            a.extend(match cmd {
+                "eval" => ["--episodes", "1", "--steps", "2"],
+                _ => ["--windows", "2", "--levels", "50"],
+            });
+            let v: serde_json::Value = serde_json::from_str(&ok(&a)).unwrap();
+            assert!(v.as_object().is_some_and(|m| !m.is_empty()), "{cmd}: {v}");
+        }
+    }
 
     // A fused model on the senses view, rolled out as a simulator.
     let tok = d.join("tok.safetensors");

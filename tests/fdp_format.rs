@@ -206,6 +206,17 @@ fn bad_files_are_refused_with_one_line_naming_the_problem() {
             ),
             "mlp_ratio",
         ),
+        (
+            build(
+                &list,
+                &with_cfg(&|v| {
+                    v["fusion"] = serde_json::json!({"senses": ["pc"], "anchor": "m0",
+                        "hidden": 2, "latent": 2, "dim": 2})
+                }),
+                &[],
+            ),
+            "a base with a fusion block is not supported",
+        ),
     ];
     for (bytes, needle) in cases {
         let err = format::from_bytes(&bytes, "bad.safetensors")

@@ -93,6 +93,67 @@ fn gpu_matmul_epilogues_match_cpu() {
     }
 }
 
+/// A product over column ranges of wider rows: the values outside the
+/// written range keep their contents exactly.
+#[test]
+fn gpu_matmul_on_column_ranges_matches_cpu() {
+    let Some(g) = gpu("gpu_matmul_on_column_ranges_matches_cpu") else {
+        return;
+    };
+    let mut rng = Rng::new(fresh_seed("gpu_matmul_on_column_ranges_matches_cpu"));
+    // rows, inp, out, (x offset, x stride), (y offset, y stride).
+    for &(rows, inp, out, xc, yc) in &[
+        (5, 3, 4, (2, 9), (4, 12)),
+        (37, 7, 70, (0, 7), (5, 75)),
+        (33, 20, 3, (11, 31), (0, 3)),
+    ] {
+        let lin = Linear {
+            w: 0,
+            b: out * inp,
+            out,
+            inp,
+        };
+        let params = randn(&mut rng, lin.b + out, 0.5);
+        let x = randn(&mut rng, rows * xc.1, 1.0);
+        let y0 = randn(&mut rng, rows * yc.1, 1.0);
+        let dense: Vec<f32> = x
+            .chunks(xc.1)
+            .flat_map(|r| r[xc.0..xc.0 + inp].to_vec())
+            .collect();
+        let wt = ops::transposed_weights(&params, &[lin])
+            .remove(&lin.w)
+            .unwrap();
+        let mut prod = vec![0.0; rows * out];
+        ops::linear(&params, &wt, lin, &dense, &mut prod, rows, false, None);
+        ops::gelu(&mut prod);
+        let mut want = y0.clone();
+        for (r, p) in prod.chunks(out).enumerate() {
+            want[r * yc.1 + yc.0..r * yc.1 + yc.0 + out].copy_from_slice(p);
+        }
+        let mut got = y0.clone();
+        let cols = |(off, stride)| forcing::gpu::Cols { off, stride };
+        gops::linear_cols(
+            &g,
+            &params,
+            lin,
+            (&x, cols(xc)),
+            rows,
+            ep::BIAS | ep::GELU,
+            None,
+            (&mut got, cols(yc)),
+        )
+        .unwrap();
+        let what = format!("strided matmul {rows}x{inp}x{out}");
+        assert_close(&what, &got, &want, TOL);
+        for (i, (a, b)) in got.iter().zip(&y0).enumerate() {
+            let c = (i % yc.1).wrapping_sub(yc.0);
+            if c >= out {
+                assert_eq!(a, b, "{what}: value {i} outside the range changed");
+            }
+        }
+    }
+}
+
 #[test]
 fn gpu_layernorm_matches_cpu() {
     let Some(g) = gpu("gpu_layernorm_matches_cpu") else {

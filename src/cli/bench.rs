@@ -4,6 +4,7 @@
 use crate::bench::{BenchModel, BenchOptions};
 use crate::device::DeviceChoice;
 use crate::error::Result;
+use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -12,6 +13,9 @@ pub struct Args {
     /// Presets to run, comma-separated: small, base.
     #[arg(long, value_delimiter = ',', default_value = "small,base")]
     models: Vec<String>,
+    /// A denoiser/1 or fdp/1 checkpoint to time instead of the presets.
+    #[arg(long, conflicts_with = "models")]
+    checkpoint: Option<PathBuf>,
     /// Batch sizes, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,60")]
     batches: Vec<usize>,
@@ -36,6 +40,7 @@ pub fn run(a: Args) -> Result<()> {
     );
     let opts = BenchOptions {
         models,
+        checkpoint: a.checkpoint,
         batches: a.batches,
         ddim_steps: a.steps,
         repeats: a.repeats,

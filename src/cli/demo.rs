@@ -91,8 +91,8 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
 
     // 2. Anomaly localisation on labelled windows.
     let windows = evaluate::anomaly_windows(&model, Some(&tok), 10, a.windows, a.seed)?;
-    let bench = evaluate::anomaly_bench(&model, &windows, device, &[50, 150, 300], 1, a.seed)?;
     let mut engine = device::open(model.clone(), device)?;
+    let bench = evaluate::anomaly_bench(engine.as_mut(), &windows, &[50, 150, 300], 1, a.seed)?;
     let first = &windows[0];
     let scores = engine.anomaly(
         &first.x,

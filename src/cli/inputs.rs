@@ -11,23 +11,12 @@ use std::path::Path;
 
 /// Loads a `denoiser/1` or `fdp/1` checkpoint onto the device. The returned
 /// denoiser describes inputs and outputs (an FDP's base: same modalities,
-/// statistics and prediction type). FDP models run on the CPU.
+/// statistics and prediction type).
 pub fn open(checkpoint: &Path, device: &str, verbose: bool) -> Result<(Denoiser, Box<dyn Engine>)> {
     let choice = DeviceChoice::parse(device)?;
-    let (model, engine) = match crate::fdp::load_any(checkpoint)? {
-        crate::fdp::AnyModel::Denoiser(model) => {
-            let engine = device::open(model.clone(), choice)?;
-            (model, engine)
-        }
-        any @ crate::fdp::AnyModel::Fdp(_) => {
-            crate::ensure!(
-                choice != DeviceChoice::Gpu,
-                "{}: fdp/1 models run on the CPU in this version; use --device cpu or auto",
-                checkpoint.display()
-            );
-            (any.denoiser().clone(), any.into_cpu())
-        }
-    };
+    let any = crate::fdp::load_any(checkpoint)?;
+    let model = any.denoiser().clone();
+    let engine = device::open_any(any, choice)?;
     if verbose {
         eprintln!("device: {}", engine.device_name());
     }

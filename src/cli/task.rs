@@ -2,9 +2,7 @@
 //! expert demonstrations, and the MDF paper's two benchmarks on it.
 
 use super::progress;
-use crate::checkpoint;
 use crate::device::DeviceChoice;
-use crate::ensure;
 use crate::error::Result;
 use crate::evaluate;
 use crate::runtime::RuntimeOptions;
@@ -154,16 +152,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let device = DeviceChoice::parse(&a.device)?;
     let any = crate::fdp::load_any(&a.checkpoint)?;
     let model = any.denoiser().clone();
-    let engine: Box<dyn crate::backend::Engine> = match any {
-        crate::fdp::AnyModel::Denoiser(m) => crate::device::open(m, device)?,
-        any => {
-            ensure!(
-                device != DeviceChoice::Gpu,
-                "fdp/1 models run on the CPU in this version; use --device cpu or auto"
-            );
-            any.into_cpu()
-        }
-    };
+    let engine = crate::device::open_any(any, device)?;
     let engine: Box<dyn crate::backend::Engine> = if a.guide.is_empty() {
         engine
     } else {
@@ -198,20 +187,15 @@ fn eval(a: EvalArgs) -> Result<()> {
 }
 
 fn bench(a: BenchArgs) -> Result<()> {
-    let model = checkpoint::load(&a.checkpoint)?;
+    let any = crate::fdp::load_any(&a.checkpoint)?;
+    let model = any.denoiser().clone();
+    let mut engine = crate::device::open_any(any, DeviceChoice::parse(&a.device)?)?;
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
     let levels = super::anomaly::parse_levels(&a.levels)?;
     let spinner = progress::spinner(format!("rolling out {} anomalous windows", a.windows));
     let windows = evaluate::anomaly_windows(&model, tok.as_ref(), a.window, a.windows, a.seed)?;
     spinner.finish_and_clear();
-    let r = evaluate::anomaly_bench(
-        &model,
-        &windows,
-        DeviceChoice::parse(&a.device)?,
-        &levels,
-        a.samples,
-        a.seed,
-    )?;
+    let r = evaluate::anomaly_bench(engine.as_mut(), &windows, &levels, a.samples, a.seed)?;
     if a.json {
         println!("{}", serde_json::to_string(&r).expect("JSON"));
     } else {

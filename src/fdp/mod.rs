@@ -130,11 +130,16 @@ impl Fdp {
     }
 
     /// Validates `fdp` against the base config: the hidden mask, the
-    /// residual's config and its layout.
+    /// residual's config and its layout. A fused base (SPEC §9) is refused:
+    /// the composed forward feeds both trunks the plain token of SPEC §3.
     pub(crate) fn check(
         base: &Config,
         fdp: &FdpConfig,
     ) -> Result<(Vec<bool>, Config, ResidualLayout)> {
+        ensure!(
+            !base.extra.contains_key("fusion"),
+            "bad config: fdp: a base with a fusion block is not supported"
+        );
         let hidden = hidden_mask(base, &fdp.hidden)
             .map_err(|e| Error::Msg(format!("bad config: fdp.hidden: {e}")))?;
         let r = &fdp.residual;

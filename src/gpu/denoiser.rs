@@ -2,15 +2,17 @@
 //! and the column maps are uploaded once per model. Every (batch, window)
 //! shape gets a `Plan`: its activation buffers, parameter blocks and bind
 //! groups, made once and kept in a small pool, so a call only writes its
-//! inputs, records pre-built dispatches and reads the result back.
+//! inputs, records pre-built dispatches and reads the result back. What one
+//! forward records (a denoiser or an FDP model) is `net.rs`;
+//! sampling and the anomaly sweep here are the same for every kind.
 
-use super::{
-    epilogue as ep, fold, matmul_groups, matmul_params, Dispatch, Gpu, KernelId, MAX_STEPS,
-};
+use super::net::{Io, Net};
+use super::{Dispatch, Gpu, KernelId, MAX_STEPS};
 use crate::anomaly::{kl_weight, AnomalyOptions, AnomalyScores, Scoring};
 use crate::backend::{Engine, Forward};
 use crate::config::{Config, Prediction};
 use crate::error::Result;
+use crate::fdp::{AnyModel, Fdp};
 use crate::level::{Block, Blocks};
 use crate::model::Denoiser;
 use crate::prediction::LevelCoeffs;
@@ -28,26 +30,12 @@ const POOL: usize = 4;
 /// Windows per forward in the anomaly sweep (as the CPU path's chunks).
 const SWEEP_CHUNK: usize = 1024;
 
-/// Bit marking an embedding column in `assemble.wgsl`'s column map.
-const EMB: u32 = 0x8000_0000;
-
 pub(crate) fn prediction_code(p: Prediction) -> u32 {
     match p {
         Prediction::Epsilon => 0,
         Prediction::VPrediction => 1,
         Prediction::Sample => 2,
     }
-}
-
-/// For every column of the token `u`: (modality, feature index of x, or
-/// embedding index | EMB), in the SPEC §3 order `[x_m, emb(L_m)]` per m.
-pub(crate) fn column_map(cfg: &Config) -> Vec<[u32; 2]> {
-    let mut out = Vec::with_capacity(cfg.token_dim());
-    for (m, span) in cfg.spans().iter().enumerate() {
-        out.extend(span.clone().map(|j| [m as u32, j as u32]));
-        out.extend((0..cfg.level_embed_dim).map(|i| [m as u32, i as u32 | EMB]));
-    }
-    out
 }
 
 /// The modality of every feature of x.
@@ -160,14 +148,15 @@ struct AnomalyRes {
     accumulate: Dispatch,
 }
 
-/// A loaded model ready to run on the GPU.
+/// A loaded model ready to run on the GPU: a `denoiser/1` or an `fdp/1`
+/// model.
 pub struct GpuDenoiser {
+    /// What describes the inputs and outputs: the model, or an FDP's base.
     model: Denoiser,
+    net: Net,
     gpu: Arc<Gpu>,
-    weights: wgpu::Buffer,
     table: wgpu::Buffer,
     abar: wgpu::Buffer,
-    colmap: wgpu::Buffer,
     featmod: wgpu::Buffer,
     spans: wgpu::Buffer,
     plans: Vec<Plan>,
@@ -177,42 +166,56 @@ pub struct GpuDenoiser {
 impl GpuDenoiser {
     /// Uploads the model once.
     pub fn new(model: Denoiser, gpu: Arc<Gpu>) -> Result<GpuDenoiser> {
+        let net = Net::denoiser(&gpu, &model)?;
+        Ok(Self::with_net(model, net, gpu))
+    }
+
+    /// Uploads an FDP model (SPEC §8) once: both trunks, the base's head.
+    pub fn new_fdp(model: Fdp, gpu: Arc<Gpu>) -> Result<GpuDenoiser> {
+        let (base, net) = Net::fdp(&gpu, model)?;
+        Ok(Self::with_net(base, net, gpu))
+    }
+
+    /// Either format, as `fdp::load_any` reads it.
+    pub fn from_any(model: AnyModel, gpu: Arc<Gpu>) -> Result<GpuDenoiser> {
+        match model {
+            AnyModel::Denoiser(d) => Self::new(d, gpu),
+            AnyModel::Fdp(f) => Self::new_fdp(f, gpu),
+        }
+    }
+
+    /// Whether `gpu` can take `model`: `from_any` would not refuse it for
+    /// its size or a fusion block.
+    pub fn takes(model: &AnyModel, gpu: &Gpu) -> bool {
+        Net::check(gpu, model).is_ok()
+    }
+
+    fn with_net(model: Denoiser, net: Net, gpu: Arc<Gpu>) -> GpuDenoiser {
         let cfg = &model.config;
-        crate::ensure!(
-            model.layout.fusion.is_none(),
-            "the GPU backend has no fusion front-end yet; use --device cpu"
-        );
-        gpu.check_size("the model's weights", (model.params.len() * 4) as u64)?;
         let table = crate::cpu::ops::level_embedding_table(cfg.levels, cfg.level_embed_dim);
-        Ok(GpuDenoiser {
-            weights: gpu.upload("weights", bytemuck::cast_slice(&model.params)),
+        GpuDenoiser {
             table: gpu.upload("level embeddings", bytemuck::cast_slice(&table)),
             abar: gpu.upload("abar", bytemuck::cast_slice(&model.schedule.abar)),
-            colmap: gpu.upload("column map", bytemuck::cast_slice(&column_map(cfg))),
             featmod: gpu.upload(
                 "feature modality",
                 bytemuck::cast_slice(&feature_modality(cfg)),
             ),
             spans: gpu.upload("spans", bytemuck::cast_slice(&span_table(cfg))),
             model,
+            net,
             gpu,
             plans: Vec::new(),
             last_encode: Duration::ZERO,
-        })
+        }
     }
 
     pub fn gpu(&self) -> &Arc<Gpu> {
         &self.gpu
     }
 
-    pub fn into_model(self) -> Denoiser {
-        self.model
-    }
-
     /// Dispatches in one denoising step (a forward plus the DDIM update).
     pub fn dispatches_per_step(&self) -> usize {
-        // assemble, fc1, fc2 | 7 per block | norm, out | ddim
-        3 + 7 * self.model.config.n_layers + 2 + 1
+        self.net.dispatches(&self.model) + 1
     }
 
     /// Host time spent recording commands in the last call (not waiting).
@@ -240,107 +243,33 @@ impl GpuDenoiser {
     }
 
     fn build_plan(&self, batch: usize, steps: usize) -> Result<Plan> {
-        let (g, c, l) = (&self.gpu, &self.model.config, &self.model.layout);
+        let (g, c) = (&self.gpu, &self.model.config);
         ensure!(steps <= MAX_STEPS, "window of {steps} steps: the GPU attention kernel takes at most {MAX_STEPS} (use --device cpu)");
         let rows = batch * steps;
-        let (d, dx, din, m, hidden) = (
-            c.d_model,
-            c.feature_dim(),
-            c.token_dim(),
-            c.n_modalities(),
-            c.mlp_hidden(),
-        );
-        let widest = din.max(3 * d).max(hidden);
+        let (dx, m) = (c.feature_dim(), c.n_modalities());
         g.check_size(
             &format!("a batch of {batch} windows"),
-            (rows * widest * 4) as u64,
+            (rows * dx * 4) as u64,
         )?;
         let x = g.scratch("x", rows * dx);
         let codes = g.scratch("codes", rows * m);
         let cond = g.scratch("cond", rows * m);
         let out = g.scratch("out", rows * dx);
-        let u = g.scratch("u", rows * din);
-        let h = g.scratch("h", rows * d);
-        let hn = g.scratch("hn", rows * d);
-        let qkv = g.scratch("qkv", rows * 3 * d);
-        let att = g.scratch("att", rows * d);
-        let mlp = g.scratch("mlp", rows * hidden.max(d));
         let step_table = g.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("steps"),
             size: (c.levels as u64 + 1) * g.step_stride,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let w = &self.weights;
-        let lin =
-            |lin: crate::model::Linear, flags: u32, src: &wgpu::Buffer, dst: &wgpu::Buffer| {
-                let p = g.uniform("matmul", &matmul_params(rows, lin, flags, steps, l.pos));
-                g.dispatch(
-                    KernelId::Matmul,
-                    &[&p, w, src, dst],
-                    matmul_groups(rows, lin.out),
-                )
-            };
-        let norm = |n: crate::model::Norm, src: &wgpu::Buffer, dst: &wgpu::Buffer| {
-            let p = g.uniform(
-                "layernorm",
-                &[rows as u32, n.dim as u32, n.w as u32, n.b as u32],
-            );
-            g.dispatch(KernelId::LayerNorm, &[&p, w, src, dst], fold(rows))
+        let io = Io {
+            x: &x,
+            codes: &codes,
+            cond: &cond,
+            step_table: &step_table,
+            out: &out,
+            table: &self.table,
         };
-        let asm = g.uniform(
-            "assemble",
-            &[
-                rows as u32,
-                din as u32,
-                dx as u32,
-                m as u32,
-                c.level_embed_dim as u32,
-                c.levels as u32,
-            ],
-        );
-        let attp = g.uniform(
-            "attention",
-            &[
-                batch as u32,
-                steps as u32,
-                d as u32,
-                c.n_heads as u32,
-                c.d_head() as u32,
-                (1.0 / (c.d_head() as f32).sqrt()).to_bits(),
-            ],
-        );
-        let mut fwd = vec![g.dispatch_threads(
-            KernelId::Assemble,
-            &[
-                &asm,
-                &step_table,
-                &self.colmap,
-                &self.table,
-                &x,
-                &codes,
-                &cond,
-                &u,
-            ],
-            rows * din,
-        )];
-        fwd.push(lin(l.embed_fc1, ep::BIAS | ep::GELU, &u, &mlp));
-        fwd.push(lin(l.embed_fc2, ep::BIAS | ep::POS, &mlp, &h));
-        for blk in &l.blocks {
-            fwd.push(norm(blk.norm1, &h, &hn));
-            fwd.push(lin(blk.qkv, ep::BIAS, &hn, &qkv));
-            fwd.push(g.dispatch(
-                KernelId::Attention,
-                &[&attp, &qkv, &att],
-                fold(batch * c.n_heads),
-            ));
-            fwd.push(lin(blk.proj, ep::BIAS | ep::RESIDUAL, &att, &h));
-            fwd.push(norm(blk.norm2, &h, &hn));
-            fwd.push(lin(blk.fc1, ep::BIAS | ep::GELU, &hn, &mlp));
-            fwd.push(lin(blk.fc2, ep::BIAS | ep::RESIDUAL, &mlp, &h));
-        }
-        fwd.push(norm(l.head_norm, &h, &hn));
-        fwd.push(lin(l.head_out, ep::BIAS, &hn, &out));
+        let forward = self.net.record(g, &self.model, &io, batch, steps)?;
         Ok(Plan {
             batch,
             steps,
@@ -350,7 +279,7 @@ impl GpuDenoiser {
             cond,
             out,
             step_table,
-            forward: fwd,
+            forward,
             sample: None,
             anomaly: None,
         })
@@ -685,6 +614,7 @@ impl GpuDenoiser {
         if let Some(&bad) = blocks.cond_level.iter().find(|&&v| v as usize > c.levels) {
             bail!("condition level {bad} is outside 0..={}", c.levels);
         }
+        crate::fusion::check_blocks(&self.model.layout, &c, blocks)?;
         let trail = schedule.trailing_steps(opts.steps)?;
         // Host noise from the same stream, in the same order, as the CPU sampler.
         let mut rng = Rng::new(opts.seed);

@@ -3,10 +3,17 @@
 //! encoder, and small helpers that create buffers and bind groups. Design
 //! notes (dispatch counts, buffer reuse, environment variables) are in
 //! `docs/gpu.md`.
+//!
+//! - `denoiser`: the engine (plans per shape, sampling, anomaly sweeps);
+//! - `net`: what one forward records (a denoiser, or an FDP model's two trunks);
+//! - `trunk`: the embedding, blocks and head of one transformer trunk;
+//! - `ops`: single kernels for the tests.
 
 mod denoiser;
+mod net;
 pub mod ops;
 mod pointnet;
+mod trunk;
 
 pub use denoiser::{GpuDenoiser, StepCoeffs};
 pub use pointnet::GpuPointNet;
@@ -525,15 +532,36 @@ impl Gpu {
     }
 }
 
-/// The parameter block of one `matmul.wgsl` dispatch.
-#[allow(clippy::too_many_arguments)]
+/// A column range inside rows of `stride` floats, starting at column `off`:
+/// where a product reads `x` or writes `y` when they are part of wider rows
+/// (a product that reads one modality's span of `x` in place, or writes one
+/// slot of a wider output).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Cols {
+    pub off: usize,
+    pub stride: usize,
+}
+
+impl Cols {
+    /// Whole rows of `width` floats.
+    pub fn dense(width: usize) -> Cols {
+        Cols {
+            off: 0,
+            stride: width,
+        }
+    }
+}
+
+/// The parameter block of one `matmul.wgsl` dispatch; `pos` is (offset of
+/// the `[T, out]` positions, T) for the POS epilogue.
 fn matmul_params(
     rows: usize,
     lin: crate::model::Linear,
     flags: u32,
-    steps: usize,
-    pos: usize,
-) -> [u32; 8] {
+    pos: (usize, usize),
+    x: Cols,
+    y: Cols,
+) -> [u32; 12] {
     [
         rows as u32,
         lin.inp as u32,
@@ -541,13 +569,43 @@ fn matmul_params(
         lin.w as u32,
         lin.b as u32,
         flags,
-        steps.max(1) as u32,
-        pos as u32,
+        pos.1.max(1) as u32,
+        pos.0 as u32,
+        x.off as u32,
+        x.stride as u32,
+        y.off as u32,
+        y.stride as u32,
     ]
 }
 
 fn matmul_groups(rows: usize, out: usize) -> (u32, u32) {
     (out.div_ceil(64) as u32, rows.div_ceil(32) as u32)
+}
+
+/// One side of a product: a buffer and the columns of its rows it uses.
+pub(crate) type Side<'a> = (&'a wgpu::Buffer, Cols);
+
+impl Gpu {
+    /// A `matmul.wgsl` dispatch `y (+)= act(x Wᵀ + b) (+ pos)` over `rows`
+    /// rows, with its parameter block; `weights` holds W, b and the positions.
+    #[allow(clippy::too_many_arguments)]
+    fn matmul(
+        &self,
+        weights: &wgpu::Buffer,
+        lin: crate::model::Linear,
+        flags: u32,
+        rows: usize,
+        pos: (usize, usize),
+        x: Side,
+        y: Side,
+    ) -> Dispatch {
+        let p = self.uniform("matmul", &matmul_params(rows, lin, flags, pos, x.1, y.1));
+        self.dispatch(
+            KernelId::Matmul,
+            &[&p, weights, x.0, y.0],
+            matmul_groups(rows, lin.out),
+        )
+    }
 }
 
 /// Epilogue flags of `matmul.wgsl`.

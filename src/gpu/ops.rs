@@ -4,8 +4,9 @@
 //! same parameter blocks; these entry points exist so every kernel can be
 //! checked against the CPU reference in isolation (`tests/gpu_kernels.rs`).
 
-use super::denoiser::{column_map, feature_modality, prediction_code, span_table, StepCoeffs};
-use super::{fold, matmul_groups, matmul_params, Gpu, KernelId, Slot};
+use super::denoiser::{feature_modality, prediction_code, span_table, StepCoeffs};
+use super::net::column_map;
+use super::{fold, matmul_groups, matmul_params, Cols, Gpu, KernelId, Slot};
 use crate::config::{Config, Prediction};
 use crate::error::Result;
 use crate::model::{Linear, Norm};
@@ -92,12 +93,32 @@ pub fn linear(
     pos: Option<(usize, usize)>,
     y: &mut [f32],
 ) -> Result<()> {
+    let (xc, yc) = (Cols::dense(lin.inp), Cols::dense(lin.out));
+    linear_cols(gpu, params, lin, (x, xc), rows, flags, pos, (y, yc))
+}
+
+/// `linear` on column ranges of wider rows: row r of the product reads
+/// `x[xc.off + r·xc.stride ..][..inp]` and writes `y[yc.off + r·yc.stride ..][..out]`;
+/// the other values of `y` keep their contents.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_cols(
+    gpu: &Gpu,
+    params: &[f32],
+    lin: Linear,
+    (x, xc): (&[f32], Cols),
+    rows: usize,
+    flags: u32,
+    pos: Option<(usize, usize)>,
+    (y, yc): (&mut [f32], Cols),
+) -> Result<()> {
+    let fits = |c: Cols, width: usize, len: usize| {
+        rows == 0 || (c.off + width <= c.stride && c.off + (rows - 1) * c.stride + width <= len)
+    };
     ensure!(
-        x.len() == rows * lin.inp && y.len() == rows * lin.out,
+        fits(xc, lin.inp, x.len()) && fits(yc, lin.out, y.len()),
         "linear: x or y has the wrong size"
     );
-    let (pos_off, steps) = pos.unwrap_or((0, 1));
-    let p = matmul_params(rows, lin, flags, steps, pos_off);
+    let p = matmul_params(rows, lin, flags, pos.unwrap_or((0, 1)), xc, yc);
     run(
         gpu,
         KernelId::Matmul,
@@ -213,7 +234,7 @@ pub fn assemble(
         cfg.level_embed_dim as u32,
         cfg.levels as u32,
     ];
-    let colmap: Vec<u32> = column_map(cfg).concat();
+    let colmap: Vec<u32> = column_map(cfg, &vec![false; m]).concat();
     let step = StepCoeffs {
         target_level,
         ..Default::default()

@@ -4,7 +4,7 @@
 //! through `matmul.wgsl`. Weights are uploaded once, as one flat buffer;
 //! the buffers and bind groups of the last (clouds, points) shape are kept.
 
-use super::{epilogue as ep, fold, matmul_groups, matmul_params, Dispatch, Gpu, KernelId};
+use super::{epilogue as ep, fold, Cols, Dispatch, Gpu, KernelId};
 use crate::cpu::pointnet::PointNetEncoder;
 use crate::ensure;
 use crate::error::Result;
@@ -78,14 +78,14 @@ impl GpuPointNet {
             .expect("the encoder has a per-point layer");
         for l in per_point {
             let y = g.scratch("pointwise", rows * l.out);
-            let p = g.uniform(
-                "pointwise",
-                &matmul_params(rows, *l, ep::BIAS | ep::RELU, 1, 0),
-            );
-            dispatches.push(g.dispatch(
-                KernelId::Matmul,
-                &[&p, &self.weights, &cur, &y],
-                matmul_groups(rows, l.out),
+            dispatches.push(dense(
+                g,
+                &self.weights,
+                *l,
+                ep::BIAS | ep::RELU,
+                rows,
+                &cur,
+                &y,
             ));
             cur = y;
         }
@@ -110,11 +110,14 @@ impl GpuPointNet {
         for (j, l) in self.head.iter().enumerate() {
             let relu = if j + 1 < self.head.len() { ep::RELU } else { 0 };
             let y = g.scratch("head", clouds * l.out);
-            let p = g.uniform("head", &matmul_params(clouds, *l, ep::BIAS | relu, 1, 0));
-            dispatches.push(g.dispatch(
-                KernelId::Matmul,
-                &[&p, &self.weights, &cur, &y],
-                matmul_groups(clouds, l.out),
+            dispatches.push(dense(
+                g,
+                &self.weights,
+                *l,
+                ep::BIAS | relu,
+                clouds,
+                &cur,
+                &y,
             ));
             cur = y;
         }
@@ -161,4 +164,25 @@ impl GpuPointNet {
         let bytes = g.finish_and_read(enc, &s.output, &s.readback, (clouds * z * 4) as u64)?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }
+}
+
+/// A matmul over whole rows of `x` into whole rows of `y`.
+fn dense(
+    g: &Gpu,
+    weights: &wgpu::Buffer,
+    l: Linear,
+    flags: u32,
+    rows: usize,
+    x: &wgpu::Buffer,
+    y: &wgpu::Buffer,
+) -> Dispatch {
+    g.matmul(
+        weights,
+        l,
+        flags,
+        rows,
+        (0, 1),
+        (x, Cols::dense(l.inp)),
+        (y, Cols::dense(l.out)),
+    )
 }

@@ -1,0 +1,291 @@
+//! What one forward records, for the engine (`denoiser.rs`) to build into
+//! each shape's plan: a denoiser, or an FDP model (SPEC §8): the frozen base on the
+//! base view and the residual trunk on the full input, block by block, with
+//! `h_{i+1} = BaseBlock_i(h_i) + Z_i(r_{i+1})`, then the base head. `Z_i`
+//! adds into the base stream through the matmul's residual epilogue, so
+//! with zero `Z_i` it adds exact zeros and the base part is the plain
+//! denoiser's dispatches on the base view, bit for bit.
+
+use super::trunk::{self, Trunk};
+use super::{epilogue as ep, Dispatch, Gpu, KernelId};
+use crate::config::Config;
+use crate::ensure;
+use crate::error::Result;
+use crate::fdp::{AnyModel, Fdp, ResidualLayout};
+use crate::model::Denoiser;
+
+/// Flags in the source word of `assemble.wgsl`'s column map: an embedding
+/// column; a modality hidden from this trunk (fed as 0 at level K, the FDP
+/// base view).
+const EMB: u32 = 0x8000_0000;
+const HIDE: u32 = 0x4000_0000;
+
+/// For every column of the token `u`: (modality, feature index of x, or
+/// embedding index | EMB), in the SPEC §3 order `[x_m, emb(L_m)]` per m,
+/// with HIDE on the modalities in `hidden`.
+pub(crate) fn column_map(cfg: &Config, hidden: &[bool]) -> Vec<[u32; 2]> {
+    let mut out = Vec::with_capacity(cfg.token_dim());
+    for (m, span) in cfg.spans().iter().enumerate() {
+        let hide = if hidden[m] { HIDE } else { 0 };
+        out.extend(span.clone().map(|j| [m as u32, j as u32 | hide]));
+        out.extend((0..cfg.level_embed_dim).map(|i| [m as u32, i as u32 | EMB | hide]));
+    }
+    out
+}
+
+/// The buffers of a plan that a forward reads and writes.
+pub(crate) struct Io<'a> {
+    pub x: &'a wgpu::Buffer,
+    pub codes: &'a wgpu::Buffer,
+    pub cond: &'a wgpu::Buffer,
+    pub step_table: &'a wgpu::Buffer,
+    pub out: &'a wgpu::Buffer,
+    /// `[K+1, E]` level embeddings.
+    pub table: &'a wgpu::Buffer,
+}
+
+/// A model's forward on the device, its weights uploaded once.
+pub(crate) enum Net {
+    Denoiser(DenoiserNet),
+    Fdp(Box<FdpNet>),
+}
+
+pub(crate) struct DenoiserNet {
+    weights: wgpu::Buffer,
+    colmap: wgpu::Buffer,
+}
+
+pub(crate) struct FdpNet {
+    base: wgpu::Buffer,
+    residual: wgpu::Buffer,
+    /// The base view's column map (hidden modalities HIDE) and the full one.
+    base_colmap: wgpu::Buffer,
+    colmap: wgpu::Buffer,
+    residual_config: Config,
+    layout: ResidualLayout,
+}
+
+fn upload_weights(g: &Gpu, what: &str, params: &[f32]) -> wgpu::Buffer {
+    g.upload(what, bytemuck::cast_slice(params))
+}
+
+fn upload_colmap(g: &Gpu, cfg: &Config, hidden: &[bool]) -> wgpu::Buffer {
+    g.upload("column map", bytemuck::cast_slice(&column_map(cfg, hidden)))
+}
+
+/// The token buffer of one trunk, `[B·T, D_in]`.
+fn tokens_buffer(g: &Gpu, c: &Config, batch: usize, steps: usize) -> Result<wgpu::Buffer> {
+    let n = batch * steps * c.token_dim();
+    g.check_size(&format!("the tokens of {batch} windows"), (n * 4) as u64)?;
+    Ok(g.scratch("u", n))
+}
+
+/// A trunk over the tensors of a `denoiser/1` layout (an FDP's base).
+fn denoiser_trunk<'a>(model: &'a Denoiser, weights: &'a wgpu::Buffer) -> Trunk<'a> {
+    let l = &model.layout;
+    Trunk {
+        weights,
+        cfg: &model.config,
+        embed_fc1: l.embed_fc1,
+        embed_fc2: l.embed_fc2,
+        pos: l.pos,
+        blocks: &l.blocks,
+    }
+}
+
+impl DenoiserNet {
+    pub fn new(g: &Gpu, model: &Denoiser) -> Result<DenoiserNet> {
+        check_denoiser(g, model)?;
+        let cfg = &model.config;
+        Ok(DenoiserNet {
+            weights: upload_weights(g, "the model's weights", &model.params),
+            colmap: upload_colmap(g, cfg, &vec![false; cfg.n_modalities()]),
+        })
+    }
+
+    fn record(
+        &self,
+        g: &Gpu,
+        model: &Denoiser,
+        io: &Io,
+        batch: usize,
+        steps: usize,
+    ) -> Result<Vec<Dispatch>> {
+        let l = &model.layout;
+        let u = tokens_buffer(g, &model.config, batch, steps)?;
+        let mut out = vec![assemble(
+            g,
+            &model.config,
+            &self.colmap,
+            io,
+            batch * steps,
+            &u,
+        )];
+        let t = denoiser_trunk(model, &self.weights);
+        let a = t.acts(g, batch, steps)?;
+        out.extend(t.embed(g, &a, &u));
+        for i in 0..model.config.n_layers {
+            out.extend(t.block(g, &a, i));
+        }
+        out.extend(t.head(g, &a, l.head_norm, l.head_out, io.out));
+        Ok(out)
+    }
+}
+
+impl FdpNet {
+    /// The net and the base, which describes the inputs and outputs.
+    fn new(g: &Gpu, fdp: Fdp) -> Result<(Denoiser, FdpNet)> {
+        check_fdp(g, &fdp)?;
+        let cfg = &fdp.base.config;
+        let net = FdpNet {
+            base: upload_weights(g, "the base's weights", &fdp.base.params),
+            residual: upload_weights(g, "the residual's weights", &fdp.params),
+            base_colmap: upload_colmap(g, cfg, &fdp.hidden),
+            colmap: upload_colmap(g, cfg, &vec![false; cfg.n_modalities()]),
+            residual_config: fdp.residual_config,
+            layout: fdp.layout,
+        };
+        Ok((fdp.base, net))
+    }
+
+    /// In the CPU path's order: both embeddings, then per block the
+    /// residual block, the base block and `h += Z_i(r)`; the base head.
+    fn record(
+        &self,
+        g: &Gpu,
+        base_model: &Denoiser,
+        io: &Io,
+        batch: usize,
+        steps: usize,
+    ) -> Result<Vec<Dispatch>> {
+        let (c, l, rl) = (&base_model.config, &base_model.layout, &self.layout);
+        let rows = batch * steps;
+        let base = denoiser_trunk(base_model, &self.base);
+        let res = Trunk {
+            weights: &self.residual,
+            cfg: &self.residual_config,
+            embed_fc1: rl.embed_fc1,
+            embed_fc2: rl.embed_fc2,
+            pos: rl.pos,
+            blocks: &rl.blocks,
+        };
+        let ub = tokens_buffer(g, c, batch, steps)?;
+        let ur = tokens_buffer(g, c, batch, steps)?;
+        let mut out = vec![
+            assemble(g, c, &self.base_colmap, io, rows, &ub),
+            assemble(g, c, &self.colmap, io, rows, &ur),
+        ];
+        let (ba, ra) = (base.acts(g, batch, steps)?, res.acts(g, batch, steps)?);
+        out.extend(base.embed(g, &ba, &ub));
+        out.extend(res.embed(g, &ra, &ur));
+        for (i, &z) in rl.zero.iter().enumerate() {
+            out.extend(res.block(g, &ra, i));
+            out.extend(base.block(g, &ba, i));
+            // h += Z_i(r_{i+1}).
+            out.push(res.linear(g, &ra, z, ep::BIAS | ep::RESIDUAL, &ra.h, &ba.h));
+        }
+        out.extend(base.head(g, &ba, l.head_norm, l.head_out, io.out));
+        Ok(out)
+    }
+}
+
+/// What the device must hold for a denoiser: its weights in one binding
+/// and no fusion front-end.
+fn check_denoiser(g: &Gpu, model: &Denoiser) -> Result<()> {
+    ensure!(
+        model.layout.fusion.is_none(),
+        "the GPU backend has no fusion front-end yet; use --device cpu"
+    );
+    g.check_size("the model's weights", (model.params.len() * 4) as u64)
+}
+
+fn check_fdp(g: &Gpu, fdp: &Fdp) -> Result<()> {
+    g.check_size("the base's weights", (fdp.base.params.len() * 4) as u64)?;
+    g.check_size("the residual's weights", (fdp.params.len() * 4) as u64)
+}
+
+impl Net {
+    /// Whether `g` can take `model` at all (before any upload).
+    pub fn check(g: &Gpu, model: &AnyModel) -> Result<()> {
+        match model {
+            AnyModel::Denoiser(d) => check_denoiser(g, d),
+            AnyModel::Fdp(f) => check_fdp(g, f),
+        }
+    }
+
+    pub fn denoiser(g: &Gpu, model: &Denoiser) -> Result<Net> {
+        Ok(Net::Denoiser(DenoiserNet::new(g, model)?))
+    }
+
+    /// The FDP model's net and its base, which describes the inputs and
+    /// outputs (config, statistics, schedule, prediction type).
+    pub fn fdp(g: &Gpu, fdp: Fdp) -> Result<(Denoiser, Net)> {
+        let (base, net) = FdpNet::new(g, fdp)?;
+        Ok((base, Net::Fdp(Box::new(net))))
+    }
+
+    /// Dispatches of one forward.
+    pub fn dispatches(&self, model: &Denoiser) -> usize {
+        let layers = model.config.n_layers;
+        match self {
+            Net::Denoiser(_) => 1 + trunk::EMBED + layers * trunk::BLOCK + trunk::HEAD,
+            // Two assemblies and embeddings, both trunks' blocks and the Z_i.
+            Net::Fdp(_) => 2 + 2 * trunk::EMBED + layers * (2 * trunk::BLOCK + 1) + trunk::HEAD,
+        }
+    }
+
+    /// Records the forward of `model` (an FDP's base) for `batch` windows of
+    /// `steps` from the plan's buffers into `io.out`.
+    pub fn record(
+        &self,
+        g: &Gpu,
+        model: &Denoiser,
+        io: &Io,
+        batch: usize,
+        steps: usize,
+    ) -> Result<Vec<Dispatch>> {
+        let out = match self {
+            Net::Denoiser(n) => n.record(g, model, io, batch, steps)?,
+            Net::Fdp(n) => n.record(g, model, io, batch, steps)?,
+        };
+        debug_assert_eq!(out.len(), self.dispatches(model), "dispatch count");
+        Ok(out)
+    }
+}
+
+/// The token assembly (`assemble.wgsl`) of `x` into `u` under a column map.
+fn assemble(
+    g: &Gpu,
+    c: &Config,
+    colmap: &wgpu::Buffer,
+    io: &Io,
+    rows: usize,
+    u: &wgpu::Buffer,
+) -> Dispatch {
+    let din = c.token_dim();
+    let p = g.uniform(
+        "assemble",
+        &[
+            rows as u32,
+            din as u32,
+            c.feature_dim() as u32,
+            c.n_modalities() as u32,
+            c.level_embed_dim as u32,
+            c.levels as u32,
+        ],
+    );
+    g.dispatch_threads(
+        KernelId::Assemble,
+        &[
+            &p,
+            io.step_table,
+            colmap,
+            io.table,
+            io.x,
+            io.codes,
+            io.cond,
+            u,
+        ],
+        rows * din,
+    )
+}
