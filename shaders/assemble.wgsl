@@ -4,7 +4,8 @@
 // at its own level, a target at the step's level, a discard at K; a plain
 // forward uploads its levels as conditions. The embeddings are a [K+1, E]
 // table uploaded once, so this is a gather. Each trunk has its own column
-// map: an FDP base sees its hidden modalities as 0 at level K (SPEC §8).
+// map: an FDP base sees its hidden modalities as 0 at level K (SPEC §8), and
+// a fused model's sense part of the token is written by fusion.wgsl.
 
 struct Params {
     rows: u32,
@@ -36,9 +37,10 @@ struct Step {
 
 // colmap[c] = (modality, source | flags): source is a feature index of x,
 // or an embedding index when EMB is set. HIDE: the modality is hidden from
-// this trunk (value 0, level K).
+// this trunk (value 0, level K). SKIP: another kernel writes the column.
 const EMB: u32 = 0x80000000u;
 const HIDE: u32 = 0x40000000u;
+const SKIP: u32 = 0x20000000u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<uniform> st: Step;
@@ -57,6 +59,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     let row = idx / p.din;
     let cm = colmap[idx % p.din];
+    if ((cm.y & SKIP) != 0u) {
+        return;
+    }
     let hide = (cm.y & HIDE) != 0u;
     let src = cm.y & ~(EMB | HIDE);
     if ((cm.y & EMB) == 0u) {

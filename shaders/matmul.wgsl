@@ -1,10 +1,12 @@
 // Tiled matmul with fused epilogues: y (+)= act(x · Wᵀ + b) (+ pos[t]).
 // x: rows of inp values, W: [out, inp] (PyTorch layout) inside the flat
 // weight buffer at w_off, b at b_off. x and y may be column ranges of wider
-// rows (x_off, x_stride; y_off, y_stride). One 16×16 workgroup computes a 32×64
-// tile of y (2×4 values per thread), stepping through inp in slices of 16
-// staged in workgroup memory, so each x and W value is read from global
-// memory once per tile instead of once per output.
+// rows (x_off, x_stride; y_off, y_stride): the fusion experts read their
+// sense's span of x in place and the projections write their slot of z.
+// One 16×16 workgroup computes a 32×64 tile of y (2×4 values per thread),
+// stepping through inp in slices of 16 staged in workgroup memory, so each
+// x and W value is read from global memory once per tile instead of once
+// per output.
 
 struct Params {
     rows: u32,

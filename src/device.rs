@@ -4,8 +4,8 @@
 //! and fails with one line when there is none. `auto` takes a hardware GPU
 //! and otherwise the CPU; it accepts a software adapter only when
 //! `FORCING_GPU_ALLOW_SOFTWARE=1`, since lavapipe is far slower than the CPU
-//! path. Both formats run on either device (a fused `denoiser/1` model only
-//! on the CPU).
+//! path. Both formats run on either device: a `denoiser/1` model (fused or
+//! not) and an `fdp/1` model.
 
 use crate::backend::Engine;
 use crate::bail;
@@ -38,8 +38,8 @@ pub fn open(model: Denoiser, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
 }
 
 /// Loads a model of either format onto the chosen device. `auto` falls back
-/// to the CPU when no GPU opens or the GPU cannot take the model (a fused
-/// model, weights larger than one binding).
+/// to the CPU when no GPU opens or the GPU cannot take the model (a fusion
+/// block wider than its kernels, weights larger than one binding).
 pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
     match choice {
         DeviceChoice::Cpu => Ok(model.into_cpu()),

@@ -1,7 +1,8 @@
 //! The task commands end to end on a tiny generated dataset: generate,
 //! train a base blind to the point cloud plus an FDP residual, then run both
 //! closed loop and the anomaly benchmark from the CLI (the FDP model on the
-//! GPU too, when there is one; `FORCING_REQUIRE_GPU` as in the GPU tests).
+//! GPU too, when there is one, and the fused simulator; `FORCING_REQUIRE_GPU`
+//! as in the GPU tests).
 
 mod gpu_common;
 
@@ -213,25 +214,49 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
         "8",
     ]);
     let mcap = d.join("sim.mcap");
-    let out = ok(&[
-        "simulate",
-        "--checkpoint",
-        s(&fused),
-        "--tokenizer",
-        s(&tok),
-        "--dataset",
-        s(&senses),
-        "--windows",
-        "2",
-        "--future",
-        "3",
-        "--steps",
-        "3",
-        "--output-mcap",
-        s(&mcap),
-        "--json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let simulate = |device: &str| -> serde_json::Value {
+        let out = ok(&[
+            "simulate",
+            "--checkpoint",
+            s(&fused),
+            "--tokenizer",
+            s(&tok),
+            "--dataset",
+            s(&senses),
+            "--windows",
+            "2",
+            "--future",
+            "3",
+            "--steps",
+            "3",
+            "--output-mcap",
+            s(&mcap),
+            "--device",
+            device,
+            "--json",
+        ]);
+        serde_json::from_str(&out).unwrap()
+    };
+    let v = simulate("cpu");
+    // The fused model on the GPU predicts the same latents.
+    if gpu_common::gpu("generate_train_evaluate_and_bench_from_the_cli (fused, gpu)").is_some() {
+        let w = simulate("gpu");
+        for (a, b) in v["future"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(w["future"].as_array().unwrap())
+        {
+            let (a, b) = (
+                a["latent_mse"].as_f64().unwrap(),
+                b["latent_mse"].as_f64().unwrap(),
+            );
+            assert!(
+                (a - b).abs() <= 1e-4 * a.abs().max(1e-3),
+                "latent MSE cpu {a} gpu {b}"
+            );
+        }
+    }
     let steps = v["future"].as_array().unwrap();
     assert_eq!(steps.len(), 3);
     assert!(steps

@@ -3,7 +3,7 @@
 //! shape gets a `Plan`: its activation buffers, parameter blocks and bind
 //! groups, made once and kept in a small pool, so a call only writes its
 //! inputs, records pre-built dispatches and reads the result back. What one
-//! forward records (a denoiser or an FDP model) is `net.rs`;
+//! forward records (a denoiser, fused or not, or an FDP model) is `net.rs`;
 //! sampling and the anomaly sweep here are the same for every kind.
 
 use super::net::{Io, Net};
@@ -148,8 +148,8 @@ struct AnomalyRes {
     accumulate: Dispatch,
 }
 
-/// A loaded model ready to run on the GPU: a `denoiser/1` or an `fdp/1`
-/// model.
+/// A loaded model ready to run on the GPU: a `denoiser/1` model (with or
+/// without a fusion front-end) or an `fdp/1` model.
 pub struct GpuDenoiser {
     /// What describes the inputs and outputs: the model, or an FDP's base.
     model: Denoiser,
@@ -185,7 +185,7 @@ impl GpuDenoiser {
     }
 
     /// Whether `gpu` can take `model`: `from_any` would not refuse it for
-    /// its size or a fusion block.
+    /// its size or its fusion block.
     pub fn takes(model: &AnyModel, gpu: &Gpu) -> bool {
         Net::check(gpu, model).is_ok()
     }

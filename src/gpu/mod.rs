@@ -7,9 +7,11 @@
 //! - `denoiser`: the engine (plans per shape, sampling, anomaly sweeps);
 //! - `net`: what one forward records (a denoiser, or an FDP model's two trunks);
 //! - `trunk`: the embedding, blocks and head of one transformer trunk;
+//! - `fusion`: the fused-sense front-end of SPEC §9 (inference only);
 //! - `ops`: single kernels for the tests.
 
 mod denoiser;
+mod fusion;
 mod net;
 pub mod ops;
 mod pointnet;
@@ -25,10 +27,11 @@ use wgpu::util::DeviceExt;
 
 /// Every kernel family, one WGSL file each (validated by naga in
 /// `tests/gpu_shaders.rs`).
-pub const SHADER_FILES: [&str; 8] = [
+pub const SHADER_FILES: [&str; 9] = [
     "assemble.wgsl",
     "attention.wgsl",
     "ddim.wgsl",
+    "fusion.wgsl",
     "kl.wgsl",
     "layernorm.wgsl",
     "matmul.wgsl",
@@ -77,6 +80,9 @@ pub(crate) struct Kernels {
     kl: Kernel,
     accumulate: Kernel,
     pool: Kernel,
+    context: Kernel,
+    anchor: Kernel,
+    fuse: Kernel,
 }
 
 /// An open device with every pipeline built.
@@ -320,7 +326,7 @@ fn quiet_device_select() {
 }
 
 fn ensure_limits(l: &wgpu::Limits, info: &wgpu::AdapterInfo) -> Result<()> {
-    // kl.wgsl binds 8 storage buffers, attention.wgsl keeps 9 KiB of scores
+    // kl.wgsl and fusion.wgsl bind 8 storage buffers, attention.wgsl keeps 9 KiB of scores
     // in workgroup memory, matmul.wgsl runs 256 threads per workgroup.
     if l.max_storage_buffers_per_shader_stage < 8
         || l.max_compute_workgroup_storage_size < 9216
@@ -383,7 +389,22 @@ impl Kernels {
                 }
             };
         const LINEAR: &[Slot] = &[Slot::Uniform, Slot::Read, Slot::Read, Slot::Write];
+        // fusion.wgsl: params, step, codes, cond, sense modalities, level
+        // table, c, c̄, z, u (every entry point binds the same set).
+        const FUSION: &[Slot] = &[
+            Slot::Uniform,
+            Slot::Step,
+            Slot::Read,
+            Slot::Read,
+            Slot::Read,
+            Slot::Read,
+            Slot::Read,
+            Slot::Write,
+            Slot::Write,
+            Slot::Write,
+        ];
         let kl_src = include_str!("../../shaders/kl.wgsl");
+        let fusion_src = include_str!("../../shaders/fusion.wgsl");
         Kernels {
             matmul: make(
                 "matmul.wgsl",
@@ -448,6 +469,9 @@ impl Kernels {
                 LINEAR,
                 64,
             ),
+            context: make("fusion.wgsl", fusion_src, "context", FUSION, 64),
+            anchor: make("fusion.wgsl", fusion_src, "anchor", FUSION, 64),
+            fuse: make("fusion.wgsl", fusion_src, "fuse", FUSION, 64),
         }
     }
 }
@@ -470,6 +494,9 @@ enum KernelId {
     Kl,
     Accumulate,
     Pool,
+    Context,
+    Anchor,
+    Fuse,
 }
 
 impl Kernels {
@@ -484,6 +511,9 @@ impl Kernels {
             KernelId::Kl => &self.kl,
             KernelId::Accumulate => &self.accumulate,
             KernelId::Pool => &self.pool,
+            KernelId::Context => &self.context,
+            KernelId::Anchor => &self.anchor,
+            KernelId::Fuse => &self.fuse,
         }
     }
 }
@@ -534,8 +564,8 @@ impl Gpu {
 
 /// A column range inside rows of `stride` floats, starting at column `off`:
 /// where a product reads `x` or writes `y` when they are part of wider rows
-/// (a product that reads one modality's span of `x` in place, or writes one
-/// slot of a wider output).
+/// (an expert reads its sense's span of `x` in place; a projection writes
+/// its sense's slot of `[R, S·a]`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Cols {
     pub off: usize,

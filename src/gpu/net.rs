@@ -1,5 +1,6 @@
 //! What one forward records, for the engine (`denoiser.rs`) to build into
-//! each shape's plan: a denoiser, or an FDP model (SPEC §8): the frozen base on the
+//! each shape's plan: a denoiser (with the fusion front-end of SPEC §9 when
+//! its config has one), or an FDP model (SPEC §8): the frozen base on the
 //! base view and the residual trunk on the full input, block by block, with
 //! `h_{i+1} = BaseBlock_i(h_i) + Z_i(r_{i+1})`, then the base head. `Z_i`
 //! adds into the base stream through the matmul's residual epilogue, so
@@ -7,28 +8,36 @@
 //! denoiser's dispatches on the base view, bit for bit.
 
 use super::trunk::{self, Trunk};
-use super::{epilogue as ep, Dispatch, Gpu, KernelId};
+use super::{epilogue as ep, fusion, Dispatch, Gpu, KernelId};
 use crate::config::Config;
-use crate::ensure;
 use crate::error::Result;
 use crate::fdp::{AnyModel, Fdp, ResidualLayout};
 use crate::model::Denoiser;
 
 /// Flags in the source word of `assemble.wgsl`'s column map: an embedding
 /// column; a modality hidden from this trunk (fed as 0 at level K, the FDP
-/// base view).
+/// base view); a column another kernel writes (the fused senses' part).
 const EMB: u32 = 0x8000_0000;
 const HIDE: u32 = 0x4000_0000;
+const SKIP: u32 = 0x2000_0000;
 
 /// For every column of the token `u`: (modality, feature index of x, or
 /// embedding index | EMB), in the SPEC §3 order `[x_m, emb(L_m)]` per m,
-/// with HIDE on the modalities in `hidden`.
+/// with HIDE on the modalities in `hidden`. A fused config's senses are not
+/// in the token; its last `width + E` columns are SKIP (SPEC §9).
 pub(crate) fn column_map(cfg: &Config, hidden: &[bool]) -> Vec<[u32; 2]> {
+    let fusion = crate::fusion::Fusion::resolve(cfg).ok().flatten();
     let mut out = Vec::with_capacity(cfg.token_dim());
     for (m, span) in cfg.spans().iter().enumerate() {
+        if fusion.as_ref().is_some_and(|f| f.is_sense[m]) {
+            continue;
+        }
         let hide = if hidden[m] { HIDE } else { 0 };
         out.extend(span.clone().map(|j| [m as u32, j as u32 | hide]));
         out.extend((0..cfg.level_embed_dim).map(|i| [m as u32, i as u32 | EMB | hide]));
+    }
+    if let Some(f) = &fusion {
+        out.extend((0..f.width() + cfg.level_embed_dim).map(|_| [0, SKIP]));
     }
     out
 }
@@ -53,6 +62,8 @@ pub(crate) enum Net {
 pub(crate) struct DenoiserNet {
     weights: wgpu::Buffer,
     colmap: wgpu::Buffer,
+    /// The sense modalities of a fused model, for `fusion.wgsl`.
+    sense_of: Option<wgpu::Buffer>,
 }
 
 pub(crate) struct FdpNet {
@@ -97,10 +108,47 @@ impl DenoiserNet {
     pub fn new(g: &Gpu, model: &Denoiser) -> Result<DenoiserNet> {
         check_denoiser(g, model)?;
         let cfg = &model.config;
+        let sense_of = match &model.layout.fusion {
+            Some(slots) => {
+                let senses: Vec<u32> = slots.fusion.senses.iter().map(|&m| m as u32).collect();
+                Some(g.upload("senses", bytemuck::cast_slice(&senses)))
+            }
+            None => None,
+        };
         Ok(DenoiserNet {
             weights: upload_weights(g, "the model's weights", &model.params),
             colmap: upload_colmap(g, cfg, &vec![false; cfg.n_modalities()]),
+            sense_of,
         })
+    }
+
+    /// The dispatches that fill the tokens `u`: the assembly, then the
+    /// fusion front-end when the model has one.
+    pub fn tokens(
+        &self,
+        g: &Gpu,
+        model: &Denoiser,
+        io: &Io,
+        batch: usize,
+        steps: usize,
+        u: &wgpu::Buffer,
+    ) -> Result<Vec<Dispatch>> {
+        let c = &model.config;
+        let mut out = vec![assemble(g, c, &self.colmap, io, batch * steps, u)];
+        if let (Some(slots), Some(sense_of)) = (&model.layout.fusion, &self.sense_of) {
+            out.extend(fusion::record(
+                g,
+                &self.weights,
+                slots,
+                c,
+                io,
+                sense_of,
+                batch,
+                steps,
+                u,
+            )?);
+        }
+        Ok(out)
     }
 
     fn record(
@@ -113,14 +161,7 @@ impl DenoiserNet {
     ) -> Result<Vec<Dispatch>> {
         let l = &model.layout;
         let u = tokens_buffer(g, &model.config, batch, steps)?;
-        let mut out = vec![assemble(
-            g,
-            &model.config,
-            &self.colmap,
-            io,
-            batch * steps,
-            &u,
-        )];
+        let mut out = self.tokens(g, model, io, batch, steps, &u)?;
         let t = denoiser_trunk(model, &self.weights);
         let a = t.acts(g, batch, steps)?;
         out.extend(t.embed(g, &a, &u));
@@ -189,14 +230,14 @@ impl FdpNet {
     }
 }
 
-/// What the device must hold for a denoiser: its weights in one binding
-/// and no fusion front-end.
+/// What the device must hold for a denoiser: its weights in one binding,
+/// its fusion block within the kernels' workgroup arrays.
 fn check_denoiser(g: &Gpu, model: &Denoiser) -> Result<()> {
-    ensure!(
-        model.layout.fusion.is_none(),
-        "the GPU backend has no fusion front-end yet; use --device cpu"
-    );
-    g.check_size("the model's weights", (model.params.len() * 4) as u64)
+    g.check_size("the model's weights", (model.params.len() * 4) as u64)?;
+    match &model.layout.fusion {
+        Some(slots) => fusion::check(&slots.fusion),
+        None => Ok(()),
+    }
 }
 
 fn check_fdp(g: &Gpu, fdp: &Fdp) -> Result<()> {
@@ -228,7 +269,10 @@ impl Net {
     pub fn dispatches(&self, model: &Denoiser) -> usize {
         let layers = model.config.n_layers;
         match self {
-            Net::Denoiser(_) => 1 + trunk::EMBED + layers * trunk::BLOCK + trunk::HEAD,
+            Net::Denoiser(_) => {
+                let front = model.layout.fusion.as_ref().map_or(0, fusion::dispatches);
+                1 + front + trunk::EMBED + layers * trunk::BLOCK + trunk::HEAD
+            }
             // Two assemblies and embeddings, both trunks' blocks and the Z_i.
             Net::Fdp(_) => 2 + 2 * trunk::EMBED + layers * (2 * trunk::BLOCK + 1) + trunk::HEAD,
         }

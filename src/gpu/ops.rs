@@ -5,11 +5,11 @@
 //! checked against the CPU reference in isolation (`tests/gpu_kernels.rs`).
 
 use super::denoiser::{feature_modality, prediction_code, span_table, StepCoeffs};
-use super::net::column_map;
+use super::net::{column_map, DenoiserNet, Io};
 use super::{fold, matmul_groups, matmul_params, Cols, Gpu, KernelId, Slot};
 use crate::config::{Config, Prediction};
 use crate::error::Result;
-use crate::model::{Linear, Norm};
+use crate::model::{Denoiser, Linear, Norm};
 use crate::{bail, ensure};
 
 /// One binding of a single-dispatch run.
@@ -469,4 +469,58 @@ pub fn accumulate(
         Arg::OutF32(score),
     ];
     run(gpu, KernelId::Accumulate, &mut args, groups)
+}
+
+/// The tokens `u [B·T, D_in]` of `model` for `x [B, T, D]` at `levels`
+/// (every entry a condition at its level): the assembly and, for a fused
+/// model, the fusion front-end, recorded exactly as the engine records
+/// them. `u` holds the initial contents (poison) and receives the result.
+pub fn tokens(
+    gpu: &Gpu,
+    model: &Denoiser,
+    x: &[f32],
+    levels: &[u32],
+    batch: usize,
+    steps: usize,
+    u: &mut [f32],
+) -> Result<()> {
+    let c = &model.config;
+    let rows = batch * steps;
+    ensure!(
+        x.len() == rows * c.feature_dim()
+            && levels.len() == rows * c.n_modalities()
+            && u.len() == rows * c.token_dim(),
+        "tokens: bad shapes"
+    );
+    ensure!(
+        levels.iter().all(|&l| l as usize <= c.levels),
+        "tokens: a level is out of range"
+    );
+    let net = DenoiserNet::new(gpu, model)?;
+    let table = crate::cpu::ops::level_embedding_table(c.levels, c.level_embed_dim);
+    let x_buf = gpu.upload("x", bytemuck::cast_slice(x));
+    let codes = gpu.upload("codes", bytemuck::cast_slice(&vec![0u32; levels.len()]));
+    let cond = gpu.upload("cond", bytemuck::cast_slice(levels));
+    let step = gpu.uniform("step", &StepCoeffs::default().words());
+    let table = gpu.upload("table", bytemuck::cast_slice(&table));
+    let unused = gpu.scratch("out", 4);
+    let u_buf = gpu.upload("u", bytemuck::cast_slice(u));
+    let io = Io {
+        x: &x_buf,
+        codes: &codes,
+        cond: &cond,
+        step_table: &step,
+        out: &unused,
+        table: &table,
+    };
+    let dispatches = net.tokens(gpu, model, &io, batch, steps, &u_buf)?;
+    let mut enc = gpu.encoder();
+    {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        gpu.record(&mut pass, &dispatches, 0);
+    }
+    let bytes = (u.len() * 4) as u64;
+    let data = gpu.finish_and_read(enc, &u_buf, &gpu.staging(bytes), bytes)?;
+    u.copy_from_slice(bytemuck::cast_slice(&data));
+    Ok(())
 }
