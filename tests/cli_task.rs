@@ -1,6 +1,10 @@
 //! The task commands end to end on a tiny generated dataset: generate,
 //! train a base blind to the point cloud plus an FDP residual, then run both
-//! closed loop and the anomaly benchmark from the CLI.
+//! closed loop and the anomaly benchmark from the CLI (the FDP model on the
+//! GPU too, when there is one, and the fused simulator; `FORCING_REQUIRE_GPU`
+//! as in the GPU tests).
+
+mod gpu_common;
 
 use std::path::Path;
 use std::process::Command;
@@ -188,6 +192,25 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert!((v["chance"].as_f64().unwrap() - 1.0 / 60.0).abs() < 1e-12);
     assert!(v["sweep"].as_object().is_some_and(|m| !m.is_empty()));
+    if gpu_common::gpu("generate_train_evaluate_and_bench_from_the_cli (gpu)").is_some() {
+        for cmd in ["eval", "anomaly-bench"] {
+            let mut a = vec![
+                "task",
+                cmd,
+                "--checkpoint",
+                s(&fdp),
+                "--device",
+                "gpu",
+                "--json",
+            ];
+            a.extend(match cmd {
+                "eval" => ["--episodes", "1", "--steps", "2"],
+                _ => ["--windows", "2", "--levels", "50"],
+            });
+            let v: serde_json::Value = serde_json::from_str(&ok(&a)).unwrap();
+            assert!(v.as_object().is_some_and(|m| !m.is_empty()), "{cmd}: {v}");
+        }
+    }
 
     // A fused model on the senses view, rolled out as a simulator.
     let tok = d.join("tok.safetensors");
@@ -234,25 +257,49 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
         "8",
     ]);
     let mcap = d.join("sim.mcap");
-    let out = ok(&[
-        "simulate",
-        "--checkpoint",
-        s(&fused),
-        "--tokenizer",
-        s(&tok),
-        "--dataset",
-        s(&senses),
-        "--windows",
-        "2",
-        "--future",
-        "3",
-        "--steps",
-        "3",
-        "--output-mcap",
-        s(&mcap),
-        "--json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let simulate = |device: &str| -> serde_json::Value {
+        let out = ok(&[
+            "simulate",
+            "--checkpoint",
+            s(&fused),
+            "--tokenizer",
+            s(&tok),
+            "--dataset",
+            s(&senses),
+            "--windows",
+            "2",
+            "--future",
+            "3",
+            "--steps",
+            "3",
+            "--output-mcap",
+            s(&mcap),
+            "--device",
+            device,
+            "--json",
+        ]);
+        serde_json::from_str(&out).unwrap()
+    };
+    let v = simulate("cpu");
+    // The fused model on the GPU predicts the same latents.
+    if gpu_common::gpu("generate_train_evaluate_and_bench_from_the_cli (fused, gpu)").is_some() {
+        let w = simulate("gpu");
+        for (a, b) in v["future"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(w["future"].as_array().unwrap())
+        {
+            let (a, b) = (
+                a["latent_mse"].as_f64().unwrap(),
+                b["latent_mse"].as_f64().unwrap(),
+            );
+            assert!(
+                (a - b).abs() <= 1e-4 * a.abs().max(1e-3),
+                "latent MSE cpu {a} gpu {b}"
+            );
+        }
+    }
     let steps = v["future"].as_array().unwrap();
     assert_eq!(steps.len(), 3);
     assert!(steps

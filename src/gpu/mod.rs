@@ -3,10 +3,19 @@
 //! encoder, and small helpers that create buffers and bind groups. Design
 //! notes (dispatch counts, buffer reuse, environment variables) are in
 //! `docs/gpu.md`.
+//!
+//! - `denoiser`: the engine (plans per shape, sampling, anomaly sweeps);
+//! - `net`: what one forward records (a denoiser, or an FDP model's two trunks);
+//! - `trunk`: the embedding, blocks and head of one transformer trunk;
+//! - `fusion`: the fused-sense front-end of SPEC §9 (inference only);
+//! - `ops`: single kernels for the tests.
 
 mod denoiser;
+mod fusion;
+mod net;
 pub mod ops;
 mod pointnet;
+mod trunk;
 
 pub use denoiser::{GpuDenoiser, StepCoeffs};
 pub use pointnet::GpuPointNet;
@@ -18,10 +27,11 @@ use wgpu::util::DeviceExt;
 
 /// Every kernel family, one WGSL file each (validated by naga in
 /// `tests/gpu_shaders.rs`).
-pub const SHADER_FILES: [&str; 8] = [
+pub const SHADER_FILES: [&str; 9] = [
     "assemble.wgsl",
     "attention.wgsl",
     "ddim.wgsl",
+    "fusion.wgsl",
     "kl.wgsl",
     "layernorm.wgsl",
     "matmul.wgsl",
@@ -70,6 +80,9 @@ pub(crate) struct Kernels {
     kl: Kernel,
     accumulate: Kernel,
     pool: Kernel,
+    context: Kernel,
+    anchor: Kernel,
+    fuse: Kernel,
 }
 
 /// An open device with every pipeline built.
@@ -313,7 +326,7 @@ fn quiet_device_select() {
 }
 
 fn ensure_limits(l: &wgpu::Limits, info: &wgpu::AdapterInfo) -> Result<()> {
-    // kl.wgsl binds 8 storage buffers, attention.wgsl keeps 9 KiB of scores
+    // kl.wgsl and fusion.wgsl bind 8 storage buffers, attention.wgsl keeps 9 KiB of scores
     // in workgroup memory, matmul.wgsl runs 256 threads per workgroup.
     if l.max_storage_buffers_per_shader_stage < 8
         || l.max_compute_workgroup_storage_size < 9216
@@ -376,7 +389,22 @@ impl Kernels {
                 }
             };
         const LINEAR: &[Slot] = &[Slot::Uniform, Slot::Read, Slot::Read, Slot::Write];
+        // fusion.wgsl: params, step, codes, cond, sense modalities, level
+        // table, c, c̄, z, u (every entry point binds the same set).
+        const FUSION: &[Slot] = &[
+            Slot::Uniform,
+            Slot::Step,
+            Slot::Read,
+            Slot::Read,
+            Slot::Read,
+            Slot::Read,
+            Slot::Read,
+            Slot::Write,
+            Slot::Write,
+            Slot::Write,
+        ];
         let kl_src = include_str!("../../shaders/kl.wgsl");
+        let fusion_src = include_str!("../../shaders/fusion.wgsl");
         Kernels {
             matmul: make(
                 "matmul.wgsl",
@@ -441,6 +469,9 @@ impl Kernels {
                 LINEAR,
                 64,
             ),
+            context: make("fusion.wgsl", fusion_src, "context", FUSION, 64),
+            anchor: make("fusion.wgsl", fusion_src, "anchor", FUSION, 64),
+            fuse: make("fusion.wgsl", fusion_src, "fuse", FUSION, 64),
         }
     }
 }
@@ -463,6 +494,9 @@ enum KernelId {
     Kl,
     Accumulate,
     Pool,
+    Context,
+    Anchor,
+    Fuse,
 }
 
 impl Kernels {
@@ -477,6 +511,9 @@ impl Kernels {
             KernelId::Kl => &self.kl,
             KernelId::Accumulate => &self.accumulate,
             KernelId::Pool => &self.pool,
+            KernelId::Context => &self.context,
+            KernelId::Anchor => &self.anchor,
+            KernelId::Fuse => &self.fuse,
         }
     }
 }
@@ -525,15 +562,36 @@ impl Gpu {
     }
 }
 
-/// The parameter block of one `matmul.wgsl` dispatch.
-#[allow(clippy::too_many_arguments)]
+/// A column range inside rows of `stride` floats, starting at column `off`:
+/// where a product reads `x` or writes `y` when they are part of wider rows
+/// (an expert reads its sense's span of `x` in place; a projection writes
+/// its sense's slot of `[R, S·a]`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Cols {
+    pub off: usize,
+    pub stride: usize,
+}
+
+impl Cols {
+    /// Whole rows of `width` floats.
+    pub fn dense(width: usize) -> Cols {
+        Cols {
+            off: 0,
+            stride: width,
+        }
+    }
+}
+
+/// The parameter block of one `matmul.wgsl` dispatch; `pos` is (offset of
+/// the `[T, out]` positions, T) for the POS epilogue.
 fn matmul_params(
     rows: usize,
     lin: crate::model::Linear,
     flags: u32,
-    steps: usize,
-    pos: usize,
-) -> [u32; 8] {
+    pos: (usize, usize),
+    x: Cols,
+    y: Cols,
+) -> [u32; 12] {
     [
         rows as u32,
         lin.inp as u32,
@@ -541,13 +599,43 @@ fn matmul_params(
         lin.w as u32,
         lin.b as u32,
         flags,
-        steps.max(1) as u32,
-        pos as u32,
+        pos.1.max(1) as u32,
+        pos.0 as u32,
+        x.off as u32,
+        x.stride as u32,
+        y.off as u32,
+        y.stride as u32,
     ]
 }
 
 fn matmul_groups(rows: usize, out: usize) -> (u32, u32) {
     (out.div_ceil(64) as u32, rows.div_ceil(32) as u32)
+}
+
+/// One side of a product: a buffer and the columns of its rows it uses.
+pub(crate) type Side<'a> = (&'a wgpu::Buffer, Cols);
+
+impl Gpu {
+    /// A `matmul.wgsl` dispatch `y (+)= act(x Wᵀ + b) (+ pos)` over `rows`
+    /// rows, with its parameter block; `weights` holds W, b and the positions.
+    #[allow(clippy::too_many_arguments)]
+    fn matmul(
+        &self,
+        weights: &wgpu::Buffer,
+        lin: crate::model::Linear,
+        flags: u32,
+        rows: usize,
+        pos: (usize, usize),
+        x: Side,
+        y: Side,
+    ) -> Dispatch {
+        let p = self.uniform("matmul", &matmul_params(rows, lin, flags, pos, x.1, y.1));
+        self.dispatch(
+            KernelId::Matmul,
+            &[&p, weights, x.0, y.0],
+            matmul_groups(rows, lin.out),
+        )
+    }
 }
 
 /// Epilogue flags of `matmul.wgsl`.
