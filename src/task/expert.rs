@@ -41,9 +41,10 @@ const GUIDE_STEP: f64 = 0.003;
 const COP_FORCE: f64 = 1.0;
 /// A contact this close to the hole estimate (m) starts the search.
 const SEARCH_REACH: f64 = 0.015;
-/// The farthest (m) the tip may be from the hole estimate and be in the
-/// bore: the estimate's error (p90 2.3 mm) with margin.
-const BORE_REACH: f64 = 0.006;
+/// Low and this close (m) to the hole estimate, the tip is inside the
+/// block's footprint (half-width 40 mm), where being low means being in the
+/// bore, however far off a calibration error put the estimate.
+const BORE_REACH: f64 = 0.03;
 /// Steps the perception may take in all before the expert gives up.
 const PERCEIVE_PATIENCE: usize = 40;
 /// A fitted top face whose sides are off the block's by more than this is
@@ -210,7 +211,7 @@ impl Expert {
             Some(w) => w[2] as f64,
             None => STIFFNESS * (tip[2] - self.setpoint[2]),
         };
-        // Low and near the hole: in the bore. (Low elsewhere is beside the
+        // Low over the block: in the bore. (Low elsewhere is beside the
         // block, a state only another controller's moves reach.)
         let in_bore = tip[2] < BLOCK_HEIGHT - 2.0 * CHAMFER
             && self
