@@ -4,10 +4,13 @@
 //! fused model's senses are discarded in the future, never predicted); the
 //! tokenizer decodes them, and the per-step latent MSE and Chamfer distance
 //! to the recorded clouds show how the prediction drifts (seed 003 Fig. 3b).
+//! `--drop-sense` discards named senses at every step, the test-time missing
+//! modalities of seed 003's Table 1b and Table 6.
 
 use super::inputs;
+use crate::config::{Config, Role};
 use crate::data::{Dataset, McapOut};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::level::{Mode, ModeSpec};
 use crate::sampler::SampleOptions;
 use crate::tokenizer::{chamfer, Tokenizer};
@@ -43,13 +46,56 @@ pub struct Args {
     device: String,
     #[arg(long)]
     json: bool,
+    /// Senses to discard at test time, comma-separated: their entries are
+    /// discards (noise at level K) at every step, history included. A fused
+    /// model's senses are its `fusion.senses`; a plain model's are its
+    /// observations that are not point clouds.
+    #[arg(long = "drop-sense", value_delimiter = ',', value_name = "NAME")]
+    drop_sense: Vec<String>,
+}
+
+/// The modality indices of the senses named by `--drop-sense`, refused with
+/// one line when a name is unknown, not a sense, or given twice. From the
+/// model's config alone, so a bad name is refused before the dataset is
+/// read; a plain model's point cloud observations are refused by the caller.
+fn dropped_senses(c: &Config, names: &[String]) -> Result<Vec<usize>> {
+    let senses: Vec<usize> = match crate::fusion::Fusion::resolve(c)? {
+        Some(f) => f.senses,
+        None => (0..c.n_modalities())
+            .filter(|&m| c.modalities[m].role == Role::Observation)
+            .collect(),
+    };
+    let mut out = Vec::with_capacity(names.len());
+    for name in names {
+        let m = c
+            .modality_index(name)
+            .map_err(|e| Error::Msg(format!("--drop-sense: {e}")))?;
+        if !senses.contains(&m) {
+            let list: Vec<&str> = senses
+                .iter()
+                .map(|&i| c.modalities[i].name.as_str())
+                .collect();
+            bail!(
+                "--drop-sense: '{name}' is not a sense of this model (its senses: {})",
+                if list.is_empty() {
+                    "none".to_string()
+                } else {
+                    list.join(", ")
+                }
+            );
+        }
+        ensure!(!out.contains(&m), "--drop-sense: '{name}' is given twice");
+        out.push(m);
+    }
+    Ok(out)
 }
 
 pub fn run(a: Args, verbose: bool) -> Result<()> {
     let (model, mut engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
+    let c = &model.config;
+    let dropped = dropped_senses(c, &a.drop_sense)?;
     let tok = Tokenizer::load(&a.tokenizer)?;
     let ds = Dataset::load(&a.dataset)?;
-    let c = &model.config;
     prepare::check_modalities(&c.modalities, &prepare::model_modalities(&ds, Some(&tok)))?;
     let outs = ds.out_modalities();
     let m = match &a.modality {
@@ -68,6 +114,13 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         c.modalities[m].name
     );
     ensure!(a.windows >= 1, "--windows must be at least 1");
+    for &d in &dropped {
+        ensure!(
+            !outs[d].points,
+            "--drop-sense: '{}' is a point cloud, not a sense",
+            c.modalities[d].name
+        );
+    }
     let steps = a.history + a.future;
     let all = ds.windows(steps, steps)?;
     let take = a.windows.min(all.batch);
@@ -83,9 +136,9 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let mut x = prepare::features(&ds, &w, Some(&tok))?;
     let truth_latent = x.clone();
     model.stats.normalize(&mut x);
-    let plan = ModeSpec::new(Mode::Dynamics, a.history, a.future)
-        .plan(c)?
-        .repeat(take);
+    let mut spec = ModeSpec::new(Mode::Dynamics, a.history, a.future);
+    spec.missing = a.drop_sense.clone();
+    let plan = spec.plan(c)?.repeat(take);
     let opts = SampleOptions {
         seed: a.seed,
         ..SampleOptions::defaults(engine.model().config.prediction(), a.steps)
@@ -135,11 +188,21 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
             .collect();
         println!(
             "{}",
-            serde_json::json!({"windows": take, "modality": c.modalities[m].name, "future": v})
+            serde_json::json!({
+                "windows": take,
+                "modality": c.modalities[m].name,
+                "dropped": a.drop_sense,
+                "future": v
+            })
         );
     } else {
+        let dropped = if a.drop_sense.is_empty() {
+            String::new()
+        } else {
+            format!(", without {}", a.drop_sense.join(", "))
+        };
         println!(
-            "action-conditioned simulation of '{}' over {take} held-out windows ({} history steps)",
+            "action-conditioned simulation of '{}' over {take} held-out windows ({} history steps{dropped})",
             c.modalities[m].name, a.history
         );
         println!("| future step | latent MSE | Chamfer |");
