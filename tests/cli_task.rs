@@ -133,6 +133,26 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
         assert!((0.0..=1.0).contains(&r));
         assert!(v["plan_latency_ms"]["p50"].as_f64().unwrap() > 0.0);
     }
+    // PoCo in closed loop: the base composed with the FDP model.
+    let out = ok(&[
+        "task",
+        "eval",
+        "--checkpoint",
+        s(&base),
+        "--compose",
+        s(&fdp),
+        "--lambda",
+        "0.5",
+        "--episodes",
+        "1",
+        "--steps",
+        "2",
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["episodes"], 1);
     // DAgger: the base drives, the expert labels; the union trains.
     let dag = d.join("dagger");
     ok(&[

@@ -88,8 +88,14 @@ pub struct EvalArgs {
     /// The wrench is discarded.
     #[arg(long)]
     no_wrench: bool,
+    /// Score composition (PoCo, SPEC §8): ε̂ = ε̂(this) + λ·ε̂(OTHER).
+    #[arg(long, value_name = "OTHER_CK")]
+    compose: Option<PathBuf>,
+    /// λ of --compose.
+    #[arg(long, default_value_t = 0.1, requires = "compose")]
+    lambda: f32,
     /// Modality-level guidance (SPEC §8): these modalities' influence scaled by --guidance-w.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', conflicts_with = "compose")]
     guide: Vec<String>,
     /// w of --guide: 0 ignores the guided modalities, 1 is the plain model.
     #[arg(long, default_value_t = 1.0)]
@@ -234,15 +240,21 @@ fn eval(a: EvalArgs) -> Result<()> {
     let any = crate::fdp::load_any(&a.checkpoint)?;
     let model = any.denoiser().clone();
     let engine = crate::device::open_any(any, DeviceChoice::parse(&a.device)?)?;
-    let engine: Box<dyn crate::backend::Engine> = if a.guide.is_empty() {
-        engine
-    } else {
+    let engine: Box<dyn crate::backend::Engine> = if let Some(other) = &a.compose {
+        let other = crate::fdp::load_any(other)?;
+        let o = other.denoiser().clone();
+        crate::prepare::check_modalities(&model.config.modalities, &o.config.modalities)?;
+        let other = crate::device::open_any(other, DeviceChoice::parse(&a.device)?)?;
+        Box::new(crate::fdp::ScoreComposition::new(engine, other, a.lambda)?)
+    } else if !a.guide.is_empty() {
         Box::new(crate::fdp::ModalityGuidance::new(
             engine,
             &a.guide,
             a.guidance_w,
             a.seed,
         )?)
+    } else {
+        engine
     };
     let r = evaluate::closed_loop_with(&model, engine, tok.as_ref(), &run, progress)?;
     bar.finish_and_clear();
