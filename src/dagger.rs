@@ -12,7 +12,7 @@
 
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::evaluate::reading;
+use crate::evaluate::policy_action;
 use crate::runtime::PolicyRuntime;
 use crate::task::expert::Expert;
 use crate::task::generate::{episode_bytes, episode_seeds, Rollout, Tick};
@@ -63,21 +63,7 @@ pub fn relabel_policy(
     seed: u64,
 ) -> Result<Rollout> {
     rt.reset();
-    relabel(sim, seed, |obs| {
-        let readings = cfg
-            .modalities
-            .iter()
-            .map(|m| reading(&m.name, obs, m.dim, tok))
-            .collect::<Result<Vec<_>>>()?;
-        rt.observe(&readings)?;
-        let a = rt.act()?;
-        ensure!(
-            a.len() == 4,
-            "the policy's action has {} values; the task takes 4 (dx dy dz dyaw)",
-            a.len()
-        );
-        Ok([a[0], a[1], a[2], a[3]])
-    })
+    relabel(sim, seed, |obs| policy_action(rt, cfg, obs, tok))
 }
 
 /// A DAgger data run: `episodes` relabelled rollouts (episode seeds drawn

@@ -42,6 +42,28 @@ pub fn reading(
     })
 }
 
+/// Feeds one observation to the runtime and returns the task action it plans.
+pub fn policy_action(
+    rt: &mut PolicyRuntime,
+    cfg: &Config,
+    obs: &Observation,
+    tok: Option<&Tokenizer>,
+) -> Result<[f32; 4]> {
+    let readings = cfg
+        .modalities
+        .iter()
+        .map(|m| reading(&m.name, obs, m.dim, tok))
+        .collect::<Result<Vec<_>>>()?;
+    rt.observe(&readings)?;
+    let a = rt.act()?;
+    ensure!(
+        a.len() == 4,
+        "the policy's action has {} values; the task takes 4 (dx dy dz dyaw)",
+        a.len()
+    );
+    Ok([a[0], a[1], a[2], a[3]])
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct ClosedLoopReport {
     pub episodes: usize,
@@ -126,19 +148,7 @@ fn run_episodes(
         rt.reset();
         let mut obs = sim.reset(s);
         let success = loop {
-            let readings = cfg
-                .modalities
-                .iter()
-                .map(|m| reading(&m.name, &obs, m.dim, tok))
-                .collect::<Result<Vec<_>>>()?;
-            rt.observe(&readings)?;
-            let a = rt.act()?;
-            ensure!(
-                a.len() == 4,
-                "the policy's action has {} values; the task takes 4 (dx dy dz dyaw)",
-                a.len()
-            );
-            let step = sim.step([a[0], a[1], a[2], a[3]])?;
+            let step = sim.step(policy_action(&mut rt, cfg, &obs, tok)?)?;
             steps += 1;
             obs = step.obs;
             if step.done {
