@@ -23,6 +23,31 @@ pub fn open(checkpoint: &Path, device: &str, verbose: bool) -> Result<(Denoiser,
     Ok((model, engine))
 }
 
+/// The FDP paper's baselines (SPEC §8) around an opened engine, as `sample`
+/// and `task eval` select them: score composition with `compose`'s
+/// checkpoint and weight λ, or modality-level guidance of `guide` with
+/// weight `w`; otherwise the engine itself.
+pub fn baseline(
+    model: &Denoiser,
+    engine: Box<dyn Engine>,
+    compose: Option<(&Path, f32)>,
+    guide: (&[String], f32),
+    device: &str,
+    seed: u64,
+) -> Result<Box<dyn Engine>> {
+    Ok(if let Some((other, lambda)) = compose {
+        let (o, other) = open(other, device, false)?;
+        crate::prepare::check_modalities(&model.config.modalities, &o.config.modalities)?;
+        Box::new(crate::fdp::ScoreComposition::new(engine, other, lambda)?)
+    } else if !guide.0.is_empty() {
+        Box::new(crate::fdp::ModalityGuidance::new(
+            engine, guide.0, guide.1, seed,
+        )?)
+    } else {
+        engine
+    })
+}
+
 /// `x [B, T, D]` checked against the model: D matches, 1 ≤ T ≤ max_len, B ≥ 1.
 pub fn read_x(
     file: &mut TensorFile,

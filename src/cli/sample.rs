@@ -88,20 +88,14 @@ pub fn parse_clip(arg: Option<&str>, default: Option<f32>) -> Result<Option<f32>
 
 pub fn run(a: Args, verbose: bool) -> Result<()> {
     let (model, engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
-    let mut engine: Box<dyn crate::backend::Engine> = if let Some(other) = &a.compose {
-        let (o, other) = inputs::open(other, &a.device, verbose)?;
-        crate::prepare::check_modalities(&model.config.modalities, &o.config.modalities)?;
-        Box::new(crate::fdp::ScoreComposition::new(engine, other, a.lambda)?)
-    } else if !a.guide.is_empty() {
-        Box::new(crate::fdp::ModalityGuidance::new(
-            engine,
-            &a.guide,
-            a.guidance_w,
-            a.seed,
-        )?)
-    } else {
-        engine
-    };
+    let mut engine = inputs::baseline(
+        &model,
+        engine,
+        a.compose.as_deref().map(|p| (p, a.lambda)),
+        (&a.guide, a.guidance_w),
+        &a.device,
+        a.seed,
+    )?;
     let c = &model.config;
     // A baseline answers as an epsilon model (its ε̂): defaults follow it.
     let prediction = engine.model().config.prediction();

@@ -2,7 +2,6 @@
 //! expert demonstrations, and the MDF paper's two benchmarks on it.
 
 use super::progress;
-use crate::device::DeviceChoice;
 use crate::error::Result;
 use crate::evaluate;
 use crate::runtime::RuntimeOptions;
@@ -164,9 +163,7 @@ pub fn run(c: Command) -> Result<()> {
 
 fn dagger(a: DaggerArgs) -> Result<()> {
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
-    let any = crate::fdp::load_any(&a.checkpoint)?;
-    let model = any.denoiser().clone();
-    let engine = crate::device::open_any(any, DeviceChoice::parse(&a.device)?)?;
+    let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
     let opts = RuntimeOptions {
         history: a.history,
         future: a.future,
@@ -237,25 +234,15 @@ fn eval(a: EvalArgs) -> Result<()> {
         bar.set_position(done as u64);
         bar.set_message(format!("{ok}/{done} inserted"));
     };
-    let any = crate::fdp::load_any(&a.checkpoint)?;
-    let model = any.denoiser().clone();
-    let engine = crate::device::open_any(any, DeviceChoice::parse(&a.device)?)?;
-    let engine: Box<dyn crate::backend::Engine> = if let Some(other) = &a.compose {
-        let other = crate::fdp::load_any(other)?;
-        let o = other.denoiser().clone();
-        crate::prepare::check_modalities(&model.config.modalities, &o.config.modalities)?;
-        let other = crate::device::open_any(other, DeviceChoice::parse(&a.device)?)?;
-        Box::new(crate::fdp::ScoreComposition::new(engine, other, a.lambda)?)
-    } else if !a.guide.is_empty() {
-        Box::new(crate::fdp::ModalityGuidance::new(
-            engine,
-            &a.guide,
-            a.guidance_w,
-            a.seed,
-        )?)
-    } else {
-        engine
-    };
+    let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
+    let engine = super::inputs::baseline(
+        &model,
+        engine,
+        a.compose.as_deref().map(|p| (p, a.lambda)),
+        (&a.guide, a.guidance_w),
+        &a.device,
+        a.seed,
+    )?;
     let r = evaluate::closed_loop_with(&model, engine, tok.as_ref(), &run, progress)?;
     bar.finish_and_clear();
     if a.json {
@@ -280,9 +267,7 @@ fn eval(a: EvalArgs) -> Result<()> {
 }
 
 fn bench(a: BenchArgs) -> Result<()> {
-    let any = crate::fdp::load_any(&a.checkpoint)?;
-    let model = any.denoiser().clone();
-    let mut engine = crate::device::open_any(any, DeviceChoice::parse(&a.device)?)?;
+    let (model, mut engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
     let levels = super::anomaly::parse_levels(&a.levels)?;
     let spinner = progress::spinner(format!("rolling out {} anomalous windows", a.windows));

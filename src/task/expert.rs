@@ -213,10 +213,12 @@ impl Expert {
         };
         // Low over the block: in the bore. (Low elsewhere is beside the
         // block, a state only another controller's moves reach.)
-        let in_bore = tip[2] < BLOCK_HEIGHT - 2.0 * CHAMFER
-            && self
-                .hole
-                .is_some_and(|h| (h[0] - tip[0]).hypot(h[1] - tip[1]) < BORE_REACH);
+        let near_hole = |reach: f64| {
+            self.hole
+                .is_some_and(|h| (h[0] - tip[0]).hypot(h[1] - tip[1]) < reach)
+        };
+        let in_bore = tip[2] < BLOCK_HEIGHT - 2.0 * CHAMFER && near_hole(BORE_REACH);
+        let touched_near_hole = fz > CONTACT_FORCE && near_hole(SEARCH_REACH);
         let mut target = self.setpoint;
         match self.phase {
             Phase::Perceive => {
@@ -268,12 +270,7 @@ impl Expert {
                     self.phase = Phase::Perceive;
                 }
             }
-            Phase::Approach
-                if fz > CONTACT_FORCE
-                    && self
-                        .hole
-                        .is_some_and(|h| (h[0] - tip[0]).hypot(h[1] - tip[1]) < SEARCH_REACH) =>
-            {
+            Phase::Approach if touched_near_hole => {
                 // Only a state another controller reached: touching down
                 // near the hole, search from here rather than lift off.
                 self.phase = Phase::Search;
