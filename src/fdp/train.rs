@@ -16,8 +16,9 @@ use crate::error::{Error, Result};
 use crate::model::{BlockSlots, Linear, Norm};
 use crate::rng::Rng;
 use crate::tensors::{self, Out, TensorFile};
+use crate::train::batch::Batch;
 use crate::train::kernels;
-use crate::train::objective::{mse_loss, noise_batch, sample_window_levels};
+use crate::train::objective::mse_loss;
 use crate::train::ops::{self, AttnShape};
 use crate::train::optim;
 use crate::train::trainer::{
@@ -498,10 +499,7 @@ pub struct FdpTrainer {
     step: u64,
     rng: Rng,
     ws: Workspace,
-    x0: Vec<f32>,
-    noise: Vec<f32>,
-    x: Vec<f32>,
-    levels: Vec<u32>,
+    batch: Batch,
     d_out: Vec<f32>,
 }
 
@@ -577,10 +575,7 @@ impl FdpTrainer {
             step,
             rng,
             ws,
-            x0: vec![0.0; rows * d],
-            noise: vec![0.0; rows * d],
-            x: vec![0.0; rows * d],
-            levels: vec![0; rows * m_count],
+            batch: Batch::new(rows, d, m_count),
             d_out: vec![0.0; rows * d],
             cfg,
             model,
@@ -590,48 +585,36 @@ impl FdpTrainer {
         })
     }
 
-    /// One optimiser step of the residual. Randomness as `Trainer::step`:
-    /// B window indices, the level matrix, then ε for every value.
+    /// One optimiser step of the residual (randomness: `Batch::draw`; a
+    /// fused base is refused at load, so no senses are dropped).
     pub fn step(&mut self) -> Result<StepStats> {
-        let [n, t, d] = self.shape;
-        let win = t * d;
-        for b in 0..self.cfg.batch {
-            let i = self.rng.below(n as u64) as usize;
-            self.x0[b * win..(b + 1) * win].copy_from_slice(&self.windows[i * win..(i + 1) * win]);
-        }
         let base = &self.model.base;
-        let c = &base.config;
-        let (rate, mode_rate) = (self.cfg.structured_rate, self.cfg.mode_rate);
-        sample_window_levels(&mut self.rng, c, t, rate, mode_rate, &mut self.levels)?;
-        self.rng.fill_normal(&mut self.noise);
-        noise_batch(
-            c,
+        let b = &mut self.batch;
+        b.draw(
+            &mut self.rng,
+            &self.windows,
+            self.shape,
+            &self.cfg,
+            &base.config,
             &base.schedule,
-            &self.x0,
-            &self.noise,
-            &self.levels,
-            &mut self.x,
-        );
+            None,
+        )?;
         self.grads.fill(0.0);
         let loss = loss_and_grad(
             &self.model,
             &self.table,
             &mut self.ws,
-            &self.x,
-            &self.levels,
-            &self.x0,
-            &self.noise,
+            &b.x,
+            &b.levels,
+            &b.x0,
+            &b.noise,
             &mut self.d_out,
             &mut self.grads,
         );
-        ensure!(
-            loss.is_finite(),
-            "step {}: the loss is not finite ({loss}); lower the learning rate",
-            self.step + 1
-        );
-        let (grad_norm, lr) = optim::update(
+        optim::finish(
             &self.cfg,
             &mut self.step,
+            loss,
             optim::OptState {
                 params: &mut self.model.params,
                 grads: &mut self.grads,
@@ -640,13 +623,7 @@ impl FdpTrainer {
                 ema: &mut self.ema,
                 decay: &self.decay,
             },
-        );
-        Ok(StepStats {
-            step: self.step,
-            loss,
-            grad_norm,
-            lr,
-        })
+        )
     }
 
     /// `steps` more steps, calling `progress` after each.

@@ -1,8 +1,10 @@
 //! Training on the CPU (issue 5): hand-written forward/backward passes per op
 //! (`ops`, `kernels`), the whole-model training forward and backward (`net`),
+//! one batch draw shared by the trainers (`batch`),
 //! the MDF objective (`objective`), AdamW with its schedule, clipping and EMA
 //! (`optim`), and the `Trainer` that ties them together with save/resume.
 
+pub mod batch;
 pub mod kernels;
 pub mod net;
 pub mod objective;

@@ -149,3 +149,24 @@ pub fn update(cfg: &super::TrainConfig, step: &mut u64, s: OptState<'_>) -> (f32
     ema_update(s.ema, s.params, ema_decay_at(cfg.ema_decay, *step));
     (grad_norm, lr)
 }
+
+/// The end of every trainer's step: refuse a non-finite loss, then `update`.
+pub fn finish(
+    cfg: &super::TrainConfig,
+    step: &mut u64,
+    loss: f32,
+    s: OptState<'_>,
+) -> crate::error::Result<super::StepStats> {
+    crate::ensure!(
+        loss.is_finite(),
+        "step {}: the loss is not finite ({loss}); lower the learning rate",
+        *step + 1
+    );
+    let (grad_norm, lr) = update(cfg, step, s);
+    Ok(super::StepStats {
+        step: *step,
+        loss,
+        grad_norm,
+        lr,
+    })
+}

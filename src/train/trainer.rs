@@ -3,8 +3,9 @@
 //! Adam moments, RNG) saved to one safetensors file so that a resumed run
 //! continues bit for bit.
 
+use super::batch::Batch;
 use super::net::{Net, Workspace};
-use super::objective::{mse_loss_masked, noise_batch, sample_window_levels};
+use super::objective::mse_loss_masked;
 use super::optim::{self, AdamWConfig};
 use crate::config::Config;
 use crate::cpu::ops::level_embedding_table;
@@ -252,10 +253,7 @@ pub struct Trainer {
     step: u64,
     rng: Rng,
     ws: Workspace,
-    x0: Vec<f32>,
-    noise: Vec<f32>,
-    x: Vec<f32>,
-    levels: Vec<u32>,
+    batch: Batch,
     d_out: Vec<f32>,
 }
 
@@ -321,10 +319,7 @@ impl Trainer {
             step,
             rng,
             ws,
-            x0: vec![0.0; rows * d],
-            noise: vec![0.0; rows * d],
-            x: vec![0.0; rows * d],
-            levels: vec![0; rows * m_count],
+            batch: Batch::new(rows, d, m_count),
             d_out: vec![0.0; rows * d],
             cfg,
             model,
@@ -334,60 +329,40 @@ impl Trainer {
         })
     }
 
-    /// One optimiser step. Randomness, in order: B window indices, the
-    /// level matrix (`sample_levels`), then ε for every value of the batch.
+    /// One optimiser step (randomness: `Batch::draw`).
     pub fn step(&mut self) -> Result<StepStats> {
-        let [n, t, d] = self.shape;
-        let win = t * d;
-        for b in 0..self.cfg.batch {
-            let i = self.rng.below(n as u64) as usize;
-            self.x0[b * win..(b + 1) * win].copy_from_slice(&self.windows[i * win..(i + 1) * win]);
-        }
         let c = &self.model.config;
-        sample_window_levels(
+        let senses = self.model.layout.fusion.as_ref().map(|f| &f.fusion);
+        let b = &mut self.batch;
+        b.draw(
             &mut self.rng,
-            c,
-            t,
-            self.cfg.structured_rate,
-            self.cfg.mode_rate,
-            &mut self.levels,
-        )?;
-        if let Some(f) = &self.model.layout.fusion {
-            crate::fusion::drop_senses(&mut self.rng, &f.fusion, c.levels, t, &mut self.levels);
-        }
-        self.rng.fill_normal(&mut self.noise);
-        noise_batch(
+            &self.windows,
+            self.shape,
+            &self.cfg,
             c,
             &self.model.schedule,
-            &self.x0,
-            &self.noise,
-            &self.levels,
-            &mut self.x,
-        );
+            senses,
+        )?;
         if !self.hidden.is_empty() {
-            crate::fdp::apply_base_view(c, &self.hidden, &mut self.x, &mut self.levels);
+            crate::fdp::apply_base_view(c, &self.hidden, &mut b.x, &mut b.levels);
         }
         self.grads.fill(0.0);
         let loss = loss_and_grad_masked(
             &self.model,
             &self.table,
             &mut self.ws,
-            &self.x,
-            &self.levels,
-            &self.x0,
-            &self.noise,
+            &b.x,
+            &b.levels,
+            &b.x0,
+            &b.noise,
             &self.hidden,
             &mut self.d_out,
             &mut self.grads,
         );
-        ensure!(
-            loss.is_finite(),
-            "step {}: the loss is not finite ({loss}); lower the learning rate",
-            self.step + 1
-        );
-        let (grad_norm, lr) = optim::update(
+        optim::finish(
             &self.cfg,
             &mut self.step,
+            loss,
             optim::OptState {
                 params: &mut self.model.params,
                 grads: &mut self.grads,
@@ -396,13 +371,7 @@ impl Trainer {
                 ema: &mut self.ema,
                 decay: &self.decay,
             },
-        );
-        Ok(StepStats {
-            step: self.step,
-            loss,
-            grad_norm,
-            lr,
-        })
+        )
     }
 
     /// `steps` more steps, calling `progress` after each.
