@@ -14,14 +14,19 @@ use crate::task::sim::{Observation, SimOptions, Simulator};
 use crate::tokenizer::Tokenizer;
 use crate::{bail, ensure};
 
-/// A reading of one modality at run time. Privileged modalities, actions and
-/// the reward are not sensed, so they are missing (the policy discards them).
+/// A reading of one modality at run time. Actions, the reward and
+/// privileged modalities are not sensed, so they are missing (the policy
+/// discards or predicts them). The privileged cloud exists in simulation, so
+/// a model that takes it as an observation (a perception upper bound) gets it.
 pub fn reading(
-    name: &str,
+    m: &crate::config::Modality,
     obs: &Observation,
-    dim: usize,
     tok: Option<&Tokenizer>,
 ) -> Result<Reading> {
+    let (name, dim) = (m.name.as_str(), m.dim);
+    if m.role == crate::config::Role::Privileged {
+        return Ok(Reading::Missing);
+    }
     let cloud = |pts: &[f32]| -> Reading {
         if tok.is_some() && pts.len() != dim {
             Reading::Points(pts.to_vec())
@@ -37,7 +42,8 @@ pub fn reading(
         "proprio" => Reading::Features(obs.proprio.to_vec()),
         "gripper" => Reading::Features(obs.gripper.to_vec()),
         "commanded" => Reading::Features(obs.commanded_wrench.to_vec()),
-        "pc_full" | "action" | "reward" => Reading::Missing,
+        "pc_full" => cloud(&obs.pc_full),
+        "action" | "reward" => Reading::Missing,
         other => bail!("the insertion task has no sensor for modality '{other}'"),
     })
 }
@@ -52,7 +58,7 @@ pub fn policy_action(
     let readings = cfg
         .modalities
         .iter()
-        .map(|m| reading(&m.name, obs, m.dim, tok))
+        .map(|m| reading(m, obs, tok))
         .collect::<Result<Vec<_>>>()?;
     rt.observe(&readings)?;
     let a = rt.act()?;

@@ -224,3 +224,41 @@ fn latency_percentiles_use_nearest_rank() {
     assert_eq!((l.plans, l.p50, l.p99), (100, 50.0, 99.0));
     assert_eq!(percentiles(&[]).plans, 0);
 }
+
+/// The task's readings: a privileged modality is never sensed, the same
+/// cloud taken as an observation is (a perception upper bound), and the
+/// senses of fusion are read from the simulator.
+#[test]
+fn task_readings_follow_the_modalitys_role() {
+    use forcing::evaluate::reading;
+    use forcing::task::sim::{SimOptions, Simulator};
+    let mut sim = Simulator::new(SimOptions::default()).unwrap();
+    let obs = sim.reset(41);
+    let m = |name: &str, dim, role| Modality {
+        name: name.into(),
+        dim,
+        role,
+    };
+    let full = obs.pc_full.clone();
+    assert_eq!(
+        reading(&m("pc_full", full.len(), Role::Privileged), &obs, None).unwrap(),
+        Reading::Missing
+    );
+    assert_eq!(
+        reading(&m("pc_full", full.len(), Role::Observation), &obs, None).unwrap(),
+        Reading::Features(full)
+    );
+    assert_eq!(
+        reading(&m("commanded", 6, Role::Observation), &obs, None).unwrap(),
+        Reading::Features(obs.commanded_wrench.to_vec())
+    );
+    assert_eq!(
+        reading(&m("gripper", 2, Role::Observation), &obs, None).unwrap(),
+        Reading::Features(obs.gripper.to_vec())
+    );
+    let err = reading(&m("sonar", 1, Role::Observation), &obs, None).unwrap_err();
+    assert!(
+        err.to_string().contains("no sensor for modality 'sonar'"),
+        "{err}"
+    );
+}
