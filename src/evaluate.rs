@@ -300,6 +300,15 @@ pub fn anomaly_windows(
     Ok(out)
 }
 
+/// The anomaly benchmark's levels `I` and noise samples per level. Chosen
+/// on windows of seed 7000 (docs/benchmarks.md), apart from the reported
+/// seed 2000: low levels keep most of an entry's own value, so an anomalous
+/// entry stands out against its clean neighbours, and 16 draws average out
+/// the chi-square spread of one-dimensional entries such as the reward,
+/// whose single-draw scores otherwise outrank a point cloud's anomaly.
+pub const BENCH_LEVELS: [usize; 3] = [10, 30, 50];
+pub const BENCH_SAMPLES: usize = 16;
+
 /// Localisation accuracy of one scoring method per anomaly kind.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct Accuracy {

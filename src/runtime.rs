@@ -16,6 +16,7 @@ use crate::device::{self, DeviceChoice};
 use crate::error::Result;
 use crate::level::{Block, Blocks, Mode, ModeSpec};
 use crate::model::Denoiser;
+use crate::rng::Rng;
 use crate::sampler::SampleOptions;
 use crate::tokenizer::Tokenizer;
 use crate::{bail, ensure};
@@ -45,7 +46,20 @@ pub struct RuntimeOptions {
     pub steps: usize,
     /// Seed of the first plan; plan i uses seed + i.
     pub seed: u64,
+    /// Modalities fed as conditions at a positive level instead of 0 (SPEC
+    /// §4: the model is told the value is noisy and leans on it less). The
+    /// trainer draws every level for every entry, so any level is in
+    /// distribution.
+    pub noisy: Vec<(String, usize)>,
+    /// Normalised observations are clipped to ±clip training stds. A policy
+    /// that drives into states its demonstrations never reached (pressing
+    /// far harder than the expert ever did) otherwise feeds the model
+    /// readings tens of stds out, and its actions turn to noise.
+    pub clip: Option<f32>,
 }
+
+/// The runtime's default observation clip (docs/benchmarks.md).
+pub const OBS_CLIP: f32 = 3.0;
 
 impl Default for RuntimeOptions {
     fn default() -> Self {
@@ -55,6 +69,8 @@ impl Default for RuntimeOptions {
             execute: 4,
             steps: 20,
             seed: 0,
+            noisy: Vec::new(),
+            clip: Some(OBS_CLIP),
         }
     }
 }
@@ -81,6 +97,8 @@ pub struct PolicyRuntime {
     tokenizer: Option<Tokenizer>,
     opts: RuntimeOptions,
     action: usize,
+    /// `opts.noisy` resolved: the condition level of each modality.
+    cond_level: Vec<u32>,
     rows: VecDeque<Row>,
     queue: VecDeque<Vec<f32>>,
     plans: u64,
@@ -136,12 +154,28 @@ impl PolicyRuntime {
             opts.future + 1
         );
         model.schedule.trailing_steps(opts.steps)?;
+        if let Some(clip) = opts.clip {
+            ensure!(
+                clip.is_finite() && clip > 0.0,
+                "the observation clip must be positive, not {clip}"
+            );
+        }
+        let mut cond_level = vec![0; c.n_modalities()];
+        for (name, level) in &opts.noisy {
+            ensure!(
+                *level <= c.levels,
+                "noisy level {level} of '{name}' is outside 0..={}",
+                c.levels
+            );
+            cond_level[c.modality_index(name)?] = *level as u32;
+        }
         Ok(PolicyRuntime {
             engine,
             model,
             tokenizer,
             opts,
             action,
+            cond_level,
             rows: VecDeque::new(),
             queue: VecDeque::new(),
             plans: 0,
@@ -217,6 +251,10 @@ impl PolicyRuntime {
         for (m, span) in c.spans().into_iter().enumerate() {
             if !present[m] {
                 norm[span].fill(0.0);
+            } else if let Some(clip) = self.opts.clip {
+                for v in &mut norm[span] {
+                    *v = v.clamp(-clip, clip);
+                }
             }
         }
         self.rows.push_back(Row {
@@ -281,6 +319,7 @@ impl PolicyRuntime {
                 }
             }
         }
+        self.noise_conditions(&mut x, &mut plan);
         let opts = SampleOptions {
             seed: self.opts.seed.wrapping_add(self.plans),
             // The engine decides: a baseline wrapper answers as an epsilon model.
@@ -295,6 +334,31 @@ impl PolicyRuntime {
                 .push_back(out[t * dx + a_span.start..t * dx + a_span.end].to_vec());
         }
         Ok(())
+    }
+
+    /// Takes the `noisy` modalities' condition entries to their level as
+    /// training did, `sqrt(abar)·x + sqrt(1 − abar)·ε`: a clean value under a
+    /// high level's label is a value the model has never seen.
+    fn noise_conditions(&self, x: &mut [f32], plan: &mut Blocks) {
+        let c = &self.model.config;
+        let m_count = c.n_modalities();
+        let spans = c.spans();
+        let mut rng = Rng::new(self.opts.seed.wrapping_add(self.plans) ^ 0x004E_015E);
+        for t in 0..plan.steps {
+            for (m, span) in spans.iter().enumerate() {
+                let e = t * m_count + m;
+                let k = self.cond_level[m] as usize;
+                if plan.block[e] != Block::Condition || k == 0 {
+                    continue;
+                }
+                plan.cond_level[e] = k as u32;
+                let ab = self.model.schedule.abar(k);
+                let row = &mut x[t * c.feature_dim()..(t + 1) * c.feature_dim()];
+                for v in &mut row[span.clone()] {
+                    *v = (ab.sqrt() * *v as f64 + (1.0 - ab).sqrt() * rng.normal()) as f32;
+                }
+            }
+        }
     }
 
     pub fn latency(&self) -> Latency {

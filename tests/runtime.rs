@@ -53,6 +53,8 @@ fn actions_equal_a_hand_built_policy_sample_with_a_missing_sensor() {
         execute: 2,
         steps: 6,
         seed,
+        noisy: Vec::new(),
+        clip: None,
     };
     let mut rt = PolicyRuntime::new(model(seed), None, DeviceChoice::Cpu, opts.clone()).unwrap();
     let m = model(seed);
@@ -135,6 +137,8 @@ fn runtime_is_seeded_and_refuses_misuse() {
             execute: 1,
             steps: 4,
             seed,
+            noisy: Vec::new(),
+            clip: None,
         };
         let mut rt = PolicyRuntime::new(model(1), None, DeviceChoice::Cpu, opts).unwrap();
         (0..3)
@@ -161,6 +165,8 @@ fn runtime_is_seeded_and_refuses_misuse() {
             execute: 2,
             steps: 4,
             seed: 0,
+            noisy: Vec::new(),
+            clip: None,
         },
     )
     .unwrap();
@@ -215,6 +221,119 @@ fn runtime_is_seeded_and_refuses_misuse() {
         ..Default::default()
     })
     .contains("execute"));
+    assert!(bad(RuntimeOptions {
+        history: 2,
+        future: 3,
+        noisy: vec![("force".into(), 10)],
+        ..Default::default()
+    })
+    .contains("unknown modality 'force'"));
+    assert!(bad(RuntimeOptions {
+        history: 2,
+        future: 3,
+        noisy: vec![("wrench".into(), 101)],
+        ..Default::default()
+    })
+    .contains("outside 0..=100"));
+}
+
+/// A condition at level K is noised as training noises it, so its value is
+/// all but lost: two very different wrenches give nearly the same actions,
+/// while at level 0 (the default) they do not.
+#[test]
+fn a_noisy_condition_at_level_k_all_but_hides_its_value() {
+    let seed = fresh_seed("runtime-noisy");
+    let actions = |noisy: Vec<(String, usize)>, wrench: f32| {
+        let opts = RuntimeOptions {
+            history: 2,
+            future: 2,
+            execute: 1,
+            steps: 4,
+            seed,
+            noisy,
+            clip: None,
+        };
+        let mut rt = PolicyRuntime::new(model(seed), None, DeviceChoice::Cpu, opts).unwrap();
+        let mut out = Vec::new();
+        for t in 0..3 {
+            rt.observe(&[
+                Reading::Features(vec![wrench; 3]),
+                Reading::Missing,
+                Reading::Features(vec![t as f32 * 0.1; 2]),
+            ])
+            .unwrap();
+            out.extend(rt.act().unwrap());
+        }
+        out
+    };
+    let gap = |noisy: Vec<(String, usize)>| {
+        let (a, b) = (actions(noisy.clone(), -3.0), actions(noisy, 3.0));
+        a.iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    let plain = gap(Vec::new());
+    let hidden = gap(vec![("wrench".into(), 100)]);
+    assert!(
+        plain > 1e-3,
+        "the wrench should matter at level 0 ({plain})"
+    );
+    assert!(
+        hidden < 0.05 * plain,
+        "at level K the wrench should barely matter: {hidden} vs {plain}"
+    );
+}
+
+/// With a clip, readings far outside the training range act alike (as the
+/// reading at the bound); without one they do not.
+#[test]
+fn observations_are_clipped_to_the_bound_in_training_stds() {
+    let seed = fresh_seed("runtime-clip");
+    let m = model(seed);
+    // Wrench features 40 and 60 training stds out.
+    let at = |k: f32| -> Vec<f32> {
+        (0..3)
+            .map(|j| m.stats.mean[j] + k * m.stats.std[j])
+            .collect()
+    };
+    let actions = |clip: Option<f32>, wrench: Vec<f32>| {
+        let opts = RuntimeOptions {
+            history: 2,
+            future: 2,
+            execute: 1,
+            steps: 4,
+            seed,
+            noisy: Vec::new(),
+            clip,
+        };
+        let mut rt = PolicyRuntime::new(model(seed), None, DeviceChoice::Cpu, opts).unwrap();
+        rt.observe(&[
+            Reading::Features(wrench),
+            Reading::Missing,
+            Reading::Features(vec![0.3, -0.2]),
+        ])
+        .unwrap();
+        rt.act().unwrap()
+    };
+    assert_eq!(actions(Some(1.0), at(40.0)), actions(Some(1.0), at(60.0)));
+    assert_ne!(actions(None, at(40.0)), actions(None, at(60.0)));
+    assert_ne!(actions(Some(1.0), at(40.0)), actions(Some(1.0), at(0.5)));
+    assert!(PolicyRuntime::new(
+        model(seed),
+        None,
+        DeviceChoice::Cpu,
+        RuntimeOptions {
+            history: 2,
+            future: 3,
+            clip: Some(0.0),
+            ..Default::default()
+        }
+    )
+    .err()
+    .unwrap()
+    .to_string()
+    .contains("clip must be positive"));
 }
 
 #[test]

@@ -92,7 +92,13 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     // 2. Anomaly localisation on labelled windows.
     let windows = evaluate::anomaly_windows(&model, Some(&tok), 10, a.windows, a.seed)?;
     let mut engine = device::open(model.clone(), device)?;
-    let bench = evaluate::anomaly_bench(engine.as_mut(), &windows, &[50, 150, 300], 1, a.seed)?;
+    let bench = evaluate::anomaly_bench(
+        engine.as_mut(),
+        &windows,
+        &evaluate::BENCH_LEVELS,
+        evaluate::BENCH_SAMPLES,
+        a.seed,
+    )?;
     let first = &windows[0];
     let scores = engine.anomaly(
         &first.x,
@@ -100,9 +106,9 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         10,
         None,
         &AnomalyOptions {
-            levels: vec![50, 150, 300],
+            levels: evaluate::BENCH_LEVELS.to_vec(),
             scoring: Scoring::Sweep,
-            samples: 1,
+            samples: evaluate::BENCH_SAMPLES,
             seed: a.seed,
         },
     )?;

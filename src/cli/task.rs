@@ -60,6 +60,9 @@ pub struct DaggerArgs {
     execute: usize,
     #[arg(long, default_value_t = 20)]
     steps: usize,
+    /// Normalised observations clipped to ±X training stds, or `off`.
+    #[arg(long, default_value = "3", value_parser = parse_clip)]
+    obs_clip: Clip,
     #[arg(long, default_value = "auto")]
     device: String,
 }
@@ -109,6 +112,13 @@ pub struct EvalArgs {
     /// DDIM steps per plan.
     #[arg(long, default_value_t = 20)]
     steps: usize,
+    /// Conditions fed at a positive level, e.g. `wrench=300` (SPEC §4: the
+    /// model is told the value is noisy).
+    #[arg(long, value_delimiter = ',', value_parser = parse_noisy)]
+    noisy: Vec<(String, usize)>,
+    /// Normalised observations clipped to ±X training stds, or `off`.
+    #[arg(long, default_value = "3", value_parser = parse_clip)]
+    obs_clip: Clip,
     #[arg(long, default_value = "auto")]
     device: String,
     /// Print `{"episodes", "success_rate", "plan_latency_ms": {"p50", "p99"}}`.
@@ -127,9 +137,11 @@ pub struct BenchArgs {
     windows: usize,
     #[arg(long, default_value_t = 10)]
     window: usize,
-    #[arg(long, default_value = "50,150,300")]
-    levels: String,
-    #[arg(long, default_value_t = 1)]
+    /// Levels I of the score, comma-separated (default: evaluate::BENCH_LEVELS, 10,30,50).
+    #[arg(long)]
+    levels: Option<String>,
+    /// Noise samples per level.
+    #[arg(long, default_value_t = evaluate::BENCH_SAMPLES)]
     samples: usize,
     #[arg(long, default_value_t = 2000)]
     seed: u64,
@@ -170,6 +182,8 @@ fn dagger(a: DaggerArgs) -> Result<()> {
         execute: a.execute,
         steps: a.steps,
         seed: a.seed,
+        noisy: Vec::new(),
+        clip: a.obs_clip.0,
     };
     let mut rt =
         crate::runtime::PolicyRuntime::with_engine(model.clone(), engine, tok.clone(), opts)?;
@@ -205,6 +219,33 @@ fn dagger(a: DaggerArgs) -> Result<()> {
     Ok(())
 }
 
+/// `--obs-clip`: a bound in stds, or none.
+#[derive(Clone, Copy, Debug)]
+struct Clip(Option<f32>);
+
+fn parse_clip(s: &str) -> std::result::Result<Clip, String> {
+    if s == "off" {
+        return Ok(Clip(None));
+    }
+    match s.parse::<f32>() {
+        Ok(v) if v > 0.0 && v.is_finite() => Ok(Clip(Some(v))),
+        _ => Err(format!(
+            "'{s}' is neither a positive number of stds nor 'off'"
+        )),
+    }
+}
+
+/// `NAME=LEVEL` of `--noisy`.
+fn parse_noisy(s: &str) -> std::result::Result<(String, usize), String> {
+    let (name, level) = s
+        .split_once('=')
+        .ok_or_else(|| format!("'{s}' is not NAME=LEVEL"))?;
+    let level = level
+        .parse()
+        .map_err(|_| format!("'{level}' is not a level (an integer 0..=K)"))?;
+    Ok((name.to_string(), level))
+}
+
 fn eval(a: EvalArgs) -> Result<()> {
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
     let sim = SimOptions {
@@ -220,6 +261,8 @@ fn eval(a: EvalArgs) -> Result<()> {
         execute: a.execute,
         steps: a.steps,
         seed: a.seed,
+        noisy: a.noisy,
+        clip: a.obs_clip.0,
     };
     let bar = progress::bar(a.episodes as u64, "episodes");
     let mut ok = 0;
@@ -269,7 +312,10 @@ fn eval(a: EvalArgs) -> Result<()> {
 fn bench(a: BenchArgs) -> Result<()> {
     let (model, mut engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
-    let levels = super::anomaly::parse_levels(&a.levels)?;
+    let levels = match &a.levels {
+        Some(l) => super::anomaly::parse_levels(l)?,
+        None => evaluate::BENCH_LEVELS.to_vec(),
+    };
     let spinner = progress::spinner(format!("rolling out {} anomalous windows", a.windows));
     let windows = evaluate::anomaly_windows(&model, tok.as_ref(), a.window, a.windows, a.seed)?;
     spinner.finish_and_clear();
