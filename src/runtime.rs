@@ -66,7 +66,7 @@ impl Default for RuntimeOptions {
         RuntimeOptions {
             history: 2,
             future: 7,
-            execute: 4,
+            execute: 2,
             steps: 20,
             seed: 0,
             noisy: Vec::new(),

@@ -56,7 +56,7 @@ pub struct DaggerArgs {
     history: usize,
     #[arg(long, default_value_t = 7)]
     future: usize,
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 2)]
     execute: usize,
     #[arg(long, default_value_t = 20)]
     steps: usize,
@@ -107,7 +107,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 7)]
     future: usize,
     /// Actions executed per plan before replanning.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 2)]
     execute: usize,
     /// DDIM steps per plan.
     #[arg(long, default_value_t = 20)]

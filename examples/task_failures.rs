@@ -1,0 +1,75 @@
+//! How a policy's closed-loop episodes end: for each of 50 episodes (the
+//! evaluation's seeds), when and how far from the hole the peg first
+//! touched, its closest approach near the block top, where it ended and the
+//! simulator regions it passed through (A above, B in the bore, S beside).
+//! The diagnosis in docs/benchmarks.md is read off this table.
+//!
+//! `cargo run --release --example task_failures -- CHECKPOINT [TOKENIZER]`
+
+use forcing::device::DeviceChoice;
+use forcing::evaluate::policy_action;
+use forcing::runtime::{PolicyRuntime, RuntimeOptions};
+use forcing::task::generate::episode_seeds;
+use forcing::task::physics::{Region, BLOCK_HEIGHT};
+use forcing::task::sim::{SimOptions, Simulator};
+use forcing::tokenizer::Tokenizer;
+use std::path::Path;
+
+fn main() -> forcing::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let ck = args
+        .next()
+        .expect("usage: task_failures CHECKPOINT [TOKENIZER]");
+    let tok = args
+        .next()
+        .unwrap_or("assets/demo/tokenizer.safetensors".into());
+    let model = forcing::checkpoint::load(Path::new(&ck))?;
+    let tok = Tokenizer::load(Path::new(&tok))?;
+    let opts = RuntimeOptions {
+        seed: 1000,
+        ..Default::default()
+    };
+    let mut rt = PolicyRuntime::new(model.clone(), Some(tok.clone()), DeviceChoice::Cpu, opts)?;
+    let mut sim = Simulator::new(SimOptions::default())?;
+    println!("| episode | result | steps | first touch: step, offset (mm) | closest near the top (mm) | final offset (mm) | final height (mm) | regions |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    for (e, s) in episode_seeds(1000, 50).into_iter().enumerate() {
+        rt.reset();
+        let mut obs = sim.reset(s);
+        let (mut steps, mut closest, mut touch) = (0, f64::INFINITY, None);
+        let mut regions = String::new();
+        let success = loop {
+            let step = sim.step(policy_action(&mut rt, &model.config, &obs, Some(&tok))?)?;
+            steps += 1;
+            let p = sim.physics();
+            if p.state.tip[2] < BLOCK_HEIGHT + 0.002 {
+                closest = closest.min(p.axis_offset());
+            }
+            if touch.is_none() && step.obs.wrench.is_some_and(|w| w[2].abs() > 0.5) {
+                touch = Some((steps, p.axis_offset()));
+            }
+            let r = match p.region() {
+                Region::Above => 'A',
+                Region::Bore => 'B',
+                Region::Beside => 'S',
+            };
+            if !regions.ends_with(r) {
+                regions.push(r);
+            }
+            obs = step.obs;
+            if step.done {
+                break step.success;
+            }
+        };
+        let p = sim.physics();
+        let touch = touch.map_or("—".into(), |(s, o)| format!("{s}, {:.1}", o * 1e3));
+        println!(
+            "| {e} | {} | {steps} | {touch} | {:.1} | {:.1} | {:.1} | {regions} |",
+            if success { "inserted" } else { "failed" },
+            closest * 1e3,
+            p.axis_offset() * 1e3,
+            p.state.tip[2] * 1e3
+        );
+    }
+    Ok(())
+}
