@@ -26,7 +26,7 @@ pub struct Args {
     /// Where the report goes.
     #[arg(long, default_value = "demo-report")]
     report: PathBuf,
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 10)]
     episodes: usize,
     #[arg(long, default_value_t = 20)]
     windows: usize,
