@@ -208,33 +208,52 @@ fn runtime_is_seeded_and_refuses_misuse() {
             .unwrap()
             .to_string()
     };
-    assert!(bad(RuntimeOptions {
-        history: 6,
-        future: 3,
-        ..Default::default()
-    })
-    .contains("max_len"));
-    assert!(bad(RuntimeOptions {
+    let fits = RuntimeOptions {
         history: 2,
         future: 3,
-        execute: 5,
         ..Default::default()
-    })
-    .contains("execute"));
-    assert!(bad(RuntimeOptions {
-        history: 2,
-        future: 3,
-        noisy: vec![("force".into(), 10)],
-        ..Default::default()
-    })
-    .contains("unknown modality 'force'"));
-    assert!(bad(RuntimeOptions {
-        history: 2,
-        future: 3,
-        noisy: vec![("wrench".into(), 101)],
-        ..Default::default()
-    })
-    .contains("outside 0..=100"));
+    };
+    let refused = [
+        (
+            RuntimeOptions {
+                history: 6,
+                ..fits.clone()
+            },
+            "max_len",
+        ),
+        (
+            RuntimeOptions {
+                execute: 5,
+                ..fits.clone()
+            },
+            "execute",
+        ),
+        (
+            RuntimeOptions {
+                noisy: vec![("force".into(), 10)],
+                ..fits.clone()
+            },
+            "unknown modality 'force'",
+        ),
+        (
+            RuntimeOptions {
+                noisy: vec![("wrench".into(), 101)],
+                ..fits.clone()
+            },
+            "outside 0..=100",
+        ),
+        (
+            RuntimeOptions {
+                clip: Some(0.0),
+                ..fits.clone()
+            },
+            "clip must be positive",
+        ),
+    ];
+    for (o, want) in refused {
+        let e = bad(o);
+        assert!(e.contains(want), "{e}");
+    }
 }
 
 /// A condition at level K is noised as training noises it, so its value is
@@ -319,21 +338,6 @@ fn observations_are_clipped_to_the_bound_in_training_stds() {
     assert_eq!(actions(Some(1.0), at(40.0)), actions(Some(1.0), at(60.0)));
     assert_ne!(actions(None, at(40.0)), actions(None, at(60.0)));
     assert_ne!(actions(Some(1.0), at(40.0)), actions(Some(1.0), at(0.5)));
-    assert!(PolicyRuntime::new(
-        model(seed),
-        None,
-        DeviceChoice::Cpu,
-        RuntimeOptions {
-            history: 2,
-            future: 3,
-            clip: Some(0.0),
-            ..Default::default()
-        }
-    )
-    .err()
-    .unwrap()
-    .to_string()
-    .contains("clip must be positive"));
 }
 
 #[test]
