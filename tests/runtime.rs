@@ -256,6 +256,20 @@ fn runtime_is_seeded_and_refuses_misuse() {
     }
 }
 
+/// A runtime on `model(seed)` that replans every step (history 2, future 2).
+fn replanning_runtime(seed: u64, noisy: Vec<(String, usize)>, clip: Option<f32>) -> PolicyRuntime {
+    let opts = RuntimeOptions {
+        history: 2,
+        future: 2,
+        execute: 1,
+        steps: 4,
+        seed,
+        noisy,
+        clip,
+    };
+    PolicyRuntime::new(model(seed), None, DeviceChoice::Cpu, opts).unwrap()
+}
+
 /// A condition at level K is noised as training noises it, so its value is
 /// all but lost: two very different wrenches give nearly the same actions,
 /// while at level 0 (the default) they do not.
@@ -263,16 +277,7 @@ fn runtime_is_seeded_and_refuses_misuse() {
 fn a_noisy_condition_at_level_k_all_but_hides_its_value() {
     let seed = fresh_seed("runtime-noisy");
     let actions = |noisy: Vec<(String, usize)>, wrench: f32| {
-        let opts = RuntimeOptions {
-            history: 2,
-            future: 2,
-            execute: 1,
-            steps: 4,
-            seed,
-            noisy,
-            clip: None,
-        };
-        let mut rt = PolicyRuntime::new(model(seed), None, DeviceChoice::Cpu, opts).unwrap();
+        let mut rt = replanning_runtime(seed, noisy, None);
         let mut out = Vec::new();
         for t in 0..3 {
             rt.observe(&[
@@ -317,16 +322,7 @@ fn observations_are_clipped_to_the_bound_in_training_stds() {
             .collect()
     };
     let actions = |clip: Option<f32>, wrench: Vec<f32>| {
-        let opts = RuntimeOptions {
-            history: 2,
-            future: 2,
-            execute: 1,
-            steps: 4,
-            seed,
-            noisy: Vec::new(),
-            clip,
-        };
-        let mut rt = PolicyRuntime::new(model(seed), None, DeviceChoice::Cpu, opts).unwrap();
+        let mut rt = replanning_runtime(seed, Vec::new(), clip);
         rt.observe(&[
             Reading::Features(wrench),
             Reading::Missing,
