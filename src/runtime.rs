@@ -47,9 +47,9 @@ pub struct RuntimeOptions {
     /// Seed of the first plan; plan i uses seed + i.
     pub seed: u64,
     /// Modalities fed as conditions at a positive level instead of 0 (SPEC
-    /// §4: the model is told the value is noisy and leans on it less). The
-    /// trainer draws every level for every entry, so any level is in
-    /// distribution.
+    /// §4: the model is told the value is noisy and leans on it less). Each
+    /// reading is noised to its level first, as training noised every entry
+    /// it labelled with a level.
     pub noisy: Vec<(String, usize)>,
     /// Normalised observations are clipped to ±clip training stds. A policy
     /// that drives into states its demonstrations never reached (pressing
