@@ -550,3 +550,48 @@ fn demo_runs_on_the_shipped_assets_and_writes_its_report() {
     fails(&["demo", "--assets", s(&d.join("nowhere"))], "nowhere");
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// The runtime flags of `task eval`: each bad value is refused in one line,
+/// before any episode runs.
+#[test]
+fn task_eval_refuses_bad_runtime_flags() {
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let (ck, tok) = (
+        assets.join("denoiser.safetensors"),
+        assets.join("tokenizer.safetensors"),
+    );
+    for (flag, value, needle) in [
+        (
+            "--obs-clip",
+            "abc",
+            "neither a positive number of stds nor 'off'",
+        ),
+        (
+            "--obs-clip",
+            "0",
+            "neither a positive number of stds nor 'off'",
+        ),
+        ("--noisy", "wrench", "'wrench' is not NAME=LEVEL"),
+        ("--noisy", "wrench=x", "'x' is not a level"),
+        ("--noisy", "force=3", "unknown modality 'force'"),
+        ("--noisy", "wrench=5000", "outside 0..=1000"),
+    ] {
+        fails(
+            &[
+                "task",
+                "eval",
+                "--checkpoint",
+                s(&ck),
+                "--tokenizer",
+                s(&tok),
+                "--episodes",
+                "1",
+                "--device",
+                "cpu",
+                flag,
+                value,
+            ],
+            needle,
+        );
+    }
+}
