@@ -52,19 +52,45 @@ pub struct DaggerArgs {
     /// Control steps per episode at most (a lost policy's tail teaches little).
     #[arg(long, default_value_t = 200)]
     max_steps: usize,
-    #[arg(long, default_value_t = 2)]
-    history: usize,
-    #[arg(long, default_value_t = 7)]
-    future: usize,
-    #[arg(long, default_value_t = 2)]
-    execute: usize,
-    #[arg(long, default_value_t = 20)]
-    steps: usize,
-    /// Normalised observations clipped to ±X training stds, or `off`.
-    #[arg(long, default_value = "3", value_parser = parse_clip)]
-    obs_clip: Clip,
+    #[command(flatten)]
+    runtime: RuntimeArgs,
     #[arg(long, default_value = "auto")]
     device: String,
+}
+
+/// The streaming runtime's options shared by `task eval` and `task dagger`
+/// (defaults: `RuntimeOptions::default()`).
+#[derive(clap::Args)]
+pub struct RuntimeArgs {
+    /// History rows, the current step included.
+    #[arg(long, default_value_t = RuntimeOptions::default().history)]
+    history: usize,
+    /// Future action rows planned beyond the current step.
+    #[arg(long, default_value_t = RuntimeOptions::default().future)]
+    future: usize,
+    /// Actions executed per plan before replanning.
+    #[arg(long, default_value_t = RuntimeOptions::default().execute)]
+    execute: usize,
+    /// DDIM steps per plan.
+    #[arg(long, default_value_t = RuntimeOptions::default().steps)]
+    steps: usize,
+    /// Normalised observations clipped to ±X training stds, or `off`.
+    #[arg(long, default_value_t = Clip(RuntimeOptions::default().clip), value_parser = parse_clip)]
+    obs_clip: Clip,
+}
+
+impl RuntimeArgs {
+    fn options(&self, seed: u64, noisy: Vec<(String, usize)>) -> RuntimeOptions {
+        RuntimeOptions {
+            history: self.history,
+            future: self.future,
+            execute: self.execute,
+            steps: self.steps,
+            seed,
+            noisy,
+            clip: self.obs_clip.0,
+        }
+    }
 }
 
 #[derive(clap::Args)]
@@ -102,23 +128,12 @@ pub struct EvalArgs {
     /// w of --guide: 0 ignores the guided modalities, 1 is the plain model.
     #[arg(long, default_value_t = 1.0)]
     guidance_w: f32,
-    #[arg(long, default_value_t = 2)]
-    history: usize,
-    #[arg(long, default_value_t = 7)]
-    future: usize,
-    /// Actions executed per plan before replanning.
-    #[arg(long, default_value_t = 2)]
-    execute: usize,
-    /// DDIM steps per plan.
-    #[arg(long, default_value_t = 20)]
-    steps: usize,
+    #[command(flatten)]
+    runtime: RuntimeArgs,
     /// Conditions fed at a positive level, e.g. `wrench=300` (SPEC §4: the
     /// model is told the value is noisy).
     #[arg(long, value_delimiter = ',', value_parser = parse_noisy)]
     noisy: Vec<(String, usize)>,
-    /// Normalised observations clipped to ±X training stds, or `off`.
-    #[arg(long, default_value = "3", value_parser = parse_clip)]
-    obs_clip: Clip,
     #[arg(long, default_value = "auto")]
     device: String,
     /// Print `{"episodes", "success_rate", "plan_latency_ms": {"p50", "p99"}}`.
@@ -176,15 +191,7 @@ pub fn run(c: Command) -> Result<()> {
 fn dagger(a: DaggerArgs) -> Result<()> {
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
     let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
-    let opts = RuntimeOptions {
-        history: a.history,
-        future: a.future,
-        execute: a.execute,
-        steps: a.steps,
-        seed: a.seed,
-        noisy: Vec::new(),
-        clip: a.obs_clip.0,
-    };
+    let opts = a.runtime.options(a.seed, Vec::new());
     let mut rt =
         crate::runtime::PolicyRuntime::with_engine(model.clone(), engine, tok.clone(), opts)?;
     let run = crate::dagger::DaggerRun {
@@ -223,6 +230,15 @@ fn dagger(a: DaggerArgs) -> Result<()> {
 #[derive(Clone, Copy, Debug)]
 struct Clip(Option<f32>);
 
+impl std::fmt::Display for Clip {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        match self.0 {
+            Some(v) => write!(f, "{v}"),
+            None => f.write_str("off"),
+        }
+    }
+}
+
 fn parse_clip(s: &str) -> std::result::Result<Clip, String> {
     if s == "off" {
         return Ok(Clip(None));
@@ -255,15 +271,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         no_wrench: a.no_wrench,
         ..SimOptions::default()
     };
-    let rt = RuntimeOptions {
-        history: a.history,
-        future: a.future,
-        execute: a.execute,
-        steps: a.steps,
-        seed: a.seed,
-        noisy: a.noisy,
-        clip: a.obs_clip.0,
-    };
+    let rt = a.runtime.options(a.seed, a.noisy);
     let bar = progress::bar(a.episodes as u64, "episodes");
     let mut ok = 0;
     let run = evaluate::ClosedLoop {
