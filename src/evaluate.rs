@@ -1,7 +1,7 @@
 //! The MDF paper's two benchmarks on the insertion task (MDF §V): closed-loop
 //! success of a policy (Table I) and anomaly localisation (Table II).
 
-use crate::anomaly::{AnomalyOptions, Scoring};
+use crate::anomaly::{AnomalyOptions, AnomalyScores, Scoring};
 use crate::backend::Engine;
 use crate::config::Config;
 use crate::device::DeviceChoice;
@@ -322,6 +322,10 @@ pub struct AnomalyBench {
     pub chance: f64,
     pub sweep: std::collections::BTreeMap<String, Accuracy>,
     pub global: std::collections::BTreeMap<String, Accuracy>,
+    /// Every window's sweep scores, kept so a report can draw them without
+    /// scoring again.
+    #[serde(skip)]
+    pub sweep_scores: AnomalyScores,
 }
 
 /// Scores every window with sweep and global scoring on `engine` (any
@@ -338,14 +342,16 @@ pub fn anomaly_bench(
     let cfg = engine.model().config.clone();
     let steps = windows[0].x.len() / cfg.feature_dim();
     let batch: Vec<f32> = windows.iter().flat_map(|w| w.x.iter().copied()).collect();
-    let mut result = |scoring| -> Result<std::collections::BTreeMap<String, Accuracy>> {
+    let mut score = |scoring| {
         let opts = AnomalyOptions {
             levels: levels.to_vec(),
             scoring,
             samples,
             seed,
         };
-        let scores = engine.anomaly(&batch, windows.len(), steps, None, &opts)?;
+        engine.anomaly(&batch, windows.len(), steps, None, &opts)
+    };
+    let accuracy = |scores: &AnomalyScores| {
         let mut acc: std::collections::BTreeMap<String, Accuracy> = Default::default();
         for (w, &(t, m)) in windows.iter().zip(&scores.argmax) {
             let a = acc.entry(w.kind.to_string()).or_default();
@@ -357,11 +363,14 @@ pub fn anomaly_bench(
             a.time /= a.windows as f64;
             a.time_mod /= a.windows as f64;
         }
-        Ok(acc)
+        acc
     };
+    let sweep_scores = score(Scoring::Sweep)?;
+    let global_scores = score(Scoring::Global)?;
     Ok(AnomalyBench {
         chance: 1.0 / (steps * cfg.n_modalities()) as f64,
-        sweep: result(Scoring::Sweep)?,
-        global: result(Scoring::Global)?,
+        sweep: accuracy(&sweep_scores),
+        global: accuracy(&global_scores),
+        sweep_scores,
     })
 }

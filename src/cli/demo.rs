@@ -3,7 +3,6 @@
 //! prediction — with a summary table and a report folder (heatmap PNG,
 //! summary, an MCAP of inputs, predictions and scores for Foxglove).
 
-use crate::anomaly::{AnomalyOptions, Scoring};
 use crate::checkpoint;
 use crate::data::{McapOut, OutModality};
 use crate::device::{self, DeviceChoice};
@@ -100,23 +99,13 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         a.seed,
     )?;
     let first = &windows[0];
-    let scores = engine.anomaly(
-        &first.x,
-        1,
-        10,
-        None,
-        &AnomalyOptions {
-            levels: evaluate::BENCH_LEVELS.to_vec(),
-            scoring: Scoring::Sweep,
-            samples: evaluate::BENCH_SAMPLES,
-            seed: a.seed,
-        },
-    )?;
+    // The first window's sweep scores, as the benchmark computed them.
     let m_count = cfg.n_modalities();
+    let first_scores = &bench.sweep_scores.score[..10 * m_count];
     let mut by_modality = vec![0.0f32; m_count * 10];
     for t in 0..10 {
         for m in 0..m_count {
-            by_modality[m * 10 + t] = scores.score[t * m_count + m];
+            by_modality[m * 10 + t] = first_scores[t * m_count + m];
         }
     }
     let heatmap = a.report.join("anomaly_heatmap.png");
@@ -178,7 +167,7 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     model.stats.denormalize(&mut raw_pred);
     mc.predictions(&outs, &stamps, h + f, &raw_pred)?;
     let names: Vec<String> = cfg.modalities.iter().map(|m| m.name.clone()).collect();
-    mc.anomaly(&names, &stamps, 10, &scores.score)?;
+    mc.anomaly(&names, &stamps, 10, first_scores)?;
     for (i, tick) in r.ticks.iter().take(h + f).enumerate() {
         if let Some(p) = &tick.obs.pc_partial {
             mc.point_cloud("/forcing/input/pc_partial", stamps[i], p)?;
