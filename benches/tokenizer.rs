@@ -3,7 +3,7 @@
 //! `cargo bench --bench tokenizer`.
 
 use forcing::rng::Rng;
-use forcing::tokenizer::{Tokenizer, TokenizerConfig};
+use forcing::tokenizer::{LrSchedule, Tokenizer, TokenizerConfig};
 use std::time::Instant;
 
 fn main() {
@@ -23,12 +23,30 @@ fn main() {
     for &(batch, points) in &[(8usize, 512usize), (16, 512), (4, n)] {
         let clouds = rng.normals(batch * points * 3);
         // One warm-up step, then a timed run.
-        tok.train(&clouds, batch, points, 1, batch, 1e-3, 0, |_, _| {})
-            .expect("train");
+        tok.train(
+            &clouds,
+            batch,
+            points,
+            1,
+            batch,
+            LrSchedule::constant(1e-3),
+            0,
+            |_, _| {},
+        )
+        .expect("train");
         let steps = 5;
         let start = Instant::now();
-        tok.train(&clouds, batch, points, steps, batch, 1e-3, 0, |_, _| {})
-            .expect("train");
+        tok.train(
+            &clouds,
+            batch,
+            points,
+            steps,
+            batch,
+            LrSchedule::constant(1e-3),
+            0,
+            |_, _| {},
+        )
+        .expect("train");
         let s = start.elapsed().as_secs_f64() / steps as f64;
         println!(
             "train step, batch {batch} × {points} points: {:.0} ms ({:.0} points/s)",

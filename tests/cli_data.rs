@@ -197,7 +197,28 @@ fn tokenizer_trains_encodes_decodes_and_feeds_training() {
         "5",
         "--batch",
         "2",
+        "--lr-end",
+        "1e-4",
     ]);
+    let (code, _, err) = forcing(&[
+        "tokenizer",
+        "train",
+        "--dataset",
+        &fixture(),
+        "--config",
+        s(&tcfg),
+        "--output",
+        s(&d.join("never.safetensors")),
+        "--lr-end",
+        "0",
+    ]);
+    assert_ne!(code, 0);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("final learning rate must be positive"),
+        "{err}"
+    );
+    assert!(!d.join("never.safetensors").exists());
     let pts: Vec<f32> = (0..2 * 4 * 3).map(|i| (i as f32 * 0.3).sin()).collect();
     let inp = d.join("pts.safetensors");
     tensors::write(

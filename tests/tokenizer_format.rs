@@ -3,7 +3,7 @@
 
 use forcing::rng::Rng;
 use forcing::tensors::{self, Out};
-use forcing::tokenizer::{chamfer, Tokenizer, TokenizerConfig};
+use forcing::tokenizer::{chamfer, LrSchedule, Tokenizer, TokenizerConfig};
 use std::collections::HashMap;
 
 fn small_config() -> TokenizerConfig {
@@ -276,22 +276,58 @@ fn bad_inputs_are_one_line_errors() {
     assert!(msg(tok.decode(&[f32::INFINITY; 6], 1, 4, 0))
         .contains("decode: non-finite latent value at index 0"));
     let e = tok
-        .train(&[0.0; 9], 1, 3, 1, 0, 1e-3, 0, |_, _| {})
+        .train(
+            &[0.0; 9],
+            1,
+            3,
+            1,
+            0,
+            LrSchedule::constant(1e-3),
+            0,
+            |_, _| {},
+        )
         .unwrap_err();
     assert!(
         e.to_string().contains("train: batch must be positive"),
         "{e}"
     );
     let e = tok
-        .train(&[0.0; 9], 1, 3, 1, 1, f32::NAN, 0, |_, _| {})
+        .train(
+            &[0.0; 9],
+            1,
+            3,
+            1,
+            1,
+            LrSchedule::constant(f32::NAN),
+            0,
+            |_, _| {},
+        )
         .unwrap_err();
     assert!(
         e.to_string()
             .contains("train: learning rate must be positive"),
         "{e}"
     );
+    let decaying_to = |end| LrSchedule { start: 1e-3, end };
     let e = tok
-        .train(&[0.0; 8], 1, 3, 1, 1, 1e-3, 0, |_, _| {})
+        .train(&[0.0; 9], 1, 3, 1, 1, decaying_to(-1e-4), 0, |_, _| {})
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("train: final learning rate must be positive, got -0.0001"),
+        "{e}"
+    );
+    let e = tok
+        .train(
+            &[0.0; 8],
+            1,
+            3,
+            1,
+            1,
+            LrSchedule::constant(1e-3),
+            0,
+            |_, _| {},
+        )
         .unwrap_err();
     assert!(
         e.to_string()
@@ -336,4 +372,32 @@ fn chamfer_is_zero_for_equal_clouds_and_known_for_a_shift() {
     // One point against two: every nearest squared distance is 0.25, both ways.
     let c = [0.5, 0.0, 0.0];
     assert!((chamfer(&a, 2, &c, 1).unwrap() - 0.5).abs() < 1e-7);
+}
+
+/// Luo & Hu's decay: the start rate through the first half, then a straight
+/// line to the end rate at the last step; computed here from the definition
+/// in f64 on odd and even run lengths.
+#[test]
+fn learning_rate_decays_linearly_over_the_second_half() {
+    let s = LrSchedule {
+        start: 1e-3,
+        end: 1e-4,
+    };
+    for steps in [1usize, 2, 7, 10, 36000] {
+        let half = steps / 2;
+        for step in 1..=steps {
+            let want = if step <= half {
+                1e-3
+            } else {
+                1e-3 + (1e-4 - 1e-3) * (step - half) as f64 / (steps - half) as f64
+            };
+            let got = s.at(step, steps) as f64;
+            assert!(
+                (got - want).abs() < 1e-9,
+                "step {step} of {steps}: {got} vs {want}"
+            );
+        }
+        assert!((s.at(steps, steps) - 1e-4).abs() < 1e-10);
+    }
+    assert_eq!(LrSchedule::constant(2e-3).at(9, 10), 2e-3);
 }

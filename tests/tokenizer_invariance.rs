@@ -2,7 +2,7 @@
 //! invariance to the order of points and to how clouds are batched.
 
 use forcing::rng::Rng;
-use forcing::tokenizer::{Tokenizer, TokenizerConfig};
+use forcing::tokenizer::{LrSchedule, Tokenizer, TokenizerConfig};
 
 fn config() -> TokenizerConfig {
     TokenizerConfig {
@@ -36,9 +36,16 @@ fn trained(train_seed: u64) -> (Tokenizer, Vec<f32>) {
     let data = clouds(6, 6, 128);
     tok.fit_affine(&data, 6, 128).unwrap();
     let mut losses = Vec::new();
-    tok.train(&data, 6, 128, 15, 8, 1e-3, train_seed, |step, l| {
-        losses.push((step, l))
-    })
+    tok.train(
+        &data,
+        6,
+        128,
+        15,
+        8,
+        LrSchedule::constant(1e-3),
+        train_seed,
+        |step, l| losses.push((step, l)),
+    )
     .unwrap();
     assert_eq!(
         losses.iter().map(|p| p.0).collect::<Vec<_>>(),

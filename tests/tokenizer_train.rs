@@ -4,7 +4,7 @@
 //! encoder does not care about the order of the points.
 
 use forcing::rng::Rng;
-use forcing::tokenizer::{chamfer, Tokenizer, TokenizerConfig};
+use forcing::tokenizer::{chamfer, LrSchedule, Tokenizer, TokenizerConfig};
 use std::time::Instant;
 
 const N: usize = 128;
@@ -92,9 +92,16 @@ fn trained_tokenizer_reconstructs_better_than_baselines() {
     let steps = 1500;
     let mut losses = Vec::new();
     let start = Instant::now();
-    tok.train(&clouds, n_clouds, N, steps, 8, 2e-3, 3, |_, l| {
-        losses.push(l)
-    })
+    tok.train(
+        &clouds,
+        n_clouds,
+        N,
+        steps,
+        8,
+        LrSchedule::constant(2e-3),
+        3,
+        |_, l| losses.push(l),
+    )
     .unwrap();
     let secs = start.elapsed().as_secs_f64();
     let head: f32 = losses[..50].iter().sum::<f32>() / 50.0;

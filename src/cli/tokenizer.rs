@@ -3,7 +3,7 @@
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::tensors::{self, Out, TensorFile};
-use crate::tokenizer::{Tokenizer, TokenizerConfig};
+use crate::tokenizer::{LrSchedule, Tokenizer, TokenizerConfig};
 use crate::{bail, ensure};
 use std::path::PathBuf;
 
@@ -27,6 +27,10 @@ pub enum Command {
         batch: usize,
         #[arg(long, default_value_t = 1e-3)]
         lr: f32,
+        /// The learning rate at the last step, reached linearly over the second
+        /// half of the run (Luo & Hu: 1e-4); default: `--lr` throughout.
+        #[arg(long)]
+        lr_end: Option<f32>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -65,8 +69,14 @@ pub fn run(c: Command) -> Result<()> {
             steps,
             batch,
             lr,
+            lr_end,
             seed,
         } => {
+            let lr = LrSchedule {
+                start: lr,
+                end: lr_end.unwrap_or(lr),
+            };
+            lr.check()?;
             let ds = Dataset::load(&dataset)?;
             let outs = ds.out_modalities();
             let picked: Vec<usize> = (0..outs.len())

@@ -21,6 +21,7 @@ pub use chamfer::chamfer;
 pub use config::TokenizerConfig;
 pub use layout::TokLayout;
 pub use schedule::PointSchedule;
+pub use train::LrSchedule;
 
 use crate::error::Result;
 use crate::rng::Rng;

@@ -19,6 +19,46 @@ pub const MAX_GRAD_NORM: f64 = 10.0;
 /// The learning rate Luo & Hu train their autoencoder with; the CLI default.
 pub const DEFAULT_LR: f32 = 1e-3;
 
+/// The learning rate over a run: `start` for the first half of the steps,
+/// then linear to `end` at the last step, as Luo & Hu decay 1e-3 to 1e-4
+/// over their run's second half (a late decay sharpens the latent after
+/// the fast early progress a high rate buys). `end == start` is constant.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LrSchedule {
+    pub start: f32,
+    pub end: f32,
+}
+
+impl LrSchedule {
+    pub fn constant(lr: f32) -> LrSchedule {
+        LrSchedule { start: lr, end: lr }
+    }
+
+    /// Both rates must be positive and finite.
+    pub fn check(&self) -> Result<()> {
+        for (name, v) in [
+            ("learning rate", self.start),
+            ("final learning rate", self.end),
+        ] {
+            ensure!(
+                v.is_finite() && v > 0.0,
+                "train: {name} must be positive, got {v}"
+            );
+        }
+        Ok(())
+    }
+
+    /// The rate of step `step` (1-based) of `steps`.
+    pub fn at(&self, step: usize, steps: usize) -> f32 {
+        let half = steps / 2;
+        if step <= half {
+            return self.start;
+        }
+        let f = (step - half) as f64 / (steps - half) as f64;
+        (self.start as f64 + (self.end as f64 - self.start as f64) * f) as f32
+    }
+}
+
 /// Adam (Kingma & Ba) in PyTorch's form, moments in the parameter layout.
 pub struct Adam {
     m: Vec<f32>,
@@ -147,8 +187,8 @@ impl Tokenizer {
 
     /// Trains encoder and decoder jointly on raw clouds
     /// `clouds: [n_clouds, n_points, 3]` for `steps` Adam steps of `batch`
-    /// clouds drawn uniformly with replacement, at a constant learning rate
-    /// `lr` ([`DEFAULT_LR`] is Luo & Hu's). The stored affine maps the
+    /// clouds drawn uniformly with replacement, at the learning rates of
+    /// `lr` ([`DEFAULT_LR`] is Luo & Hu's start). The stored affine maps the
     /// clouds (call [`Tokenizer::fit_affine`] first for a new tokenizer).
     /// `progress(step, loss)` is called after every step (1-based). From one
     /// seed the RNG draws, per step: the `batch` cloud indices, the `batch`
@@ -163,16 +203,13 @@ impl Tokenizer {
         n_points: usize,
         steps: usize,
         batch: usize,
-        lr: f32,
+        lr: LrSchedule,
         seed: u64,
         mut progress: impl FnMut(usize, f32),
     ) -> Result<()> {
         check_points("train", clouds, n_clouds, n_points)?;
         ensure!(batch > 0, "train: batch must be positive");
-        ensure!(
-            lr.is_finite() && lr > 0.0,
-            "train: learning rate must be positive, got {lr}"
-        );
+        lr.check()?;
         let mapped = self.affine.map(clouds);
         let per = n_points * 3;
         let mut rng = Rng::new(seed);
@@ -195,7 +232,7 @@ impl Tokenizer {
                 bail!("train: the loss diverged at step {step} (loss {loss}); lower the learning rate");
             }
             clip_grad_norm(&mut grad, MAX_GRAD_NORM);
-            adam.update(&mut self.params, &grad, lr);
+            adam.update(&mut self.params, &grad, lr.at(step, steps));
             progress(step, loss);
         }
         Ok(())
