@@ -22,31 +22,16 @@ fn main() {
     let mut rng = Rng::new(1);
     for &(batch, points) in &[(8usize, 512usize), (16, 512), (4, n)] {
         let clouds = rng.normals(batch * points * 3);
+        let mut train = |steps| {
+            let lr = LrSchedule::constant(1e-3);
+            tok.train(&clouds, batch, points, steps, batch, lr, 0, |_, _| {})
+                .expect("train")
+        };
         // One warm-up step, then a timed run.
-        tok.train(
-            &clouds,
-            batch,
-            points,
-            1,
-            batch,
-            LrSchedule::constant(1e-3),
-            0,
-            |_, _| {},
-        )
-        .expect("train");
+        train(1);
         let steps = 5;
         let start = Instant::now();
-        tok.train(
-            &clouds,
-            batch,
-            points,
-            steps,
-            batch,
-            LrSchedule::constant(1e-3),
-            0,
-            |_, _| {},
-        )
-        .expect("train");
+        train(steps);
         let s = start.elapsed().as_secs_f64() / steps as f64;
         println!(
             "train step, batch {batch} × {points} points: {:.0} ms ({:.0} points/s)",

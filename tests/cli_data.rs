@@ -184,41 +184,35 @@ fn tokenizer_trains_encodes_decodes_and_feeds_training() {
     )
     .unwrap();
     let tok = d.join("tok.safetensors");
-    ok(&[
-        "tokenizer",
-        "train",
-        "--dataset",
-        &fixture(),
-        "--config",
-        s(&tcfg),
-        "--output",
-        s(&tok),
-        "--steps",
-        "5",
-        "--batch",
-        "2",
-        "--lr-end",
-        "1e-4",
-    ]);
-    let (code, _, err) = forcing(&[
-        "tokenizer",
-        "train",
-        "--dataset",
-        &fixture(),
-        "--config",
-        s(&tcfg),
-        "--output",
-        s(&d.join("never.safetensors")),
-        "--lr-end",
-        "0",
-    ]);
+    let never = d.join("never.safetensors");
+    let train = |output: &Path, lr_end: &str| {
+        forcing(&[
+            "tokenizer",
+            "train",
+            "--dataset",
+            &fixture(),
+            "--config",
+            s(&tcfg),
+            "--output",
+            s(output),
+            "--steps",
+            "5",
+            "--batch",
+            "2",
+            "--lr-end",
+            lr_end,
+        ])
+    };
+    let (code, _, err) = train(&tok, "1e-4");
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = train(&never, "0");
     assert_ne!(code, 0);
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(
         err.contains("final learning rate must be positive"),
         "{err}"
     );
-    assert!(!d.join("never.safetensors").exists());
+    assert!(!never.exists());
     let pts: Vec<f32> = (0..2 * 4 * 3).map(|i| (i as f32 * 0.3).sin()).collect();
     let inp = d.join("pts.safetensors");
     tensors::write(
