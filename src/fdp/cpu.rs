@@ -8,7 +8,6 @@ use super::{base_view, Fdp};
 use crate::backend::{Engine, Forward};
 use crate::config::Config;
 use crate::cpu::{ops, simd, team::Team};
-use crate::ensure;
 use crate::error::Result;
 use crate::model::{BlockSlots, Denoiser, Linear};
 use std::collections::HashMap;
@@ -204,44 +203,6 @@ impl CpuFdp {
     }
 }
 
-/// The shape checks of `CpuDenoiser::forward`, with the same messages.
-pub(crate) fn check_io(
-    c: &Config,
-    x: &[f32],
-    levels: &[u32],
-    batch: usize,
-    steps: usize,
-    out_len: usize,
-) -> Result<()> {
-    let (dx, m_count) = (c.feature_dim(), c.n_modalities());
-    ensure!(
-        steps >= 1 && steps <= c.max_len,
-        "window of {steps} steps: the model takes 1 to {}",
-        c.max_len
-    );
-    ensure!(
-        x.len() == batch * steps * dx,
-        "x has {} values, expected B·T·D = {}",
-        x.len(),
-        batch * steps * dx
-    );
-    ensure!(
-        levels.len() == batch * steps * m_count,
-        "levels has {} values, expected B·T·M = {}",
-        levels.len(),
-        batch * steps * m_count
-    );
-    ensure!(
-        out_len == batch * steps * dx,
-        "output has {out_len} values, expected {}",
-        batch * steps * dx
-    );
-    if let Some(&bad) = levels.iter().find(|&&l| l as usize > c.levels) {
-        crate::bail!("level {bad} is outside 0..={}", c.levels);
-    }
-    Ok(())
-}
-
 impl Forward for CpuFdp {
     fn model(&self) -> &Denoiser {
         &self.model.base
@@ -256,7 +217,7 @@ impl Forward for CpuFdp {
         out: &mut [f32],
     ) -> Result<()> {
         let c = &self.model.base.config;
-        check_io(c, x, levels, batch, steps, out.len())?;
+        crate::cpu::check_io(c, x, levels, batch, steps, out.len())?;
         let mut ws = match self.ws.take() {
             Some(ws) if ws.batch == batch && ws.steps == steps => ws,
             _ => {
