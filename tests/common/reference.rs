@@ -85,10 +85,16 @@ impl RefModel {
             for (m, md) in c.modalities.iter().enumerate() {
                 u.extend_from_slice(&x[bt * dx + off..bt * dx + off + md.dim]);
                 off += md.dim;
-                let k = levels[bt * m_count + m] as f64;
-                let f = |i: usize| (-(10000f64.ln()) * i as f64 / half as f64).exp();
-                u.extend((0..half).map(|i| (k * f(i)).sin()));
-                u.extend((0..half).map(|i| (k * f(i)).cos()));
+                // diffusers' get_timestep_embedding forms the exponent, the
+                // frequency and k·f in f32 (SPEC §3 follows it); the rest is f64.
+                let k = levels[bt * m_count + m] as f32;
+                let f = |i: usize| {
+                    let exponent = -(10000f64.ln()) as f32 * i as f32 / half as f32;
+                    (exponent as f64).exp() as f32
+                };
+                let arg = |i: usize| (k * f(i)) as f64;
+                u.extend((0..half).map(|i| arg(i).sin()));
+                u.extend((0..half).map(|i| arg(i).cos()));
             }
         }
         let gelu = |v: f64| {
