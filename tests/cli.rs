@@ -575,6 +575,7 @@ fn task_eval_refuses_bad_runtime_flags() {
         ("--noisy", "wrench=x", "'x' is not a level"),
         ("--noisy", "force=3", "unknown modality 'force'"),
         ("--noisy", "wrench=5000", "outside 0..=1000"),
+        ("--max-steps", "0", "max_steps must be positive"),
     ] {
         fails(
             &[

@@ -50,7 +50,7 @@ pub struct DaggerArgs {
     #[arg(long)]
     demos: Option<String>,
     /// Control steps per episode at most (a lost policy's tail teaches little).
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = crate::task::sim::MAX_STEPS)]
     max_steps: usize,
     #[command(flatten)]
     runtime: RuntimeArgs,
@@ -116,6 +116,9 @@ pub struct EvalArgs {
     /// The wrench is discarded.
     #[arg(long)]
     no_wrench: bool,
+    /// Control steps an episode may take before it counts as failed.
+    #[arg(long, default_value_t = crate::task::sim::MAX_STEPS)]
+    max_steps: usize,
     /// Score composition (PoCo, SPEC §8): ε̂ = ε̂(this) + λ·ε̂(OTHER).
     #[arg(long, value_name = "OTHER_CK")]
     compose: Option<PathBuf>,
@@ -269,7 +272,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         pc_distractors: a.pc_distractors,
         pc_occlusion: a.pc_occlusion,
         no_wrench: a.no_wrench,
-        ..SimOptions::default()
+        max_steps: a.max_steps,
     };
     let rt = a.runtime.options(a.seed, a.noisy);
     let bar = progress::bar(a.episodes as u64, "episodes");
