@@ -2,7 +2,7 @@
 //! feature layout, and anomaly labels round-trip.
 
 use forcing::data::Dataset;
-use forcing::task::generate::{episode_seeds, rollout, ANOMALY_SIDECAR};
+use forcing::task::generate::{episode_seeds, rollout, rollout_in, DemoOptions, ANOMALY_SIDECAR};
 use forcing::task::{generate, read_anomaly_labels, Expert, SimOptions, Simulator};
 use std::path::PathBuf;
 
@@ -15,7 +15,7 @@ fn scratch(name: &str) -> PathBuf {
 #[test]
 fn dataset_matches_simulator_observations() {
     let dir = scratch("load");
-    let ok = generate(2, 42, &dir, false).unwrap();
+    let ok = generate(2, 42, &dir, &DemoOptions::default()).unwrap();
     assert_eq!(ok, 2);
     let ds = Dataset::load(&dir.join("dataset.toml")).unwrap();
     let names: Vec<(String, usize)> = ds
@@ -97,7 +97,11 @@ topic = "/controller/commanded_wrench"
 fn anomaly_labels_round_trip() {
     let dir = scratch("anom");
     let n = 8;
-    generate(n, 5, &dir, true).unwrap();
+    let anomalous = DemoOptions {
+        anomalies: true,
+        ..DemoOptions::default()
+    };
+    generate(n, 5, &dir, &anomalous).unwrap();
     let side: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join(ANOMALY_SIDECAR)).unwrap()).unwrap();
     let eps = side["episodes"].as_array().unwrap();
@@ -140,7 +144,7 @@ fn anomaly_labels_round_trip() {
     );
     // A clean dataset has no labels: a one-line error.
     let clean_dir = scratch("clean");
-    generate(1, 5, &clean_dir, false).unwrap();
+    generate(1, 5, &clean_dir, &DemoOptions::default()).unwrap();
     let e = read_anomaly_labels(&clean_dir.join("episode_0000.mcap"))
         .unwrap_err()
         .to_string();
@@ -152,14 +156,59 @@ fn anomaly_labels_round_trip() {
 #[test]
 fn bad_arguments_are_one_line_errors() {
     let dir = scratch("bad");
-    let e = generate(0, 1, &dir, false).unwrap_err().to_string();
+    let e = generate(0, 1, &dir, &DemoOptions::default())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("--episodes must be positive"), "{e}");
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("a_file");
     std::fs::write(&file, b"x").unwrap();
-    let e = generate(1, 1, &file, false).unwrap_err().to_string();
+    let e = generate(1, 1, &file, &DemoOptions::default())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("a_file") && !e.contains('\n'), "{e}");
     let e = read_anomaly_labels(&file).unwrap_err().to_string();
     assert!(e.contains("a_file") && e.contains("MCAP"), "{e}");
+    let fresh = dir.join("fresh");
+    let bad = DemoOptions {
+        pc_noise: -0.001,
+        ..DemoOptions::default()
+    };
+    let e = generate(1, 1, &fresh, &bad).unwrap_err().to_string();
+    assert!(e.contains("pc_noise must be a non-negative"), "{e}");
+    assert!(!fresh.exists(), "a refused run created its folder");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Demonstrations under calibration error: the first partial cloud is the
+/// clean one moved by one translation (a few mm, the same for every point),
+/// and the expert, perceiving through it, still inserts.
+#[test]
+fn pc_noise_translates_the_cloud_the_expert_sees() {
+    let noisy = SimOptions {
+        pc_noise: 0.005,
+        ..SimOptions::default()
+    };
+    for seed in episode_seeds(11, 3) {
+        let clean = rollout(seed, false).unwrap();
+        let moved = rollout_in(seed, false, noisy.clone()).unwrap();
+        assert!(
+            moved.success,
+            "seed {seed}: the expert failed under calibration error"
+        );
+        let c = clean.ticks[0].obs.pc_partial.as_ref().unwrap();
+        let m = moved.ticks[0].obs.pc_partial.as_ref().unwrap();
+        assert_eq!(c.len(), m.len());
+        let shift: Vec<f32> = (0..3).map(|k| m[k] - c[k]).collect();
+        assert!(
+            shift.iter().map(|v| v * v).sum::<f32>().sqrt() > 1e-4,
+            "seed {seed}: no translation {shift:?}"
+        );
+        for (i, (a, b)) in c.iter().zip(m).enumerate() {
+            assert!(
+                (b - a - shift[i % 3]).abs() < 1e-6,
+                "seed {seed}, value {i}"
+            );
+        }
+    }
 }

@@ -22,6 +22,10 @@ pub enum Command {
         /// Inject labelled anomalies (extra points, pushes) in half the episodes.
         #[arg(long)]
         anomalies: bool,
+        /// Std (m) of a random translation of the point cloud per episode, as
+        /// `task eval --pc-noise`: demonstrations under calibration error.
+        #[arg(long, default_value_t = 0.0)]
+        pc_noise: f64,
     },
     /// Closed-loop success rate of a policy over random configurations (MDF Table I).
     Eval(EvalArgs),
@@ -177,8 +181,13 @@ pub fn run(c: Command) -> Result<()> {
             seed,
             output,
             anomalies,
+            pc_noise,
         } => {
-            let ok = crate::task::generate::generate(episodes, seed, &output, anomalies)?;
+            let opts = crate::task::generate::DemoOptions {
+                anomalies,
+                pc_noise,
+            };
+            let ok = crate::task::generate::generate(episodes, seed, &output, &opts)?;
             eprintln!(
                 "wrote {episodes} episodes ({ok} inserted by the expert) and dataset.toml to {}",
                 output.display()

@@ -87,7 +87,13 @@ pub fn episode_seeds(seed: u64, episodes: usize) -> Vec<u64> {
 /// episodes (by a draw from the seed) get one anomaly at a tick in 8..40,
 /// if the episode lasts that long.
 pub fn rollout(seed: u64, anomalies: bool) -> Result<Rollout> {
-    let mut sim = Simulator::new(SimOptions::default())?;
+    rollout_in(seed, anomalies, SimOptions::default())
+}
+
+/// [`rollout`] in a simulator with `sim`'s sensor options, e.g. a camera
+/// calibration error the expert perceives through like a policy.
+pub fn rollout_in(seed: u64, anomalies: bool, sim: SimOptions) -> Result<Rollout> {
+    let mut sim = Simulator::new(sim)?;
     let mut obs = sim.reset(seed);
     let mut expert = Expert::new(&obs);
     // Anomalies draw from their own stream, so the clean part of an
@@ -412,17 +418,35 @@ pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Res
     Ok(w.w.into_inner().into_inner())
 }
 
+/// What `generate` records besides clean expert episodes.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct DemoOptions {
+    /// Inject labelled anomalies in half the episodes (`anomalies.json`).
+    pub anomalies: bool,
+    /// Std (m) of the partial cloud's per-episode translation, as
+    /// `task eval --pc-noise` applies it: demonstrations under calibration
+    /// error, perceived and searched through by the expert.
+    pub pc_noise: f64,
+}
+
 /// Writes `episodes` expert episodes seeded from `seed` into `out_dir`
 /// (created if missing): `episode_0000.mcap`, …, `dataset.toml` and, with
-/// `anomalies`, `anomalies.json`. One progress line per episode goes to
+/// `opts.anomalies`, `anomalies.json`. One progress line per episode goes to
 /// stderr. Returns the number of successful episodes.
-pub fn generate(episodes: usize, seed: u64, out_dir: &Path, anomalies: bool) -> Result<usize> {
+pub fn generate(episodes: usize, seed: u64, out_dir: &Path, opts: &DemoOptions) -> Result<usize> {
     ensure!(episodes > 0, "--episodes must be positive");
+    let sim = SimOptions {
+        pc_noise: opts.pc_noise,
+        ..SimOptions::default()
+    };
+    // A bad option is refused before anything is written.
+    Simulator::new(sim.clone())?;
+    let anomalies = opts.anomalies;
     std::fs::create_dir_all(out_dir).map_err(|e| Error::io(out_dir, e))?;
     let mut sidecar = vec![];
     let mut successes = 0;
     for (i, s) in episode_seeds(seed, episodes).into_iter().enumerate() {
-        let r = rollout(s, anomalies)?;
+        let r = rollout_in(s, anomalies, sim.clone())?;
         let file = format!("episode_{i:04}.mcap");
         let bytes = episode_bytes(&r, anomalies.then_some(r.anomalies.as_slice()))?;
         crate::tensors::write_atomic(&out_dir.join(&file), &bytes)?;
