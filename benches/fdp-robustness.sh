@@ -9,7 +9,7 @@
 # DEMOS_DIR: `forcing task generate --episodes 100 --seed 1 --output DEMOS_DIR`
 # (at least 100 episodes). Environment: STEPS (optimiser steps per model,
 # default 3000), EPISODES (closed-loop episodes per cell, default 30),
-# SIZES (default "10 50 100"), MODE_RATE (default 0.5).
+# SIZES (default "10 50 100"), MODE_RATE (default 0, the shipped recipe).
 set -euo pipefail
 demos=$(realpath "$1")
 out=$2
@@ -18,7 +18,7 @@ out=$(realpath "$out")
 steps=${STEPS:-3000}
 episodes=${EPISODES:-30}
 sizes=${SIZES:-10 50 100}
-mode_rate=${MODE_RATE:-0.5}
+mode_rate=${MODE_RATE:-0}
 root=$(cd "$(dirname "$0")/.." && pwd)
 F=$root/target/release/forcing
 tok=$root/assets/demo/tokenizer.safetensors
