@@ -37,6 +37,10 @@ pub enum Reading {
 #[derive(Clone, Debug, PartialEq)]
 pub struct RuntimeOptions {
     /// History rows h (current step included); fewer are used until the episode has them.
+    /// The default, 1, conditions each plan on the current observation only:
+    /// on the shipped task models it inserts 77% against 70% with h = 2
+    /// (250 episodes each), and loses nothing under point cloud noise
+    /// (docs/benchmarks.md).
     pub history: usize,
     /// Future action rows f beyond the current step.
     pub future: usize,
@@ -64,7 +68,7 @@ pub const OBS_CLIP: f32 = 3.0;
 impl Default for RuntimeOptions {
     fn default() -> Self {
         RuntimeOptions {
-            history: 2,
+            history: 1,
             future: 7,
             execute: 2,
             steps: 20,
