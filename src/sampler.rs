@@ -65,12 +65,7 @@ pub fn sample(
         "blocks have {} modalities, the model has {m_count}",
         blocks.modalities
     );
-    ensure!(
-        x.len() == batch * steps * dx,
-        "x has {} values, expected B·T·D = {}",
-        x.len(),
-        batch * steps * dx
-    );
+    crate::backend::check_window(&cfg, x, batch, steps)?;
     ensure!(
         opts.eta >= 0.0 && opts.eta.is_finite(),
         "eta must be a finite number ≥ 0, got {}",

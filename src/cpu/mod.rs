@@ -9,7 +9,6 @@ pub mod simd;
 pub mod team;
 
 use crate::backend::{Engine, Forward};
-use crate::ensure;
 use crate::error::Result;
 use crate::model::Denoiser;
 
@@ -137,7 +136,7 @@ impl Forward for CpuDenoiser {
         steps: usize,
         out: &mut [f32],
     ) -> Result<()> {
-        check_io(&self.model.config, x, levels, batch, steps, out.len())?;
+        crate::backend::check_io(&self.model.config, x, levels, batch, steps, out.len())?;
         let mut ws = match self.ws.take() {
             Some(ws) if ws.batch == batch && ws.steps == steps => ws,
             _ => Workspace::new(&self.model, batch, steps),
@@ -147,45 +146,6 @@ impl Forward for CpuDenoiser {
         self.ws = Some(ws);
         Ok(())
     }
-}
-
-/// The shape checks of a forward pass over `x [B,T,D]` and `levels
-/// [B,T,M]` into `out [B,T,D]`, shared by every CPU model.
-pub(crate) fn check_io(
-    c: &crate::config::Config,
-    x: &[f32],
-    levels: &[u32],
-    batch: usize,
-    steps: usize,
-    out_len: usize,
-) -> Result<()> {
-    let (dx, m_count) = (c.feature_dim(), c.n_modalities());
-    ensure!(
-        steps >= 1 && steps <= c.max_len,
-        "window of {steps} steps: the model takes 1 to {}",
-        c.max_len
-    );
-    ensure!(
-        x.len() == batch * steps * dx,
-        "x has {} values, expected B·T·D = {}",
-        x.len(),
-        batch * steps * dx
-    );
-    ensure!(
-        levels.len() == batch * steps * m_count,
-        "levels has {} values, expected B·T·M = {}",
-        levels.len(),
-        batch * steps * m_count
-    );
-    ensure!(
-        out_len == batch * steps * dx,
-        "output has {out_len} values, expected {}",
-        batch * steps * dx
-    );
-    if let Some(&bad) = levels.iter().find(|&&l| l as usize > c.levels) {
-        crate::bail!("level {bad} is outside 0..={}", c.levels);
-    }
-    Ok(())
 }
 
 impl CpuDenoiser {

@@ -217,7 +217,7 @@ impl Forward for CpuFdp {
         out: &mut [f32],
     ) -> Result<()> {
         let c = &self.model.base.config;
-        crate::cpu::check_io(c, x, levels, batch, steps, out.len())?;
+        crate::backend::check_io(c, x, levels, batch, steps, out.len())?;
         let mut ws = match self.ws.take() {
             Some(ws) if ws.batch == batch && ws.steps == steps => ws,
             _ => {

@@ -293,29 +293,10 @@ impl GpuDenoiser {
         steps: usize,
     ) -> Result<()> {
         let c = &self.model.config;
-        let (dx, m) = (c.feature_dim(), c.n_modalities());
         ensure!(batch >= 1, "batch must be at least 1");
-        ensure!(
-            steps >= 1 && steps <= c.max_len,
-            "window of {steps} steps: the model takes 1 to {}",
-            c.max_len
-        );
-        ensure!(
-            x.len() == batch * steps * dx,
-            "x has {} values, expected B·T·D = {}",
-            x.len(),
-            batch * steps * dx
-        );
+        crate::backend::check_window(c, x, batch, steps)?;
         if let Some(levels) = levels {
-            ensure!(
-                levels.len() == batch * steps * m,
-                "levels has {} values, expected B·T·M = {}",
-                levels.len(),
-                batch * steps * m
-            );
-            if let Some(&bad) = levels.iter().find(|&&v| v as usize > c.levels) {
-                bail!("level {bad} is outside 0..={}", c.levels);
-            }
+            crate::backend::check_levels(c, levels, batch, steps)?;
         }
         Ok(())
     }
