@@ -596,3 +596,39 @@ fn task_eval_refuses_bad_runtime_flags() {
         );
     }
 }
+
+/// `task eval --max-steps`: an episode the shipped policy inserts within the
+/// default 200 steps fails when cut to 10, fewer than the approach alone
+/// takes (the peg starts 12–18 cm above the table).
+#[test]
+fn task_eval_max_steps_cuts_episodes() {
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let (ck, tok) = (
+        assets.join("denoiser.safetensors"),
+        assets.join("tokenizer.safetensors"),
+    );
+    let rate = |extra: &[&str]| {
+        let mut args = vec![
+            "task",
+            "eval",
+            "--checkpoint",
+            s(&ck),
+            "--tokenizer",
+            s(&tok),
+            "--episodes",
+            "1",
+            "--seed",
+            "1",
+            "--device",
+            "cpu",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let (code, out, err) = forcing(&args);
+        assert_eq!(code, 0, "{err}");
+        let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+        v["success_rate"].as_f64().unwrap()
+    };
+    assert_eq!(rate(&[]), 1.0);
+    assert_eq!(rate(&["--max-steps", "10"]), 0.0);
+}
