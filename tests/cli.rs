@@ -551,15 +551,27 @@ fn demo_runs_on_the_shipped_assets_and_writes_its_report() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
+/// The arguments of `task eval` on the shipped models for one episode
+/// (seed 1, CPU), then `extra`.
+fn shipped_eval_args(extra: &[&str]) -> Vec<String> {
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let mut args: Vec<String> = ["task", "eval", "--checkpoint"].map(String::from).to_vec();
+    args.push(s(&assets.join("denoiser.safetensors")).to_string());
+    args.push("--tokenizer".into());
+    args.push(s(&assets.join("tokenizer.safetensors")).to_string());
+    args.extend(["--episodes", "1", "--seed", "1", "--device", "cpu"].map(String::from));
+    args.extend(extra.iter().map(|a| a.to_string()));
+    args
+}
+
+fn strs(args: &[String]) -> Vec<&str> {
+    args.iter().map(String::as_str).collect()
+}
+
 /// The runtime flags of `task eval`: each bad value is refused in one line,
 /// before any episode runs.
 #[test]
 fn task_eval_refuses_bad_runtime_flags() {
-    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
-    let (ck, tok) = (
-        assets.join("denoiser.safetensors"),
-        assets.join("tokenizer.safetensors"),
-    );
     for (flag, value, needle) in [
         (
             "--obs-clip",
@@ -577,23 +589,7 @@ fn task_eval_refuses_bad_runtime_flags() {
         ("--noisy", "wrench=5000", "outside 0..=1000"),
         ("--max-steps", "0", "max_steps must be positive"),
     ] {
-        fails(
-            &[
-                "task",
-                "eval",
-                "--checkpoint",
-                s(&ck),
-                "--tokenizer",
-                s(&tok),
-                "--episodes",
-                "1",
-                "--device",
-                "cpu",
-                flag,
-                value,
-            ],
-            needle,
-        );
+        fails(&strs(&shipped_eval_args(&[flag, value])), needle);
     }
 }
 
@@ -602,29 +598,9 @@ fn task_eval_refuses_bad_runtime_flags() {
 /// takes (the peg starts 12–18 cm above the table).
 #[test]
 fn task_eval_max_steps_cuts_episodes() {
-    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
-    let (ck, tok) = (
-        assets.join("denoiser.safetensors"),
-        assets.join("tokenizer.safetensors"),
-    );
     let rate = |extra: &[&str]| {
-        let mut args = vec![
-            "task",
-            "eval",
-            "--checkpoint",
-            s(&ck),
-            "--tokenizer",
-            s(&tok),
-            "--episodes",
-            "1",
-            "--seed",
-            "1",
-            "--device",
-            "cpu",
-            "--json",
-        ];
-        args.extend_from_slice(extra);
-        let (code, out, err) = forcing(&args);
+        let args = shipped_eval_args(&[&["--json"], extra].concat());
+        let (code, out, err) = forcing(&strs(&args));
         assert_eq!(code, 0, "{err}");
         let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
         v["success_rate"].as_f64().unwrap()
