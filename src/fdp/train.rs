@@ -7,7 +7,7 @@
 //! on the composed output, every modality), optimiser, EMA and save/resume.
 
 use super::format::split_config;
-use super::{apply_base_view, Fdp, ResidualConfig};
+use super::{apply_base_view, Fdp, ResidualConfig, ResidualLayout};
 use crate::checkpoint::{self, tensors_of};
 use crate::config::Config;
 use crate::cpu::ops::level_embedding_table;
@@ -18,77 +18,14 @@ use crate::rng::Rng;
 use crate::tensors::{self, Out, TensorFile};
 use crate::train::batch::Batch;
 use crate::train::kernels;
+use crate::train::net::{block_forward, BlockActs, TrunkActs};
 use crate::train::objective::mse_loss;
 use crate::train::ops::{self, AttnShape};
-use crate::train::optim;
-use crate::train::trainer::{
-    check_windows, meta_json, meta_text, to_json, RngState, KEY_CONFIG, KEY_DATA, KEY_FORMAT,
-    KEY_RNG, KEY_STEP, KEY_TRAIN,
-};
+use crate::train::optim::{self, OptimState};
+use crate::train::trainer::{check_format, check_windows, read_run, state_meta};
 use crate::train::{StepStats, TrainConfig};
 use crate::{bail, ensure};
-use std::collections::HashMap;
 use std::path::Path;
-
-/// Saved activations of one block (as in `train::net`).
-struct BlockActs {
-    hn1: Vec<f32>,
-    mean1: Vec<f32>,
-    rstd1: Vec<f32>,
-    qkv: Vec<f32>,
-    probs: Vec<f32>,
-    att: Vec<f32>,
-    h_mid: Vec<f32>,
-    hn2: Vec<f32>,
-    mean2: Vec<f32>,
-    rstd2: Vec<f32>,
-    m_pre: Vec<f32>,
-    m_act: Vec<f32>,
-    /// The stream after the block; for the base, `Z_i(r_{i+1})` included.
-    h_out: Vec<f32>,
-}
-
-/// Saved activations of one trunk.
-struct TrunkActs {
-    u: Vec<f32>,
-    e_pre: Vec<f32>,
-    e_act: Vec<f32>,
-    h0: Vec<f32>,
-    blocks: Vec<BlockActs>,
-}
-
-impl TrunkActs {
-    fn new(c: &Config, batch: usize, steps: usize) -> TrunkActs {
-        let rows = batch * steps;
-        let (d, hid) = (c.d_model, c.mlp_hidden());
-        let probs = batch * c.n_heads * steps * steps;
-        let z = |n: usize| vec![0.0f32; n];
-        let blocks = (0..c.n_layers)
-            .map(|_| BlockActs {
-                hn1: z(rows * d),
-                mean1: z(rows),
-                rstd1: z(rows),
-                qkv: z(rows * 3 * d),
-                probs: z(probs),
-                att: z(rows * d),
-                h_mid: z(rows * d),
-                hn2: z(rows * d),
-                mean2: z(rows),
-                rstd2: z(rows),
-                m_pre: z(rows * hid),
-                m_act: z(rows * hid),
-                h_out: z(rows * d),
-            })
-            .collect();
-        TrunkActs {
-            u: z(rows * c.token_dim()),
-            e_pre: z(rows * d),
-            e_act: z(rows * d),
-            h0: z(rows * d),
-            blocks,
-        }
-    }
-}
 
 /// Backward scratch of one trunk width.
 struct Back {
@@ -193,28 +130,6 @@ fn embed_forward(
     ops::gelu_forward(&t.e_pre, &mut t.e_act);
     ops::linear_forward(p, fc2, &t.e_act, &mut t.h0, rows);
     ops::pos_forward(&p[pos..pos + c.max_len * d], &mut t.h0, steps, d);
-}
-
-/// One pre-norm block, the op order of `train::net`.
-fn block_forward(p: &[f32], blk: BlockSlots, h_in: &[f32], a: &mut BlockActs, s: AttnShape) {
-    let rows = s.batch * s.steps;
-    ops::layer_norm_forward(p, blk.norm1, h_in, &mut a.hn1, &mut a.mean1, &mut a.rstd1);
-    ops::linear_forward(p, blk.qkv, &a.hn1, &mut a.qkv, rows);
-    ops::attention_forward(&a.qkv, &mut a.att, &mut a.probs, s);
-    ops::linear_forward(p, blk.proj, &a.att, &mut a.h_mid, rows);
-    simd::add_assign(&mut a.h_mid, h_in);
-    ops::layer_norm_forward(
-        p,
-        blk.norm2,
-        &a.h_mid,
-        &mut a.hn2,
-        &mut a.mean2,
-        &mut a.rstd2,
-    );
-    ops::linear_forward(p, blk.fc1, &a.hn2, &mut a.m_pre, rows);
-    ops::gelu_forward(&a.m_pre, &mut a.m_act);
-    ops::linear_forward(p, blk.fc2, &a.m_act, &mut a.h_out, rows);
-    simd::add_assign(&mut a.h_out, &a.h_mid);
 }
 
 /// Linear backward; without `g` (a frozen linear) only `dx = dy W`.
@@ -488,15 +403,10 @@ pub const STATE_FORMAT: &str = "fdp-train-state/1";
 pub struct FdpTrainer {
     cfg: TrainConfig,
     model: Fdp,
-    ema: Vec<f32>,
-    adam_m: Vec<f32>,
-    adam_v: Vec<f32>,
-    grads: Vec<f32>,
-    decay: Vec<bool>,
+    opt: OptimState,
     table: Vec<f32>,
     windows: Vec<f32>,
     shape: [usize; 3],
-    step: u64,
     rng: Rng,
     ws: Workspace,
     batch: Batch,
@@ -528,11 +438,9 @@ impl FdpTrainer {
         shape: [usize; 3],
         cfg: TrainConfig,
     ) -> Result<FdpTrainer> {
-        let ema = model.params.clone();
-        let zeros = vec![0.0; model.params.len()];
+        let opt = OptimState::fresh(&model.params, decay_mask(&model.layout));
         let rng = Rng::new(cfg.seed);
-        let state = (ema, zeros.clone(), zeros, 0, rng);
-        Self::assemble(model, windows, shape, cfg, state)
+        Self::assemble(model, windows, shape, cfg, opt, rng)
     }
 
     fn assemble(
@@ -540,7 +448,8 @@ impl FdpTrainer {
         windows: Vec<f32>,
         shape: [usize; 3],
         mut cfg: TrainConfig,
-        (ema, adam_m, adam_v, step, rng): (Vec<f32>, Vec<f32>, Vec<f32>, u64, Rng),
+        opt: OptimState,
+        rng: Rng,
     ) -> Result<FdpTrainer> {
         cfg.validate()?;
         let mut want = model.fdp.hidden.clone();
@@ -560,28 +469,18 @@ impl FdpTrainer {
         let rows = cfg.batch * t;
         let ws = Workspace::new(&model, cfg.batch, t);
         let table = level_embedding_table(c.levels, c.level_embed_dim);
-        let mut decay = vec![false; model.layout.len];
-        for lin in model.layout.linears() {
-            decay[lin.w..lin.w + lin.out * lin.inp].fill(true);
-        }
-        let len = model.params.len();
         let m_count = c.n_modalities();
         Ok(FdpTrainer {
-            grads: vec![0.0; len],
-            decay,
+            opt,
             table,
             windows,
             shape,
-            step,
             rng,
             ws,
             batch: Batch::new(rows, d, m_count),
             d_out: vec![0.0; rows * d],
             cfg,
             model,
-            ema,
-            adam_m,
-            adam_v,
         })
     }
 
@@ -599,7 +498,6 @@ impl FdpTrainer {
             &base.schedule,
             None,
         )?;
-        self.grads.fill(0.0);
         let loss = loss_and_grad(
             &self.model,
             &self.table,
@@ -609,21 +507,9 @@ impl FdpTrainer {
             &b.x0,
             &b.noise,
             &mut self.d_out,
-            &mut self.grads,
+            self.opt.zeroed_grads(),
         );
-        optim::finish(
-            &self.cfg,
-            &mut self.step,
-            loss,
-            optim::OptState {
-                params: &mut self.model.params,
-                grads: &mut self.grads,
-                adam_m: &mut self.adam_m,
-                adam_v: &mut self.adam_v,
-                ema: &mut self.ema,
-                decay: &self.decay,
-            },
-        )
+        self.opt.finish(&self.cfg, loss, &mut self.model.params)
     }
 
     /// `steps` more steps, calling `progress` after each.
@@ -636,7 +522,7 @@ impl FdpTrainer {
     }
 
     pub fn step_count(&self) -> u64 {
-        self.step
+        self.opt.step()
     }
 
     pub fn config(&self) -> &TrainConfig {
@@ -652,7 +538,7 @@ impl FdpTrainer {
     /// `sample` should use.
     pub fn ema_model(&self) -> Fdp {
         Fdp {
-            params: self.ema.clone(),
+            params: self.opt.ema().to_vec(),
             ..self.model.clone()
         }
     }
@@ -663,24 +549,15 @@ impl FdpTrainer {
     pub fn save(&self, path: &Path) -> Result<()> {
         let len = self.model.params.len();
         let mut list = tensors_of(&self.model.base, "base.");
-        list.extend([
-            (
-                "params".to_string(),
-                vec![len],
-                Out::F32(&self.model.params),
-            ),
-            ("ema".to_string(), vec![len], Out::F32(&self.ema)),
-            ("adam.m".to_string(), vec![len], Out::F32(&self.adam_m)),
-            ("adam.v".to_string(), vec![len], Out::F32(&self.adam_v)),
-        ]);
-        let meta = HashMap::from([
-            (KEY_FORMAT.to_string(), STATE_FORMAT.to_string()),
-            (KEY_CONFIG.to_string(), self.model.config().to_json()),
-            (KEY_TRAIN.to_string(), to_json(&self.cfg)),
-            (KEY_STEP.to_string(), self.step.to_string()),
-            (KEY_RNG.to_string(), to_json(&RngState::of(&self.rng))),
-            (KEY_DATA.to_string(), to_json(&self.shape)),
-        ]);
+        list.push((
+            "params".to_string(),
+            vec![len],
+            Out::F32(&self.model.params),
+        ));
+        list.extend(self.opt.tensors());
+        let config = self.model.config().to_json();
+        let step = self.opt.step();
+        let meta = state_meta(STATE_FORMAT, config, &self.cfg, step, &self.rng, self.shape);
         tensors::write(path, &list, Some(meta))
     }
 
@@ -688,42 +565,24 @@ impl FdpTrainer {
     pub fn resume(path: &Path, windows: Vec<f32>, shape: [usize; 3]) -> Result<FdpTrainer> {
         let mut file = TensorFile::read(path)?;
         let p = file.path.clone();
-        let format = meta_text(&file, KEY_FORMAT)?;
-        ensure!(
-            format == STATE_FORMAT,
-            "{p}: format '{format}' is not an FDP training state ({STATE_FORMAT})"
-        );
+        check_format(&file, STATE_FORMAT, "an FDP training state")?;
         let (config, fdp) = split_config(&file)?;
         let (_, _, layout) =
             Fdp::check(&config, &fdp).map_err(|e| Error::Msg(format!("{p}: {e}")))?;
-        let cfg: TrainConfig = meta_json(&file, KEY_TRAIN)?;
-        let rng: RngState = meta_json(&file, KEY_RNG)?;
-        let saved: [usize; 3] = meta_json(&file, KEY_DATA)?;
-        ensure!(
-            saved == shape,
-            "{p}: the run was trained on windows of shape {saved:?}, these are {shape:?}"
-        );
-        let step: u64 = meta_json(&file, KEY_STEP)?;
+        let (cfg, step, rng) = read_run(&file, shape)?;
         let base = checkpoint::take_denoiser(&mut file, config, "base.")?;
-        let len = layout.len;
-        let mut take =
-            |name: &str| -> Result<Vec<f32>> { Ok(file.take_f32(name, &[Some(len)])?.1) };
-        let (params, ema, adam_m, adam_v) = (
-            take("params")?,
-            take("ema")?,
-            take("adam.m")?,
-            take("adam.v")?,
-        );
+        let params = file.take_f32("params", &[Some(layout.len)])?.1;
+        let opt = OptimState::take(&mut file, step, decay_mask(&layout))?;
         if let Some(extra) = file.remaining().first() {
             bail!("{p}: unexpected tensor '{extra}' in an FDP training state");
         }
         let model = Fdp::from_parts(base, fdp, params)?;
-        Self::assemble(
-            model,
-            windows,
-            shape,
-            cfg,
-            (ema, adam_m, adam_v, step, rng.rng()),
-        )
+        Self::assemble(model, windows, shape, cfg, opt, rng)
     }
+}
+
+/// The decay mask of the residual's parameters (`optim::decay_mask`): its
+/// linears' weights, `Z_i` included.
+fn decay_mask(layout: &ResidualLayout) -> Vec<bool> {
+    optim::weights_mask(layout.len, &layout.linears())
 }

@@ -5,39 +5,80 @@
 
 use super::ops::{self, AttnShape, HeadCache};
 use crate::config::Config;
-use crate::model::{Denoiser, Layout};
+use crate::cpu::simd::add_assign;
+use crate::model::{BlockSlots, Denoiser, Layout};
 
 /// Saved activations of one block.
-struct BlockActs {
+pub(crate) struct BlockActs {
     /// LayerNorm 1 output and its row statistics.
-    hn1: Vec<f32>,
-    mean1: Vec<f32>,
-    rstd1: Vec<f32>,
-    qkv: Vec<f32>,
-    probs: Vec<f32>,
-    att: Vec<f32>,
+    pub hn1: Vec<f32>,
+    pub mean1: Vec<f32>,
+    pub rstd1: Vec<f32>,
+    pub qkv: Vec<f32>,
+    pub probs: Vec<f32>,
+    pub att: Vec<f32>,
     /// The residual stream after the attention half.
-    h_mid: Vec<f32>,
-    hn2: Vec<f32>,
-    mean2: Vec<f32>,
-    rstd2: Vec<f32>,
+    pub h_mid: Vec<f32>,
+    pub hn2: Vec<f32>,
+    pub mean2: Vec<f32>,
+    pub rstd2: Vec<f32>,
     /// MLP pre-activation and GELU output.
-    m_pre: Vec<f32>,
-    m_act: Vec<f32>,
-    /// The residual stream after the block.
-    h_out: Vec<f32>,
+    pub m_pre: Vec<f32>,
+    pub m_act: Vec<f32>,
+    /// The residual stream after the block (for the FDP's base,
+    /// `Z_i(r_{i+1})` included).
+    pub h_out: Vec<f32>,
+}
+
+/// Saved activations of one trunk (embedding and blocks), the same for the
+/// denoiser and for either trunk of an FDP model.
+pub(crate) struct TrunkActs {
+    pub u: Vec<f32>,
+    pub e_pre: Vec<f32>,
+    pub e_act: Vec<f32>,
+    /// The stream after the embedding (input of block 0).
+    pub h0: Vec<f32>,
+    pub blocks: Vec<BlockActs>,
+}
+
+impl TrunkActs {
+    pub fn new(c: &Config, batch: usize, steps: usize) -> TrunkActs {
+        let rows = batch * steps;
+        let (d, hid) = (c.d_model, c.mlp_hidden());
+        let probs = batch * c.n_heads * steps * steps;
+        let z = |n: usize| vec![0.0f32; n];
+        let blocks = (0..c.n_layers)
+            .map(|_| BlockActs {
+                hn1: z(rows * d),
+                mean1: z(rows),
+                rstd1: z(rows),
+                qkv: z(rows * 3 * d),
+                probs: z(probs),
+                att: z(rows * d),
+                h_mid: z(rows * d),
+                hn2: z(rows * d),
+                mean2: z(rows),
+                rstd2: z(rows),
+                m_pre: z(rows * hid),
+                m_act: z(rows * hid),
+                h_out: z(rows * d),
+            })
+            .collect();
+        TrunkActs {
+            u: z(rows * c.token_dim()),
+            e_pre: z(rows * d),
+            e_act: z(rows * d),
+            h0: z(rows * d),
+            blocks,
+        }
+    }
 }
 
 /// Activations and backward scratch for one (batch, steps) shape.
 pub struct Workspace {
     pub batch: usize,
     pub steps: usize,
-    u: Vec<f32>,
-    e_pre: Vec<f32>,
-    e_act: Vec<f32>,
-    /// The stream after the embedding (input of block 0).
-    h0: Vec<f32>,
-    blocks: Vec<BlockActs>,
+    trunk: TrunkActs,
     hn_f: Vec<f32>,
     mean_f: Vec<f32>,
     rstd_f: Vec<f32>,
@@ -60,33 +101,11 @@ impl Workspace {
         let rows = batch * steps;
         let d = c.d_model;
         let hid = c.mlp_hidden();
-        let probs = batch * c.n_heads * steps * steps;
         let z = |n: usize| vec![0.0f32; n];
-        let blocks = (0..c.n_layers)
-            .map(|_| BlockActs {
-                hn1: z(rows * d),
-                mean1: z(rows),
-                rstd1: z(rows),
-                qkv: z(rows * 3 * d),
-                probs: z(probs),
-                att: z(rows * d),
-                h_mid: z(rows * d),
-                hn2: z(rows * d),
-                mean2: z(rows),
-                rstd2: z(rows),
-                m_pre: z(rows * hid),
-                m_act: z(rows * hid),
-                h_out: z(rows * d),
-            })
-            .collect();
         Workspace {
             batch,
             steps,
-            u: z(rows * c.token_dim()),
-            e_pre: z(rows * d),
-            e_act: z(rows * d),
-            h0: z(rows * d),
-            blocks,
+            trunk: TrunkActs::new(c, batch, steps),
             hn_f: z(rows * d),
             mean_f: z(rows),
             rstd_f: z(rows),
@@ -95,7 +114,7 @@ impl Workspace {
             dhn: z(rows * d),
             datt: z(rows * d),
             dwide: z(rows * hid.max(3 * d)),
-            dscores: z(probs),
+            dscores: z(batch * c.n_heads * steps * steps),
             de: z(rows * d),
             du: z(rows * c.token_dim()),
             fusion: crate::model::Layout::denoiser(c)
@@ -108,6 +127,37 @@ impl Workspace {
     pub fn fusion(&self) -> Option<&crate::fusion::Cache> {
         self.fusion.as_ref()
     }
+}
+
+/// One pre-norm block's training forward from `h_in`, keeping its
+/// activations in `a`; the FDP's trunks run their blocks through it too.
+pub(crate) fn block_forward(
+    p: &[f32],
+    blk: BlockSlots,
+    h_in: &[f32],
+    a: &mut BlockActs,
+    s: AttnShape,
+) {
+    let rows = s.batch * s.steps;
+    ops::layer_norm_forward(p, blk.norm1, h_in, &mut a.hn1, &mut a.mean1, &mut a.rstd1);
+    ops::linear_forward(p, blk.qkv, &a.hn1, &mut a.qkv, rows);
+    ops::attention_forward(&a.qkv, &mut a.att, &mut a.probs, s);
+    // h_mid = h_in + proj(att): the linear writes proj(att), then the
+    // residual is added.
+    ops::linear_forward(p, blk.proj, &a.att, &mut a.h_mid, rows);
+    add_assign(&mut a.h_mid, h_in);
+    ops::layer_norm_forward(
+        p,
+        blk.norm2,
+        &a.h_mid,
+        &mut a.hn2,
+        &mut a.mean2,
+        &mut a.rstd2,
+    );
+    ops::linear_forward(p, blk.fc1, &a.hn2, &mut a.m_pre, rows);
+    ops::gelu_forward(&a.m_pre, &mut a.m_act);
+    ops::linear_forward(p, blk.fc2, &a.m_act, &mut a.h_out, rows);
+    add_assign(&mut a.h_out, &a.h_mid);
 }
 
 /// Everything the training forward reads besides the activations.
@@ -143,11 +193,13 @@ impl<'a> Net<'a> {
     /// check (the trainer validates its data once, not every step).
     pub fn forward(&self, ws: &mut Workspace, x: &[f32], levels: &[u32]) {
         let (c, l, p) = (self.config, self.layout, self.params);
-        let rows = ws.batch * ws.steps;
+        let (rows, steps) = (ws.batch * ws.steps, ws.steps);
         let d = c.d_model;
+        let shape = self.attn_shape(ws);
+        let t = &mut ws.trunk;
         match (&l.fusion, ws.fusion.as_mut()) {
             (Some(slots), Some(cache)) => {
-                crate::fusion::forward(p, slots, c, self.table, x, levels, cache, &mut ws.u)
+                crate::fusion::forward(p, slots, c, self.table, x, levels, cache, &mut t.u)
             }
             _ => ops::fusion_forward(
                 self.table,
@@ -155,39 +207,19 @@ impl<'a> Net<'a> {
                 &c.spans(),
                 x,
                 levels,
-                &mut ws.u,
+                &mut t.u,
             ),
         }
-        ops::linear_forward(p, l.embed_fc1, &ws.u, &mut ws.e_pre, rows);
-        ops::gelu_forward(&ws.e_pre, &mut ws.e_act);
-        ops::linear_forward(p, l.embed_fc2, &ws.e_act, &mut ws.h0, rows);
-        ops::pos_forward(&p[l.pos..l.pos + c.max_len * d], &mut ws.h0, ws.steps, d);
-        let shape = self.attn_shape(ws);
-        for (i, blk) in l.blocks.iter().enumerate() {
-            let (before, rest) = ws.blocks.split_at_mut(i);
-            let h_in: &[f32] = if i == 0 { &ws.h0 } else { &before[i - 1].h_out };
-            let a = &mut rest[0];
-            ops::layer_norm_forward(p, blk.norm1, h_in, &mut a.hn1, &mut a.mean1, &mut a.rstd1);
-            ops::linear_forward(p, blk.qkv, &a.hn1, &mut a.qkv, rows);
-            ops::attention_forward(&a.qkv, &mut a.att, &mut a.probs, shape);
-            // h_mid = h_in + proj(att): the linear writes proj(att), then the
-            // residual is added.
-            ops::linear_forward(p, blk.proj, &a.att, &mut a.h_mid, rows);
-            crate::cpu::simd::add_assign(&mut a.h_mid, h_in);
-            ops::layer_norm_forward(
-                p,
-                blk.norm2,
-                &a.h_mid,
-                &mut a.hn2,
-                &mut a.mean2,
-                &mut a.rstd2,
-            );
-            ops::linear_forward(p, blk.fc1, &a.hn2, &mut a.m_pre, rows);
-            ops::gelu_forward(&a.m_pre, &mut a.m_act);
-            ops::linear_forward(p, blk.fc2, &a.m_act, &mut a.h_out, rows);
-            crate::cpu::simd::add_assign(&mut a.h_out, &a.h_mid);
+        ops::linear_forward(p, l.embed_fc1, &t.u, &mut t.e_pre, rows);
+        ops::gelu_forward(&t.e_pre, &mut t.e_act);
+        ops::linear_forward(p, l.embed_fc2, &t.e_act, &mut t.h0, rows);
+        ops::pos_forward(&p[l.pos..l.pos + c.max_len * d], &mut t.h0, steps, d);
+        for (i, &blk) in l.blocks.iter().enumerate() {
+            let (before, rest) = t.blocks.split_at_mut(i);
+            let h_in: &[f32] = if i == 0 { &t.h0 } else { &before[i - 1].h_out };
+            block_forward(p, blk, h_in, &mut rest[0], shape);
         }
-        let h_last: &[f32] = ws.blocks.last().map_or(&ws.h0, |b| b.h_out.as_slice());
+        let h_last: &[f32] = t.blocks.last().map_or(&t.h0, |b| b.h_out.as_slice());
         ops::head_forward(
             p,
             l.head_norm,
@@ -218,8 +250,7 @@ impl<'a> Net<'a> {
         let hid = c.mlp_hidden();
         let shape = self.attn_shape(ws);
         let Workspace {
-            h0,
-            blocks,
+            trunk,
             dh,
             dhn,
             datt,
@@ -230,6 +261,7 @@ impl<'a> Net<'a> {
             fusion,
             ..
         } = ws;
+        let (h0, blocks) = (&trunk.h0, &trunk.blocks);
         dh.fill(0.0);
         let h_last: &[f32] = blocks.last().map_or(&h0[..], |b| b.h_out.as_slice());
         let cache = HeadCache {
@@ -272,21 +304,21 @@ impl<'a> Net<'a> {
             ops::layer_norm_backward(p, grads, blk.norm1, h_in, &a.mean1, &a.rstd1, dhn, dh);
         }
         ops::pos_backward(dh, &mut grads[l.pos..l.pos + c.max_len * d], ws.steps, d);
-        ops::linear_backward(p, grads, l.embed_fc2, &ws.e_act, dh, Some(de), rows);
-        ops::gelu_backward(&ws.e_pre, de);
+        ops::linear_backward(p, grads, l.embed_fc2, &trunk.e_act, dh, Some(de), rows);
+        ops::gelu_backward(&trunk.e_pre, de);
         if let (Some(slots), Some(cache)) = (&l.fusion, fusion.as_ref()) {
             // The fusion front-end learns: the token gradient is always needed.
-            ops::linear_backward(p, grads, l.embed_fc1, &ws.u, de, Some(du), rows);
+            ops::linear_backward(p, grads, l.embed_fc1, &trunk.u, de, Some(du), rows);
             crate::fusion::backward(p, slots, c, cache, du, grads, dx);
             return;
         }
         match dx {
             Some(dx) => {
-                ops::linear_backward(p, grads, l.embed_fc1, &ws.u, de, Some(du), rows);
+                ops::linear_backward(p, grads, l.embed_fc1, &trunk.u, de, Some(du), rows);
                 ops::fusion_backward(c.level_embed_dim, &c.spans(), du, dx);
             }
             // Nothing upstream of the tokens learns: skip the dx matmul.
-            None => ops::linear_backward(p, grads, l.embed_fc1, &ws.u, de, None, rows),
+            None => ops::linear_backward(p, grads, l.embed_fc1, &trunk.u, de, None, rows),
         }
     }
 }

@@ -3,7 +3,8 @@
 //! rate, global gradient-norm clipping and an exponential moving average of
 //! the weights.
 
-use crate::model::Layout;
+use crate::model::{Layout, Linear};
+use crate::tensors::{Out, TensorFile};
 use serde::{Deserialize, Serialize};
 
 /// AdamW hyper-parameters.
@@ -31,8 +32,14 @@ impl Default for AdamWConfig {
 /// those pulls norms towards 0 and positions towards each other without
 /// regularising anything (the usual GPT/ViT practice).
 pub fn decay_mask(layout: &Layout) -> Vec<bool> {
-    let mut mask = vec![false; layout.len];
-    for lin in layout.linears() {
+    weights_mask(layout.len, &layout.linears())
+}
+
+/// `decay_mask` for any flat buffer of `len` values holding `linears` (the
+/// FDP residual's layout as much as the denoiser's).
+pub fn weights_mask(len: usize, linears: &[Linear]) -> Vec<bool> {
+    let mut mask = vec![false; len];
+    for lin in linears {
         mask[lin.w..lin.w + lin.out * lin.inp].fill(true);
     }
     mask
@@ -119,54 +126,125 @@ pub fn ema_update(ema: &mut [f32], params: &[f32], beta: f32) {
     }
 }
 
-/// Moments and EMA of a run, beside the parameters they follow.
-pub struct OptState<'a> {
-    pub params: &'a mut [f32],
-    pub grads: &'a mut [f32],
-    pub adam_m: &'a mut [f32],
-    pub adam_v: &'a mut [f32],
-    pub ema: &'a mut [f32],
-    pub decay: &'a [bool],
+/// The optimiser's side of a run, everything but the parameters it updates:
+/// the step count, the gradient buffer, the Adam moments, the EMA of the
+/// weights and the decay mask. Every trainer holds one, so they all update
+/// and save alike.
+pub struct OptimState {
+    step: u64,
+    grads: Vec<f32>,
+    adam_m: Vec<f32>,
+    adam_v: Vec<f32>,
+    ema: Vec<f32>,
+    decay: Vec<bool>,
 }
 
-/// The update after a backward pass, the same for every trainer: clip the
-/// gradient norm, take the learning rate of `step`, one AdamW step, then the
-/// EMA. Returns (gradient norm before clipping, learning rate); `step`
-/// advances by one.
-pub fn update(cfg: &super::TrainConfig, step: &mut u64, s: OptState<'_>) -> (f32, f32) {
-    let grad_norm = clip_grad_norm(s.grads, cfg.grad_clip);
-    let lr = lr_at(
-        *step,
-        cfg.lr,
-        cfg.warmup_steps,
-        cfg.total_steps,
-        cfg.min_lr_ratio,
-    );
-    *step += 1;
-    adamw_step(
-        &cfg.adamw, *step, lr, s.decay, s.params, s.grads, s.adam_m, s.adam_v,
-    );
-    ema_update(s.ema, s.params, ema_decay_at(cfg.ema_decay, *step));
-    (grad_norm, lr)
-}
+impl OptimState {
+    /// A fresh run from `params`: the EMA starts equal to them, the moments
+    /// at zero. `decay` is `decay_mask` of their layout.
+    pub fn fresh(params: &[f32], decay: Vec<bool>) -> OptimState {
+        let zeros = vec![0.0; params.len()];
+        OptimState {
+            step: 0,
+            grads: zeros.clone(),
+            adam_m: zeros.clone(),
+            adam_v: zeros,
+            ema: params.to_vec(),
+            decay,
+        }
+    }
 
-/// The end of every trainer's step: refuse a non-finite loss, then `update`.
-pub fn finish(
-    cfg: &super::TrainConfig,
-    step: &mut u64,
-    loss: f32,
-    s: OptState<'_>,
-) -> crate::error::Result<super::StepStats> {
-    crate::ensure!(
-        loss.is_finite(),
-        "step {}: the loss is not finite ({loss}); lower the learning rate",
-        *step + 1
-    );
-    let (grad_norm, lr) = update(cfg, step, s);
-    Ok(super::StepStats {
-        step: *step,
-        loss,
-        grad_norm,
-        lr,
-    })
+    /// Steps done so far.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// The EMA of the parameters.
+    pub fn ema(&self) -> &[f32] {
+        &self.ema
+    }
+
+    /// The gradient buffer, zeroed for the next backward to accumulate into.
+    pub fn zeroed_grads(&mut self) -> &mut [f32] {
+        self.grads.fill(0.0);
+        &mut self.grads
+    }
+
+    /// The end of every trainer's step, after the backward filled the
+    /// gradients: refuse a non-finite loss, clip the gradient norm, take the
+    /// learning rate of this step, one AdamW step of `params`, then the EMA.
+    pub fn finish(
+        &mut self,
+        cfg: &super::TrainConfig,
+        loss: f32,
+        params: &mut [f32],
+    ) -> crate::error::Result<super::StepStats> {
+        crate::ensure!(
+            loss.is_finite(),
+            "step {}: the loss is not finite ({loss}); lower the learning rate",
+            self.step + 1
+        );
+        let grad_norm = clip_grad_norm(&mut self.grads, cfg.grad_clip);
+        let lr = lr_at(
+            self.step,
+            cfg.lr,
+            cfg.warmup_steps,
+            cfg.total_steps,
+            cfg.min_lr_ratio,
+        );
+        self.step += 1;
+        adamw_step(
+            &cfg.adamw,
+            self.step,
+            lr,
+            &self.decay,
+            params,
+            &self.grads,
+            &mut self.adam_m,
+            &mut self.adam_v,
+        );
+        ema_update(
+            &mut self.ema,
+            params,
+            ema_decay_at(cfg.ema_decay, self.step),
+        );
+        Ok(super::StepStats {
+            step: self.step,
+            loss,
+            grad_norm,
+            lr,
+        })
+    }
+
+    /// The tensors a training state saves of the optimiser (the step goes in
+    /// the metadata).
+    pub fn tensors(&self) -> [(String, Vec<usize>, Out<'_>); 3] {
+        let len = vec![self.ema.len()];
+        [
+            ("ema".to_string(), len.clone(), Out::F32(&self.ema)),
+            ("adam.m".to_string(), len.clone(), Out::F32(&self.adam_m)),
+            ("adam.v".to_string(), len, Out::F32(&self.adam_v)),
+        ]
+    }
+
+    /// Takes back from `file` what `tensors` saved, for a run at `step` whose
+    /// parameters have the decay mask `decay`.
+    pub fn take(
+        file: &mut TensorFile,
+        step: u64,
+        decay: Vec<bool>,
+    ) -> crate::error::Result<OptimState> {
+        let len = decay.len();
+        let mut take = |name: &str| -> crate::error::Result<Vec<f32>> {
+            Ok(file.take_f32(name, &[Some(len)])?.1)
+        };
+        Ok(OptimState {
+            step,
+            grads: vec![0.0; len],
+            ema: take("ema")?,
+            adam_m: take("adam.m")?,
+            adam_v: take("adam.v")?,
+            decay,
+        })
+    }
 }

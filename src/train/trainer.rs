@@ -6,7 +6,7 @@
 use super::batch::Batch;
 use super::net::{Net, Workspace};
 use super::objective::mse_loss_masked;
-use super::optim::{self, AdamWConfig};
+use super::optim::{self, AdamWConfig, OptimState};
 use crate::config::Config;
 use crate::cpu::ops::level_embedding_table;
 use crate::error::{Error, Result};
@@ -209,22 +209,22 @@ pub fn loss_and_grad_masked(
 }
 
 pub const STATE_FORMAT: &str = "train-state/1";
-pub(crate) const KEY_FORMAT: &str = "forcing.format";
-pub(crate) const KEY_CONFIG: &str = "forcing.config";
-pub(crate) const KEY_TRAIN: &str = "forcing.train";
-pub(crate) const KEY_STEP: &str = "forcing.step";
-pub(crate) const KEY_RNG: &str = "forcing.rng";
-pub(crate) const KEY_DATA: &str = "forcing.data_shape";
+const KEY_FORMAT: &str = "forcing.format";
+const KEY_CONFIG: &str = "forcing.config";
+const KEY_TRAIN: &str = "forcing.train";
+const KEY_STEP: &str = "forcing.step";
+const KEY_RNG: &str = "forcing.rng";
+const KEY_DATA: &str = "forcing.data_shape";
 
 #[derive(Serialize, Deserialize)]
-pub(crate) struct RngState {
+struct RngState {
     s: [u64; 4],
     /// The cached Box–Muller normal as f64 bits, so it survives JSON exactly.
     spare: Option<u64>,
 }
 
 impl RngState {
-    pub(crate) fn of(rng: &Rng) -> RngState {
+    fn of(rng: &Rng) -> RngState {
         let (s, spare) = rng.state();
         RngState {
             s,
@@ -232,7 +232,7 @@ impl RngState {
         }
     }
 
-    pub(crate) fn rng(&self) -> Rng {
+    fn rng(&self) -> Rng {
         Rng::from_state(self.s, self.spare.map(f64::from_bits))
     }
 }
@@ -240,17 +240,12 @@ impl RngState {
 pub struct Trainer {
     cfg: TrainConfig,
     model: Denoiser,
-    ema: Vec<f32>,
-    adam_m: Vec<f32>,
-    adam_v: Vec<f32>,
-    grads: Vec<f32>,
-    decay: Vec<bool>,
+    opt: OptimState,
     /// Per modality, hidden by `cfg.hide`; empty when nothing is hidden.
     hidden: Vec<bool>,
     table: Vec<f32>,
     windows: Vec<f32>,
     shape: [usize; 3],
-    step: u64,
     rng: Rng,
     ws: Workspace,
     batch: Batch,
@@ -266,32 +261,17 @@ impl Trainer {
         shape: [usize; 3],
         cfg: TrainConfig,
     ) -> Result<Trainer> {
-        let ema = model.params.clone();
-        let zeros = vec![0.0; model.params.len()];
+        let opt = OptimState::fresh(&model.params, optim::decay_mask(&model.layout));
         let rng = Rng::new(cfg.seed);
-        Self::assemble(
-            model,
-            windows,
-            shape,
-            cfg,
-            ema,
-            zeros.clone(),
-            zeros,
-            0,
-            rng,
-        )
+        Self::assemble(model, windows, shape, cfg, opt, rng)
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn assemble(
         model: Denoiser,
         windows: Vec<f32>,
         shape: [usize; 3],
         cfg: TrainConfig,
-        ema: Vec<f32>,
-        adam_m: Vec<f32>,
-        adam_v: Vec<f32>,
-        step: u64,
+        opt: OptimState,
         rng: Rng,
     ) -> Result<Trainer> {
         cfg.validate()?;
@@ -306,26 +286,19 @@ impl Trainer {
         let rows = cfg.batch * t;
         let ws = Workspace::new(c, cfg.batch, t);
         let table = level_embedding_table(c.levels, c.level_embed_dim);
-        let decay = optim::decay_mask(&model.layout);
-        let len = model.params.len();
         let m_count = c.n_modalities();
         Ok(Trainer {
-            grads: vec![0.0; len],
-            decay,
+            opt,
             hidden,
             table,
             windows,
             shape,
-            step,
             rng,
             ws,
             batch: Batch::new(rows, d, m_count),
             d_out: vec![0.0; rows * d],
             cfg,
             model,
-            ema,
-            adam_m,
-            adam_v,
         })
     }
 
@@ -346,7 +319,6 @@ impl Trainer {
         if !self.hidden.is_empty() {
             crate::fdp::apply_base_view(c, &self.hidden, &mut b.x, &mut b.levels);
         }
-        self.grads.fill(0.0);
         let loss = loss_and_grad_masked(
             &self.model,
             &self.table,
@@ -357,21 +329,9 @@ impl Trainer {
             &b.noise,
             &self.hidden,
             &mut self.d_out,
-            &mut self.grads,
+            self.opt.zeroed_grads(),
         );
-        optim::finish(
-            &self.cfg,
-            &mut self.step,
-            loss,
-            optim::OptState {
-                params: &mut self.model.params,
-                grads: &mut self.grads,
-                adam_m: &mut self.adam_m,
-                adam_v: &mut self.adam_v,
-                ema: &mut self.ema,
-                decay: &self.decay,
-            },
-        )
+        self.opt.finish(&self.cfg, loss, &mut self.model.params)
     }
 
     /// `steps` more steps, calling `progress` after each.
@@ -385,7 +345,7 @@ impl Trainer {
 
     /// Steps done so far.
     pub fn step_count(&self) -> u64 {
-        self.step
+        self.opt.step()
     }
 
     pub fn config(&self) -> &TrainConfig {
@@ -400,7 +360,7 @@ impl Trainer {
     /// The model with the EMA weights, what `eval` and `sample` should use.
     pub fn ema_model(&self) -> Denoiser {
         Denoiser {
-            params: self.ema.clone(),
+            params: self.opt.ema().to_vec(),
             ..self.model.clone()
         }
     }
@@ -410,27 +370,19 @@ impl Trainer {
         let len = self.model.params.len();
         let d = self.model.config.feature_dim();
         let st = &self.model.stats;
-        let list = vec![
-            (
-                "params".to_string(),
-                vec![len],
-                Out::F32(&self.model.params),
-            ),
-            ("ema".to_string(), vec![len], Out::F32(&self.ema)),
-            ("adam.m".to_string(), vec![len], Out::F32(&self.adam_m)),
-            ("adam.v".to_string(), vec![len], Out::F32(&self.adam_v)),
+        let mut list = vec![(
+            "params".to_string(),
+            vec![len],
+            Out::F32(&self.model.params),
+        )];
+        list.extend(self.opt.tensors());
+        list.extend([
             ("stats.mean".to_string(), vec![d], Out::F32(&st.mean)),
             ("stats.std".to_string(), vec![d], Out::F32(&st.std)),
-        ];
-        let rng = RngState::of(&self.rng);
-        let meta = HashMap::from([
-            (KEY_FORMAT.to_string(), STATE_FORMAT.to_string()),
-            (KEY_CONFIG.to_string(), self.model.config.to_json()),
-            (KEY_TRAIN.to_string(), to_json(&self.cfg)),
-            (KEY_STEP.to_string(), self.step.to_string()),
-            (KEY_RNG.to_string(), to_json(&rng)),
-            (KEY_DATA.to_string(), to_json(&self.shape)),
         ]);
+        let config = self.model.config.to_json();
+        let step = self.opt.step();
+        let meta = state_meta(STATE_FORMAT, config, &self.cfg, step, &self.rng, self.shape);
         tensors::write(path, &list, Some(meta))
     }
 
@@ -439,37 +391,71 @@ impl Trainer {
     pub fn resume(path: &Path, windows: Vec<f32>, shape: [usize; 3]) -> Result<Trainer> {
         let mut file = TensorFile::read(path)?;
         let p = file.path.clone();
-        let format: String = meta_text(&file, KEY_FORMAT)?;
-        ensure!(
-            format == STATE_FORMAT,
-            "{p}: format '{format}' is not a training state ({STATE_FORMAT})"
-        );
+        check_format(&file, STATE_FORMAT, "a training state")?;
         let config = Config::from_json(&meta_text(&file, KEY_CONFIG)?)
             .map_err(|e| Error::Msg(format!("{p}: {e}")))?;
-        let cfg: TrainConfig = meta_json(&file, KEY_TRAIN)?;
-        let rng: RngState = meta_json(&file, KEY_RNG)?;
-        let saved: [usize; 3] = meta_json(&file, KEY_DATA)?;
-        ensure!(
-            saved == shape,
-            "{p}: the run was trained on windows of shape {saved:?}, these are {shape:?}"
-        );
-        let step: u64 = meta_json(&file, KEY_STEP)?;
-        let len = crate::model::Layout::denoiser(&config).len;
+        let (cfg, step, rng) = read_run(&file, shape)?;
+        let layout = crate::model::Layout::denoiser(&config);
         let d = config.feature_dim();
+        let params = file.take_f32("params", &[Some(layout.len)])?.1;
+        let opt = OptimState::take(&mut file, step, optim::decay_mask(&layout))?;
         let mut take =
             |name: &str, n: usize| -> Result<Vec<f32>> { Ok(file.take_f32(name, &[Some(n)])?.1) };
-        let params = take("params", len)?;
-        let ema = take("ema", len)?;
-        let adam_m = take("adam.m", len)?;
-        let adam_v = take("adam.v", len)?;
         let stats = Stats {
             mean: take("stats.mean", d)?,
             std: take("stats.std", d)?,
         };
         let model = Denoiser::from_parts(config, params, stats)?;
-        let rng = rng.rng();
-        Self::assemble(model, windows, shape, cfg, ema, adam_m, adam_v, step, rng)
+        Self::assemble(model, windows, shape, cfg, opt, rng)
     }
+}
+
+/// The metadata of a training state in `format` of a model with the config
+/// `config` (JSON): with it, what the run needs to go on bit for bit (its
+/// config, step, RNG and the shape of its windows).
+pub(crate) fn state_meta(
+    format: &str,
+    config: String,
+    cfg: &TrainConfig,
+    step: u64,
+    rng: &Rng,
+    shape: [usize; 3],
+) -> HashMap<String, String> {
+    HashMap::from([
+        (KEY_FORMAT.to_string(), format.to_string()),
+        (KEY_CONFIG.to_string(), config),
+        (KEY_TRAIN.to_string(), to_json(cfg)),
+        (KEY_STEP.to_string(), step.to_string()),
+        (KEY_RNG.to_string(), to_json(&RngState::of(rng))),
+        (KEY_DATA.to_string(), to_json(&shape)),
+    ])
+}
+
+/// Refuses a file that is not a training state in `format`; `what` names
+/// that kind of state in the error.
+pub(crate) fn check_format(file: &TensorFile, format: &str, what: &str) -> Result<()> {
+    let saved = meta_text(file, KEY_FORMAT)?;
+    ensure!(
+        saved == format,
+        "{}: format '{saved}' is not {what} ({format})",
+        file.path
+    );
+    Ok(())
+}
+
+/// The run a state from `state_meta` goes on with (its config, step and
+/// RNG), refused unless it was trained on windows of `shape`.
+pub(crate) fn read_run(file: &TensorFile, shape: [usize; 3]) -> Result<(TrainConfig, u64, Rng)> {
+    let p = &file.path;
+    let cfg: TrainConfig = meta_json(file, KEY_TRAIN)?;
+    let rng: RngState = meta_json(file, KEY_RNG)?;
+    let saved: [usize; 3] = meta_json(file, KEY_DATA)?;
+    ensure!(
+        saved == shape,
+        "{p}: the run was trained on windows of shape {saved:?}, these are {shape:?}"
+    );
+    let step: u64 = meta_json(file, KEY_STEP)?;
+    Ok((cfg, step, rng.rng()))
 }
 
 /// Refuses training windows `[N, T, D]` that do not fit the model `c`.
@@ -501,11 +487,11 @@ pub(crate) fn check_windows(c: &Config, windows: &[f32], shape: [usize; 3]) -> R
     Ok(())
 }
 
-pub(crate) fn to_json<T: Serialize>(v: &T) -> String {
+fn to_json<T: Serialize>(v: &T) -> String {
     serde_json::to_string(v).expect("plain data serialises")
 }
 
-pub(crate) fn meta_text(file: &TensorFile, key: &str) -> Result<String> {
+fn meta_text(file: &TensorFile, key: &str) -> Result<String> {
     match file.metadata.get(key) {
         Some(v) => Ok(v.clone()),
         None => bail!(
@@ -515,7 +501,7 @@ pub(crate) fn meta_text(file: &TensorFile, key: &str) -> Result<String> {
     }
 }
 
-pub(crate) fn meta_json<T: serde::de::DeserializeOwned>(file: &TensorFile, key: &str) -> Result<T> {
+fn meta_json<T: serde::de::DeserializeOwned>(file: &TensorFile, key: &str) -> Result<T> {
     let text = meta_text(file, key)?;
     serde_json::from_str(&text)
         .map_err(|e| Error::Msg(format!("{}: bad '{key}' in the metadata: {e}", file.path)))
