@@ -3,7 +3,7 @@
 //! frozen while the denoiser trains"), every other modality passes through.
 //! Normalisation by the checkpoint's statistics happens after this.
 
-use crate::config::Modality;
+use crate::config::{Config, Modality, Role};
 use crate::data::{Dataset, Windows};
 use crate::ensure;
 use crate::error::Result;
@@ -79,6 +79,29 @@ pub fn features(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>) -> Result<Ve
 /// dataset reader's floor for constant features.
 pub fn stats(features: &[f32], dim: usize) -> Stats {
     crate::data::window::stats(features.chunks_exact(dim), dim)
+}
+
+/// Clamps the observation features of every normalised row `[.., D]` to
+/// ±`clip` stds. The runtime clips what it feeds a policy (one that presses
+/// far harder than its demonstrations did would otherwise read tens of
+/// stds), and training on the same clipped values keeps the two alike:
+/// unclipped, the model learns from insertion forces of 9 stds that the
+/// runtime never feeds it (docs/benchmarks.md).
+pub fn clip_observations(cfg: &Config, rows: &mut [f32], clip: f32) {
+    let spans: Vec<_> = cfg
+        .spans()
+        .into_iter()
+        .zip(&cfg.modalities)
+        .filter(|(_, m)| m.role == Role::Observation)
+        .map(|(s, _)| s)
+        .collect();
+    for row in rows.chunks_exact_mut(cfg.feature_dim()) {
+        for span in &spans {
+            for v in &mut row[span.clone()] {
+                *v = v.clamp(-clip, clip);
+            }
+        }
+    }
 }
 
 /// Checks that a model's modalities are the dataset's (after tokenizing).

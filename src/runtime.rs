@@ -38,8 +38,8 @@ pub enum Reading {
 pub struct RuntimeOptions {
     /// History rows h (current step included); fewer are used until the episode has them.
     /// The default, 1, conditions each plan on the current observation only:
-    /// on the shipped task models it inserts 77% against 70% with h = 2
-    /// (250 episodes each), and loses nothing under point cloud noise
+    /// on the fourth session's task model it inserted 77% against 70% with
+    /// h = 2 (250 episodes each), and lost nothing under point cloud noise
     /// (docs/benchmarks.md).
     pub history: usize,
     /// Future action rows f beyond the current step.
@@ -255,11 +255,10 @@ impl PolicyRuntime {
         for (m, span) in c.spans().into_iter().enumerate() {
             if !present[m] {
                 norm[span].fill(0.0);
-            } else if let Some(clip) = self.opts.clip {
-                for v in &mut norm[span] {
-                    *v = v.clamp(-clip, clip);
-                }
             }
+        }
+        if let Some(clip) = self.opts.clip {
+            crate::prepare::clip_observations(c, &mut norm, clip);
         }
         self.rows.push_back(Row {
             x: norm,

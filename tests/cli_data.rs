@@ -174,6 +174,60 @@ fn train_resume_is_bit_for_bit_and_the_checkpoint_samples() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
+/// `train --obs-clip`: a bound no normalised feature reaches trains the
+/// very checkpoint `off` does, a tight one trains another, and a bad bound
+/// is refused in one line before anything is written.
+#[test]
+fn train_clips_observations_as_the_runtime_does() {
+    let d = tmp("clip");
+    let cfg = d.join("cfg.json");
+    std::fs::write(&cfg, CFG).unwrap();
+    let train = |name: &str, clip: &str| {
+        let out = d.join(name);
+        let r = forcing(&[
+            "train",
+            "--dataset",
+            &fixture(),
+            "--config",
+            s(&cfg),
+            "--steps",
+            "4",
+            "--batch",
+            "4",
+            "--window",
+            "3",
+            "--seed",
+            "3",
+            "--obs-clip",
+            clip,
+            "--output",
+            s(&out),
+        ]);
+        (r, out)
+    };
+    let read = |p: &Path| std::fs::read(p).unwrap();
+    let ((code, _, err), off) = train("off.safetensors", "off");
+    assert_eq!(code, 0, "{err}");
+    let ((code, _, err), wide) = train("wide.safetensors", "1e6");
+    assert_eq!(code, 0, "{err}");
+    let ((code, _, err), tight) = train("tight.safetensors", "0.2");
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        read(&off) == read(&wide),
+        "an unreached bound changed training"
+    );
+    assert!(read(&off) != read(&tight), "a tight bound changed nothing");
+    let ((code, _, err), never) = train("never.safetensors", "0");
+    assert_ne!(code, 0);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("neither a positive number of stds nor 'off'"),
+        "{err}"
+    );
+    assert!(!never.exists());
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
 #[test]
 fn tokenizer_trains_encodes_decodes_and_feeds_training() {
     let d = tmp("tok");

@@ -2,8 +2,13 @@
 //! once however many windows share it, with the latents of encoding every
 //! row on its own (to f32 rounding).
 
+mod common;
+
+use common::{fresh_seed, random_config};
+use forcing::config::{Prediction, Role};
 use forcing::data::Dataset;
 use forcing::prepare;
+use forcing::rng::Rng;
 use forcing::tokenizer::{Tokenizer, TokenizerConfig};
 
 #[test]
@@ -48,4 +53,32 @@ fn shared_steps_are_encoded_once_with_unchanged_latents() {
         outs.iter().any(|o| o.points),
         "the fixture has a point cloud"
     );
+}
+
+/// `clip_observations` clamps exactly the observation features of every
+/// row to ±clip and leaves the other roles' features as they were.
+#[test]
+fn clip_observations_clamps_only_observation_features() {
+    let mut rng = Rng::new(fresh_seed("clip-observations"));
+    for _ in 0..20 {
+        let cfg = random_config(&mut rng, Prediction::VPrediction);
+        let rows = 1 + rng.below(6) as usize;
+        let d = cfg.feature_dim();
+        let clip = (0.1 + 3.0 * rng.uniform()) as f32;
+        let x: Vec<f32> = (0..rows * d).map(|_| 4.0 * rng.normal() as f32).collect();
+        let mut got = x.clone();
+        prepare::clip_observations(&cfg, &mut got, clip);
+        for (i, (g, v)) in got.iter().zip(&x).enumerate() {
+            let f = i % d;
+            let m = (0..cfg.n_modalities())
+                .find(|&m| cfg.span(m).contains(&f))
+                .unwrap();
+            let want = if cfg.modalities[m].role == Role::Observation {
+                v.max(-clip).min(clip)
+            } else {
+                *v
+            };
+            assert_eq!(*g, want, "feature {f} of {:?}", cfg.modalities[m].role);
+        }
+    }
 }

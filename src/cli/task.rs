@@ -238,9 +238,9 @@ fn dagger(a: DaggerArgs) -> Result<()> {
     Ok(())
 }
 
-/// `--obs-clip`: a bound in stds, or none.
+/// `--obs-clip`: a bound in stds, or none (`task` and `train` alike).
 #[derive(Clone, Copy, Debug)]
-struct Clip(Option<f32>);
+pub(super) struct Clip(pub(super) Option<f32>);
 
 impl std::fmt::Display for Clip {
     fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
@@ -251,7 +251,7 @@ impl std::fmt::Display for Clip {
     }
 }
 
-fn parse_clip(s: &str) -> std::result::Result<Clip, String> {
+pub(super) fn parse_clip(s: &str) -> std::result::Result<Clip, String> {
     if s == "off" {
         return Ok(Clip(None));
     }

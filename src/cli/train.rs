@@ -3,6 +3,7 @@
 //! checkpoints at an interval, and a bit-for-bit `--resume`.
 
 use super::progress;
+use super::task::{parse_clip, Clip};
 use crate::checkpoint;
 use crate::config::Config;
 use crate::data::Dataset;
@@ -10,6 +11,7 @@ use crate::error::{Error, Result};
 use crate::fdp::{FdpTrainer, ResidualConfig};
 use crate::model::{Denoiser, Stats};
 use crate::prepare;
+use crate::runtime::OBS_CLIP;
 use crate::tokenizer::Tokenizer;
 use crate::train::{StepStats, TrainConfig, Trainer};
 use crate::{bail, ensure};
@@ -63,6 +65,10 @@ pub struct Args {
     /// independent levels.
     #[arg(long, default_value_t = 0.0)]
     mode_rate: f64,
+    /// Normalised observations are clipped to ±X training stds (or `off`),
+    /// as the policy runtime clips what it feeds the model; keep the two alike.
+    #[arg(long, default_value_t = Clip(Some(OBS_CLIP)), value_parser = parse_clip)]
+    obs_clip: Clip,
 }
 
 /// `forcing train-residual`: the FDP residual trunk over a frozen base.
@@ -187,6 +193,9 @@ fn windows(
     let d = cfg.feature_dim();
     let stats = stats.cloned().unwrap_or_else(|| prepare::stats(&x, d));
     stats.normalize(&mut x);
+    if let Some(clip) = a.obs_clip.0 {
+        prepare::clip_observations(cfg, &mut x, clip);
+    }
     Ok((x, [w.batch, w.steps, d], stats))
 }
 
