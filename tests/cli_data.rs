@@ -38,6 +38,22 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
+/// The flags of a 4-step training run on `dataset` (windows of 3, batch 4).
+fn tiny_run<'a>(dataset: &'a str, seed: &'a str) -> [&'a str; 10] {
+    [
+        "--dataset",
+        dataset,
+        "--steps",
+        "4",
+        "--batch",
+        "4",
+        "--window",
+        "3",
+        "--seed",
+        seed,
+    ]
+}
+
 fn fixture() -> String {
     format!("{}/tests/fixtures/fixture.toml", env!("CARGO_MANIFEST_DIR"))
 }
@@ -182,28 +198,13 @@ fn train_clips_observations_as_the_runtime_does() {
     let d = tmp("clip");
     let cfg = d.join("cfg.json");
     std::fs::write(&cfg, CFG).unwrap();
+    let fx = fixture();
     let train = |name: &str, clip: &str| {
         let out = d.join(name);
-        let r = forcing(&[
-            "train",
-            "--dataset",
-            &fixture(),
-            "--config",
-            s(&cfg),
-            "--steps",
-            "4",
-            "--batch",
-            "4",
-            "--window",
-            "3",
-            "--seed",
-            "3",
-            "--obs-clip",
-            clip,
-            "--output",
-            s(&out),
-        ]);
-        (r, out)
+        let mut a = vec!["train", "--config", s(&cfg)];
+        a.extend(tiny_run(&fx, "3"));
+        a.extend(["--obs-clip", clip, "--output", s(&out)]);
+        (forcing(&a), out)
     };
     let read = |p: &Path| std::fs::read(p).unwrap();
     let ((code, _, err), off) = train("off.safetensors", "off");
@@ -345,18 +346,8 @@ fn fdp_trains_over_a_hidden_base_and_samples_like_any_model() {
     let cfg = d.join("cfg.json");
     std::fs::write(&cfg, CFG).unwrap();
     let base = d.join("base.safetensors");
-    let common = [
-        "--dataset",
-        &fixture(),
-        "--steps",
-        "4",
-        "--batch",
-        "4",
-        "--window",
-        "3",
-        "--seed",
-        "2",
-    ];
+    let fx = fixture();
+    let common = tiny_run(&fx, "2");
     let mut a = vec![
         "train",
         "--config",
