@@ -58,11 +58,13 @@ pub struct RuntimeOptions {
     /// Normalised observations are clipped to ±clip training stds. A policy
     /// that drives into states its demonstrations never reached (pressing
     /// far harder than the expert ever did) otherwise feeds the model
-    /// readings tens of stds out, and its actions turn to noise.
+    /// readings tens of stds out, and its actions turn to noise. Use the
+    /// bound the model was trained with (`forcing train --obs-clip`).
     pub clip: Option<f32>,
 }
 
-/// The runtime's default observation clip (docs/benchmarks.md).
+/// The observation clip of the runtime and of training, by default
+/// (docs/benchmarks.md, docs/training.md).
 pub const OBS_CLIP: f32 = 3.0;
 
 impl Default for RuntimeOptions {
