@@ -78,7 +78,8 @@ pub struct RuntimeArgs {
     /// DDIM steps per plan.
     #[arg(long, default_value_t = RuntimeOptions::default().steps)]
     steps: usize,
-    /// Normalised observations clipped to ±X training stds, or `off`.
+    /// Normalised observations clipped to ±X training stds, or `off`: the bound
+    /// the model was trained with (`forcing train --obs-clip`).
     #[arg(long, default_value_t = Clip(RuntimeOptions::default().clip), value_parser = parse_clip)]
     obs_clip: Clip,
 }
