@@ -9,6 +9,7 @@ mod demo;
 mod eval;
 mod inputs;
 mod inspect;
+mod obs_clip;
 mod progress;
 mod sample;
 mod simulate;

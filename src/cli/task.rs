@@ -1,6 +1,7 @@
 //! `forcing task generate|eval|anomaly-bench`: the insertion task, its
 //! expert demonstrations, and the MDF paper's two benchmarks on it.
 
+use super::obs_clip::ObsClip;
 use super::progress;
 use crate::error::Result;
 use crate::evaluate;
@@ -80,8 +81,8 @@ pub struct RuntimeArgs {
     steps: usize,
     /// Normalised observations clipped to ±X training stds, or `off`: the bound
     /// the model was trained with (`forcing train --obs-clip`).
-    #[arg(long, default_value_t = Clip(RuntimeOptions::default().clip), value_parser = parse_clip)]
-    obs_clip: Clip,
+    #[arg(long, default_value_t = ObsClip(RuntimeOptions::default().clip), value_parser = ObsClip::parse)]
+    obs_clip: ObsClip,
 }
 
 impl RuntimeArgs {
@@ -237,31 +238,6 @@ fn dagger(a: DaggerArgs) -> Result<()> {
         a.output.display()
     );
     Ok(())
-}
-
-/// `--obs-clip`: a bound in stds, or none (`task` and `train` alike).
-#[derive(Clone, Copy, Debug)]
-pub(super) struct Clip(pub(super) Option<f32>);
-
-impl std::fmt::Display for Clip {
-    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-        match self.0 {
-            Some(v) => write!(f, "{v}"),
-            None => f.write_str("off"),
-        }
-    }
-}
-
-pub(super) fn parse_clip(s: &str) -> std::result::Result<Clip, String> {
-    if s == "off" {
-        return Ok(Clip(None));
-    }
-    match s.parse::<f32>() {
-        Ok(v) if v > 0.0 && v.is_finite() => Ok(Clip(Some(v))),
-        _ => Err(format!(
-            "'{s}' is neither a positive number of stds nor 'off'"
-        )),
-    }
 }
 
 /// `NAME=LEVEL` of `--noisy`.

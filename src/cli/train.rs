@@ -2,8 +2,8 @@
 //! bar, a CSV loss log and a PNG loss curve next to the checkpoint, atomic
 //! checkpoints at an interval, and a bit-for-bit `--resume`.
 
+use super::obs_clip::ObsClip;
 use super::progress;
-use super::task::{parse_clip, Clip};
 use crate::checkpoint;
 use crate::config::Config;
 use crate::data::Dataset;
@@ -67,8 +67,8 @@ pub struct Args {
     mode_rate: f64,
     /// Normalised observations are clipped to ±X training stds (or `off`),
     /// as the policy runtime clips what it feeds the model; keep the two alike.
-    #[arg(long, default_value_t = Clip(Some(OBS_CLIP)), value_parser = parse_clip)]
-    obs_clip: Clip,
+    #[arg(long, default_value_t = ObsClip(Some(OBS_CLIP)), value_parser = ObsClip::parse)]
+    obs_clip: ObsClip,
 }
 
 /// `forcing train-residual`: the FDP residual trunk over a frozen base.
