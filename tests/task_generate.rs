@@ -185,13 +185,14 @@ fn bad_arguments_are_one_line_errors() {
 /// and the expert, perceiving through it, still inserts.
 #[test]
 fn pc_noise_translates_the_cloud_the_expert_sees() {
-    let noisy = SimOptions {
+    let mut noisy = Simulator::new(SimOptions {
         pc_noise: 0.005,
         ..SimOptions::default()
-    };
+    })
+    .unwrap();
     for seed in episode_seeds(11, 3) {
         let clean = rollout(seed, false).unwrap();
-        let moved = rollout_in(seed, false, noisy.clone()).unwrap();
+        let moved = rollout_in(&mut noisy, seed, false).unwrap();
         assert!(
             moved.success,
             "seed {seed}: the expert failed under calibration error"

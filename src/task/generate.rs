@@ -87,13 +87,13 @@ pub fn episode_seeds(seed: u64, episodes: usize) -> Vec<u64> {
 /// episodes (by a draw from the seed) get one anomaly at a tick in 8..40,
 /// if the episode lasts that long.
 pub fn rollout(seed: u64, anomalies: bool) -> Result<Rollout> {
-    rollout_in(seed, anomalies, SimOptions::default())
+    rollout_in(&mut Simulator::new(SimOptions::default())?, seed, anomalies)
 }
 
-/// [`rollout`] in a simulator with `sim`'s sensor options, e.g. a camera
-/// calibration error the expert perceives through like a policy.
-pub fn rollout_in(seed: u64, anomalies: bool, sim: SimOptions) -> Result<Rollout> {
-    let mut sim = Simulator::new(sim)?;
+/// [`rollout`] in `sim` (reset to the scene of `seed`), whose sensor options
+/// may hold e.g. a camera calibration error the expert perceives through
+/// like a policy.
+pub fn rollout_in(sim: &mut Simulator, seed: u64, anomalies: bool) -> Result<Rollout> {
     let mut obs = sim.reset(seed);
     let mut expert = Expert::new(&obs);
     // Anomalies draw from their own stream, so the clean part of an
@@ -435,18 +435,17 @@ pub struct DemoOptions {
 /// stderr. Returns the number of successful episodes.
 pub fn generate(episodes: usize, seed: u64, out_dir: &Path, opts: &DemoOptions) -> Result<usize> {
     ensure!(episodes > 0, "--episodes must be positive");
-    let sim = SimOptions {
+    // A bad option is refused before anything is written.
+    let mut sim = Simulator::new(SimOptions {
         pc_noise: opts.pc_noise,
         ..SimOptions::default()
-    };
-    // A bad option is refused before anything is written.
-    Simulator::new(sim.clone())?;
+    })?;
     let anomalies = opts.anomalies;
     std::fs::create_dir_all(out_dir).map_err(|e| Error::io(out_dir, e))?;
     let mut sidecar = vec![];
     let mut successes = 0;
     for (i, s) in episode_seeds(seed, episodes).into_iter().enumerate() {
-        let r = rollout_in(s, anomalies, sim.clone())?;
+        let r = rollout_in(&mut sim, s, anomalies)?;
         let file = format!("episode_{i:04}.mcap");
         let bytes = episode_bytes(&r, anomalies.then_some(r.anomalies.as_slice()))?;
         crate::tensors::write_atomic(&out_dir.join(&file), &bytes)?;
