@@ -104,8 +104,46 @@ pub(crate) fn take_float(file: &mut TensorFile, name: &str, shape: &[usize]) -> 
     Ok(v)
 }
 
+/// How a checkpoint stores its weights. The normalisation statistics stay
+/// F32 whatever the weights use: a position's mean in f16 would be off by
+/// a quarter millimetre.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    F32,
+    F16,
+    BF16,
+}
+
+impl Precision {
+    pub fn parse(s: &str) -> Result<Precision> {
+        Ok(match s {
+            "f32" => Precision::F32,
+            "f16" => Precision::F16,
+            "bf16" => Precision::BF16,
+            _ => bail!("--dtype is f32, f16 or bf16, got '{s}'"),
+        })
+    }
+
+    fn out(self, v: &[f32]) -> Out<'_> {
+        match self {
+            Precision::F32 => Out::F32(v),
+            Precision::F16 => Out::F16(v),
+            Precision::BF16 => Out::BF16(v),
+        }
+    }
+}
+
 /// The tensors of a model under `prefix`, stats included, in file order.
 pub fn tensors_of<'a>(model: &'a Denoiser, prefix: &str) -> Vec<(String, Vec<usize>, Out<'a>)> {
+    tensors_as(model, prefix, Precision::F32)
+}
+
+/// As `tensors_of`, the weights stored in `precision`.
+fn tensors_as<'a>(
+    model: &'a Denoiser,
+    prefix: &str,
+    precision: Precision,
+) -> Vec<(String, Vec<usize>, Out<'a>)> {
     let mut out: Vec<(String, Vec<usize>, Out<'a>)> = model
         .layout
         .tensors
@@ -114,7 +152,7 @@ pub fn tensors_of<'a>(model: &'a Denoiser, prefix: &str) -> Vec<(String, Vec<usi
             (
                 format!("{prefix}{}", s.name),
                 s.shape.clone(),
-                Out::F32(model.tensor(s)),
+                precision.out(model.tensor(s)),
             )
         })
         .collect();
@@ -142,13 +180,23 @@ pub fn metadata(format: &str, config: &Config) -> HashMap<String, String> {
 }
 
 pub fn to_bytes(model: &Denoiser) -> Result<Vec<u8>> {
+    to_bytes_as(model, Precision::F32)
+}
+
+fn to_bytes_as(model: &Denoiser, precision: Precision) -> Result<Vec<u8>> {
     tensors::to_bytes(
-        &tensors_of(model, ""),
+        &tensors_as(model, "", precision),
         Some(metadata(DENOISER_FORMAT, &model.config)),
     )
 }
 
+/// Saves atomically with the weights in `precision` (`load` widens F16 and
+/// BF16 back to f32).
+pub fn save_as(model: &Denoiser, path: &Path, precision: Precision) -> Result<()> {
+    tensors::write_atomic(path, &to_bytes_as(model, precision)?)
+}
+
 /// Saves atomically (temporary file, then rename).
 pub fn save(model: &Denoiser, path: &Path) -> Result<()> {
-    tensors::write_atomic(path, &to_bytes(model)?)
+    save_as(model, path, Precision::F32)
 }

@@ -171,10 +171,22 @@ impl TensorFile {
     }
 }
 
-/// A borrowed tensor to write.
+/// A borrowed tensor to write. `F16` and `BF16` are f32 values stored
+/// rounded to the nearest half-precision value.
 pub enum Out<'a> {
     F32(&'a [f32]),
+    F16(&'a [f32]),
+    BF16(&'a [f32]),
     I32(&'a [i32]),
+}
+
+impl Out<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Out::F32(v) | Out::F16(v) | Out::BF16(v) => v.len(),
+            Out::I32(v) => v.len(),
+        }
+    }
 }
 
 struct OutView<'a> {
@@ -186,6 +198,8 @@ impl View for OutView<'_> {
     fn dtype(&self) -> Dtype {
         match self.data {
             Out::F32(_) => Dtype::F32,
+            Out::F16(_) => Dtype::F16,
+            Out::BF16(_) => Dtype::BF16,
             Out::I32(_) => Dtype::I32,
         }
     }
@@ -195,14 +209,22 @@ impl View for OutView<'_> {
     fn data(&self) -> Cow<'_, [u8]> {
         let bytes: Vec<u8> = match self.data {
             Out::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Out::F16(v) => v
+                .iter()
+                .flat_map(|&x| half::f16::from_f32(x).to_le_bytes())
+                .collect(),
+            Out::BF16(v) => v
+                .iter()
+                .flat_map(|&x| half::bf16::from_f32(x).to_le_bytes())
+                .collect(),
             Out::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
         };
         Cow::Owned(bytes)
     }
     fn data_len(&self) -> usize {
         match self.data {
-            Out::F32(v) => v.len() * 4,
-            Out::I32(v) => v.len() * 4,
+            Out::F32(_) | Out::I32(_) => self.data.len() * 4,
+            Out::F16(_) | Out::BF16(_) => self.data.len() * 2,
         }
     }
 }
@@ -216,11 +238,7 @@ pub fn to_bytes(
         .iter()
         .map(|(n, s, d)| {
             let expect: usize = s.iter().product();
-            let len = match d {
-                Out::F32(v) => v.len(),
-                Out::I32(v) => v.len(),
-            };
-            assert_eq!(expect, len, "tensor {n}: shape and data disagree");
+            assert_eq!(expect, d.len(), "tensor {n}: shape and data disagree");
             (
                 n.clone(),
                 OutView {

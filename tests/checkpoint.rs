@@ -104,6 +104,47 @@ fn half_precision_tensors_are_accepted() {
 }
 
 #[test]
+fn save_as_rounds_the_weights_and_keeps_the_statistics() {
+    use checkpoint::Precision;
+    let m = model();
+    let dir = std::env::temp_dir().join(format!("forcing-ck-half-{}", std::process::id()));
+    let path = dir.join("m.safetensors");
+    for (precision, dtype) in [
+        (Precision::F16, safetensors::Dtype::F16),
+        (Precision::BF16, safetensors::Dtype::BF16),
+    ] {
+        checkpoint::save_as(&m, &path, precision).unwrap();
+        let file = tensors::TensorFile::read(&path).unwrap();
+        for (name, t) in &file.tensors {
+            let want = if name.starts_with("stats.") {
+                safetensors::Dtype::F32
+            } else {
+                dtype
+            };
+            assert_eq!(t.stored, want, "{name}");
+        }
+        let back = checkpoint::load(&path).unwrap();
+        let rounded: Vec<f32> = m
+            .params
+            .iter()
+            .map(|&w| match precision {
+                Precision::F16 => half::f16::from_f32(w).to_f32(),
+                _ => half::bf16::from_f32(w).to_f32(),
+            })
+            .collect();
+        assert_eq!(back.params, rounded, "{precision:?}");
+        assert_eq!(back.stats, m.stats);
+        assert_eq!(back.config, m.config);
+    }
+    checkpoint::save_as(&m, &path, Precision::F32).unwrap();
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        checkpoint::to_bytes(&m).unwrap()
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn every_bad_file_is_refused_with_the_name_of_the_problem() {
     let m = model();
     let meta = || metadata(DENOISER_FORMAT, &m.config);

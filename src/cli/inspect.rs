@@ -1,4 +1,4 @@
-//! `forcing init`, `forcing inspect` and `forcing schedule`.
+//! `forcing init`, `forcing inspect`, `forcing convert` and `forcing schedule`.
 
 use crate::checkpoint;
 use crate::config::Config;
@@ -16,6 +16,18 @@ pub fn init(config: &Path, output: &Path, seed: u64) -> Result<()> {
     checkpoint::save(&model, output)?;
     eprintln!(
         "wrote {} ({} parameters, seed {seed})",
+        output.display(),
+        model.param_count()
+    );
+    Ok(())
+}
+
+pub fn convert(input: &Path, output: &Path, dtype: &str) -> Result<()> {
+    let precision = checkpoint::Precision::parse(dtype)?;
+    let model = checkpoint::load(input)?;
+    checkpoint::save_as(&model, output, precision)?;
+    eprintln!(
+        "wrote {} ({} parameters as {dtype})",
         output.display(),
         model.param_count()
     );

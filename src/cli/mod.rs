@@ -48,6 +48,17 @@ enum Command {
     },
     /// Print a checkpoint's config, parameter count and tensors.
     Inspect { checkpoint: PathBuf },
+    /// Rewrite a denoiser checkpoint with its weights in another precision
+    /// (f16 halves the file; the statistics stay f32).
+    Convert {
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        /// f32, f16 or bf16.
+        #[arg(long)]
+        dtype: String,
+    },
     /// One denoiser forward: x and levels in, head output and ε̂ out.
     Eval(eval::Args),
     /// DDIM sampling over condition/target/discard blocks or a named mode.
@@ -128,6 +139,11 @@ fn run(cli: Cli) -> Result<()> {
             seed,
         } => inspect::init(&config, &output, seed),
         Command::Inspect { checkpoint } => inspect::inspect(&checkpoint),
+        Command::Convert {
+            input,
+            output,
+            dtype,
+        } => inspect::convert(&input, &output, &dtype),
         Command::Eval(a) => eval::run(a, verbose),
         Command::Sample(a) => sample::run(a, verbose),
         Command::Anomaly(a) => anomaly::run(a, verbose),
