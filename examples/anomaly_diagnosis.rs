@@ -1,10 +1,12 @@
 //! Why a point cloud anomaly is missed: the sweep scores of the anomaly
-//! benchmark's windows, per modality, on the shipped models. Prints each
+//! benchmark's windows, per modality. Prints, per point cloud window, the
+//! anomaly's own D, the argmax and the cloud's highest nominal D, then each
 //! modality's nominal scores (every entry but the injected one) and how
 //! often it outranks a point cloud anomaly (docs/benchmarks.md).
 //!
-//! `cargo run --release --example anomaly_diagnosis [SAMPLES] [LEVELS]`
-//! (defaults: the benchmark's, e.g. `1 50,150,300` for the old setting).
+//! `cargo run --release --example anomaly_diagnosis [SAMPLES] [LEVELS] [CHECKPOINT]`
+//! (defaults: the benchmark's, e.g. `1 50,150,300` for the old setting, on
+//! the shipped policy `assets/demo/denoiser.safetensors`).
 
 use forcing::anomaly::{AnomalyOptions, Scoring};
 use forcing::device::{open_any, DeviceChoice};
@@ -20,7 +22,10 @@ fn main() -> forcing::Result<()> {
     let levels: Vec<usize> = args.get(1).map_or(BENCH_LEVELS.to_vec(), |s| {
         s.split(',').map(|v| v.parse().expect("LEVELS")).collect()
     });
-    let any = forcing::fdp::load_any(Path::new("assets/demo/denoiser.safetensors"))?;
+    let ck = args
+        .get(2)
+        .map_or("assets/demo/denoiser.safetensors", String::as_str);
+    let any = forcing::fdp::load_any(Path::new(ck))?;
     let model = any.denoiser().clone();
     let mut engine = open_any(any, DeviceChoice::parse("cpu")?)?;
     let tok = Tokenizer::load(Path::new("assets/demo/tokenizer.safetensors"))?;
@@ -52,6 +57,19 @@ fn main() -> forcing::Result<()> {
             }
         }
         if w.kind == "point_cloud" {
+            let (at, am) = s.argmax[b];
+            let cloud_max = (0..steps)
+                .filter(|&t| t != w.t)
+                .map(|t| d[t * mm + w.m])
+                .fold(0.0f32, f32::max);
+            println!(
+                "window {b}: anomaly at t {}, D {:.4}; argmax (t {at}, {}) D {:.4}; the cloud's highest nominal D {:.4}",
+                w.t,
+                d[w.t * mm + w.m],
+                cfg.modalities[am].name,
+                d[at * mm + am],
+                cloud_max
+            );
             found.1 += 1;
             if s.argmax[b] == (w.t, w.m) {
                 found.0 += 1;

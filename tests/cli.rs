@@ -120,6 +120,10 @@ fn golden_eval_sample_and_anomaly_through_the_cli() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
+fn len(p: &std::path::Path) -> u64 {
+    std::fs::metadata(p).unwrap().len()
+}
+
 #[test]
 fn init_inspect_schedule_and_mode_sampling() {
     let d = tmp("init");
@@ -145,6 +149,36 @@ fn init_inspect_schedule_and_mode_sampling() {
             && out.contains("wrench"),
         "{out}"
     );
+
+    // convert: f16 weights in about half the bytes, a bad dtype refused
+    // in one line with nothing written.
+    let half = d.join("half.safetensors");
+    let (code, _, err) = forcing(&[
+        "convert",
+        "--input",
+        s(&ck),
+        "--output",
+        s(&half),
+        "--dtype",
+        "f16",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (full_len, half_len) = (len(&ck), len(&half));
+    assert!(half_len < full_len * 6 / 10, "{half_len} of {full_len}");
+    assert_eq!(forcing(&["inspect", s(&half)]).0, 0);
+    let bad = d.join("bad.safetensors");
+    let (code, _, err) = forcing(&[
+        "convert",
+        "--input",
+        s(&ck),
+        "--output",
+        s(&bad),
+        "--dtype",
+        "f8",
+    ]);
+    assert_ne!(code, 0);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("f8") && !bad.exists(), "{err}");
 
     let (code, out, _) = forcing(&["schedule", "--levels", "100", "--steps", "4"]);
     assert_eq!(code, 0);
@@ -547,6 +581,36 @@ fn demo_runs_on_the_shipped_assets_and_writes_its_report() {
     assert!(std::fs::read_to_string(report.join("summary.md"))
         .unwrap()
         .contains("success rate"));
+    // The shipped folder has a monitor (d_model 256) beside the policy
+    // (d_model 128); a folder without one scores with the policy's model.
+    assert!(
+        out.contains("monitor (anomaly scores, world-action) d_model 256"),
+        "{out}"
+    );
+    let bare = d.join("bare");
+    std::fs::create_dir_all(&bare).unwrap();
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    for f in ["denoiser.safetensors", "tokenizer.safetensors"] {
+        std::fs::copy(assets.join(f), bare.join(f)).unwrap();
+    }
+    let (code, out, err) = forcing(&[
+        "demo",
+        "--assets",
+        s(&bare),
+        "--episodes",
+        "1",
+        "--windows",
+        "2",
+        "--report",
+        s(&d.join("bare-report")),
+        "--device",
+        "cpu",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.contains("monitor (anomaly scores, world-action) d_model 128"),
+        "{out}"
+    );
     fails(&["demo", "--assets", s(&d.join("nowhere"))], "nowhere");
     std::fs::remove_dir_all(&d).unwrap();
 }
@@ -607,4 +671,21 @@ fn task_eval_max_steps_cuts_episodes() {
     };
     assert_eq!(rate(&[]), 1.0);
     assert_eq!(rate(&["--max-steps", "10"]), 0.0);
+}
+
+/// Output into a pipe whose reader has gone (`forcing schedule | head -1`)
+/// ends the process quietly, never with a panic.
+#[test]
+fn a_closed_stdout_pipe_is_no_panic() {
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_forcing"))
+        .args(["schedule", "--levels", "1000", "--steps", "200"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
 }

@@ -6,6 +6,7 @@
 use crate::checkpoint;
 use crate::data::{McapOut, OutModality};
 use crate::device::{self, DeviceChoice};
+use crate::ensure;
 use crate::error::{Error, Result};
 use crate::evaluate;
 use crate::level::{Mode, ModeSpec};
@@ -53,6 +54,21 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     let dir = assets_dir(&a.assets);
     let model = checkpoint::load(&dir.join("denoiser.safetensors"))?;
     let tok = Tokenizer::load(&dir.join("tokenizer.safetensors"))?;
+    // Anomaly localisation and world-action prediction run on the monitor:
+    // MDF trained on raw observations (clipping them hides the tails that
+    // anomalies live in), wider and twice as long (docs/benchmarks.md). A
+    // folder without one uses the policy's model.
+    let monitor_path = dir.join("monitor.safetensors");
+    let monitor = if monitor_path.exists() {
+        checkpoint::load(&monitor_path)?
+    } else {
+        model.clone()
+    };
+    ensure!(
+        monitor.config.modalities == model.config.modalities,
+        "{}: its modalities differ from the policy's",
+        monitor_path.display()
+    );
     let device = DeviceChoice::parse(&a.device)?;
     let cfg = model.config.clone();
     std::fs::create_dir_all(&a.report).map_err(|e| Error::io(&a.report, e))?;
@@ -68,6 +84,12 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         model.param_count(),
         cfg.prediction().name(),
         tok.config.z
+    );
+    println!(
+        "  monitor (anomaly scores, world-action) d_model {}, {} layers, {} parameters",
+        monitor.config.d_model,
+        monitor.config.n_layers,
+        monitor.param_count()
     );
 
     // 1. Closed loop: the streaming policy on fresh scenes.
@@ -88,9 +110,9 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         );
     })?;
 
-    // 2. Anomaly localisation on labelled windows.
-    let windows = evaluate::anomaly_windows(&model, Some(&tok), 10, a.windows, a.seed)?;
-    let mut engine = device::open(model.clone(), device)?;
+    // 2. Anomaly localisation on labelled windows (on the monitor).
+    let windows = evaluate::anomaly_windows(&monitor, Some(&tok), 10, a.windows, a.seed)?;
+    let mut engine = device::open(monitor.clone(), device)?;
     let bench = evaluate::anomaly_bench(
         engine.as_mut(),
         &windows,
@@ -118,7 +140,7 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         &heatmap,
     )?;
 
-    // 3. World-action prediction on a recorded window.
+    // 3. World-action prediction on a recorded window (on the monitor).
     let r = rollout(episode_seeds(a.seed ^ 0x77, 1)[0], false)?;
     let (h, f) = (2, 8);
     let mut last = None;
@@ -126,7 +148,7 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     for tick in r.ticks.iter().take(h + f) {
         x.extend(evaluate::tick_features(&cfg, tick, &mut last, Some(&tok))?);
     }
-    model.stats.normalize(&mut x);
+    monitor.stats.normalize(&mut x);
     let plan = ModeSpec::new(Mode::WorldAction, h, f).plan(&cfg)?;
     let pred = engine.sample(
         &x,
@@ -164,7 +186,7 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         .collect();
     let stamps: Vec<u64> = (0..(h + f) as u64).map(|i| i * 100_000_000).collect();
     let mut raw_pred = pred.clone();
-    model.stats.denormalize(&mut raw_pred);
+    monitor.stats.denormalize(&mut raw_pred);
     mc.predictions(&outs, &stamps, h + f, &raw_pred)?;
     let names: Vec<String> = cfg.modalities.iter().map(|m| m.name.clone()).collect();
     mc.anomaly(&names, &stamps, 10, first_scores)?;
@@ -185,7 +207,7 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         closed.latency.p50,
         closed.latency.p99
     ));
-    md.push_str(&format!("## Anomaly localisation ({} windows, chance {:.2}%)\n\n| scoring | anomaly | Time | Time-Mod |\n| --- | --- | --- | --- |\n", windows.len(), 100.0 * bench.chance));
+    md.push_str(&format!("## Anomaly localisation (the monitor; {} windows, chance {:.2}%)\n\n| scoring | anomaly | Time | Time-Mod |\n| --- | --- | --- | --- |\n", windows.len(), 100.0 * bench.chance));
     for (name, acc) in [("sweep", &bench.sweep), ("global", &bench.global)] {
         for (kind, v) in acc {
             md.push_str(&format!(
@@ -196,7 +218,7 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         }
     }
     md.push_str("\n`anomaly_heatmap.png`: sweep scores of the first window (rows: modalities in config order, columns: steps; the framed cell is the injected anomaly).\n\n");
-    md.push_str("## World-action prediction (2 history, 8 future steps; MSE in normalised units)\n\n| modality | MSE |\n| --- | --- |\n");
+    md.push_str("## World-action prediction (the monitor; 2 history, 8 future steps; MSE in normalised units)\n\n| modality | MSE |\n| --- | --- |\n");
     for (name, mse) in &wa_rows {
         md.push_str(&format!("| {name} | {mse:.3} |\n"));
     }
