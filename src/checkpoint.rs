@@ -191,8 +191,18 @@ fn to_bytes_as(model: &Denoiser, precision: Precision) -> Result<Vec<u8>> {
 }
 
 /// Saves atomically with the weights in `precision` (`load` widens F16 and
-/// BF16 back to f32).
+/// BF16 back to f32). A weight beyond f16's range is refused rather than
+/// written as an infinity that `load` would reject.
 pub fn save_as(model: &Denoiser, path: &Path, precision: Precision) -> Result<()> {
+    if precision == Precision::F16 {
+        let max = f32::from(half::f16::MAX);
+        if let Some(i) = model.params.iter().position(|w| w.abs() > max) {
+            bail!(
+                "weight {i} is {}, beyond f16's range (±{max}); use bf16",
+                model.params[i]
+            );
+        }
+    }
     tensors::write_atomic(path, &to_bytes_as(model, precision)?)
 }
 

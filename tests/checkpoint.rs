@@ -141,6 +141,21 @@ fn save_as_rounds_the_weights_and_keeps_the_statistics() {
         std::fs::read(&path).unwrap(),
         checkpoint::to_bytes(&m).unwrap()
     );
+    // A weight f16 cannot hold is refused, nothing written; bf16 holds it.
+    let mut big = m.clone();
+    big.params[3] = 1e6;
+    let out = dir.join("big.safetensors");
+    let err = checkpoint::save_as(&big, &out, Precision::F16)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("weight 3") && err.contains("bf16") && !out.exists(),
+        "{err}"
+    );
+    checkpoint::save_as(&big, &out, Precision::BF16).unwrap();
+    // bf16 keeps 8 bits of mantissa: 1e6 comes back within 0.4%.
+    let back = checkpoint::load(&out).unwrap().params[3];
+    assert!((back - 1e6).abs() < 4e3, "{back}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

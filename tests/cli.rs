@@ -581,8 +581,8 @@ fn demo_runs_on_the_shipped_assets_and_writes_its_report() {
     assert!(std::fs::read_to_string(report.join("summary.md"))
         .unwrap()
         .contains("success rate"));
-    // The shipped folder has a monitor (d_model 256) beside the policy
-    // (d_model 128); a folder without one scores with the policy's model.
+    // The shipped folder has a monitor (d_model 256) beside the policy; a
+    // folder without one scores with the policy's model.
     assert!(
         out.contains("monitor (anomaly scores, world-action) d_model 256"),
         "{out}"
@@ -607,10 +607,7 @@ fn demo_runs_on_the_shipped_assets_and_writes_its_report() {
         "cpu",
     ]);
     assert_eq!(code, 0, "{err}");
-    assert!(
-        out.contains("monitor (anomaly scores, world-action) d_model 128"),
-        "{out}"
-    );
+    assert!(out.contains("no monitor.safetensors"), "{out}");
     fails(&["demo", "--assets", s(&d.join("nowhere"))], "nowhere");
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -85,12 +85,16 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         cfg.prediction().name(),
         tok.config.z
     );
-    println!(
-        "  monitor (anomaly scores, world-action) d_model {}, {} layers, {} parameters",
-        monitor.config.d_model,
-        monitor.config.n_layers,
-        monitor.param_count()
-    );
+    if monitor_path.exists() {
+        println!(
+            "  monitor (anomaly scores, world-action) d_model {}, {} layers, {} parameters",
+            monitor.config.d_model,
+            monitor.config.n_layers,
+            monitor.param_count()
+        );
+    } else {
+        println!("  no monitor.safetensors: the policy's model scores anomalies and predicts");
+    }
 
     // 1. Closed loop: the streaming policy on fresh scenes.
     let rt = RuntimeOptions {
