@@ -156,8 +156,8 @@ pub struct BenchArgs {
     checkpoint: PathBuf,
     #[arg(long)]
     tokenizer: Option<PathBuf>,
-    /// Labelled windows to score.
-    #[arg(long, default_value_t = 40)]
+    /// Labelled windows to score (60: the protocol docs/benchmarks.md reports).
+    #[arg(long, default_value_t = 60)]
     windows: usize,
     #[arg(long, default_value_t = 10)]
     window: usize,
