@@ -13,6 +13,7 @@ fn small_config() -> Config {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     Config {
         modalities: vec![

@@ -3,7 +3,12 @@
 //! centre, fit on 500 scenes and tested on 100 others (RMSE in mm, x and y,
 //! for the partial and the full cloud; docs/benchmarks.md).
 //!
-//! `cargo run --release --example latent_probe -- [TOKENIZER]`
+//! With `relative` after the tokenizer, the clouds are taken relative to the
+//! tip and so is the target (what a tokenizer trained on the task's
+//! `relative_to = "proprio"` clouds sees; the shipped one since the seventh
+//! session).
+//!
+//! `cargo run --release --example latent_probe -- [TOKENIZER [relative]]`
 
 use forcing::task::generate::episode_seeds;
 use forcing::task::sim::{SimOptions, Simulator};
@@ -58,6 +63,7 @@ fn main() -> forcing::Result<()> {
     let path = std::env::args()
         .nth(1)
         .unwrap_or("assets/demo/tokenizer.safetensors".into());
+    let relative = std::env::args().nth(2).is_some_and(|a| a == "relative");
     let tok = Tokenizer::load(Path::new(&path))?;
     let mut sim = Simulator::new(SimOptions::default())?;
     // Features [z, 1] and targets (block x, y) per scene, for both clouds.
@@ -66,9 +72,20 @@ fn main() -> forcing::Result<()> {
     for s in episode_seeds(77, 600) {
         let obs = sim.reset(s);
         let b = sim.physics().block;
-        targets.push([b.x, b.y]);
-        let partial = obs.pc_partial.expect("a cloud at reset");
-        for (k, pts) in [partial, obs.pc_full].iter().enumerate() {
+        let origin: &[f32] = if relative {
+            &obs.proprio[..3]
+        } else {
+            &[0.0; 3]
+        };
+        targets.push([b.x - origin[0] as f64, b.y - origin[1] as f64]);
+        let mut clouds = [
+            obs.pc_partial.clone().expect("a cloud at reset"),
+            obs.pc_full.clone(),
+        ];
+        for c in &mut clouds {
+            forcing::data::frame::relative_to(c, origin);
+        }
+        for (k, pts) in clouds.iter().enumerate() {
             let z = tok.encode(pts, 1, pts.len() / 3)?;
             let mut f: Vec<f64> = z.iter().map(|&v| v as f64).collect();
             f.push(1.0);

@@ -1,7 +1,10 @@
 //! How a policy's closed-loop episodes end: for each of 50 episodes (the
-//! evaluation's seeds), when and how far from the hole the peg first
-//! touched, its closest approach near the block top, where it ended and the
-//! simulator regions it passed through (A above, B in the bore, S beside).
+//! evaluation's seeds), how far from the hole's axis the tip was when it
+//! came down to 8 mm above the block top (the expert hovers over its
+//! estimate, a median 1.2 mm off, before it descends), when and how far off
+//! the peg first touched, its closest approach near the block top, where it
+//! ended and the simulator regions it passed through (A above, B in the
+//! bore, S beside); then the medians of the first two.
 //! The diagnosis in docs/benchmarks.md is read off this table.
 //!
 //! `cargo run --release --example task_failures -- CHECKPOINT [TOKENIZER]`
@@ -31,19 +34,24 @@ fn main() -> forcing::Result<()> {
     };
     let mut rt = PolicyRuntime::new(model.clone(), Some(tok.clone()), DeviceChoice::Cpu, opts)?;
     let mut sim = Simulator::new(SimOptions::default())?;
-    println!("| episode | result | steps | first touch: step, offset (mm) | closest near the top (mm) | final offset (mm) | final height (mm) | regions |");
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| episode | result | steps | offset 8 mm above the top (mm) | first touch: step, offset (mm) | closest near the top (mm) | final offset (mm) | final height (mm) | regions |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    let (mut at_8mm, mut at_touch) = (Vec::new(), Vec::new());
     for (e, s) in episode_seeds(1000, 50).into_iter().enumerate() {
         rt.reset();
         let mut obs = sim.reset(s);
-        let (mut steps, mut closest, mut touch) = (0, f64::INFINITY, None);
+        let (mut steps, mut closest, mut touch, mut low) = (0, f64::INFINITY, None, None);
         let mut regions = String::new();
         let success = loop {
-            let step = sim.step(policy_action(&mut rt, &model.config, &obs, Some(&tok))?)?;
+            let step = sim.step(policy_action(&mut rt, &model.config, &obs)?)?;
             steps += 1;
             let p = sim.physics();
             if p.state.tip[2] < BLOCK_HEIGHT + 0.002 {
                 closest = closest.min(p.axis_offset());
+            }
+            // Over the block (its half-diagonal is 57 mm), not beside it.
+            if low.is_none() && p.state.tip[2] < BLOCK_HEIGHT + 0.008 && p.axis_offset() < 0.057 {
+                low = Some(p.axis_offset());
             }
             if touch.is_none() && step.obs.wrench.is_some_and(|w| w[2].abs() > 0.5) {
                 touch = Some((steps, p.axis_offset()));
@@ -62,14 +70,29 @@ fn main() -> forcing::Result<()> {
             }
         };
         let p = sim.physics();
+        at_8mm.extend(low.map(|o| o * 1e3));
+        at_touch.extend(touch.map(|(_, o)| o * 1e3));
+        let low = low.map_or("—".into(), |o| format!("{:.1}", o * 1e3));
         let touch = touch.map_or("—".into(), |(s, o)| format!("{s}, {:.1}", o * 1e3));
         println!(
-            "| {e} | {} | {steps} | {touch} | {:.1} | {:.1} | {:.1} | {regions} |",
+            "| {e} | {} | {steps} | {low} | {touch} | {:.1} | {:.1} | {:.1} | {regions} |",
             if success { "inserted" } else { "failed" },
             closest * 1e3,
             p.axis_offset() * 1e3,
             p.state.tip[2] * 1e3
         );
     }
+    println!(
+        "\nmedian offset 8 mm above the top {:.1} mm ({} episodes), at the first touch {:.1} mm ({})",
+        median(&mut at_8mm),
+        at_8mm.len(),
+        median(&mut at_touch),
+        at_touch.len()
+    );
     Ok(())
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }

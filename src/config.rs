@@ -47,6 +47,11 @@ pub struct Modality {
     pub name: String,
     pub dim: usize,
     pub role: Role,
+    /// A point cloud whose points are taken relative to a position: the
+    /// first three features (x y z) of the named modality at the same step,
+    /// before the tokenizer sees them (docs/data.md, "relative_to").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub relative_to: Option<String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -100,6 +105,21 @@ impl Config {
                 "bad config: modality '{}' appears twice",
                 m.name
             );
+        }
+        for m in &self.modalities {
+            if let Some(r) = &m.relative_to {
+                let Some(origin) = self.modalities.iter().find(|o| &o.name == r) else {
+                    bail!(
+                        "bad config: modality '{}' is relative_to '{r}', which is not a modality",
+                        m.name
+                    );
+                };
+                ensure!(
+                    origin.relative_to.is_none() && origin.dim >= 3,
+                    "bad config: modality '{}' is relative_to '{r}', which is not a position (x y z first)",
+                    m.name
+                );
+            }
         }
         ensure!(self.d_model > 0, "bad config: d_model must be positive");
         ensure!(self.n_layers > 0, "bad config: n_layers must be positive");

@@ -17,7 +17,6 @@ use crate::runtime::PolicyRuntime;
 use crate::task::expert::Expert;
 use crate::task::generate::{episode_bytes, episode_seeds, Rollout, Tick};
 use crate::task::sim::{Observation, SimOptions, Simulator};
-use crate::tokenizer::Tokenizer;
 use crate::{ensure, tensors};
 use std::path::Path;
 
@@ -58,12 +57,11 @@ pub fn relabel(
 pub fn relabel_policy(
     rt: &mut PolicyRuntime,
     cfg: &Config,
-    tok: Option<&Tokenizer>,
     sim: &mut Simulator,
     seed: u64,
 ) -> Result<Rollout> {
     rt.reset();
-    relabel(sim, seed, |obs| policy_action(rt, cfg, obs, tok))
+    relabel(sim, seed, |obs| policy_action(rt, cfg, obs))
 }
 
 /// A DAgger data run: `episodes` relabelled rollouts (episode seeds drawn
@@ -84,7 +82,6 @@ pub struct DaggerRun {
 pub fn write_relabelled(
     rt: &mut PolicyRuntime,
     cfg: &Config,
-    tok: Option<&Tokenizer>,
     run: &DaggerRun,
     out_dir: &Path,
     mut progress: impl FnMut(usize, bool),
@@ -97,7 +94,7 @@ pub fn write_relabelled(
         .into_iter()
         .enumerate()
     {
-        let r = relabel_policy(rt, cfg, tok, &mut sim, s)?;
+        let r = relabel_policy(rt, cfg, &mut sim, s)?;
         let bytes = episode_bytes(&r, None)?;
         tensors::write_atomic(&out_dir.join(format!("episode_{i:04}.mcap")), &bytes)?;
         inserted += r.success as usize;

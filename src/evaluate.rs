@@ -18,22 +18,14 @@ use crate::{bail, ensure};
 /// privileged modalities are not sensed, so they are missing (the policy
 /// discards or predicts them). The privileged cloud exists in simulation, so
 /// a model that takes it as an observation (a perception upper bound) gets it.
-pub fn reading(
-    m: &crate::config::Modality,
-    obs: &Observation,
-    tok: Option<&Tokenizer>,
-) -> Result<Reading> {
-    let (name, dim) = (m.name.as_str(), m.dim);
+pub fn reading(m: &crate::config::Modality, obs: &Observation) -> Result<Reading> {
+    let name = m.name.as_str();
     if m.role == crate::config::Role::Privileged {
         return Ok(Reading::Missing);
     }
-    let cloud = |pts: &[f32]| -> Reading {
-        if tok.is_some() && pts.len() != dim {
-            Reading::Points(pts.to_vec())
-        } else {
-            Reading::Features(pts.to_vec())
-        }
-    };
+    // Raw points: the runtime takes them relative to the tip where the
+    // model says so, then encodes them (or keeps them, for a raw-xyz model).
+    let cloud = |pts: &[f32]| Reading::Points(pts.to_vec());
     Ok(match name {
         "pc_partial" => obs.pc_partial.as_deref().map_or(Reading::Missing, cloud),
         "wrench" => obs
@@ -49,16 +41,11 @@ pub fn reading(
 }
 
 /// Feeds one observation to the runtime and returns the task action it plans.
-pub fn policy_action(
-    rt: &mut PolicyRuntime,
-    cfg: &Config,
-    obs: &Observation,
-    tok: Option<&Tokenizer>,
-) -> Result<[f32; 4]> {
+pub fn policy_action(rt: &mut PolicyRuntime, cfg: &Config, obs: &Observation) -> Result<[f32; 4]> {
     let readings = cfg
         .modalities
         .iter()
-        .map(|m| reading(m, obs, tok))
+        .map(|m| reading(m, obs))
         .collect::<Result<Vec<_>>>()?;
     rt.observe(&readings)?;
     let a = rt.act()?;
@@ -105,15 +92,7 @@ pub fn closed_loop(
     } = run.clone();
     ensure!(episodes > 0, "--episodes must be positive");
     let rt = PolicyRuntime::new(model.clone(), tok.cloned(), device, rt_opts)?;
-    run_episodes(
-        rt,
-        &model.config,
-        tok,
-        episodes,
-        seed,
-        sim_opts,
-        &mut progress,
-    )
+    run_episodes(rt, &model.config, episodes, seed, sim_opts, &mut progress)
 }
 
 /// The same evaluation over any engine (an `fdp/1` model, a baseline);
@@ -130,7 +109,6 @@ pub fn closed_loop_with(
     run_episodes(
         rt,
         &model.config,
-        tok,
         run.episodes,
         run.seed,
         run.sim.clone(),
@@ -141,7 +119,6 @@ pub fn closed_loop_with(
 fn run_episodes(
     mut rt: PolicyRuntime,
     cfg: &Config,
-    tok: Option<&Tokenizer>,
     episodes: usize,
     seed: u64,
     sim_opts: SimOptions,
@@ -154,7 +131,7 @@ fn run_episodes(
         rt.reset();
         let mut obs = sim.reset(s);
         let success = loop {
-            let step = sim.step(policy_action(&mut rt, cfg, &obs, tok)?)?;
+            let step = sim.step(policy_action(&mut rt, cfg, &obs)?)?;
             steps += 1;
             obs = step.obs;
             if step.done {
@@ -175,7 +152,8 @@ fn run_episodes(
 }
 
 /// The model features of one recorded tick, in config order (raw units);
-/// point clouds go through the tokenizer when the model takes latents. A
+/// point clouds are taken relative to the tip where the model says so and go
+/// through the tokenizer when the model takes latents. A
 /// tick without a partial cloud keeps the last one, as dataset alignment does.
 pub fn tick_features(
     cfg: &Config,
@@ -198,6 +176,15 @@ pub fn tick_features(
                         None => bail!("step {}: no partial point cloud yet", tick.obs.step),
                     }
                 };
+                let mut pts = pts;
+                if let Some(r) = &m.relative_to {
+                    ensure!(
+                        r == "proprio",
+                        "modality '{}': the insertion task places clouds relative to 'proprio' only, not '{r}'",
+                        m.name
+                    );
+                    crate::data::frame::relative_to(&mut pts, &tick.obs.proprio[..3]);
+                }
                 match tok {
                     Some(t) if pts.len() != m.dim => t.encode(&pts, 1, pts.len() / 3)?,
                     _ => pts,

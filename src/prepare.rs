@@ -8,6 +8,7 @@ use crate::data::{Dataset, Windows};
 use crate::ensure;
 use crate::error::Result;
 use crate::model::Stats;
+use crate::rng::Rng;
 use crate::tokenizer::Tokenizer;
 
 /// The modalities the model sees: a point cloud becomes `z` latent features
@@ -31,6 +32,54 @@ pub fn model_modalities(ds: &Dataset, tok: Option<&Tokenizer>) -> Vec<Modality> 
 /// batch per modality (the encoder treats clouds independently, so only f32
 /// rounding of the batched matmuls can differ).
 pub fn features(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>) -> Result<Vec<f32>> {
+    encode(ds, w, tok, true)
+}
+
+/// [`features`] with every window's observed point clouds translated by
+/// one N(0, `sigma`²) draw per axis (metres; the window's steps share it,
+/// as a camera calibration error is shared by an episode's steps, like
+/// `task eval --pc-noise`). The labels stay the expert's, so the model has
+/// to place the hole by what else the cloud shows (the peg, held at the
+/// tip). Privileged clouds are ground truth and stay put. Each shifted
+/// cloud is encoded on its own: windows no longer share steps.
+pub fn shifted_features(
+    ds: &Dataset,
+    w: &Windows,
+    tok: Option<&Tokenizer>,
+    sigma: f32,
+    seed: u64,
+) -> Result<Vec<f32>> {
+    let mut w = w.clone();
+    let mut rng = Rng::new(seed);
+    let spans: Vec<_> = ds
+        .out_modalities()
+        .iter()
+        .zip(ds.modalities())
+        .scan(0, |at, (o, m)| {
+            let span = *at..*at + o.dim;
+            *at += o.dim;
+            Some((o.points && m.role == Role::Observation).then_some(span))
+        })
+        .flatten()
+        .collect();
+    for window in w.data.chunks_exact_mut(w.steps * w.dim) {
+        let shift = [rng.normal(), rng.normal(), rng.normal()].map(|v| v as f32 * sigma);
+        for row in window.chunks_exact_mut(w.dim) {
+            for span in &spans {
+                for p in row[span.clone()].chunks_exact_mut(3) {
+                    for (v, s) in p.iter_mut().zip(shift) {
+                        *v += s;
+                    }
+                }
+            }
+        }
+    }
+    encode(ds, &w, tok, false)
+}
+
+/// The features of `w`; with `share`, each distinct (episode, tick) cloud is
+/// encoded once.
+fn encode(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>, share: bool) -> Result<Vec<f32>> {
     let outs = ds.out_modalities();
     let Some(tok) = tok.filter(|_| outs.iter().any(|o| o.points)) else {
         return Ok(w.data.clone());
@@ -43,7 +92,11 @@ pub fn features(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>) -> Result<Ve
     let mut unique_of = Vec::with_capacity(rows);
     let mut seen = std::collections::HashMap::new();
     for r in 0..rows {
-        let key = (w.episode[r / w.steps], w.stamps[r]);
+        let key = if share {
+            (w.episode[r / w.steps], w.stamps[r])
+        } else {
+            (r, 0)
+        };
         let u = *seen.entry(key).or_insert_with(|| {
             first_row.push(r);
             first_row.len() - 1

@@ -9,6 +9,7 @@ pub fn modalities() -> Vec<Modality> {
         name: name.to_string(),
         dim,
         role,
+        relative_to: None,
     };
     vec![
         m("pc_partial", 64, Role::Observation),

@@ -228,21 +228,37 @@ impl PolicyRuntime {
                     v.clone()
                 }
                 Reading::Points(p) => {
-                    let Some(tok) = &self.tokenizer else {
-                        bail!("modality '{name}': point clouds need a tokenizer");
-                    };
                     ensure!(
                         p.len() % 3 == 0 && !p.is_empty(),
                         "modality '{name}': points are not x y z triples"
                     );
-                    let z = tok.encode(p, 1, p.len() / 3)?;
-                    ensure!(
-                        z.len() == span.len(),
-                        "modality '{name}': the tokenizer gives {} latents, the model expects {}",
-                        z.len(),
-                        span.len()
-                    );
-                    z
+                    let mut p = p.clone();
+                    if let Some(r) = &c.modalities[m].relative_to {
+                        // A cloud cannot be placed relative to a pose that is
+                        // missing this step: it is discarded with it.
+                        match &readings[c.modality_index(r)?] {
+                            Reading::Features(origin) if origin.len() >= 3 => {
+                                crate::data::frame::relative_to(&mut p, &origin[..3])
+                            }
+                            Reading::Missing => continue,
+                            _ => bail!("modality '{name}' is relative_to '{r}', whose reading is not a position (x y z features)"),
+                        }
+                    }
+                    match &self.tokenizer {
+                        // Raw xyz features: a model trained without a tokenizer.
+                        _ if p.len() == span.len() => p,
+                        Some(tok) => {
+                            let z = tok.encode(&p, 1, p.len() / 3)?;
+                            ensure!(
+                                z.len() == span.len(),
+                                "modality '{name}': the tokenizer gives {} latents, the model expects {}",
+                                z.len(),
+                                span.len()
+                            );
+                            z
+                        }
+                        None => bail!("modality '{name}': point clouds need a tokenizer"),
+                    }
                 }
             };
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {

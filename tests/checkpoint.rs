@@ -237,3 +237,40 @@ fn every_bad_file_is_refused_with_the_name_of_the_problem() {
         assert!(e.contains("not a valid safetensors file"), "cut {cut}: {e}");
     }
 }
+
+/// `relative_to` (a cloud taken relative to a pose) survives a round trip,
+/// is left out of configs without it, and must name a position modality.
+#[test]
+fn relative_to_round_trips_and_is_checked() {
+    use forcing::config::Config;
+    let mut rng = Rng::new(fresh_seed("checkpoint-relative"));
+    let mut cfg = random_config(&mut rng, Prediction::VPrediction);
+    // A pose (x y z first) and a cloud of two points beside it.
+    cfg.modalities.truncate(1);
+    cfg.modalities[0].dim = 3 + rng.below(5) as usize;
+    let mut cloud = cfg.modalities[0].clone();
+    (cloud.name, cloud.dim) = ("cloud".into(), 6);
+    cfg.modalities.push(cloud);
+    let mut m = random_model(cfg, rng.next_u64());
+    assert!(!m.config.to_json().contains("relative_to"));
+    let (pose, cloud) = (0, 1);
+    m.config.modalities[cloud].relative_to = Some(m.config.modalities[pose].name.clone());
+    let back = checkpoint::from_bytes(&checkpoint::to_bytes(&m).unwrap(), "ck").unwrap();
+    assert_eq!(back.config, m.config);
+    let json = m.config.to_json();
+    let named = |name: &str| {
+        json.replace(
+            &format!("\"relative_to\":\"{}\"", m.config.modalities[pose].name),
+            &format!("\"relative_to\":\"{name}\""),
+        )
+    };
+    let e = Config::from_json(&named("nowhere"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("'nowhere', which is not a modality"), "{e}");
+    let self_name = m.config.modalities[cloud].name.clone();
+    let e = Config::from_json(&named(&self_name))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not a position"), "{e}");
+}

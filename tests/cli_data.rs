@@ -58,6 +58,32 @@ fn fixture() -> String {
     format!("{}/tests/fixtures/fixture.toml", env!("CARGO_MANIFEST_DIR"))
 }
 
+/// `train` of the tiny config on the fixture with `extra` flags, into `d/name`.
+fn tiny_train(
+    d: &Path,
+    seed: &str,
+    name: &str,
+    extra: &[&str],
+) -> ((i32, String, String), PathBuf) {
+    let cfg = d.join("cfg.json");
+    std::fs::write(&cfg, CFG).unwrap();
+    let (fx, out) = (fixture(), d.join(name));
+    let mut a = vec!["train", "--config", s(&cfg)];
+    a.extend(tiny_run(&fx, seed));
+    a.extend(["--output", s(&out)]);
+    a.extend(extra);
+    (forcing(&a), out)
+}
+
+/// A refused command: a non-zero exit, one line naming `needle`, and
+/// nothing written at `output`.
+fn refused((code, _, err): (i32, String, String), output: &Path, needle: &str) {
+    assert_ne!(code, 0);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains(needle), "{err}");
+    assert!(!output.exists(), "{} was written", output.display());
+}
+
 const CFG: &str =
     r#"{"d_model":16,"n_layers":1,"n_heads":2,"mlp_ratio":2,"level_embed_dim":8,"max_len":4}"#;
 
@@ -196,16 +222,7 @@ fn train_resume_is_bit_for_bit_and_the_checkpoint_samples() {
 #[test]
 fn train_clips_observations_as_the_runtime_does() {
     let d = tmp("clip");
-    let cfg = d.join("cfg.json");
-    std::fs::write(&cfg, CFG).unwrap();
-    let fx = fixture();
-    let train = |name: &str, clip: &str| {
-        let out = d.join(name);
-        let mut a = vec!["train", "--config", s(&cfg)];
-        a.extend(tiny_run(&fx, "3"));
-        a.extend(["--obs-clip", clip, "--output", s(&out)]);
-        (forcing(&a), out)
-    };
+    let train = |name: &str, clip: &str| tiny_train(&d, "3", name, &["--obs-clip", clip]);
     let read = |p: &Path| std::fs::read(p).unwrap();
     let ((code, _, err), off) = train("off.safetensors", "off");
     assert_eq!(code, 0, "{err}");
@@ -218,14 +235,49 @@ fn train_clips_observations_as_the_runtime_does() {
         "an unreached bound changed training"
     );
     assert!(read(&off) != read(&tight), "a tight bound changed nothing");
-    let ((code, _, err), never) = train("never.safetensors", "0");
-    assert_ne!(code, 0);
-    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    let (out, never) = train("never.safetensors", "0");
+    refused(out, &never, "neither a positive number of stds nor 'off'");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// `--cloud-shift` (train and tokenizer train): 0 is the default run, a
+/// shift trains another model, and a negative one is refused in one line.
+#[test]
+fn cloud_shift_changes_training_and_bad_values_are_refused() {
+    let d = tmp("shift");
+    let train = |name: &str, shift: Option<&str>| {
+        let flag = shift.map(|m| format!("--cloud-shift={m}"));
+        let extra: Vec<&str> = flag.iter().map(String::as_str).collect();
+        tiny_train(&d, "5", name, &extra)
+    };
+    let read = |p: &Path| std::fs::read(p).unwrap();
+    let ((code, _, err), plain) = train("plain.safetensors", None);
+    assert_eq!(code, 0, "{err}");
+    let ((code, _, err), zero) = train("zero.safetensors", Some("0"));
+    assert_eq!(code, 0, "{err}");
+    let ((code, _, err), moved) = train("moved.safetensors", Some("0.5"));
+    assert_eq!(code, 0, "{err}");
     assert!(
-        err.contains("neither a positive number of stds nor 'off'"),
-        "{err}"
+        read(&plain) == read(&zero),
+        "--cloud-shift 0 changed training"
     );
-    assert!(!never.exists());
+    assert!(read(&plain) != read(&moved), "a shift changed nothing");
+    let (out, never) = train("never.safetensors", Some("-1"));
+    refused(out, &never, "--cloud-shift must be a non-negative distance");
+    let tok = d.join("tok.safetensors");
+    let out = forcing(&[
+        "tokenizer",
+        "train",
+        "--dataset",
+        &fixture(),
+        "--output",
+        s(&tok),
+        "--steps",
+        "2",
+        "--cloud-shift",
+        "nan",
+    ]);
+    refused(out, &tok, "--cloud-shift must be a non-negative distance");
     std::fs::remove_dir_all(&d).unwrap();
 }
 

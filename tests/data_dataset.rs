@@ -514,3 +514,61 @@ fn example_config_loads() {
     // 256 of 300 points: point i is ⌊i·300/256⌋, so point 255 is 298.
     assert_eq!(row[3 * 255], 298.0);
 }
+
+/// `relative_to` takes every point of a cloud relative to the pose's
+/// position at the same tick; nothing else changes.
+#[test]
+fn relative_to_subtracts_the_pose_from_every_point() {
+    let fixtures = data_util::fixtures();
+    let dir = scratch("relative");
+    let toml = std::fs::read_to_string(fixtures.join("fixture.toml"))
+        .unwrap()
+        .replace(
+            "ros2_*.mcap",
+            &fixtures.join("ros2_*.mcap").display().to_string(),
+        );
+    let world = Dataset::load(&write_toml(&dir, &toml)).unwrap();
+    let relative = toml.replace("points = 4", "points = 4\nrelative_to = \"pose\"");
+    let ds = Dataset::load(&write_toml(&dir, &relative)).unwrap();
+    let cloud = ds.modalities().pop().unwrap();
+    assert_eq!(cloud.relative_to.as_deref(), Some("pose"));
+    assert_eq!(ds.inspect_json()["modalities"][5]["relative_to"], "pose");
+    assert!(ds.modalities()[..5].iter().all(|m| m.relative_to.is_none()));
+    let d = ds.dim();
+    let mut moved = 0;
+    for (a, b) in world.episodes().iter().zip(ds.episodes()) {
+        for (w, r) in a.data.chunks_exact(d).zip(b.data.chunks_exact(d)) {
+            // Layout: wrench 0..6, joints 6..8, pose 8..15 (x y z first), …, cloud 20..32.
+            assert_eq!(w[..20], r[..20]);
+            for (i, (wp, rp)) in w[20..].iter().zip(&r[20..]).enumerate() {
+                assert_eq!(*rp, wp - w[8 + i % 3], "point value {i}");
+            }
+            moved += (w[20..] != r[20..]) as usize;
+        }
+    }
+    assert!(moved > 0, "the fixture's poses are not all at the origin");
+    for (bad, want) in [
+        ("relative_to = \"nope\"", "'nope', which is not a modality"),
+        (
+            "relative_to = \"wrench\"",
+            "a geometry_msgs/msg/WrenchStamped, not a PoseStamped",
+        ),
+    ] {
+        let text = toml.replace("points = 4", &format!("points = 4\n{bad}"));
+        let e = err(Dataset::load(&write_toml(&dir, &text)));
+        assert!(
+            e.contains("'cloud'") && e.contains(want) && !e.contains('\n'),
+            "{e}"
+        );
+    }
+    let text = toml.replace(
+        "topic = \"/scalar\"",
+        "topic = \"/scalar\"\nrelative_to = \"pose\"",
+    );
+    let e = err(Dataset::load(&write_toml(&dir, &text)));
+    assert!(
+        e.contains("'scalar'") && e.contains("not a PointCloud2"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -65,6 +65,7 @@ fn config(p: Prediction) -> Config {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     Config {
         modalities: vec![

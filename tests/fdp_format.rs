@@ -19,6 +19,7 @@ fn model(seed: u64) -> Fdp {
         name: "pc".into(),
         dim: 3,
         role: Role::Observation,
+        relative_to: None,
     });
     let mut base = random_model(c, seed);
     for (i, v) in base.stats.mean.iter_mut().enumerate() {

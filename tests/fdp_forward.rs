@@ -22,6 +22,7 @@ fn config(rng: &mut Rng, p: Prediction) -> Config {
             name: "extra".into(),
             dim: 1 + rng.below(4) as usize,
             role: Role::Observation,
+            relative_to: None,
         });
     }
     c

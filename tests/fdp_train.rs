@@ -21,6 +21,7 @@ fn config(p: Prediction) -> Config {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     Config {
         modalities: vec![

@@ -8,6 +8,7 @@ fn cfg() -> Config {
         name: name.into(),
         dim: 2,
         role,
+        relative_to: None,
     };
     Config {
         modalities: vec![

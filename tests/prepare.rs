@@ -82,3 +82,74 @@ fn clip_observations_clamps_only_observation_features() {
         }
     }
 }
+
+/// `shifted_features` moves every point of a window's observed clouds by
+/// one shared N(0, σ²) draw per axis; privileged clouds and every other
+/// feature stay as recorded, and the latents are those of the shifted points.
+#[test]
+fn shifted_clouds_move_by_one_draw_per_window() {
+    use forcing::task::generate::{generate, DemoOptions};
+    let dir = std::env::temp_dir().join(format!("forcing-shift-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    generate(
+        3,
+        fresh_seed("shift-episodes"),
+        &dir,
+        &DemoOptions::default(),
+    )
+    .unwrap();
+    let ds = Dataset::load(&dir.join("dataset.toml")).unwrap();
+    let w = ds.windows(4, 2).unwrap();
+    let sigma = 0.005;
+    let seed = fresh_seed("shift");
+    let got = prepare::shifted_features(&ds, &w, None, sigma, seed).unwrap();
+    assert_eq!(got.len(), w.data.len());
+    let (partial, full) = (0..384, 384..768);
+    assert_eq!(ds.modalities()[0].role, Role::Observation);
+    assert_eq!(ds.modalities()[1].role, Role::Privileged);
+    let mut draws = Vec::new();
+    for (g, raw) in got
+        .chunks_exact(w.steps * w.dim)
+        .zip(w.data.chunks_exact(w.steps * w.dim))
+    {
+        let shift: Vec<f32> = (0..3).map(|c| g[c] - raw[c]).collect();
+        for (gr, rr) in g.chunks_exact(w.dim).zip(raw.chunks_exact(w.dim)) {
+            for i in partial.clone() {
+                let want = rr[i] + shift[i % 3];
+                assert!((gr[i] - want).abs() <= 1e-6, "{} vs {want}", gr[i]);
+            }
+            assert_eq!(gr[full.clone()], rr[full.clone()]);
+            assert_eq!(gr[768..], rr[768..]);
+        }
+        draws.extend(shift);
+    }
+    let n = draws.len() as f64;
+    let std = (draws.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / n).sqrt();
+    assert!(
+        n >= 90.0 && (std / sigma as f64 - 1.0).abs() < 0.3,
+        "{n} draws, std {std}"
+    );
+    // The same seed draws the same shifts; with a tokenizer, each row's
+    // latent is that of its own shifted cloud.
+    assert_eq!(
+        prepare::shifted_features(&ds, &w, None, sigma, seed).unwrap(),
+        got
+    );
+    let cfg = TokenizerConfig::from_json(
+        r#"{"encoder_mlp":[8,8],"encoder_head":[4],"z":3,"decoder":[8]}"#,
+    )
+    .unwrap();
+    let tok = Tokenizer::init(cfg, seed).unwrap();
+    let z = prepare::shifted_features(&ds, &w, Some(&tok), sigma, seed).unwrap();
+    let dz = 3 + 3 + (w.dim - 768);
+    for (r, row) in got.chunks_exact(w.dim).enumerate().step_by(7) {
+        let want = tok.encode(&row[partial.clone()], 1, 128).unwrap();
+        for (a, b) in z[r * dz..][..3].iter().zip(&want) {
+            assert!(
+                (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                "row {r}: {a} vs {b}"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -16,6 +16,7 @@ fn cfg() -> Config {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     Config {
         modalities: vec![
@@ -357,27 +358,111 @@ fn task_readings_follow_the_modalitys_role() {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     let full = obs.pc_full.clone();
     assert_eq!(
-        reading(&m("pc_full", full.len(), Role::Privileged), &obs, None).unwrap(),
+        reading(&m("pc_full", full.len(), Role::Privileged), &obs).unwrap(),
         Reading::Missing
     );
     assert_eq!(
-        reading(&m("pc_full", full.len(), Role::Observation), &obs, None).unwrap(),
-        Reading::Features(full)
+        reading(&m("pc_full", full.len(), Role::Observation), &obs).unwrap(),
+        Reading::Points(full)
     );
     assert_eq!(
-        reading(&m("commanded", 6, Role::Observation), &obs, None).unwrap(),
+        reading(&m("commanded", 6, Role::Observation), &obs).unwrap(),
         Reading::Features(obs.commanded_wrench.to_vec())
     );
     assert_eq!(
-        reading(&m("gripper", 2, Role::Observation), &obs, None).unwrap(),
+        reading(&m("gripper", 2, Role::Observation), &obs).unwrap(),
         Reading::Features(obs.gripper.to_vec())
     );
-    let err = reading(&m("sonar", 1, Role::Observation), &obs, None).unwrap_err();
+    let err = reading(&m("sonar", 1, Role::Observation), &obs).unwrap_err();
     assert!(
         err.to_string().contains("no sensor for modality 'sonar'"),
         "{err}"
+    );
+}
+
+/// A cloud `relative_to` a pose is fed raw: the runtime subtracts the pose's
+/// position from every point, and a step without the pose discards the
+/// cloud. Checked against the same weights fed the shifted points by hand.
+#[test]
+fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
+    let mut rng = Rng::new(fresh_seed("runtime-relative"));
+    let seed = rng.next_u64();
+    let cfg = |relative: bool| {
+        let m = |name: &str, dim, role| Modality {
+            name: name.into(),
+            dim,
+            role,
+            relative_to: None,
+        };
+        let mut cloud = m("cloud", 6, Role::Observation);
+        cloud.relative_to = relative.then(|| "pose".to_string());
+        Config {
+            modalities: vec![
+                cloud,
+                m("action", 2, Role::Action),
+                m("pose", 3, Role::Observation),
+            ],
+            ..cfg()
+        }
+    };
+    let weights = random_model(cfg(true), seed);
+    let mut by_hand = weights.clone();
+    by_hand.config = cfg(false);
+    let opts = RuntimeOptions {
+        history: 2,
+        future: 1,
+        execute: 1,
+        steps: 4,
+        seed,
+        ..RuntimeOptions::default()
+    };
+    let mut rt = PolicyRuntime::new(weights, None, DeviceChoice::Cpu, opts.clone()).unwrap();
+    let mut reference = PolicyRuntime::new(by_hand, None, DeviceChoice::Cpu, opts).unwrap();
+    for t in 0..4 {
+        let (points, pose) = (rng.normals(6), rng.normals(3));
+        let shifted: Vec<f32> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| p - pose[i % 3])
+            .collect();
+        let (fed, want) = if t == 2 {
+            // The pose drops out: the cloud cannot be placed.
+            (
+                [Reading::Points(points), Reading::Missing, Reading::Missing],
+                [Reading::Missing, Reading::Missing, Reading::Missing],
+            )
+        } else {
+            (
+                [
+                    Reading::Points(points),
+                    Reading::Missing,
+                    Reading::Features(pose.clone()),
+                ],
+                [
+                    Reading::Points(shifted),
+                    Reading::Missing,
+                    Reading::Features(pose),
+                ],
+            )
+        };
+        rt.observe(&fed).unwrap();
+        reference.observe(&want).unwrap();
+        assert_eq!(rt.act().unwrap(), reference.act().unwrap(), "step {t}");
+    }
+    let e = rt
+        .observe(&[
+            Reading::Points(rng.normals(6)),
+            Reading::Missing,
+            Reading::Points(rng.normals(3)),
+        ])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("relative_to 'pose'") && e.contains("not a position"),
+        "{e}"
     );
 }

@@ -32,6 +32,10 @@ fn dataset_matches_simulator_observations() {
         ("reward", 1),
     ];
     assert_eq!(names, want.map(|(n, d)| (n.to_string(), d)));
+    let relative: Vec<Option<String>> =
+        ds.modalities().into_iter().map(|m| m.relative_to).collect();
+    let tip = Some("proprio".to_string());
+    assert_eq!(relative, [tip.clone(), tip, None, None, None, None]);
     assert_eq!(ds.episodes().len(), 2);
     let d = ds.dim();
     for (ep, seed) in ds.episodes().iter().zip(episode_seeds(42, 2)) {
@@ -47,9 +51,17 @@ fn dataset_matches_simulator_observations() {
             } else {
                 expert.act(&obs)
             };
+            // Both clouds are written relative to the tip (`relative_to`).
+            let tip = &obs.proprio[..3];
+            let from_tip = |pts: &[f32]| -> Vec<f32> {
+                pts.iter()
+                    .enumerate()
+                    .map(|(i, p)| p - tip[i % 3])
+                    .collect()
+            };
             let mut want = vec![];
-            want.extend_from_slice(obs.pc_partial.as_ref().unwrap());
-            want.extend_from_slice(&obs.pc_full);
+            want.extend(from_tip(obs.pc_partial.as_ref().unwrap()));
+            want.extend(from_tip(&obs.pc_full));
             want.extend_from_slice(&obs.wrench.unwrap());
             want.extend_from_slice(&obs.proprio);
             want.extend_from_slice(&action);
@@ -60,6 +72,17 @@ fn dataset_matches_simulator_observations() {
             }
         }
         assert_eq!(obs.progress, 1.0);
+        // The evaluator builds the same features from a rollout in memory
+        // (the anomaly benchmark's path), clouds relative to the tip too.
+        let mut cfg = forcing::presets::small();
+        cfg.modalities = ds.modalities();
+        let mut last = None;
+        let ticks = rollout(seed, false).unwrap().ticks;
+        assert_eq!(ticks.len(), ep.ticks.len());
+        for (k, (tick, row)) in ticks.iter().zip(ep.data.chunks_exact(d)).enumerate() {
+            let x = forcing::evaluate::tick_features(&cfg, tick, &mut last, None).unwrap();
+            assert_eq!(x, row, "tick {k}");
+        }
     }
     // The senses recorded for later use load too: the gripper's opening and
     // effort, and the controller's commanded wrench.

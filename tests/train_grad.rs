@@ -429,6 +429,7 @@ fn tiny_config(prediction: Prediction) -> Config {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     Config {
         modalities: vec![

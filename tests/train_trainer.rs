@@ -73,6 +73,7 @@ fn config() -> Config {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     Config {
         modalities: vec![m("obs", 3, Role::Observation), m("act", 2, Role::Action)],

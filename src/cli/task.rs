@@ -222,7 +222,6 @@ fn dagger(a: DaggerArgs) -> Result<()> {
     let inserted = crate::dagger::write_relabelled(
         &mut rt,
         &model.config,
-        tok.as_ref(),
         &run,
         &a.output,
         |done, success| {

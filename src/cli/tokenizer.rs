@@ -33,6 +33,11 @@ pub enum Command {
         lr_end: Option<f32>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Translate each observed cloud by its own N(0, M²) draw per axis
+        /// (metres), so the latent keeps a calibration error the denoiser
+        /// is taught to see through (`train --cloud-shift`). 0: off.
+        #[arg(long, default_value_t = 0.0, value_parser = super::train::parse_cloud_shift)]
+        cloud_shift: f32,
     },
     /// Encode point clouds `points [B,N,3]` (raw units) into latents `z [B,Z]`.
     Encode {
@@ -71,6 +76,7 @@ pub fn run(c: Command) -> Result<()> {
             lr,
             lr_end,
             seed,
+            cloud_shift,
         } => {
             let lr = LrSchedule {
                 start: lr,
@@ -106,6 +112,11 @@ pub fn run(c: Command) -> Result<()> {
             };
             cfg.points = n;
             let w = ds.windows(1, 1)?;
+            let data = if cloud_shift > 0.0 {
+                crate::prepare::shifted_features(&ds, &w, None, cloud_shift, seed ^ 0xC10D)?
+            } else {
+                w.data.clone()
+            };
             let mut clouds = Vec::new();
             let mut offsets = Vec::new();
             let mut at = 0;
@@ -115,7 +126,7 @@ pub fn run(c: Command) -> Result<()> {
             }
             for r in 0..w.batch {
                 for &i in &picked {
-                    clouds.extend_from_slice(&w.data[r * w.dim + offsets[i]..][..outs[i].dim]);
+                    clouds.extend_from_slice(&data[r * w.dim + offsets[i]..][..outs[i].dim]);
                 }
             }
             let count = w.batch * picked.len();

@@ -69,6 +69,21 @@ pub struct Args {
     /// as the policy runtime clips what it feeds the model; keep the two alike.
     #[arg(long, default_value_t = ObsClip(Some(OBS_CLIP)), value_parser = ObsClip::parse)]
     obs_clip: ObsClip,
+    /// Translate each training window's observed point clouds by one
+    /// N(0, M²) draw per axis (metres): a camera calibration error the model
+    /// learns to see through (docs/training.md). 0: off.
+    #[arg(long, default_value_t = 0.0, value_parser = parse_cloud_shift)]
+    cloud_shift: f32,
+}
+
+/// `--cloud-shift` of `train` and `tokenizer train`: a distance in metres.
+pub(super) fn parse_cloud_shift(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v >= 0.0 && v.is_finite() => Ok(v),
+        _ => Err(format!(
+            "--cloud-shift must be a non-negative distance in metres, not '{s}'"
+        )),
+    }
 }
 
 /// `forcing train-residual`: the FDP residual trunk over a frozen base.
@@ -189,7 +204,11 @@ fn windows(
         cfg.max_len
     );
     let w = ds.windows(a.window, a.stride)?;
-    let mut x = prepare::features(ds, &w, tok)?;
+    let mut x = if a.cloud_shift > 0.0 {
+        prepare::shifted_features(ds, &w, tok, a.cloud_shift, a.seed ^ 0xC10D)?
+    } else {
+        prepare::features(ds, &w, tok)?
+    };
     let d = cfg.feature_dim();
     let stats = stats.cloned().unwrap_or_else(|| prepare::stats(&x, d));
     stats.normalize(&mut x);

@@ -3,6 +3,7 @@
 
 use super::align::{self, Series};
 use super::features::{Extractor, JointField};
+use super::frame;
 use super::mcap_out::OutModality;
 use super::msgs::{Msg, MsgType, ALL_TYPES};
 use super::schema;
@@ -34,6 +35,9 @@ struct ModalityToml {
     fields: Option<Vec<JointField>>,
     joints: Option<Vec<String>>,
     points: Option<usize>,
+    /// A PointCloud2 modality's points are taken relative to this
+    /// PoseStamped modality's position at the same tick.
+    relative_to: Option<String>,
 }
 
 /// A configured modality, with what was learned from the files.
@@ -44,6 +48,8 @@ pub struct ModalityInfo {
     pub topic: String,
     pub msg_type: MsgType,
     pub dim: usize,
+    /// The PoseStamped modality whose position the points are relative to.
+    pub relative_to: Option<String>,
     /// Messages on the topic over all episodes.
     pub messages: usize,
     /// Gaps longer than the tolerance over all episodes (`align.rs`).
@@ -125,6 +131,13 @@ impl Dataset {
                 "{file}: topic {} is used by two modalities",
                 m.topic
             );
+            if let Some(r) = &m.relative_to {
+                ensure!(
+                    cfg.modality.iter().any(|o| &o.name == r && o.relative_to.is_none()),
+                    "{file}: modality '{}' is relative_to '{r}', which is not a modality with a position",
+                    m.name
+                );
+            }
         }
         let paths = expand(toml_path, &cfg.episodes)?;
         let mut slots: Vec<Slot> = cfg
@@ -148,7 +161,8 @@ impl Dataset {
             );
             let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
             let series = read_episode(path, &bytes, &mut slots)?;
-            let aligned = align::align(&series, cfg.rate_hz, tolerance_ns);
+            let mut aligned = align::align(&series, cfg.rate_hz, tolerance_ns);
+            make_relative(path, &slots, &mut aligned.data)?;
             for ((slot, s), g) in slots.iter_mut().zip(&series).zip(&aligned.gaps) {
                 slot.messages += s.stamps.len();
                 slot.gaps += g;
@@ -165,6 +179,7 @@ impl Dataset {
                 let (ex, _) = s.found.expect("every episode has every topic");
                 ModalityInfo {
                     dim: ex.dim().expect("known after the first message"),
+                    relative_to: s.toml.relative_to,
                     msg_type: ex.ty,
                     name: s.toml.name,
                     role: s.toml.role,
@@ -191,6 +206,7 @@ impl Dataset {
                 name: m.name.clone(),
                 dim: m.dim,
                 role: m.role,
+                relative_to: m.relative_to.clone(),
             })
             .collect()
     }
@@ -255,14 +271,20 @@ impl Dataset {
         serde_json::json!({
             "episodes": self.episodes.len(),
             "steps": self.steps(),
-            "modalities": self.modalities.iter().map(|m| serde_json::json!({
-                "name": m.name,
-                "topic": m.topic,
-                "type": m.msg_type.name(),
-                "dim": m.dim,
-                "messages": m.messages,
-                "gaps": m.gaps,
-            })).collect::<Vec<_>>(),
+            "modalities": self.modalities.iter().map(|m| {
+                let mut j = serde_json::json!({
+                    "name": m.name,
+                    "topic": m.topic,
+                    "type": m.msg_type.name(),
+                    "dim": m.dim,
+                    "messages": m.messages,
+                    "gaps": m.gaps,
+                });
+                if let Some(r) = &m.relative_to {
+                    j["relative_to"] = r.as_str().into();
+                }
+                j
+            }).collect::<Vec<_>>(),
         })
     }
 }
@@ -300,6 +322,56 @@ fn expand(toml_path: &Path, patterns: &[String]) -> Result<Vec<PathBuf>> {
         }
     }
     Ok(out)
+}
+
+/// Takes each `relative_to` cloud's points relative to its pose modality's
+/// position, tick by tick, in the aligned `[ticks, D]` features.
+fn make_relative(path: &Path, slots: &[Slot], data: &mut [f32]) -> Result<()> {
+    if slots.iter().all(|s| s.toml.relative_to.is_none()) {
+        return Ok(());
+    }
+    let kind = |s: &Slot| s.found.as_ref().expect("every topic seen").0.ty;
+    let dims: Vec<usize> = slots
+        .iter()
+        .map(|s| {
+            s.found
+                .as_ref()
+                .and_then(|f| f.0.dim())
+                .expect("known after a message")
+        })
+        .collect();
+    let offsets: Vec<usize> = dims
+        .iter()
+        .scan(0, |o, &d| Some(std::mem::replace(o, *o + d)))
+        .collect();
+    let width: usize = dims.iter().sum();
+    for (m, slot) in slots.iter().enumerate() {
+        let Some(r) = &slot.toml.relative_to else {
+            continue;
+        };
+        let name = &slot.toml.name;
+        let o = slots
+            .iter()
+            .position(|s| &s.toml.name == r)
+            .expect("checked with the TOML");
+        ensure!(
+            kind(slot) == MsgType::PointCloud2,
+            "{}: modality '{name}' is relative_to '{r}' but is a {}, not a PointCloud2",
+            path.display(),
+            kind(slot).name()
+        );
+        ensure!(
+            kind(&slots[o]) == MsgType::PoseStamped,
+            "{}: modality '{name}' is relative_to '{r}', a {}, not a PoseStamped",
+            path.display(),
+            kind(&slots[o]).name()
+        );
+        for row in data.chunks_exact_mut(width) {
+            let origin = [row[offsets[o]], row[offsets[o] + 1], row[offsets[o] + 2]];
+            frame::relative_to(&mut row[offsets[m]..offsets[m] + dims[m]], &origin);
+        }
+    }
+    Ok(())
 }
 
 /// Decodes the configured topics of one MCAP file into sorted series.

@@ -2,7 +2,8 @@
 //!
 //! `Dataset::load` reads a TOML dataset config (`docs/data.md`), decodes the
 //! configured topics of every MCAP episode (`msgs`, `cdr`, `schema`), turns
-//! messages into features (`features`), aligns them on one clock (`align`)
+//! messages into features (`features`), expresses point clouds relative to
+//! the end effector where configured (`frame`), aligns them on one clock (`align`)
 //! and cuts windows and statistics (`window`). `mcap_out` writes predictions
 //! and anomaly scores back as ROS 2 messages.
 
@@ -10,6 +11,7 @@ pub mod align;
 pub mod cdr;
 pub mod dataset;
 pub mod features;
+pub mod frame;
 pub mod mcap_out;
 pub mod msgs;
 pub mod schema;

@@ -205,12 +205,15 @@ name = "pc_partial"
 role = "observation"
 topic = "{TOPIC_PC_PARTIAL}"
 points = {PARTIAL_POINTS}
+# points minus the tip's position: the hole as the peg sees it
+relative_to = "proprio"
 
 [[modality]]
 name = "pc_full"
 role = "privileged"
 topic = "{TOPIC_PC_FULL}"
 points = {FULL_POINTS}
+relative_to = "proprio"
 
 [[modality]]
 name = "wrench"

@@ -76,6 +76,7 @@ pub fn random_config(rng: &mut Rng, prediction: Prediction) -> Config {
             name: format!("m{i}"),
             dim: 1 + rng.below(7) as usize,
             role: roles[rng.below(4) as usize],
+            relative_to: None,
         })
         .collect();
     let n_heads = 1 + rng.below(3) as usize;

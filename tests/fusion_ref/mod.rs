@@ -405,6 +405,7 @@ pub fn config(senses: &[&str], extra: Value) -> Config {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     let mut fusion = json!({
         "senses": senses,

@@ -55,6 +55,7 @@ pub fn tiny_config(prediction: Option<forcing::config::Prediction>) -> Config {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     Config {
         modalities: vec![

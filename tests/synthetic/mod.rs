@@ -19,6 +19,7 @@ pub fn config(prediction: Prediction) -> Config {
         name: name.into(),
         dim,
         role,
+        relative_to: None,
     };
     Config {
         modalities: vec![m("obs", 3, Role::Observation), m("action", 2, Role::Action)],
