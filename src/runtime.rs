@@ -28,7 +28,10 @@ use std::time::Instant;
 pub enum Reading {
     /// Feature values in raw units (`d_m` of them).
     Features(Vec<f32>),
-    /// Raw xyz points `[N, 3]`, encoded by the tokenizer into the modality's latent.
+    /// Raw xyz points `[N, 3]`: taken relative to the pose reading of this
+    /// step first when the modality is `relative_to` one, then encoded by the
+    /// tokenizer into the modality's latent (a model trained on raw xyz
+    /// takes them as they are).
     Points(Vec<f32>),
     /// Nothing this step (sensor down or dropped): the entry is discarded.
     Missing,
