@@ -52,15 +52,11 @@ pub fn shifted_features(
     let mut w = w.clone();
     let mut rng = Rng::new(seed);
     let spans: Vec<_> = ds
-        .out_modalities()
-        .iter()
-        .zip(ds.modalities())
-        .scan(0, |at, (o, m)| {
-            let span = *at..*at + o.dim;
-            *at += o.dim;
-            Some((o.points && m.role == Role::Observation).then_some(span))
-        })
-        .flatten()
+        .spans()
+        .into_iter()
+        .zip(ds.out_modalities().iter().zip(ds.modalities()))
+        .filter(|(_, (o, m))| o.points && m.role == Role::Observation)
+        .map(|(span, _)| span)
         .collect();
     for window in w.data.chunks_exact_mut(w.steps * w.dim) {
         let shift = [rng.normal(), rng.normal(), rng.normal()].map(|v| v as f32 * sigma);

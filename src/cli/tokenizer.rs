@@ -117,16 +117,11 @@ pub fn run(c: Command) -> Result<()> {
             } else {
                 w.data.clone()
             };
+            let spans = ds.spans();
             let mut clouds = Vec::new();
-            let mut offsets = Vec::new();
-            let mut at = 0;
-            for o in &outs {
-                offsets.push(at);
-                at += o.dim;
-            }
-            for r in 0..w.batch {
+            for row in data.chunks_exact(w.dim) {
                 for &i in &picked {
-                    clouds.extend_from_slice(&data[r * w.dim + offsets[i]..][..outs[i].dim]);
+                    clouds.extend_from_slice(&row[spans[i].clone()]);
                 }
             }
             let count = w.batch * picked.len();

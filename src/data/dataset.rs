@@ -14,6 +14,7 @@ use crate::model::Stats;
 use crate::{bail, ensure};
 use serde::Deserialize;
 use std::collections::HashMap;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 #[derive(Deserialize)]
@@ -244,6 +245,11 @@ impl Dataset {
         self.modalities.iter().map(|m| m.dim).sum()
     }
 
+    /// Where each modality's raw features sit in a row, in TOML order.
+    pub fn spans(&self) -> Vec<Range<usize>> {
+        spans(self.modalities.iter().map(|m| m.dim))
+    }
+
     /// Aligned ticks over all episodes.
     pub fn steps(&self) -> usize {
         self.episodes.iter().map(|e| e.ticks.len()).sum()
@@ -324,6 +330,16 @@ fn expand(toml_path: &Path, patterns: &[String]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// Consecutive feature ranges of the given sizes.
+fn spans(dims: impl Iterator<Item = usize>) -> Vec<Range<usize>> {
+    dims.scan(0, |at, d| {
+        let span = *at..*at + d;
+        *at += d;
+        Some(span)
+    })
+    .collect()
+}
+
 /// Takes each `relative_to` cloud's points relative to its pose modality's
 /// position, tick by tick, in the aligned `[ticks, D]` features.
 fn make_relative(path: &Path, slots: &[Slot], data: &mut [f32]) -> Result<()> {
@@ -331,20 +347,13 @@ fn make_relative(path: &Path, slots: &[Slot], data: &mut [f32]) -> Result<()> {
         return Ok(());
     }
     let kind = |s: &Slot| s.found.as_ref().expect("every topic seen").0.ty;
-    let dims: Vec<usize> = slots
-        .iter()
-        .map(|s| {
-            s.found
-                .as_ref()
-                .and_then(|f| f.0.dim())
-                .expect("known after a message")
-        })
-        .collect();
-    let offsets: Vec<usize> = dims
-        .iter()
-        .scan(0, |o, &d| Some(std::mem::replace(o, *o + d)))
-        .collect();
-    let width: usize = dims.iter().sum();
+    let spans = spans(slots.iter().map(|s| {
+        s.found
+            .as_ref()
+            .and_then(|f| f.0.dim())
+            .expect("known after a message")
+    }));
+    let width = spans.last().map_or(0, |s| s.end);
     for (m, slot) in slots.iter().enumerate() {
         let Some(r) = &slot.toml.relative_to else {
             continue;
@@ -367,8 +376,9 @@ fn make_relative(path: &Path, slots: &[Slot], data: &mut [f32]) -> Result<()> {
             kind(&slots[o]).name()
         );
         for row in data.chunks_exact_mut(width) {
-            let origin = [row[offsets[o]], row[offsets[o] + 1], row[offsets[o] + 2]];
-            frame::relative_to(&mut row[offsets[m]..offsets[m] + dims[m]], &origin);
+            let at = spans[o].start;
+            let origin = [row[at], row[at + 1], row[at + 2]];
+            frame::relative_to(&mut row[spans[m].clone()], &origin);
         }
     }
     Ok(())
