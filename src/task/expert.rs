@@ -22,6 +22,8 @@ const PEG_MARGIN: f64 = 0.005;
 const NEIGHBOUR: f64 = 0.01;
 /// Hover height of the tip above the block top before descending.
 const HOVER: f64 = 0.01;
+/// An approach this far below the hover height (m) is a descent already.
+const BELOW_HOVER: f64 = 0.003;
 const APPROACH_STEP: f64 = 0.008;
 const DESCEND_STEP: f64 = 0.004;
 /// Upward contact force that ends the descent (N).
@@ -81,6 +83,9 @@ pub struct Expert {
     yaw_setpoint: f64,
     spiral_angle: f64,
     search_centre: [f64; 2],
+    /// Added to the perceived hole centre: an expert that misses on purpose
+    /// (`aiming_off`).
+    aim: [f64; 2],
 }
 
 fn clamp3(d: [f64; 3], lim: f64) -> [f64; 3] {
@@ -178,7 +183,16 @@ impl Expert {
             yaw_setpoint: 2.0 * (p[5] as f64).atan2(p[6] as f64),
             spiral_angle: 0.0,
             search_centre: [0.0; 2],
+            aim: [0.0; 2],
         }
+    }
+
+    /// The same expert aiming `offset` (x, y, m) off the hole it perceives:
+    /// a driver that touches down beside the hole, for demonstrations of the
+    /// search (`dagger::aimed_off`).
+    pub fn aiming_off(mut self, offset: [f64; 2]) -> Expert {
+        self.aim = offset;
+        self
     }
 
     pub fn phase(&self) -> Phase {
@@ -242,7 +256,7 @@ impl Expert {
                             .iter()
                             .all(|s| (s - 2.0 * BLOCK_HALF).abs() < SIDE_TOLERANCE);
                     if whole {
-                        self.hole = Some(centre);
+                        self.hole = Some([centre[0] + self.aim[0], centre[1] + self.aim[1]]);
                         self.phase = Phase::Approach;
                     } else if self.view.is_none() {
                         // Step sideways past the block, on the side the peg
@@ -276,6 +290,13 @@ impl Expert {
                 self.phase = Phase::Search;
                 self.search_centre = [tip[0], tip[1]];
                 self.spiral_angle = 0.0;
+            }
+            Phase::Approach if tip[2] < BLOCK_HEIGHT + HOVER - BELOW_HOVER => {
+                // Only a state another controller reached: already below the
+                // hover height, descend from here rather than climb back.
+                self.phase = Phase::Descend;
+                let h = self.hole.expect("estimated before approaching");
+                target = [h[0], h[1], self.setpoint[2] - DESCEND_STEP];
             }
             Phase::Approach => {
                 let h = self.hole.expect("estimated before approaching");
