@@ -14,28 +14,28 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::evaluate::policy_action;
 use crate::runtime::PolicyRuntime;
-use crate::task::expert::{Expert, Phase};
+use crate::task::expert::Expert;
 use crate::task::generate::{episode_bytes, episode_seeds, Rollout, Tick};
 use crate::task::sim::{Observation, SimOptions, Simulator};
 use crate::{ensure, tensors};
 use std::path::Path;
 
-/// One episode driven by `drive` (an action for each observation, given the
-/// expert's label for it) whose recorded actions are the expert's labels.
-/// The last tick's action is zero, as in the demonstrations.
+/// One episode driven by `drive` (an action for each observation) whose
+/// recorded actions are the expert's labels. The last tick's action is
+/// zero, as in the demonstrations.
 pub fn relabel(
     sim: &mut Simulator,
     seed: u64,
-    mut drive: impl FnMut(&Observation, [f32; 4]) -> Result<[f32; 4]>,
+    mut drive: impl FnMut(&Observation) -> Result<[f32; 4]>,
 ) -> Result<Rollout> {
     let mut obs = sim.reset(seed);
     let mut expert = Expert::new(&obs);
     let mut ticks = vec![];
     loop {
+        let a = drive(&obs)?;
         let (setpoint, yaw) = sim.physics().setpoint();
         expert.sync_setpoint(setpoint, yaw);
         let label = expert.act(&obs);
-        let a = drive(&obs, label)?;
         let step = sim.step(a)?;
         ticks.push(Tick { obs, action: label });
         obs = step.obs;
@@ -61,42 +61,7 @@ pub fn relabel_policy(
     seed: u64,
 ) -> Result<Rollout> {
     rt.reset();
-    relabel(sim, seed, |obs, _| policy_action(rt, cfg, obs))
-}
-
-/// DART (Laskey et al. 2017): the expert drives with N(0, `sigma`²) (m)
-/// added to each executed translation, and its own clean actions are
-/// recorded, so the demonstrations show it correcting the drift a learner's
-/// errors would cause.
-pub fn noisy_expert(sim: &mut Simulator, seed: u64, sigma: f64) -> Result<Rollout> {
-    let mut rng = crate::rng::Rng::new(seed ^ 0xDA27);
-    relabel(sim, seed, |_, label| {
-        let mut a = label;
-        for v in &mut a[..3] {
-            *v += (sigma * rng.normal()) as f32;
-        }
-        Ok(a)
-    })
-}
-
-/// A demonstration of the search (DART-style, Laskey et al. 2017: the
-/// expert's labels on states a perturbed driver reaches): an expert aiming
-/// `offset` off the hole drives until it first touches the block, then the
-/// true expert's labels drive. Every recorded action is the true expert's,
-/// so the approach is labelled towards the hole and the touchdown beside it
-/// is followed by the wrench-guided search from there.
-pub fn aimed_off(sim: &mut Simulator, seed: u64, offset: [f64; 2]) -> Result<Rollout> {
-    let mut driver: Option<Expert> = None;
-    let mut touched = false;
-    relabel(sim, seed, |obs, label| {
-        if touched {
-            return Ok(label);
-        }
-        let d = driver.get_or_insert_with(|| Expert::new(obs).aiming_off(offset));
-        let a = d.act(obs);
-        touched = matches!(d.phase(), Phase::Search | Phase::Insert);
-        Ok(if touched { label } else { a })
-    })
+    relabel(sim, seed, |obs| policy_action(rt, cfg, obs))
 }
 
 /// A DAgger data run: `episodes` relabelled rollouts (episode seeds drawn

@@ -1,8 +1,9 @@
 //! DAgger relabelling (`forcing::dagger`): the shadow expert's labels.
 
-use forcing::dagger::{aimed_off, relabel};
+use forcing::dagger::relabel;
 use forcing::task::expert::Expert;
 use forcing::task::generate::{episode_seeds, rollout};
+use forcing::task::physics::BLOCK_HEIGHT;
 use forcing::task::sim::{SimOptions, Simulator};
 
 /// Driven by the expert itself, relabelling reproduces the demonstration
@@ -14,7 +15,7 @@ fn an_expert_driven_rollout_is_the_demonstration() {
     for s in episode_seeds(23, 4) {
         let demo = rollout(s, false).unwrap();
         let mut driver: Option<Expert> = None;
-        let r = relabel(&mut sim, s, |obs, _| {
+        let r = relabel(&mut sim, s, |obs| {
             Ok(driver.get_or_insert_with(|| Expert::new(obs)).act(obs))
         })
         .unwrap();
@@ -46,7 +47,7 @@ fn labels_are_the_experts_not_the_drivers() {
     };
     let mut sim = Simulator::new(opts).unwrap();
     let s = episode_seeds(7, 1)[0];
-    let r = relabel(&mut sim, s, |_, _| Ok([0.0; 4])).unwrap();
+    let r = relabel(&mut sim, s, |_| Ok([0.0; 4])).unwrap();
     assert!(!r.success);
     assert_eq!(r.ticks.len(), 31);
     let start = &r.ticks[0].obs.proprio;
@@ -67,40 +68,32 @@ fn labels_are_the_experts_not_the_drivers() {
     assert_eq!(r.ticks[30].action, [0.0; 4]);
 }
 
-/// Aimed off, the driver lands on the block about the offset beside the
-/// hole, the labels up to then head for the hole, and from the touchdown
-/// the expert's search inserts.
+/// A driver that goes straight down: once the tip is below the expert's
+/// hover height (and still above the block), the labels descend towards
+/// the hole from there instead of climbing back to hover.
 #[test]
-fn an_aimed_off_driver_lands_beside_the_hole_and_the_search_inserts() {
+fn below_the_hover_height_the_labels_descend() {
     let mut sim = Simulator::new(SimOptions::default()).unwrap();
-    for (k, s) in episode_seeds(31, 6).into_iter().enumerate() {
-        let miss = 0.004 + 0.002 * k as f64;
-        let angle = 1.1 * k as f64;
-        let off = [miss * angle.cos(), miss * angle.sin()];
-        let r = aimed_off(&mut sim, s, off).unwrap();
-        assert!(r.success, "seed {s}: the search did not insert");
+    let mut checked = 0;
+    for s in episode_seeds(11, 6) {
+        let r = relabel(&mut sim, s, |_| Ok([0.0, 0.0, -0.004, 0.0])).unwrap();
         let b = sim.physics().block;
-        let touch = r
-            .ticks
-            .iter()
-            .position(|t| t.obs.wrench.unwrap()[2] > 2.0)
-            .expect("never touched the block");
-        let p = r.ticks[touch].obs.proprio;
-        let landed = [p[0] as f64 - b.x, p[1] as f64 - b.y];
-        let err = (landed[0] - off[0]).hypot(landed[1] - off[1]);
-        assert!(err < 0.004, "seed {s}: landed at {landed:?}, aimed {off:?}");
-        // The step before, the driver descended over its aim; the label
-        // descends too (below the hover height, not back up to it) and
-        // moves towards the hole.
-        let before = &r.ticks[touch - 1];
-        let q = before.obs.proprio;
-        let to_hole = [b.x - q[0] as f64, b.y - q[1] as f64];
-        let a = before.action;
-        let dot = a[0] as f64 * to_hole[0] + a[1] as f64 * to_hole[1];
-        assert!(
-            dot > 0.0,
-            "seed {s}: label {a:?} does not head for the hole"
-        );
-        assert!(a[2] < 0.0, "seed {s}: label {a:?} climbs");
+        for t in &r.ticks {
+            let p = t.obs.proprio;
+            let z = p[2] as f64;
+            let free = t.obs.wrench.unwrap()[2] < 1.0;
+            if free && z > BLOCK_HEIGHT + 0.002 && z < BLOCK_HEIGHT + 0.006 {
+                let a = t.action;
+                let to_hole = [b.x - p[0] as f64, b.y - p[1] as f64];
+                let dot = a[0] as f64 * to_hole[0] + a[1] as f64 * to_hole[1];
+                assert!(a[2] < 0.0, "seed {s}: label {a:?} climbs at z {z}");
+                assert!(
+                    dot > 0.0,
+                    "seed {s}: label {a:?} does not head for the hole"
+                );
+                checked += 1;
+            }
+        }
     }
+    assert!(checked > 0, "no tick below the hover height");
 }

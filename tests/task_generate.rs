@@ -200,21 +200,6 @@ fn bad_arguments_are_one_line_errors() {
     let e = generate(1, 1, &fresh, &bad).unwrap_err().to_string();
     assert!(e.contains("pc_noise must be a non-negative"), "{e}");
     assert!(!fresh.exists(), "a refused run created its folder");
-    for (aim, anomalies, want) in [
-        (0.001, false, "--aim-off must be 0 or in"),
-        (0.02, false, "--aim-off must be 0 or in"),
-        (f64::NAN, false, "--aim-off must be 0 or in"),
-        (0.01, true, "do not combine"),
-    ] {
-        let bad = DemoOptions {
-            aim_off: aim,
-            anomalies,
-            ..DemoOptions::default()
-        };
-        let e = generate(1, 1, &fresh, &bad).unwrap_err().to_string();
-        assert!(e.contains(want) && !e.contains('\n'), "{e}");
-        assert!(!fresh.exists(), "a refused run created its folder");
-    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -27,15 +27,6 @@ pub enum Command {
         /// `task eval --pc-noise`: demonstrations under calibration error.
         #[arg(long, default_value_t = 0.0)]
         pc_noise: f64,
-        /// Demonstrations of the search: each episode's driver aims a random
-        /// 3 mm..M off the hole until it touches down, then the expert's
-        /// labels drive (all recorded actions are the expert's).
-        #[arg(long, default_value_t = 0.0)]
-        aim_off: f64,
-        /// DART demonstrations: N(0, M²) (m) added to each translation the
-        /// expert executes, its clean actions recorded (docs/task.md).
-        #[arg(long, default_value_t = 0.0)]
-        dart: f64,
     },
     /// Closed-loop success rate of a policy over random configurations (MDF Table I).
     Eval(EvalArgs),
@@ -193,14 +184,10 @@ pub fn run(c: Command) -> Result<()> {
             output,
             anomalies,
             pc_noise,
-            aim_off,
-            dart,
         } => {
             let opts = crate::task::generate::DemoOptions {
                 anomalies,
                 pc_noise,
-                aim_off,
-                dart,
             };
             let ok = crate::task::generate::generate(episodes, seed, &output, &opts)?;
             eprintln!(

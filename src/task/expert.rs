@@ -83,9 +83,6 @@ pub struct Expert {
     yaw_setpoint: f64,
     spiral_angle: f64,
     search_centre: [f64; 2],
-    /// Added to the perceived hole centre: an expert that misses on purpose
-    /// (`aiming_off`).
-    aim: [f64; 2],
 }
 
 fn clamp3(d: [f64; 3], lim: f64) -> [f64; 3] {
@@ -183,16 +180,7 @@ impl Expert {
             yaw_setpoint: 2.0 * (p[5] as f64).atan2(p[6] as f64),
             spiral_angle: 0.0,
             search_centre: [0.0; 2],
-            aim: [0.0; 2],
         }
-    }
-
-    /// The same expert aiming `offset` (x, y, m) off the hole it perceives:
-    /// a driver that touches down beside the hole, for demonstrations of the
-    /// search (`dagger::aimed_off`).
-    pub fn aiming_off(mut self, offset: [f64; 2]) -> Expert {
-        self.aim = offset;
-        self
     }
 
     pub fn phase(&self) -> Phase {
@@ -256,7 +244,7 @@ impl Expert {
                             .iter()
                             .all(|s| (s - 2.0 * BLOCK_HALF).abs() < SIDE_TOLERANCE);
                     if whole {
-                        self.hole = Some([centre[0] + self.aim[0], centre[1] + self.aim[1]]);
+                        self.hole = Some(centre);
                         self.phase = Phase::Approach;
                     } else if self.view.is_none() {
                         // Step sideways past the block, on the side the peg

@@ -2,7 +2,6 @@
 //! optional labelled anomalies (`docs/task.md`).
 
 use super::expert::Expert;
-use super::physics::MAX_DELTA;
 use super::sensors::{FULL_POINTS, PARTIAL_POINTS};
 use super::sim::{Observation, SimOptions, Simulator};
 use crate::data::msgs::{
@@ -46,12 +45,6 @@ const PUSH_FORCE_NOISE: f64 = 3.0;
 const PUSH_TORQUE_NOISE: f64 = 0.2;
 /// Anomalous ticks are drawn in this range (after the expert's perception).
 const ANOMALY_TICKS: (u64, u64) = (8, 40);
-/// An aimed-off demonstration misses the hole by at least this (m): past the
-/// clearance and the chamfer (1.5 mm), so the peg lands on the rim.
-pub const AIM_MIN: f64 = 0.003;
-/// At most this (m): the expert searches from a touchdown this near its
-/// estimate (`SEARCH_REACH`) rather than lifting off.
-pub const AIM_MAX: f64 = 0.015;
 
 /// One injected anomaly: the tick (index of the aligned step, 0 = the
 /// episode's first observation) and the modality it shows in.
@@ -437,14 +430,6 @@ pub struct DemoOptions {
     /// `task eval --pc-noise` applies it: demonstrations under calibration
     /// error, perceived and searched through by the expert.
     pub pc_noise: f64,
-    /// Largest miss (m) of aimed-off demonstrations (`dagger::aimed_off`):
-    /// each episode's driver aims a random AIM_MIN..aim_off off the hole
-    /// until it touches down; 0 records the expert's own episodes.
-    pub aim_off: f64,
-    /// Std (m) of the noise added to each executed translation of a
-    /// DART demonstration (`dagger::noisy_expert`); 0 records the expert's
-    /// own episodes.
-    pub dart: f64,
 }
 
 /// Writes `episodes` expert episodes seeded from `seed` into `out_dir`
@@ -453,24 +438,6 @@ pub struct DemoOptions {
 /// stderr. Returns the number of successful episodes.
 pub fn generate(episodes: usize, seed: u64, out_dir: &Path, opts: &DemoOptions) -> Result<usize> {
     ensure!(episodes > 0, "--episodes must be positive");
-    let aim = opts.aim_off;
-    ensure!(
-        aim == 0.0 || (AIM_MIN..=AIM_MAX).contains(&aim),
-        "--aim-off must be 0 or in [{AIM_MIN}, {AIM_MAX}] m, got {aim}"
-    );
-    ensure!(
-        aim == 0.0 || !opts.anomalies,
-        "--aim-off and --anomalies do not combine"
-    );
-    let dart = opts.dart;
-    ensure!(
-        (0.0..=MAX_DELTA).contains(&dart),
-        "--dart must be a std in [0, {MAX_DELTA}] m, got {dart}"
-    );
-    ensure!(
-        dart == 0.0 || (aim == 0.0 && !opts.anomalies),
-        "--dart does not combine with --aim-off or --anomalies"
-    );
     // A bad option is refused before anything is written.
     let mut sim = Simulator::new(SimOptions {
         pc_noise: opts.pc_noise,
@@ -481,17 +448,7 @@ pub fn generate(episodes: usize, seed: u64, out_dir: &Path, opts: &DemoOptions) 
     let mut sidecar = vec![];
     let mut successes = 0;
     for (i, s) in episode_seeds(seed, episodes).into_iter().enumerate() {
-        let r = if opts.dart > 0.0 {
-            crate::dagger::noisy_expert(&mut sim, s, opts.dart)?
-        } else if aim > 0.0 {
-            // Its own stream, so the scene is the clean episode's.
-            let mut rng = Rng::new(s ^ 0xA1_0FF5);
-            let (angle, miss) = (std::f64::consts::TAU * rng.uniform(), rng.uniform());
-            let miss = AIM_MIN + (aim - AIM_MIN) * miss;
-            crate::dagger::aimed_off(&mut sim, s, [miss * angle.cos(), miss * angle.sin()])?
-        } else {
-            rollout_in(&mut sim, s, anomalies)?
-        };
+        let r = rollout_in(&mut sim, s, anomalies)?;
         let file = format!("episode_{i:04}.mcap");
         let bytes = episode_bytes(&r, anomalies.then_some(r.anomalies.as_slice()))?;
         crate::tensors::write_atomic(&out_dir.join(&file), &bytes)?;
