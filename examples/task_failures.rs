@@ -22,9 +22,9 @@ use std::path::Path;
 
 fn main() -> forcing::Result<()> {
     let mut args = std::env::args().skip(1);
-    let ck = args
-        .next()
-        .expect("usage: task_failures CHECKPOINT [TOKENIZER [OBS_CLIP]]");
+    let Some(ck) = args.next() else {
+        forcing::bail!("usage: task_failures CHECKPOINT [TOKENIZER [OBS_CLIP]]");
+    };
     let tok = args
         .next()
         .unwrap_or("assets/demo/tokenizer.safetensors".into());
@@ -32,7 +32,10 @@ fn main() -> forcing::Result<()> {
     let tok = Tokenizer::load(Path::new(&tok))?;
     // The observation clip the model was trained with (`train --obs-clip`).
     let clip = match args.next() {
-        Some(c) => Some(c.parse().expect("OBS_CLIP must be a number")),
+        Some(c) => match c.parse::<f32>() {
+            Ok(v) => Some(v),
+            Err(_) => forcing::bail!("OBS_CLIP must be a number, got {c:?}"),
+        },
         None => RuntimeOptions::default().clip,
     };
     let opts = RuntimeOptions {
