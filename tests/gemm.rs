@@ -1,11 +1,13 @@
-//! The CPU matmul (register-tiled AVX-512 kernel for short products, faer
-//! otherwise) against a naive f64 product, on edge shapes and outputs
-//! poisoned with a known prefill that must be accumulated onto.
+//! The CPU matmul (register-tiled AVX-512 and AVX2 kernels for short
+//! products, faer otherwise) against a naive f64 product, on edge shapes and
+//! outputs poisoned with a known prefill that must be accumulated onto, on
+//! every instruction set this CPU can run.
 
 mod common;
 
 use common::*;
-use forcing::cpu::gemm::gemm_add;
+use forcing::cpu::gemm::{gemm_add, gemm_add_on};
+use forcing::cpu::simd::{isa, Isa};
 use forcing::rng::Rng;
 
 #[test]
@@ -18,6 +20,10 @@ fn gemm_add_matches_naive_f64_on_edge_shapes() {
         (5, 3, 63),
         (6, 16, 64),
         (7, 33, 65),
+        (6, 16, 9),
+        (8, 5, 8),
+        (11, 17, 23),
+        (12, 40, 16),
         (10, 128, 149),
         (13, 9, 130),
         (48, 20, 31),
@@ -44,5 +50,19 @@ fn gemm_add_matches_naive_f64_on_edge_shapes() {
             .collect();
         let e = rel_err64(&y, &want);
         assert!(e < 1e-6, "{rows}x{inp}x{out}: rel err {e}");
+        // Every kernel this CPU can run, not only the one it picks.
+        let runnable = [Isa::Avx512, Isa::Avx2, Isa::Scalar]
+            .into_iter()
+            .filter(|&on| match on {
+                Isa::Avx512 => isa() == Isa::Avx512,
+                Isa::Avx2 => isa() != Isa::Scalar,
+                Isa::Scalar => true,
+            });
+        for on in runnable {
+            let mut y = prefill.clone();
+            gemm_add_on(on, &x, &wt, &mut y, rows, inp, out, team.as_ref());
+            let e = rel_err64(&y, &want);
+            assert!(e < 1e-6, "{on:?} {rows}x{inp}x{out}: rel err {e}");
+        }
     }
 }

@@ -1,9 +1,10 @@
 //! `y += x · Wt` for the short, wide products of the denoiser (rows = B·T,
-//! often 10), with Wt `[inp, out]` row-major. On AVX-512 a register-tiled
-//! kernel streams each weight panel once per tile of rows, with no packing:
-//! at 10 rows faer's general kernels spend their time on edge tiles
-//! (measured 0.36 ms vs the 0.22 ms target for the *small* forward).
-//! Taller products, and CPUs without AVX-512, go to faer.
+//! often 10), with Wt `[inp, out]` row-major. On AVX-512 and on AVX2 a
+//! register-tiled kernel streams each weight panel once per tile of rows,
+//! with no packing: at 10 rows faer's general kernels spend their time on
+//! edge tiles (measured 0.36 ms vs the 0.22 ms target for the *small*
+//! forward on AVX-512; 0.60 ms on a 2-core AVX2 EPYC). Taller products, and
+//! CPUs with neither, go to faer.
 
 use super::simd::{isa, Isa};
 use super::team::Team;
@@ -35,23 +36,44 @@ pub fn gemm_add(
     out: usize,
     team: Option<&Team>,
 ) {
-    // Real checks: the AVX-512 kernel below reads and writes through raw
+    gemm_add_on(isa(), x, wt, y, rows, inp, out, team)
+}
+
+/// `gemm_add` on a chosen instruction set, so that one machine can check
+/// every kernel it is able to run. Panics if the CPU lacks `on`.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_add_on(
+    on: Isa,
+    x: &[f32],
+    wt: &[f32],
+    y: &mut [f32],
+    rows: usize,
+    inp: usize,
+    out: usize,
+    team: Option<&Team>,
+) {
+    // Every CPU with AVX-512 here also has AVX2 and FMA (`simd::isa`).
+    let runs = matches!(
+        (on, isa()),
+        (Isa::Scalar, _) | (Isa::Avx2, Isa::Avx2 | Isa::Avx512) | (Isa::Avx512, Isa::Avx512)
+    );
+    assert!(runs, "gemm_add_on: this CPU cannot run {on:?}");
+    // Real checks: the register-tiled kernels read and write through raw
     // pointers sized by these lengths.
     assert_eq!(x.len(), rows * inp, "gemm_add: x");
     assert_eq!(wt.len(), inp * out, "gemm_add: wt");
     assert_eq!(y.len(), rows * out, "gemm_add: y");
     let parallel = rows * inp * out >= PAR_MIN_MACS && rayon::current_num_threads() > 1;
     #[cfg(target_arch = "x86_64")]
-    if isa() == Isa::Avx512 && rows <= SHORT_ROWS {
-        let width = avx512::panel_width(rows);
+    if let (Some((width, panel)), true) = (short_kernel(on, rows), rows <= SHORT_ROWS) {
         let panels = out.div_ceil(width);
         let y_ptr = SendPtr(y.as_mut_ptr());
         let run = |p: usize| {
             let y_ptr = &y_ptr;
-            // SAFETY: AVX-512 is present (checked by `isa`); every panel
-            // writes only its own columns of y, and all indices stay inside
-            // the slices whose lengths are asserted above.
-            unsafe { avx512::panel(x, wt, y_ptr.0, rows, inp, out, p * width) }
+            // SAFETY: the kernel's instruction set is present (`runs`,
+            // checked above); every panel writes only its own columns of y, and all
+            // indices stay inside the slices whose lengths are asserted above.
+            unsafe { panel(x, wt, y_ptr.0, rows, inp, out, p * width) }
         };
         if let (Some(team), true) = (team, panels > 1) {
             team.run(panels, &run);
@@ -67,6 +89,21 @@ pub fn gemm_add(
     let x = MatRef::from_row_major_slice(x, rows, inp);
     let y = MatMut::from_row_major_slice_mut(y, rows, out);
     faer::linalg::matmul::matmul(y, Accum::Add, x, w, 1.0f32, par_for(rows * inp * out));
+}
+
+/// A panel kernel: columns `c0 .. c0 + width` of `y += x · Wt` for all rows.
+#[cfg(target_arch = "x86_64")]
+type Panel = unsafe fn(&[f32], &[f32], *mut f32, usize, usize, usize, usize);
+
+/// The register-tiled kernel of an instruction set and its panel width, if
+/// it has one.
+#[cfg(target_arch = "x86_64")]
+fn short_kernel(on: Isa, rows: usize) -> Option<(usize, Panel)> {
+    match on {
+        Isa::Avx512 => Some((avx512::panel_width(rows), avx512::panel as Panel)),
+        Isa::Avx2 => Some((avx2::PANEL, avx2::panel as Panel)),
+        Isa::Scalar => None,
+    }
 }
 
 struct SendPtr(*mut f32);
@@ -176,6 +213,112 @@ mod avx512 {
         for (r, a) in acc.iter().enumerate() {
             for (v, av) in a.iter().enumerate() {
                 _mm512_mask_storeu_ps(y.add((r0 + r) * out + c0 + 16 * v), masks[v], *av);
+            }
+        }
+    }
+}
+
+/// AVX2 has 16 vector registers, so a tile cannot hold ten rows of a wide
+/// panel as the AVX-512 kernel does: tiles of 6 rows × 16 columns (12
+/// accumulators, 2 weight vectors, 1 broadcast) re-read each panel's weights
+/// once per tile, from L1 (a panel is `inp` × 64 bytes).
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    /// Columns per panel: two 8-lane vectors.
+    pub const PANEL: usize = 16;
+    const TILE_ROWS: usize = 6;
+
+    /// Columns `c0 .. c0 + PANEL` (masked at the right edge) for all rows.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn panel(
+        x: &[f32],
+        wt: &[f32],
+        y: *mut f32,
+        rows: usize,
+        inp: usize,
+        out: usize,
+        c0: usize,
+    ) {
+        let width = (out - c0).min(PANEL);
+        let lane = |v: usize, l: usize| if 8 * v + l < width { -1 } else { 0 };
+        let masks = [0, 1].map(|v| {
+            _mm256_setr_epi32(
+                lane(v, 0),
+                lane(v, 1),
+                lane(v, 2),
+                lane(v, 3),
+                lane(v, 4),
+                lane(v, 5),
+                lane(v, 6),
+                lane(v, 7),
+            )
+        });
+        let mut r0 = 0;
+        while r0 < rows {
+            let rt = (rows - r0).min(TILE_ROWS);
+            macro_rules! tiles {
+                ($($r:literal)*) => {
+                    match (rt, width == PANEL) {
+                        $(($r, true) => tile::<$r, false>(x, wt, y, inp, out, c0, r0, &masks),
+                          ($r, false) => tile::<$r, true>(x, wt, y, inp, out, c0, r0, &masks),)*
+                        _ => unreachable!("tiles have 1 to {TILE_ROWS} rows"),
+                    }
+                };
+            }
+            tiles!(1 2 3 4 5 6);
+            r0 += rt;
+        }
+    }
+
+    /// R rows × 16 columns held in registers across the whole k loop; only
+    /// the right-edge panel pays for masked loads.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile<const R: usize, const MASKED: bool>(
+        x: &[f32],
+        wt: &[f32],
+        y: *mut f32,
+        inp: usize,
+        out: usize,
+        c0: usize,
+        r0: usize,
+        masks: &[__m256i; 2],
+    ) {
+        // wrapping_add: a masked-off vector's address may lie past the end
+        // of the buffer, and is never dereferenced.
+        let load = |p: *const f32, v: usize| {
+            if MASKED {
+                _mm256_maskload_ps(p.wrapping_add(8 * v), masks[v])
+            } else {
+                _mm256_loadu_ps(p.add(8 * v))
+            }
+        };
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for (r, a) in acc.iter_mut().enumerate() {
+            let yr = y.wrapping_add((r0 + r) * out + c0);
+            *a = [load(yr, 0), load(yr, 1)];
+        }
+        let xp = x.as_ptr().add(r0 * inp);
+        let wp = wt.as_ptr().add(c0);
+        for k in 0..inp {
+            let wk = wp.wrapping_add(k * out);
+            let w = [load(wk, 0), load(wk, 1)];
+            for (r, a) in acc.iter_mut().enumerate() {
+                let xb = _mm256_set1_ps(*xp.add(r * inp + k));
+                a[0] = _mm256_fmadd_ps(xb, w[0], a[0]);
+                a[1] = _mm256_fmadd_ps(xb, w[1], a[1]);
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            let yr = y.wrapping_add((r0 + r) * out + c0);
+            for (v, av) in a.iter().enumerate() {
+                if MASKED {
+                    _mm256_maskstore_ps(yr.wrapping_add(8 * v), masks[v], *av);
+                } else {
+                    _mm256_storeu_ps(yr.add(8 * v), *av);
+                }
             }
         }
     }
