@@ -7,7 +7,7 @@ mod common;
 
 use common::*;
 use forcing::cpu::gemm::{gemm_add, gemm_add_on};
-use forcing::cpu::simd::{isa, Isa};
+use forcing::cpu::simd::{runs, Isa};
 use forcing::rng::Rng;
 
 #[test]
@@ -51,14 +51,10 @@ fn gemm_add_matches_naive_f64_on_edge_shapes() {
         let e = rel_err64(&y, &want);
         assert!(e < 1e-6, "{rows}x{inp}x{out}: rel err {e}");
         // Every kernel this CPU can run, not only the one it picks.
-        let runnable = [Isa::Avx512, Isa::Avx2, Isa::Scalar]
+        for on in [Isa::Avx512, Isa::Avx2, Isa::Scalar]
             .into_iter()
-            .filter(|&on| match on {
-                Isa::Avx512 => isa() == Isa::Avx512,
-                Isa::Avx2 => isa() != Isa::Scalar,
-                Isa::Scalar => true,
-            });
-        for on in runnable {
+            .filter(|&on| runs(on))
+        {
             let mut y = prefill.clone();
             gemm_add_on(on, &x, &wt, &mut y, rows, inp, out, team.as_ref());
             let e = rel_err64(&y, &want);

@@ -6,7 +6,7 @@
 //! forward on AVX-512; 0.60 ms on a 2-core AVX2 EPYC). Taller products, and
 //! CPUs with neither, go to faer.
 
-use super::simd::{isa, Isa};
+use super::simd::{isa, runs, Isa};
 use super::team::Team;
 use faer::{Accum, MatMut, MatRef, Par};
 
@@ -52,12 +52,7 @@ pub fn gemm_add_on(
     out: usize,
     team: Option<&Team>,
 ) {
-    // Every CPU with AVX-512 here also has AVX2 and FMA (`simd::isa`).
-    let runs = matches!(
-        (on, isa()),
-        (Isa::Scalar, _) | (Isa::Avx2, Isa::Avx2 | Isa::Avx512) | (Isa::Avx512, Isa::Avx512)
-    );
-    assert!(runs, "gemm_add_on: this CPU cannot run {on:?}");
+    assert!(runs(on), "gemm_add_on: this CPU cannot run {on:?}");
     // Real checks: the register-tiled kernels read and write through raw
     // pointers sized by these lengths.
     assert_eq!(x.len(), rows * inp, "gemm_add: x");
@@ -70,8 +65,8 @@ pub fn gemm_add_on(
         let y_ptr = SendPtr(y.as_mut_ptr());
         let run = |p: usize| {
             let y_ptr = &y_ptr;
-            // SAFETY: the kernel's instruction set is present (`runs`,
-            // checked above); every panel writes only its own columns of y, and all
+            // SAFETY: the kernel's instruction set is present (`runs`, asserted
+            // above); every panel writes only its own columns of y, and all
             // indices stay inside the slices whose lengths are asserted above.
             unsafe { panel(x, wt, y_ptr.0, rows, inp, out, p * width) }
         };

@@ -35,6 +35,22 @@ pub fn isa() -> Isa {
     })
 }
 
+/// Whether this CPU can run kernels compiled for `on` (the widest, `isa()`,
+/// or a narrower one, as tests that check every kernel need).
+pub fn runs(on: Isa) -> bool {
+    match on {
+        Isa::Scalar => true,
+        Isa::Avx512 => isa() == Isa::Avx512,
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Isa::Avx2 => false,
+    }
+}
+
 /// Defines `pub fn $name(..)` that runs `$body` compiled for the best ISA.
 macro_rules! multiversion {
     ($(#[$m:meta])* pub fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
