@@ -77,7 +77,44 @@ fn default_levels() -> usize {
     1000
 }
 
+/// The config key under which `forcing task dppo` records the sampler a
+/// model was tuned with: `{"eta": η, "min_sigma": σ}`. Other readers of the
+/// checkpoint keep and ignore it (SPEC §6).
+pub const SAMPLING_KEY: &str = "sampling";
+
+/// How a model is meant to plan: η and the floor under σ of its DDIM steps.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Sampling {
+    pub eta: f32,
+    pub min_sigma: f32,
+}
+
 impl Config {
+    /// The sampler recorded under `SAMPLING_KEY`, if any.
+    pub fn sampling(&self) -> Result<Option<Sampling>> {
+        let Some(v) = self.extra.get(SAMPLING_KEY) else {
+            return Ok(None);
+        };
+        match serde_json::from_value::<Sampling>(v.clone()) {
+            Ok(s)
+                if s.eta.is_finite()
+                    && s.eta >= 0.0
+                    && s.min_sigma.is_finite()
+                    && s.min_sigma >= 0.0 =>
+            {
+                Ok(Some(s))
+            }
+            _ => bail!(
+                "bad config: '{SAMPLING_KEY}' is {v}, not {{\"eta\": η ≥ 0, \"min_sigma\": σ ≥ 0}}"
+            ),
+        }
+    }
+
+    pub fn set_sampling(&mut self, s: Sampling) {
+        let v = serde_json::to_value(s).expect("sampling serialises");
+        self.extra.insert(SAMPLING_KEY.to_string(), v);
+    }
+
     /// Parses and validates a config from JSON text.
     pub fn from_json(text: &str) -> Result<Config> {
         let cfg: Config = match serde_json::from_str(text) {
@@ -94,6 +131,7 @@ impl Config {
 
     pub fn validate(&self) -> Result<()> {
         ensure!(!self.modalities.is_empty(), "bad config: no modalities");
+        self.sampling()?;
         for (i, m) in self.modalities.iter().enumerate() {
             ensure!(
                 !m.name.is_empty(),

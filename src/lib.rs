@@ -19,6 +19,7 @@ pub mod cpu;
 pub mod dagger;
 pub mod data;
 pub mod device;
+pub mod dppo;
 pub mod evaluate;
 pub mod fdp;
 pub mod fusion;

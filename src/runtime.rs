@@ -11,7 +11,7 @@
 //! f future actions. The plan yields f + 1 actions, the first for now.
 
 use crate::backend::Engine;
-use crate::config::Role;
+use crate::config::{Config, Prediction, Role};
 use crate::device::{self, DeviceChoice};
 use crate::error::Result;
 use crate::level::{Block, Blocks, Mode, ModeSpec};
@@ -51,6 +51,11 @@ pub struct RuntimeOptions {
     pub execute: usize,
     /// DDIM steps per plan.
     pub steps: usize,
+    /// η of the plans' DDIM steps (0: deterministic given the initial noise).
+    pub eta: f32,
+    /// A floor under each DDIM step's σ (0: none); a DPPO-fine-tuned model
+    /// is run with the floor it was tuned with (`forcing task dppo`).
+    pub min_sigma: f32,
     /// Seed of the first plan; plan i uses seed + i.
     pub seed: u64,
     /// Modalities fed as conditions at a positive level instead of 0 (SPEC
@@ -77,10 +82,28 @@ impl Default for RuntimeOptions {
             future: 7,
             execute: 2,
             steps: 20,
+            eta: 0.0,
+            min_sigma: 0.0,
             seed: 0,
             noisy: Vec::new(),
             clip: Some(OBS_CLIP),
         }
+    }
+}
+
+impl RuntimeOptions {
+    /// The defaults, planning with the sampler the model records (a
+    /// DPPO-tuned model's η and σ floor, `Config::sampling`).
+    pub fn for_model(cfg: &Config) -> Result<RuntimeOptions> {
+        let d = RuntimeOptions::default();
+        Ok(match cfg.sampling()? {
+            Some(s) => RuntimeOptions {
+                eta: s.eta,
+                min_sigma: s.min_sigma,
+                ..d
+            },
+            None => d,
+        })
     }
 }
 
@@ -100,8 +123,12 @@ struct Row {
     action: Option<Vec<f32>>,
 }
 
-pub struct PolicyRuntime {
-    engine: Box<dyn Engine>,
+/// What a policy knows between plans, apart from the model that plans: the
+/// rolling history of normalised observations, the actions still queued
+/// from the last plan, and how many plans it made. `PolicyRuntime` pairs it
+/// with an engine; a batched driver (`dppo::rollout`) gives many of them one
+/// engine and samples all their plans in one batch.
+pub struct History {
     model: Denoiser,
     tokenizer: Option<Tokenizer>,
     opts: RuntimeOptions,
@@ -111,6 +138,11 @@ pub struct PolicyRuntime {
     rows: VecDeque<Row>,
     queue: VecDeque<Vec<f32>>,
     plans: u64,
+}
+
+pub struct PolicyRuntime {
+    engine: Box<dyn Engine>,
+    history: History,
     latencies: Vec<f64>,
 }
 
@@ -133,6 +165,61 @@ impl PolicyRuntime {
         tokenizer: Option<Tokenizer>,
         opts: RuntimeOptions,
     ) -> Result<PolicyRuntime> {
+        Ok(PolicyRuntime {
+            engine,
+            history: History::new(model, tokenizer, opts)?,
+            latencies: Vec::new(),
+        })
+    }
+
+    pub fn device_name(&self) -> String {
+        self.engine.device_name()
+    }
+
+    /// Starts a new episode: history and pending actions are dropped.
+    pub fn reset(&mut self) {
+        self.history.reset();
+    }
+
+    /// Feeds the observations of the current control step, one reading per
+    /// modality in config order (the action's reading is ignored).
+    pub fn observe(&mut self, readings: &[Reading]) -> Result<()> {
+        self.history.observe(readings)
+    }
+
+    /// The action for the current step (raw units), replanning when the
+    /// executed part of the last plan is used up.
+    pub fn act(&mut self) -> Result<Vec<f32>> {
+        self.history.check_act()?;
+        if self.history.needs_plan() {
+            let prediction = self.engine.model().config.prediction();
+            let (x, plan, opts) = self.history.plan_window(prediction)?;
+            let start = Instant::now();
+            let out = self.engine.sample(&x, &plan, None, &opts)?;
+            self.latencies.push(start.elapsed().as_secs_f64() * 1e3);
+            self.history.accept_plan(&out);
+        }
+        Ok(self.history.pop_action())
+    }
+
+    pub fn latency(&self) -> Latency {
+        percentiles(&self.latencies)
+    }
+
+    /// The plan times so far (ms), leaving none behind.
+    pub fn take_latencies(&mut self) -> Vec<f64> {
+        std::mem::take(&mut self.latencies)
+    }
+}
+
+impl History {
+    /// `model` describes the planner's inputs and outputs (config,
+    /// statistics, schedule); the options are checked against it.
+    pub fn new(
+        model: Denoiser,
+        tokenizer: Option<Tokenizer>,
+        opts: RuntimeOptions,
+    ) -> Result<History> {
         let c = &model.config;
         let action = match c.modalities.iter().position(|m| m.role == Role::Action) {
             Some(a) => a,
@@ -163,6 +250,11 @@ impl PolicyRuntime {
             opts.future + 1
         );
         model.schedule.trailing_steps(opts.steps)?;
+        crate::sampler::check_noise(&SampleOptions {
+            eta: opts.eta,
+            min_sigma: opts.min_sigma,
+            ..SampleOptions::defaults(c.prediction(), opts.steps)
+        })?;
         if let Some(clip) = opts.clip {
             ensure!(
                 clip.is_finite() && clip > 0.0,
@@ -178,8 +270,7 @@ impl PolicyRuntime {
             );
             cond_level[c.modality_index(name)?] = *level as u32;
         }
-        Ok(PolicyRuntime {
-            engine,
+        Ok(History {
             model,
             tokenizer,
             opts,
@@ -188,12 +279,7 @@ impl PolicyRuntime {
             rows: VecDeque::new(),
             queue: VecDeque::new(),
             plans: 0,
-            latencies: Vec::new(),
         })
-    }
-
-    pub fn device_name(&self) -> String {
-        self.engine.device_name()
     }
 
     /// Starts a new episode: history and pending actions are dropped.
@@ -292,22 +378,29 @@ impl PolicyRuntime {
         Ok(())
     }
 
-    /// The action for the current step (raw units), replanning when the
-    /// executed part of the last plan is used up.
-    pub fn act(&mut self) -> Result<Vec<f32>> {
+    /// Refuses an action before an observation or a second one for the same.
+    fn check_act(&self) -> Result<()> {
         ensure!(!self.rows.is_empty(), "act called before any observation");
         ensure!(
             self.rows.back().is_some_and(|r| r.action.is_none()),
             "act called twice for one observation"
         );
-        if self.queue.is_empty() {
-            self.plan()?;
-        }
+        Ok(())
+    }
+
+    /// Whether the executed part of the last plan is used up.
+    pub fn needs_plan(&self) -> bool {
+        self.queue.is_empty()
+    }
+
+    /// The next queued action in raw units, recorded as the current step's.
+    /// Call after `accept_plan` when `needs_plan` said so.
+    pub fn pop_action(&mut self) -> Vec<f32> {
         let a = self
             .queue
             .pop_front()
             .expect("a plan yields at least one action");
-        self.rows.back_mut().expect("checked above").action = Some(a.clone());
+        self.rows.back_mut().expect("observed before").action = Some(a.clone());
         let span = self.model.config.span(self.action);
         let mut raw = a;
         for ((v, m), s) in raw
@@ -317,10 +410,14 @@ impl PolicyRuntime {
         {
             *v = *v * s + m;
         }
-        Ok(raw)
+        raw
     }
 
-    fn plan(&mut self) -> Result<()> {
+    /// The window of the next plan (`[1, T, D]`, normalised), its blocks and
+    /// the sampling options: the policy mode over the history and the future.
+    /// `prediction` is what the planning engine answers with, which sets the
+    /// default clip (a baseline wrapper answers as an epsilon model).
+    pub fn plan_window(&self, prediction: Prediction) -> Result<(Vec<f32>, Blocks, SampleOptions)> {
         let c = &self.model.config;
         let (h, f) = (self.rows.len(), self.opts.future);
         let t_len = h + f;
@@ -346,18 +443,22 @@ impl PolicyRuntime {
         self.noise_conditions(&mut x, &mut plan);
         let opts = SampleOptions {
             seed: self.opts.seed.wrapping_add(self.plans),
-            // The engine decides: a baseline wrapper answers as an epsilon model.
-            ..SampleOptions::defaults(self.engine.model().config.prediction(), self.opts.steps)
+            eta: self.opts.eta,
+            min_sigma: self.opts.min_sigma,
+            ..SampleOptions::defaults(prediction, self.opts.steps)
         };
-        let start = Instant::now();
-        let out = self.engine.sample(&x, &plan, None, &opts)?;
-        self.latencies.push(start.elapsed().as_secs_f64() * 1e3);
+        Ok((x, plan, opts))
+    }
+
+    /// Queues the executed actions of a plan sampled from `plan_window`.
+    pub fn accept_plan(&mut self, out: &[f32]) {
+        let c = &self.model.config;
+        let (h, dx, a_span) = (self.rows.len(), c.feature_dim(), c.span(self.action));
         self.plans += 1;
         for t in (h - 1)..(h - 1 + self.opts.execute) {
             self.queue
                 .push_back(out[t * dx + a_span.start..t * dx + a_span.end].to_vec());
         }
-        Ok(())
     }
 
     /// Takes the `noisy` modalities' condition entries to their level as
@@ -383,15 +484,6 @@ impl PolicyRuntime {
                 }
             }
         }
-    }
-
-    pub fn latency(&self) -> Latency {
-        percentiles(&self.latencies)
-    }
-
-    /// The plan times so far (ms), leaving none behind.
-    pub fn take_latencies(&mut self) -> Vec<f64> {
-        std::mem::take(&mut self.latencies)
     }
 }
 

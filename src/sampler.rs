@@ -9,6 +9,7 @@ use crate::error::Result;
 use crate::level::{Block, Blocks};
 use crate::prediction::{eps_hat, x0_hat, LevelCoeffs};
 use crate::rng::Rng;
+use crate::schedule::Schedule;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct SampleOptions {
@@ -16,6 +17,10 @@ pub struct SampleOptions {
     pub steps: usize,
     /// η: 0 is deterministic DDIM, 1 is DDPM-like.
     pub eta: f32,
+    /// A floor under each step's σ (0: the SPEC's DDIM). DPPO fine-tuning
+    /// (`dppo`) samples with one so that every step, the last included, is
+    /// a Gaussian whose likelihood the policy gradient can use.
+    pub min_sigma: f32,
     /// Clamp x̂0 to [−c, c]; `None` is off.
     pub clip: Option<f32>,
     /// Seeds the noise that is not given and the per-step z when η > 0.
@@ -30,6 +35,7 @@ impl SampleOptions {
         SampleOptions {
             steps,
             eta: 0.0,
+            min_sigma: 0.0,
             clip: default_clip(prediction),
             seed: 0,
         }
@@ -41,6 +47,47 @@ pub fn default_clip(prediction: Prediction) -> Option<f32> {
         Prediction::Epsilon => Some(5.0),
         Prediction::VPrediction | Prediction::Sample => None,
     }
+}
+
+/// The coefficients of one DDIM step from level `from` to `to` (SPEC §4),
+/// computed in f64 and held in f32 as every sampler (CPU, GPU, `dppo`) uses
+/// them: `x_next = c_x0·x̂0 + c_eps·ε̂ + sigma·z`.
+#[derive(Clone, Copy, Debug)]
+pub struct DdimStep {
+    pub here: LevelCoeffs,
+    pub c_x0: f32,
+    pub c_eps: f32,
+    pub sigma: f32,
+}
+
+impl DdimStep {
+    pub fn new(s: &Schedule, from: usize, to: usize, eta: f32, min_sigma: f32) -> DdimStep {
+        let (a, a_next) = (s.abar(from), s.abar(to));
+        let sigma =
+            (eta as f64 * ((1.0 - a_next) / (1.0 - a)).sqrt() * (1.0 - a / a_next).max(0.0).sqrt())
+                .max(min_sigma as f64);
+        DdimStep {
+            here: LevelCoeffs::new(s.abar[from]),
+            c_x0: a_next.sqrt() as f32,
+            c_eps: (1.0 - a_next - sigma * sigma).max(0.0).sqrt() as f32,
+            sigma: sigma as f32,
+        }
+    }
+}
+
+/// The checks every sampler makes of η and σ's floor.
+pub(crate) fn check_noise(opts: &SampleOptions) -> Result<()> {
+    ensure!(
+        opts.eta >= 0.0 && opts.eta.is_finite(),
+        "eta must be a finite number ≥ 0, got {}",
+        opts.eta
+    );
+    ensure!(
+        opts.min_sigma >= 0.0 && opts.min_sigma.is_finite(),
+        "min_sigma must be a finite number ≥ 0, got {}",
+        opts.min_sigma
+    );
+    Ok(())
 }
 
 /// Samples the target entries of `x [B, T, D]` given the blocks. `noise`
@@ -66,11 +113,7 @@ pub fn sample(
         blocks.modalities
     );
     crate::backend::check_window(&cfg, x, batch, steps)?;
-    ensure!(
-        opts.eta >= 0.0 && opts.eta.is_finite(),
-        "eta must be a finite number ≥ 0, got {}",
-        opts.eta
-    );
+    check_noise(opts)?;
     if let Some(c) = opts.clip {
         ensure!(
             c > 0.0 && c.is_finite(),
@@ -116,19 +159,17 @@ pub fn sample(
     let prediction = cfg.prediction();
     let mut levels = vec![0u32; batch * steps * m_count];
     let mut out = vec![0.0f32; x.len()];
-    let mut z = vec![0.0f32; if opts.eta > 0.0 { x.len() } else { 0 }];
+    let mut z = vec![0.0f32; x.len()];
     for w in trail.windows(2) {
         let (from, to) = (w[0], w[1]);
         blocks.levels_with_targets_at(from as u32, k, &mut levels);
         f.forward(&cur, &levels, batch, steps, &mut out)?;
-        let (a, a_next) = (schedule.abar(from), schedule.abar(to));
-        let sigma = opts.eta as f64
-            * ((1.0 - a_next) / (1.0 - a)).sqrt()
-            * (1.0 - a / a_next).max(0.0).sqrt();
-        let here = LevelCoeffs::new(schedule.abar[from]);
-        let c_x0 = a_next.sqrt() as f32;
-        let c_eps = (1.0 - a_next - sigma * sigma).max(0.0).sqrt() as f32;
-        let sigma = sigma as f32;
+        let DdimStep {
+            here,
+            c_x0,
+            c_eps,
+            sigma,
+        } = DdimStep::new(&schedule, from, to, opts.eta, opts.min_sigma);
         if sigma > 0.0 {
             rng.fill_normal(&mut z);
         }

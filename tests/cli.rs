@@ -649,9 +649,67 @@ fn task_eval_refuses_bad_runtime_flags() {
         ("--noisy", "force=3", "unknown modality 'force'"),
         ("--noisy", "wrench=5000", "outside 0..=1000"),
         ("--max-steps", "0", "max_steps must be positive"),
+        ("--eta", "inf", "eta must be a finite number"),
+        ("--min-sigma", "nan", "min_sigma must be a finite number"),
     ] {
         fails(&strs(&shipped_eval_args(&[flag, value])), needle);
     }
+}
+
+/// `task dppo` on the shipped policy: one short iteration writes a tuned
+/// checkpoint that loads and differs from the input; bad settings are
+/// refused in one line.
+#[test]
+fn task_dppo_tunes_the_shipped_policy() {
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let d = tmp("dppo");
+    let out = d.join("tuned.safetensors");
+    let args = |extra: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = ["task", "dppo", "--checkpoint"].map(String::from).to_vec();
+        a.push(s(&assets.join("denoiser.safetensors")).to_string());
+        a.push("--tokenizer".into());
+        a.push(s(&assets.join("tokenizer.safetensors")).to_string());
+        a.push("--output".into());
+        a.push(s(&out).to_string());
+        a.extend(extra.iter().map(|v| v.to_string()));
+        a
+    };
+    // Long enough that two rollouts of a scene almost surely end apart (an
+    // insertion takes some 40 to 60 steps): equal returns would leave
+    // nothing to learn from.
+    let short = [
+        "--iterations",
+        "1",
+        "--scenes",
+        "2",
+        "--group",
+        "2",
+        "--max-steps",
+        "120",
+        "--steps",
+        "5",
+    ];
+    let (code, _, err) = forcing(&strs(&args(&short)));
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("iteration 1: "), "{err}");
+    let base = forcing::checkpoint::load(&assets.join("denoiser.safetensors")).unwrap();
+    let tuned = forcing::checkpoint::load(&out).unwrap();
+    assert_eq!(tuned.config.modalities, base.config.modalities);
+    let tuned_with = tuned.config.sampling().unwrap().unwrap();
+    assert_eq!((tuned_with.eta, tuned_with.min_sigma), (1.0, 0.05));
+    assert!(tuned.params != base.params, "one update changed nothing");
+    for (extra, needle) in [
+        (&["--group", "1"][..], "--group must be at least 2"),
+        (&["--eta", "0", "--min-sigma", "0"][..], "σ = 0"),
+        (&["--clip", "1.5"][..], "the PPO clip must be in (0, 1)"),
+        (
+            &["--iterations", "0"][..],
+            "--iterations must be at least 1",
+        ),
+    ] {
+        fails(&strs(&args(extra)), needle);
+    }
+    std::fs::remove_dir_all(&d).unwrap();
 }
 
 /// `task eval --max-steps`: an episode the shipped policy inserts within the

@@ -71,6 +71,7 @@ fn sample_matches_golden_with_blocks() {
         let opts = SampleOptions {
             steps: 20,
             eta: 0.0,
+            min_sigma: 0.0,
             clip,
             seed: 0,
         };
@@ -92,6 +93,7 @@ fn all_target_sample_matches_diffusers() {
     let opts = SampleOptions {
         steps: 20,
         eta: 0.0,
+        min_sigma: 0.0,
         clip: None,
         seed: 0,
     };

@@ -52,6 +52,7 @@ fn gpu_sample_matches_golden() {
         let opts = SampleOptions {
             steps: 20,
             eta: 0.0,
+            min_sigma: 0.0,
             clip,
             seed: 0,
         };
@@ -67,6 +68,7 @@ fn gpu_sample_matches_golden() {
     let opts = SampleOptions {
         steps: 20,
         eta: 0.0,
+        min_sigma: 0.0,
         clip: None,
         seed: 0,
     };

@@ -274,7 +274,7 @@ fn gpu_ddim_step_matches_reference() {
             (400, 200, 1.0, None),
             (5, 0, 0.5, Some(1.0)),
         ] {
-            let mut st = StepCoeffs::ddim(&s, from, to, eta);
+            let mut st = StepCoeffs::ddim(&s, from, to, eta, 0.0);
             st.z_off = 3;
             let codes: Vec<u32> = (0..rows * m).map(|_| rng.below(3) as u32).collect();
             let cur = randn(&mut rng, n, 1.0);

@@ -40,6 +40,7 @@ fn conditions_come_back_bit_identical_and_discards_stay_noise() {
         let opts = SampleOptions {
             steps: 7,
             eta: 0.5,
+            min_sigma: 0.0,
             clip: Some(4.0),
             seed: rng.next_u64(),
         };
@@ -64,8 +65,23 @@ fn conditions_come_back_bit_identical_and_discards_stay_noise() {
     }
 }
 
+/// The noise of a stochastic run: η, the floor under σ, and the seed whose
+/// stream gives each noisy step's z.
+#[derive(Clone, Copy)]
+struct Noisy {
+    eta: f64,
+    min_sigma: f64,
+    seed: u64,
+}
+
+const DETERMINISTIC: Noisy = Noisy {
+    eta: 0.0,
+    min_sigma: 0.0,
+    seed: 0,
+};
+
 /// DDIM with every entry a target, written out in f64 from SPEC §4 over the
-/// reference model.
+/// reference model; σ = max(η·σ_DDIM, floor).
 fn closed_form(
     reference: &RefModel,
     noise: &[f32],
@@ -73,6 +89,7 @@ fn closed_form(
     steps: usize,
     s: usize,
     clip: Option<f64>,
+    noisy: Noisy,
 ) -> Vec<f64> {
     let c = &reference.cfg;
     let k = c.levels;
@@ -84,16 +101,28 @@ fn closed_form(
     trail.push(0);
     let mut x = to_f64(noise);
     let m_count = c.modalities.len();
+    let mut rng = Rng::new(noisy.seed);
     for w in trail.windows(2) {
         let (from, to) = (w[0], w[1]);
         let levels = vec![from as u32; batch * steps * m_count];
         let o = reference.forward(&x, &levels, batch, steps);
+        let (a, a_next) = (ab[from], ab[to]);
+        let sigma =
+            (noisy.eta * ((1.0 - a_next) / (1.0 - a)).sqrt() * (1.0 - a / a_next).max(0.0).sqrt())
+                .max(noisy.min_sigma);
+        let z = if sigma > 0.0 {
+            rng.normals(x.len())
+        } else {
+            vec![0.0; x.len()]
+        };
         for i in 0..x.len() {
-            let (mut x0, eps) = x0_eps(c.prediction(), ab[from], x[i], o[i]);
+            let (mut x0, eps) = x0_eps(c.prediction(), a, x[i], o[i]);
             if let Some(cl) = clip {
                 x0 = x0.clamp(-cl, cl);
             }
-            x[i] = ab[to].sqrt() * x0 + (1.0 - ab[to]).sqrt() * eps;
+            x[i] = a_next.sqrt() * x0
+                + (1.0 - a_next - sigma * sigma).max(0.0).sqrt() * eps
+                + sigma * z[i] as f64;
         }
     }
     x
@@ -119,6 +148,7 @@ fn all_target_run_equals_closed_form_ddim() {
         let opts = SampleOptions {
             steps: s,
             eta: 0.0,
+            min_sigma: 0.0,
             clip: clip.map(|c| c as f32),
             seed: 0,
         };
@@ -130,9 +160,53 @@ fn all_target_run_equals_closed_form_ddim() {
             &opts,
         )
         .unwrap();
-        let want = closed_form(&reference, &noise, batch, steps, s, clip);
+        let want = closed_form(&reference, &noise, batch, steps, s, clip, DETERMINISTIC);
         let e = rel_err64(&got, &want);
         assert!(e < 1e-4, "{p:?} S={s}: rel err {e}");
+    }
+}
+
+/// With η > 0 and a floor under σ (as `dppo` samples) the run is the closed
+/// form with each step's z drawn from the seed's stream in order.
+#[test]
+fn a_floor_under_sigma_equals_closed_form_stochastic_ddim() {
+    let seed = fresh_seed("sampler-min-sigma");
+    let mut rng = Rng::new(seed);
+    for (eta, min_sigma) in [(0.0, 0.1), (1.0, 0.05), (0.5, 0.3)] {
+        let cfg = random_config(&mut rng, Prediction::VPrediction);
+        let model = random_model(cfg.clone(), rng.next_u64());
+        let reference = RefModel::from_bytes(&checkpoint::to_bytes(&model).unwrap());
+        let mut cpu = CpuDenoiser::new(model);
+        let (batch, steps) = (2, 1 + rng.below(cfg.max_len as u64) as usize);
+        let s = 1 + rng.below(8.min(cfg.levels as u64)) as usize;
+        let noise = rng.normals(batch * steps * cfg.feature_dim());
+        let blocks = Blocks::filled(batch, steps, cfg.n_modalities(), Block::Target);
+        let opts = SampleOptions {
+            steps: s,
+            eta,
+            min_sigma,
+            clip: None,
+            seed: rng.next_u64(),
+        };
+        let zero = vec![0.0; noise.len()];
+        let got = sample(&mut cpu, &zero, &blocks, Some(&noise), &opts).unwrap();
+        let noisy = Noisy {
+            eta: eta as f64,
+            min_sigma: min_sigma as f64,
+            seed: opts.seed,
+        };
+        let want = closed_form(&reference, &noise, batch, steps, s, None, noisy);
+        let e = rel_err64(&got, &want);
+        assert!(e < 1e-4, "eta {eta}, floor {min_sigma}, S={s}: rel err {e}");
+        // The floor is felt: without it the run differs.
+        let plain = SampleOptions {
+            min_sigma: 0.0,
+            ..opts
+        };
+        assert_ne!(
+            sample(&mut cpu, &zero, &blocks, Some(&noise), &plain).unwrap(),
+            got
+        );
     }
 }
 
@@ -155,6 +229,7 @@ fn eta_zero_is_deterministic_and_eta_positive_follows_the_seed() {
             &SampleOptions {
                 steps: 5,
                 eta,
+                min_sigma: 0.0,
                 clip: None,
                 seed,
             },
@@ -195,6 +270,7 @@ fn rejects_bad_options() {
     assert!(bad(SampleOptions {
         steps: 0,
         eta: 0.0,
+        min_sigma: 0.0,
         clip: None,
         seed: 0
     })
@@ -202,6 +278,7 @@ fn rejects_bad_options() {
     assert!(bad(SampleOptions {
         steps: cfg.levels + 1,
         eta: 0.0,
+        min_sigma: 0.0,
         clip: None,
         seed: 0
     })
@@ -209,6 +286,7 @@ fn rejects_bad_options() {
     assert!(bad(SampleOptions {
         steps: 2,
         eta: -1.0,
+        min_sigma: 0.0,
         clip: None,
         seed: 0
     })
@@ -216,6 +294,7 @@ fn rejects_bad_options() {
     assert!(bad(SampleOptions {
         steps: 2,
         eta: 0.0,
+        min_sigma: 0.0,
         clip: Some(0.0),
         seed: 0
     })

@@ -99,7 +99,7 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
     // 1. Closed loop: the streaming policy on fresh scenes.
     let rt = RuntimeOptions {
         seed: a.seed,
-        ..RuntimeOptions::default()
+        ..RuntimeOptions::for_model(&model.config)?
     };
     let run = evaluate::ClosedLoop {
         episodes: a.episodes,

@@ -38,6 +38,9 @@ pub struct Args {
     steps: usize,
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     eta: f32,
+    /// A floor under every step's σ (0: plain DDIM), as `dppo` samples.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    min_sigma: f32,
     /// Clamp x̂0 to [−X, X], or `off`. Default: 5 for epsilon models, off otherwise.
     #[arg(long, allow_hyphen_values = true)]
     clip: Option<String>,
@@ -103,6 +106,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let opts = SampleOptions {
         steps: a.steps,
         eta: a.eta,
+        min_sigma: a.min_sigma,
         clip: parse_clip(a.clip.as_deref(), default_clip(prediction))?,
         seed: a.seed,
     };

@@ -3,6 +3,7 @@
 
 use super::obs_clip::ObsClip;
 use super::progress;
+use crate::dppo::update::{Credit, PpoConfig};
 use crate::error::Result;
 use crate::evaluate;
 use crate::runtime::RuntimeOptions;
@@ -34,6 +35,64 @@ pub enum Command {
     AnomalyBench(BenchArgs),
     /// DAgger: policy-driven episodes relabelled by the expert, plus dataset.toml (docs/task.md).
     Dagger(DaggerArgs),
+    /// DPPO: fine-tune a policy on the simulator's outcome (docs/dppo.md).
+    Dppo(DppoArgs),
+}
+
+#[derive(clap::Args)]
+pub struct DppoArgs {
+    /// The policy to tune (`denoiser/1`, v_prediction or sample).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    /// Where the tuned weights go, rewritten after every iteration.
+    #[arg(long)]
+    output: PathBuf,
+    #[arg(long, default_value_t = 20)]
+    iterations: usize,
+    /// Scenes per iteration.
+    #[arg(long, default_value_t = 8)]
+    scenes: usize,
+    /// Rollouts per scene (their mean return is the baseline).
+    #[arg(long, default_value_t = 8)]
+    group: usize,
+    /// Scenes and plan noise come from this seed (keep it apart from the evaluation's).
+    #[arg(long, default_value_t = 20000)]
+    seed: u64,
+    /// η of the plans' DDIM steps.
+    #[arg(long, default_value_t = 1.0)]
+    eta: f32,
+    /// The floor under every step's σ, so the last step is a Gaussian too.
+    #[arg(long, default_value_t = 0.05)]
+    min_sigma: f32,
+    #[arg(long, default_value_t = PpoConfig::default().lr)]
+    lr: f32,
+    /// PPO's ratio clip ε.
+    #[arg(long, default_value_t = PpoConfig::default().clip)]
+    clip: f32,
+    #[arg(long, default_value_t = PpoConfig::default().epochs)]
+    epochs: usize,
+    /// DDIM steps of plans per optimiser step.
+    #[arg(long, default_value_t = PpoConfig::default().minibatch)]
+    minibatch: usize,
+    /// How plans are credited: `outcome` (the episode's return) or `shaped`
+    /// (discounted shaped rewards from the plan on, docs/dppo.md).
+    #[arg(long, default_value = "shaped", value_parser = ["outcome", "shaped"])]
+    credit: String,
+    /// γ per control step of `--credit shaped`.
+    #[arg(long, default_value_t = 0.95)]
+    gamma: f32,
+    /// Fraction of the steps each epoch trains on.
+    #[arg(long, default_value_t = PpoConfig::default().fraction)]
+    fraction: f64,
+    #[arg(long, default_value_t = crate::task::sim::MAX_STEPS)]
+    max_steps: usize,
+    /// DDIM steps per plan.
+    #[arg(long, default_value_t = RuntimeOptions::default().steps)]
+    steps: usize,
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 #[derive(clap::Args)]
@@ -79,6 +138,13 @@ pub struct RuntimeArgs {
     /// DDIM steps per plan.
     #[arg(long, default_value_t = RuntimeOptions::default().steps)]
     steps: usize,
+    /// η of the DDIM steps: 0 is deterministic given the initial noise, 1
+    /// DDPM-like [default: the model's recorded sampler (`task dppo`), else 0].
+    #[arg(long)]
+    eta: Option<f32>,
+    /// A floor under each DDIM step's σ [default: the model's recorded sampler, else 0].
+    #[arg(long)]
+    min_sigma: Option<f32>,
     /// Normalised observations clipped to ±X training stds, or `off`: the bound
     /// the model was trained with (`forcing train --obs-clip`).
     #[arg(long, default_value_t = ObsClip(RuntimeOptions::default().clip), value_parser = ObsClip::parse)]
@@ -86,16 +152,26 @@ pub struct RuntimeArgs {
 }
 
 impl RuntimeArgs {
-    fn options(&self, seed: u64, noisy: Vec<(String, usize)>) -> RuntimeOptions {
-        RuntimeOptions {
+    /// The options for `cfg`'s model: the flags, and where η and the σ
+    /// floor are not given, the sampler the model records.
+    fn options(
+        &self,
+        cfg: &crate::config::Config,
+        seed: u64,
+        noisy: Vec<(String, usize)>,
+    ) -> Result<RuntimeOptions> {
+        let tuned = RuntimeOptions::for_model(cfg)?;
+        Ok(RuntimeOptions {
             history: self.history,
             future: self.future,
             execute: self.execute,
             steps: self.steps,
+            eta: self.eta.unwrap_or(tuned.eta),
+            min_sigma: self.min_sigma.unwrap_or(tuned.min_sigma),
             seed,
             noisy,
             clip: self.obs_clip.0,
-        }
+        })
     }
 }
 
@@ -198,6 +274,7 @@ pub fn run(c: Command) -> Result<()> {
         Command::Eval(a) => eval(a)?,
         Command::AnomalyBench(a) => bench(a)?,
         Command::Dagger(a) => dagger(a)?,
+        Command::Dppo(a) => dppo(a)?,
     }
     Ok(())
 }
@@ -205,7 +282,7 @@ pub fn run(c: Command) -> Result<()> {
 fn dagger(a: DaggerArgs) -> Result<()> {
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
     let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
-    let opts = a.runtime.options(a.seed, Vec::new());
+    let opts = a.runtime.options(&model.config, a.seed, Vec::new())?;
     let mut rt =
         crate::runtime::PolicyRuntime::with_engine(model.clone(), engine, tok.clone(), opts)?;
     let run = crate::dagger::DaggerRun {
@@ -239,6 +316,70 @@ fn dagger(a: DaggerArgs) -> Result<()> {
     Ok(())
 }
 
+fn dppo(a: DppoArgs) -> Result<()> {
+    let device = crate::device::DeviceChoice::parse(&a.device)?;
+    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let model = crate::checkpoint::load(&a.checkpoint)?;
+    let run = crate::dppo::DppoRun {
+        iterations: a.iterations,
+        scenes: a.scenes,
+        group: a.group,
+        seed: a.seed,
+        runtime: RuntimeOptions {
+            eta: a.eta,
+            min_sigma: a.min_sigma,
+            steps: a.steps,
+            ..RuntimeOptions::default()
+        },
+        sim: SimOptions {
+            max_steps: a.max_steps,
+            ..SimOptions::default()
+        },
+        ppo: PpoConfig {
+            lr: a.lr,
+            clip: a.clip,
+            epochs: a.epochs,
+            minibatch: a.minibatch,
+            fraction: a.fraction,
+            ..PpoConfig::default()
+        },
+        credit: match a.credit.as_str() {
+            "outcome" => Credit::Outcome,
+            _ => Credit::Shaped { gamma: a.gamma },
+        },
+    };
+    let bar = progress::bar(a.iterations as u64, "iterations");
+    let start = std::time::Instant::now();
+    crate::dppo::finetune(model, tok.as_ref(), device, &run, |it, model| {
+        crate::checkpoint::save(model, &a.output)?;
+        let u = &it.update;
+        bar.suspend(|| eprintln!(
+            "iteration {}: {}/{} inserted, {:.1} steps on average; loss {:+.4}, KL {:.2e}, clipped {:.1}%, |g| {:.3}; rollouts {:.0} s, update {:.0} s, {:.0} s in all",
+            it.iteration,
+            it.successes,
+            it.episodes,
+            it.mean_steps,
+            u.loss,
+            u.approx_kl,
+            100.0 * u.clip_frac,
+            u.grad_norm,
+            it.rollout_s,
+            it.update_s,
+            start.elapsed().as_secs_f64()
+        ));
+        bar.set_position(it.iteration as u64);
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    eprintln!(
+        "wrote {}; it records its sampler (eta {}, min_sigma {}), which task eval and the runtime use",
+        a.output.display(),
+        a.eta,
+        a.min_sigma
+    );
+    Ok(())
+}
+
 /// `NAME=LEVEL` of `--noisy`.
 fn parse_noisy(s: &str) -> std::result::Result<(String, usize), String> {
     let (name, level) = s
@@ -259,7 +400,8 @@ fn eval(a: EvalArgs) -> Result<()> {
         no_wrench: a.no_wrench,
         max_steps: a.max_steps,
     };
-    let rt = a.runtime.options(a.seed, a.noisy);
+    let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
+    let rt = a.runtime.options(&model.config, a.seed, a.noisy)?;
     let bar = progress::bar(a.episodes as u64, "episodes");
     let mut ok = 0;
     let run = evaluate::ClosedLoop {
@@ -273,7 +415,6 @@ fn eval(a: EvalArgs) -> Result<()> {
         bar.set_position(done as u64);
         bar.set_message(format!("{ok}/{done} inserted"));
     };
-    let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
     let engine = super::inputs::baseline(
         &model,
         engine,

@@ -15,9 +15,8 @@ use crate::error::Result;
 use crate::fdp::{AnyModel, Fdp};
 use crate::level::{Block, Blocks};
 use crate::model::Denoiser;
-use crate::prediction::LevelCoeffs;
 use crate::rng::Rng;
-use crate::sampler::SampleOptions;
+use crate::sampler::{DdimStep, SampleOptions};
 use crate::schedule::Schedule;
 use crate::{bail, ensure};
 use std::sync::Arc;
@@ -72,19 +71,21 @@ pub struct StepCoeffs {
 impl StepCoeffs {
     /// The DDIM step from level `from` to `to`, computed in f64 exactly as
     /// `sampler::sample` does, so both paths use the same f32 coefficients.
-    pub fn ddim(s: &Schedule, from: usize, to: usize, eta: f32) -> StepCoeffs {
-        let (a, a_next) = (s.abar(from), s.abar(to));
-        let sigma =
-            eta as f64 * ((1.0 - a_next) / (1.0 - a)).sqrt() * (1.0 - a / a_next).max(0.0).sqrt();
-        let here = LevelCoeffs::new(s.abar[from]);
+    pub fn ddim(s: &Schedule, from: usize, to: usize, eta: f32, min_sigma: f32) -> StepCoeffs {
+        let DdimStep {
+            here,
+            c_x0,
+            c_eps,
+            sigma,
+        } = DdimStep::new(s, from, to, eta, min_sigma);
         StepCoeffs {
             target_level: from as u32,
             z_off: 0,
             sqrt_a: here.sqrt_a,
             sqrt_1ma: here.sqrt_1ma,
-            c_x0: a_next.sqrt() as f32,
-            c_eps: (1.0 - a_next - sigma * sigma).max(0.0).sqrt() as f32,
-            sigma: sigma as f32,
+            c_x0,
+            c_eps,
+            sigma,
         }
     }
 
@@ -581,11 +582,7 @@ impl GpuDenoiser {
             blocks.block.len(),
             blocks.cond_level.len()
         );
-        ensure!(
-            opts.eta >= 0.0 && opts.eta.is_finite(),
-            "eta must be a finite number ≥ 0, got {}",
-            opts.eta
-        );
+        crate::sampler::check_noise(opts)?;
         if let Some(cl) = opts.clip {
             ensure!(
                 cl > 0.0 && cl.is_finite(),
@@ -626,7 +623,7 @@ impl GpuDenoiser {
         }
         let mut coeffs: Vec<StepCoeffs> = trail
             .windows(2)
-            .map(|w| StepCoeffs::ddim(&schedule, w[0], w[1], opts.eta))
+            .map(|w| StepCoeffs::ddim(&schedule, w[0], w[1], opts.eta, opts.min_sigma))
             .collect();
         let n = x.len();
         let noisy_steps = coeffs.iter().filter(|s| s.sigma > 0.0).count();
