@@ -52,7 +52,7 @@ pub struct DppoArgs {
     #[arg(long, default_value_t = 20)]
     iterations: usize,
     /// Scenes per iteration.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 16)]
     scenes: usize,
     /// Rollouts per scene (their mean return is the baseline).
     #[arg(long, default_value_t = 8)]
