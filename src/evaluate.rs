@@ -40,21 +40,25 @@ pub fn reading(m: &crate::config::Modality, obs: &Observation) -> Result<Reading
     })
 }
 
-/// Feeds one observation to the runtime and returns the task action it plans.
-pub fn policy_action(rt: &mut PolicyRuntime, cfg: &Config, obs: &Observation) -> Result<[f32; 4]> {
-    let readings = cfg
-        .modalities
-        .iter()
-        .map(|m| reading(m, obs))
-        .collect::<Result<Vec<_>>>()?;
-    rt.observe(&readings)?;
-    let a = rt.act()?;
+/// One reading per modality of `cfg`, in config order.
+pub fn readings(cfg: &Config, obs: &Observation) -> Result<Vec<Reading>> {
+    cfg.modalities.iter().map(|m| reading(m, obs)).collect()
+}
+
+/// A policy's action (raw units) as the task's `[dx, dy, dz, dyaw]`.
+pub fn task_action(a: &[f32]) -> Result<[f32; 4]> {
     ensure!(
         a.len() == 4,
         "the policy's action has {} values; the task takes 4 (dx dy dz dyaw)",
         a.len()
     );
     Ok([a[0], a[1], a[2], a[3]])
+}
+
+/// Feeds one observation to the runtime and returns the task action it plans.
+pub fn policy_action(rt: &mut PolicyRuntime, cfg: &Config, obs: &Observation) -> Result<[f32; 4]> {
+    rt.observe(&readings(cfg, obs)?)?;
+    task_action(&rt.act()?)
 }
 
 #[derive(Clone, Debug, PartialEq)]

@@ -5,43 +5,20 @@
 mod common;
 
 use common::*;
-use forcing::config::{Config, Modality, Prediction, Role};
+use forcing::config::{Config, Prediction};
 use forcing::cpu::ops::level_embedding_table;
 use forcing::cpu::CpuDenoiser;
 use forcing::dppo::chain::{sample_chains, Steps};
 use forcing::dppo::rollout::{rollouts, Episode, PLAN_STRIDE};
-use forcing::dppo::update::{advantages, episode_return, plan_returns, surrogate, Credit, Unit};
+use forcing::dppo::update::{
+    advantages, episode_return, plan_returns, surrogate, Credit, Unit, UpdateStats,
+};
 use forcing::level::{Block, Blocks};
 use forcing::model::Denoiser;
 use forcing::rng::Rng;
 use forcing::runtime::{PolicyRuntime, RuntimeOptions};
 use forcing::sampler::{sample, SampleOptions};
 use forcing::train::{Net, Workspace};
-
-fn cfg(prediction: Prediction) -> Config {
-    let m = |name: &str, dim, role| Modality {
-        name: name.into(),
-        dim,
-        role,
-        relative_to: None,
-    };
-    Config {
-        modalities: vec![
-            m("force", 3, Role::Observation),
-            m("action", 2, Role::Action),
-            m("pose", 2, Role::Observation),
-        ],
-        d_model: 16,
-        n_layers: 2,
-        n_heads: 2,
-        mlp_ratio: 2.0,
-        level_embed_dim: 4,
-        max_len: 6,
-        levels: 100,
-        prediction: Some(prediction),
-        extra: Default::default(),
-    }
-}
 
 fn opts(steps: usize, seed: u64) -> SampleOptions {
     SampleOptions {
@@ -80,7 +57,7 @@ fn windows(rng: &mut Rng, c: &Config, n: usize, t_len: usize) -> Vec<(Vec<f32>, 
 fn batched_chains_are_the_samplers_plans() {
     let mut rng = Rng::new(fresh_seed("dppo chains"));
     for prediction in [Prediction::VPrediction, Prediction::Sample] {
-        let c = cfg(prediction);
+        let c = policy_config(prediction);
         let model = random_model(c.clone(), rng.next_u64());
         let steps_n = 2 + rng.below(5) as usize;
         let steps = Steps::new(&model.schedule, prediction, &opts(steps_n, 0)).unwrap();
@@ -147,28 +124,70 @@ fn units(eps: &[Episode], steps: usize) -> Vec<Unit> {
     u
 }
 
+/// Random chains over a random model, ready for the surrogate.
+struct Fixture {
+    model: Denoiser,
+    steps: Steps,
+    eps: Vec<Episode>,
+    adv: Vec<Vec<f32>>,
+    mb: Vec<Unit>,
+    table: Vec<f32>,
+    ws: Workspace,
+}
+
+impl Fixture {
+    fn new(rng: &mut Rng, ddim_steps: usize, t_len: usize) -> Fixture {
+        let c = policy_config(Prediction::VPrediction);
+        let model = random_model(c.clone(), rng.next_u64());
+        let steps = Steps::new(
+            &model.schedule,
+            Prediction::VPrediction,
+            &opts(ddim_steps, 0),
+        )
+        .unwrap();
+        let (eps, adv) = episodes(rng, &model, &steps, t_len);
+        let mb = units(&eps, steps.len());
+        let ws = Workspace::new(&c, mb.len(), t_len);
+        Fixture {
+            table: level_embedding_table(c.levels, c.level_embed_dim),
+            model,
+            steps,
+            eps,
+            adv,
+            mb,
+            ws,
+        }
+    }
+
+    /// The surrogate under `weights` (of the fixture's model) with PPO's ε = `clip`.
+    fn surrogate(
+        &mut self,
+        weights: &Denoiser,
+        clip: f32,
+        grads: Option<&mut [f32]>,
+    ) -> UpdateStats {
+        let net = Net::of(weights, &self.table);
+        surrogate(
+            &net,
+            &mut self.ws,
+            &self.eps,
+            &self.adv,
+            &self.steps,
+            clip,
+            &self.mb,
+            grads,
+        )
+    }
+}
+
 /// Under the weights that sampled them, every ratio is 1: the recomputed
 /// likelihood (training forward) is the recorded one (inference forward).
 #[test]
 fn ratios_are_one_under_the_sampling_weights() {
     let mut rng = Rng::new(fresh_seed("dppo ratios"));
-    let c = cfg(Prediction::VPrediction);
-    let model = random_model(c.clone(), rng.next_u64());
-    let steps = Steps::new(&model.schedule, Prediction::VPrediction, &opts(4, 0)).unwrap();
-    let (eps, adv) = episodes(&mut rng, &model, &steps, 4);
-    let mb = units(&eps, steps.len());
-    let table = level_embedding_table(c.levels, c.level_embed_dim);
-    let mut ws = Workspace::new(&c, mb.len(), 4);
-    let s = surrogate(
-        &Net::of(&model, &table),
-        &mut ws,
-        &eps,
-        &adv,
-        &steps,
-        0.1,
-        &mb,
-        None,
-    );
+    let mut f = Fixture::new(&mut rng, 4, 4);
+    let model = f.model.clone();
+    let s = f.surrogate(&model, 0.1, None);
     assert!(
         s.approx_kl < 1e-8,
         "KL {} at the sampling weights",
@@ -176,7 +195,7 @@ fn ratios_are_one_under_the_sampling_weights() {
     );
     assert_eq!(s.clip_frac, 0.0);
     // With r = 1 the surrogate is −mean(A) over the units.
-    let want = -mb.iter().map(|&(e, p, _)| adv[e][p]).sum::<f32>() / mb.len() as f32;
+    let want = -f.mb.iter().map(|&(e, p, _)| f.adv[e][p]).sum::<f32>() / f.mb.len() as f32;
     assert!(
         (s.loss - want).abs() < 1e-4 * (1.0 + want.abs()),
         "{} vs {want}",
@@ -190,65 +209,30 @@ fn ratios_are_one_under_the_sampling_weights() {
 #[test]
 fn surrogate_gradient_matches_finite_differences() {
     let mut rng = Rng::new(fresh_seed("dppo gradient"));
-    let c = cfg(Prediction::VPrediction);
-    let model = random_model(c.clone(), rng.next_u64());
-    let steps = Steps::new(&model.schedule, Prediction::VPrediction, &opts(3, 0)).unwrap();
-    let (eps, adv) = episodes(&mut rng, &model, &steps, 3);
-    let mb = units(&eps, steps.len());
-    let table = level_embedding_table(c.levels, c.level_embed_dim);
-    let mut ws = Workspace::new(&c, mb.len(), 3);
-    let mut tuned = model.clone();
+    let mut f = Fixture::new(&mut rng, 3, 3);
+    let mut tuned = f.model.clone();
     for p in &mut tuned.params {
         *p += 7e-4 * rng.normal() as f32;
     }
     let mut grads = vec![0.0f32; tuned.params.len()];
-    let at = surrogate(
-        &Net::of(&tuned, &table),
-        &mut ws,
-        &eps,
-        &adv,
-        &steps,
-        0.9,
-        &mb,
-        Some(&mut grads),
-    );
+    let at = f.surrogate(&tuned, 0.9, Some(&mut grads));
     assert!(
         at.approx_kl > 1e-6,
         "the moved weights left every ratio at 1"
     );
     assert_eq!(at.clip_frac, 0.0);
-    let mut loss_at = |params: &[f32]| -> f64 {
-        let mut m = tuned.clone();
-        m.params.copy_from_slice(params);
-        surrogate(
-            &Net::of(&m, &table),
-            &mut ws,
-            &eps,
-            &adv,
-            &steps,
-            0.9,
-            &mb,
-            None,
-        )
-        .loss as f64
+    let mut moved = tuned.clone();
+    let mut loss_along = |dir: &[f32], h: f32| -> f64 {
+        for ((m, p), d) in moved.params.iter_mut().zip(&tuned.params).zip(dir) {
+            *m = p + h * d;
+        }
+        f.surrogate(&moved, 0.9, None).loss as f64
     };
     for _ in 0..3 {
         let dir: Vec<f32> = (0..grads.len()).map(|_| rng.normal() as f32).collect();
         // Small: with σ down to 0.05 the log-likelihood curves fast.
         let h = 2e-4f32;
-        let plus: Vec<f32> = tuned
-            .params
-            .iter()
-            .zip(&dir)
-            .map(|(p, d)| p + h * d)
-            .collect();
-        let minus: Vec<f32> = tuned
-            .params
-            .iter()
-            .zip(&dir)
-            .map(|(p, d)| p - h * d)
-            .collect();
-        let fd = (loss_at(&plus) - loss_at(&minus)) / (2.0 * h as f64);
+        let fd = (loss_along(&dir, h) - loss_along(&dir, -h)) / (2.0 * h as f64);
         let an: f64 = grads
             .iter()
             .zip(&dir)
@@ -343,7 +327,7 @@ fn shaped_returns_discount_what_follows_each_plan() {
 
 #[test]
 fn a_chain_refuses_deterministic_or_clipped_steps() {
-    let model = random_model(cfg(Prediction::VPrediction), 3);
+    let model = random_model(policy_config(Prediction::VPrediction), 3);
     let s = &model.schedule;
     let p = Prediction::VPrediction;
     let deterministic = SampleOptions {

@@ -12,28 +12,7 @@ use forcing::runtime::{percentiles, PolicyRuntime, Reading, RuntimeOptions};
 use forcing::sampler::{sample, SampleOptions};
 
 fn cfg() -> Config {
-    let m = |name: &str, dim, role| Modality {
-        name: name.into(),
-        dim,
-        role,
-        relative_to: None,
-    };
-    Config {
-        modalities: vec![
-            m("wrench", 3, Role::Observation),
-            m("action", 2, Role::Action),
-            m("proprio", 2, Role::Observation),
-        ],
-        d_model: 16,
-        n_layers: 1,
-        n_heads: 2,
-        mlp_ratio: 2.0,
-        level_embed_dim: 4,
-        max_len: 8,
-        levels: 100,
-        prediction: Some(Prediction::VPrediction),
-        extra: Default::default(),
-    }
+    policy_config(Prediction::VPrediction)
 }
 
 fn model(seed: u64) -> forcing::model::Denoiser {

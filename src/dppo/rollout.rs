@@ -5,7 +5,7 @@
 use super::chain::{sample_chains, Chain, Steps, Window};
 use crate::backend::Forward;
 use crate::error::Result;
-use crate::evaluate::reading;
+use crate::evaluate::{readings, task_action};
 use crate::model::Denoiser;
 use crate::runtime::{History, RuntimeOptions};
 use crate::task::sim::{SimOptions, Simulator};
@@ -89,12 +89,7 @@ pub fn rollouts(
         let mut due: BTreeMap<usize, Vec<(usize, Window)>> = BTreeMap::new();
         for (e, (_, history, obs)) in envs.iter_mut().enumerate() {
             let Some(obs) = obs else { continue };
-            let readings = cfg
-                .modalities
-                .iter()
-                .map(|m| reading(m, obs))
-                .collect::<Result<Vec<_>>>()?;
-            history.observe(&readings)?;
+            history.observe(&readings(cfg, obs)?)?;
             if history.needs_plan() {
                 let (x, blocks, opts) = history.plan_window(prediction)?;
                 due.entry(blocks.steps)
@@ -115,13 +110,7 @@ pub fn rollouts(
             if obs.is_none() {
                 continue;
             }
-            let a = history.pop_action();
-            crate::ensure!(
-                a.len() == 4,
-                "the policy's action has {} values; the task takes 4 (dx dy dz dyaw)",
-                a.len()
-            );
-            let step = s.step([a[0], a[1], a[2], a[3]])?;
+            let step = s.step(task_action(&history.pop_action())?)?;
             ep.steps += 1;
             ep.potential.push(potential(s.physics()));
             if step.done {

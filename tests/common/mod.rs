@@ -95,6 +95,34 @@ pub fn random_config(rng: &mut Rng, prediction: Prediction) -> Config {
     }
 }
 
+/// A small policy's config: a 3-value `wrench` observation, a 2-value
+/// `action` and a 2-value `proprio` observation, d 16, 1 layer, 2 heads,
+/// max_len 8, K = 100.
+pub fn policy_config(prediction: Prediction) -> Config {
+    let m = |name: &str, dim, role| Modality {
+        name: name.into(),
+        dim,
+        role,
+        relative_to: None,
+    };
+    Config {
+        modalities: vec![
+            m("wrench", 3, Role::Observation),
+            m("action", 2, Role::Action),
+            m("proprio", 2, Role::Observation),
+        ],
+        d_model: 16,
+        n_layers: 1,
+        n_heads: 2,
+        mlp_ratio: 2.0,
+        level_embed_dim: 4,
+        max_len: 8,
+        levels: 100,
+        prediction: Some(prediction),
+        extra: Default::default(),
+    }
+}
+
 /// A model with random weights whose outputs are O(1): the documented init
 /// plus random LayerNorm affines and position embeddings of size ~0.5.
 pub fn random_model(cfg: Config, seed: u64) -> forcing::model::Denoiser {
