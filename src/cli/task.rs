@@ -91,6 +91,7 @@ pub struct DppoArgs {
     /// DDIM steps per plan.
     #[arg(long, default_value_t = RuntimeOptions::default().steps)]
     steps: usize,
+    /// Where the rollouts' forward passes run; the update runs on the CPU.
     #[arg(long, default_value = "cpu")]
     device: String,
 }
