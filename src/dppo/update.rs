@@ -155,6 +155,7 @@ pub struct Learner {
     opt: OptimState,
     cfg: TrainConfig,
     table: Vec<f32>,
+    /// Activations by (minibatch, window length), kept for full minibatches.
     ws: HashMap<(usize, usize), Workspace>,
     rng: Rng,
 }
@@ -265,6 +266,11 @@ impl Learner {
             .finish(&self.cfg, stats.loss, &mut self.model.params)?;
         stats.grad_norm = done.grad_norm;
         stats.updates = 1;
+        // A short last minibatch differs in size from iteration to
+        // iteration: keeping its activations would pile up one set per size.
+        if mb.len() != ppo.minibatch {
+            self.ws.remove(&(mb.len(), t_len));
+        }
         Ok(stats)
     }
 }
