@@ -34,8 +34,8 @@ const NEAR: f64 = 0.01;
 /// How close the peg is to done, from the simulator's privileged state: the
 /// insertion progress (0 to 1) plus up to 0.5 for the peg's axis within 1 cm
 /// of the hole's. Its differences are the shaped reward of `update::
-/// Credit::Shaped` (potential-based shaping, Ng et al. 1999, which leaves
-/// the best policy unchanged).
+/// Credit::Shaped` (after Ng et al. 1999's potential-based shaping, without
+/// their γ on the next state's potential).
 pub fn potential(phys: &crate::task::physics::Physics) -> f32 {
     (phys.progress() + 0.5 * (1.0 - phys.axis_offset().min(NEAR) / NEAR)) as f32
 }
