@@ -96,9 +96,12 @@ fn actions_equal_a_hand_built_policy_sample_with_a_missing_sensor() {
         let want: Vec<f32> = (0..2)
             .map(|j| out[t * dx + 3 + j] * m.stats.std[3 + j] + m.stats.mean[3 + j])
             .collect();
+        // The known actions go in re-normalised from the raw values the
+        // runtime returned, an f32 round trip the runtime itself skips, and
+        // the model amplifies it: at 1e-5 one seed in many failed (1.4e-5).
         let e = rel_err(&actions[k], &want);
         assert!(
-            e < 1e-5,
+            e < 1e-4,
             "step {k}: {:?} vs {want:?} (rel err {e})",
             actions[k]
         );
