@@ -413,3 +413,30 @@ fn lockstep_rollouts_plan_as_the_streaming_runtime() {
     }
     assert!(rel_err(&a, &want) < 1e-4, "{a:?} vs {want:?}");
 }
+
+/// A tuned model's recorded sampler: the runtime plans with it by default,
+/// it survives the checkpoint, and a malformed one is refused by name.
+#[test]
+fn a_recorded_sampler_sets_the_runtime_defaults() {
+    let mut c = policy_config(Prediction::VPrediction);
+    assert_eq!(RuntimeOptions::for_model(&c).unwrap().eta, 0.0);
+    c.set_sampling(forcing::config::Sampling {
+        eta: 1.0,
+        min_sigma: 0.05,
+    });
+    let rt = RuntimeOptions::for_model(&c).unwrap();
+    assert_eq!((rt.eta, rt.min_sigma), (1.0, 0.05));
+    let model = random_model(c.clone(), 5);
+    let back =
+        forcing::checkpoint::from_bytes(&forcing::checkpoint::to_bytes(&model).unwrap(), "m")
+            .unwrap();
+    assert_eq!(back.config.sampling().unwrap(), c.sampling().unwrap());
+    c.extra.insert(
+        "sampling".into(),
+        serde_json::json!({"eta": -1.0, "min_sigma": 0.0}),
+    );
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("'sampling'"), "{e}");
+    c.extra.insert("sampling".into(), serde_json::json!("fast"));
+    assert!(c.validate().is_err());
+}
