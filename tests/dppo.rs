@@ -11,7 +11,7 @@ use forcing::cpu::CpuDenoiser;
 use forcing::dppo::chain::{sample_chains, Steps};
 use forcing::dppo::rollout::{rollouts, Episode, PLAN_STRIDE};
 use forcing::dppo::update::{
-    advantages, episode_return, plan_returns, surrogate, Credit, Unit, UpdateStats,
+    advantages, episode_return, plan_returns, split_surrogate, surrogate, Credit, Unit, UpdateStats,
 };
 use forcing::level::{Block, Blocks};
 use forcing::model::Denoiser;
@@ -201,6 +201,52 @@ fn ratios_are_one_under_the_sampling_weights() {
         "{} vs {want}",
         s.loss
     );
+}
+
+/// The update splits each minibatch across threads (`train::split`): the
+/// split surrogate, its statistics and its gradient are the whole
+/// minibatch's, with the clip binding on some units and not others.
+#[test]
+fn a_split_minibatch_is_the_whole_minibatch() {
+    let mut rng = Rng::new(fresh_seed("dppo split"));
+    let mut f = Fixture::new(&mut rng, 3, 3);
+    let mut tuned = f.model.clone();
+    for p in &mut tuned.params {
+        *p += 2e-3 * rng.normal() as f32;
+    }
+    let n = tuned.params.len();
+    let mut whole_grads = vec![0.0f32; n];
+    let whole = f.surrogate(&tuned, 0.05, Some(&mut whole_grads));
+    assert!(
+        whole.clip_frac > 0.0 && whole.clip_frac < 1.0,
+        "the clip should bind on some units: {}",
+        whole.clip_frac
+    );
+    let net = Net::of(&tuned, &f.table);
+    let c = tuned.config.clone();
+    let mut parts = forcing::train::split::parts(&c, n, f.mb.len(), 3, 3);
+    for p in &mut parts {
+        p.grads.fill(f32::NAN);
+    }
+    let mut grads = vec![0.0f32; n];
+    let s = split_surrogate(
+        &net, &mut parts, &f.eps, &f.adv, &f.steps, 0.05, &f.mb, &mut grads,
+    );
+    for (name, a, b) in [
+        ("loss", s.loss, whole.loss),
+        ("KL", s.approx_kl, whole.approx_kl),
+        ("clip fraction", s.clip_frac, whole.clip_frac),
+    ] {
+        assert!(
+            (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+            "{name}: {a} vs {b}"
+        );
+    }
+    let scale = whole_grads.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+    assert!(scale > 0.0);
+    for (i, (a, b)) in grads.iter().zip(&whole_grads).enumerate() {
+        assert!((a - b).abs() <= 1e-5 * scale, "gradient {i}: {a} vs {b}");
+    }
 }
 
 /// The surrogate's gradient along random directions in weight space

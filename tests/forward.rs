@@ -100,14 +100,14 @@ fn forward_rejects_bad_shapes_and_levels() {
 
 #[test]
 fn large_batches_agree_with_one_window_at_a_time() {
-    // B = 60 runs the thread-pool paths (faer's packed gemm on both cores,
-    // parallel GELU, LayerNorm and attention); B = 1 runs the short-product
-    // kernel. Both must give the same windows.
+    // B = 61 splits the batch into one part per thread (uneven on two
+    // threads), each on faer's packed gemm; B = 1 runs the short-product
+    // kernel. Both must give the same windows, at the parts' edges too.
     let seed = fresh_seed("forward-large-batch");
     let mut rng = Rng::new(seed);
     let cfg = forcing::presets::small();
     let mut cpu = CpuDenoiser::new(random_model(cfg.clone(), seed));
-    let (batch, steps, dx) = (60, 10, cfg.feature_dim());
+    let (batch, steps, dx) = (61, 10, cfg.feature_dim());
     let x = rng.normals(batch * steps * dx);
     let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities())
         .map(|_| rng.below(1001) as u32)
@@ -115,7 +115,7 @@ fn large_batches_agree_with_one_window_at_a_time() {
     let mut all = vec![f32::NAN; x.len()];
     cpu.forward(&x, &levels, batch, steps, &mut all).unwrap();
     let m = cfg.n_modalities();
-    for b in (0..batch).step_by(7) {
+    for b in (0..batch).step_by(7).chain([29, 30, 31, batch - 1]) {
         let mut one = vec![f32::NAN; steps * dx];
         cpu.forward(
             &x[b * steps * dx..(b + 1) * steps * dx],

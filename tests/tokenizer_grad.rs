@@ -521,7 +521,10 @@ impl RefModel<'_> {
     }
 }
 
-fn check_training_loss(encoder_mlp: Vec<usize>, encoder_head: Vec<usize>) {
+/// The training loss and its gradient against the f64 reference, computed
+/// by `loss_and_grad` (`parts = None`) or by `split_loss_and_grad` with the
+/// batch of 3 split into that many parts.
+fn check_training_loss(encoder_mlp: Vec<usize>, encoder_head: Vec<usize>, parts: Option<usize>) {
     let cfg = TokenizerConfig {
         encoder_mlp,
         encoder_head,
@@ -533,15 +536,22 @@ fn check_training_loss(encoder_mlp: Vec<usize>, encoder_head: Vec<usize>) {
     let mut tok = Tokenizer::init(cfg, 11).unwrap();
     // Larger weights than the default init make every path matter.
     tok.params.iter_mut().for_each(|v| *v *= 1.5);
-    let (batch, n) = (2, 5);
+    let (batch, n) = (3, 5);
     let mut rng = Rng::new(12);
     let x0 = rounded(rand_vec(&mut rng, batch * n * 3, 1.0));
     let noise = rounded(rand_vec(&mut rng, batch * n * 3, 1.0));
-    let t = [37, 180];
+    let t = [37, 180, 95];
     let mut grad = vec![0.0f32; tok.params.len()];
-    let loss = tok
-        .loss_and_grad(&f32s(&x0), batch, n, &t, &f32s(&noise), &mut grad)
-        .unwrap();
+    let (x0f, noisef) = (f32s(&x0), f32s(&noise));
+    let loss = match parts {
+        None => tok.loss_and_grad(&x0f, batch, n, &t, &noisef, &mut grad),
+        Some(k) => {
+            // Scratch poisoned: the split must overwrite every part.
+            let mut scratch = vec![vec![f32::NAN; tok.params.len()]; k];
+            tok.split_loss_and_grad(&x0f, batch, n, &t, &noisef, &mut scratch, &mut grad)
+        }
+    }
+    .unwrap();
     let p: Vec<f64> = tok.params.iter().map(|&v| v as f64).collect();
     let r = RefModel { tok: &tok };
     let want = r.loss(&p, &x0, batch, n, &t, &noise);
@@ -565,11 +575,20 @@ fn check_training_loss(encoder_mlp: Vec<usize>, encoder_head: Vec<usize>) {
 
 #[test]
 fn training_loss_gradient_matches_finite_differences() {
-    check_training_loss(vec![8, 6], vec![5]);
+    check_training_loss(vec![8, 6], vec![5], None);
 }
 
 /// One per-point layer (the pooled linear sees the points) and one head layer.
 #[test]
 fn training_loss_gradient_with_shallow_encoder_matches_finite_differences() {
-    check_training_loss(vec![7], vec![]);
+    check_training_loss(vec![7], vec![], None);
+}
+
+/// Training splits its batch across threads: uneven parts (1 + 2 clouds),
+/// one cloud each, and more parts than clouds give the whole batch's loss.
+#[test]
+fn split_batch_loss_gradient_matches_finite_differences() {
+    for parts in [2, 3, 5] {
+        check_training_loss(vec![8, 6], vec![5], Some(parts));
+    }
 }

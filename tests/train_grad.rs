@@ -561,3 +561,81 @@ fn whole_model_gradient_matches_fd() {
         );
     }
 }
+
+/// Training splits its batch across threads (`train::split`): with parts of
+/// uneven size and uneven counts of noisy entries, the split loss and
+/// gradient are the whole batch's, against the f64 reference and its finite
+/// differences, and against one part with a modality hidden.
+#[test]
+fn split_batch_gradient_matches_fd_and_the_whole_batch() {
+    use forcing::train::{split, trainer::split_loss_and_grad};
+    let seed = 31;
+    let mut model = Denoiser::init(tiny_config(Prediction::VPrediction), seed).unwrap();
+    let mut rng = Rng::new(seed + 100);
+    for v in model.params.iter_mut() {
+        *v += (0.2 * rng.normal()) as f32;
+    }
+    let p: Vec<f64> = model.params.iter().map(|&v| v as f64).collect();
+    let (batch, steps) = (5, 3);
+    let c = model.config.clone();
+    let table = forcing::cpu::ops::level_embedding_table(c.levels, c.level_embed_dim);
+    let n = batch * steps * c.feature_dim();
+    let x0 = f32s(&randn(&mut rng, n, 1.0));
+    let noise = f32s(&randn(&mut rng, n, 1.0));
+    // Half the entries clean, so the parts count different numbers of values.
+    let levels: Vec<u32> = (0..batch * steps * 3)
+        .map(|_| {
+            if rng.uniform() < 0.5 {
+                0
+            } else {
+                1 + rng.below(20) as u32
+            }
+        })
+        .collect();
+    let mut x = vec![0.0f32; n];
+    forcing::train::objective::noise_batch(&c, &model.schedule, &x0, &noise, &levels, &mut x);
+    let w64 = |v: &[f32]| v.iter().map(|&a| a as f64).collect::<Vec<f64>>();
+    let (x64, x064, n64) = (w64(&x), w64(&x0), w64(&noise));
+    let f = |p: &[f64]| loss64(&model, p, &table, &x64, &levels, &x064, &n64, batch, steps);
+    let want_loss = f(&p);
+    let want_grad = fd(&p, f);
+    let run = |count: usize, hidden: &[bool]| {
+        let mut parts = split::parts(&c, p.len(), batch, steps, count);
+        assert_eq!(parts.len(), count.min(batch));
+        for part in &mut parts {
+            part.grads.fill(f32::NAN);
+        }
+        let mut grads = vec![0.0f32; p.len()];
+        let loss = split_loss_and_grad(
+            &model, &table, &mut parts, &x, &levels, &x0, &noise, hidden, &mut grads,
+        );
+        (loss, grads)
+    };
+    for count in [2, 3, 8] {
+        let (loss, grads) = run(count, &[]);
+        assert!(
+            ((loss as f64) - want_loss).abs() < 1e-5 * want_loss,
+            "{count} parts: loss {loss} vs {want_loss}"
+        );
+        assert_close(
+            &format!("{count} parts: gradient"),
+            &grads,
+            &want_grad,
+            1e-3,
+        );
+    }
+    let hidden = [false, true, false];
+    let (whole_loss, whole) = run(1, &hidden);
+    let (loss, grads) = run(3, &hidden);
+    assert!(
+        (loss - whole_loss).abs() <= 1e-6 * whole_loss,
+        "hidden: {loss} vs {whole_loss}"
+    );
+    let scale = whole.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+    for (i, (a, b)) in grads.iter().zip(&whole).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-5 * scale,
+            "hidden: gradient {i}: {a} vs {b}"
+        );
+    }
+}

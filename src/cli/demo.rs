@@ -50,7 +50,7 @@ fn assets_dir(a: &Option<PathBuf>) -> PathBuf {
     }
 }
 
-pub fn run(a: Args, _verbose: bool) -> Result<()> {
+pub fn run(a: Args, verbose: bool) -> Result<()> {
     let dir = assets_dir(&a.assets);
     let model = checkpoint::load(&dir.join("denoiser.safetensors"))?;
     let tok = Tokenizer::load(&dir.join("tokenizer.safetensors"))?;
@@ -114,7 +114,15 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         );
     })?;
 
+    let phase = |name: &str, since: Instant| {
+        if verbose {
+            eprintln!("  {name}: {:.1} s", since.elapsed().as_secs_f64());
+        }
+    };
+    phase("closed loop", t0);
+
     // 2. Anomaly localisation on labelled windows (on the monitor).
+    let t1 = Instant::now();
     let windows = evaluate::anomaly_windows(&monitor, Some(&tok), 10, a.windows, a.seed)?;
     let mut engine = device::open(monitor.clone(), device)?;
     let bench = evaluate::anomaly_bench(
@@ -144,7 +152,10 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         &heatmap,
     )?;
 
+    phase("anomaly localisation", t1);
+
     // 3. World-action prediction on a recorded window (on the monitor).
+    let t2 = Instant::now();
     let r = rollout(episode_seeds(a.seed ^ 0x77, 1)[0], false)?;
     let (h, f) = (2, 8);
     let mut last = None;
@@ -176,6 +187,8 @@ pub fn run(a: Args, _verbose: bool) -> Result<()> {
         }
         wa_rows.push((cfg.modalities[m].name.clone(), se / n as f64));
     }
+
+    phase("world-action prediction", t2);
 
     // The MCAP: the recorded window, the prediction and the sweep scores.
     let mut mc = McapOut::new()?;

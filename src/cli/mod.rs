@@ -91,7 +91,7 @@ enum Command {
     Simulate(simulate::Args),
     /// Time a forward and a 200-step policy sample, GPU against CPU.
     Bench(bench::Args),
-    /// Initialise a small model and show a policy sample and an anomaly sweep.
+    /// The shipped models end to end: closed-loop episodes, anomaly localisation, a world-action prediction, and a report folder.
     Demo(demo::Args),
 }
 

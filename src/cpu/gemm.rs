@@ -13,9 +13,14 @@ use faer::{Accum, MatMut, MatRef, Par};
 /// Below this many multiply-adds a product stays on one thread.
 const PAR_MIN_MACS: usize = 1 << 21;
 /// The parallelism for a faer product of `macs` multiply-adds: one thread
-/// below `PAR_MIN_MACS`, where splitting costs more than it saves.
+/// below `PAR_MIN_MACS`, where splitting costs more than it saves, and
+/// inside a rayon task, whose caller has already split the work across the
+/// threads (a nested split would only contend for them).
 pub fn par_for(macs: usize) -> Par {
-    if macs >= PAR_MIN_MACS && rayon::current_num_threads() > 1 {
+    if macs >= PAR_MIN_MACS
+        && rayon::current_num_threads() > 1
+        && rayon::current_thread_index().is_none()
+    {
         Par::rayon(0)
     } else {
         Par::Seq

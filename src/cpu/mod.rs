@@ -55,14 +55,27 @@ impl Workspace {
 
 /// A loaded model ready to run on the CPU.
 pub struct CpuDenoiser {
+    net: Weights,
+    /// Two threads for the short products of small batches.
+    team: Option<team::Team>,
+    /// One workspace per part of the last batch shape (`forward`).
+    ws: Vec<Workspace>,
+}
+
+/// From this many rows (windows × steps) a batch is split into one part per
+/// thread, run side by side with each part's products on its own thread:
+/// on a 2-core EPYC that beats splitting every product (`train::split`),
+/// and each part still has rows enough for faer's packed kernels.
+const SPLIT_MIN_ROWS: usize = 256;
+
+/// The model and its weights in the forms the forward reads, shared by the
+/// parts of a split batch.
+struct Weights {
     model: Denoiser,
     /// `[K+1, E]` level embeddings, so token assembly is a copy.
     embedding: Vec<f32>,
     /// Linear weights transposed to `[inp, out]`, by weight offset.
     wt: std::collections::HashMap<usize, Vec<f32>>,
-    /// Two threads for the short products of small batches.
-    team: Option<team::Team>,
-    ws: Option<Workspace>,
 }
 
 impl CpuDenoiser {
@@ -71,18 +84,22 @@ impl CpuDenoiser {
             ops::level_embedding_table(model.config.levels, model.config.level_embed_dim);
         let wt = ops::transposed_weights(&model.params, &model.layout.linears());
         CpuDenoiser {
-            model,
-            embedding,
-            wt,
+            net: Weights {
+                model,
+                embedding,
+                wt,
+            },
             team: team::Team::new(),
-            ws: None,
+            ws: Vec::new(),
         }
     }
 
     pub fn into_model(self) -> Denoiser {
-        self.model
+        self.net.model
     }
+}
 
+impl Weights {
     /// `u_t = concat_m [x_{t,m}, emb(L_{t,m})]` for every row, or the fused
     /// token of SPEC §9 when the model has a fusion front-end.
     fn assemble(&self, x: &[f32], levels: &[u32], ws: &mut Workspace) {
@@ -125,7 +142,7 @@ impl CpuDenoiser {
 
 impl Forward for CpuDenoiser {
     fn model(&self) -> &Denoiser {
-        &self.model
+        &self.net.model
     }
 
     fn forward(
@@ -136,37 +153,70 @@ impl Forward for CpuDenoiser {
         steps: usize,
         out: &mut [f32],
     ) -> Result<()> {
-        crate::backend::check_io(&self.model.config, x, levels, batch, steps, out.len())?;
-        let mut ws = match self.ws.take() {
-            Some(ws) if ws.batch == batch && ws.steps == steps => ws,
-            _ => Workspace::new(&self.model, batch, steps),
+        use rayon::prelude::*;
+        let net = &self.net;
+        let c = &net.model.config;
+        crate::backend::check_io(c, x, levels, batch, steps, out.len())?;
+        let threads = rayon::current_num_threads();
+        let count = if batch * steps >= SPLIT_MIN_ROWS && rayon::current_thread_index().is_none() {
+            threads.min(batch)
+        } else {
+            1
         };
-        self.assemble(x, levels, &mut ws);
-        self.run(&mut ws, out);
-        self.ws = Some(ws);
+        let windows = |i: usize| i * batch / count..(i + 1) * batch / count;
+        let fits = self.ws.len() == count
+            && self
+                .ws
+                .iter()
+                .enumerate()
+                .all(|(i, ws)| ws.batch == windows(i).len() && ws.steps == steps);
+        if !fits {
+            self.ws = (0..count)
+                .map(|i| Workspace::new(&net.model, windows(i).len(), steps))
+                .collect();
+        }
+        let mut ws = std::mem::take(&mut self.ws);
+        if let [one] = &mut ws[..] {
+            net.assemble(x, levels, one);
+            net.run(one, out, self.team.as_ref());
+        } else {
+            let (w, wl) = (steps * c.feature_dim(), steps * c.n_modalities());
+            let mut outs = Vec::with_capacity(count);
+            let mut rest = out;
+            for i in 0..count {
+                let (head, tail) = rest.split_at_mut(windows(i).len() * w);
+                outs.push(head);
+                rest = tail;
+            }
+            ws.par_iter_mut()
+                .zip(outs)
+                .enumerate()
+                .for_each(|(i, (part, o))| {
+                    let r = windows(i);
+                    net.assemble(
+                        &x[r.start * w..r.end * w],
+                        &levels[r.start * wl..r.end * wl],
+                        part,
+                    );
+                    // The team serves one caller at a time: parts go without.
+                    net.run(part, o, None);
+                });
+        }
+        self.ws = ws;
         Ok(())
     }
 }
 
-impl CpuDenoiser {
+impl Weights {
     /// SPEC §3 steps 3–5 on assembled tokens.
-    fn run(&self, ws: &mut Workspace, out: &mut [f32]) {
+    fn run(&self, ws: &mut Workspace, out: &mut [f32], team: Option<&team::Team>) {
         let m = &self.model;
         let (p, l, c) = (&m.params[..], &m.layout, &m.config);
         let (rows, d, steps) = (ws.batch * ws.steps, c.d_model, ws.steps);
         let hidden = c.mlp_hidden();
         let mlp = &mut ws.mlp[..rows * hidden.max(d)];
         let linear = |lin: crate::model::Linear, x: &[f32], y: &mut [f32], residual: bool| {
-            ops::linear(
-                p,
-                &self.wt[&lin.w],
-                lin,
-                x,
-                y,
-                rows,
-                residual,
-                self.team.as_ref(),
-            )
+            ops::linear(p, &self.wt[&lin.w], lin, x, y, rows, residual, team)
         };
 
         // Embed: h_t = fc2(gelu(fc1(u_t))) + pos[t].

@@ -13,6 +13,7 @@ use crate::error::Result;
 use crate::model::Denoiser;
 use crate::rng::Rng;
 use crate::train::optim::{self, OptimState};
+use crate::train::split::{self, Part};
 use crate::train::{AdamWConfig, Net, TrainConfig, Workspace};
 use std::collections::HashMap;
 
@@ -155,8 +156,9 @@ pub struct Learner {
     opt: OptimState,
     cfg: TrainConfig,
     table: Vec<f32>,
-    /// Activations by (minibatch, window length), kept for full minibatches.
-    ws: HashMap<(usize, usize), Workspace>,
+    /// Activations by (minibatch, window length), kept for full minibatches,
+    /// one set per part of the minibatch (`train::split`).
+    ws: HashMap<(usize, usize), Vec<Part>>,
     rng: Rng,
 }
 
@@ -245,22 +247,13 @@ impl Learner {
         mb: &[Unit],
         t_len: usize,
     ) -> Result<UpdateStats> {
-        let c = &self.model.config;
-        let ws = self
-            .ws
-            .entry((mb.len(), t_len))
-            .or_insert_with(|| Workspace::new(c, mb.len(), t_len));
+        let (c, n_params) = (&self.model.config, self.model.params.len());
+        let parts = self.ws.entry((mb.len(), t_len)).or_insert_with(|| {
+            split::parts(c, n_params, mb.len(), t_len, rayon::current_num_threads())
+        });
         let grads = self.opt.zeroed_grads();
-        let mut stats = surrogate(
-            &Net::of(&self.model, &self.table),
-            ws,
-            episodes,
-            adv,
-            steps,
-            ppo.clip,
-            mb,
-            Some(grads),
-        );
+        let net = Net::of(&self.model, &self.table);
+        let mut stats = split_surrogate(&net, parts, episodes, adv, steps, ppo.clip, mb, grads);
         let done = self
             .opt
             .finish(&self.cfg, stats.loss, &mut self.model.params)?;
@@ -277,6 +270,64 @@ impl Learner {
 
 /// One (episode, plan, DDIM step) of the recorded rollouts.
 pub type Unit = (usize, usize, usize);
+
+/// `surrogate` with its gradient over the units `mb` split into `parts`
+/// run in parallel (`train::split`): the surrogate is a mean over units, so
+/// the parts' means weighted by their share of the units are the whole's.
+#[allow(clippy::too_many_arguments)]
+pub fn split_surrogate(
+    net: &Net,
+    parts: &mut [Part],
+    episodes: &[Episode],
+    adv: &[Vec<f32>],
+    steps: &Steps,
+    clip: f32,
+    mb: &[Unit],
+    grads: &mut [f32],
+) -> UpdateStats {
+    use rayon::prelude::*;
+    if let [one] = parts {
+        return surrogate(
+            net,
+            &mut one.ws,
+            episodes,
+            adv,
+            steps,
+            clip,
+            mb,
+            Some(grads),
+        );
+    }
+    let all: Vec<UpdateStats> = parts
+        .par_iter_mut()
+        .map(|p| {
+            p.grads.fill(0.0);
+            let units = &mb[p.windows.clone()];
+            surrogate(
+                net,
+                &mut p.ws,
+                episodes,
+                adv,
+                steps,
+                clip,
+                units,
+                Some(&mut p.grads),
+            )
+        })
+        .collect();
+    let shares: Vec<f32> = parts
+        .iter()
+        .map(|p| p.windows.len() as f32 / mb.len() as f32)
+        .collect();
+    split::combine(parts, &shares, grads);
+    let mut stats = UpdateStats::default();
+    for (s, &w) in all.iter().zip(&shares) {
+        stats.loss += w * s.loss;
+        stats.approx_kl += w * s.approx_kl;
+        stats.clip_frac += w * s.clip_frac;
+    }
+    stats
+}
 
 /// The clipped surrogate over the units `mb` (all of one window length,
 /// `ws` built for them) under the weights of `net`, and with `grads` its

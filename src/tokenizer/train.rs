@@ -185,6 +185,63 @@ impl Tokenizer {
         Ok((loss / count as f64) as f32)
     }
 
+    /// [`Tokenizer::loss_and_grad`] with the batch split into one part per
+    /// buffer of `parts`, run in parallel. The loss is a mean over clouds
+    /// and no layer mixes clouds, so the parts' losses and gradients,
+    /// weighted by their share of the batch, are the whole batch's; only the
+    /// order of the gradient's sums changes. Each part's products stay on
+    /// its own thread (`cpu::gemm::par_for`), which on small clouds beats
+    /// splitting every product: the element-wise work and the allocations
+    /// run in parallel too. `parts` are scratch gradients in the parameter
+    /// layout; `grad +=` the result.
+    #[allow(clippy::too_many_arguments)]
+    pub fn split_loss_and_grad(
+        &self,
+        x0: &[f32],
+        batch: usize,
+        n: usize,
+        t: &[usize],
+        noise: &[f32],
+        parts: &mut [Vec<f32>],
+        grad: &mut [f32],
+    ) -> Result<f32> {
+        use rayon::prelude::*;
+        check_points("loss_and_grad: x0", x0, batch, n)?;
+        check_points("loss_and_grad: noise", noise, batch, n)?;
+        ensure!(
+            t.len() == batch,
+            "loss_and_grad: {} steps for {batch} clouds",
+            t.len()
+        );
+        ensure!(
+            !parts.is_empty() && parts.iter().all(|p| p.len() == grad.len()),
+            "loss_and_grad: the part gradients must match the parameters"
+        );
+        let count = parts.len().min(batch);
+        let per = n * 3;
+        let bounds: Vec<(usize, usize)> = (0..count)
+            .map(|i| (i * batch / count, (i + 1) * batch / count))
+            .collect();
+        let losses: Vec<Result<f32>> = parts[..count]
+            .par_iter_mut()
+            .zip(&bounds)
+            .map(|(g, &(a, b))| {
+                g.fill(0.0);
+                let r = a * per..b * per;
+                self.loss_and_grad(&x0[r.clone()], b - a, n, &t[a..b], &noise[r], g)
+            })
+            .collect();
+        let mut loss = 0.0f64;
+        for ((l, g), &(a, b)) in losses.into_iter().zip(&parts[..count]).zip(&bounds) {
+            let share = (b - a) as f32 / batch as f32;
+            loss += l? as f64 * share as f64;
+            for (o, &v) in grad.iter_mut().zip(g) {
+                *o += share * v;
+            }
+        }
+        Ok(loss as f32)
+    }
+
     /// Trains encoder and decoder jointly on raw clouds
     /// `clouds: [n_clouds, n_points, 3]` for `steps` Adam steps of `batch`
     /// clouds drawn uniformly with replacement, at the learning rates of
@@ -215,6 +272,7 @@ impl Tokenizer {
         let mut rng = Rng::new(seed);
         let mut adam = Adam::new(self.params.len());
         let mut grad = vec![0.0f32; self.params.len()];
+        let mut parts = vec![vec![0.0f32; self.params.len()]; rayon::current_num_threads()];
         let mut x0 = vec![0.0f32; batch * per];
         let mut noise = vec![0.0f32; batch * per];
         for step in 1..=steps {
@@ -227,7 +285,8 @@ impl Tokenizer {
                 .collect();
             rng.fill_normal(&mut noise);
             grad.fill(0.0);
-            let loss = self.loss_and_grad(&x0, batch, n_points, &t, &noise, &mut grad)?;
+            let loss =
+                self.split_loss_and_grad(&x0, batch, n_points, &t, &noise, &mut parts, &mut grad)?;
             if !loss.is_finite() || grad.iter().any(|g| !g.is_finite()) {
                 bail!("train: the loss diverged at step {step} (loss {loss}); lower the learning rate");
             }

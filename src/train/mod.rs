@@ -2,7 +2,8 @@
 //! (`ops`, `kernels`), the whole-model training forward and backward (`net`),
 //! one batch draw shared by the trainers (`batch`),
 //! the MDF objective (`objective`), AdamW with its schedule, clipping and EMA
-//! (`optim`), and the `Trainer` that ties them together with save/resume.
+//! (`optim`), the batch split across threads (`split`), and the `Trainer`
+//! that ties them together with save/resume.
 
 pub mod batch;
 pub mod kernels;
@@ -10,6 +11,7 @@ pub mod net;
 pub mod objective;
 pub mod ops;
 pub mod optim;
+pub mod split;
 pub mod trainer;
 
 pub use net::{Net, Workspace};

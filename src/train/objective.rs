@@ -172,6 +172,24 @@ pub fn mse_loss(
     )
 }
 
+/// The number of values `mse_loss_masked` averages over: the features of
+/// every entry at level ≥ 1 whose modality is not hidden.
+pub fn counted_entries(cfg: &Config, levels: &[u32], hidden: &[bool]) -> usize {
+    let spans = cfg.spans();
+    levels
+        .chunks_exact(cfg.n_modalities())
+        .map(|lr| {
+            spans
+                .iter()
+                .zip(lr)
+                .enumerate()
+                .filter(|&(m, (_, &l))| l >= 1 && !hidden.get(m).copied().unwrap_or(false))
+                .map(|(_, (s, _))| s.len())
+                .sum::<usize>()
+        })
+        .sum()
+}
+
 /// `mse_loss` without the modalities flagged in `hidden` (one flag per
 /// modality; an empty slice hides none): they add nothing to the loss or
 /// to the count it is averaged over, and get a zero gradient.
@@ -190,18 +208,7 @@ pub fn mse_loss_masked(
     let (dx, m_count) = (cfg.feature_dim(), cfg.n_modalities());
     let spans = cfg.spans();
     let counted = |m: usize, lvl: u32| lvl >= 1 && !hidden.get(m).copied().unwrap_or(false);
-    let count: usize = levels
-        .chunks_exact(m_count)
-        .map(|lr| {
-            spans
-                .iter()
-                .zip(lr)
-                .enumerate()
-                .filter(|&(m, (_, &l))| counted(m, l))
-                .map(|(_, (s, _))| s.len())
-                .sum::<usize>()
-        })
-        .sum();
+    let count = counted_entries(cfg, levels, hidden);
     d_out.fill(0.0);
     if count == 0 {
         return 0.0;

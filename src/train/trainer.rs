@@ -5,8 +5,9 @@
 
 use super::batch::Batch;
 use super::net::{Net, Workspace};
-use super::objective::mse_loss_masked;
+use super::objective::{counted_entries, mse_loss_masked};
 use super::optim::{self, AdamWConfig, OptimState};
+use super::split::{self, Part};
 use crate::config::Config;
 use crate::cpu::ops::level_embedding_table;
 use crate::error::{Error, Result};
@@ -208,6 +209,72 @@ pub fn loss_and_grad_masked(
     loss
 }
 
+/// `loss_and_grad_masked` over a batch split into `parts` run in parallel
+/// (`split`; a single part runs as the whole batch): `grads +=` the whole
+/// batch's gradient. A fused model's SSL and norm terms are its own means,
+/// so it runs as one part.
+#[allow(clippy::too_many_arguments)]
+pub fn split_loss_and_grad(
+    model: &Denoiser,
+    table: &[f32],
+    parts: &mut [Part],
+    x: &[f32],
+    levels: &[u32],
+    x0: &[f32],
+    noise: &[f32],
+    hidden: &[bool],
+    grads: &mut [f32],
+) -> f32 {
+    use rayon::prelude::*;
+    let c = &model.config;
+    let steps = parts[0].ws.steps;
+    let (w, wl) = (steps * c.feature_dim(), steps * c.n_modalities());
+    if let [one] = parts {
+        return loss_and_grad_masked(
+            model,
+            table,
+            &mut one.ws,
+            x,
+            levels,
+            x0,
+            noise,
+            hidden,
+            &mut one.d_out,
+            grads,
+        );
+    }
+    let losses: Vec<f32> = parts
+        .par_iter_mut()
+        .map(|p| {
+            let (r, rl) = (
+                p.windows.start * w..p.windows.end * w,
+                p.windows.start * wl..p.windows.end * wl,
+            );
+            p.grads.fill(0.0);
+            loss_and_grad_masked(
+                model,
+                table,
+                &mut p.ws,
+                &x[r.clone()],
+                &levels[rl],
+                &x0[r.clone()],
+                &noise[r],
+                hidden,
+                &mut p.d_out,
+                &mut p.grads,
+            )
+        })
+        .collect();
+    let counts: Vec<usize> = parts
+        .iter()
+        .map(|p| counted_entries(c, &levels[p.windows.start * wl..p.windows.end * wl], hidden))
+        .collect();
+    let total = counts.iter().sum::<usize>().max(1) as f32;
+    let shares: Vec<f32> = counts.iter().map(|&n| n as f32 / total).collect();
+    split::combine(parts, &shares, grads);
+    losses.iter().zip(&shares).map(|(l, s)| l * s).sum()
+}
+
 pub const STATE_FORMAT: &str = "train-state/1";
 const KEY_FORMAT: &str = "forcing.format";
 const KEY_CONFIG: &str = "forcing.config";
@@ -247,9 +314,9 @@ pub struct Trainer {
     windows: Vec<f32>,
     shape: [usize; 3],
     rng: Rng,
-    ws: Workspace,
+    /// The batch's parts, one per thread (`split`).
+    parts: Vec<Part>,
     batch: Batch,
-    d_out: Vec<f32>,
 }
 
 impl Trainer {
@@ -284,7 +351,11 @@ impl Trainer {
             crate::fdp::hidden_mask(c, &cfg.hide).map_err(|e| Error::Msg(format!("hide: {e}")))?
         };
         let rows = cfg.batch * t;
-        let ws = Workspace::new(c, cfg.batch, t);
+        let count = match model.layout.fusion {
+            Some(_) => 1,
+            None => rayon::current_num_threads(),
+        };
+        let parts = split::parts(c, model.params.len(), cfg.batch, t, count);
         let table = level_embedding_table(c.levels, c.level_embed_dim);
         let m_count = c.n_modalities();
         Ok(Trainer {
@@ -294,9 +365,8 @@ impl Trainer {
             windows,
             shape,
             rng,
-            ws,
+            parts,
             batch: Batch::new(rows, d, m_count),
-            d_out: vec![0.0; rows * d],
             cfg,
             model,
         })
@@ -319,16 +389,15 @@ impl Trainer {
         if !self.hidden.is_empty() {
             crate::fdp::apply_base_view(c, &self.hidden, &mut b.x, &mut b.levels);
         }
-        let loss = loss_and_grad_masked(
+        let loss = split_loss_and_grad(
             &self.model,
             &self.table,
-            &mut self.ws,
+            &mut self.parts,
             &b.x,
             &b.levels,
             &b.x0,
             &b.noise,
             &self.hidden,
-            &mut self.d_out,
             self.opt.zeroed_grads(),
         );
         self.opt.finish(&self.cfg, loss, &mut self.model.params)
