@@ -488,6 +488,53 @@ fn loss64(
     sum / count as f64
 }
 
+/// A tiny model moved off its init (norms at exactly 1/0 would leave parts
+/// of the LayerNorm gradient untested) and a batch noised at the levels
+/// `level(rng, entry)` draws: the inputs of the whole-model checks.
+struct Case {
+    model: Denoiser,
+    p: Vec<f64>,
+    table: Vec<f32>,
+    x: Vec<f32>,
+    x0: Vec<f32>,
+    noise: Vec<f32>,
+    levels: Vec<u32>,
+}
+
+fn case(
+    prediction: Prediction,
+    seed: u64,
+    batch: usize,
+    steps: usize,
+    mut level: impl FnMut(&mut Rng, usize) -> u32,
+) -> Case {
+    let mut model = Denoiser::init(tiny_config(prediction), seed).unwrap();
+    let mut rng = Rng::new(seed + 100);
+    for v in model.params.iter_mut() {
+        *v += (0.2 * rng.normal()) as f32;
+    }
+    let p: Vec<f64> = model.params.iter().map(|&v| v as f64).collect();
+    let c = model.config.clone();
+    let table = forcing::cpu::ops::level_embedding_table(c.levels, c.level_embed_dim);
+    let n = batch * steps * c.feature_dim();
+    let x0 = f32s(&randn(&mut rng, n, 1.0));
+    let noise = f32s(&randn(&mut rng, n, 1.0));
+    let levels: Vec<u32> = (0..batch * steps * c.n_modalities())
+        .map(|i| level(&mut rng, i))
+        .collect();
+    let mut x = vec![0.0f32; n];
+    forcing::train::objective::noise_batch(&c, &model.schedule, &x0, &noise, &levels, &mut x);
+    Case {
+        model,
+        p,
+        table,
+        x,
+        x0,
+        noise,
+        levels,
+    }
+}
+
 #[test]
 fn whole_model_gradient_matches_fd() {
     for (prediction, seed) in [
@@ -495,32 +542,24 @@ fn whole_model_gradient_matches_fd() {
         (Prediction::Epsilon, 12),
         (Prediction::Sample, 13),
     ] {
-        let mut model = Denoiser::init(tiny_config(prediction), seed).unwrap();
-        let mut rng = Rng::new(seed + 100);
-        // Move every parameter off its init (norms at exactly 1/0 would
-        // leave parts of the LayerNorm gradient untested).
-        for v in model.params.iter_mut() {
-            *v += (0.2 * rng.normal()) as f32;
-        }
-        let p: Vec<f64> = model.params.iter().map(|&v| v as f64).collect();
         let (batch, steps) = (2, 3);
-        let c = model.config.clone();
-        let table = forcing::cpu::ops::level_embedding_table(c.levels, c.level_embed_dim);
-        let n = batch * steps * c.feature_dim();
-        let x0 = f32s(&randn(&mut rng, n, 1.0));
-        let noise = f32s(&randn(&mut rng, n, 1.0));
         // One clean entry per row at least, so the level-0 mask is exercised.
-        let levels: Vec<u32> = (0..batch * steps * 3)
-            .map(|i| {
-                if i % 3 == 1 {
-                    0
-                } else {
-                    1 + rng.below(20) as u32
-                }
-            })
-            .collect();
-        let mut x = vec![0.0f32; n];
-        forcing::train::objective::noise_batch(&c, &model.schedule, &x0, &noise, &levels, &mut x);
+        let Case {
+            model,
+            p,
+            table,
+            x,
+            x0,
+            noise,
+            levels,
+        } = case(prediction, seed, batch, steps, |rng, i| {
+            if i % 3 == 1 {
+                0
+            } else {
+                1 + rng.below(20) as u32
+            }
+        });
+        let (c, n) = (model.config.clone(), x.len());
         let mut ws = Workspace::new(&c, batch, steps);
         let mut grads = vec![0.0f32; p.len()];
         let mut d_out = vec![0.0f32; n];
@@ -569,31 +608,24 @@ fn whole_model_gradient_matches_fd() {
 #[test]
 fn split_batch_gradient_matches_fd_and_the_whole_batch() {
     use forcing::train::{split, trainer::split_loss_and_grad};
-    let seed = 31;
-    let mut model = Denoiser::init(tiny_config(Prediction::VPrediction), seed).unwrap();
-    let mut rng = Rng::new(seed + 100);
-    for v in model.params.iter_mut() {
-        *v += (0.2 * rng.normal()) as f32;
-    }
-    let p: Vec<f64> = model.params.iter().map(|&v| v as f64).collect();
     let (batch, steps) = (5, 3);
-    let c = model.config.clone();
-    let table = forcing::cpu::ops::level_embedding_table(c.levels, c.level_embed_dim);
-    let n = batch * steps * c.feature_dim();
-    let x0 = f32s(&randn(&mut rng, n, 1.0));
-    let noise = f32s(&randn(&mut rng, n, 1.0));
     // Half the entries clean, so the parts count different numbers of values.
-    let levels: Vec<u32> = (0..batch * steps * 3)
-        .map(|_| {
-            if rng.uniform() < 0.5 {
-                0
-            } else {
-                1 + rng.below(20) as u32
-            }
-        })
-        .collect();
-    let mut x = vec![0.0f32; n];
-    forcing::train::objective::noise_batch(&c, &model.schedule, &x0, &noise, &levels, &mut x);
+    let Case {
+        model,
+        p,
+        table,
+        x,
+        x0,
+        noise,
+        levels,
+    } = case(Prediction::VPrediction, 31, batch, steps, |rng, _| {
+        if rng.uniform() < 0.5 {
+            0
+        } else {
+            1 + rng.below(20) as u32
+        }
+    });
+    let c = model.config.clone();
     let w64 = |v: &[f32]| v.iter().map(|&a| a as f64).collect::<Vec<f64>>();
     let (x64, x064, n64) = (w64(&x), w64(&x0), w64(&noise));
     let f = |p: &[f64]| loss64(&model, p, &table, &x64, &levels, &x064, &n64, batch, steps);

@@ -63,7 +63,7 @@ pub fn gemm_add_on(
     assert_eq!(x.len(), rows * inp, "gemm_add: x");
     assert_eq!(wt.len(), inp * out, "gemm_add: wt");
     assert_eq!(y.len(), rows * out, "gemm_add: y");
-    let parallel = rows * inp * out >= PAR_MIN_MACS && rayon::current_num_threads() > 1;
+    let parallel = !matches!(par_for(rows * inp * out), Par::Seq);
     #[cfg(target_arch = "x86_64")]
     if let (Some((width, panel)), true) = (short_kernel(on, rows), rows <= SHORT_ROWS) {
         let panels = out.div_ceil(width);

@@ -62,12 +62,6 @@ pub struct CpuDenoiser {
     ws: Vec<Workspace>,
 }
 
-/// From this many rows (windows × steps) a batch is split into one part per
-/// thread, run side by side with each part's products on its own thread:
-/// on a 2-core EPYC that beats splitting every product (`train::split`),
-/// and each part still has rows enough for faer's packed kernels.
-const SPLIT_MIN_ROWS: usize = 256;
-
 /// The model and its weights in the forms the forward reads, shared by the
 /// parts of a split batch.
 struct Weights {
@@ -157,11 +151,13 @@ impl Forward for CpuDenoiser {
         let net = &self.net;
         let c = &net.model.config;
         crate::backend::check_io(c, x, levels, batch, steps, out.len())?;
-        let threads = rayon::current_num_threads();
-        let count = if batch * steps >= SPLIT_MIN_ROWS && rayon::current_thread_index().is_none() {
-            threads.min(batch)
-        } else {
-            1
+        // Large batches run as one part per thread, side by side, each part's
+        // products on its own thread: on a 2-core EPYC that beats splitting
+        // every product (`train::split`). Inside a rayon task the caller has
+        // split the work already.
+        let count = match rayon::current_thread_index() {
+            None => crate::train::split::count_for(batch * steps).min(batch),
+            Some(_) => 1,
         };
         let windows = |i: usize| i * batch / count..(i + 1) * batch / count;
         let fits = self.ws.len() == count

@@ -249,7 +249,13 @@ impl Learner {
     ) -> Result<UpdateStats> {
         let (c, n_params) = (&self.model.config, self.model.params.len());
         let parts = self.ws.entry((mb.len(), t_len)).or_insert_with(|| {
-            split::parts(c, n_params, mb.len(), t_len, rayon::current_num_threads())
+            split::parts(
+                c,
+                n_params,
+                mb.len(),
+                t_len,
+                split::count_for(mb.len() * t_len),
+            )
         });
         let grads = self.opt.zeroed_grads();
         let net = Net::of(&self.model, &self.table);

@@ -110,6 +110,22 @@ pub fn clip_grad_norm(grad: &mut [f32], max: f64) -> f64 {
     norm
 }
 
+/// A training batch: clouds and noise `[batch, n, 3]`, one step in
+/// 1..=200 per cloud.
+fn check_batch(x0: &[f32], batch: usize, n: usize, t: &[usize], noise: &[f32]) -> Result<()> {
+    check_points("loss_and_grad: x0", x0, batch, n)?;
+    check_points("loss_and_grad: noise", noise, batch, n)?;
+    ensure!(
+        t.len() == batch,
+        "loss_and_grad: {} steps for {batch} clouds",
+        t.len()
+    );
+    if let Some(s) = t.iter().find(|&&s| s == 0 || s > schedule::STEPS) {
+        bail!("loss_and_grad: step {s} is not in 1..={}", schedule::STEPS);
+    }
+    Ok(())
+}
+
 impl Tokenizer {
     /// The training loss for affine-mapped clouds `x0: [batch, n, 3]`, steps
     /// `t[b] ∈ 1..=200` and noise `noise: [batch, n, 3]`, with its gradient
@@ -123,16 +139,7 @@ impl Tokenizer {
         noise: &[f32],
         grad: &mut [f32],
     ) -> Result<f32> {
-        check_points("loss_and_grad: x0", x0, batch, n)?;
-        check_points("loss_and_grad: noise", noise, batch, n)?;
-        ensure!(
-            t.len() == batch,
-            "loss_and_grad: {} steps for {batch} clouds",
-            t.len()
-        );
-        if let Some(s) = t.iter().find(|&&s| s == 0 || s > schedule::STEPS) {
-            bail!("loss_and_grad: step {s} is not in 1..={}", schedule::STEPS);
-        }
+        check_batch(x0, batch, n, t, noise)?;
         ensure!(
             grad.len() == self.params.len(),
             "loss_and_grad: gradient has {} values, the model {}",
@@ -206,13 +213,7 @@ impl Tokenizer {
         grad: &mut [f32],
     ) -> Result<f32> {
         use rayon::prelude::*;
-        check_points("loss_and_grad: x0", x0, batch, n)?;
-        check_points("loss_and_grad: noise", noise, batch, n)?;
-        ensure!(
-            t.len() == batch,
-            "loss_and_grad: {} steps for {batch} clouds",
-            t.len()
-        );
+        check_batch(x0, batch, n, t, noise)?;
         ensure!(
             !parts.is_empty() && parts.iter().all(|p| p.len() == grad.len()),
             "loss_and_grad: the part gradients must match the parameters"
@@ -272,7 +273,8 @@ impl Tokenizer {
         let mut rng = Rng::new(seed);
         let mut adam = Adam::new(self.params.len());
         let mut grad = vec![0.0f32; self.params.len()];
-        let mut parts = vec![vec![0.0f32; self.params.len()]; rayon::current_num_threads()];
+        let count = crate::train::split::count_for(batch * n_points).min(batch);
+        let mut parts = vec![vec![0.0f32; self.params.len()]; count];
         let mut x0 = vec![0.0f32; batch * per];
         let mut noise = vec![0.0f32; batch * per];
         for step in 1..=steps {

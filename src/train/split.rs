@@ -25,9 +25,21 @@ pub struct Part {
     pub grads: Vec<f32>,
 }
 
+/// Fewer rows than this per part and a thread's products get too short to
+/// pay for the split.
+const PART_MIN_ROWS: usize = 128;
+
+/// How many parts a batch of `rows` rows (windows × steps, or points) is
+/// split into: one per thread, as long as each part keeps `PART_MIN_ROWS`.
+pub fn count_for(rows: usize) -> usize {
+    rayon::current_num_threads()
+        .min(rows / PART_MIN_ROWS)
+        .max(1)
+}
+
 /// `count` parts (at most one per window, at least one) of a batch of
 /// `batch` windows of `steps` rows for a model of `n_params` parameters, as
-/// even as the windows allow. Training asks for one per thread.
+/// even as the windows allow (`count_for` says how many pay).
 pub fn parts(c: &Config, n_params: usize, batch: usize, steps: usize, count: usize) -> Vec<Part> {
     let count = count.clamp(1, batch.max(1));
     (0..count)

@@ -211,8 +211,8 @@ pub fn loss_and_grad_masked(
 
 /// `loss_and_grad_masked` over a batch split into `parts` run in parallel
 /// (`split`; a single part runs as the whole batch): `grads +=` the whole
-/// batch's gradient. A fused model's SSL and norm terms are its own means,
-/// so it runs as one part.
+/// batch's gradient. A fused model's SSL and norm terms are means of their
+/// own, so it must come as one part.
 #[allow(clippy::too_many_arguments)]
 pub fn split_loss_and_grad(
     model: &Denoiser,
@@ -226,6 +226,10 @@ pub fn split_loss_and_grad(
     grads: &mut [f32],
 ) -> f32 {
     use rayon::prelude::*;
+    assert!(
+        model.layout.fusion.is_none() || parts.len() == 1,
+        "a fused model's losses do not split across parts"
+    );
     let c = &model.config;
     let steps = parts[0].ws.steps;
     let (w, wl) = (steps * c.feature_dim(), steps * c.n_modalities());
@@ -353,7 +357,7 @@ impl Trainer {
         let rows = cfg.batch * t;
         let count = match model.layout.fusion {
             Some(_) => 1,
-            None => rayon::current_num_threads(),
+            None => split::count_for(rows),
         };
         let parts = split::parts(c, model.params.len(), cfg.batch, t, count);
         let table = level_embedding_table(c.levels, c.level_embed_dim);
