@@ -25,8 +25,10 @@ pub struct Part {
     pub grads: Vec<f32>,
 }
 
-/// Fewer rows than this per part and a thread's products get too short to
-/// pay for the split.
+/// Each part keeps at least this many rows: well above the short-product
+/// kernels' 48 (`cpu::gemm`), so a part's products stay on faer's packed
+/// kernels, the shapes the split was measured on (docs/perf.md). Smaller
+/// batches, the runtime's plans among them, are not split.
 const PART_MIN_ROWS: usize = 128;
 
 /// How many parts a batch of `rows` rows (windows × steps, or points) is
