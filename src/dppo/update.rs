@@ -325,7 +325,7 @@ pub fn split_surrogate(
         .iter()
         .map(|p| p.windows.len() as f32 / mb.len() as f32)
         .collect();
-    split::combine(parts, &shares, grads);
+    split::combine(&split::grads_of(parts), &shares, grads);
     let mut stats = UpdateStats::default();
     for (s, &w) in all.iter().zip(&shares) {
         stats.loss += w * s.loss;

@@ -232,14 +232,16 @@ impl Tokenizer {
                 self.loss_and_grad(&x0[r.clone()], b - a, n, &t[a..b], &noise[r], g)
             })
             .collect();
+        let shares: Vec<f32> = bounds
+            .iter()
+            .map(|&(a, b)| (b - a) as f32 / batch as f32)
+            .collect();
         let mut loss = 0.0f64;
-        for ((l, g), &(a, b)) in losses.into_iter().zip(&parts[..count]).zip(&bounds) {
-            let share = (b - a) as f32 / batch as f32;
+        for (l, &share) in losses.into_iter().zip(&shares) {
             loss += l? as f64 * share as f64;
-            for (o, &v) in grad.iter_mut().zip(g) {
-                *o += share * v;
-            }
         }
+        let grads: Vec<&[f32]> = parts[..count].iter().map(|g| &g[..]).collect();
+        crate::train::split::combine(&grads, &shares, grad);
         Ok(loss as f32)
     }
 

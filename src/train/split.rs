@@ -63,9 +63,9 @@ pub fn parts(c: &Config, n_params: usize, batch: usize, steps: usize, count: usi
         .collect()
 }
 
-/// `grads += Σ_p share[p]·parts[p].grads`, split over the threads by
-/// parameter range.
-pub fn combine(parts: &[Part], shares: &[f32], grads: &mut [f32]) {
+/// `grads += Σ_p share[p]·parts[p]` over parameter gradients, split over
+/// the threads by parameter range; every value sums its parts in order.
+pub fn combine(parts: &[&[f32]], shares: &[f32], grads: &mut [f32]) {
     use rayon::prelude::*;
     const CHUNK: usize = 1 << 16;
     grads
@@ -74,9 +74,14 @@ pub fn combine(parts: &[Part], shares: &[f32], grads: &mut [f32]) {
         .for_each(|(i, out)| {
             let span = i * CHUNK..i * CHUNK + out.len();
             for (p, &w) in parts.iter().zip(shares) {
-                for (o, &g) in out.iter_mut().zip(&p.grads[span.clone()]) {
+                for (o, &g) in out.iter_mut().zip(&p[span.clone()]) {
                     *o += w * g;
                 }
             }
         });
+}
+
+/// The parameter gradients of `parts`, for `combine`.
+pub fn grads_of(parts: &[Part]) -> Vec<&[f32]> {
+    parts.iter().map(|p| &p.grads[..]).collect()
 }

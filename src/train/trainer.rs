@@ -275,7 +275,7 @@ pub fn split_loss_and_grad(
         .collect();
     let total = counts.iter().sum::<usize>().max(1) as f32;
     let shares: Vec<f32> = counts.iter().map(|&n| n as f32 / total).collect();
-    split::combine(parts, &shares, grads);
+    split::combine(&split::grads_of(parts), &shares, grads);
     losses.iter().zip(&shares).map(|(l, s)| l * s).sum()
 }
 
