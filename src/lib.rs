@@ -4,7 +4,7 @@
 //! independent noise level per (timestep, modality). The noise-level matrix
 //! turns it into a policy, a world-action model, a dynamics or
 //! inverse-dynamics model, a state estimator or an anomaly detector.
-//! `../shared/SPEC.md` (mirrored in `docs/`) is the contract.
+//! `docs/SPEC.md` is the contract.
 
 pub mod error;
 

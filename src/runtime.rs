@@ -187,6 +187,13 @@ impl PolicyRuntime {
         self.history.observe(readings)
     }
 
+    /// Feeds the observations of the current control step by modality
+    /// name: a modality without a reading is a missing sensor, an unknown
+    /// name or one given twice is refused.
+    pub fn observe_named(&mut self, readings: &[(&str, Reading)]) -> Result<()> {
+        self.history.observe_named(readings)
+    }
+
     /// The action for the current step (raw units), replanning when the
     /// executed part of the last plan is used up.
     pub fn act(&mut self) -> Result<Vec<f32>> {
@@ -376,6 +383,21 @@ impl History {
             self.rows.pop_front();
         }
         Ok(())
+    }
+
+    /// Feeds the observations of the current control step by modality
+    /// name (see `PolicyRuntime::observe_named`).
+    pub fn observe_named(&mut self, readings: &[(&str, Reading)]) -> Result<()> {
+        let c = &self.model.config;
+        let mut by_index = vec![Reading::Missing; c.n_modalities()];
+        let mut given = vec![false; c.n_modalities()];
+        for (name, r) in readings {
+            let m = c.modality_index(name)?;
+            ensure!(!given[m], "modality '{name}' is given twice");
+            given[m] = true;
+            by_index[m] = r.clone();
+        }
+        self.observe(&by_index)
     }
 
     /// Refuses an action before an observation or a second one for the same.

@@ -1,5 +1,5 @@
 //! Parity with PyTorch + diffusers through the golden files of
-//! `../shared/golden/` (one fixed small model; see its README).
+//! `tests/fixtures/golden/` (one fixed small model; see its README).
 
 mod common;
 

@@ -1,5 +1,5 @@
 //! The GPU path against the PyTorch + diffusers golden files of
-//! `../shared/golden/` (the same cases and bounds as `tests/golden.rs`):
+//! `tests/fixtures/golden/` (the same cases and bounds as `tests/golden.rs`):
 //! an independent reference, not just agreement with the CPU path.
 
 mod common;

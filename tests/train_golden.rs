@@ -1,6 +1,6 @@
 //! Parity with an independent PyTorch implementation of the SPEC §3 loss:
 //! the loss and the gradient of every parameter on one fixed batch
-//! (`../shared/golden/train_grads.safetensors`) for `epsilon` and `v_prediction`.
+//! (`tests/fixtures/golden/train_grads.safetensors`) for `epsilon` and `v_prediction`.
 
 use forcing::config::Prediction;
 use forcing::tensors::TensorFile;
@@ -20,7 +20,7 @@ fn rel(a: &[f32], b: &[f32]) -> f64 {
 
 #[test]
 fn loss_and_gradients_match_pytorch() {
-    let golden = Path::new("../shared/golden");
+    let golden = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden");
     let base = forcing::checkpoint::load(&golden.join("denoiser.safetensors")).unwrap();
     let mut file = TensorFile::read(&golden.join("train_grads.safetensors")).unwrap();
     let (shape, x) = file.take_f32("x_noisy", &[None, None, None]).unwrap();

@@ -6,10 +6,11 @@ pub mod reference;
 use forcing::tensors::TensorFile;
 use std::path::PathBuf;
 
-/// `../shared/golden/NAME` from the crate root.
+/// `tests/fixtures/golden/NAME`: the PyTorch golden vectors, kept in the
+/// repository so the tests pass in any clone.
 pub fn golden(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/golden")
+        .join("tests/fixtures/golden")
         .join(name)
 }
 
