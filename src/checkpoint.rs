@@ -40,6 +40,11 @@ pub(crate) fn from_file(mut file: TensorFile) -> Result<Denoiser> {
         bail!("{path}: no '{CONFIG_KEY}' in the metadata");
     };
     let config = Config::from_json(&cfg_text).map_err(|e| Error::Msg(format!("{path}: {e}")))?;
+    ensure!(
+        !config.extra.contains_key(crate::fdp::CONFIG_KEY),
+        "{path}: bad config: an '{}' block belongs in an fdp/1 file, not {DENOISER_FORMAT}",
+        crate::fdp::CONFIG_KEY
+    );
     let model = take_denoiser(&mut file, config, "")?;
     if let Some(extra) = file.remaining().first() {
         bail!("{path}: unexpected tensor '{extra}' for this config");

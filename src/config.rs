@@ -1,6 +1,9 @@
 //! The model config (SPEC §1, §3, §6): modalities in order, transformer sizes,
 //! the number of noise levels and the prediction type. It travels as JSON in a
-//! checkpoint's `forcing.config`; unknown keys are kept and written back.
+//! checkpoint's `forcing.config`. Keys it does not know are refused by name,
+//! at every level (a typo such as `"predicton"` must not train the wrong
+//! model); the extension blocks forcing writes itself (`fusion`, `fdp`,
+//! `sampling`) are checked by their own strict readers.
 
 use crate::error::Result;
 use crate::{bail, ensure};
@@ -43,6 +46,7 @@ impl Prediction {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Modality {
     pub name: String,
     pub dim: usize,
@@ -60,6 +64,7 @@ pub struct Config {
     pub d_model: usize,
     pub n_layers: usize,
     pub n_heads: usize,
+    #[serde(serialize_with = "whole_as_integer")]
     pub mlp_ratio: f64,
     pub level_embed_dim: usize,
     pub max_len: usize,
@@ -68,9 +73,27 @@ pub struct Config {
     pub levels: usize,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prediction: Option<Prediction>,
-    /// Keys this version does not know are kept, ignored and saved again.
+    /// The extension blocks (`EXTENSION_KEYS`); `validate` refuses any
+    /// other key.
     #[serde(flatten)]
     pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The config keys beside the core ones: a fusion front-end (SPEC §9), an
+/// FDP residual (SPEC §8, only in `fdp/1` files) and a recorded sampler.
+pub const EXTENSION_KEYS: [&str; 3] = ["fdp", "fusion", SAMPLING_KEY];
+
+/// Writes a whole number as a JSON integer (`4`, not `4.0`), so readers that
+/// pass a width ratio to an integer API (PyTorch's `nn.Linear`) take it.
+pub(crate) fn whole_as_integer<S: serde::Serializer>(
+    v: &f64,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    if v.fract() == 0.0 && v.abs() < 9.0e15 {
+        s.serialize_i64(*v as i64)
+    } else {
+        s.serialize_f64(*v)
+    }
 }
 
 fn default_levels() -> usize {
@@ -84,6 +107,7 @@ pub const SAMPLING_KEY: &str = "sampling";
 
 /// How a model is meant to plan: η and the floor under σ of its DDIM steps.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Sampling {
     pub eta: f32,
     pub min_sigma: f32,
@@ -130,6 +154,16 @@ impl Config {
     }
 
     pub fn validate(&self) -> Result<()> {
+        if let Some(key) = self
+            .extra
+            .keys()
+            .find(|k| !EXTENSION_KEYS.contains(&k.as_str()))
+        {
+            bail!(
+                "bad config: unknown key '{key}' (known: modalities, d_model, n_layers, n_heads, mlp_ratio, level_embed_dim, max_len, levels, prediction, {})",
+                EXTENSION_KEYS.join(", ")
+            );
+        }
         ensure!(!self.modalities.is_empty(), "bad config: no modalities");
         self.sampling()?;
         for (i, m) in self.modalities.iter().enumerate() {

@@ -34,12 +34,66 @@ fn with<'a>(
     tensors::to_bytes(&t, Some(meta)).unwrap()
 }
 
+/// A config key forcing does not know is refused by name at every level:
+/// a typo must not silently build another model.
 #[test]
-fn round_trip_is_exact_and_unknown_config_keys_survive() {
+fn unknown_config_keys_are_refused_by_name() {
+    let m = model();
+    let good: serde_json::Value = serde_json::from_str(&m.config.to_json()).unwrap();
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(&str, Edit); 5] = [
+        ("predicton", |v| {
+            v["predicton"] = serde_json::json!("sample");
+        }),
+        ("dimm", |v| {
+            v["modalities"][0]["dimm"] = serde_json::json!(3);
+        }),
+        ("etaa", |v| {
+            v["sampling"] = serde_json::json!({"eta": 1.0, "min_sigma": 0.0, "etaa": 1});
+        }),
+        ("sensez", |v| {
+            v["fusion"] = serde_json::json!({"senses": ["a"], "anchor": "b", "hidden": 4,
+                "latent": 4, "dim": 4, "sensez": 1});
+        }),
+        ("fdp", |v| {
+            v["fdp"] = serde_json::json!({"hidden": ["a"], "residual":
+                {"d_model": 8, "n_heads": 2, "mlp_ratio": 4}});
+        }),
+    ];
+    for (key, edit) in cases {
+        let mut v = good.clone();
+        edit(&mut v);
+        let mut meta = metadata(DENOISER_FORMAT, &m.config);
+        meta.insert("forcing.config".into(), v.to_string());
+        let e = err_of(with(&m, meta, |_| {}));
+        assert!(e.contains(key) && !e.contains('\n'), "{key}: {e}");
+        if key != "fdp" {
+            let e = forcing::config::Config::from_json(&v.to_string())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key), "{key}: {e}");
+        }
+    }
+}
+
+/// Whole-number fields are written as JSON integers (`4`, not `4.0`), so a
+/// PyTorch reader can pass them to integer APIs; a fractional ratio stays a
+/// number.
+#[test]
+fn whole_numbers_are_written_as_integers() {
     let mut m = model();
-    m.config
-        .extra
-        .insert("note".into(), serde_json::json!({"kept": true}));
+    let v: serde_json::Value = serde_json::from_str(&m.config.to_json()).unwrap();
+    assert!(v["mlp_ratio"].is_u64(), "{}", v["mlp_ratio"]);
+    m.config.mlp_ratio = 2.5;
+    m.config.d_model = 8;
+    let v: serde_json::Value = serde_json::from_str(&m.config.to_json()).unwrap();
+    assert_eq!(v["mlp_ratio"].as_f64(), Some(2.5));
+    assert!(!v["mlp_ratio"].is_u64());
+}
+
+#[test]
+fn round_trip_is_exact() {
+    let m = model();
     let dir = std::env::temp_dir().join(format!("forcing-ck-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("m.safetensors");

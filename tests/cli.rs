@@ -166,6 +166,20 @@ fn init_inspect_schedule_and_mode_sampling() {
     let (full_len, half_len) = (len(&ck), len(&half));
     assert!(half_len < full_len * 6 / 10, "{half_len} of {full_len}");
     assert_eq!(forcing(&["inspect", s(&half)]).0, 0);
+    // Every format forcing ships: the FDP model and the tokenizer.
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let (code, out, err) = forcing(&["inspect", s(&assets.join("fdp.safetensors"))]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.contains("fdp/1") && out.contains("base hides pc_partial"),
+        "{out}"
+    );
+    let (code, out, err) = forcing(&["inspect", s(&assets.join("tokenizer.safetensors"))]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.contains("pointnet-ae/1") && out.contains("z 32"),
+        "{out}"
+    );
     let bad = d.join("bad.safetensors");
     let (code, _, err) = forcing(&[
         "convert",
@@ -440,6 +454,21 @@ fn bad_input_gives_one_line_and_a_nonzero_exit() {
         ],
         "absent-ck.st",
     );
+    // A config key forcing does not know is refused by name, nothing written.
+    let typo = d.join("typo.json");
+    std::fs::write(&typo, r#"{"modalities":[{"name":"wrench","dim":6,"role":"observation"}],
+        "d_model":16,"n_layers":1,"n_heads":2,"mlp_ratio":2,"level_embed_dim":8,"max_len":6,"predicton":"sample"}"#).unwrap();
+    fails(
+        &[
+            "init",
+            "--config",
+            s(&typo),
+            "--output",
+            s(&d.join("typo.st")),
+        ],
+        "unknown key 'predicton'",
+    );
+    assert!(!d.join("typo.st").exists());
     std::fs::write(d.join("junk.st"), b"not a safetensors file at all").unwrap();
     fails(
         &["inspect", s(&d.join("junk.st"))],

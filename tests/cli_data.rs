@@ -140,6 +140,12 @@ fn train_resume_is_bit_for_bit_and_the_checkpoint_samples() {
         std::fs::read(&one).unwrap() == std::fs::read(&two).unwrap(),
         "resumed checkpoint differs"
     );
+    // `inspect` reads the training state as well as the checkpoint.
+    let out = ok(&["inspect", s(&d.join("two.state.safetensors"))]);
+    assert!(
+        out.contains("train-state/1") && out.contains("step 12 of 12") && out.contains("params"),
+        "{out}"
+    );
     let csv = std::fs::read_to_string(d.join("two.loss.csv")).unwrap();
     assert_eq!(csv.lines().count(), 13, "{csv}");
     assert_eq!(

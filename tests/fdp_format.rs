@@ -171,6 +171,22 @@ fn bad_files_are_refused_with_one_line_naming_the_problem() {
         (
             build(
                 &list,
+                &with_cfg(&|v| v["fdp"]["residual"]["n_head"] = serde_json::json!(2)),
+                &[],
+            ),
+            "unknown field `n_head`",
+        ),
+        (
+            build(
+                &list,
+                &with_cfg(&|v| v["fdp"]["hiden"] = serde_json::json!(["pc"])),
+                &[],
+            ),
+            "unknown field `hiden`",
+        ),
+        (
+            build(
+                &list,
                 &with_cfg(&|v| v["fdp"]["hidden"] = serde_json::json!([])),
                 &[],
             ),

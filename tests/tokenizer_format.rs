@@ -7,16 +7,13 @@ use forcing::tokenizer::{chamfer, LrSchedule, Tokenizer, TokenizerConfig};
 use std::collections::HashMap;
 
 fn small_config() -> TokenizerConfig {
-    let mut cfg = TokenizerConfig {
+    TokenizerConfig {
         encoder_mlp: vec![8, 16],
         encoder_head: vec![12],
         z: 6,
         points: 32,
         decoder: vec![16, 8],
-        ..TokenizerConfig::default()
-    };
-    cfg.extra.insert("note".into(), serde_json::json!("kept"));
-    cfg
+    }
 }
 
 fn trained_like() -> Tokenizer {
@@ -77,10 +74,6 @@ fn save_and_load_round_trip() {
     tok.save(&path).unwrap();
     let back = Tokenizer::load(&path).unwrap();
     assert_eq!(back.config, tok.config);
-    assert_eq!(
-        back.config.extra.get("note"),
-        Some(&serde_json::json!("kept"))
-    );
     assert_eq!(back.params, tok.params);
     assert_eq!(back.affine, tok.affine);
     // No temporary file is left next to it.
@@ -233,6 +226,8 @@ fn bad_config_is_refused() {
         &bytes(&e, meta.clone()),
         "bad tokenizer config: decoder[1] = 0",
     );
+    meta.insert("forcing.config".into(), r#"{"z": 6, "pionts": 32}"#.into());
+    refused(&bytes(&e, meta.clone()), "unknown field `pionts`");
     meta.insert("forcing.config".into(), "{not json".into());
     refused(&bytes(&e, meta), "bad tokenizer config");
 }

@@ -531,7 +531,6 @@ fn check_training_loss(encoder_mlp: Vec<usize>, encoder_head: Vec<usize>, parts:
         z: 4,
         points: 5,
         decoder: vec![8, 6],
-        ..TokenizerConfig::default()
     };
     let mut tok = Tokenizer::init(cfg, 11).unwrap();
     // Larger weights than the default init make every path matter.

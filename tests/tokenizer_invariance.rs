@@ -11,7 +11,6 @@ fn config() -> TokenizerConfig {
         z: 8,
         points: 64,
         decoder: vec![32, 64, 32],
-        ..TokenizerConfig::default()
     }
 }
 

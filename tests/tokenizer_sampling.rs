@@ -14,7 +14,6 @@ fn decode_follows_the_ddpm_update_with_sigma_squared_beta() {
         z: 4,
         points: 16,
         decoder: vec![8, 8],
-        ..TokenizerConfig::default()
     };
     let mut tok = Tokenizer::init(cfg, 1).unwrap();
     let last = tok.layout.decoder.len() - 1;

@@ -71,7 +71,6 @@ fn tiny_config() -> TokenizerConfig {
         z: 16,
         points: N,
         decoder: vec![64, 128, 64],
-        ..TokenizerConfig::default()
     }
 }
 

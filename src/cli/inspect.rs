@@ -1,11 +1,14 @@
 //! `forcing init`, `forcing inspect`, `forcing convert` and `forcing schedule`.
 
-use crate::checkpoint;
+use crate::bail;
+use crate::checkpoint::{self, FORMAT_KEY};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::model::Denoiser;
 use crate::schedule::Schedule;
 use crate::tensors::TensorFile;
+use crate::tokenizer::{self, Tokenizer};
+use crate::{fdp, train};
 use std::path::Path;
 
 pub fn init(config: &Path, output: &Path, seed: u64) -> Result<()> {
@@ -34,12 +37,88 @@ pub fn convert(input: &Path, output: &Path, dtype: &str) -> Result<()> {
     Ok(())
 }
 
+/// Prints what any file forcing writes holds: its format, the model or
+/// run it describes and its tensors. The file is fully checked first (a
+/// model is loaded as the commands load it), so a damaged file is refused
+/// with the loader's one-line error.
 pub fn inspect(path: &Path) -> Result<()> {
-    let model = checkpoint::load(path)?;
     let file = TensorFile::read(path)?;
-    let c = &model.config;
+    let format = match file.metadata.get(FORMAT_KEY) {
+        Some(f) => f.clone(),
+        None => bail!(
+            "{}: no '{FORMAT_KEY}' in the metadata; not a file forcing writes",
+            path.display()
+        ),
+    };
     println!("{}", path.display());
-    println!("format      {}", checkpoint::DENOISER_FORMAT);
+    println!("format      {format}");
+    match format.as_str() {
+        checkpoint::DENOISER_FORMAT => {
+            let model = checkpoint::load(path)?;
+            print_model(&model.config, model.param_count());
+        }
+        fdp::format::FDP_FORMAT => {
+            let model = fdp::format::load(path)?;
+            print_model(&model.base.config, model.base.param_count());
+            print_residual(&model.fdp, model.residual_param_count());
+        }
+        tokenizer::format::TOKENIZER_FORMAT => {
+            let tok = Tokenizer::load(path)?;
+            let c = &tok.config;
+            println!(
+                "tokenizer   point cloud autoencoder: encoder {:?}, head {:?}, z {}, decoder {:?}, {} points per cloud",
+                c.encoder_mlp, c.encoder_head, c.z, c.decoder, c.points
+            );
+            println!("parameters  {}", tok.params.len());
+        }
+        train::trainer::STATE_FORMAT | fdp::train::STATE_FORMAT => {
+            let (run, step, shape) = train::trainer::state_run(&file)?;
+            if format == fdp::train::STATE_FORMAT {
+                let (base, fdp) = fdp::format::split_config(&file)?;
+                print_model(&base, crate::model::Layout::denoiser(&base).len);
+                let (_, _, layout) = fdp::Fdp::check(&base, &fdp)
+                    .map_err(|e| Error::Msg(format!("{}: {e}", path.display())))?;
+                print_residual(&fdp, layout.len);
+            } else {
+                let text = file
+                    .metadata
+                    .get("forcing.config")
+                    .cloned()
+                    .unwrap_or_default();
+                let c = Config::from_json(&text)
+                    .map_err(|e| Error::Msg(format!("{}: {e}", path.display())))?;
+                print_model(&c, crate::model::Layout::denoiser(&c).len);
+            }
+            println!(
+                "run         step {step} of {}, batch {}, windows [{}, {}, {}]",
+                run.total_steps, run.batch, shape[0], shape[1], shape[2]
+            );
+        }
+        other => bail!(
+            "{}: format '{other}' is not one forcing writes ({}, {}, {}, {}, {})",
+            path.display(),
+            checkpoint::DENOISER_FORMAT,
+            fdp::format::FDP_FORMAT,
+            tokenizer::format::TOKENIZER_FORMAT,
+            train::trainer::STATE_FORMAT,
+            fdp::train::STATE_FORMAT
+        ),
+    }
+    println!("tensors");
+    for (name, t) in &file.tensors {
+        let shape: Vec<String> = t.shape.iter().map(|s| s.to_string()).collect();
+        println!(
+            "  {:<32} {:<5} [{}]",
+            name,
+            format!("{:?}", t.stored),
+            shape.join(", ")
+        );
+    }
+    Ok(())
+}
+
+/// The model lines of `inspect`: sizes, levels and modalities.
+fn print_model(c: &Config, params: usize) {
     println!(
         "model       d_model {}, {} layers, {} heads (d_head {}), mlp {}, level embedding {}, max_len {}",
         c.d_model,
@@ -55,7 +134,7 @@ pub fn inspect(path: &Path) -> Result<()> {
         c.levels,
         c.prediction().name()
     );
-    println!("parameters  {}", model.param_count());
+    println!("parameters  {params}");
     println!(
         "modalities  (D = {}, D_in = {})",
         c.feature_dim(),
@@ -71,17 +150,17 @@ pub fn inspect(path: &Path) -> Result<()> {
             span.end
         );
     }
-    println!("tensors");
-    for (name, t) in &file.tensors {
-        let shape: Vec<String> = t.shape.iter().map(|s| s.to_string()).collect();
-        println!(
-            "  {:<32} {:<5} [{}]",
-            name,
-            format!("{:?}", t.stored),
-            shape.join(", ")
-        );
-    }
-    Ok(())
+}
+
+/// The FDP lines of `inspect`: what the base never sees and the residual.
+fn print_residual(f: &fdp::FdpConfig, params: usize) {
+    println!(
+        "fdp         base hides {}; residual d_model {}, {} heads, mlp_ratio {}, {params} parameters",
+        f.hidden.join(", "),
+        f.residual.d_model,
+        f.residual.n_heads,
+        f.residual.mlp_ratio
+    );
 }
 
 pub fn schedule(levels: usize, steps: usize) -> Result<()> {

@@ -34,14 +34,17 @@ pub const CONFIG_KEY: &str = "fdp";
 /// The residual trunk's own widths; it shares the base's `n_layers`,
 /// `level_embed_dim` and `max_len`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ResidualConfig {
     pub d_model: usize,
     pub n_heads: usize,
+    #[serde(serialize_with = "crate::config::whole_as_integer")]
     pub mlp_ratio: f64,
 }
 
 /// `"fdp": {"hidden": [...], "residual": {...}}` of SPEC §8.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct FdpConfig {
     /// The de-prioritised modalities, which the base never sees.
     pub hidden: Vec<String>,

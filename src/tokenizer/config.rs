@@ -1,13 +1,14 @@
 //! The tokenizer config (SPEC §5, §6): the encoder and decoder widths, the
 //! latent size and the number of points per cloud. It travels as JSON in a
 //! `pointnet-ae/1` file's `forcing.config`; every key has a default (Luo & Hu
-//! 2021's autoencoder), and unknown keys are kept and written back.
+//! 2021's autoencoder), and an unknown key is refused by name.
 
 use crate::error::Result;
 use crate::{bail, ensure};
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TokenizerConfig {
     /// Per-point MLP widths `w_1 … w_n` after the 3 input coordinates.
     #[serde(default = "default_encoder_mlp")]
@@ -27,9 +28,6 @@ pub struct TokenizerConfig {
     /// widths exist for tests and quick experiments.
     #[serde(default = "default_decoder")]
     pub decoder: Vec<usize>,
-    /// Keys this version does not know are kept, ignored and saved again.
-    #[serde(flatten)]
-    pub extra: serde_json::Map<String, serde_json::Value>,
 }
 
 fn default_encoder_mlp() -> Vec<usize> {
@@ -60,7 +58,6 @@ impl Default for TokenizerConfig {
             z: default_z(),
             points: default_points(),
             decoder: default_decoder(),
-            extra: serde_json::Map::new(),
         }
     }
 }

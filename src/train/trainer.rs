@@ -531,6 +531,14 @@ pub(crate) fn read_run(file: &TensorFile, shape: [usize; 3]) -> Result<(TrainCon
     Ok((cfg, step, rng.rng()))
 }
 
+/// The run a training state of either format goes on with: its config,
+/// step and the shape of the windows it was trained on (`forcing inspect`).
+pub fn state_run(file: &TensorFile) -> Result<(TrainConfig, u64, [usize; 3])> {
+    let shape: [usize; 3] = meta_json(file, KEY_DATA)?;
+    let (cfg, step, _) = read_run(file, shape)?;
+    Ok((cfg, step, shape))
+}
+
 /// Refuses training windows `[N, T, D]` that do not fit the model `c`.
 pub(crate) fn check_windows(c: &Config, windows: &[f32], shape: [usize; 3]) -> Result<()> {
     let [n, t, d] = shape;
