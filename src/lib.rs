@@ -26,6 +26,7 @@ pub mod fusion;
 pub mod gpu;
 pub mod level;
 pub mod model;
+pub mod monitor;
 pub mod plot;
 pub mod prediction;
 pub mod prepare;

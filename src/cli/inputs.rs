@@ -131,6 +131,8 @@ pub struct FromDataset {
     pub batch: usize,
     pub steps: usize,
     pub stamps: Vec<u64>,
+    /// The episode (index in the dataset) of each window.
+    pub episode: Vec<usize>,
 }
 
 /// Windows of `steps` ticks every `stride` from a dataset, point clouds
@@ -146,18 +148,30 @@ pub fn from_dataset(
     let tok = tokenizer
         .map(crate::tokenizer::Tokenizer::load)
         .transpose()?;
+    from_loaded(&ds, tok.as_ref(), model, steps, stride)
+}
+
+/// [`from_dataset`] of a dataset and tokenizer already loaded.
+pub fn from_loaded(
+    ds: &crate::data::Dataset,
+    tok: Option<&crate::tokenizer::Tokenizer>,
+    model: &Denoiser,
+    steps: usize,
+    stride: usize,
+) -> Result<FromDataset> {
     crate::prepare::check_modalities(
         &model.config.modalities,
-        &crate::prepare::model_modalities(&ds, tok.as_ref()),
+        &crate::prepare::model_modalities(ds, tok),
     )?;
     let w = ds.windows(steps, stride)?;
-    let mut x = crate::prepare::features(&ds, &w, tok.as_ref())?;
+    let mut x = crate::prepare::features(ds, &w, tok)?;
     model.stats.normalize(&mut x);
     Ok(FromDataset {
         x,
         batch: w.batch,
         steps: w.steps,
         stamps: w.stamps,
+        episode: w.episode,
     })
 }
 

@@ -9,6 +9,7 @@ mod demo;
 mod eval;
 mod inputs;
 mod inspect;
+mod monitor;
 mod obs_clip;
 mod progress;
 mod sample;
@@ -84,6 +85,9 @@ enum Command {
     /// The point cloud tokenizer: train, encode, decode.
     #[command(subcommand)]
     Tokenizer(tokenizer::Command),
+    /// The anomaly monitor: train and calibrate one on clean episodes, score a dataset, evaluate against labels.
+    #[command(subcommand)]
+    Monitor(monitor::Command),
     /// The peg-in-hole insertion task: generate demonstrations, evaluate policies and anomaly scores.
     #[command(subcommand)]
     Task(task::Command),
@@ -147,6 +151,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => eval::run(a, verbose),
         Command::Sample(a) => sample::run(a, verbose),
         Command::Anomaly(a) => anomaly::run(a, verbose),
+        Command::Monitor(c) => monitor::run(c, verbose),
         Command::Schedule { levels, steps } => inspect::schedule(levels, steps),
         Command::Train(a) => train::run(a),
         Command::TrainResidual(a) => train::run_residual(a),

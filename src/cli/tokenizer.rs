@@ -5,7 +5,7 @@ use crate::error::{Error, Result};
 use crate::tensors::{self, Out, TensorFile};
 use crate::tokenizer::{LrSchedule, Tokenizer, TokenizerConfig};
 use crate::{bail, ensure};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(clap::Subcommand)]
 pub enum Command {
@@ -84,25 +84,7 @@ pub fn run(c: Command) -> Result<()> {
             };
             lr.check()?;
             let ds = Dataset::load(&dataset)?;
-            let outs = ds.out_modalities();
-            let picked: Vec<usize> = (0..outs.len())
-                .filter(|&i| outs[i].points && modality.as_ref().is_none_or(|m| *m == outs[i].name))
-                .collect();
-            if picked.is_empty() {
-                match &modality {
-                    Some(m) => bail!("{}: no point cloud modality named '{m}'", dataset.display()),
-                    None => bail!(
-                        "{}: the dataset has no point cloud modality",
-                        dataset.display()
-                    ),
-                }
-            }
-            let n = outs[picked[0]].dim / 3;
-            ensure!(
-                picked.iter().all(|&i| outs[i].dim / 3 == n),
-                "point cloud modalities keep different point counts; pick one with --modality"
-            );
-            let mut cfg = match config {
+            let cfg = match config {
                 Some(p) => {
                     let text = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
                     TokenizerConfig::from_json(&text)
@@ -110,29 +92,19 @@ pub fn run(c: Command) -> Result<()> {
                 }
                 None => TokenizerConfig::default(),
             };
-            cfg.points = n;
-            let w = ds.windows(1, 1)?;
-            let data = if cloud_shift > 0.0 {
-                crate::prepare::shifted_features(&ds, &w, None, cloud_shift, seed ^ 0xC10D)?
-            } else {
-                w.data.clone()
-            };
-            let spans = ds.spans();
-            let mut clouds = Vec::new();
-            for row in data.chunks_exact(w.dim) {
-                for &i in &picked {
-                    clouds.extend_from_slice(&row[spans[i].clone()]);
-                }
-            }
-            let count = w.batch * picked.len();
-            let mut tok = Tokenizer::init(cfg, seed)?;
-            tok.fit_affine(&clouds, count, n)?;
-            let bar = super::progress::bar(steps as u64, "tokenizer");
-            tok.train(&clouds, count, n, steps, batch, lr, seed, |step, loss| {
-                bar.set_position(step as u64);
-                bar.set_message(format!("loss {loss:.4}"));
-            })?;
-            bar.finish();
+            let (tok, count, n) = train_on(
+                &ds,
+                &dataset,
+                modality.as_deref(),
+                cfg,
+                &TrainOptions {
+                    steps,
+                    batch,
+                    lr,
+                    seed,
+                    cloud_shift,
+                },
+            )?;
             tok.save(&output)?;
             eprintln!("wrote {} ({count} clouds of {n} points)", output.display());
         }
@@ -178,4 +150,76 @@ pub fn run(c: Command) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// How `tokenizer train` trains.
+pub(super) struct TrainOptions {
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: LrSchedule,
+    pub seed: u64,
+    pub cloud_shift: f32,
+}
+
+/// Trains a tokenizer of `cfg` on the point clouds of `ds` (the modality
+/// named, or every point cloud modality); `dataset` names the dataset in
+/// errors. Returns it with the number of clouds and points per cloud.
+pub(super) fn train_on(
+    ds: &Dataset,
+    dataset: &Path,
+    modality: Option<&str>,
+    mut cfg: TokenizerConfig,
+    o: &TrainOptions,
+) -> Result<(Tokenizer, usize, usize)> {
+    let outs = ds.out_modalities();
+    let picked: Vec<usize> = (0..outs.len())
+        .filter(|&i| outs[i].points && modality.is_none_or(|m| m == outs[i].name))
+        .collect();
+    if picked.is_empty() {
+        match modality {
+            Some(m) => bail!("{}: no point cloud modality named '{m}'", dataset.display()),
+            None => bail!(
+                "{}: the dataset has no point cloud modality",
+                dataset.display()
+            ),
+        }
+    }
+    let n = outs[picked[0]].dim / 3;
+    ensure!(
+        picked.iter().all(|&i| outs[i].dim / 3 == n),
+        "point cloud modalities keep different point counts; pick one with --modality"
+    );
+    cfg.points = n;
+    let w = ds.windows(1, 1)?;
+    let data = if o.cloud_shift > 0.0 {
+        crate::prepare::shifted_features(ds, &w, None, o.cloud_shift, o.seed ^ 0xC10D)?
+    } else {
+        w.data.clone()
+    };
+    let spans = ds.spans();
+    let mut clouds = Vec::new();
+    for row in data.chunks_exact(w.dim) {
+        for &i in &picked {
+            clouds.extend_from_slice(&row[spans[i].clone()]);
+        }
+    }
+    let count = w.batch * picked.len();
+    let mut tok = Tokenizer::init(cfg, o.seed)?;
+    tok.fit_affine(&clouds, count, n)?;
+    let bar = super::progress::bar(o.steps as u64, "tokenizer");
+    tok.train(
+        &clouds,
+        count,
+        n,
+        o.steps,
+        o.batch,
+        o.lr,
+        o.seed,
+        |step, loss| {
+            bar.set_position(step as u64);
+            bar.set_message(format!("loss {loss:.4}"));
+        },
+    )?;
+    bar.finish();
+    Ok((tok, count, n))
 }

@@ -20,60 +20,60 @@ use std::path::{Path, PathBuf};
 #[derive(clap::Args)]
 pub struct Args {
     #[arg(long)]
-    dataset: PathBuf,
+    pub(super) dataset: PathBuf,
     /// Model config JSON (required by `train`). `modalities` may be left out
     /// (taken from the dataset); `prediction` defaults to `v_prediction` here (SPEC §3).
     #[arg(long)]
-    config: Option<PathBuf>,
+    pub(super) config: Option<PathBuf>,
     /// The checkpoint (EMA weights). Beside it: `NAME.state.safetensors`
     /// (everything `--resume` needs), `NAME.loss.csv`, `NAME.loss.png`.
     #[arg(long)]
-    output: PathBuf,
+    pub(super) output: PathBuf,
     /// A frozen point cloud tokenizer: point cloud modalities become latents.
     #[arg(long)]
-    tokenizer: Option<PathBuf>,
+    pub(super) tokenizer: Option<PathBuf>,
     /// Total optimiser steps (the length of the learning-rate schedule).
     #[arg(long, default_value_t = 2000)]
-    steps: u64,
+    pub(super) steps: u64,
     #[arg(long, default_value_t = 64)]
-    batch: usize,
+    pub(super) batch: usize,
     /// Training window length T.
     #[arg(long, default_value_t = 10)]
-    window: usize,
+    pub(super) window: usize,
     /// Step between window starts in each episode.
     #[arg(long, default_value_t = 1)]
-    stride: usize,
+    pub(super) stride: usize,
     #[arg(long, default_value_t = 1e-3)]
-    lr: f32,
+    pub(super) lr: f32,
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub(super) seed: u64,
     /// Continue from `NAME.state.safetensors` (same dataset and flags).
     #[arg(long)]
-    resume: bool,
+    pub(super) resume: bool,
     /// Stop (saving everything) once this step is reached, e.g. to split a run.
     #[arg(long)]
-    stop_after: Option<u64>,
+    pub(super) stop_after: Option<u64>,
     /// Write the checkpoint, state and logs every this many steps.
     #[arg(long, default_value_t = 500)]
-    save_every: u64,
+    pub(super) save_every: u64,
     /// Modalities the model never sees (zeros at level K, no loss): an FDP
     /// base on the prioritised modalities (SPEC §8).
     #[arg(long, value_delimiter = ',')]
-    hide: Vec<String>,
+    pub(super) hide: Vec<String>,
     /// Fraction of windows trained on a run-time mode's noise matrix
     /// (policy, world-action, …; docs/training.md) instead of MDF's
     /// independent levels.
     #[arg(long, default_value_t = 0.0)]
-    mode_rate: f64,
+    pub(super) mode_rate: f64,
     /// Normalised observations are clipped to ±X training stds (or `off`),
     /// as the policy runtime clips what it feeds the model; keep the two alike.
     #[arg(long, default_value_t = ObsClip(Some(OBS_CLIP)), value_parser = ObsClip::parse)]
-    obs_clip: ObsClip,
+    pub(super) obs_clip: ObsClip,
     /// Translate each training window's observed point clouds by one
     /// N(0, M²) draw per axis (metres): a camera calibration error the model
     /// learns to see through (docs/training.md). 0: off.
     #[arg(long, default_value_t = 0.0, value_parser = parse_cloud_shift)]
-    cloud_shift: f32,
+    pub(super) cloud_shift: f32,
 }
 
 /// `--cloud-shift` of `train` and `tokenizer train`: a distance in metres.
@@ -116,20 +116,28 @@ fn beside(path: &Path, suffix: &str) -> PathBuf {
 
 fn model_config(path: &Path, ds: &Dataset, tok: Option<&Tokenizer>) -> Result<Config> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let mut v: serde_json::Value = serde_json::from_str(&text)
+    let v: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| Error::Msg(format!("{}: bad config: {e}", path.display())))?;
+    config_for(v, ds, tok).map_err(|e| Error::Msg(format!("{}: {e}", path.display())))
+}
+
+/// A model config JSON completed for the dataset: `modalities` from the
+/// dataset when left out, `prediction` `v_prediction` by default.
+pub(super) fn config_for(
+    mut v: serde_json::Value,
+    ds: &Dataset,
+    tok: Option<&Tokenizer>,
+) -> Result<Config> {
     let Some(obj) = v.as_object_mut() else {
-        bail!("{}: bad config: not a JSON object", path.display());
+        bail!("bad config: not a JSON object");
     };
     let data_mods = prepare::model_modalities(ds, tok);
     obj.entry("modalities")
         .or_insert_with(|| serde_json::to_value(&data_mods).expect("JSON"));
     obj.entry("prediction")
         .or_insert_with(|| "v_prediction".into());
-    let cfg = Config::from_json(&v.to_string())
-        .map_err(|e| Error::Msg(format!("{}: {e}", path.display())))?;
-    prepare::check_modalities(&cfg.modalities, &data_mods)
-        .map_err(|e| Error::Msg(format!("{}: {e}", path.display())))?;
+    let cfg = Config::from_json(&v.to_string())?;
+    prepare::check_modalities(&cfg.modalities, &data_mods)?;
     Ok(cfg)
 }
 
@@ -238,7 +246,12 @@ pub fn run(a: Args) -> Result<()> {
         bail!("forcing train needs --config CFG.json");
     };
     let cfg = model_config(config, &ds, tok.as_ref())?;
-    let (x, shape, stats) = windows(&a, &cfg, &ds, tok.as_ref(), None)?;
+    train_on(&ds, tok.as_ref(), cfg, &a)
+}
+
+/// `train` of a loaded dataset and tokenizer, for the model `cfg`.
+pub(super) fn train_on(ds: &Dataset, tok: Option<&Tokenizer>, cfg: Config, a: &Args) -> Result<()> {
+    let (x, shape, stats) = windows(a, &cfg, ds, tok, None)?;
     let state = beside(&a.output, "state.safetensors");
     let mut trainer = if a.resume {
         let t = Trainer::resume(&state, x, shape)?;
@@ -251,9 +264,9 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         let mut model = Denoiser::init(cfg, a.seed)?;
         model.stats = stats;
-        Trainer::new(model, x, shape, train_config(&a))?
+        Trainer::new(model, x, shape, train_config(a))?
     };
-    drive(&mut trainer, &a, &state)
+    drive(&mut trainer, a, &state)
 }
 
 pub fn run_residual(r: ResidualArgs) -> Result<()> {

@@ -232,6 +232,23 @@ impl Dataset {
         &self.episodes
     }
 
+    /// Moves the last `n` episodes into a dataset of their own (the same
+    /// modalities and rate), for held-out calibration or validation.
+    pub fn split_off(&mut self, n: usize) -> Result<Dataset> {
+        ensure!(
+            n >= 1 && n < self.episodes.len(),
+            "cannot hold out {n} of {} episodes (at least one must stay on each side)",
+            self.episodes.len()
+        );
+        let episodes = self.episodes.split_off(self.episodes.len() - n);
+        Ok(Dataset {
+            rate_hz: self.rate_hz,
+            tolerance_ns: self.tolerance_ns,
+            modalities: self.modalities.clone(),
+            episodes,
+        })
+    }
+
     pub fn rate_hz(&self) -> f64 {
         self.rate_hz
     }

@@ -1,0 +1,581 @@
+//! `forcing monitor train|score|eval`: the anomaly monitor as one folder
+//! (denoiser, tokenizer, calibration; `crate::monitor`), trained, calibrated
+//! on held-out clean episodes, and run on a dataset.
+
+use super::inputs;
+use super::obs_clip::ObsClip;
+use crate::data::Dataset;
+use crate::error::{Error, Result};
+use crate::monitor::{Calibration, MonitorFiles, PlacedLabel};
+use crate::tensors::{self, Out};
+use crate::tokenizer::{LrSchedule, Tokenizer, TokenizerConfig};
+use crate::{bail, ensure};
+use std::path::{Path, PathBuf};
+
+/// The monitor's model when no `--config` is given: the shipped monitor's
+/// (`assets/demo/monitor.json`), an MDF denoiser over raw observations.
+const MONITOR_CONFIG: &str = r#"{"d_model": 256, "n_layers": 4, "n_heads": 8, "mlp_ratio": 4,
+    "level_embed_dim": 32, "max_len": 16, "levels": 1000, "prediction": "v_prediction"}"#;
+
+#[derive(clap::Subcommand)]
+pub enum Command {
+    /// Train a monitor on a dataset's clean episodes: a point cloud tokenizer
+    /// when the dataset has clouds and none is given, the denoiser, and a
+    /// calibration on held-out episodes; writes the folder --output.
+    Train(TrainArgs),
+    /// Calibrated anomaly scores, their argmax and alarms for every window of a dataset.
+    Score(ScoreArgs),
+    /// Localisation (Time, Time-Mod), detection and false alarms against labelled anomalies.
+    Eval(EvalArgs),
+}
+
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// Dataset config TOML of clean episodes (the last --holdout of them calibrate).
+    #[arg(long)]
+    dataset: PathBuf,
+    /// The monitor folder to write (denoiser.safetensors, tokenizer.safetensors, monitor.json).
+    #[arg(long)]
+    output: PathBuf,
+    /// A point cloud tokenizer to use instead of training one.
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    /// A trained denoiser (`denoiser/1`) to calibrate instead of training one
+    /// (with --tokenizer when the dataset has point clouds).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Model config JSON (default: the shipped monitor's, d_model 256, 4 layers).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Denoiser training steps.
+    #[arg(long, default_value_t = 5000)]
+    steps: u64,
+    /// Tokenizer training steps (when one is trained).
+    #[arg(long, default_value_t = 3000)]
+    tokenizer_steps: usize,
+    /// Windows per training step.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Window length T of training and scoring.
+    #[arg(long, default_value_t = 10)]
+    window: usize,
+    /// Fraction of the episodes held out for calibration (the last ones;
+    /// with --checkpoint every episode calibrates).
+    #[arg(long, default_value_t = 0.2)]
+    holdout: f64,
+    /// Per-entry false-alarm rate the thresholds are set at on held-out episodes.
+    #[arg(long, default_value_t = 0.01)]
+    false_alarm: f64,
+    /// I, comma-separated anomaly noise levels, each in 2..=K.
+    #[arg(long, default_value = "10,30,50")]
+    levels: String,
+    /// Noise samples per level, averaged.
+    #[arg(long, default_value_t = 16)]
+    samples: usize,
+    /// Seed of the training runs and of the scores' noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Where the scores are computed: auto, cpu or gpu.
+    #[arg(long, default_value = "auto")]
+    device: String,
+}
+
+#[derive(clap::Args)]
+pub struct ScoreArgs {
+    /// A folder written by `monitor train`.
+    #[arg(long)]
+    monitor: PathBuf,
+    /// Dataset config TOML to score.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Window start every this many ticks (default: the monitor's window length).
+    #[arg(long)]
+    stride: Option<usize>,
+    /// Tensors `score [B,T,M]` (calibrated), `argmax [B,2]` (t, m), `window [B,2]`
+    /// (episode index, start tick) and `alarm [B,T,M]` (1 above the threshold).
+    #[arg(long)]
+    output: PathBuf,
+    /// Also write the calibrated scores as ROS 2 messages on /forcing/anomaly.
+    #[arg(long)]
+    output_mcap: Option<PathBuf>,
+    /// Also draw the first window's calibrated scores as a PNG heatmap.
+    #[arg(long)]
+    heatmap: Option<PathBuf>,
+    /// Where the scores are computed: auto, cpu or gpu.
+    #[arg(long, default_value = "auto")]
+    device: String,
+}
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// A folder written by `monitor train`.
+    #[arg(long)]
+    monitor: PathBuf,
+    /// Dataset config TOML with labelled anomalies.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Labelled anomalies (docs/monitor.md; default: anomalies.json beside the dataset).
+    #[arg(long)]
+    labels: Option<PathBuf>,
+    /// Print the results as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Where the scores are computed: auto, cpu or gpu.
+    #[arg(long, default_value = "auto")]
+    device: String,
+}
+
+pub fn run(c: Command, verbose: bool) -> Result<()> {
+    match c {
+        Command::Train(a) => train(a, verbose),
+        Command::Score(a) => score(a, verbose),
+        Command::Eval(a) => eval(a, verbose),
+    }
+}
+
+fn train(a: TrainArgs, verbose: bool) -> Result<()> {
+    ensure!(
+        a.holdout > 0.0 && a.holdout < 1.0,
+        "--holdout must be a fraction in (0, 1), not {}",
+        a.holdout
+    );
+    ensure!(
+        a.false_alarm > 0.0 && a.false_alarm < 1.0,
+        "--false-alarm must be a rate in (0, 1), not {}",
+        a.false_alarm
+    );
+    let opts = crate::anomaly::AnomalyOptions {
+        levels: super::anomaly::parse_levels(&a.levels)?,
+        scoring: crate::anomaly::Scoring::Sweep,
+        samples: a.samples,
+        seed: a.seed,
+    };
+    let mut ds = Dataset::load(&a.dataset)?;
+    let n = ds.episodes().len();
+    // A given denoiser is calibrated on every episode; a trained one on
+    // the last --holdout of them, which it never sees.
+    let (calib, held_out) = if a.checkpoint.is_some() {
+        (ds.clone(), n)
+    } else {
+        let held_out = ((n as f64 * a.holdout).round() as usize).clamp(1, n.max(2) - 1);
+        let calib = ds.split_off(held_out).map_err(|e| {
+            Error::Msg(format!(
+                "{}: {e}; a monitor needs at least two episodes",
+                a.dataset.display()
+            ))
+        })?;
+        (calib, held_out)
+    };
+    let files = MonitorFiles::new(&a.output);
+    std::fs::create_dir_all(&files.dir).map_err(|e| Error::io(&files.dir, e))?;
+    let has_clouds = ds.out_modalities().iter().any(|m| m.points);
+    ensure!(
+        a.checkpoint.is_none() || a.tokenizer.is_some() || !has_clouds,
+        "--checkpoint on a dataset with point clouds needs the --tokenizer it was trained with"
+    );
+    let tok = match (&a.tokenizer, has_clouds) {
+        (Some(p), _) => Some(Tokenizer::load(p)?),
+        (None, false) => None,
+        (None, true) => {
+            eprintln!(
+                "monitor: training a point cloud tokenizer on {} episodes",
+                n - held_out
+            );
+            let (tok, _, _) = super::tokenizer::train_on(
+                &ds,
+                &a.dataset,
+                None,
+                TokenizerConfig {
+                    z: 32,
+                    encoder_mlp: vec![64, 128, 256],
+                    encoder_head: vec![128],
+                    decoder: vec![128, 256, 256, 128],
+                    ..TokenizerConfig::default()
+                },
+                &super::tokenizer::TrainOptions {
+                    steps: a.tokenizer_steps,
+                    batch: 16,
+                    lr: LrSchedule {
+                        start: 1e-3,
+                        end: 1e-3,
+                    },
+                    seed: a.seed,
+                    cloud_shift: 0.0,
+                },
+            )?;
+            Some(tok)
+        }
+    };
+    if let Some(t) = &tok {
+        t.save(&files.tokenizer())?;
+    }
+    match &a.checkpoint {
+        Some(ck) => {
+            let model = crate::checkpoint::load(ck)?;
+            crate::prepare::check_modalities(
+                &model.config.modalities,
+                &crate::prepare::model_modalities(&ds, tok.as_ref()),
+            )
+            .map_err(|e| Error::Msg(format!("{}: {e}", ck.display())))?;
+            crate::checkpoint::save(&model, &files.denoiser())?;
+        }
+        None => train_denoiser(&a, &ds, tok.as_ref(), &files)?,
+    }
+    let (model, mut engine) = inputs::open(&files.denoiser(), &a.device, verbose)?;
+    opts.validate(model.config.levels)?;
+    let w = inputs::from_loaded(&calib, tok.as_ref(), &model, a.window, a.window)?;
+    ensure!(
+        w.batch >= 1,
+        "the {held_out} held-out episodes hold no window of {} steps",
+        a.window
+    );
+    let spinner = super::progress::spinner(format!(
+        "calibrating on {} held-out windows of {held_out} episodes",
+        w.batch
+    ));
+    let raw = engine.anomaly(&w.x, w.batch, w.steps, None, &opts)?;
+    spinner.finish_and_clear();
+    let names: Vec<String> = model
+        .config
+        .modalities
+        .iter()
+        .map(|m| m.name.clone())
+        .collect();
+    let cal = Calibration::fit(&raw.score, &names, &opts, a.window, a.false_alarm, held_out)?;
+    cal.save(&files.calibration())?;
+    eprintln!(
+        "wrote {} (calibrated on {} windows of {held_out} held-out episodes)",
+        files.dir.display(),
+        cal.held_out_windows
+    );
+    Ok(())
+}
+
+/// Trains the monitor's denoiser into the folder on raw observations (no
+/// clip: a clip would hide the very outliers the monitor must find).
+fn train_denoiser(
+    a: &TrainArgs,
+    ds: &Dataset,
+    tok: Option<&Tokenizer>,
+    files: &MonitorFiles,
+) -> Result<()> {
+    let cfg_json: serde_json::Value = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
+            serde_json::from_str(&text)
+                .map_err(|e| Error::Msg(format!("{}: bad config: {e}", p.display())))?
+        }
+        None => serde_json::from_str(MONITOR_CONFIG).expect("the built-in config is JSON"),
+    };
+    let cfg = super::train::config_for(cfg_json, ds, tok)?;
+    let targs = super::train::Args {
+        dataset: a.dataset.clone(),
+        config: None,
+        output: files.denoiser(),
+        tokenizer: None,
+        steps: a.steps,
+        batch: a.batch,
+        window: a.window,
+        stride: 1,
+        lr: 1e-3,
+        seed: a.seed,
+        resume: false,
+        stop_after: None,
+        save_every: a.steps.max(1),
+        hide: Vec::new(),
+        mode_rate: 0.0,
+        obs_clip: ObsClip(None),
+        cloud_shift: 0.0,
+    };
+    super::train::train_on(ds, tok, cfg, &targs)?;
+    // The trainer writes its resumable state beside the checkpoint; a
+    // monitor folder keeps only what scoring needs.
+    let _ = std::fs::remove_file(files.dir.join("denoiser.state.safetensors"));
+
+    Ok(())
+}
+
+/// A monitor folder's model on a device, its tokenizer and its calibration.
+struct Opened {
+    model: crate::model::Denoiser,
+    engine: Box<dyn crate::backend::Engine>,
+    tok: Option<Tokenizer>,
+    cal: Calibration,
+}
+
+fn open(dir: &Path, device: &str, verbose: bool) -> Result<Opened> {
+    let files = MonitorFiles::new(dir);
+    let cal = Calibration::load(&files.calibration())?;
+    let (model, engine) = inputs::open(&files.denoiser(), device, verbose)?;
+    cal.validate(model.config.levels)
+        .map_err(|e| Error::Msg(format!("{}: {e}", files.calibration().display())))?;
+    let names: Vec<&str> = model
+        .config
+        .modalities
+        .iter()
+        .map(|m| m.name.as_str())
+        .collect();
+    let cal_names: Vec<&str> = cal.modalities.iter().map(|m| m.name.as_str()).collect();
+    ensure!(
+        names == cal_names,
+        "{}: calibrated for modalities {cal_names:?}, the model has {names:?}",
+        files.calibration().display()
+    );
+    let tok = if files.tokenizer().exists() {
+        Some(Tokenizer::load(&files.tokenizer())?)
+    } else {
+        None
+    };
+    Ok(Opened {
+        model,
+        engine,
+        tok,
+        cal,
+    })
+}
+
+/// Calibrated scores and alarms of every window of `ds`, every `stride` ticks.
+struct Scored {
+    windows: inputs::FromDataset,
+    calibrated: Vec<f32>,
+    alarms: Vec<u8>,
+}
+
+fn score_dataset(o: &mut Opened, ds: &Dataset, stride: usize) -> Result<Scored> {
+    let windows = inputs::from_loaded(ds, o.tok.as_ref(), &o.model, o.cal.window, stride)?;
+    ensure!(
+        windows.batch >= 1,
+        "the dataset holds no window of {} steps",
+        o.cal.window
+    );
+    let spinner = super::progress::spinner(format!("scoring {} windows", windows.batch));
+    let raw = o.engine.anomaly(
+        &windows.x,
+        windows.batch,
+        windows.steps,
+        None,
+        &o.cal.options(),
+    )?;
+    spinner.finish_and_clear();
+    let calibrated = o.cal.apply(&raw.score);
+    let alarms = o.cal.alarms(&calibrated);
+    Ok(Scored {
+        windows,
+        calibrated,
+        alarms,
+    })
+}
+
+/// Each window's first tick as an index into its episode's ticks.
+fn start_ticks(ds: &Dataset, w: &inputs::FromDataset) -> Vec<usize> {
+    (0..w.batch)
+        .map(|b| {
+            let ticks = &ds.episodes()[w.episode[b]].ticks;
+            ticks
+                .binary_search(&w.stamps[b * w.steps])
+                .unwrap_or_default()
+        })
+        .collect()
+}
+
+fn score(a: ScoreArgs, verbose: bool) -> Result<()> {
+    let mut o = open(&a.monitor, &a.device, verbose)?;
+    let ds = Dataset::load(&a.dataset)?;
+    let stride = a.stride.unwrap_or(o.cal.window);
+    let s = score_dataset(&mut o, &ds, stride)?;
+    let (b, t, m) = (s.windows.batch, s.windows.steps, o.cal.modalities.len());
+    let argmax: Vec<i32> = crate::anomaly::localise(&s.calibrated, t, m)
+        .iter()
+        .flat_map(|&(t, m)| [t as i32, m as i32])
+        .collect();
+    let window: Vec<i32> = s
+        .windows
+        .episode
+        .iter()
+        .zip(start_ticks(&ds, &s.windows))
+        .flat_map(|(&e, start)| [e as i32, start as i32])
+        .collect();
+    let alarm: Vec<i32> = s.alarms.iter().map(|&v| v as i32).collect();
+    let names: Vec<String> = o.cal.modalities.iter().map(|c| c.name.clone()).collect();
+    if let Some(path) = &a.output_mcap {
+        let mut mc = crate::data::McapOut::new()?;
+        mc.anomaly(&names, &s.windows.stamps, t, &s.calibrated)?;
+        mc.finish(path)?;
+    }
+    if let Some(path) = &a.heatmap {
+        // Rows are modalities, columns steps: the first window, transposed.
+        let mut grid = vec![0.0f32; m * t];
+        for step in 0..t {
+            for mm in 0..m {
+                grid[mm * t + step] = s.calibrated[step * m + mm].max(0.0);
+            }
+        }
+        crate::plot::heatmap(&grid, m, t, 24, None, path)?;
+    }
+    tensors::write(
+        &a.output,
+        &[
+            ("score".into(), vec![b, t, m], Out::F32(&s.calibrated)),
+            ("argmax".into(), vec![b, 2], Out::I32(&argmax)),
+            ("window".into(), vec![b, 2], Out::I32(&window)),
+            ("alarm".into(), vec![b, t, m], Out::I32(&alarm)),
+        ],
+        None,
+    )?;
+    let alarms = s.alarms.iter().filter(|&&v| v == 1).count();
+    eprintln!(
+        "scored {b} windows of {t} steps: {alarms} alarms ({:.2}% of entries)",
+        100.0 * alarms as f64 / s.alarms.len() as f64
+    );
+    Ok(())
+}
+
+/// The labelled-anomaly file (docs/monitor.md): the episodes of a dataset
+/// by file name, each with its anomalies; `task generate --anomalies`
+/// writes it as `anomalies.json`.
+#[derive(serde::Deserialize)]
+struct LabelFile {
+    episodes: Vec<LabelledEpisode>,
+}
+
+#[derive(serde::Deserialize)]
+struct LabelledEpisode {
+    file: String,
+    anomalies: Vec<Label>,
+}
+
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Label {
+    /// The tick (index into the episode's kept ticks).
+    step: usize,
+    modality: String,
+    kind: String,
+}
+
+fn read_labels(path: &Path) -> Result<LabelFile> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text)
+        .map_err(|e| Error::Msg(format!("{}: bad anomaly labels: {e}", path.display())))
+}
+
+fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
+    let labels_path = a.labels.clone().unwrap_or_else(|| {
+        a.dataset
+            .parent()
+            .unwrap_or(Path::new("."))
+            .join("anomalies.json")
+    });
+    let labels = read_labels(&labels_path)?;
+    let mut o = open(&a.monitor, &a.device, verbose)?;
+    let ds = Dataset::load(&a.dataset)?;
+    let names: Vec<String> = o.cal.modalities.iter().map(|c| c.name.clone()).collect();
+    // Episode index by file name, and which episodes carry anomalies.
+    let file_of = |e: &crate::data::Episode| {
+        e.path
+            .file_name()
+            .map(|f| f.to_string_lossy().to_string())
+            .unwrap_or_default()
+    };
+    let mut by_file = std::collections::HashMap::new();
+    for (i, e) in ds.episodes().iter().enumerate() {
+        by_file.insert(file_of(e), i);
+    }
+    let mut anomalous = vec![false; ds.episodes().len()];
+    let mut wanted = Vec::new();
+    for le in &labels.episodes {
+        let Some(&e) = by_file.get(&le.file) else {
+            bail!(
+                "{}: episode '{}' is not in the dataset",
+                labels_path.display(),
+                le.file
+            );
+        };
+        anomalous[e] |= !le.anomalies.is_empty();
+        for l in &le.anomalies {
+            let Some(m) = names.iter().position(|n| *n == l.modality) else {
+                bail!(
+                    "{}: '{}' step {}: unknown modality '{}' (the monitor has {})",
+                    labels_path.display(),
+                    le.file,
+                    l.step,
+                    l.modality,
+                    names.join(", ")
+                );
+            };
+            wanted.push((e, l.step, m, l.kind.clone()));
+        }
+    }
+    let stride = o.cal.window;
+    let s = score_dataset(&mut o, &ds, stride)?;
+    let (t, m) = (s.windows.steps, names.len());
+    let starts = start_ticks(&ds, &s.windows);
+    let mut placed = Vec::new();
+    let mut unplaced = 0;
+    for (e, step, mm, kind) in wanted {
+        match (0..s.windows.batch)
+            .find(|&b| s.windows.episode[b] == e && (starts[b]..starts[b] + t).contains(&step))
+        {
+            Some(b) => placed.push(PlacedLabel {
+                window: b,
+                t: step - starts[b],
+                m: mm,
+                kind,
+            }),
+            None => unplaced += 1,
+        }
+    }
+    let results = crate::monitor::evaluate(&s.calibrated, &s.alarms, t, m, &placed);
+    // False alarms: entries of episodes without anomalies.
+    let (mut clean, mut raised) = (0usize, 0usize);
+    for b in 0..s.windows.batch {
+        if !anomalous[s.windows.episode[b]] {
+            let w = &s.alarms[b * t * m..(b + 1) * t * m];
+            clean += w.len();
+            raised += w.iter().filter(|&&v| v == 1).count();
+        }
+    }
+    let false_alarm = (clean > 0).then(|| raised as f64 / clean as f64);
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "kinds": results,
+                "unplaced": unplaced,
+                "chance": 1.0 / (t * m) as f64,
+                "false_alarm": false_alarm,
+                "false_alarm_asked": o.cal.false_alarm,
+            })
+        );
+        return Ok(());
+    }
+    println!(
+        "monitor on {} windows of {t} steps × {m} modalities (chance {:.2}%)",
+        s.windows.batch,
+        100.0 / (t * m) as f64
+    );
+    println!("| anomaly | count | Time | Time-Mod | detected |");
+    println!("| --- | --- | --- | --- | --- |");
+    let pct = |k: usize, n: usize| 100.0 * k as f64 / n.max(1) as f64;
+    for (kind, r) in &results {
+        println!(
+            "| {kind} | {} | {:.1}% | {:.1}% | {:.1}% |",
+            r.anomalies,
+            pct(r.time, r.anomalies),
+            pct(r.time_mod, r.anomalies),
+            pct(r.detected, r.anomalies)
+        );
+    }
+    if unplaced > 0 {
+        println!("{unplaced} labelled anomalies fall outside every scored window (episode tails)");
+    }
+    match false_alarm {
+        Some(f) => println!(
+            "false alarms on clean episodes: {:.2}% of entries (asked for {:.2}%)",
+            100.0 * f,
+            100.0 * o.cal.false_alarm
+        ),
+        None => println!("false alarms: no clean episode in the dataset"),
+    }
+    Ok(())
+}

@@ -1,0 +1,382 @@
+//! The monitor's calibration against a naive f64 reference on random
+//! scores, and `forcing monitor train|score|eval` end to end on small
+//! generated insertion datasets, with its bad inputs refused in one line.
+
+mod common;
+
+use common::fresh_seed;
+use forcing::anomaly::{AnomalyOptions, Scoring};
+use forcing::monitor::{evaluate, Calibration, PlacedLabel};
+use forcing::rng::Rng;
+use forcing::tensors::TensorFile;
+use std::path::Path;
+use std::process::Command;
+
+fn opts() -> AnomalyOptions {
+    AnomalyOptions {
+        levels: vec![10, 30],
+        scoring: Scoring::Sweep,
+        samples: 2,
+        seed: 3,
+    }
+}
+
+/// The `q` quantile by the textbook rule (linear between order statistics), in f64.
+fn quantile(mut v: Vec<f64>, q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let pos = q * (v.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    v[lo] + (pos - lo as f64) * (v[hi] - v[lo])
+}
+
+#[test]
+fn calibration_matches_a_naive_reference_and_meets_its_false_alarm_rate() {
+    let mut rng = Rng::new(fresh_seed("monitor calibration"));
+    let (b, t, m) = (3 + rng.below(20) as usize, 10, 1 + rng.below(5) as usize);
+    // Per modality its own offset and scale, with a heavy upper tail.
+    let offsets: Vec<f64> = (0..m).map(|_| 10.0 * rng.uniform()).collect();
+    let scales: Vec<f64> = (0..m).map(|_| 0.01 + 5.0 * rng.uniform()).collect();
+    let raw: Vec<f32> = (0..b * t * m)
+        .map(|i| {
+            let n = rng.normal();
+            let tail = if rng.uniform() < 0.05 { 20.0 } else { 0.0 };
+            (offsets[i % m] + scales[i % m] * (n.abs() + tail)) as f32
+        })
+        .collect();
+    let names: Vec<String> = (0..m).map(|i| format!("m{i}")).collect();
+    let fa = [0.01, 0.05, 0.2][rng.below(3) as usize];
+    let cal = Calibration::fit(&raw, &names, &opts(), t, fa, 2).unwrap();
+    assert_eq!(cal.held_out_windows, b);
+    for (mm, c) in cal.modalities.iter().enumerate() {
+        let v: Vec<f64> = raw.iter().skip(mm).step_by(m).map(|&x| x as f64).collect();
+        let med = quantile(v.clone(), 0.5);
+        let mad = 1.4826 * quantile(v.iter().map(|x| (x - med).abs()).collect(), 0.5);
+        assert!(
+            ((c.center as f64) - med).abs() <= 1e-5 * med.abs().max(1.0),
+            "{c:?} vs {med}"
+        );
+        assert!(
+            ((c.scale as f64) - mad).abs() <= 1e-4 * mad,
+            "{c:?} vs {mad}"
+        );
+        let z: Vec<f64> = v.iter().map(|x| (x - med) / mad).collect();
+        let thr = quantile(z.clone(), 1.0 - fa);
+        assert!(
+            ((c.threshold as f64) - thr).abs() <= 1e-3 * thr.abs().max(1.0),
+            "{c:?} vs {thr}"
+        );
+        // On the entries it was set on, the alarm rate is at most the one asked for.
+        let above = z.iter().filter(|&&x| x > c.threshold as f64).count();
+        assert!(
+            above as f64 <= fa * z.len() as f64 + 1.0,
+            "{above} of {}",
+            z.len()
+        );
+    }
+    // apply and alarms, entry by entry.
+    let calibrated = cal.apply(&raw);
+    let alarms = cal.alarms(&calibrated);
+    for (i, (&r, (&s, &a))) in raw.iter().zip(calibrated.iter().zip(&alarms)).enumerate() {
+        let c = &cal.modalities[i % m];
+        assert!((s - (r - c.center) / c.scale).abs() <= 1e-5 * s.abs().max(1.0));
+        assert_eq!(a == 1, s > c.threshold);
+    }
+    cal.validate(1000).unwrap();
+}
+
+#[test]
+fn evaluate_counts_hits_and_detections() {
+    // Two windows of 3 steps × 2 modalities; the argmax of window 0 is
+    // (1, 0), of window 1 is (2, 1).
+    let s = vec![
+        0.0, 0.0, 5.0, 1.0, 0.0, 0.0, //
+        0.0, 0.0, 0.0, 1.0, 2.0, 7.0,
+    ];
+    let alarms: Vec<u8> = s.iter().map(|&v| (v > 4.0) as u8).collect();
+    let label = |window, t, m, kind: &str| PlacedLabel {
+        window,
+        t,
+        m,
+        kind: kind.into(),
+    };
+    let r = evaluate(
+        &s,
+        &alarms,
+        3,
+        2,
+        &[
+            label(0, 1, 0, "push"),
+            label(1, 2, 0, "push"),
+            label(1, 1, 1, "cloud"),
+        ],
+    );
+    assert_eq!(
+        (
+            r["push"].anomalies,
+            r["push"].time,
+            r["push"].time_mod,
+            r["push"].detected
+        ),
+        (2, 2, 1, 1)
+    );
+    assert_eq!(
+        (r["cloud"].time, r["cloud"].time_mod, r["cloud"].detected),
+        (0, 0, 0)
+    );
+}
+
+#[test]
+fn bad_calibrations_are_refused() {
+    let names = vec!["a".to_string()];
+    assert!(Calibration::fit(&[1.0; 10], &names, &opts(), 10, 0.0, 1).is_err());
+    assert!(Calibration::fit(&[1.0; 9], &names, &opts(), 10, 0.01, 1).is_err());
+    assert!(Calibration::fit(&[f32::NAN; 10], &names, &opts(), 10, 0.01, 1).is_err());
+    // A constant modality gets a tiny positive scale, not a division by zero.
+    let c = Calibration::fit(&[2.0; 10], &names, &opts(), 10, 0.01, 1).unwrap();
+    assert!(c.modalities[0].scale > 0.0 && c.apply(&[2.0])[0] == 0.0);
+    let d = std::env::temp_dir().join(format!("forcing-monitor-cal-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    let p = d.join("monitor.json");
+    c.save(&p).unwrap();
+    assert_eq!(Calibration::load(&p).unwrap(), c);
+    let text = std::fs::read_to_string(&p)
+        .unwrap()
+        .replacen("\"window\"", "\"windoww\"", 1);
+    std::fs::write(&p, text).unwrap();
+    let e = Calibration::load(&p).unwrap_err().to_string();
+    assert!(e.contains("windoww"), "{e}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+fn forcing(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).to_string(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
+}
+
+fn ok(args: &[&str]) -> String {
+    let (code, out, err) = forcing(args);
+    assert_eq!(code, 0, "{args:?}: {err}");
+    out
+}
+
+fn fails(args: &[&str], needle: &str) {
+    let (code, _, err) = forcing(args);
+    assert_ne!(code, 0, "{args:?} succeeded");
+    assert!(!err.contains("panicked"), "{err}");
+    let lines: Vec<&str> = err
+        .lines()
+        .filter(|l| !l.starts_with("forcing: reading"))
+        .collect();
+    assert_eq!(lines.len(), 1, "{args:?}: {err}");
+    assert!(err.contains(needle), "{args:?}: '{err}' lacks '{needle}'");
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn monitor_trains_scores_and_evaluates_from_the_cli() {
+    let d = std::env::temp_dir().join(format!("forcing-monitor-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    let (clean, test, mon) = (d.join("clean"), d.join("test"), d.join("mon"));
+    ok(&[
+        "task",
+        "generate",
+        "--episodes",
+        "4",
+        "--seed",
+        "11",
+        "--output",
+        s(&clean),
+    ]);
+    ok(&[
+        "task",
+        "generate",
+        "--episodes",
+        "4",
+        "--seed",
+        "12",
+        "--anomalies",
+        "--output",
+        s(&test),
+    ]);
+    let cfg = d.join("cfg.json");
+    std::fs::write(
+        &cfg,
+        r#"{"d_model":16,"n_layers":1,"n_heads":2,"mlp_ratio":2,"level_embed_dim":8,"max_len":10}"#,
+    )
+    .unwrap();
+    let clean_toml = clean.join("dataset.toml");
+    let train = |extra: &[&str]| {
+        let mut a = vec![
+            "monitor",
+            "train",
+            "--dataset",
+            s(&clean_toml),
+            "--output",
+            s(&mon),
+            "--config",
+            s(&cfg),
+            "--steps",
+            "20",
+            "--tokenizer-steps",
+            "10",
+            "--samples",
+            "1",
+            "--batch",
+            "4",
+            "--holdout",
+            "0.25",
+        ];
+        a.extend(extra);
+        forcing(&a)
+    };
+    let (code, _, err) = train(&[]);
+    assert_eq!(code, 0, "{err}");
+    for f in [
+        "denoiser.safetensors",
+        "tokenizer.safetensors",
+        "monitor.json",
+    ] {
+        assert!(mon.join(f).exists(), "{f} missing");
+    }
+    assert!(!mon.join("denoiser.state.safetensors").exists());
+    let cal = Calibration::load(&mon.join("monitor.json")).unwrap();
+    assert_eq!(cal.held_out_episodes, 1);
+    assert_eq!(cal.modalities.len(), 6);
+
+    let test_toml = test.join("dataset.toml");
+    let out = d.join("s.safetensors");
+    let png = d.join("h.png");
+    ok(&[
+        "monitor",
+        "score",
+        "--monitor",
+        s(&mon),
+        "--dataset",
+        s(&test_toml),
+        "--output",
+        s(&out),
+        "--heatmap",
+        s(&png),
+    ]);
+    let mut f = TensorFile::read(&out).unwrap();
+    let (shape, score) = f.take_f32("score", &[None, Some(10), Some(6)]).unwrap();
+    let b = shape[0];
+    let (_, window) = f.take_i32("window", &[Some(b), Some(2)]).unwrap();
+    let (_, alarm) = f.take_i32("alarm", &[Some(b), Some(10), Some(6)]).unwrap();
+    let (_, argmax) = f.take_i32("argmax", &[Some(b), Some(2)]).unwrap();
+    // Windows every 10 ticks, in dataset order; alarms are the threshold test.
+    for w in 1..b {
+        let (e0, t0, e1, t1) = (
+            window[2 * w - 2],
+            window[2 * w - 1],
+            window[2 * w],
+            window[2 * w + 1],
+        );
+        assert!(e1 > e0 || (e1 == e0 && t1 == t0 + 10), "{window:?}");
+    }
+    for (i, (&v, &a)) in score.iter().zip(&alarm).enumerate() {
+        assert_eq!(a == 1, v > cal.modalities[i % 6].threshold);
+    }
+    assert!(argmax
+        .chunks(2)
+        .all(|p| (0..10).contains(&p[0]) && (0..6).contains(&p[1])));
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+
+    let v: serde_json::Value = serde_json::from_str(&ok(&[
+        "monitor",
+        "eval",
+        "--monitor",
+        s(&mon),
+        "--dataset",
+        s(&test_toml),
+        "--json",
+    ]))
+    .unwrap();
+    let kinds = v["kinds"].as_object().unwrap();
+    let counted: u64 = kinds
+        .values()
+        .map(|k| k["anomalies"].as_u64().unwrap())
+        .sum();
+    assert!(counted + v["unplaced"].as_u64().unwrap() >= 1, "{v}");
+    assert!(v["false_alarm"].as_f64().unwrap() <= 1.0);
+
+    // Bad input: one line each, nothing half-written.
+    fails(
+        &[
+            "monitor",
+            "train",
+            "--dataset",
+            s(&clean_toml),
+            "--output",
+            s(&d.join("m2")),
+            "--holdout",
+            "1.5",
+        ],
+        "--holdout",
+    );
+    let (code, _, err) = train(&["--false-alarm", "0"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("--false-alarm"), "{err}");
+    let labels = d.join("labels.json");
+    std::fs::write(
+        &labels,
+        r#"{"episodes":[{"file":"episode_0000.mcap","anomalies":[{"step":3,"modality":"gripper","kind":"push"}]}]}"#,
+    )
+    .unwrap();
+    fails(
+        &[
+            "monitor",
+            "eval",
+            "--monitor",
+            s(&mon),
+            "--dataset",
+            s(&test_toml),
+            "--labels",
+            s(&labels),
+        ],
+        "unknown modality 'gripper'",
+    );
+    std::fs::write(
+        &labels,
+        r#"{"episodes":[{"file":"nope.mcap","anomalies":[]}]}"#,
+    )
+    .unwrap();
+    fails(
+        &[
+            "monitor",
+            "eval",
+            "--monitor",
+            s(&mon),
+            "--dataset",
+            s(&test_toml),
+            "--labels",
+            s(&labels),
+        ],
+        "'nope.mcap' is not in the dataset",
+    );
+    fails(
+        &[
+            "monitor",
+            "score",
+            "--monitor",
+            s(&d.join("absent")),
+            "--dataset",
+            s(&test_toml),
+            "--output",
+            s(&out),
+        ],
+        "monitor.json",
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
