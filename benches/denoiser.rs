@@ -1,4 +1,4 @@
-//! CPU benchmarks of issue 2: one denoiser forward and a 200-step policy
+//! CPU benchmarks of the denoiser: one forward and a 200-step policy
 //! sample for the *small* and *base* presets at B = 1 and B = 60 (T = 10).
 //! Prints a Markdown table; `cargo bench --bench denoiser`.
 //! `FORCING_BENCH_QUICK=1` runs fewer repetitions.

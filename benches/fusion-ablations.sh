@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Seed 003's ablations of the multisensory fusion front-end on the insertion
+# The ablations of "Multimodal Representation Learning for Multisensory Video
+# Simulation" for the multisensory fusion front-end on the insertion
 # task (docs/fusion.md, "Ablations"): trains the variants, rolls each out with
 # `forcing simulate` and prints markdown tables of the latent MSE and Chamfer
 # distance over the future steps.

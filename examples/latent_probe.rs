@@ -5,8 +5,7 @@
 //!
 //! With `relative` after the tokenizer, the clouds are taken relative to the
 //! tip and so is the target (what a tokenizer trained on the task's
-//! `relative_to = "proprio"` clouds sees; the shipped one since the seventh
-//! session).
+//! `relative_to = "proprio"` clouds sees, as the shipped one is).
 //!
 //! `cargo run --release --example latent_probe -- [TOKENIZER [relative]]`
 

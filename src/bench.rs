@@ -71,7 +71,7 @@ pub struct BenchOptions {
 }
 
 impl Default for BenchOptions {
-    /// The benchmark: small and base, B = 1 and 60, 200 steps.
+    /// The reference benchmark (docs/perf.md): small and base, B = 1 and 60, 200 steps.
     fn default() -> Self {
         BenchOptions {
             models: vec![BenchModel::Small, BenchModel::Base],

@@ -41,9 +41,9 @@ pub enum Reading {
 pub struct RuntimeOptions {
     /// History rows h (current step included); fewer are used until the episode has them.
     /// The default, 1, conditions each plan on the current observation only:
-    /// on the fourth session's task model it inserted 77% against 70% with
-    /// h = 2 (250 episodes each), and lost nothing under point cloud noise
-    /// (docs/benchmarks.md).
+    /// on the task, a world-frame policy trained on unclipped windows inserted
+    /// 77% against 70% with h = 2 (250 episodes each), and lost nothing under
+    /// point cloud noise (docs/benchmarks.md, "History").
     pub history: usize,
     /// Future action rows f beyond the current step.
     pub future: usize,

@@ -87,7 +87,7 @@ enum Command {
     /// The peg-in-hole insertion task: generate demonstrations, evaluate policies and anomaly scores.
     #[command(subcommand)]
     Task(task::Command),
-    /// Roll the model out as an action-conditioned simulator of point clouds (seed 003).
+    /// Roll the model out as an action-conditioned simulator of point clouds (docs/fusion.md).
     Simulate(simulate::Args),
     /// Time a forward and a 200-step policy sample, GPU against CPU.
     Bench(bench::Args),

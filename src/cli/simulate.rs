@@ -1,11 +1,11 @@
-//! `forcing simulate`: the model as an action-conditioned simulator (seed 003
-//! §3). Over held-out dataset windows, the `dynamics` mode predicts the
+//! `forcing simulate`: the model as an action-conditioned simulator (§3 of
+//! "Multimodal Representation Learning for Multisensory Video Simulation"). Over held-out dataset windows, the `dynamics` mode predicts the
 //! future point cloud latents from the history and the recorded actions (a
 //! fused model's senses are discarded in the future, never predicted); the
 //! tokenizer decodes them, and the per-step latent MSE and Chamfer distance
-//! to the recorded clouds show how the prediction drifts (seed 003 Fig. 3b).
+//! to the recorded clouds show how the prediction drifts (that paper's Fig. 3b).
 //! `--drop-sense` discards named senses at every step, the test-time missing
-//! modalities of seed 003's Table 1b and Table 6.
+//! modalities of its Table 1b and Table 6.
 
 use super::inputs;
 use crate::config::{Config, Role};

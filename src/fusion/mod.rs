@@ -1,4 +1,5 @@
-//! Multisensory fusion (SPEC §9, seed 003 §2): with a `fusion` block in the
+//! Multisensory fusion (SPEC §9; §2 of "Multimodal Representation Learning
+//! for Multisensory Video Simulation"): with a `fusion` block in the
 //! config, the senses of the actor are not fed to the token raw. Each sense
 //! goes through its expert encoder and projection, is anchored channel-wise
 //! to the clean context of the anchor modality (eq. 1), the senses present

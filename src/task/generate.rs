@@ -239,7 +239,7 @@ topic = "{TOPIC_REWARD}"
 }
 
 /// The same episodes with the actor's senses as modalities of their own, for
-/// multisensory fusion (SPEC §9, seed 003): besides the wrench and the
+/// multisensory fusion (SPEC §9, docs/fusion.md): besides the wrench and the
 /// end-effector pose, the gripper's opening and grip effort, and the
 /// compliant controller's commanded wrench.
 pub fn dataset_senses_toml() -> String {

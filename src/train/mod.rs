@@ -1,4 +1,4 @@
-//! Training on the CPU (issue 5): hand-written forward/backward passes per op
+//! Training on the CPU: hand-written forward/backward passes per op
 //! (`ops`, `kernels`), the whole-model training forward and backward (`net`),
 //! one batch draw shared by the trainers (`batch`),
 //! the MDF objective (`objective`), AdamW with its schedule, clipping and EMA
