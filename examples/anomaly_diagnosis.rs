@@ -5,7 +5,7 @@
 //! often it outranks a point cloud anomaly (docs/benchmarks.md).
 //!
 //! `cargo run --release --example anomaly_diagnosis [SAMPLES] [LEVELS] [CHECKPOINT]`
-//! (defaults: the benchmark's, e.g. `1 50,150,300` for the old setting, on
+//! (defaults: the benchmark's; `1 50,150,300` for `forcing anomaly`'s, on
 //! the shipped policy `assets/demo/denoiser.safetensors`).
 
 use forcing::anomaly::{AnomalyOptions, Scoring};

@@ -43,7 +43,7 @@ pub struct RuntimeOptions {
     /// The default, 1, conditions each plan on the current observation only:
     /// on the task, a world-frame policy trained on unclipped windows inserted
     /// 77% against 70% with h = 2 (250 episodes each), and lost nothing under
-    /// point cloud noise (docs/benchmarks.md, "History").
+    /// point cloud noise (docs/benchmarks.md, "History and chunking").
     pub history: usize,
     /// Future action rows f beyond the current step.
     pub future: usize,
