@@ -1,5 +1,6 @@
 //! `forcing simulate`: the model as an action-conditioned simulator (§3 of
-//! "Multimodal Representation Learning for Multisensory Video Simulation"). Over held-out dataset windows, the `dynamics` mode predicts the
+//! "Multimodal Representation Learning for Multisensory Video Simulation").
+//! Over held-out dataset windows, the `dynamics` mode predicts the
 //! future point cloud latents from the history and the recorded actions (a
 //! fused model's senses are discarded in the future, never predicted); the
 //! tokenizer decodes them, and the per-step latent MSE and Chamfer distance

@@ -1,6 +1,6 @@
 //! Factorized Diffusion Policies (SPEC §8; Patil et al., "Factorizing
-//! Diffusion Policies for Observation Modality Prioritization"): a frozen base denoiser
-//! that sees only the prioritised modalities, and a residual trunk over all
+//! Diffusion Policies for Observation Modality Prioritization"): a frozen
+//! base denoiser that sees only the prioritised modalities, and a residual trunk over all
 //! modalities that corrects the base block by block through zero-initialised
 //! linears `Z_i`. At initialisation the composed model is the base.
 //!
