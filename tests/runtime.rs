@@ -458,3 +458,64 @@ fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
         "{e}"
     );
 }
+
+/// Readings by name plan exactly as the same readings by position: names in
+/// any order, an absent name a missing sensor; unknown and repeated names
+/// are refused with the name.
+#[test]
+fn readings_by_name_equal_readings_by_position() {
+    let mut rng = Rng::new(fresh_seed("runtime by name"));
+    let seed = rng.next_u64();
+    let opts = RuntimeOptions {
+        history: 2,
+        future: 3,
+        execute: 2,
+        steps: 4,
+        eta: 1.0,
+        min_sigma: 0.0,
+        seed,
+        noisy: Vec::new(),
+        clip: None,
+    };
+    let mut by_pos = PolicyRuntime::new(model(2), None, DeviceChoice::Cpu, opts.clone()).unwrap();
+    let mut by_name = PolicyRuntime::new(model(2), None, DeviceChoice::Cpu, opts).unwrap();
+    for step in 0..6 {
+        let w: Vec<f32> = (0..3).map(|_| rng.normal() as f32).collect();
+        let p: Vec<f32> = (0..2).map(|_| rng.normal() as f32).collect();
+        // Every third step the wrench is missing: absent from the names.
+        let wrench = if step % 3 == 2 {
+            Reading::Missing
+        } else {
+            Reading::Features(w)
+        };
+        by_pos
+            .observe(&[
+                wrench.clone(),
+                Reading::Missing,
+                Reading::Features(p.clone()),
+            ])
+            .unwrap();
+        let mut named = vec![("proprio", Reading::Features(p))];
+        if wrench != Reading::Missing {
+            named.push(("wrench", wrench));
+        }
+        if step % 2 == 1 {
+            named.reverse();
+        }
+        by_name.observe_named(&named).unwrap();
+        assert_eq!(by_pos.act().unwrap(), by_name.act().unwrap(), "step {step}");
+    }
+    let e = by_name
+        .observe_named(&[("gripper", Reading::Features(vec![0.0]))])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("unknown modality 'gripper'"), "{e}");
+    let e = by_name
+        .observe_named(&[
+            ("proprio", Reading::Features(vec![0.0; 2])),
+            ("proprio", Reading::Missing),
+        ])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("'proprio' is given twice"), "{e}");
+}
