@@ -74,6 +74,44 @@ pub struct Args {
     /// learns to see through (docs/training.md). 0: off.
     #[arg(long, default_value_t = 0.0, value_parser = parse_cloud_shift)]
     cloud_shift: f32,
+    /// Write the windows this command would train on (normalised and
+    /// clipped), their statistics and the completed model config to this
+    /// safetensors file, and exit without training: the data of another
+    /// trainer (the PyTorch twin, docs/torch.md).
+    #[arg(long)]
+    export_windows: Option<PathBuf>,
+}
+
+/// The `forcing.format` of an `--export-windows` file.
+pub const WINDOWS_FORMAT: &str = "windows/1";
+
+/// `windows [N, T, D]`, `mean [D]` and `std [D]` with the model config in
+/// the metadata, written atomically.
+fn export_windows(
+    path: &Path,
+    cfg: &Config,
+    x: &[f32],
+    shape: [usize; 3],
+    stats: &Stats,
+) -> Result<()> {
+    use crate::tensors::Out;
+    let d = vec![shape[2]];
+    crate::tensors::write(
+        path,
+        &[
+            ("windows".into(), shape.to_vec(), Out::F32(x)),
+            ("mean".into(), d.clone(), Out::F32(&stats.mean)),
+            ("std".into(), d, Out::F32(&stats.std)),
+        ],
+        Some(checkpoint::metadata(WINDOWS_FORMAT, cfg)),
+    )?;
+    eprintln!(
+        "wrote {} ({} windows of {} steps)",
+        path.display(),
+        shape[0],
+        shape[1]
+    );
+    Ok(())
 }
 
 /// `--cloud-shift` of `train` and `tokenizer train`: a distance in metres.
@@ -239,6 +277,9 @@ pub fn run(a: Args) -> Result<()> {
     };
     let cfg = model_config(config, &ds, tok.as_ref())?;
     let (x, shape, stats) = windows(&a, &cfg, &ds, tok.as_ref(), None)?;
+    if let Some(p) = &a.export_windows {
+        return export_windows(p, &cfg, &x, shape, &stats);
+    }
     let state = beside(&a.output, "state.safetensors");
     let mut trainer = if a.resume {
         let t = Trainer::resume(&state, x, shape)?;
@@ -268,6 +309,9 @@ pub fn run_residual(r: ResidualArgs) -> Result<()> {
     .map_err(|e| Error::Msg(format!("{}: {e}", r.base.display())))?;
     // The base's statistics, so the residual sees the units the base was trained in.
     let (x, shape, _) = windows(a, &base.config, &ds, tok.as_ref(), Some(&base.stats))?;
+    if let Some(p) = &a.export_windows {
+        return export_windows(p, &base.config, &x, shape, &base.stats);
+    }
     let state = beside(&a.output, "state.safetensors");
     let mut trainer = if a.resume {
         FdpTrainer::resume(&state, x, shape)?

@@ -1,0 +1,283 @@
+"""Scale-out training of forcing's models with PyTorch:
+
+    torchrun --nproc-per-node N -m forcing_torch.train --dataset D.toml --config CFG.json \\
+        --output CK [--tokenizer TOK] [forcing train's options]
+
+One process works alone; under `torchrun` the model is wrapped in
+DistributedDataParallel (NCCL on CUDA, gloo on the CPU). The windows are
+forcing's own: `forcing train --export-windows` (the Rust data layer, run
+once by rank 0) writes them normalised and clipped with the completed model
+config, or `--windows FILE` names such a file. Each rank draws its batches
+from its own shard of the windows (every N-th window). Rank 0 writes the
+checkpoint (EMA weights, the format forcing reads), the training state
+(`NAME.torch-state.pt`, everything `--resume` needs) and `NAME.loss.csv`,
+each atomically, every `--save-every` steps. On CUDA the forward runs under
+bf16 autocast (`--amp off` to keep f32).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from . import checkpoint
+from .batch import draw
+from .checkpoint import CheckpointError, read_tensors, write_atomic
+from .config import Config, ConfigError
+from .denoiser import Denoiser
+from .fdp import Fdp, hidden_mask
+from .objective import loss as batch_loss
+from .optim import Optimiser
+from .rng import Rng
+
+WINDOWS_FORMAT = "windows/1"
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="forcing_torch.train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--dataset", help="dataset config TOML (read through `forcing`)")
+    p.add_argument("--config", help="model config JSON; modalities may be left out")
+    p.add_argument("--output", required=True, help="the checkpoint (EMA weights)")
+    p.add_argument("--tokenizer", help="point cloud tokenizer for point cloud modalities")
+    p.add_argument("--windows", help="windows file from `forcing train --export-windows` "
+                   "(default: NAME.windows.safetensors beside --output, made when missing)")
+    p.add_argument("--forcing", help="the forcing binary (default: $FORCING_BIN, PATH, "
+                   "target/release/forcing)")
+    p.add_argument("--init", help="start from this checkpoint's weights (fine-tuning)")
+    p.add_argument("--base", help="train an FDP residual over this frozen denoiser/1 base")
+    p.add_argument("--residual-d-model", type=int, default=64)
+    p.add_argument("--residual-heads", type=int, default=4)
+    p.add_argument("--residual-mlp-ratio", type=float, default=4.0)
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch", type=int, default=64, help="global batch, split over the ranks")
+    p.add_argument("--window", type=int, default=10)
+    p.add_argument("--stride", type=int, default=1)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--stop-after", type=int)
+    p.add_argument("--save-every", type=int, default=500)
+    p.add_argument("--hide", default="", help="modalities the model never sees (comma-separated)")
+    p.add_argument("--mode-rate", type=float, default=0.0)
+    p.add_argument("--structured-rate", type=float, default=0.5)
+    p.add_argument("--obs-clip", default="3")
+    p.add_argument("--cloud-shift", default="0")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    p.add_argument("--amp", default="auto", choices=["auto", "bf16", "off"])
+    p.add_argument("--exact-noise", action="store_true",
+                   help="draw ε from forcing's RNG too (slow; one process then follows "
+                        "`forcing train`'s random stream)")
+    a = p.parse_args(argv)
+    if a.batch < 1 or a.steps < 1 or a.save_every < 1 or a.window < 1 or a.stride < 1:
+        p.error("--batch, --steps, --save-every, --window and --stride must be at least 1")
+    if not 0 <= a.mode_rate <= 1 or not 0 <= a.structured_rate <= 1:
+        p.error("--mode-rate and --structured-rate must be in [0, 1]")
+    if a.windows is None and a.dataset is None:
+        p.error("give --dataset (with --config) or --windows")
+    return a
+
+
+def beside(path: str, suffix: str) -> str:
+    stem = os.path.splitext(os.path.basename(path))[0]
+    return os.path.join(os.path.dirname(path), f"{stem}.{suffix}")
+
+
+def forcing_bin(a) -> str:
+    for c in (a.forcing, os.environ.get("FORCING_BIN"), shutil.which("forcing"),
+              os.path.join("target", "release", "forcing")):
+        if c and os.path.isfile(c):
+            return c
+    raise SystemExit("error: no forcing binary (give --forcing PATH or set FORCING_BIN)")
+
+
+def export_windows(a, path: str):
+    """Runs forcing's data layer once: `forcing train … --export-windows PATH`."""
+    if a.base:
+        cmd = [forcing_bin(a), "train-residual", "--base", a.base, "--hide", a.hide]
+    else:
+        if a.config is None:
+            raise SystemExit("error: --dataset needs --config CFG.json")
+        cmd = [forcing_bin(a), "train", "--config", a.config]
+    cmd += ["--dataset", a.dataset, "--output", a.output, "--export-windows", path,
+            "--window", str(a.window), "--stride", str(a.stride), "--seed", str(a.seed),
+            "--obs-clip", a.obs_clip, "--cloud-shift", a.cloud_shift]
+    if a.tokenizer:
+        cmd += ["--tokenizer", a.tokenizer]
+    r = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if r.returncode != 0:
+        raise SystemExit((r.stderr.strip() or "error: forcing failed").splitlines()[-1])
+
+
+def read_windows(path: str):
+    """`(windows [N,T,D] f32, mean, std, Config)` of a `windows/1` file."""
+    try:
+        meta, t = read_tensors(path)
+    except CheckpointError as e:
+        raise SystemExit(f"error: {e}")
+    if meta.get(checkpoint.FORMAT_KEY) != WINDOWS_FORMAT:
+        raise SystemExit(f"error: {path}: not a {WINDOWS_FORMAT} file "
+                         "(`forcing train --export-windows` writes them)")
+    try:
+        cfg = Config.from_json(meta[checkpoint.CONFIG_KEY])
+    except (KeyError, ConfigError) as e:
+        raise SystemExit(f"error: {path}: {e}")
+    w = t.get("windows")
+    if w is None or w[0] != "F32" or len(w[1]) != 3 or w[1][2] != cfg.feature_dim():
+        raise SystemExit(f"error: {path}: 'windows' must be F32 [N, T, {cfg.feature_dim()}]")
+    arr = np.array(w[2], dtype=np.float32)
+    if arr.shape[0] < 1 or not np.isfinite(arr).all():
+        raise SystemExit(f"error: {path}: no windows, or a non-finite value")
+    mean, std = (np.array(t[k][2], dtype=np.float32) for k in ("mean", "std"))
+    return arr, mean, std, cfg
+
+
+def build_model(a, cfg: Config, mean, std, windows_path: str):
+    if a.base:
+        base = Denoiser.from_checkpoint(a.base)
+        residual = {"d_model": a.residual_d_model, "n_heads": a.residual_heads,
+                    "mlp_ratio": a.residual_mlp_ratio}
+        hidden = [h for h in a.hide.split(",") if h]
+        return Fdp.init(base, hidden, residual, a.seed)
+    if a.init:
+        model = checkpoint.load(a.init)
+        got = model.base.cfg if isinstance(model, Fdp) else model.cfg
+        if got.modalities != cfg.modalities:
+            raise SystemExit(f"error: {a.init}: its modalities differ from {windows_path}'s")
+        return model
+    model = Denoiser.init(cfg, a.seed)
+    with torch.no_grad():
+        model.mean.copy_(torch.from_numpy(mean))
+        model.std.copy_(torch.from_numpy(std))
+    return model
+
+
+def rank_seed(seed: int, rank: int) -> int:
+    """Rank 0 draws forcing's stream for `seed`; the others their own."""
+    return seed if rank == 0 else (seed * 0x9E3779B97F4A7C15 + rank) & ((1 << 64) - 1)
+
+
+def save_state(path, model, opt, rngs, log, args_json, world):
+    buf = io.BytesIO()
+    torch.save({"model": {k: v.cpu() for k, v in model.state_dict().items()},
+                "opt": opt.state_dict(), "rngs": rngs, "log": log, "args": args_json,
+                "world": world}, buf)
+    write_atomic(path, buf.getvalue())
+
+
+def write_log(path, log):
+    text = "step,loss,grad_norm,lr\n" + "".join(f"{s},{l},{g},{r}\n" for s, l, g, r in log)
+    write_atomic(path, text.encode())
+
+
+def main(argv=None):
+    a = parse_args(argv)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if a.device == "auto":
+        dev = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")
+    else:
+        dev = torch.device(f"cuda:{local}" if a.device == "cuda" else a.device)
+    if world > 1:
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    if a.batch % world:
+        raise SystemExit(f"error: --batch {a.batch} is not divisible by {world} processes")
+    amp = dev.type == "cuda" and a.amp != "off"
+
+    wpath = a.windows or beside(a.output, "windows.safetensors")
+    if rank == 0 and a.windows is None and not (a.resume and os.path.exists(wpath)):
+        export_windows(a, wpath)
+    if world > 1:
+        dist.barrier()
+    windows, mean, std, cfg = read_windows(wpath)
+    if windows.shape[1] > cfg.max_len:
+        raise SystemExit(f"error: windows of {windows.shape[1]} steps exceed max_len {cfg.max_len}")
+    try:
+        model = build_model(a, cfg, mean, std, wpath)
+    except (CheckpointError, ConfigError) as e:
+        raise SystemExit(f"error: {e}")
+    model.to(dev)
+    mcfg = model.base.cfg if isinstance(model, Fdp) else model.cfg
+    hidden = None
+    if a.hide and not isinstance(model, Fdp):
+        hidden = hidden_mask(mcfg, [h for h in a.hide.split(",") if h])
+    shard = torch.from_numpy(windows[rank::world].copy()) if world > 1 else torch.from_numpy(windows)
+    if shard.shape[0] == 0:
+        raise SystemExit(f"error: rank {rank} has no windows ({windows.shape[0]} for {world})")
+    shard = shard.to(dev)
+    opt = Optimiser(model, lr=a.lr, warmup=min(a.steps // 10, 200), total=a.steps)
+    rng = Rng(rank_seed(a.seed, rank))
+    gen = torch.Generator().manual_seed(rank_seed(a.seed, rank) & 0x7FFFFFFFFFFFFFFF)
+    log = []
+    state_path = beside(a.output, "torch-state.pt")
+    if a.resume:
+        s = torch.load(state_path, map_location="cpu", weights_only=False)
+        if s["world"] != world:
+            raise SystemExit(f"error: {state_path}: saved by {s['world']} processes, not {world}")
+        model.load_state_dict(s["model"])
+        opt.load_state_dict(s["opt"])
+        words, spare, gstate = s["rngs"][rank]
+        rng = Rng.from_state(words, spare)
+        gen.set_state(gstate)
+        log = [row for row in s["log"] if row[0] <= opt.t]
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[local] if dev.type == "cuda" else None)
+    until = min(a.stop_after or a.steps, a.steps)
+    local_batch = a.batch // world
+    if rank == 0:
+        n = sum(p.numel() for p in model.parameters() if p.requires_grad)
+        print(f"training {n} parameters for {a.steps} steps, batch {a.batch} over {world} "
+              f"process(es) on {dev}", file=sys.stderr)
+
+    def save():
+        if world > 1:
+            states = [None] * world
+            dist.all_gather_object(states, (*rng.state(), gen.get_state()))
+        else:
+            states = [(*rng.state(), gen.get_state())]
+        if rank == 0:
+            opt.swap_ema()
+            checkpoint.save(model, a.output)
+            opt.swap_ema()
+            save_state(state_path, model, opt, states, log, vars(a), world)
+            write_log(beside(a.output, "loss.csv"), log)
+
+    model.train()
+    first = opt.t
+    while opt.t < until:
+        b = draw(rng, shard, local_batch, mcfg, model.abar, a.structured_rate, a.mode_rate,
+                 hidden, exact_noise=a.exact_noise, generator=gen, device=dev)
+        with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=amp):
+            loss = batch_loss(model, b.x, b.levels, b.x0, b.noise, hidden, forward=net)
+        loss.backward()
+        value = loss.detach()
+        if world > 1:
+            dist.all_reduce(value)
+            value /= world
+        norm, lr = opt.step(float(value))
+        log.append((opt.t, float(value), norm, lr))
+        if rank == 0 and (opt.t % 50 == 0 or opt.t == until):
+            print(f"step {opt.t}/{a.steps} loss {float(value):.4f} lr {lr:.2e}", file=sys.stderr)
+        if opt.t % a.save_every == 0 or opt.t == until:
+            save()
+    if opt.t == first:
+        save()
+    if rank == 0:
+        print(f"wrote {a.output} (EMA weights at step {opt.t})", file=sys.stderr)
+    if world > 1:
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()
+

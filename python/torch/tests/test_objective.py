@@ -1,0 +1,121 @@
+"""The objective against forcing's trainer: the same seed draws the same
+window indices, levels and ε (forcing's RNG and level sampling ported), and
+the same batch gives the same loss and gradients (≤ 1e-5) as the engine's
+`loss_and_grad` (`examples/train_step.rs`); a few optimiser steps then land
+on the same weights and EMA."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_config, rel_err, run, tensors, write, write_config
+
+import forcing_torch as ft
+from forcing_torch.batch import draw
+from forcing_torch.fdp import hidden_mask
+from forcing_torch.objective import loss as batch_loss
+from forcing_torch.optim import Optimiser
+from forcing_torch.rng import Rng
+
+
+def setup(tmp_path, forcing, seed, fusion=False, prediction=None):
+    rs = np.random.RandomState(seed % (1 << 32))
+    cfg = random_config(rs, prediction, fusion=fusion)
+    ck = tmp_path / "ck.safetensors"
+    run(forcing, "init", "--config", write_config(tmp_path / "c.json", cfg), "--output", ck,
+        "--seed", seed)
+    t = int(rs.randint(2, cfg["max_len"] + 1))
+    d = sum(m["dim"] for m in cfg["modalities"])
+    windows = rs.randn(int(rs.randint(3, 9)), t, d).astype(np.float32)
+    write(tmp_path / "w.safetensors", windows=windows)
+    return ck, windows, rs
+
+
+def engine_step(bin_, tmp_path, ck, seed, batch, structured, mode_rate, hide="", steps=3):
+    out = tmp_path / "step.safetensors"
+    cmd = [bin_, "--checkpoint", ck, "--windows", tmp_path / "w.safetensors", "--output", out,
+           "--batch", batch, "--seed", seed, "--structured-rate", structured,
+           "--mode-rate", mode_rate, "--steps", steps, "--lr", "3e-3", "--warmup", 2,
+           "--total", 10]
+    if hide:
+        cmd += ["--hide", hide]
+    run(*cmd)
+    return tensors(out)
+
+
+def compare(model, windows, ref, seed, batch, structured, mode_rate, hidden=None, steps=3):
+    cfg = model.base.cfg if isinstance(model, ft.Fdp) else model.cfg
+    rng = Rng(seed)
+    b = draw(rng, windows, batch, cfg, model.abar, structured, mode_rate, hidden)
+    assert np.array_equal(b.levels.numpy(), ref["levels"])
+    assert np.array_equal(b.x0.numpy(), ref["x0"])
+    assert np.abs(b.noise.numpy() - ref["noise"]).max() <= 1e-7
+    assert rel_err(b.x, ref["x"]) < 1e-6
+    loss = batch_loss(model, b.x, b.levels, b.x0, b.noise, hidden)
+    loss.backward()
+    assert abs(float(loss) - float(ref["loss"][0])) <= 1e-5 * abs(float(ref["loss"][0]))
+    grads = {n: p.grad for n, p in model.named_parameters() if p.requires_grad}
+    assert grads and all(f"grad.{n}" in ref for n in grads)
+    for n, g in grads.items():
+        r = ref[f"grad.{n}"]
+        if np.abs(r).max() == 0:
+            assert torch.count_nonzero(g) == 0, n
+        else:
+            assert rel_err(g, r) < 1e-5, n
+    # The same run's first optimiser steps: a fresh stream, as a fresh Trainer.
+    model.zero_grad(set_to_none=True)
+    opt = Optimiser(model, lr=3e-3, warmup=2, total=10)
+    rng = Rng(seed)
+    for s in range(steps):
+        b = draw(rng, windows, batch, cfg, model.abar, structured, mode_rate, hidden)
+        loss = batch_loss(model, b.x, b.levels, b.x0, b.noise, hidden)
+        loss.backward()
+        norm, lr = opt.step(float(loss))
+        assert abs(float(loss) - ref["losses"][s]) <= 1e-5 * abs(ref["losses"][s]) + 1e-7
+        assert abs(norm - ref["grad_norms"][s]) <= 1e-4 * ref["grad_norms"][s]
+        assert lr == pytest.approx(float(ref["lrs"][s]), rel=1e-6)
+    params = dict(model.named_parameters())
+    for n in grads:
+        # Adam divides by sqrt(v): rounding-level gradient differences of
+        # near-zero entries move a weight by up to lr, so weights compare
+        # per tensor at 1e-4.
+        assert rel_err(params[n].detach(), ref[f"params.{n}"]) < 1e-4, n
+    opt.swap_ema()
+    for n in grads:
+        assert rel_err(params[n].detach(), ref[f"ema.{n}"]) < 1e-4, n
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "v_prediction", "sample"])
+def test_denoiser_step_matches_forcing(tmp_path, forcing, train_step_bin, seed, prediction):
+    ck, windows, _ = setup(tmp_path, forcing, seed, prediction=prediction)
+    ref = engine_step(train_step_bin, tmp_path, ck, seed, 4, 0.5, 0.0)
+    compare(ft.from_checkpoint(ck), windows, ref, seed, 4, 0.5, 0.0)
+
+
+def test_mode_windows_and_hidden_modalities_match_forcing(tmp_path, forcing, train_step_bin,
+                                                          seed):
+    ck, windows, _ = setup(tmp_path, forcing, seed)
+    model = ft.from_checkpoint(ck)
+    name = model.cfg.names()[0]
+    ref = engine_step(train_step_bin, tmp_path, ck, seed, 6, 0.3, 0.6, hide=name)
+    compare(model, windows, ref, seed, 6, 0.3, 0.6, hidden_mask(model.cfg, [name]))
+
+
+def test_fused_step_matches_forcing(tmp_path, forcing, train_step_bin, seed):
+    ck, windows, _ = setup(tmp_path, forcing, seed, fusion=True)
+    ref = engine_step(train_step_bin, tmp_path, ck, seed, 4, 0.5, 0.5)
+    compare(ft.from_checkpoint(ck), windows, ref, seed, 4, 0.5, 0.5)
+
+
+def test_fdp_step_matches_forcing(tmp_path, forcing, train_step_bin, seed):
+    ck, windows, _ = setup(tmp_path, forcing, seed)
+    base = ft.from_checkpoint(ck)
+    hidden = [base.cfg.names()[-1]]
+    model = ft.Fdp.init(base, hidden, {"d_model": 8, "n_heads": 2, "mlp_ratio": 2.0}, seed)
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        for z in model.residual.zero:
+            z.weight.normal_(0, 0.2)
+    fck = tmp_path / "fdp.safetensors"
+    model.save_checkpoint(fck)
+    ref = engine_step(train_step_bin, tmp_path, fck, seed, 4, 0.5, 0.0)
+    compare(ft.from_checkpoint(fck), windows, ref, seed, 4, 0.5, 0.0)

@@ -1,0 +1,119 @@
+"""Scale-out training: `torchrun --nproc-per-node 2 -m forcing_torch.train`
+on gloo over the demo dataset (windows from forcing's data layer), a resumed
+run equal to an uninterrupted one, and the checkpoint accepted by `forcing
+inspect` and `forcing sample`; one process with forcing's noise stream
+lands on the weights `forcing train` writes."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import DEMO, ROOT, rel_err, run, tensors, write_config
+
+import forcing_torch as ft
+import forcing_torch.train
+
+SMALL = {"d_model": 16, "n_layers": 1, "n_heads": 2, "mlp_ratio": 2, "level_embed_dim": 8,
+         "max_len": 8, "levels": 100}
+
+
+def common(tmp_path, forcing):
+    return ["--dataset", DEMO / "dataset.toml", "--tokenizer", DEMO / "tokenizer.safetensors",
+            "--config", write_config(tmp_path / "cfg.json", SMALL), "--forcing", forcing,
+            "--window", 6, "--stride", 6, "--batch", 8, "--seed", 3]
+
+
+def torchrun(*args, procs=2):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+           f"--nproc-per-node={procs}", "-m", "forcing_torch.train", *map(str, args)]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
+@pytest.fixture(scope="module")
+def windows_file(tmp_path_factory):
+    from conftest import _binary
+
+    forcing = _binary("FORCING_BIN", "target/release/forcing")
+    tmp = tmp_path_factory.mktemp("win")
+    path = tmp / "w.safetensors"
+    run(forcing, "train", *common(tmp, forcing)[:6], "--window", 6, "--stride", 6,
+        "--output", tmp / "unused.safetensors", "--export-windows", path)
+    return path
+
+
+def test_export_windows_holds_forcings_training_data(windows_file):
+    meta, t = ft.checkpoint.read_tensors(windows_file)
+    cfg = ft.Config.from_json(meta["forcing.config"])
+    assert meta["forcing.format"] == "windows/1"
+    assert cfg.prediction == "v_prediction"  # forcing train's default
+    w = t["windows"][2]
+    assert w.shape[1:] == (6, cfg.feature_dim()) and w.shape[0] > 8
+    obs = [i for m, (a, b) in zip(cfg.modalities, cfg.spans()) if m["role"] == "observation"
+           for i in range(a, b)]
+    assert np.abs(w[..., obs]).max() <= 3.0  # the observation clip
+    assert (t["std"][2] > 0).all()
+
+
+def test_two_process_ddp_run_resumes_and_forcing_samples_it(tmp_path, forcing, windows_file):
+    """The uninterrupted run reads the dataset through forcing (rank 0 exports
+    the windows); the split one reads the fixture's export of the same data."""
+    straight, split = tmp_path / "a" / "ck.safetensors", tmp_path / "b" / "ck.safetensors"
+    args = ["--steps", 4, "--save-every", 2]
+    torchrun(*common(tmp_path, forcing), *args, "--output", straight)
+    assert (tmp_path / "a" / "ck.windows.safetensors").exists()
+    args += ["--windows", windows_file, "--batch", 8, "--seed", 3]
+    torchrun(*args, "--output", split, "--stop-after", 2)
+    torchrun(*args, "--output", split, "--resume")
+    assert split.read_bytes() == straight.read_bytes()
+    log = (tmp_path / "b" / "ck.loss.csv").read_text().splitlines()
+    assert log[0] == "step,loss,grad_norm,lr" and len(log) == 5
+    run(forcing, "inspect", split)
+    out = tmp_path / "s.safetensors"
+    run(forcing, "sample", "--checkpoint", split, "--dataset", DEMO / "dataset.toml",
+        "--tokenizer", DEMO / "tokenizer.safetensors", "--mode", "policy", "--history", 2,
+        "--future", 4, "--steps", 5, "--output", out, "--device", "cpu")
+    assert np.isfinite(tensors(out)["x"]).all()
+
+
+def test_one_process_with_forcings_noise_follows_forcing_train(tmp_path, forcing, windows_file):
+    """With `--exact-noise` a single process draws forcing train's stream:
+    after a few steps both EMA checkpoints hold the same weights."""
+    a = common(tmp_path, forcing)
+    ours, theirs = tmp_path / "t.safetensors", tmp_path / "r.safetensors"
+    ft.train.main([*map(str, a), "--windows", str(windows_file), "--steps", "3",
+                   "--output", str(ours), "--exact-noise", "--device", "cpu"])
+    run(forcing, "train", *a[:6], "--window", 6, "--stride", 6, "--batch", 8, "--seed", 3,
+        "--steps", 3, "--output", theirs)
+    mine, ref = tensors(ours), tensors(theirs)
+    assert sorted(mine) == sorted(ref)
+    for n in ref:
+        assert rel_err(mine[n], ref[n]) < 1e-4, n
+    assert json.loads(ft.checkpoint.read_tensors(ours)[0]["forcing.config"]) == \
+        json.loads(ft.checkpoint.read_tensors(theirs)[0]["forcing.config"])
+
+
+def test_fine_tuning_a_forcing_checkpoint_keeps_its_format(tmp_path, windows_file, forcing):
+    src = tmp_path / "src.safetensors"
+    cfg = ft.Config.from_json(ft.checkpoint.read_tensors(windows_file)[0]["forcing.config"])
+    ft.Denoiser.init(cfg, 5).save_checkpoint(src)
+    out = tmp_path / "ft.safetensors"
+    ft.train.main(["--windows", str(windows_file), "--init", str(src), "--steps", "2",
+                   "--batch", "4", "--output", str(out)])
+    before, after = tensors(src), tensors(out)
+    assert sorted(before) == sorted(after)
+    assert not np.array_equal(before["head.out.weight"], after["head.out.weight"])
+    assert np.array_equal(before["stats.wrench.mean"], after["stats.wrench.mean"])
+    run(forcing, "inspect", out)
+
+
+def test_bad_windows_file_is_refused_in_one_line(tmp_path):
+    bad = tmp_path / "w.safetensors"
+    ft.checkpoint.write_tensors(bad, {"windows": np.zeros((1, 2, 3), np.float32)})
+    with pytest.raises(SystemExit, match="not a windows/1 file"):
+        ft.train.main(["--windows", str(bad), "--output", str(tmp_path / "o.safetensors")])
