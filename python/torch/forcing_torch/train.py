@@ -219,11 +219,19 @@ def main(argv=None):
     log = []
     state_path = beside(a.output, "torch-state.pt")
     if a.resume:
-        s = torch.load(state_path, map_location="cpu", weights_only=False)
+        if not os.path.isfile(state_path):
+            raise SystemExit(f"error: {state_path}: no training state to resume")
+        try:
+            s = torch.load(state_path, map_location="cpu", weights_only=True)
+        except Exception as e:  # a truncated or foreign file: one line, no traceback
+            raise SystemExit(f"error: {state_path}: not a training state ({e})".splitlines()[0])
         if s["world"] != world:
             raise SystemExit(f"error: {state_path}: saved by {s['world']} processes, not {world}")
-        model.load_state_dict(s["model"])
-        opt.load_state_dict(s["opt"])
+        try:
+            model.load_state_dict(s["model"])
+            opt.load_state_dict(s["opt"])
+        except (RuntimeError, ValueError, KeyError):
+            raise SystemExit(f"error: {state_path}: saved for another model config") from None
         words, spare, gstate = s["rngs"][rank]
         rng = Rng.from_state(words, spare)
         gen.set_state(gstate)

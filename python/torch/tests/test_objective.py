@@ -52,6 +52,7 @@ def compare(model, windows, ref, seed, batch, structured, mode_rate, hidden=None
     assert rel_err(b.x, ref["x"]) < 1e-6
     loss = batch_loss(model, b.x, b.levels, b.x0, b.noise, hidden)
     loss.backward()
+    loss = loss.detach()
     assert abs(float(loss) - float(ref["loss"][0])) <= 1e-5 * abs(float(ref["loss"][0]))
     grads = {n: p.grad for n, p in model.named_parameters() if p.requires_grad}
     assert grads and all(f"grad.{n}" in ref for n in grads)
@@ -69,19 +70,31 @@ def compare(model, windows, ref, seed, batch, structured, mode_rate, hidden=None
         b = draw(rng, windows, batch, cfg, model.abar, structured, mode_rate, hidden)
         loss = batch_loss(model, b.x, b.levels, b.x0, b.noise, hidden)
         loss.backward()
-        norm, lr = opt.step(float(loss))
+        norm, lr = opt.step(float(loss.detach()))
         assert abs(float(loss) - ref["losses"][s]) <= 1e-5 * abs(ref["losses"][s]) + 1e-7
         assert abs(norm - ref["grad_norms"][s]) <= 1e-4 * ref["grad_norms"][s]
         assert lr == pytest.approx(float(ref["lrs"][s]), rel=1e-6)
     params = dict(model.named_parameters())
-    for n in grads:
-        # Adam divides by sqrt(v): rounding-level gradient differences of
-        # near-zero entries move a weight by up to lr, so weights compare
-        # per tensor at 1e-4.
-        assert rel_err(params[n].detach(), ref[f"params.{n}"]) < 1e-4, n
-    opt.swap_ema()
-    for n in grads:
-        assert rel_err(params[n].detach(), ref[f"ema.{n}"]) < 1e-4, n
+    for prefix in ("params", "ema"):
+        if prefix == "ema":
+            opt.swap_ema()
+        for n in grads:
+            # Adam divides by sqrt(v), so rounding-level gradient differences
+            # of small entries move a weight by up to lr: weights compare per
+            # tensor at 1e-4.
+            assert rel_err(*settled(n, params[n].detach().numpy(), ref[f"{prefix}.{n}"])) < 1e-4, n
+
+
+def settled(name, mine, ref):
+    """The entries whose updates are not rounding noise: the key part of a
+    `qkv` bias has a gradient of exactly zero in exact arithmetic (a shift of
+    every key moves all scores of a query alike), so Adam turns its rounding
+    residue into steps of ±lr in both implementations; those are left out."""
+    if name.endswith("attn.qkv.bias"):
+        d = mine.size // 3
+        keep = np.r_[0:d, 2 * d:3 * d]
+        return mine[keep], ref[keep]
+    return mine, ref
 
 
 @pytest.mark.parametrize("prediction", ["epsilon", "v_prediction", "sample"])

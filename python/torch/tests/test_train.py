@@ -117,3 +117,13 @@ def test_bad_windows_file_is_refused_in_one_line(tmp_path):
     ft.checkpoint.write_tensors(bad, {"windows": np.zeros((1, 2, 3), np.float32)})
     with pytest.raises(SystemExit, match="not a windows/1 file"):
         ft.train.main(["--windows", str(bad), "--output", str(tmp_path / "o.safetensors")])
+
+
+def test_resume_without_or_with_a_foreign_state_is_refused(tmp_path, windows_file):
+    args = ["--windows", str(windows_file), "--steps", "2", "--batch", "4", "--resume",
+            "--output", str(tmp_path / "ck.safetensors")]
+    with pytest.raises(SystemExit, match="no training state to resume"):
+        ft.train.main(args)
+    (tmp_path / "ck.torch-state.pt").write_bytes(b"garbage")
+    with pytest.raises(SystemExit, match="not a training state"):
+        ft.train.main(args)
