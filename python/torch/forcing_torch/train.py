@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import io
 import os
+import pickle
 import shutil
 import subprocess
 import sys
@@ -223,7 +224,8 @@ def main(argv=None):
             raise SystemExit(f"error: {state_path}: no training state to resume")
         try:
             s = torch.load(state_path, map_location="cpu", weights_only=True)
-        except Exception as e:  # a truncated or foreign file: one line, no traceback
+        except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as e:
+            # A truncated or foreign file: one line, no traceback.
             raise SystemExit(f"error: {state_path}: not a training state ({e})".splitlines()[0])
         if s["world"] != world:
             raise SystemExit(f"error: {state_path}: saved by {s['world']} processes, not {world}")
