@@ -12,7 +12,7 @@ from its own shard of the windows (every N-th window). Rank 0 writes the
 checkpoint (EMA weights, the format forcing reads), the training state
 (`NAME.torch-state.pt`, everything `--resume` needs) and `NAME.loss.csv`,
 each atomically, every `--save-every` steps. On CUDA the forward runs under
-bf16 autocast (`--amp off` to keep f32).
+bf16 autocast (`--amp off` keeps f32; `--amp bf16` asks for it on the CPU).
 """
 
 from __future__ import annotations
@@ -191,7 +191,8 @@ def main(argv=None):
         dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     if a.batch % world:
         raise SystemExit(f"error: --batch {a.batch} is not divisible by {world} processes")
-    amp = dev.type == "cuda" and a.amp != "off"
+    # bf16 autocast by default on CUDA; `--amp bf16` asks for it on the CPU too.
+    amp = a.amp == "bf16" or (a.amp == "auto" and dev.type == "cuda")
 
     wpath = a.windows or beside(a.output, "windows.safetensors")
     if rank == 0 and a.windows is None and not (a.resume and os.path.exists(wpath)):

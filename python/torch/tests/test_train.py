@@ -127,3 +127,16 @@ def test_resume_without_or_with_a_foreign_state_is_refused(tmp_path, windows_fil
     (tmp_path / "ck.torch-state.pt").write_bytes(b"garbage")
     with pytest.raises(SystemExit, match="not a training state"):
         ft.train.main(args)
+
+
+def test_mixed_precision_writes_an_f32_checkpoint_forcing_reads(tmp_path, windows_file, forcing):
+    """bf16 autocast (the CUDA default) run on the CPU: the loss stays finite
+    and the checkpoint is f32, as forcing writes them."""
+    out = tmp_path / "amp.safetensors"
+    ft.train.main(["--windows", str(windows_file), "--steps", "3", "--batch", "4", "--amp",
+                   "bf16", "--output", str(out)])
+    meta, t = ft.checkpoint.read_tensors(out)
+    assert {v[0] for v in t.values()} == {"F32"}
+    losses = [float(r.split(",")[1]) for r in (tmp_path / "amp.loss.csv").read_text().split()[1:]]
+    assert len(losses) == 3 and np.isfinite(losses).all()
+    run(forcing, "inspect", out)
