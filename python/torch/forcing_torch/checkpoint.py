@@ -60,6 +60,9 @@ def read_tensors(path: str):
             dtype, shape, (a, b) = info["dtype"], list(info["shape"]), info["data_offsets"]
         except (KeyError, TypeError, ValueError):
             raise CheckpointError(f"{path}: tensor '{name}' has a malformed entry") from None
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in shape) \
+                or not all(isinstance(v, int) for v in (a, b)):
+            raise CheckpointError(f"{path}: tensor '{name}' has a malformed shape or offsets")
         if dtype not in _DTYPES:
             raise CheckpointError(f"{path}: tensor '{name}' has unsupported dtype {dtype}")
         width = 4 if dtype in ("F32", "I32") else 2

@@ -135,7 +135,7 @@ def test_mixed_precision_writes_an_f32_checkpoint_forcing_reads(tmp_path, window
     out = tmp_path / "amp.safetensors"
     ft.train.main(["--windows", str(windows_file), "--steps", "3", "--batch", "4", "--amp",
                    "bf16", "--output", str(out)])
-    meta, t = ft.checkpoint.read_tensors(out)
+    _, t = ft.checkpoint.read_tensors(out)
     assert {v[0] for v in t.values()} == {"F32"}
     losses = [float(r.split(",")[1]) for r in (tmp_path / "amp.loss.csv").read_text().split()[1:]]
     assert len(losses) == 3 and np.isfinite(losses).all()
