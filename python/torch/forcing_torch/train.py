@@ -187,6 +187,8 @@ def main(argv=None):
         dev = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")
     else:
         dev = torch.device(f"cuda:{local}" if a.device == "cuda" else a.device)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)  # NCCL binds each rank to its own GPU
     if world > 1:
         dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     if a.batch % world:
