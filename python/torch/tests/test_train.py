@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import DEMO, ROOT, rel_err, run, tensors, write_config
+from conftest import DEMO, ROOT, rel_err, run, tensors, write, write_config
 
 import forcing_torch as ft
 import forcing_torch.train
@@ -140,3 +140,28 @@ def test_mixed_precision_writes_an_f32_checkpoint_forcing_reads(tmp_path, window
     losses = [float(r.split(",")[1]) for r in (tmp_path / "amp.loss.csv").read_text().split()[1:]]
     assert len(losses) == 3 and np.isfinite(losses).all()
     run(forcing, "inspect", out)
+
+
+def test_fdp_residual_trains_over_a_frozen_base(tmp_path, windows_file, forcing):
+    """`--base` as `forcing train-residual`: the windows come through
+    train-residual's export (the base's statistics), the base stays bit for
+    bit, and the fdp/1 file is one forcing evaluates."""
+    cfg = ft.Config.from_json(ft.checkpoint.read_tensors(windows_file)[0]["forcing.config"])
+    base = tmp_path / "base.safetensors"
+    ft.Denoiser.init(cfg, 2).save_checkpoint(base)
+    out = tmp_path / "fdp.safetensors"
+    ft.train.main(["--dataset", str(DEMO / "dataset.toml"), "--tokenizer",
+                   str(DEMO / "tokenizer.safetensors"), "--forcing", forcing, "--base", str(base),
+                   "--hide", "pc_partial,pc_full", "--residual-d-model", "8", "--residual-heads",
+                   "2", "--window", "6", "--stride", "6", "--steps", "2", "--batch", "4",
+                   "--output", str(out)])
+    model = ft.from_checkpoint(out)
+    assert isinstance(model, ft.Fdp) and model.fdp["hidden"] == ["pc_partial", "pc_full"]
+    before, after = tensors(base), tensors(out)
+    for n, v in before.items():
+        assert np.array_equal(after[f"base.{n}"], v), n
+    assert any(np.abs(after[f"residual.zero.{i}.weight"]).max() > 0 for i in range(cfg.n_layers))
+    x = np.zeros((1, 6, cfg.feature_dim()), np.float32)
+    write(tmp_path / "in.safetensors", x=x, levels=np.zeros((1, 6, cfg.n_modalities()), np.int32))
+    run(forcing, "eval", "--checkpoint", out, "--input", tmp_path / "in.safetensors", "--output",
+        tmp_path / "o.safetensors", "--device", "cpu")
