@@ -286,6 +286,7 @@ fn train_denoiser(
         mode_rate: 0.0,
         obs_clip: ObsClip(None),
         cloud_shift: 0.0,
+        export_windows: None,
     };
     super::train::train_on(ds, tok, cfg, &targs)?;
     // The trainer writes its resumable state beside the checkpoint; a
