@@ -475,3 +475,43 @@ fn fdp_trains_over_a_hidden_base_and_samples_like_any_model() {
     assert!(err.contains("--hide"), "{err}");
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+#[test]
+fn inspect_of_a_damaged_recording_is_one_line_and_exits_non_zero() {
+    let d = tmp("damaged");
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let bytes = std::fs::read(src.join("ros2_le.mcap")).unwrap();
+    // The first chunk's uncompressed size (body bytes 16..24) set to the
+    // value that made mcap 0.26 abort.
+    let mut pos = 8;
+    let chunk = loop {
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        if bytes[pos] == 0x06 {
+            break pos;
+        }
+        pos += 9 + len;
+    };
+    let mut bad = bytes.clone();
+    bad[chunk + 9 + 16..chunk + 9 + 24].copy_from_slice(&7547423460310316493u64.to_le_bytes());
+    for (name, b) in [("ros2_a.mcap", &bytes), ("ros2_b.mcap", &bad)] {
+        std::fs::write(d.join(name), b).unwrap();
+    }
+    let toml = std::fs::read_to_string(src.join("fixture.toml")).unwrap();
+    std::fs::write(d.join("dataset.toml"), toml).unwrap();
+    let (code, out, err) = forcing(&["data", "inspect", "--dataset", s(&d.join("dataset.toml"))]);
+    assert_ne!(code, 0);
+    assert!(out.is_empty(), "{out}");
+    // The progress lines, then one error line.
+    let last: Vec<&str> = err
+        .lines()
+        .filter(|l| !l.contains("reading episode"))
+        .collect();
+    assert_eq!(last.len(), 1, "{err}");
+    assert!(
+        last[0].contains("ros2_b.mcap")
+            && last[0].contains(&format!(
+                "damaged MCAP record at byte {chunk} (opcode 0x06 Chunk)"
+            )),
+        "{err}"
+    );
+}

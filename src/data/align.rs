@@ -45,7 +45,19 @@ pub struct Aligned {
 }
 
 pub fn tick(t0: u64, i: u64, rate_hz: f64) -> u64 {
-    t0 + (i as f64 * 1e9 / rate_hz).round() as u64
+    t0.saturating_add((i as f64 * 1e9 / rate_hz).round() as u64)
+}
+
+/// About how many ticks `align` walks from the first stamp to the last (the
+/// tick count before the leading ones are dropped), for a caller to refuse
+/// an episode whose corrupt stamp would make it enormous.
+pub fn span_ticks(series: &[Series], rate_hz: f64) -> f64 {
+    let t0 = series.iter().filter_map(|s| s.stamps.first()).min();
+    let end = series.iter().filter_map(|s| s.stamps.last()).max();
+    match (t0, end) {
+        (Some(&a), Some(&b)) => (b.saturating_sub(a) as f64 * rate_hz / 1e9).floor() + 1.0,
+        _ => 0.0,
+    }
 }
 
 /// Aligns sorted, non-empty series (see the module doc).
@@ -79,10 +91,10 @@ pub fn align(series: &[Series], rate_hz: f64, tolerance_ns: u64) -> Aligned {
     }
     // `next[m]`: the number of messages of m at or before the current tick.
     let mut next = vec![0usize; series.len()];
-    let mut i = 0u64;
-    loop {
+    // `tick` saturates, so the loop also stops by count near u64::MAX.
+    let last = span_ticks(series, rate_hz) as u64;
+    for i in 0..=last {
         let t = tick(t0, i, rate_hz);
-        i += 1;
         if t > end {
             break;
         }

@@ -4,6 +4,7 @@
 use super::align::{self, Series};
 use super::features::{Extractor, JointField};
 use super::frame;
+use super::mcap_in;
 use super::mcap_out::OutModality;
 use super::msgs::{Msg, MsgType, ALL_TYPES};
 use super::schema;
@@ -90,6 +91,12 @@ impl Dataset {
     /// folder) and reads, decodes and aligns every episode. One line of
     /// progress per episode goes to stderr.
     pub fn load(toml_path: &Path) -> Result<Dataset> {
+        Self::load_with(toml_path, true)
+    }
+
+    /// `load`, with the progress lines only if `progress` (a server or a
+    /// fuzzer reading many datasets has no terminal to show them on).
+    pub fn load_with(toml_path: &Path, progress: bool) -> Result<Dataset> {
         let file = toml_path.display();
         let text = std::fs::read_to_string(toml_path).map_err(|e| Error::io(toml_path, e))?;
         let cfg: DatasetToml = match toml::from_str(&text) {
@@ -109,9 +116,10 @@ impl Dataset {
                 );
             }
         };
+        // Above 1 GHz two ticks of the nanosecond clock would coincide.
         ensure!(
-            cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0,
-            "{file}: rate_hz must be positive, got {}",
+            cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0 && cfg.rate_hz <= 1e9,
+            "{file}: rate_hz must be positive and at most 1e9, got {}",
             cfg.rate_hz
         );
         let tolerance_s = cfg.gap_tolerance_s.unwrap_or(2.0 / cfg.rate_hz);
@@ -154,14 +162,17 @@ impl Dataset {
         let tolerance_ns = (tolerance_s * 1e9).round() as u64;
         let mut episodes = Vec::with_capacity(paths.len());
         for (i, path) in paths.iter().enumerate() {
-            eprintln!(
-                "forcing: reading episode {}/{}: {}",
-                i + 1,
-                paths.len(),
-                path.display()
-            );
+            if progress {
+                eprintln!(
+                    "forcing: reading episode {}/{}: {}",
+                    i + 1,
+                    paths.len(),
+                    path.display()
+                );
+            }
             let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
             let series = read_episode(path, &bytes, &mut slots)?;
+            check_span(path, &series, cfg.rate_hz)?;
             let mut aligned = align::align(&series, cfg.rate_hz, tolerance_ns);
             make_relative(path, &slots, &mut aligned.data)?;
             for ((slot, s), g) in slots.iter_mut().zip(&series).zip(&aligned.gaps) {
@@ -384,6 +395,32 @@ fn make_relative(path: &Path, slots: &[Slot], data: &mut [f32]) -> Result<()> {
     Ok(())
 }
 
+/// Aligned ticks allowed per message read (or `MIN_TICK_CAP` for short
+/// episodes): holding a value over 64 ticks is already upsampling far past
+/// any topic's rate, and one corrupt stamp (a flipped high bit is centuries
+/// of nanoseconds) would otherwise ask `align` for terabytes.
+const TICKS_PER_MESSAGE: usize = 64;
+const MIN_TICK_CAP: usize = 10_000;
+
+/// Refuses an episode whose stamps span more ticks than its messages can
+/// account for (`TICKS_PER_MESSAGE`), before anything is allocated for them.
+fn check_span(path: &Path, series: &[Series], rate_hz: f64) -> Result<()> {
+    let messages: usize = series.iter().map(|s| s.stamps.len()).sum();
+    let cap = messages.saturating_mul(TICKS_PER_MESSAGE).max(MIN_TICK_CAP);
+    let ticks = align::span_ticks(series, rate_hz);
+    let first = series.iter().filter_map(|s| s.stamps.first()).min();
+    let last = series.iter().filter_map(|s| s.stamps.last()).max();
+    if let (Some(a), Some(b)) = (first, last) {
+        ensure!(
+            ticks <= cap as f64,
+            "{}: stamps run from {a} to {b} ns, {ticks:.0} ticks at {rate_hz} Hz for {messages} messages \
+             (at most {cap}: {TICKS_PER_MESSAGE} per message, or {MIN_TICK_CAP}); a stamp is likely corrupt",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
 /// Decodes the configured topics of one MCAP file into sorted series.
 fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Series>> {
     let file = path.display();
@@ -391,16 +428,12 @@ fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Ser
     // Channel id → the modality on its topic (None: a topic not configured).
     let mut channels: HashMap<u16, Option<usize>> = HashMap::new();
     let mut seen_topics: Vec<String> = vec![];
-    let stream = match mcap::MessageStream::new(bytes) {
-        Ok(s) => s,
-        Err(e) => bail!("{file}: not an MCAP file: {e}"),
-    };
-    for msg in stream {
-        let msg = match msg {
-            Ok(m) => m,
-            Err(e) => bail!("{file}: cannot read MCAP ({e}); the file may be truncated"),
-        };
-        let ch = &msg.channel;
+    // mcap::MessageStream allocates the sizes a corrupt file declares before
+    // checking them (mcap 0.26: aborts and `capacity overflow` panics on
+    // damaged chunks), so the records are read by `mcap_in`, which checks
+    // every length first.
+    let name = file.to_string();
+    mcap_in::for_each_message(&name, bytes, |ch, msg| {
         let m = match channels.get(&ch.id) {
             Some(&m) => m,
             None => {
@@ -415,7 +448,7 @@ fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Ser
                 m
             }
         };
-        let Some(m) = m else { continue };
+        let Some(m) = m else { return Ok(()) };
         let slot = &mut slots[m];
         let topic = &slot.toml.topic;
         let (ex, _) = slot.found.as_mut().expect("opened above");
@@ -423,7 +456,7 @@ fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Ser
         // The message's index on its topic in this file, for errors.
         let k = s.stamps.len();
         let at = |e: Error| Error::Msg(format!("{file}: topic {topic}: message {k}: {e}"));
-        let decoded = Msg::decode(ex.ty, &msg.data).map_err(at)?;
+        let decoded = Msg::decode(ex.ty, msg.data).map_err(at)?;
         let stamp = match decoded.header().map(|h| h.stamp) {
             // A zero header stamp is an unset one (a publisher that never
             // filled it in); the log time is the better clock then.
@@ -439,7 +472,8 @@ fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Ser
         };
         ex.extract(&decoded, &mut s.values).map_err(at)?;
         s.stamps.push(stamp);
-    }
+        Ok(())
+    })?;
     for (slot, s) in slots.iter().zip(series.iter_mut()) {
         let topic = &slot.toml.topic;
         if !seen_topics.contains(topic) {
@@ -464,7 +498,7 @@ fn read_episode(path: &Path, bytes: &[u8], slots: &mut [Slot]) -> Result<Vec<Ser
 
 /// Checks a channel on a configured topic and, for the first one, sets the
 /// modality's type from its schema.
-fn open_channel(path: &Path, ch: &mcap::Channel<'_>, slot: &mut Slot) -> Result<()> {
+fn open_channel(path: &Path, ch: &mcap_in::ChannelInfo, slot: &mut Slot) -> Result<()> {
     let file = path.display();
     let topic = &ch.topic;
     ensure!(

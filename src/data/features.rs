@@ -44,6 +44,11 @@ pub struct Extractor {
     pub array_len: Option<usize>,
 }
 
+/// The most points a PointCloud2 modality keeps per message: every tick
+/// holds `3 · points` floats, so a typo of a few digits would otherwise ask
+/// for gigabytes.
+pub const MAX_POINTS: usize = 1 << 16;
+
 impl Extractor {
     /// Checks the modality's options against its message type.
     pub fn new(
@@ -58,6 +63,9 @@ impl Extractor {
         }
         let points = match (ty, points) {
             (MsgType::PointCloud2, Some(0)) => bail!("'points' must be positive"),
+            (MsgType::PointCloud2, Some(n)) if n > MAX_POINTS => {
+                bail!("'points' is {n}; forcing keeps at most {MAX_POINTS} points per cloud")
+            }
             (MsgType::PointCloud2, Some(n)) => n,
             (MsgType::PointCloud2, None) => bail!("a {ty_name} modality needs 'points'"),
             (_, Some(_)) => bail!("'points' applies to sensor_msgs/msg/PointCloud2, not {ty_name}"),

@@ -12,6 +12,7 @@ pub mod cdr;
 pub mod dataset;
 pub mod features;
 pub mod frame;
+pub mod mcap_in;
 pub mod mcap_out;
 pub mod msgs;
 pub mod schema;

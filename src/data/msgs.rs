@@ -341,7 +341,17 @@ impl PointCloud2 {
         }
         let (h, w) = (self.height as usize, self.width as usize);
         let (step, row) = (self.point_step as usize, self.row_step as usize);
-        let mut out = Vec::with_capacity(h.saturating_mul(w).min(self.data.len()));
+        // Each point has `point_step` bytes of its own, so a cloud never has
+        // more points than its data holds; this also bounds the loop below by
+        // the data's size when a corrupt header claims 2^64 points.
+        match h.checked_mul(w).and_then(|n| n.checked_mul(step.max(1))) {
+            Some(n) if n <= self.data.len() => {}
+            _ => bail!(
+                "PointCloud2 of {h}×{w} points of {step} bytes lies outside its {} data bytes",
+                self.data.len()
+            ),
+        }
+        let mut out = Vec::with_capacity(h * w);
         for r in 0..h {
             for c in 0..w {
                 let base = r

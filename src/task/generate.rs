@@ -488,24 +488,25 @@ pub fn generate(episodes: usize, seed: u64, out_dir: &Path, opts: &DemoOptions) 
 pub fn read_anomaly_labels(path: &Path) -> Result<Vec<AnomalyLabel>> {
     let file = path.display();
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let reader = match mcap::read::LinearReader::new(&bytes) {
-        Ok(r) => r,
-        Err(e) => bail!("{file}: not an MCAP file: {e}"),
-    };
-    for rec in reader {
-        let rec = match rec {
-            Ok(r) => r,
-            Err(e) => bail!("{file}: cannot read MCAP ({e}); the file may be truncated"),
-        };
-        if let mcap::records::Record::Metadata(m) = rec {
-            if m.name == ANOMALY_METADATA {
-                let Some(json) = m.metadata.get(ANOMALY_KEY) else {
+    // Read with the bounds-checked reader: mcap's LinearReader allocates the
+    // sizes a damaged file declares (`data::mcap_in` has the story).
+    let name = file.to_string();
+    let mut labels = None;
+    crate::data::mcap_in::read(&name, &bytes, |_, rec| {
+        if let crate::data::mcap_in::Record::Metadata(m) = rec {
+            if m.name == ANOMALY_METADATA && labels.is_none() {
+                let Some((_, json)) = m.metadata.iter().find(|(k, _)| *k == ANOMALY_KEY) else {
                     bail!("{file}: metadata '{ANOMALY_METADATA}' has no '{ANOMALY_KEY}' key");
                 };
-                return serde_json::from_str(json)
-                    .map_err(|e| Error::Msg(format!("{file}: bad anomaly labels: {e}")));
+                let parsed: Vec<AnomalyLabel> = serde_json::from_str(json)
+                    .map_err(|e| Error::Msg(format!("{file}: bad anomaly labels: {e}")))?;
+                labels = Some(parsed);
             }
         }
+        Ok(())
+    })?;
+    if let Some(l) = labels {
+        return Ok(l);
     }
     bail!("{file}: no '{ANOMALY_METADATA}' metadata record (generated without --anomalies?)")
 }
