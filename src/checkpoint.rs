@@ -47,6 +47,74 @@ pub(crate) fn from_file(mut file: TensorFile) -> Result<Denoiser> {
     Ok(model)
 }
 
+/// A flat parameter vector of `len` from the tensors in `parts`, each at its
+/// range.
+pub(crate) fn assemble(
+    len: usize,
+    ranges: impl Iterator<Item = std::ops::Range<usize>>,
+    parts: Vec<Vec<f32>>,
+) -> Vec<f32> {
+    let mut params = vec![0.0f32; len];
+    for (r, v) in ranges.zip(parts) {
+        params[r].copy_from_slice(&v);
+    }
+    params
+}
+
+/// The most noise levels a model file may declare (SPEC's K is 1000).
+pub const MAX_LEVELS: usize = 1 << 16;
+
+/// Refuses a config whose sizes cannot match the tensors left in `file`,
+/// before any layout is built for it (a corrupt width or layer count of 2^32
+/// would ask for terabytes): every layer and modality has tensors of its
+/// own, and `d_model²`, the MLP's `hidden · d_model`, the position table
+/// `max_len · d_model`, `level_embed_dim · d_model` and the feature count are
+/// each at most the number of values the file holds. `d_model` and `layers`
+/// are passed apart so that an FDP residual is checked the same way.
+pub(crate) fn check_fits(
+    file: &TensorFile,
+    config: &Config,
+    d_model: usize,
+    layers: usize,
+) -> Result<()> {
+    let (values, tensors) = (file.values() as f64, file.tensors.len());
+    let d = d_model as f64;
+    let hidden = config.mlp_ratio * d;
+    let dims: f64 = config.modalities.iter().map(|m| m.dim as f64).sum();
+    let sizes = [
+        ("d_model²", d * d),
+        ("the MLP's hidden · d_model", hidden * d),
+        ("max_len · d_model", config.max_len as f64 * d),
+        (
+            "level_embed_dim · d_model",
+            config.level_embed_dim as f64 * d,
+        ),
+        ("the feature count", dims),
+    ];
+    for (what, n) in sizes {
+        ensure!(
+            n <= values,
+            "{}: the config's {what} ({n}) exceeds the {values} values the file holds",
+            file.path
+        );
+    }
+    // The noise schedule holds K + 1 values per table whatever the tensors
+    // are; Config::validate has no upper bound for K yet.
+    ensure!(
+        config.levels <= MAX_LEVELS,
+        "{}: the config's levels (K = {}) exceeds {MAX_LEVELS}",
+        file.path,
+        config.levels
+    );
+    ensure!(
+        layers <= tensors && config.modalities.len() <= tensors,
+        "{}: the config's {layers} layers and {} modalities need more tensors than the file's {tensors}",
+        file.path,
+        config.modalities.len()
+    );
+    Ok(())
+}
+
 /// Takes the tensors of a denoiser with `config` out of `file`, every name
 /// under `prefix` ("" for `denoiser/1`, "base." inside `fdp/1`), stats
 /// included. Tensors it does not name stay in `file` for the caller.
@@ -56,15 +124,22 @@ pub(crate) fn take_denoiser(
     prefix: &str,
 ) -> Result<Denoiser> {
     let path = file.path.clone();
+    check_fits(file, &config, config.d_model, config.n_layers)?;
     let layout = Layout::denoiser(&config);
-    let mut params = vec![0.0f32; layout.len];
+    let mut taken = Vec::with_capacity(layout.tensors.len());
     for slot in &layout.tensors {
-        let v = take_float(file, &format!("{prefix}{}", slot.name), &slot.shape)?;
-        params[slot.range()].copy_from_slice(&v);
+        taken.push(take_float(
+            file,
+            &format!("{prefix}{}", slot.name),
+            &slot.shape,
+        )?);
     }
+    // Allocated once every tensor was found: its size is then that of
+    // tensors the file really holds, not one a corrupt config declares.
+    let params = assemble(layout.len, layout.tensors.iter().map(|s| s.range()), taken);
     let mut stats = Stats {
-        mean: Vec::with_capacity(config.feature_dim()),
-        std: Vec::with_capacity(config.feature_dim()),
+        mean: Vec::new(),
+        std: Vec::new(),
     };
     for m in &config.modalities {
         let mean = take_float(file, &format!("{prefix}stats.{}.mean", m.name), &[m.dim])?;

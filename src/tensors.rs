@@ -165,6 +165,19 @@ impl TensorFile {
         Ok(())
     }
 
+    /// Values (elements) over all tensors still in the file: the most
+    /// parameters a config read from it can really be given, so a loader
+    /// compares a config's sizes with it before allocating for them.
+    pub fn values(&self) -> usize {
+        self.tensors
+            .values()
+            .map(|t| match &t.data {
+                Data::F32(v) => v.len(),
+                Data::I32(v) => v.len(),
+            })
+            .sum()
+    }
+
     /// Names still not taken, for strict "extra tensor" checks.
     pub fn remaining(&self) -> Vec<&str> {
         self.tensors.keys().map(String::as_str).collect()

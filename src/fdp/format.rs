@@ -39,13 +39,19 @@ fn from_file(mut file: TensorFile) -> Result<Fdp> {
     let at = |e: Error| Error::Msg(format!("{path}: {e}"));
     // The fdp config is checked before any tensor is read, so a bad width
     // or name is reported as such and not as a shape mismatch.
+    let r = &fdp.residual;
+    let residual = Config {
+        mlp_ratio: r.mlp_ratio,
+        ..config.clone()
+    };
+    checkpoint::check_fits(&file, &residual, r.d_model, config.n_layers)?;
     let (_, _, layout) = Fdp::check(&config, &fdp).map_err(at)?;
     let base = checkpoint::take_denoiser(&mut file, config, "base.")?;
-    let mut params = vec![0.0f32; layout.len];
+    let mut taken = Vec::with_capacity(layout.tensors.len());
     for slot in &layout.tensors {
-        let v = take_float(&mut file, &slot.name, &slot.shape)?;
-        params[slot.range()].copy_from_slice(&v);
+        taken.push(take_float(&mut file, &slot.name, &slot.shape)?);
     }
+    let params = checkpoint::assemble(layout.len, layout.tensors.iter().map(|s| s.range()), taken);
     if let Some(extra) = file.remaining().first() {
         bail!("{path}: unexpected tensor '{extra}' for this config");
     }

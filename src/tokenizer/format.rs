@@ -79,12 +79,16 @@ fn from_file(mut file: TensorFile) -> Result<Tokenizer> {
     let config =
         TokenizerConfig::from_json(cfg_text).map_err(|e| Error::Msg(format!("{path}: {e}")))?;
     let layout = TokLayout::new(&config);
-    let mut params = vec![0.0f32; layout.len];
+    // The config's widths are declared sizes: the parameters are allocated
+    // only once every tensor was found with its shape, so they are the size
+    // of tensors the file really holds.
+    let mut taken = Vec::with_capacity(layout.tensors.len());
     for slot in &layout.tensors {
         let shape: Vec<Option<usize>> = slot.shape.iter().map(|&d| Some(d)).collect();
-        let (_, v) = file.take_f32(&slot.name, &shape)?;
-        params[slot.range()].copy_from_slice(&v);
+        taken.push(file.take_f32(&slot.name, &shape)?.1);
     }
+    let params =
+        crate::checkpoint::assemble(layout.len, layout.tensors.iter().map(|s| s.range()), taken);
     let (_, scale) = file.take_f32(AFFINE_SCALE, &[Some(3)])?;
     if let Some(i) = scale.iter().position(|&s| s <= 0.0) {
         bail!("{path}: tensor '{AFFINE_SCALE}' has a non-positive value at index {i}");

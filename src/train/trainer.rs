@@ -468,6 +468,7 @@ impl Trainer {
         let config = Config::from_json(&meta_text(&file, KEY_CONFIG)?)
             .map_err(|e| Error::Msg(format!("{p}: {e}")))?;
         let (cfg, step, rng) = read_run(&file, shape)?;
+        crate::checkpoint::check_fits(&file, &config, config.d_model, config.n_layers)?;
         let layout = crate::model::Layout::denoiser(&config);
         let d = config.feature_dim();
         let params = file.take_f32("params", &[Some(layout.len)])?.1;
