@@ -68,9 +68,18 @@ impl Default for TrainConfig {
     }
 }
 
+/// The largest batch a run may ask for.
+pub const MAX_BATCH: usize = 1 << 14;
+
 impl TrainConfig {
     pub fn validate(&self) -> Result<()> {
-        ensure!(self.batch >= 1, "batch must be at least 1");
+        // The workspace is allocated for the batch before the first step,
+        // so a typo (or a corrupt training state) is refused here.
+        ensure!(
+            (1..=MAX_BATCH).contains(&self.batch),
+            "batch must be in 1..={MAX_BATCH}, got {}",
+            self.batch
+        );
         ensure!(
             self.total_steps >= 1,
             "the number of steps must be at least 1"
