@@ -92,11 +92,12 @@ pub(crate) fn check_fits(
         ("the feature count", dims),
     ];
     for (what, n) in sizes {
-        ensure!(
-            n <= values,
-            "{}: the config's {what} ({n}) exceeds the {values} values the file holds",
-            file.path
-        );
+        if n > values {
+            bail!(
+                "{}: the config's {what} ({n}) exceeds the {values} values the file holds",
+                file.path
+            );
+        }
     }
     // The noise schedule holds K + 1 values per table whatever the tensors
     // are; Config::validate has no upper bound for K yet.

@@ -353,7 +353,7 @@ fn write_seeds() {
     // The inputs of `eval` (x, levels), `sample` (x, levels, noise) and
     // `anomaly` (x) for the tiny model: B = 2, T = 3, D = 5, M = 2.
     let x: Vec<f32> = (0..2 * 3 * 5).map(|i| i as f32 * 0.1).collect();
-    let levels: Vec<i32> = (0..2 * 3 * 2).map(|i| (i % 21) as i32).collect();
+    let levels: Vec<i32> = (0..2 * 3 * 2).map(|i| i % 21).collect();
     let noise: Vec<f32> = (0..2 * 3 * 5).map(|i| -(i as f32) * 0.01).collect();
     let all = [
         ("x".to_string(), vec![2, 3, 5], Out::F32(&x)),

@@ -411,12 +411,13 @@ fn check_span(path: &Path, series: &[Series], rate_hz: f64) -> Result<()> {
     let first = series.iter().filter_map(|s| s.stamps.first()).min();
     let last = series.iter().filter_map(|s| s.stamps.last()).max();
     if let (Some(a), Some(b)) = (first, last) {
-        ensure!(
-            ticks <= cap as f64,
+        if ticks > cap as f64 {
+            bail!(
             "{}: stamps run from {a} to {b} ns, {ticks:.0} ticks at {rate_hz} Hz for {messages} messages \
              (at most {cap}: {TICKS_PER_MESSAGE} per message, or {MIN_TICK_CAP}); a stamp is likely corrupt",
-            path.display()
-        );
+                path.display()
+            );
+        }
     }
     Ok(())
 }
