@@ -32,6 +32,7 @@ fn small_config() -> Config {
         max_len: 32,
         levels: 1000,
         prediction: None,
+        fusion: None,
         extra: Default::default(),
     }
 }

@@ -277,7 +277,7 @@ impl ModeSpec {
         }
         // A fused sense is never predicted (SPEC §9): where a preset would
         // make one a target, it is discarded instead.
-        if let Some(fusion) = crate::fusion::Fusion::resolve(cfg)? {
+        if let Some(fusion) = crate::config::Fusion::resolve(cfg)? {
             for &m in &fusion.senses {
                 for t in 0..steps {
                     let b = &mut plan.block[t * m_count + m];

@@ -32,6 +32,7 @@ fn config(d_model: usize, n_layers: usize, n_heads: usize) -> Config {
         max_len: 16,
         levels: 1000,
         prediction: Some(Prediction::VPrediction),
+        fusion: None,
         extra: Default::default(),
     }
 }

@@ -81,6 +81,7 @@ fn config(p: Prediction) -> Config {
         max_len: 4,
         levels: 100,
         prediction: Some(p),
+        fusion: None,
         extra: Default::default(),
     }
 }

@@ -37,6 +37,7 @@ fn config(p: Prediction) -> Config {
         max_len: 6,
         levels: 100,
         prediction: Some(p),
+        fusion: None,
         extra: Default::default(),
     }
 }

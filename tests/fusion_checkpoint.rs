@@ -54,7 +54,7 @@ fn fusion_tensors_round_trip_and_are_required() {
 
     // A fused file read under a config without the block has extra tensors.
     let mut plain = m.config.clone();
-    plain.extra.remove("fusion");
+    plain.fusion = None;
     let meta = checkpoint::metadata(checkpoint::DENOISER_FORMAT, &plain);
     let list: Vec<_> = checkpoint::tensors_of(&m, "")
         .into_iter()
@@ -76,9 +76,9 @@ fn fusion_tensors_round_trip_and_are_required() {
 #[test]
 fn bad_fusion_blocks_are_refused_with_one_line() {
     let text = |v: serde_json::Value| {
-        let mut c = config(&SENSES, json!({}));
-        c.extra.insert("fusion".into(), v);
-        c.to_json()
+        let mut c = serde_json::to_value(config(&SENSES, json!({}))).unwrap();
+        c["fusion"] = v;
+        c.to_string()
     };
     let base = json!({"senses": ["wrench"], "anchor": "cloud", "hidden": 4, "latent": 3, "dim": 2});
     let with = |k: &str, v: serde_json::Value| {

@@ -25,6 +25,7 @@ fn cfg() -> Config {
         max_len: 6,
         levels: 1000,
         prediction: None,
+        fusion: None,
         extra: Default::default(),
     }
 }
@@ -91,9 +92,11 @@ fn missing_and_extra_targets_and_run_time_horizons() {
 #[test]
 fn presets_discard_fused_senses_instead_of_targeting_them() {
     let mut c = cfg();
-    c.extra.insert(
-        "fusion".into(),
-        serde_json::json!({"senses": ["obs"], "anchor": "priv", "hidden": 4, "latent": 2, "dim": 2}),
+    c.fusion = Some(
+        serde_json::from_value(
+            serde_json::json!({"senses": ["obs"], "anchor": "priv", "hidden": 4, "latent": 2, "dim": 2}),
+        )
+        .unwrap(),
     );
     let plan = ModeSpec::new(Mode::Dynamics, 2, 3).plan(&c).unwrap();
     let row: String = (0..5)

@@ -445,6 +445,7 @@ fn tiny_config(prediction: Prediction) -> Config {
         max_len: 5,
         levels: 20,
         prediction: Some(prediction),
+        fusion: None,
         extra: Default::default(),
     }
 }

@@ -85,6 +85,7 @@ fn config() -> Config {
         max_len: 6,
         levels: 100,
         prediction: None,
+        fusion: None,
         extra: Default::default(),
     }
 }

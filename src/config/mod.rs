@@ -5,9 +5,13 @@
 //! model); the extension blocks forcing writes itself (`fusion`, `fdp`,
 //! `sampling`) are checked by their own strict readers.
 
+mod fusion;
+
+pub use fusion::{Fuse, Fusion, FusionConfig, Interaction};
+
 use crate::error::Result;
 use crate::{bail, ensure};
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::ops::Range;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -58,7 +62,8 @@ pub struct Modality {
     pub relative_to: Option<String>,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// Serialised by hand (below) so the keys keep the order every file has had.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 pub struct Config {
     pub modalities: Vec<Modality>,
     pub d_model: usize,
@@ -71,12 +76,78 @@ pub struct Config {
     /// K: the number of noise levels above clean.
     #[serde(default = "default_levels")]
     pub levels: usize,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub prediction: Option<Prediction>,
-    /// The extension blocks (`EXTENSION_KEYS`); `validate` refuses any
-    /// other key.
+    /// The fusion front-end (SPEC §9), checked against the modalities by
+    /// `validate`.
+    #[serde(default, deserialize_with = "fusion_block")]
+    pub fusion: Option<FusionConfig>,
+    /// The other extension blocks (`EXTENSION_KEYS`); `validate` refuses
+    /// any other key.
     #[serde(flatten)]
     pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+/// Reads `"fusion"` with its errors prefixed by the key, as every other
+/// config error names where it is.
+fn fusion_block<'de, D: Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Option<FusionConfig>, D::Error> {
+    let v = serde_json::Value::deserialize(d)?;
+    serde_json::from_value(v)
+        .map(Some)
+        .map_err(|e| serde::de::Error::custom(format!("fusion: {e}")))
+}
+
+impl Serialize for Config {
+    /// The core keys in field order, then the extension blocks by name
+    /// (`fdp`, `fusion`, `sampling`), each block's keys by name: the bytes
+    /// a config had when every block was untyped JSON.
+    fn serialize<S: Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct Wire<'a> {
+            modalities: &'a [Modality],
+            d_model: usize,
+            n_layers: usize,
+            n_heads: usize,
+            #[serde(serialize_with = "whole_as_integer")]
+            mlp_ratio: f64,
+            level_embed_dim: usize,
+            max_len: usize,
+            levels: usize,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            prediction: Option<Prediction>,
+            #[serde(flatten)]
+            blocks: std::collections::BTreeMap<&'a str, Block<'a>>,
+        }
+        #[derive(Serialize)]
+        #[serde(untagged)]
+        enum Block<'a> {
+            Json(&'a serde_json::Value),
+            Fusion(&'a FusionConfig),
+        }
+        let mut blocks: std::collections::BTreeMap<_, _> = self
+            .extra
+            .iter()
+            .map(|(k, v)| (k.as_str(), Block::Json(v)))
+            .collect();
+        if let Some(f) = &self.fusion {
+            blocks.insert("fusion", Block::Fusion(f));
+        }
+        Wire {
+            modalities: &self.modalities,
+            d_model: self.d_model,
+            n_layers: self.n_layers,
+            n_heads: self.n_heads,
+            mlp_ratio: self.mlp_ratio,
+            level_embed_dim: self.level_embed_dim,
+            max_len: self.max_len,
+            levels: self.levels,
+            prediction: self.prediction,
+            blocks,
+        }
+        .serialize(s)
+    }
 }
 
 /// The config keys beside the core ones: a fusion front-end (SPEC §9), an
@@ -164,6 +235,10 @@ impl Config {
                 EXTENSION_KEYS.join(", ")
             );
         }
+        ensure!(
+            !self.extra.contains_key("fusion"),
+            "bad config: a fusion block in `extra` is not read; it belongs in `Config::fusion`"
+        );
         ensure!(!self.modalities.is_empty(), "bad config: no modalities");
         self.sampling()?;
         for (i, m) in self.modalities.iter().enumerate() {
@@ -219,7 +294,7 @@ impl Config {
             self.levels >= 2,
             "bad config: levels (K) must be at least 2"
         );
-        crate::fusion::Fusion::resolve(self)?;
+        Fusion::resolve(self)?;
         Ok(())
     }
 
@@ -241,7 +316,7 @@ impl Config {
     /// senses' share is replaced (SPEC §9). A malformed block, which
     /// `validate` refuses, counts as none.
     pub fn token_dim(&self) -> usize {
-        match crate::fusion::Fusion::resolve(self) {
+        match Fusion::resolve(self) {
             Ok(Some(f)) => f.token_dim(self),
             _ => self.feature_dim() + self.n_modalities() * self.level_embed_dim,
         }

@@ -140,7 +140,7 @@ impl Fdp {
         fdp: &FdpConfig,
     ) -> Result<(Vec<bool>, Config, ResidualLayout)> {
         ensure!(
-            !base.extra.contains_key("fusion"),
+            base.fusion.is_none(),
             "bad config: fdp: a base with a fusion block is not supported"
         );
         let hidden = hidden_mask(base, &fdp.hidden)

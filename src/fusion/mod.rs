@@ -13,8 +13,9 @@ mod config;
 mod forward;
 pub mod ops;
 
+pub use crate::config::{Fuse, Fusion, FusionConfig, Interaction};
 pub use backward::backward;
-pub use config::{Fuse, Fusion, FusionConfig, FusionSlots, Interaction};
+pub use config::FusionSlots;
 pub use forward::{forward, Cache};
 
 use crate::error::Result;

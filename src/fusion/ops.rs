@@ -2,7 +2,7 @@
 //! backward, on one row at a time. Input gradients written with `=` are
 //! overwritten, those with `+=` accumulated (where several paths meet).
 
-use super::config::{Fuse, Interaction};
+use crate::config::{Fuse, Interaction};
 
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()

@@ -141,7 +141,7 @@ impl Layout {
         let head_norm = b.norm(&format!("{prefix}head.norm"), d);
         let head_out = b.linear(&format!("{prefix}head.out"), cfg.feature_dim(), d);
         // After every other tensor, so a plain model's layout is unchanged.
-        let fusion = crate::fusion::Fusion::resolve(cfg).ok().flatten().map(|f| {
+        let fusion = crate::config::Fusion::resolve(cfg).ok().flatten().map(|f| {
             crate::fusion::FusionSlots::build(f, cfg, prefix, &mut |n, o, i| b.linear(n, o, i))
         });
         Layout {

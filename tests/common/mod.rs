@@ -92,6 +92,7 @@ pub fn random_config(rng: &mut Rng, prediction: Prediction) -> Config {
         max_len: 2 + rng.below(10) as usize,
         levels: [10, 100, 1000][rng.below(3) as usize],
         prediction: Some(prediction),
+        fusion: None,
         extra: Default::default(),
     }
 }
@@ -120,6 +121,7 @@ pub fn policy_config(prediction: Prediction) -> Config {
         max_len: 8,
         levels: 100,
         prediction: Some(prediction),
+        fusion: None,
         extra: Default::default(),
     }
 }

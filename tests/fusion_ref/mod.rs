@@ -98,8 +98,8 @@ impl Ref {
         v
     }
 
-    fn fusion(&self) -> &Value {
-        &self.cfg.extra["fusion"]
+    fn fusion(&self) -> Value {
+        serde_json::to_value(self.cfg.fusion.as_ref().unwrap()).unwrap()
     }
 
     /// SPEC §9: the fused tokens and the auxiliary losses.
@@ -362,13 +362,14 @@ impl Ref {
         let c = &self.cfg;
         let fr = self.front(x, levels, batch, steps);
         let o = self.backbone(&fr.u, batch, steps);
-        let senses: Vec<&str> = self.fusion()["senses"]
+        let fz = self.fusion();
+        let senses: Vec<&str> = fz["senses"]
             .as_array()
             .unwrap()
             .iter()
             .map(|v| v.as_str().unwrap())
             .collect();
-        let lam: Vec<f64> = match self.fusion().get("lambda") {
+        let lam: Vec<f64> = match fz.get("lambda") {
             Some(v) => v
                 .as_array()
                 .unwrap()
@@ -419,8 +420,6 @@ pub fn config(senses: &[&str], extra: Value) -> Config {
             fusion[k] = v;
         }
     }
-    let mut extra_map = serde_json::Map::new();
-    extra_map.insert("fusion".into(), fusion);
     Config {
         modalities: vec![
             m("cloud", 4, Role::Observation),
@@ -437,7 +436,8 @@ pub fn config(senses: &[&str], extra: Value) -> Config {
         max_len: 6,
         levels: 20,
         prediction: Some(forcing::config::Prediction::VPrediction),
-        extra: extra_map,
+        fusion: Some(serde_json::from_value(fusion).unwrap()),
+        extra: Default::default(),
     }
 }
 

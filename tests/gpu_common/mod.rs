@@ -71,6 +71,7 @@ pub fn tiny_config(prediction: Option<forcing::config::Prediction>) -> Config {
         max_len: 8,
         levels: 1000,
         prediction,
+        fusion: None,
         extra: Default::default(),
     }
 }

@@ -31,6 +31,7 @@ pub fn config(prediction: Prediction) -> Config {
         max_len: T,
         levels: 1000,
         prediction: Some(prediction),
+        fusion: None,
         extra: Default::default(),
     }
 }
