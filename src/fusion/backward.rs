@@ -2,10 +2,10 @@
 //! λ-weighted auxiliary losses to the `fusion.*` parameter gradients (and,
 //! when asked, to the input `x`).
 
-use super::config::FusionSlots;
 use super::forward::Cache;
 use super::ops;
 use crate::config::Config;
+use crate::model::FusionSlots;
 use crate::train::ops::{gelu_backward, linear_backward};
 
 /// Backward of the last `forward` on `cache` for the token gradient

@@ -2,9 +2,9 @@
 //! backward needs. The same forward serves inference (`CpuDenoiser`) and
 //! training (`train::Net`), so the two cannot drift apart.
 
-use super::config::FusionSlots;
 use super::ops;
 use crate::config::Config;
+use crate::model::FusionSlots;
 use crate::train::ops::{gelu_forward, linear_forward};
 
 /// Activations of one sense over all B·T rows.

@@ -9,13 +9,12 @@
 //! `docs/fusion.md` has the math, the config keys and the ablation switches.
 
 mod backward;
-mod config;
 mod forward;
 pub mod ops;
 
 pub use crate::config::{Fuse, Fusion, FusionConfig, Interaction};
+pub use crate::model::FusionSlots;
 pub use backward::backward;
-pub use config::FusionSlots;
 pub use forward::{forward, Cache};
 
 use crate::error::Result;

@@ -64,7 +64,7 @@ pub struct Layout {
     pub head_norm: Norm,
     pub head_out: Linear,
     /// The `fusion.*` tensors when the config has a `fusion` block (SPEC §9).
-    pub fusion: Option<crate::fusion::FusionSlots>,
+    pub fusion: Option<super::FusionSlots>,
     /// Every tensor in checkpoint order.
     pub tensors: Vec<TensorSlot>,
     pub len: usize,
@@ -141,9 +141,10 @@ impl Layout {
         let head_norm = b.norm(&format!("{prefix}head.norm"), d);
         let head_out = b.linear(&format!("{prefix}head.out"), cfg.feature_dim(), d);
         // After every other tensor, so a plain model's layout is unchanged.
-        let fusion = crate::config::Fusion::resolve(cfg).ok().flatten().map(|f| {
-            crate::fusion::FusionSlots::build(f, cfg, prefix, &mut |n, o, i| b.linear(n, o, i))
-        });
+        let fusion = crate::config::Fusion::resolve(cfg)
+            .ok()
+            .flatten()
+            .map(|f| super::FusionSlots::build(f, cfg, prefix, &mut |n, o, i| b.linear(n, o, i)));
         Layout {
             embed_fc1,
             embed_fc2,

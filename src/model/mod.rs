@@ -1,8 +1,10 @@
 //! The MDF denoiser (SPEC §3): a config, its flat parameters, the per-modality
 //! normalisation statistics and the schedule it was trained with.
 
+mod fusion_slots;
 pub mod layout;
 
+pub use fusion_slots::FusionSlots;
 pub use layout::{BlockSlots, Layout, Linear, Norm, TensorSlot};
 
 use crate::config::Config;

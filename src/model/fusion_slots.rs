@@ -1,8 +1,8 @@
 //! Where the tensors of a config's `fusion` block live in the flat
 //! parameter buffer.
 
+use super::Linear;
 use crate::config::{Config, Fusion};
-use crate::model::Linear;
 
 /// The `fusion.*` tensors of one model inside its flat buffer.
 #[derive(Clone, Debug, PartialEq)]
