@@ -4,8 +4,8 @@
 //! The sweep corrupts one entry at a time (all others clean) and runs every
 //! corruption of a chunk as one batch; global corrupts all entries at once.
 
-use crate::backend::Forward;
 use crate::error::Result;
+use crate::forward::Forward;
 use crate::prediction::{eps_hat, LevelCoeffs};
 use crate::rng::Rng;
 use crate::schedule::Schedule;

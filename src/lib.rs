@@ -22,6 +22,7 @@ pub mod device;
 pub mod dppo;
 pub mod evaluate;
 pub mod fdp;
+pub mod forward;
 pub mod fusion;
 pub mod gpu;
 pub mod level;

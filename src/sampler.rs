@@ -2,10 +2,10 @@
 //! ε at level K and move down the trailing levels together; conditions are
 //! fed unchanged at their own level; discards stay the noise drawn once, at K.
 
-use crate::backend::Forward;
 use crate::config::Prediction;
 use crate::ensure;
 use crate::error::Result;
+use crate::forward::Forward;
 use crate::level::{Block, Blocks};
 use crate::prediction::{eps_hat, x0_hat, LevelCoeffs};
 use crate::rng::Rng;
@@ -112,7 +112,7 @@ pub fn sample(
         "blocks have {} modalities, the model has {m_count}",
         blocks.modalities
     );
-    crate::backend::check_window(&cfg, x, batch, steps)?;
+    crate::forward::check_window(&cfg, x, batch, steps)?;
     check_noise(opts)?;
     if let Some(c) = opts.clip {
         ensure!(
