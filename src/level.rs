@@ -3,7 +3,7 @@
 //! `target` (denoised from level K to 0) or a `discard` (noise at level K).
 //! The named modes are presets over a window of `history + future` steps.
 
-use crate::config::{Config, Role};
+use crate::config::{Config, Fusion, Role};
 use crate::error::Result;
 use crate::{bail, ensure};
 
@@ -305,4 +305,22 @@ impl ModeSpec {
         }
         Ok(plan)
     }
+}
+
+/// Refuses blocks that make a sense of `fusion` a target: a sense is only
+/// ever given (condition) or missing (discard).
+pub fn check_fused_senses(fusion: Option<&Fusion>, cfg: &Config, blocks: &Blocks) -> Result<()> {
+    let Some(fusion) = fusion else {
+        return Ok(());
+    };
+    let mc = blocks.modalities;
+    for &m in &fusion.senses {
+        if (0..blocks.block.len() / mc).any(|i| blocks.block[i * mc + m] == Block::Target) {
+            bail!(
+                "modality '{}' is a fused sense: its entries may be condition or discard, never target",
+                cfg.modalities[m].name
+            );
+        }
+    }
+    Ok(())
 }

@@ -120,7 +120,8 @@ pub fn sample(
             "clip must be a positive number, got {c}"
         );
     }
-    crate::fusion::check_blocks(&f.model().layout, &cfg, blocks)?;
+    let fusion = f.model().layout.fusion.as_ref().map(|s| &s.fusion);
+    crate::level::check_fused_senses(fusion, &cfg, blocks)?;
     let trail = schedule.trailing_steps(opts.steps)?;
     let mut rng = Rng::new(opts.seed);
     let drawn;

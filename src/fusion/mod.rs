@@ -18,7 +18,7 @@ pub use backward::backward;
 pub use forward::{forward, Cache};
 
 use crate::error::Result;
-use crate::level::{Block, Blocks};
+use crate::level::Blocks;
 use crate::model::Layout;
 use crate::rng::Rng;
 
@@ -43,20 +43,7 @@ pub fn drop_senses(rng: &mut Rng, fusion: &Fusion, k: usize, steps: usize, level
     }
 }
 
-/// Refuses blocks that make a sense a target: a sense is only ever given
-/// (condition) or missing (discard).
+/// `level::check_fused_senses` for the fusion of a model's layout.
 pub fn check_blocks(layout: &Layout, cfg: &crate::config::Config, blocks: &Blocks) -> Result<()> {
-    let Some(slots) = &layout.fusion else {
-        return Ok(());
-    };
-    let mc = blocks.modalities;
-    for &m in &slots.fusion.senses {
-        if (0..blocks.block.len() / mc).any(|i| blocks.block[i * mc + m] == Block::Target) {
-            crate::bail!(
-                "modality '{}' is a fused sense: its entries may be condition or discard, never target",
-                cfg.modalities[m].name
-            );
-        }
-    }
-    Ok(())
+    crate::level::check_fused_senses(layout.fusion.as_ref().map(|s| &s.fusion), cfg, blocks)
 }
