@@ -41,9 +41,9 @@ pub(crate) fn from_file(mut file: TensorFile) -> Result<Denoiser> {
     };
     let config = Config::from_json(&cfg_text).map_err(|e| Error::Msg(format!("{path}: {e}")))?;
     ensure!(
-        !config.extra.contains_key(crate::fdp::CONFIG_KEY),
+        !config.extra.contains_key(crate::config::FDP_KEY),
         "{path}: bad config: an '{}' block belongs in an fdp/1 file, not {DENOISER_FORMAT}",
-        crate::fdp::CONFIG_KEY
+        crate::config::FDP_KEY
     );
     let model = take_denoiser(&mut file, config, "")?;
     if let Some(extra) = file.remaining().first() {

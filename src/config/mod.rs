@@ -152,7 +152,11 @@ impl Serialize for Config {
 
 /// The config keys beside the core ones: a fusion front-end (SPEC §9), an
 /// FDP residual (SPEC §8, only in `fdp/1` files) and a recorded sampler.
-pub const EXTENSION_KEYS: [&str; 3] = ["fdp", "fusion", SAMPLING_KEY];
+pub const EXTENSION_KEYS: [&str; 3] = [FDP_KEY, "fusion", SAMPLING_KEY];
+
+/// The config key that holds an FDP residual's config inside an `fdp/1`
+/// file's config (`fdp::FdpConfig`).
+pub const FDP_KEY: &str = "fdp";
 
 /// Writes a whole number as a JSON integer (`4`, not `4.0`), so readers that
 /// pass a width ratio to an integer API (PyTorch's `nn.Linear`) take it.

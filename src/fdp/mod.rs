@@ -29,7 +29,7 @@ use crate::{bail, ensure};
 use serde::{Deserialize, Serialize};
 
 /// The config key that holds `FdpConfig` inside an `fdp/1` file's config.
-pub const CONFIG_KEY: &str = "fdp";
+pub use crate::config::FDP_KEY as CONFIG_KEY;
 
 /// The residual trunk's own widths; it shares the base's `n_layers`,
 /// `level_embed_dim` and `max_len`.
