@@ -1,6 +1,7 @@
 //! The MDF denoiser (SPEC §3): a config, its flat parameters, the per-modality
 //! normalisation statistics and the schedule it was trained with.
 
+pub mod base_view;
 mod fusion_slots;
 pub mod layout;
 

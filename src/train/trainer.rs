@@ -352,7 +352,8 @@ impl Trainer {
         let hidden = if cfg.hide.is_empty() {
             Vec::new()
         } else {
-            crate::fdp::hidden_mask(c, &cfg.hide).map_err(|e| Error::Msg(format!("hide: {e}")))?
+            crate::model::base_view::hidden_mask(c, &cfg.hide)
+                .map_err(|e| Error::Msg(format!("hide: {e}")))?
         };
         let rows = cfg.batch * t;
         let count = match model.layout.fusion {
@@ -391,7 +392,7 @@ impl Trainer {
             senses,
         )?;
         if !self.hidden.is_empty() {
-            crate::fdp::apply_base_view(c, &self.hidden, &mut b.x, &mut b.levels);
+            crate::model::base_view::apply_base_view(c, &self.hidden, &mut b.x, &mut b.levels);
         }
         let loss = split_loss_and_grad(
             &self.model,
