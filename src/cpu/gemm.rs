@@ -323,3 +323,17 @@ mod avx2 {
         }
     }
 }
+
+/// Each part keeps at least this many rows: well above the short-product
+/// kernels' `SHORT_ROWS` (48), so a part's products stay on faer's packed
+/// kernels, the shapes the split was measured on (docs/perf.md). Smaller
+/// batches, the runtime's plans among them, are not split.
+const PART_MIN_ROWS: usize = 128;
+
+/// How many parts a batch of `rows` rows (windows × steps, or points) is
+/// split into: one per thread, as long as each part keeps `PART_MIN_ROWS`.
+pub fn count_for(rows: usize) -> usize {
+    rayon::current_num_threads()
+        .min(rows / PART_MIN_ROWS)
+        .max(1)
+}

@@ -156,7 +156,7 @@ impl Forward for CpuDenoiser {
         // every product (`train::split`). Inside a rayon task the caller has
         // split the work already.
         let count = match rayon::current_thread_index() {
-            None => crate::train::split::count_for(batch * steps).min(batch),
+            None => gemm::count_for(batch * steps).min(batch),
             Some(_) => 1,
         };
         let windows = |i: usize| i * batch / count..(i + 1) * batch / count;

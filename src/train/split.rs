@@ -12,6 +12,8 @@
 //! the gradient's sums changes, so a run depends on the number of threads
 //! (as on the instruction set), not on their timing.
 
+pub use crate::cpu::gemm::count_for;
+
 use super::net::Workspace;
 use crate::config::Config;
 use std::ops::Range;
@@ -23,20 +25,6 @@ pub struct Part {
     pub ws: Workspace,
     pub d_out: Vec<f32>,
     pub grads: Vec<f32>,
-}
-
-/// Each part keeps at least this many rows: well above the short-product
-/// kernels' 48 (`cpu::gemm`), so a part's products stay on faer's packed
-/// kernels, the shapes the split was measured on (docs/perf.md). Smaller
-/// batches, the runtime's plans among them, are not split.
-const PART_MIN_ROWS: usize = 128;
-
-/// How many parts a batch of `rows` rows (windows × steps, or points) is
-/// split into: one per thread, as long as each part keeps `PART_MIN_ROWS`.
-pub fn count_for(rows: usize) -> usize {
-    rayon::current_num_threads()
-        .min(rows / PART_MIN_ROWS)
-        .max(1)
 }
 
 /// `count` parts (at most one per window, at least one) of a batch of
