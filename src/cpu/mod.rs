@@ -3,6 +3,8 @@
 //! multiversioned for AVX-512 / AVX2.
 
 pub mod gemm;
+pub mod grad;
+pub mod kernels;
 pub mod ops;
 pub mod pointnet;
 pub mod simd;

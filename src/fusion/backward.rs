@@ -5,8 +5,8 @@
 use super::forward::Cache;
 use super::ops;
 use crate::config::Config;
+use crate::cpu::grad::{gelu_backward, linear_backward};
 use crate::model::FusionSlots;
-use crate::train::ops::{gelu_backward, linear_backward};
 
 /// Backward of the last `forward` on `cache` for the token gradient
 /// `du: [B·T, D_in]`, adding `λ2·∂L_SSL` and `λ3·∂L_NORM`. Parameter

@@ -4,8 +4,8 @@
 
 use super::ops;
 use crate::config::Config;
+use crate::cpu::grad::{gelu_forward, linear_forward};
 use crate::model::FusionSlots;
-use crate::train::ops::{gelu_forward, linear_forward};
 
 /// Activations of one sense over all B·T rows.
 pub(super) struct SenseActs {

@@ -6,14 +6,15 @@
 //! that ties them together with save/resume.
 
 pub mod batch;
-pub mod kernels;
 pub mod net;
 pub mod objective;
-pub mod ops;
 pub mod optim;
 pub mod split;
 pub mod trainer;
 
+/// The training kernels and ops live in `cpu`, beside the inference ones,
+/// where the fusion front-end and the FDP trunk use them too.
+pub use crate::cpu::{grad as ops, kernels};
 pub use net::{Net, Workspace};
 pub use optim::AdamWConfig;
 pub use trainer::{loss_and_grad, loss_and_grad_masked, StepStats, TrainConfig, Trainer};
