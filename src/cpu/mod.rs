@@ -2,6 +2,7 @@
 //! machines without a GPU. Matmuls go through faer; element-wise kernels are
 //! multiversioned for AVX-512 / AVX2.
 
+pub mod fusion;
 pub mod gemm;
 pub mod grad;
 pub mod kernels;
@@ -28,7 +29,7 @@ struct Workspace {
     scores: Vec<f32>,
     /// The fusion front-end's activations, for a fused model (boxed: the
     /// workspace lives inside `CpuDenoiser`, which should stay small).
-    fusion: Option<Box<crate::fusion::Cache>>,
+    fusion: Option<Box<fusion::Cache>>,
 }
 
 impl Workspace {
@@ -50,7 +51,7 @@ impl Workspace {
                 .layout
                 .fusion
                 .as_ref()
-                .map(|f| Box::new(crate::fusion::Cache::new(f, c, batch, steps))),
+                .map(|f| Box::new(fusion::Cache::new(f, c, batch, steps))),
         }
     }
 }
@@ -101,7 +102,7 @@ impl Weights {
     fn assemble(&self, x: &[f32], levels: &[u32], ws: &mut Workspace) {
         let m = &self.model;
         if let (Some(slots), Some(cache)) = (&m.layout.fusion, ws.fusion.as_mut()) {
-            crate::fusion::forward(
+            fusion::forward(
                 &m.params,
                 slots,
                 &m.config,

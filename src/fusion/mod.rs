@@ -7,15 +7,14 @@
 //! then carries `[y'_t, emb(L_t^senses)]` in the senses' place.
 //!
 //! `docs/fusion.md` has the math, the config keys and the ablation switches.
-
-mod backward;
-mod forward;
-pub mod ops;
+//!
+//! The block is typed in `config`, its tensors are placed by `model`, its
+//! CPU forward and backward are `cpu::fusion` (re-exported here); this
+//! module keeps what training and planning do with it.
 
 pub use crate::config::{Fuse, Fusion, FusionConfig, Interaction};
+pub use crate::cpu::fusion::{backward, forward, ops, Cache};
 pub use crate::model::FusionSlots;
-pub use backward::backward;
-pub use forward::{forward, Cache};
 
 use crate::error::Result;
 use crate::level::Blocks;
