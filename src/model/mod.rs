@@ -1,8 +1,11 @@
 //! The MDF denoiser (SPEC §3): a config, its flat parameters, the per-modality
 //! normalisation statistics and the schedule it was trained with.
 
+pub mod base_view;
+mod fusion_slots;
 pub mod layout;
 
+pub use fusion_slots::FusionSlots;
 pub use layout::{BlockSlots, Layout, Linear, Norm, TensorSlot};
 
 use crate::config::Config;

@@ -2,10 +2,10 @@
 //! backward needs. The same forward serves inference (`CpuDenoiser`) and
 //! training (`train::Net`), so the two cannot drift apart.
 
-use super::config::FusionSlots;
 use super::ops;
 use crate::config::Config;
-use crate::train::ops::{gelu_forward, linear_forward};
+use crate::cpu::grad::{gelu_forward, linear_forward};
+use crate::model::FusionSlots;
 
 /// Activations of one sense over all B·T rows.
 pub(super) struct SenseActs {

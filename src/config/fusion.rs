@@ -1,9 +1,8 @@
-//! The `fusion` block of a model config (SPEC §9), its ablation switches,
-//! and where its tensors live in the flat parameter buffer.
+//! The `fusion` block of a model config (SPEC §9) and its ablation
+//! switches, typed in `Config::fusion` and resolved against the modalities.
 
-use crate::config::Config;
-use crate::error::{Error, Result};
-use crate::model::Linear;
+use super::Config;
+use crate::error::Result;
 use crate::{bail, ensure};
 use serde::{Deserialize, Serialize};
 
@@ -37,8 +36,9 @@ pub enum Interaction {
     Off,
 }
 
-/// `"fusion": {...}` as written in the config JSON.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// `"fusion": {...}` as written in the config JSON (its keys by name, as
+/// the block was written when it was untyped JSON).
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FusionConfig {
     /// The modalities fused into one feature, by name.
@@ -62,6 +62,35 @@ pub struct FusionConfig {
     /// discard, level K) for a whole window.
     #[serde(default = "default_drop")]
     pub drop: f64,
+}
+
+impl Serialize for FusionConfig {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct ByName<'a> {
+            anchor: &'a str,
+            dim: usize,
+            drop: f64,
+            fuse: Fuse,
+            hidden: usize,
+            interaction: Interaction,
+            lambda: [f32; 3],
+            latent: usize,
+            senses: &'a [String],
+        }
+        ByName {
+            anchor: &self.anchor,
+            dim: self.dim,
+            drop: self.drop,
+            fuse: self.fuse,
+            hidden: self.hidden,
+            interaction: self.interaction,
+            lambda: self.lambda,
+            latent: self.latent,
+            senses: &self.senses,
+        }
+        .serialize(s)
+    }
 }
 
 fn default_lambda() -> [f32; 3] {
@@ -88,11 +117,9 @@ impl Fusion {
     /// The fusion of a config: `None` without a `fusion` key, an error
     /// naming the problem when the block is malformed.
     pub fn resolve(cfg: &Config) -> Result<Option<Fusion>> {
-        let Some(value) = cfg.extra.get("fusion") else {
+        let Some(spec) = cfg.fusion.clone() else {
             return Ok(None);
         };
-        let spec: FusionConfig = serde_json::from_value(value.clone())
-            .map_err(|e| Error::Msg(format!("bad config: fusion: {e}")))?;
         ensure!(!spec.senses.is_empty(), "bad config: fusion: no senses");
         for (what, v) in [
             ("hidden", spec.hidden),
@@ -173,72 +200,5 @@ impl Fusion {
             .map(|(m, _)| m.dim + e)
             .sum();
         plain + self.width() + e
-    }
-}
-
-/// The `fusion.*` tensors of one model inside its flat buffer.
-#[derive(Clone, Debug, PartialEq)]
-pub struct FusionSlots {
-    pub fusion: Fusion,
-    /// `fusion.expert.{m}.{0..3}` per sense, in `senses` order.
-    pub experts: Vec<[Linear; 4]>,
-    /// `fusion.decoder.{m}.{0..2}` per sense.
-    pub decoders: Vec<[Linear; 3]>,
-    /// `fusion.proj.{m}`: z → a.
-    pub proj: Vec<Linear>,
-    /// `fusion.anchor`: d_anchor → a.
-    pub anchor: Linear,
-}
-
-impl FusionSlots {
-    /// Adds the tensors through `linear(name, out, inp)`, which places a
-    /// `{name}.weight` and `{name}.bias` pair in the buffer.
-    pub fn build(
-        fusion: Fusion,
-        cfg: &Config,
-        prefix: &str,
-        linear: &mut dyn FnMut(&str, usize, usize) -> Linear,
-    ) -> FusionSlots {
-        let (h, z, a) = (fusion.spec.hidden, fusion.spec.latent, fusion.spec.dim);
-        let mut experts = Vec::new();
-        let mut decoders = Vec::new();
-        let mut proj = Vec::new();
-        for &m in &fusion.senses {
-            let (name, d) = (&cfg.modalities[m].name, cfg.modalities[m].dim);
-            let e = |j: usize| format!("{prefix}fusion.expert.{name}.{j}");
-            experts.push([
-                linear(&e(0), h, d),
-                linear(&e(1), h, h),
-                linear(&e(2), h, h),
-                linear(&e(3), z, h),
-            ]);
-            let g = |j: usize| format!("{prefix}fusion.decoder.{name}.{j}");
-            decoders.push([
-                linear(&g(0), h, z),
-                linear(&g(1), h, h),
-                linear(&g(2), d, h),
-            ]);
-            proj.push(linear(&format!("{prefix}fusion.proj.{name}"), a, z));
-        }
-        let da = cfg.modalities[fusion.anchor].dim;
-        let anchor = linear(&format!("{prefix}fusion.anchor"), a, da);
-        FusionSlots {
-            fusion,
-            experts,
-            decoders,
-            proj,
-            anchor,
-        }
-    }
-
-    pub fn linears(&self) -> Vec<Linear> {
-        let mut out = Vec::new();
-        for ((e, g), p) in self.experts.iter().zip(&self.decoders).zip(&self.proj) {
-            out.extend(e);
-            out.extend(g);
-            out.push(*p);
-        }
-        out.push(self.anchor);
-        out
     }
 }

@@ -2,11 +2,11 @@
 //! λ-weighted auxiliary losses to the `fusion.*` parameter gradients (and,
 //! when asked, to the input `x`).
 
-use super::config::FusionSlots;
 use super::forward::Cache;
 use super::ops;
 use crate::config::Config;
-use crate::train::ops::{gelu_backward, linear_backward};
+use crate::cpu::grad::{gelu_backward, linear_backward};
+use crate::model::FusionSlots;
 
 /// Backward of the last `forward` on `cache` for the token gradient
 /// `du: [B·T, D_in]`, adding `λ2·∂L_SSL` and `λ3·∂L_NORM`. Parameter
