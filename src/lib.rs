@@ -34,6 +34,7 @@ pub mod rng;
 pub mod runtime;
 pub mod sampler;
 pub mod schedule;
+pub mod serve;
 pub mod task;
 pub mod tensors;
 pub mod tokenizer;

@@ -101,6 +101,68 @@ pub fn sample(
     noise: Option<&[f32]>,
     opts: &SampleOptions,
 ) -> Result<Vec<f32>> {
+    sample_with(
+        f,
+        x,
+        blocks,
+        noise,
+        Draws::Shared(Rng::new(opts.seed)),
+        opts,
+    )
+}
+
+/// `sample` over a batch whose window b draws from its own stream,
+/// `seeds[b]` (`opts.seed` is ignored): each window gets exactly the draws
+/// `sample` gives it alone with that seed, so windows of independent
+/// callers (`serve`'s clients) batch into one forward per step without
+/// changing anyone's plan.
+pub fn sample_windows(
+    f: &mut dyn Forward,
+    x: &[f32],
+    blocks: &Blocks,
+    seeds: &[u64],
+    opts: &SampleOptions,
+) -> Result<Vec<f32>> {
+    ensure!(
+        seeds.len() == blocks.batch,
+        "{} seeds for a batch of {} windows",
+        seeds.len(),
+        blocks.batch
+    );
+    let rngs = seeds.iter().map(|&s| Rng::new(s)).collect();
+    sample_with(f, x, blocks, None, Draws::PerWindow(rngs), opts)
+}
+
+/// Where a sampler's random draws come from: one stream over the whole
+/// `[B, T, D]` batch, or one stream per window.
+enum Draws {
+    Shared(Rng),
+    PerWindow(Vec<Rng>),
+}
+
+impl Draws {
+    /// Fills `out` (`[B, T, D]`) with standard normals.
+    fn fill(&mut self, out: &mut [f32]) {
+        match self {
+            Draws::Shared(rng) => rng.fill_normal(out),
+            Draws::PerWindow(rngs) => {
+                let w = out.len() / rngs.len();
+                for (rng, chunk) in rngs.iter_mut().zip(out.chunks_exact_mut(w)) {
+                    rng.fill_normal(chunk);
+                }
+            }
+        }
+    }
+}
+
+fn sample_with(
+    f: &mut dyn Forward,
+    x: &[f32],
+    blocks: &Blocks,
+    noise: Option<&[f32]>,
+    mut draws: Draws,
+    opts: &SampleOptions,
+) -> Result<Vec<f32>> {
     let cfg = f.model().config.clone();
     let schedule = f.model().schedule.clone();
     let (batch, steps) = (blocks.batch, blocks.steps);
@@ -122,8 +184,7 @@ pub fn sample(
     }
     crate::fusion::check_blocks(&f.model().layout, &cfg, blocks)?;
     let trail = schedule.trailing_steps(opts.steps)?;
-    let mut rng = Rng::new(opts.seed);
-    let drawn;
+    let mut drawn;
     let noise = match noise {
         Some(n) => {
             ensure!(
@@ -135,7 +196,8 @@ pub fn sample(
             n
         }
         None => {
-            drawn = rng.normals(x.len());
+            drawn = vec![0.0f32; x.len()];
+            draws.fill(&mut drawn);
             &drawn[..]
         }
     };
@@ -171,7 +233,7 @@ pub fn sample(
             sigma,
         } = DdimStep::new(&schedule, from, to, opts.eta, opts.min_sigma);
         if sigma > 0.0 {
-            rng.fill_normal(&mut z);
+            draws.fill(&mut z);
         }
         for r in &targets {
             for i in r.clone() {

@@ -12,6 +12,7 @@ mod inspect;
 mod obs_clip;
 mod progress;
 mod sample;
+mod serve;
 mod simulate;
 mod task;
 mod tokenizer;
@@ -91,6 +92,8 @@ enum Command {
     Simulate(simulate::Args),
     /// Time a forward and a 200-step policy sample, GPU against CPU.
     Bench(bench::Args),
+    /// Serve a policy over openpi's websocket protocol (msgpack-numpy frames, docs/serve.md).
+    Serve(serve::Args),
     /// The shipped models end to end: closed-loop episodes, anomaly localisation, a world-action prediction, and a report folder.
     Demo(demo::Args),
 }
@@ -156,5 +159,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Simulate(a) => simulate::run(a, verbose),
         Command::Bench(a) => bench::run(a),
         Command::Demo(a) => demo::run(a, verbose),
+        Command::Serve(a) => serve::run(a),
     }
 }

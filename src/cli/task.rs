@@ -155,7 +155,7 @@ pub struct RuntimeArgs {
 impl RuntimeArgs {
     /// The options for `cfg`'s model: the flags, and where η and the σ
     /// floor are not given, the sampler the model records.
-    fn options(
+    pub(super) fn options(
         &self,
         cfg: &crate::config::Config,
         seed: u64,
