@@ -23,6 +23,10 @@ use tokio_tungstenite::tungstenite::{self, Message};
 struct Tally {
     latency_ms: Vec<f64>,
     batch_sum: u64,
+    /// The server's sampling time of each answer's batch, and its time
+    /// on the whole request (decoding, the history, waiting for the engine).
+    plan_ms: f64,
+    server_ms: f64,
     errors: usize,
     late: usize,
 }
@@ -73,28 +77,33 @@ fn main() {
         server.device()
     );
     println!();
-    println!("| clients | rate | plans | throughput (plans/s) | p50 (ms) | p99 (ms) | mean batch | late | errors |");
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| clients | rate | plans | throughput (plans/s) | p50 (ms) | p99 (ms) | mean batch | batch sampling (ms) | in server (ms) | late | errors |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for &n in &clients {
         for rate in [Some(10.0), None] {
             let tallies = run(addr, n, rate, seconds, &frames);
             let mut all = Vec::new();
             let (mut batch, mut errors, mut late) = (0u64, 0, 0);
+            let (mut plan_ms, mut server_ms) = (0.0, 0.0);
             for t in &tallies {
                 all.extend_from_slice(&t.latency_ms);
                 batch += t.batch_sum;
+                plan_ms += t.plan_ms;
+                server_ms += t.server_ms;
                 errors += t.errors;
                 late += t.late;
             }
             let l = percentiles(&all);
             println!(
-                "| {n} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {late} | {errors} |",
+                "| {n} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {late} | {errors} |",
                 rate.map_or("flat out".to_string(), |r| format!("{r} Hz")),
                 l.plans,
                 l.plans as f64 / seconds,
                 l.p50,
                 l.p99,
                 batch as f64 / l.plans.max(1) as f64,
+                plan_ms / l.plans.max(1) as f64,
+                server_ms / l.plans.max(1) as f64,
             );
         }
     }
@@ -189,7 +198,12 @@ fn client(
                 let ms = sent.elapsed().as_secs_f64() * 1e3;
                 t.latency_ms.push(ms);
                 let v = rmpv::decode::read_value(&mut &b[..]).unwrap_or(Value::Nil);
-                t.batch_sum += batch_of(&v);
+                t.batch_sum += field(&v, "batch").and_then(|b| b.as_u64()).unwrap_or(0);
+                t.plan_ms += field(&v, "plan_ms").and_then(|b| b.as_f64()).unwrap_or(0.0);
+                t.server_ms += field(&v, "server_timing")
+                    .and_then(|s| field(s, "infer_ms"))
+                    .and_then(|b| b.as_f64())
+                    .unwrap_or(0.0);
             }
             _ => {
                 t.errors += 1;
@@ -216,10 +230,9 @@ fn client(
     t
 }
 
-fn batch_of(v: &Value) -> u64 {
-    let Value::Map(m) = v else { return 0 };
+fn field<'a>(v: &'a Value, key: &str) -> Option<&'a Value> {
+    let Value::Map(m) = v else { return None };
     m.iter()
-        .find(|(k, _)| k.as_str() == Some("batch"))
-        .and_then(|(_, v)| v.as_u64())
-        .unwrap_or(0)
+        .find(|(k, _)| k.as_str() == Some(key))
+        .map(|(_, v)| v)
 }

@@ -68,7 +68,10 @@ fn frame(entries: Vec<(&str, Value)>) -> Vec<u8> {
     out
 }
 
-fn observation(bytes: &[u8]) -> Vec<(String, Option<(Vec<usize>, Vec<f32>)>)> {
+/// A decoded reading: its shape and values, or none (nil).
+type Decoded = Option<(Vec<usize>, Vec<f32>)>;
+
+fn observation(bytes: &[u8]) -> Vec<(String, Decoded)> {
     match decode_observation(bytes).unwrap() {
         Request::Observation(o) => o
             .into_iter()
@@ -315,7 +318,7 @@ fn mutated_frames_never_panic() {
     let mut session = forcing::serve::session::Session::new(policy).unwrap();
     let mut sim = Simulator::new(SimOptions::default()).unwrap();
     let obs = sim.reset(rng.next_u64());
-    let seeds = vec![
+    let seeds = [
         obs_frame(&model, &obs),
         frame(vec![
             ("__ctrl__", Value::from("episode_start")),
