@@ -9,7 +9,8 @@
 
 use forcing::device::DeviceChoice;
 use forcing::evaluate;
-use forcing::runtime::{percentiles, Reading, RuntimeOptions};
+use forcing::runtime::{percentiles, History, Reading, RuntimeOptions};
+use forcing::sampler::sample_windows;
 use forcing::serve::protocol::{encode, map, ndarray_f32};
 use forcing::serve::{Policy, ServeOptions, Server};
 use forcing::task::sim::{SimOptions, Simulator};
@@ -62,6 +63,7 @@ fn main() {
         ..RuntimeOptions::for_model(&model.config).unwrap()
     };
     let frames = frames(&model, 32);
+    engine_alone(&model, &tok, &rt);
     let policy = Policy::new(&model, Some(tok), rt, model.config.prediction()).unwrap();
     let opts = ServeOptions::new("127.0.0.1:0".parse().unwrap());
     let m = model.clone();
@@ -108,6 +110,50 @@ fn main() {
         }
     }
     server.shutdown().unwrap();
+}
+
+/// The engine alone, no server: the wall time of one batched plan of B
+/// windows, so the table's scaling can be read against the forward's.
+fn engine_alone(
+    model: &forcing::model::Denoiser,
+    tok: &forcing::tokenizer::Tokenizer,
+    rt: &RuntimeOptions,
+) {
+    let c = &model.config;
+    let mut sim = Simulator::new(SimOptions::default()).unwrap();
+    let mut engine = forcing::device::open(model.clone(), DeviceChoice::Cpu).unwrap();
+    let mut windows = Vec::new();
+    for s in 0..32u64 {
+        let mut h = History::new(model.clone(), Some(tok.clone()), rt.clone()).unwrap();
+        h.observe(&evaluate::readings(c, &sim.reset(2_000_000 + s)).unwrap())
+            .unwrap();
+        windows.push(h.plan_window(c.prediction()).unwrap());
+    }
+    println!("engine alone (one batched plan, median of 5):");
+    println!();
+    println!("| B | plan (ms) | per window (ms) |");
+    println!("| --- | --- | --- |");
+    for b in [1usize, 8, 16, 32] {
+        let (x, mut blocks, opts) = windows[0].clone();
+        let mut xs = x.clone();
+        for (x, bl, _) in &windows[1..b] {
+            xs.extend_from_slice(x);
+            blocks.block.extend_from_slice(&bl.block);
+            blocks.cond_level.extend_from_slice(&bl.cond_level);
+        }
+        blocks.batch = b;
+        let seeds: Vec<u64> = (0..b as u64).collect();
+        let mut t: Vec<f64> = (0..5)
+            .map(|_| {
+                let start = Instant::now();
+                sample_windows(engine.as_forward(), &xs, &blocks, &seeds, &opts).unwrap();
+                start.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        t.sort_by(|a, b| a.total_cmp(b));
+        println!("| {b} | {:.1} | {:.2} |", t[2], t[2] / b as f64);
+    }
+    println!();
 }
 
 /// Observations of random scenes (each a frame the way a client sends it).
