@@ -989,3 +989,58 @@ fn sigterm_drains_and_exits_cleanly() {
     // After the drain nothing listens.
     assert!(TcpStream::connect(addr).is_err());
 }
+
+/// Bad flags and files stop `forcing serve` with one line naming the problem.
+#[test]
+fn bad_serve_options_are_refused_by_name() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let dir = std::env::temp_dir().join(format!("forcing-serve-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let empty = dir.join("empty-key");
+    std::fs::write(&empty, "  \n").unwrap();
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port().to_string();
+    let missing = dir.join("no-such-key");
+    let cases: Vec<(Vec<&str>, String)> = vec![
+        (
+            vec!["--api-key-file", missing.to_str().unwrap()],
+            "no-such-key".into(),
+        ),
+        (
+            vec!["--api-key-file", empty.to_str().unwrap()],
+            "the API key file is empty".into(),
+        ),
+        (
+            vec!["--max-clients", "0"],
+            "--max-clients must be at least 1".into(),
+        ),
+        (
+            vec!["--idle-timeout", "0"],
+            "--idle-timeout must be a positive".into(),
+        ),
+        (
+            vec!["--execute", "9"],
+            "execute must be between 1 and".into(),
+        ),
+        (
+            vec!["--port", &port],
+            format!("cannot listen on 127.0.0.1:{port}"),
+        ),
+        (vec!["--device", "tpu"], "unknown device 'tpu'".into()),
+    ];
+    for (args, why) in cases {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_forcing"))
+            .arg("serve")
+            .arg("--checkpoint")
+            .arg(root.join("denoiser.safetensors"))
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert!(err.contains(&why), "{args:?}: '{err}' does not say '{why}'");
+        assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
+    }
+    drop(taken);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
