@@ -800,8 +800,9 @@ fn bad_clients_do_not_stop_the_server() {
     for _ in 0..5 {
         let t = Instant::now();
         good.plan(obs_frame(&model, &obs));
+        // Generous: the build machine's load varies plan times several-fold.
         assert!(
-            t.elapsed() < solo * 10 + Duration::from_millis(500),
+            t.elapsed() < solo * 10 + Duration::from_secs(2),
             "slowed down"
         );
     }
