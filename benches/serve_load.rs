@@ -123,12 +123,21 @@ fn engine_alone(
     let mut sim = Simulator::new(SimOptions::default()).unwrap();
     let mut engine = forcing::device::open(model.clone(), DeviceChoice::Cpu).unwrap();
     let mut windows = Vec::new();
+    let mut observe_ms = Vec::new();
     for s in 0..32u64 {
         let mut h = History::new(model.clone(), Some(tok.clone()), rt.clone()).unwrap();
-        h.observe(&evaluate::readings(c, &sim.reset(2_000_000 + s)).unwrap())
-            .unwrap();
+        let readings = evaluate::readings(c, &sim.reset(2_000_000 + s)).unwrap();
+        let start = Instant::now();
+        h.observe(&readings).unwrap();
+        observe_ms.push(start.elapsed().as_secs_f64() * 1e3);
         windows.push(h.plan_window(c.prediction()).unwrap());
     }
+    let o = percentiles(&observe_ms);
+    println!(
+        "one observation into a history (the cloud's encoding included): p50 {:.2} ms, p99 {:.2} ms",
+        o.p50, o.p99
+    );
+    println!();
     println!("engine alone (one batched plan, median of 5):");
     println!();
     println!("| B | plan (ms) | per window (ms) |");
