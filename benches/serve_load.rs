@@ -5,7 +5,7 @@
 //! and ends by itself. Prints a Markdown table of round-trip plan latency
 //! (p50/p99), throughput, the mean batch of the forwards and errors.
 //!
-//! `cargo bench --bench serve_load [-- --seconds 8 --clients 1,8,16,32 --steps 20]`
+//! `cargo bench --bench serve_load [-- --seconds 5 --clients 1,8,16,32 --steps 20 --max-batch 64]`
 
 use forcing::device::DeviceChoice;
 use forcing::evaluate;
@@ -40,7 +40,7 @@ fn arg(name: &str) -> Option<String> {
 }
 
 fn main() {
-    let seconds: f64 = arg("--seconds").map_or(8.0, |s| s.parse().expect("--seconds N"));
+    let seconds: f64 = arg("--seconds").map_or(5.0, |s| s.parse().expect("--seconds N"));
     assert!(
         (0.5..=60.0).contains(&seconds),
         "--seconds must be within 0.5..=60"
@@ -65,7 +65,11 @@ fn main() {
     let frames = frames(&model, 32);
     engine_alone(&model, &tok, &rt);
     let policy = Policy::new(&model, Some(tok), rt, model.config.prediction()).unwrap();
-    let opts = ServeOptions::new("127.0.0.1:0".parse().unwrap());
+    let mut opts = ServeOptions::new("127.0.0.1:0".parse().unwrap());
+    if let Some(b) = arg("--max-batch") {
+        opts.max_batch = b.parse().expect("--max-batch N");
+    }
+    let max_batch = opts.max_batch;
     let m = model.clone();
     let server = Server::start(
         policy,
@@ -75,7 +79,7 @@ fn main() {
     .unwrap();
     let addr = server.addr();
     println!(
-        "forcing serve load test: shipped policy, {steps} DDIM steps, {} on loopback, {seconds} s per setting",
+        "forcing serve load test: shipped policy, {steps} DDIM steps, {} on loopback, batches of {max_batch} at most, {seconds} s per setting",
         server.device()
     );
     println!();
