@@ -96,7 +96,19 @@ pub async fn serve(
         let reply = match msg {
             Ok(Message::Binary(bytes)) => {
                 let start = Instant::now();
-                let step = decode_observation(&bytes).and_then(|r| session.step(r));
+                // Decoding and the history (a cloud's encoding: a large
+                // cloud takes a while) run off the I/O threads, so one
+                // client's heavy frame does not hold up the others' sockets.
+                let (back, step) = match tokio::task::spawn_blocking(move || {
+                    let step = decode_observation(&bytes).and_then(|r| session.step(r));
+                    (session, step)
+                })
+                .await
+                {
+                    Ok(done) => done,
+                    Err(_) => break Some((CloseCode::Error, "internal error")),
+                };
+                session = back;
                 match step {
                     Err(e) => Message::Text(one_line(&format!("error: {e}")).into()),
                     Ok(Step::Reply(b)) => Message::Binary(b.into()),
