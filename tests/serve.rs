@@ -889,7 +889,7 @@ fn concurrent_clients_are_batched_and_plan_as_alone() {
 #[test]
 fn closed_loop_through_the_server_is_task_eval() {
     let (model, tok) = shipped();
-    let episodes = 3;
+    let episodes = 5;
     let seed = 1000;
     let rt = RuntimeOptions {
         seed,
@@ -928,6 +928,7 @@ fn closed_loop_through_the_server_is_task_eval() {
         c.control("episode_end", None);
         success.push(ok);
     }
+    eprintln!("inserted through the server {success:?}, by task eval {eval_success:?}");
     assert_eq!(success, eval_success, "episode outcomes");
     assert_eq!(
         steps as f64 / episodes as f64,
