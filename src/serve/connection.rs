@@ -10,7 +10,7 @@ use super::http::Replay;
 use super::protocol::{decode_observation, one_line};
 use super::session::{Policy, Session, Step};
 use futures_util::stream::{SplitSink, SplitStream};
-use futures_util::{FutureExt, SinkExt, StreamExt};
+use futures_util::{SinkExt, StreamExt};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot, watch};
@@ -32,6 +32,9 @@ pub struct Limits {
 type Ws = WebSocketStream<Replay>;
 
 const AWAY: (CloseCode, &str) = (CloseCode::Away, "the server is shutting down");
+
+/// How long a draining connection waits for frames already sent.
+const DRAIN_GRACE: Duration = Duration::from_millis(200);
 
 /// Serves one upgraded connection until the client leaves, breaks the
 /// protocol, idles out, or the server drains (`stop`): a request in flight
@@ -67,14 +70,17 @@ pub async fn serve(
     };
     // A frame that arrived while a plan was in flight, answered next.
     let mut pending: Option<Message> = None;
+    let mut drain_until: Option<Instant> = None;
     let close_reason = loop {
         let msg = match pending.take() {
             Some(m) => Ok(m),
             None if *stop.borrow() => {
-                // Draining: a frame that has already arrived is answered,
-                // then the connection closes.
-                match rx.next().now_or_never() {
-                    Some(Some(m)) => m,
+                // Draining: frames that arrive within a short grace of the
+                // stop (sent before it, still on their way through the
+                // socket) are answered, then the connection closes.
+                let until = *drain_until.get_or_insert_with(|| Instant::now() + DRAIN_GRACE);
+                match tokio::time::timeout_at(until.into(), rx.next()).await {
+                    Ok(Some(m)) => m,
                     _ => break Some(AWAY),
                 }
             }
