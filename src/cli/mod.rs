@@ -13,6 +13,7 @@ mod monitor;
 mod obs_clip;
 mod progress;
 mod sample;
+mod serve;
 mod simulate;
 mod task;
 mod tokenizer;
@@ -95,6 +96,8 @@ enum Command {
     Simulate(simulate::Args),
     /// Time a forward and a 200-step policy sample, GPU against CPU.
     Bench(bench::Args),
+    /// Serve a policy over openpi's websocket protocol (msgpack-numpy frames, docs/serve.md).
+    Serve(serve::Args),
     /// The shipped models end to end: closed-loop episodes, anomaly localisation, a world-action prediction, and a report folder.
     Demo(demo::Args),
 }
@@ -161,5 +164,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Simulate(a) => simulate::run(a, verbose),
         Command::Bench(a) => bench::run(a),
         Command::Demo(a) => demo::run(a, verbose),
+        Command::Serve(a) => serve::run(a),
     }
 }
