@@ -26,12 +26,16 @@ pub struct Args {
     /// Where the report goes.
     #[arg(long, default_value = "demo-report")]
     report: PathBuf,
+    /// Closed-loop episodes of the policy on the simulator.
     #[arg(long, default_value_t = 10)]
     episodes: usize,
+    /// Labelled 10-step windows, one injected anomaly each, for the localisation score.
     #[arg(long, default_value_t = 20)]
     windows: usize,
-    #[arg(long, default_value = "auto")]
+    /// Where the models run.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
+    /// Seed of the episodes, the windows and the samplers' noise.
     #[arg(long, default_value_t = 7)]
     seed: u64,
 }
@@ -143,14 +147,17 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         }
     }
     let heatmap = a.report.join("anomaly_heatmap.png");
-    crate::plot::heatmap(
-        &by_modality,
-        m_count,
-        10,
-        24,
-        Some((first.m, first.t)),
-        &heatmap,
-    )?;
+    let names: Vec<String> = cfg.modalities.iter().map(|m| m.name.clone()).collect();
+    crate::plot::Heatmap {
+        title: "Sweep anomaly scores of the first window (framed: the injected anomaly)",
+        values: &by_modality,
+        rows: &names,
+        first_step: 0,
+        col_label: "step in the window",
+        value_label: "sweep score",
+        mark: Some((first.m, first.t)),
+    }
+    .write(&heatmap)?;
 
     phase("anomaly localisation", t1);
 

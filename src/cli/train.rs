@@ -19,6 +19,7 @@ use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// The dataset config (TOML, docs/data.md).
     #[arg(long)]
     dataset: PathBuf,
     /// Model config JSON (required by `train`). `modalities` may be left out
@@ -35,6 +36,7 @@ pub struct Args {
     /// Total optimiser steps (the length of the learning-rate schedule).
     #[arg(long, default_value_t = 2000)]
     steps: u64,
+    /// Windows per optimiser step.
     #[arg(long, default_value_t = 64)]
     batch: usize,
     /// Training window length T.
@@ -43,8 +45,10 @@ pub struct Args {
     /// Step between window starts in each episode.
     #[arg(long, default_value_t = 1)]
     stride: usize,
+    /// Peak learning rate (AdamW; linear warm-up, then a cosine decay).
     #[arg(long, default_value_t = 1e-3)]
     lr: f32,
+    /// Seed of the weights, the batches and the noise levels.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Continue from `NAME.state.safetensors` (same dataset and flags).
@@ -95,8 +99,10 @@ pub struct ResidualArgs {
     /// Residual trunk width d_r.
     #[arg(long, default_value_t = 64)]
     residual_d_model: usize,
+    /// Attention heads of the residual trunk (dividing --residual-d-model).
     #[arg(long, default_value_t = 4)]
     residual_heads: usize,
+    /// MLP width of the residual trunk, as a multiple of --residual-d-model.
     #[arg(long, default_value_t = 4.0)]
     residual_mlp_ratio: f64,
     /// Everything `forcing train` takes; `--hide` names the de-prioritised
@@ -339,8 +345,16 @@ fn write_log(csv: &Path, png: &Path, log: &[StepStats]) -> Result<()> {
         text.push_str(&format!("{},{},{},{}\n", s.step, s.loss, s.grad_norm, s.lr));
     }
     crate::tensors::write_atomic(csv, text.as_bytes())?;
-    let losses: Vec<f32> = log.iter().map(|s| s.loss).collect();
-    crate::plot::loss_curve(&losses, png)
+    let points: Vec<(u64, f32)> = log.iter().map(|s| (s.step, s.loss)).collect();
+    let name = png
+        .file_name()
+        .map(|n| {
+            n.to_string_lossy()
+                .trim_end_matches(".loss.png")
+                .to_string()
+        })
+        .unwrap_or_default();
+    crate::plot::loss_curve(&format!("Training loss of {name}"), &points, png)
 }
 
 /// The log so far: empty for a fresh run, the rows up to the resumed step otherwise.
