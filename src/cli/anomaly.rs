@@ -9,6 +9,7 @@ use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// A `denoiser/1` or `fdp/1` checkpoint.
     #[arg(long)]
     checkpoint: PathBuf,
     /// Tensors `x [B,T,D]` and optional `noise [B,T,D]` (ε of every entry, reused at every level).
@@ -41,9 +42,11 @@ pub struct Args {
     /// Noise samples per level, averaged (without a `noise` tensor).
     #[arg(long, default_value_t = 1)]
     samples: usize,
+    /// Seed of the noise samples (without a `noise` tensor).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    #[arg(long, default_value = "auto")]
+    /// Where the model runs.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
 }
 

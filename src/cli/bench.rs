@@ -8,7 +8,8 @@ use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
-    #[arg(long, default_value = "auto")]
+    /// Where the timed runs go (the CPU is timed too, for comparison).
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
     /// Presets to run, comma-separated: small, base.
     #[arg(long, value_delimiter = ',', default_value = "small,base")]

@@ -8,11 +8,13 @@ use std::path::PathBuf;
 pub enum Command {
     /// Episodes, aligned steps and per-modality topic, type, size, messages and gaps, as JSON.
     Inspect {
+        /// The dataset config (TOML, docs/data.md).
         #[arg(long)]
         dataset: PathBuf,
     },
     /// Per-modality mean and std over every aligned step, as JSON.
     Stats {
+        /// The dataset config (TOML, docs/data.md).
         #[arg(long)]
         dataset: PathBuf,
     },

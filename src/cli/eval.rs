@@ -8,6 +8,7 @@ use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// A `denoiser/1` or `fdp/1` checkpoint.
     #[arg(long)]
     checkpoint: PathBuf,
     /// Tensors `x [B,T,D]` (f32) and `levels [B,T,M]` (i32).
@@ -16,7 +17,8 @@ pub struct Args {
     /// Tensors `output [B,T,D]` (head output) and `eps [B,T,D]` (ε̂).
     #[arg(long)]
     output: PathBuf,
-    #[arg(long, default_value = "auto")]
+    /// Where the model runs.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
 }
 

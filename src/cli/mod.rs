@@ -6,6 +6,7 @@ mod anomaly;
 mod bench;
 mod data;
 mod demo;
+mod device_arg;
 mod eval;
 mod inputs;
 mod inspect;
@@ -18,7 +19,7 @@ mod tokenizer;
 mod train;
 
 use crate::error::Result;
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -39,20 +40,28 @@ struct Cli {
 enum Command {
     /// Write a checkpoint with random weights for a config.
     Init {
+        /// The model config JSON (as assets/demo/denoiser.json; docs/SPEC.md §3).
         #[arg(long)]
         config: PathBuf,
+        /// Where the `denoiser/1` checkpoint goes.
         #[arg(long)]
         output: PathBuf,
+        /// Seed of the random weights.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
     /// Print a checkpoint's config, parameter count and tensors.
-    Inspect { checkpoint: PathBuf },
+    Inspect {
+        /// The checkpoint file to describe.
+        checkpoint: PathBuf,
+    },
     /// Rewrite a denoiser checkpoint with its weights in another precision
     /// (f16 halves the file; the statistics stay f32).
     Convert {
+        /// The `denoiser/1` checkpoint to convert.
         #[arg(long)]
         input: PathBuf,
+        /// Where the converted checkpoint goes.
         #[arg(long)]
         output: PathBuf,
         /// f32, f16 or bf16.
@@ -87,7 +96,7 @@ enum Command {
     /// The peg-in-hole insertion task: generate demonstrations, evaluate policies and anomaly scores.
     #[command(subcommand)]
     Task(task::Command),
-    /// Roll the model out as an action-conditioned simulator of point clouds (seed 003).
+    /// Roll the model out as an action-conditioned simulator of point clouds (SPEC §9).
     Simulate(simulate::Args),
     /// Time a forward and a 200-step policy sample, GPU against CPU.
     Bench(bench::Args),
@@ -114,10 +123,7 @@ pub fn main() -> i32 {
                     0
                 };
             }
-            // clap's message spans several lines; the first names the problem.
-            let text = e.render().to_string();
-            let first = text.lines().next().unwrap_or("error: bad arguments");
-            eprintln!("{} (see 'forcing --help')", first.trim_end());
+            eprintln!("{}", usage_error(&e.render().to_string(), &command_path()));
             return 2;
         }
     };
@@ -128,6 +134,66 @@ pub fn main() -> i32 {
             1
         }
     }
+}
+
+/// The whole command line, for tests and tools that walk its commands and flags.
+pub fn command() -> clap::Command {
+    Cli::command()
+}
+
+/// clap's usage error as one line: the problem, then what clap offers to fix
+/// it (the possible values, "tip: a similar argument exists: '--seed'"),
+/// then where the help is. The usage block and the blank lines are dropped;
+/// the command's own errors stay one line too.
+fn usage_error(text: &str, path: &str) -> String {
+    let mut out = String::new();
+    let mut listing = false;
+    for line in text.lines() {
+        let l = line.trim();
+        if l.starts_with("Usage:") {
+            break;
+        }
+        if l.is_empty() || l.starts_with("For more information") {
+            continue;
+        }
+        // A list after "…provided:" joins with commas, "[possible values: …]"
+        // with a space, anything else (a tip) with a semicolon.
+        let aside = l.starts_with("tip:") || l.starts_with('[');
+        let sep = match () {
+            _ if out.is_empty() => "",
+            _ if out.ends_with(':') || l.starts_with('[') => " ",
+            _ if listing && !aside => ", ",
+            _ => "; ",
+        };
+        if aside {
+            listing = false;
+        } else if l.ends_with(':') {
+            listing = true;
+        }
+        out.push_str(sep);
+        out.push_str(l);
+    }
+    if out.is_empty() {
+        out.push_str("error: bad arguments");
+    }
+    format!("{out} (see '{path} --help')")
+}
+
+/// `forcing` and the subcommands named on the command line, e.g. `forcing task eval`.
+fn command_path() -> String {
+    let mut cmd = Cli::command();
+    let mut path = vec!["forcing".to_string()];
+    for a in std::env::args().skip(1) {
+        if a.starts_with('-') {
+            continue;
+        }
+        let Some(sub) = cmd.find_subcommand(&a).cloned() else {
+            break;
+        };
+        path.push(a);
+        cmd = sub;
+    }
+    path.join(" ")
 }
 
 fn run(cli: Cli) -> Result<()> {

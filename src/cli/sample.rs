@@ -10,6 +10,7 @@ use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// A `denoiser/1` or `fdp/1` checkpoint.
     #[arg(long)]
     checkpoint: PathBuf,
     /// Tensors `x [B,T,D]` (condition values), `block [B,T,M]` (i32: 0
@@ -36,6 +37,7 @@ pub struct Args {
     /// S, the number of DDIM steps.
     #[arg(long)]
     steps: usize,
+    /// η of the DDIM steps: 0 is deterministic given the initial noise, 1 DDPM-like.
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     eta: f32,
     /// A floor under every step's σ (0: plain DDIM), as `dppo` samples.
@@ -44,9 +46,11 @@ pub struct Args {
     /// Clamp x̂0 to [−X, X], or `off`. Default: 5 for epsilon models, off otherwise.
     #[arg(long, allow_hyphen_values = true)]
     clip: Option<String>,
+    /// Seed of the initial and per-step noise (without a `noise` tensor).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    #[arg(long, default_value = "auto")]
+    /// Where the model runs.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
     /// Build the blocks from a named mode instead of `block`: policy,
     /// world-action, dynamics, inverse-dynamics, state-estimation.

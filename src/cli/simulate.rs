@@ -19,31 +19,40 @@ use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// The model (`denoiser/1`) whose `dynamics` mode predicts the clouds.
     #[arg(long)]
     checkpoint: PathBuf,
+    /// The point cloud tokenizer the model was trained with (decodes the latents).
     #[arg(long)]
     tokenizer: PathBuf,
+    /// The dataset config (TOML) the windows come from.
     #[arg(long)]
     dataset: PathBuf,
     /// The point cloud modality to predict (default: the first one).
     #[arg(long)]
     modality: Option<String>,
+    /// History steps given to the model (recorded observations and actions).
     #[arg(long, default_value_t = 3)]
     history: usize,
+    /// Future steps predicted from the recorded actions.
     #[arg(long, default_value_t = 5)]
     future: usize,
     /// Windows to roll out (held out: the last ones of the dataset).
     #[arg(long, default_value_t = 8)]
     windows: usize,
+    /// DDIM steps per prediction.
     #[arg(long, default_value_t = 20)]
     steps: usize,
+    /// Seed of the sampler's noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Predicted and recorded clouds as PointCloud2 on /forcing/simulate/{predicted,recorded}.
     #[arg(long)]
     output_mcap: Option<PathBuf>,
-    #[arg(long, default_value = "auto")]
+    /// Where the model runs.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
+    /// Print `{"windows", "modality", "dropped", "future": [{"step", "latent_mse", "chamfer"}]}` instead of a table.
     #[arg(long)]
     json: bool,
     /// Senses to discard at test time, comma-separated: their entries are

@@ -15,10 +15,13 @@ use std::path::PathBuf;
 pub enum Command {
     /// Scripted-expert demonstrations as ROS 2 MCAP episodes plus dataset.toml.
     Generate {
+        /// Episodes to generate.
         #[arg(long)]
         episodes: usize,
+        /// Episode seeds are drawn from this seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// The folder for the episodes (`episode_*.mcap`) and dataset.toml.
         #[arg(long)]
         output: PathBuf,
         /// Inject labelled anomalies (extra points, pushes) in half the episodes.
@@ -44,11 +47,13 @@ pub struct DppoArgs {
     /// The policy to tune (`denoiser/1`, v_prediction or sample).
     #[arg(long)]
     checkpoint: PathBuf,
+    /// A point cloud tokenizer (`pointnet-ae/1`), needed when the model reads point clouds as latents.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
     /// Where the tuned weights go, rewritten after every iteration.
     #[arg(long)]
     output: PathBuf,
+    /// DPPO iterations (each: rollouts, then a PPO update).
     #[arg(long, default_value_t = 20)]
     iterations: usize,
     /// Scenes per iteration.
@@ -66,11 +71,13 @@ pub struct DppoArgs {
     /// The floor under every step's σ, so the last step is a Gaussian too.
     #[arg(long, default_value_t = 0.05)]
     min_sigma: f32,
+    /// Learning rate of the PPO update (constant over the run).
     #[arg(long, default_value_t = PpoConfig::default().lr)]
     lr: f32,
     /// PPO's ratio clip ε.
     #[arg(long, default_value_t = PpoConfig::default().clip)]
     clip: f32,
+    /// Passes over each iteration's steps.
     #[arg(long, default_value_t = PpoConfig::default().epochs)]
     epochs: usize,
     /// DDIM steps of plans per optimiser step.
@@ -86,13 +93,14 @@ pub struct DppoArgs {
     /// Fraction of the steps each epoch trains on.
     #[arg(long, default_value_t = PpoConfig::default().fraction)]
     fraction: f64,
+    /// Control steps per rollout at most.
     #[arg(long, default_value_t = crate::task::sim::MAX_STEPS)]
     max_steps: usize,
     /// DDIM steps per plan.
     #[arg(long, default_value_t = RuntimeOptions::default().steps)]
     steps: usize,
     /// Where the rollouts' forward passes run; the update runs on the CPU.
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value = "cpu", value_parser = super::device_arg::DeviceArg)]
     device: String,
 }
 
@@ -101,13 +109,16 @@ pub struct DaggerArgs {
     /// The policy that drives (`denoiser/1` or `fdp/1`).
     #[arg(long)]
     checkpoint: PathBuf,
+    /// A point cloud tokenizer (`pointnet-ae/1`), needed when the model reads point clouds as latents.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
+    /// Episodes to run and relabel.
     #[arg(long)]
     episodes: usize,
     /// Episode seeds are drawn from this seed (keep it apart from the evaluation's 1000).
     #[arg(long, default_value_t = 5000)]
     seed: u64,
+    /// The folder for the relabelled episodes and dataset.toml.
     #[arg(long)]
     output: PathBuf,
     /// Demonstrations to train on beside the relabelled episodes: a glob
@@ -119,7 +130,8 @@ pub struct DaggerArgs {
     max_steps: usize,
     #[command(flatten)]
     runtime: RuntimeArgs,
-    #[arg(long, default_value = "auto")]
+    /// Where the policy runs.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
 }
 
@@ -178,10 +190,13 @@ impl RuntimeArgs {
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
+    /// The policy (`denoiser/1` or `fdp/1`).
     #[arg(long)]
     checkpoint: PathBuf,
+    /// A point cloud tokenizer (`pointnet-ae/1`), needed when the model reads point clouds as latents.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
+    /// Episodes, each from a random configuration.
     #[arg(long, default_value_t = 50)]
     episodes: usize,
     /// Episode seeds are drawn from this seed (as `task generate` does).
@@ -220,7 +235,8 @@ pub struct EvalArgs {
     /// model is told the value is noisy).
     #[arg(long, value_delimiter = ',', value_parser = parse_noisy)]
     noisy: Vec<(String, usize)>,
-    #[arg(long, default_value = "auto")]
+    /// Where the policy runs.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
     /// Print `{"episodes", "success_rate", "plan_latency_ms": {"p50", "p99"}}`.
     #[arg(long)]
@@ -229,13 +245,16 @@ pub struct EvalArgs {
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
+    /// The monitor (`denoiser/1` or `fdp/1`) that scores the windows.
     #[arg(long)]
     checkpoint: PathBuf,
+    /// A point cloud tokenizer (`pointnet-ae/1`), needed when the model reads point clouds as latents.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
     /// Labelled windows to score (60: the protocol docs/benchmarks.md reports).
     #[arg(long, default_value_t = 60)]
     windows: usize,
+    /// Window length T.
     #[arg(long, default_value_t = 10)]
     window: usize,
     /// Levels I of the score, comma-separated (default: evaluate::BENCH_LEVELS, 10,30,50).
@@ -244,9 +263,11 @@ pub struct BenchArgs {
     /// Noise samples per level.
     #[arg(long, default_value_t = evaluate::BENCH_SAMPLES)]
     samples: usize,
+    /// Seed of the windows and their anomalies, and of the noise samples.
     #[arg(long, default_value_t = 2000)]
     seed: u64,
-    #[arg(long, default_value = "auto")]
+    /// Where the model runs.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
     /// Print `{"chance", "sweep": {kind: {"time", "time_mod"}}, "global": {…}}`.
     #[arg(long)]

@@ -11,6 +11,7 @@ use std::path::PathBuf;
 pub enum Command {
     /// Train a PointNet + diffusion-decoder autoencoder on a dataset's point clouds.
     Train {
+        /// The dataset config (TOML) whose point clouds it learns.
         #[arg(long)]
         dataset: PathBuf,
         /// The point cloud modality to learn from (default: every point cloud modality).
@@ -19,18 +20,23 @@ pub enum Command {
         /// Tokenizer config JSON (widths, z, points); defaults of docs/tokenizer.md otherwise.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Where the `pointnet-ae/1` tokenizer goes.
         #[arg(long)]
         output: PathBuf,
+        /// Optimiser steps.
         #[arg(long, default_value_t = 2000)]
         steps: usize,
+        /// Point clouds per step.
         #[arg(long, default_value_t = 16)]
         batch: usize,
+        /// Learning rate (Adam).
         #[arg(long, default_value_t = 1e-3)]
         lr: f32,
         /// The learning rate at the last step, reached linearly over the second
         /// half of the run (Luo & Hu: 1e-4); default: `--lr` throughout.
         #[arg(long)]
         lr_end: Option<f32>,
+        /// Seed of the weights, the batches and the noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Translate each observed cloud by its own N(0, M²) draw per axis
@@ -41,24 +47,31 @@ pub enum Command {
     },
     /// Encode point clouds `points [B,N,3]` (raw units) into latents `z [B,Z]`.
     Encode {
+        /// The tokenizer (`pointnet-ae/1`).
         #[arg(long)]
         tokenizer: PathBuf,
+        /// Tensor `points [B,N,3]` (f32, raw units).
         #[arg(long)]
         input: PathBuf,
+        /// Where tensor `z [B,Z]` goes.
         #[arg(long)]
         output: PathBuf,
     },
     /// DDPM-sample point clouds `points [B,N,3]` from latents `z [B,Z]`.
     Decode {
+        /// The tokenizer (`pointnet-ae/1`).
         #[arg(long)]
         tokenizer: PathBuf,
+        /// Tensor `z [B,Z]` (f32).
         #[arg(long)]
         input: PathBuf,
+        /// Where tensor `points [B,N,3]` goes.
         #[arg(long)]
         output: PathBuf,
         /// Points per cloud (default: the tokenizer's `points`).
         #[arg(long)]
         points: Option<usize>,
+        /// Seed of the decoder's noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
