@@ -572,9 +572,14 @@ fn demo_runs_on_the_shipped_assets_and_writes_its_report() {
             && out.contains("World-action"),
         "{out}"
     );
-    assert!(std::fs::read(report.join("anomaly_heatmap.png"))
-        .unwrap()
-        .starts_with(b"\x89PNG"));
+    // The heatmap decodes, wide enough for its labels and colour bar (the
+    // size and pixels of each part: tests/plot.rs).
+    let png = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(report.join("anomaly_heatmap.png")).unwrap(),
+    ))
+    .read_info()
+    .unwrap();
+    assert!(png.info().width >= 600 && png.info().height >= 250);
     assert!(std::fs::read(report.join("demo.mcap"))
         .unwrap()
         .starts_with(b"\x89MCAP0\r\n"));

@@ -146,9 +146,14 @@ fn train_resume_is_bit_for_bit_and_the_checkpoint_samples() {
         csv,
         std::fs::read_to_string(d.join("one.loss.csv")).unwrap()
     );
-    assert!(std::fs::read(d.join("one.loss.png"))
-        .unwrap()
-        .starts_with(b"\x89PNG"));
+    // The loss curve decodes at its documented size (its pixels: tests/plot.rs).
+    let png = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(d.join("one.loss.png")).unwrap(),
+    ))
+    .read_info()
+    .unwrap();
+    let info = png.info();
+    assert_eq!((info.width, info.height), forcing::plot::LOSS_SIZE);
 
     // The trained checkpoint runs on the dataset's own windows.
     let out = d.join("s.safetensors");
