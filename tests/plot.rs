@@ -304,7 +304,7 @@ fn time_panels_draw_every_series_and_refuse_bad_ranges() {
             .collect()
     };
     let colours = [[30, 80, 200], [200, 40, 40], [40, 160, 60]];
-    let panels: Vec<Panel> = colours
+    let mut panels: Vec<Panel> = colours
         .iter()
         .enumerate()
         .map(|(i, &colour)| {
@@ -322,6 +322,8 @@ fn time_panels_draw_every_series_and_refuse_bad_ranges() {
             }
         })
         .collect();
+    // A missing sample is left out, not drawn at the panel's edge.
+    panels[0].series[0].values[n / 2] = f64::NAN;
     let d = tmp("panels");
     let path = d.join("episode.png");
     plot::time_panels("An episode", 0.1, "time (s)", &panels, &path).unwrap();
@@ -354,6 +356,9 @@ fn time_panels_draw_every_series_and_refuse_bad_ranges() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("not positive"), "{e}");
-    assert!(plot::time_panels("t", 0.1, "s", &[], &path).is_err());
+    let e = plot::time_panels("t", 0.1, "s", &[], &path)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("0 panels"), "{e}");
     assert!(!path.exists());
 }

@@ -134,7 +134,12 @@ pub fn time_panels(
     panels: &[Panel],
     path: &Path,
 ) -> Result<()> {
-    ensure!(!panels.is_empty(), "{}: no panel to plot", path.display());
+    ensure!(
+        (1..=16).contains(&panels.len()),
+        "{}: {} panels, expected 1 to 16",
+        path.display(),
+        panels.len()
+    );
     ensure!(
         dt.is_finite() && dt > 0.0,
         "{}: time step {dt} is not positive",
@@ -182,10 +187,12 @@ pub fn time_panels(
             let (lo, hi) = p.range;
             for s in &p.series {
                 let c = RGBColor(s.colour[0], s.colour[1], s.colour[2]);
+                // Non-finite samples are left out rather than drawn at an edge.
                 let pts = s
                     .values
                     .iter()
                     .enumerate()
+                    .filter(|(_, v)| v.is_finite())
                     .map(|(i, v)| (i as f64 * dt, v.clamp(lo, hi)));
                 chart
                     .draw_series(LineSeries::new(pts, c.stroke_width(2)))?

@@ -30,8 +30,8 @@ const FONT_BYTES: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans-subset.t
 fn register_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
-        // The bytes are compiled in and parsed by a test; a failure here
-        // would only leave text undrawn, so it is not worth a panic path.
+        // The bytes are compiled in, and tests/plot.rs checks that titles
+        // and labels are drawn; a failure would only leave text out.
         let _ = plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES);
     });
 }
@@ -41,7 +41,7 @@ fn register_font() {
 /// odd size sets glyphs that rise above half the size (digits) half a pixel
 /// off those that do not (a full stop), by one pixel after rounding.
 fn text(size: u32) -> TextStyle<'static> {
-    debug_assert!(size % 2 == 0, "odd text size {size}");
+    debug_assert!(size.is_multiple_of(2), "odd text size {size}");
     (FONT, size).into_font().color(&BLACK)
 }
 
