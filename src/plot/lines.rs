@@ -26,9 +26,9 @@ pub struct Panel {
     pub series: Vec<Series>,
 }
 
-/// A training loss curve, `points` = (step, loss), on a log scale between
-/// the powers of ten around the finite positive losses, with a running mean
-/// over 2 % of the steps drawn over the raw values (a per-step loss is noisy).
+/// A training loss curve, `points` = (step, loss), on a log scale around
+/// the finite positive losses (see [`log_axis`]), with a running mean over
+/// 2 % of the steps drawn over the raw values (a per-step loss is noisy).
 /// 800 × 450 pixels.
 pub fn loss_curve(title: &str, points: &[(u64, f32)], path: &Path) -> Result<()> {
     let kept: Vec<(f64, f64)> = points
@@ -46,13 +46,10 @@ pub fn loss_curve(title: &str, points: &[(u64, f32)], path: &Path) -> Result<()>
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
             (lo.min(p.1), hi.max(p.1))
         });
-    let (lo, hi) = if kept.is_empty() {
-        (0.1, 1.0)
+    let axis = if kept.is_empty() {
+        log_axis(0.1, 1.0)
     } else {
-        let lo = 10f64.powf(lo.log10().floor());
-        let hi = 10f64.powf(hi.log10().ceil()).max(lo * 10.0);
-        // A hair wider, so the decades at the ends keep their tick labels.
-        (lo / 1.01, hi * 1.01)
+        log_axis(lo, hi)
     };
     let window = (kept.len() / 50).max(1);
     let mean = running_mean(&kept, window);
@@ -63,7 +60,13 @@ pub fn loss_curve(title: &str, points: &[(u64, f32)], path: &Path) -> Result<()>
             .margin(14)
             .x_label_area_size(48)
             .y_label_area_size(78)
-            .build_cartesian_2d(x0..x1, (lo..hi).log_scale())?;
+            .build_cartesian_2d(
+                x0..x1,
+                (axis.lo / 1.01..axis.hi * 1.01)
+                    .log_scale()
+                    .with_key_points(axis.labelled.clone())
+                    .with_light_points(axis.light.clone()),
+            )?;
         chart
             .configure_mesh()
             .x_desc("step")
@@ -103,6 +106,46 @@ pub fn loss_curve(title: &str, points: &[(u64, f32)], path: &Path) -> Result<()>
             .draw()?;
         Ok(())
     })
+}
+
+/// A log axis around the losses: its ends and labelled ticks are 1, 2 or 5
+/// times a power of ten (only the powers of ten over more than three
+/// decades), grid lines at every integer multiple of a power of ten.
+struct LogAxis {
+    lo: f64,
+    hi: f64,
+    labelled: Vec<f64>,
+    light: Vec<f64>,
+}
+
+fn log_axis(lo: f64, hi: f64) -> LogAxis {
+    let (k0, k1) = (lo.log10().floor() as i32 - 1, hi.log10().ceil() as i32 + 1);
+    let nice: Vec<f64> = (k0..=k1)
+        .flat_map(|k| [1.0, 2.0, 5.0].map(|m| m * 10f64.powi(k)))
+        .collect();
+    let eps = 1e-9;
+    let a = nice.iter().rev().find(|&&c| c <= lo * (1.0 + eps)).copied();
+    let a = a.unwrap_or(nice[0]);
+    let b = nice
+        .iter()
+        .find(|&&c| c >= hi * (1.0 - eps) && c > a)
+        .copied();
+    let b = b.unwrap_or(a * 10.0);
+    let within = |c: &f64| *c >= a * (1.0 - eps) && *c <= b * (1.0 + eps);
+    let mut labelled: Vec<f64> = nice.iter().copied().filter(within).collect();
+    if b / a > 1e3 {
+        labelled.retain(|c| (c.log10() - c.log10().round()).abs() < 1e-6);
+    }
+    let light = (k0..=k1)
+        .flat_map(|k| (1..10).map(move |m| m as f64 * 10f64.powi(k)))
+        .filter(within)
+        .collect();
+    LogAxis {
+        lo: a,
+        hi: b,
+        labelled,
+        light,
+    }
 }
 
 /// The mean of each point's `window` predecessors (itself included).
