@@ -75,8 +75,8 @@ pub struct TrainArgs {
     /// Seed of the training runs and of the scores' noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Where the scores are computed: auto, cpu or gpu.
-    #[arg(long, default_value = "auto")]
+    /// Where the scores are computed.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
 }
 
@@ -101,8 +101,8 @@ pub struct ScoreArgs {
     /// Also draw the first window's calibrated scores as a PNG heatmap.
     #[arg(long)]
     heatmap: Option<PathBuf>,
-    /// Where the scores are computed: auto, cpu or gpu.
-    #[arg(long, default_value = "auto")]
+    /// Where the scores are computed.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
 }
 
@@ -120,8 +120,8 @@ pub struct EvalArgs {
     /// Print the results as JSON instead of a table.
     #[arg(long)]
     json: bool,
-    /// Where the scores are computed: auto, cpu or gpu.
-    #[arg(long, default_value = "auto")]
+    /// Where the scores are computed.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
 }
 
@@ -408,10 +408,19 @@ fn score(a: ScoreArgs, verbose: bool) -> Result<()> {
         let mut grid = vec![0.0f32; m * t];
         for step in 0..t {
             for mm in 0..m {
-                grid[mm * t + step] = s.calibrated[step * m + mm].max(0.0);
+                grid[mm * t + step] = s.calibrated[step * m + mm];
             }
         }
-        crate::plot::heatmap(&grid, m, t, 24, None, path)?;
+        crate::plot::Heatmap {
+            title: "Calibrated anomaly scores of the first window",
+            values: &grid,
+            rows: &names,
+            first_step: window[1] as usize,
+            col_label: "tick",
+            value_label: "calibrated score",
+            mark: None,
+        }
+        .write(path)?;
     }
     tensors::write(
         &a.output,

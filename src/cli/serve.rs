@@ -24,7 +24,8 @@ pub struct Args {
     /// 0 picks a free port (the listening line says which).
     #[arg(long, default_value_t = 8000)]
     port: u16,
-    #[arg(long, default_value = "auto")]
+    /// Where the policy runs.
+    #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
     /// A file holding the key clients must send as `Authorization: Api-Key <key>`.
     #[arg(long)]
