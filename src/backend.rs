@@ -8,8 +8,8 @@ use crate::error::Result;
 use crate::level::Blocks;
 use crate::sampler::SampleOptions;
 
+pub(crate) use crate::forward::check_io;
 pub use crate::forward::Forward;
-pub(crate) use crate::forward::{check_io, check_levels, check_window};
 
 pub trait Engine: Forward {
     fn as_forward(&mut self) -> &mut dyn Forward;

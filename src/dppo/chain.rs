@@ -137,7 +137,7 @@ pub fn sample_chains(f: &mut dyn Forward, windows: &[Window], steps: &Steps) -> 
             blocks.batch == 1 && blocks.steps == t_len && blocks.modalities == m_count,
             "every window of a batch needs [1, {t_len}, {m_count}] blocks"
         );
-        crate::backend::check_window(&cfg, x, 1, t_len)?;
+        crate::forward::check_window(&cfg, x, 1, t_len)?;
         crate::fusion::check_blocks(&f.model().layout, &cfg, blocks)?;
         let mut rng = Rng::new(*seed);
         let noise = rng.normals(x.len());

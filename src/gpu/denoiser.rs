@@ -295,9 +295,9 @@ impl GpuDenoiser {
     ) -> Result<()> {
         let c = &self.model.config;
         ensure!(batch >= 1, "batch must be at least 1");
-        crate::backend::check_window(c, x, batch, steps)?;
+        crate::forward::check_window(c, x, batch, steps)?;
         if let Some(levels) = levels {
-            crate::backend::check_levels(c, levels, batch, steps)?;
+            crate::forward::check_levels(c, levels, batch, steps)?;
         }
         Ok(())
     }
