@@ -11,6 +11,7 @@ use crate::backend::Engine;
 use crate::bail;
 use crate::error::Result;
 use crate::fdp::AnyModel;
+#[cfg(feature = "gpu")]
 use crate::gpu::{Gpu, GpuDenoiser};
 use crate::model::Denoiser;
 
@@ -40,6 +41,7 @@ pub fn open(model: Denoiser, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
 /// Loads a model of either format onto the chosen device. `auto` falls back
 /// to the CPU when no GPU opens or the GPU cannot take the model (a fusion
 /// block wider than its kernels, weights larger than one binding).
+#[cfg(feature = "gpu")]
 pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
     match choice {
         DeviceChoice::Cpu => Ok(model.into_cpu()),
@@ -53,5 +55,16 @@ pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>
             }
             _ => Ok(model.into_cpu()),
         },
+    }
+}
+
+/// Without the `gpu` feature, `auto` is the CPU and `gpu` is refused.
+#[cfg(not(feature = "gpu"))]
+pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
+    match choice {
+        DeviceChoice::Gpu => {
+            bail!("--device gpu: this build of forcing has no GPU backend (the `gpu` feature); use --device cpu")
+        }
+        DeviceChoice::Cpu | DeviceChoice::Auto => Ok(model.into_cpu()),
     }
 }

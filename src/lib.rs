@@ -5,39 +5,57 @@
 //! turns it into a policy, a world-action model, a dynamics or
 //! inverse-dynamics model, a state estimator or an anomaly detector.
 //! `docs/SPEC.md` is the contract.
+//!
+//! The engine comes first and builds alone (`default-features = false`);
+//! the GPU backend is the `gpu` feature, the research tools `research` and
+//! the command line `cli` (all on by default).
 
 pub mod error;
 
-pub mod cli;
-
+// The engine.
 pub mod anomaly;
 pub mod backend;
-pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod cpu;
-pub mod dagger;
 pub mod data;
 pub mod device;
-pub mod dppo;
-pub mod evaluate;
 pub mod fdp;
 pub mod forward;
 pub mod fusion;
-pub mod gpu;
 pub mod level;
 pub mod model;
-pub mod plot;
 pub mod prediction;
 pub mod prepare;
-pub mod presets;
 pub mod rng;
 pub mod runtime;
 pub mod sampler;
 pub mod schedule;
-pub mod task;
 pub mod tensors;
 pub mod tokenizer;
 pub mod train;
+
+// The GPU backend.
+#[cfg(feature = "gpu")]
+pub mod gpu;
+
+// The research tools.
+#[cfg(feature = "research")]
+pub mod bench;
+#[cfg(feature = "research")]
+pub mod dagger;
+#[cfg(feature = "research")]
+pub mod dppo;
+#[cfg(feature = "research")]
+pub mod evaluate;
+#[cfg(feature = "research")]
+pub mod plot;
+#[cfg(feature = "research")]
+pub mod presets;
+#[cfg(feature = "research")]
+pub mod task;
+
+#[cfg(feature = "cli")]
+pub mod cli;
 
 pub use error::{Error, Result};
