@@ -77,7 +77,9 @@ pub(crate) fn check_io(
     Ok(())
 }
 
-pub trait Engine: Forward {
+/// `Send`, so a caller may run an engine off its own thread (the Python
+/// bindings release the GIL around each call).
+pub trait Engine: Forward + Send {
     fn as_forward(&mut self) -> &mut dyn Forward;
 
     /// A human-readable name of the device ("cpu (faer, AVX-512)", an adapter name).

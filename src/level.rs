@@ -250,6 +250,19 @@ impl ModeSpec {
         }
     }
 
+    /// The mode over a window of `steps` steps as `forcing sample` defaults
+    /// it: `history` 1 (0 for an empty window), `future` the rest.
+    pub fn fitting(
+        mode: Mode,
+        history: Option<usize>,
+        future: Option<usize>,
+        steps: usize,
+    ) -> ModeSpec {
+        let history = history.unwrap_or(steps.min(1));
+        let future = future.unwrap_or(steps.saturating_sub(history));
+        ModeSpec::new(mode, history, future)
+    }
+
     pub fn steps(&self) -> usize {
         self.history + self.future
     }
@@ -304,5 +317,39 @@ impl ModeSpec {
             }
         }
         Ok(plan)
+    }
+}
+
+/// The blocks of `batch` windows of `steps` steps as `forcing sample` takes
+/// them: a mode's plan on every window (its history + future must equal
+/// `steps`) or one block code per entry, either with optional condition
+/// levels `[B, T, M]`.
+pub fn sample_blocks(
+    cfg: &Config,
+    batch: usize,
+    steps: usize,
+    mode: Option<&ModeSpec>,
+    codes: Option<&[i32]>,
+    cond_levels: Option<&[i32]>,
+) -> Result<Blocks> {
+    let shape = [batch, steps, cfg.n_modalities()];
+    match (mode, codes) {
+        (Some(_), Some(_)) => bail!("blocks come from a block tensor or a mode, not both"),
+        (None, None) => bail!("no blocks: give a block tensor or a mode"),
+        (None, Some(codes)) => Blocks::from_codes(shape, codes, cond_levels, cfg.levels),
+        (Some(spec), None) => {
+            let plan = spec.plan(cfg)?;
+            ensure!(
+                spec.steps() == steps,
+                "history {} + future {} must equal the input's T = {steps}",
+                spec.history,
+                spec.future
+            );
+            let plan = plan.repeat(batch);
+            match cond_levels {
+                Some(l) => Blocks::from_codes(shape, &plan.codes(), Some(l), cfg.levels),
+                None => Ok(plan),
+            }
+        }
     }
 }

@@ -2,6 +2,7 @@
 //! `o` at level k (ᾱ = a) into the clean estimate x̂0 and the noise estimate ε̂.
 
 use crate::config::Prediction;
+use crate::model::Denoiser;
 
 /// Coefficients of one level: sqrt(a) and sqrt(1 − a).
 #[derive(Clone, Copy, Debug)]
@@ -55,4 +56,23 @@ pub fn target(p: Prediction, c: LevelCoeffs, x0: f32, eps: f32) -> f32 {
         Prediction::VPrediction => c.sqrt_a * eps - c.sqrt_1ma * x0,
         Prediction::Sample => x0,
     }
+}
+
+/// ε̂ `[B, T, D]` of a whole window from the inputs `x`, the head output `out`
+/// and the levels `[B, T, M]` it was run at, as `forcing eval` writes it.
+pub fn eps_hats(model: &Denoiser, x: &[f32], out: &[f32], levels: &[u32]) -> Vec<f32> {
+    let c = &model.config;
+    let (dx, m_count) = (c.feature_dim(), c.n_modalities());
+    let spans = c.spans();
+    let mut eps = vec![0.0f32; x.len()];
+    for bt in 0..x.len() / dx {
+        for (m, span) in spans.iter().enumerate() {
+            let coeffs = LevelCoeffs::new(model.schedule.abar[levels[bt * m_count + m] as usize]);
+            for j in span.clone() {
+                let i = bt * dx + j;
+                eps[i] = eps_hat(c.prediction(), coeffs, x[i], out[i]);
+            }
+        }
+    }
+    eps
 }

@@ -2,7 +2,7 @@
 
 use super::inputs;
 use crate::error::Result;
-use crate::prediction::{eps_hat, LevelCoeffs};
+use crate::prediction::eps_hats;
 use crate::tensors::{self, Out, TensorFile};
 use std::path::PathBuf;
 
@@ -36,19 +36,8 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
             start.elapsed().as_secs_f64() * 1e3
         );
     }
-    let (dx, m_count) = (c.feature_dim(), c.n_modalities());
-    let spans = c.spans();
-    let mut eps = vec![0.0f32; x.len()];
-    for bt in 0..b * t {
-        for (m, span) in spans.iter().enumerate() {
-            let coeffs = LevelCoeffs::new(model.schedule.abar[levels[bt * m_count + m] as usize]);
-            for j in span.clone() {
-                let i = bt * dx + j;
-                eps[i] = eps_hat(c.prediction(), coeffs, x[i], out[i]);
-            }
-        }
-    }
-    let shape = vec![b, t, dx];
+    let eps = eps_hats(&model, &x, &out, &levels);
+    let shape = vec![b, t, c.feature_dim()];
     tensors::write(
         &a.output,
         &[

@@ -2,7 +2,7 @@
 
 use super::inputs;
 use crate::error::{Error, Result};
-use crate::level::{Blocks, Mode, ModeSpec};
+use crate::level::{sample_blocks, Mode, ModeSpec};
 use crate::sampler::{default_clip, SampleOptions};
 use crate::tensors::{self, Out, TensorFile};
 use crate::{bail, ensure};
@@ -112,15 +112,12 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     };
     model.schedule.trailing_steps(opts.steps)?;
     let m_count = c.n_modalities();
-    let mode_plan = |t: usize| -> Result<Option<Blocks>> {
+    let mode_spec = |t: usize| -> Result<Option<ModeSpec>> {
         let Some(name) = &a.mode else { return Ok(None) };
-        let mode = Mode::parse(name)?;
-        let history = a.history.unwrap_or(t.min(1));
-        let future = a.future.unwrap_or(t.saturating_sub(history));
-        let mut spec = ModeSpec::new(mode, history, future);
+        let mut spec = ModeSpec::fitting(Mode::parse(name)?, a.history, a.future, t);
         spec.missing = a.missing.clone();
         spec.targets = a.targets.clone();
-        Ok(Some(spec.plan(c)?))
+        Ok(Some(spec))
     };
     let (b, t, x, blocks, noise, stamps) = if let Some(ds) = &a.dataset {
         let (Some(h), Some(f)) = (a.history, a.future) else {
@@ -133,15 +130,9 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
             h + f,
             a.stride.unwrap_or(h + f),
         )?;
-        let plan = mode_plan(w.steps)?.expect("--dataset requires --mode");
-        (
-            w.batch,
-            w.steps,
-            w.x,
-            plan.repeat(w.batch),
-            None,
-            Some(w.stamps),
-        )
+        let spec = mode_spec(w.steps)?;
+        let blocks = sample_blocks(c, w.batch, w.steps, spec.as_ref(), None, None)?;
+        (w.batch, w.steps, w.x, blocks, None, Some(w.stamps))
     } else {
         let input = a
             .input
@@ -154,39 +145,35 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         } else {
             None
         };
-        let blocks = match mode_plan(t)? {
-            Some(plan) => {
+        let spec = mode_spec(t)?;
+        let codes = match &spec {
+            Some(_) => {
                 ensure!(
                     !file.has("block"),
                     "{}: has a 'block' tensor and --mode was given; use one",
                     file.path
                 );
-                let (h, f) = (
-                    a.history.unwrap_or(t.min(1)),
-                    a.future
-                        .unwrap_or(t.saturating_sub(a.history.unwrap_or(t.min(1)))),
-                );
-                ensure!(
-                    h + f == t,
-                    "--history {h} + --future {f} must equal the input's T = {t}"
-                );
-                let plan = plan.repeat(b);
-                match &cond_levels {
-                    Some(l) => {
-                        Blocks::from_codes([b, t, m_count], &plan.codes(), Some(l), c.levels)?
-                    }
-                    None => plan,
-                }
+                None
             }
             None => {
                 if !file.has("block") {
                     bail!("{}: missing tensor 'block' (or give --mode)", file.path);
                 }
-                let codes = inputs::read_bt_m(&mut file, "block", b, t, m_count)?;
-                Blocks::from_codes([b, t, m_count], &codes, cond_levels.as_deref(), c.levels)
-                    .map_err(|e| Error::Msg(format!("{}: {e}", file.path)))?
+                Some(inputs::read_bt_m(&mut file, "block", b, t, m_count)?)
             }
         };
+        let blocks = sample_blocks(
+            c,
+            b,
+            t,
+            spec.as_ref(),
+            codes.as_deref(),
+            cond_levels.as_deref(),
+        )
+        .map_err(|e| match codes {
+            Some(_) => Error::Msg(format!("{}: {e}", file.path)),
+            None => e,
+        })?;
         let noise = inputs::read_like_x(&mut file, "noise", b, t, c.feature_dim())?;
         inputs::no_extra(&file)?;
         (b, t, x, blocks, noise, None)
