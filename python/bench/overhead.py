@@ -1,0 +1,95 @@
+"""The Python overhead of Policy.act and Model.sample at B = 1 against the
+same calls in Rust (python/examples/overhead.rs), on the shipped policy.
+
+    cargo build --release --manifest-path python/Cargo.toml --example overhead
+    python python/bench/overhead.py [--rounds 7]
+
+Rust and Python rounds alternate, so both see the same machine load; each
+side keeps its best round. Both drive the same policy over the same
+recorded observations, so they plan the same actions (the checksums match).
+"""
+
+import argparse
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+import forcing
+from forcing.task import InsertionEnv
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "assets" / "demo"
+RUST = ROOT / "python" / "target" / "release" / "examples" / "overhead"
+
+
+def recorded(scenes, steps):
+    """The observations of `steps` ticks of scenes 0..scenes under zero actions."""
+    env, out = InsertionEnv(), []
+    for scene in range(scenes):
+        obs = env.reset(seed=scene)
+        for i in range(steps):
+            out.append(obs)
+            if i + 1 < steps:
+                obs = env.step(np.zeros(4, np.float32))[0]
+    return out
+
+
+def act_round(tok, obs, steps):
+    pol = forcing.Policy(DEMO / "denoiser.safetensors", tokenizer=tok, device="cpu")
+    checksum = 0.0
+    start = time.perf_counter()
+    for i, o in enumerate(obs):
+        if i % steps == 0:
+            pol.reset()
+        checksum += float(pol.act(o).astype(np.float64).sum())
+    return (time.perf_counter() - start) * 1e3 / len(obs), checksum
+
+
+def sample_round(m, x):
+    start = time.perf_counter()
+    for _ in range(10):
+        m.sample(x, mode="policy", history=2, future=8, steps=50)
+    return (time.perf_counter() - start) * 1e3 / 10
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--rounds", type=int, default=7)
+    p.add_argument("--scenes", type=int, default=4)
+    p.add_argument("--steps", type=int, default=40)
+    a = p.parse_args()
+    tok = forcing.Tokenizer(DEMO / "tokenizer.safetensors")
+    obs = recorded(a.scenes, a.steps)
+    m = forcing.load(DEMO / "denoiser.safetensors", device="cpu")
+    x = np.zeros((1, 10, sum(d for _, d, _ in m.modalities)), np.float32)
+    rust = {"act_ms": float("inf"), "sample_ms": float("inf")}
+    py = {"act_ms": float("inf"), "sample_ms": float("inf")}
+    for _ in range(a.rounds):
+        r = json.loads(
+            subprocess.run(
+                [str(RUST), "1", str(a.scenes), str(a.steps)],
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout
+        )
+        act_ms, checksum = act_round(tok, obs, a.steps)
+        assert abs(checksum - r["checksum"]) < 1e-9 * max(1.0, abs(checksum)), (checksum, r)
+        rust = {k: min(rust[k], r[k]) for k in rust}
+        py["act_ms"] = min(py["act_ms"], act_ms)
+        py["sample_ms"] = min(py["sample_ms"], sample_round(m, x))
+    print("| call | Rust (ms) | Python (ms) | overhead |")
+    print("| --- | --- | --- | --- |")
+    for name, key in [
+        ("Policy.act (per step)", "act_ms"),
+        ("Model.sample, B = 1, T = 10, 50 steps", "sample_ms"),
+    ]:
+        over = 100 * (py[key] / rust[key] - 1)
+        print(f"| {name} | {rust[key]:.3f} | {py[key]:.3f} | {over:+.1f}% |")
+
+
+if __name__ == "__main__":
+    main()

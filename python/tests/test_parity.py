@@ -1,0 +1,212 @@
+"""The bindings against the CLI: the same checkpoint and inputs give the same
+eval, sample, anomaly and tokenizer outputs, bit for bit, on the CPU."""
+
+import numpy as np
+import pytest
+from helpers import (
+    DENOISER,
+    FDP,
+    MONITOR,
+    TOKENIZER,
+    cli,
+    fresh_seed,
+    read_tensors,
+    write_tensors,
+)
+
+import forcing
+
+CHECKPOINTS = [DENOISER, MONITOR, FDP]
+
+
+@pytest.fixture(scope="module", params=CHECKPOINTS, ids=lambda p: p.stem)
+def ckpt(request):
+    return request.param, forcing.load(request.param, device="cpu")
+
+
+def window(m, rng, b, t):
+    d = sum(dim for _, dim, _ in m.modalities)
+    return rng.standard_normal((b, t, d)).astype(np.float32)
+
+
+def test_eval_matches_cli(ckpt, tmp_path):
+    path, m = ckpt
+    rng = np.random.default_rng(fresh_seed("eval"))
+    b, t = 3, int(rng.integers(1, m.config["max_len"] + 1))
+    x = window(m, rng, b, t)
+    levels = rng.integers(0, m.config["levels"] + 1, size=(b, t, len(m.modalities)), dtype=np.int32)
+    write_tensors(tmp_path / "in.safetensors", {"x": x, "levels": levels})
+    cli(
+        "eval",
+        "--checkpoint",
+        path,
+        "--input",
+        tmp_path / "in.safetensors",
+        "--output",
+        tmp_path / "out.safetensors",
+        "--device",
+        "cpu",
+    )
+    want = read_tensors(tmp_path / "out.safetensors")
+    out, eps = m.eval(x, levels)
+    assert out.dtype == np.float32 and out.shape == x.shape
+    np.testing.assert_array_equal(out, want["output"])
+    np.testing.assert_array_equal(eps, want["eps"])
+
+
+def test_sample_mode_matches_cli(ckpt, tmp_path):
+    path, m = ckpt
+    seed = fresh_seed("sample")
+    rng = np.random.default_rng(seed)
+    h, f = 2, 6
+    x = window(m, rng, 2, h + f)
+    write_tensors(tmp_path / "in.safetensors", {"x": x})
+    cli(
+        "sample",
+        "--checkpoint",
+        path,
+        "--input",
+        tmp_path / "in.safetensors",
+        "--output",
+        tmp_path / "out.safetensors",
+        "--device",
+        "cpu",
+        "--steps",
+        12,
+        "--eta",
+        0.5,
+        "--seed",
+        seed,
+        "--mode",
+        "policy",
+        "--history",
+        h,
+        "--future",
+        f,
+        "--missing",
+        "wrench",
+        "--target",
+        "reward",
+    )
+    want = read_tensors(tmp_path / "out.safetensors")["x"]
+    y = m.sample(
+        x,
+        mode="policy",
+        history=h,
+        future=f,
+        steps=12,
+        eta=0.5,
+        seed=seed,
+        missing=["wrench"],
+        target="reward",
+    )
+    np.testing.assert_array_equal(y, want)
+
+
+def test_sample_blocks_levels_noise_clip_match_cli(ckpt, tmp_path):
+    path, m = ckpt
+    seed = fresh_seed("sample blocks")
+    rng = np.random.default_rng(seed)
+    b, t, mm = 2, 5, len(m.modalities)
+    x = window(m, rng, b, t)
+    block = rng.integers(0, 3, size=(b, t, mm), dtype=np.int32)
+    levels = rng.integers(0, 200, size=(b, t, mm), dtype=np.int32)
+    noise = rng.standard_normal(x.shape).astype(np.float32)
+    write_tensors(
+        tmp_path / "in.safetensors", {"x": x, "block": block, "levels": levels, "noise": noise}
+    )
+    cli(
+        "sample",
+        "--checkpoint",
+        path,
+        "--input",
+        tmp_path / "in.safetensors",
+        "--output",
+        tmp_path / "out.safetensors",
+        "--device",
+        "cpu",
+        "--steps",
+        8,
+        "--clip",
+        2.5,
+        "--seed",
+        seed,
+    )
+    want = read_tensors(tmp_path / "out.safetensors")["x"]
+    # int64 blocks and levels (numpy's default integer) read as the same values.
+    y = m.sample(
+        x, block=block.astype(np.int64), levels=levels, noise=noise, steps=8, clip=2.5, seed=seed
+    )
+    np.testing.assert_array_equal(y, want)
+
+
+@pytest.mark.parametrize("scoring", ["sweep", "global"])
+def test_anomaly_matches_cli(ckpt, tmp_path, scoring):
+    path, m = ckpt
+    seed = fresh_seed("anomaly")
+    rng = np.random.default_rng(seed)
+    x = window(m, rng, 2, 4)
+    write_tensors(tmp_path / "in.safetensors", {"x": x})
+    cli(
+        "anomaly",
+        "--checkpoint",
+        path,
+        "--input",
+        tmp_path / "in.safetensors",
+        "--output",
+        tmp_path / "out.safetensors",
+        "--device",
+        "cpu",
+        "--levels",
+        "20,300",
+        "--mode",
+        scoring,
+        "--samples",
+        2,
+        "--seed",
+        seed,
+    )
+    want = read_tensors(tmp_path / "out.safetensors")
+    s = m.anomaly(x, levels=(20, 300), scoring=scoring, samples=2, seed=seed)
+    np.testing.assert_array_equal(s.score, want["score"])
+    np.testing.assert_array_equal(s.argmax, want["argmax"])
+    assert s.argmax.dtype == np.int32
+
+
+def test_tokenizer_matches_cli(tmp_path):
+    seed = fresh_seed("tokenizer")
+    rng = np.random.default_rng(seed)
+    tok = forcing.Tokenizer(TOKENIZER)
+    pts = (0.05 * rng.standard_normal((3, 128, 3))).astype(np.float32)
+    write_tensors(tmp_path / "p.safetensors", {"points": pts})
+    cli(
+        "tokenizer",
+        "encode",
+        "--tokenizer",
+        TOKENIZER,
+        "--input",
+        tmp_path / "p.safetensors",
+        "--output",
+        tmp_path / "z.safetensors",
+    )
+    z = read_tensors(tmp_path / "z.safetensors")["z"]
+    np.testing.assert_array_equal(tok.encode(pts), z)
+    # One cloud [P, 3] gives one latent [z], as a batch of one does (a batch
+    # of three sums in another order).
+    np.testing.assert_array_equal(tok.encode(pts[1]), tok.encode(pts[1:2])[0])
+    cli(
+        "tokenizer",
+        "decode",
+        "--tokenizer",
+        TOKENIZER,
+        "--input",
+        tmp_path / "z.safetensors",
+        "--output",
+        tmp_path / "d.safetensors",
+        "--points",
+        32,
+        "--seed",
+        seed,
+    )
+    want = read_tensors(tmp_path / "d.safetensors")["points"]
+    np.testing.assert_array_equal(tok.decode(z, points=32, seed=seed), want)
