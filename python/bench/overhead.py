@@ -5,12 +5,13 @@ same calls in Rust (python/examples/overhead.rs), on the shipped policy.
     python python/bench/overhead.py [--rounds 7]
 
 Rust and Python rounds alternate, so both see the same machine load; each
-side keeps its best round. Both drive the same policy over the same
+side keeps its best single call (the one the load disturbed least). Both drive the same policy over the same
 recorded observations, so they plan the same actions (the checksums match).
 """
 
 import argparse
 import json
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -22,7 +23,9 @@ from forcing.task import InsertionEnv
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "assets" / "demo"
-RUST = ROOT / "python" / "target" / "release" / "examples" / "overhead"
+# Where cargo put the example: $CARGO_TARGET_DIR, else the crate's own target/.
+TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "python" / "target"))
+RUST = TARGET / "release" / "examples" / "overhead"
 
 
 def recorded(scenes, steps):
@@ -37,22 +40,28 @@ def recorded(scenes, steps):
     return out
 
 
-def act_round(tok, obs, steps):
+def act_round(tok, obs, steps, best):
+    """One pass over the observations; keeps the best planning and queued call."""
     pol = forcing.Policy(DEMO / "denoiser.safetensors", tokenizer=tok, device="cpu")
     checksum = 0.0
-    start = time.perf_counter()
     for i, o in enumerate(obs):
         if i % steps == 0:
             pol.reset()
-        checksum += float(pol.act(o).astype(np.float64).sum())
-    return (time.perf_counter() - start) * 1e3 / len(obs), checksum
+        plans = pol.latency["plans"]
+        start = time.perf_counter()
+        a = pol.act(o)
+        ms = (time.perf_counter() - start) * 1e3
+        checksum += float(a.astype(np.float64).sum())
+        key = "plan_ms" if pol.latency["plans"] > plans else "queued_ms"
+        best[key] = min(best[key], ms)
+    return checksum
 
 
-def sample_round(m, x):
-    start = time.perf_counter()
+def sample_round(m, x, best):
     for _ in range(10):
+        start = time.perf_counter()
         m.sample(x, mode="policy", history=2, future=8, steps=50)
-    return (time.perf_counter() - start) * 1e3 / 10
+        best["sample_ms"] = min(best["sample_ms"], (time.perf_counter() - start) * 1e3)
 
 
 def main():
@@ -65,8 +74,9 @@ def main():
     obs = recorded(a.scenes, a.steps)
     m = forcing.load(DEMO / "denoiser.safetensors", device="cpu")
     x = np.zeros((1, 10, sum(d for _, d, _ in m.modalities)), np.float32)
-    rust = {"act_ms": float("inf"), "sample_ms": float("inf")}
-    py = {"act_ms": float("inf"), "sample_ms": float("inf")}
+    keys = ["plan_ms", "queued_ms", "sample_ms"]
+    rust = dict.fromkeys(keys, float("inf"))
+    py = dict.fromkeys(keys, float("inf"))
     for _ in range(a.rounds):
         r = json.loads(
             subprocess.run(
@@ -76,15 +86,16 @@ def main():
                 check=True,
             ).stdout
         )
-        act_ms, checksum = act_round(tok, obs, a.steps)
-        assert abs(checksum - r["checksum"]) < 1e-9 * max(1.0, abs(checksum)), (checksum, r)
-        rust = {k: min(rust[k], r[k]) for k in rust}
-        py["act_ms"] = min(py["act_ms"], act_ms)
-        py["sample_ms"] = min(py["sample_ms"], sample_round(m, x))
-    print("| call | Rust (ms) | Python (ms) | overhead |")
+        checksum = act_round(tok, obs, a.steps, py)
+        # The same policy on the same observations plans the same actions.
+        assert abs(checksum - r["checksum"]) <= 1e-9 * max(1.0, abs(checksum)), (checksum, r)
+        sample_round(m, x, py)
+        rust = {k: min(rust[k], r[k]) for k in keys}
+    print("| call (best of all calls) | Rust (ms) | Python (ms) | overhead |")
     print("| --- | --- | --- | --- |")
     for name, key in [
-        ("Policy.act (per step)", "act_ms"),
+        ("Policy.act, a step that plans (20 DDIM steps)", "plan_ms"),
+        ("Policy.act, a step from the queue", "queued_ms"),
         ("Model.sample, B = 1, T = 10, 50 steps", "sample_ms"),
     ]:
         over = 100 * (py[key] / rust[key] - 1)

@@ -1,6 +1,6 @@
 //! The Rust side of `python/bench/overhead.py`: the same policy steps and
 //! B = 1 samples as the Python side, timed in Rust. Prints one JSON line:
-//! the best per-call times over `rounds` (ms) and a checksum of the actions.
+//! the best time of one call (ms) over `rounds` passes and a checksum of the actions.
 //!
 //! cargo run --release --example overhead -- ROUNDS SCENES STEPS
 
@@ -49,22 +49,31 @@ fn main() -> forcing::Result<()> {
     let model = forcing::checkpoint::load(&demo.join("denoiser.safetensors"))?;
     let obs = recorded(scenes as u64, steps);
 
-    let mut act_best = f64::INFINITY;
+    // The best time of a call that planned and of one that took a queued
+    // action: under load the best call is the one least disturbed.
+    let (mut plan_best, mut queued_best) = (f64::INFINITY, f64::INFINITY);
     let mut checksum = 0.0f64;
     for _ in 0..rounds {
         let engine = device::open(model.clone(), DeviceChoice::Cpu)?;
         let opts = RuntimeOptions::for_model(&model.config)?;
         let mut rt = PolicyRuntime::with_engine(model.clone(), engine, Some(tok.clone()), opts)?;
         checksum = 0.0;
-        let start = Instant::now();
         for (i, o) in obs.iter().enumerate() {
             if i % steps == 0 {
                 rt.reset();
             }
+            let plans = rt.latency().plans;
+            let start = Instant::now();
             rt.observe_named(o)?;
-            checksum += rt.act()?.iter().map(|&v| v as f64).sum::<f64>();
+            let a = rt.act()?;
+            let ms = start.elapsed().as_secs_f64() * 1e3;
+            checksum += a.iter().map(|&v| v as f64).sum::<f64>();
+            if rt.latency().plans > plans {
+                plan_best = plan_best.min(ms);
+            } else {
+                queued_best = queued_best.min(ms);
+            }
         }
-        act_best = act_best.min(start.elapsed().as_secs_f64() * 1e3 / obs.len() as f64);
     }
 
     let mut engine = device::open(model.clone(), DeviceChoice::Cpu)?;
@@ -72,13 +81,13 @@ fn main() -> forcing::Result<()> {
     let x = vec![0.0f32; 10 * model.config.feature_dim()];
     let opts = SampleOptions::defaults(model.config.prediction(), 50);
     let mut sample_best = f64::INFINITY;
-    for _ in 0..rounds {
+    for _ in 0..rounds * 10 {
         let start = Instant::now();
-        for _ in 0..10 {
-            std::hint::black_box(engine.sample(&x, &plan, None, &opts)?);
-        }
-        sample_best = sample_best.min(start.elapsed().as_secs_f64() * 1e3 / 10.0);
+        std::hint::black_box(engine.sample(&x, &plan, None, &opts)?);
+        sample_best = sample_best.min(start.elapsed().as_secs_f64() * 1e3);
     }
-    println!("{{\"act_ms\": {act_best}, \"sample_ms\": {sample_best}, \"checksum\": {checksum}}}");
+    println!(
+        "{{\"plan_ms\": {plan_best}, \"queued_ms\": {queued_best}, \"sample_ms\": {sample_best}, \"checksum\": {checksum}}}"
+    );
     Ok(())
 }
