@@ -8,6 +8,13 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::PathBuf;
 
+/// `windows`' arrays: features, episodes, tick times.
+type Windows<'py> = (
+    Bound<'py, PyArrayDyn<f32>>,
+    Bound<'py, PyArrayDyn<i64>>,
+    Bound<'py, PyArrayDyn<u64>>,
+);
+
 /// `Dataset(path)`: every episode of a dataset TOML, aligned to its rate.
 /// Features are raw units in TOML order (a point cloud is `points × 3`
 /// values, x y z per point).
@@ -82,11 +89,7 @@ impl Dataset {
         py: Python<'py>,
         T: usize,
         stride: Option<usize>,
-    ) -> PyResult<(
-        Bound<'py, PyArrayDyn<f32>>,
-        Bound<'py, PyArrayDyn<i64>>,
-        Bound<'py, PyArrayDyn<u64>>,
-    )> {
+    ) -> PyResult<Windows<'py>> {
         let w = py
             .detach(|| self.inner.windows(T, stride.unwrap_or(T)))
             .or_raise()?;

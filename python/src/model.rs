@@ -12,7 +12,7 @@ use forcing::sampler::{default_clip, SampleOptions};
 use numpy::{PyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard};
 
 /// The engine behind a lock: the class is shared between Python threads,
@@ -35,7 +35,7 @@ impl<T> Locked<T> {
 
 /// Opens a checkpoint of either format on a device, as the CLI does.
 pub fn open(
-    path: &PathBuf,
+    path: &Path,
     device: &str,
 ) -> forcing::Result<(Denoiser, Box<dyn Engine>, &'static str)> {
     let choice = DeviceChoice::parse(device)?;
@@ -60,6 +60,8 @@ pub struct Model {
     device: String,
     engine: Locked<Box<dyn Engine>>,
 }
+
+type F32Array<'py> = Bound<'py, PyArrayDyn<f32>>;
 
 const BTD: [&str; 3] = ["B", "T", "D"];
 
@@ -228,7 +230,7 @@ impl Model {
         py: Python<'py>,
         x: &Bound<'py, PyAny>,
         levels: &Bound<'py, PyAny>,
-    ) -> PyResult<(Bound<'py, PyArrayDyn<f32>>, Bound<'py, PyArrayDyn<f32>>)> {
+    ) -> PyResult<(F32Array<'py>, F32Array<'py>)> {
         let (b, t, x) = self.read_x(x)?;
         let levels = levels_array(
             "levels",
@@ -348,6 +350,7 @@ impl Model {
     /// `scoring` "sweep" (one entry corrupted at a time) or "global",
     /// `samples` noise draws per level (or one given `noise [B, T, D]`).
     #[pyo3(signature = (x, levels=vec![50, 150, 300], scoring="sweep", samples=1, seed=0, noise=None))]
+    #[allow(clippy::too_many_arguments)]
     fn anomaly<'py>(
         &self,
         py: Python<'py>,
