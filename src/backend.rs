@@ -11,7 +11,9 @@ use crate::sampler::SampleOptions;
 pub(crate) use crate::forward::check_io;
 pub use crate::forward::Forward;
 
-pub trait Engine: Forward {
+/// `Send`, so a caller may run an engine off its own thread (the Python
+/// bindings release the GIL around each call).
+pub trait Engine: Forward + Send {
     fn as_forward(&mut self) -> &mut dyn Forward;
 
     /// A human-readable name of the device ("cpu (faer, AVX-512)", an adapter name).

@@ -9,10 +9,9 @@ use forcing::config::{Config, Modality, Prediction, Role};
 use forcing::error::Result;
 use forcing::fdp::{BaseView, ModalityGuidance, ScoreComposition};
 use forcing::model::Denoiser;
-use std::cell::RefCell;
-use std::rc::Rc;
+use std::sync::{Arc, Mutex};
 
-type Calls = Rc<RefCell<Vec<(Vec<f32>, Vec<u32>)>>>;
+type Calls = Arc<Mutex<Vec<(Vec<f32>, Vec<u32>)>>>;
 
 /// `o[b,t,i] = scale·x[b,t,i] + shift + 0.01·level(entry of i)`, recording
 /// every call's inputs.
@@ -45,7 +44,10 @@ impl Forward for Mock {
                 }
             }
         }
-        self.calls.borrow_mut().push((x.to_vec(), levels.to_vec()));
+        self.calls
+            .lock()
+            .unwrap()
+            .push((x.to_vec(), levels.to_vec()));
         Ok(())
     }
 }
@@ -175,7 +177,7 @@ fn modality_guidance_mixes_the_all_and_discarded_calls() {
     let mut out = vec![0.0f32; x.len()];
     cfg_g.forward(&x, &levels, 2, 2, &mut out).unwrap();
     let (all, disc) = {
-        let c = calls.borrow();
+        let c = calls.lock().unwrap();
         assert_eq!(c.len(), 2);
         (c[0].clone(), c[1].clone())
     };
@@ -201,7 +203,7 @@ fn modality_guidance_mixes_the_all_and_discarded_calls() {
 
     // The discard noise is drawn once per shape: the same on a second call.
     cfg_g.forward(&x, &levels, 2, 2, &mut out).unwrap();
-    assert_eq!(calls.borrow()[3].0, disc.0);
+    assert_eq!(calls.lock().unwrap()[3].0, disc.0);
     let (inner, _) = mock(Prediction::Epsilon, 1.0, 0.0);
     let err = ModalityGuidance::new(inner, &["act".into(), "pc".into(), "prop".into()], 1.0, 0)
         .err()
@@ -218,7 +220,7 @@ fn base_view_feeds_zeros_at_level_k_and_keeps_the_prediction_type() {
     assert_eq!(view.model().config.prediction(), Prediction::Sample);
     let mut out = vec![0.0f32; x.len()];
     view.forward(&x, &levels, 2, 2, &mut out).unwrap();
-    let (xb, lb) = calls.borrow()[0].clone();
+    let (xb, lb) = calls.lock().unwrap()[0].clone();
     for r in 0..4 {
         assert_eq!(&xb[r * 6..r * 6 + 2], &[0.0, 0.0]);
         assert_eq!(xb[r * 6 + 5], 0.0);
