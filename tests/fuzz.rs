@@ -208,7 +208,6 @@ fn tiny_tokenizer_config() -> TokenizerConfig {
         z: 3,
         points: 8,
         decoder: vec![4],
-        ..TokenizerConfig::default()
     }
 }
 
