@@ -8,18 +8,6 @@ use forcing::tensors::{self, Out, TensorFile};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn forcing(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        String::from_utf8_lossy(&out.stderr).to_string(),
-    )
-}
-
 fn tmp(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("forcing-cli-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);

@@ -7,25 +7,6 @@ mod common;
 use common::*;
 use forcing::tensors::{self, Out, TensorFile};
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn forcing(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        String::from_utf8_lossy(&out.stderr).to_string(),
-    )
-}
-
-fn ok(args: &[&str]) -> String {
-    let (code, out, err) = forcing(args);
-    assert_eq!(code, 0, "{args:?}: {err}");
-    out
-}
 
 fn tmp(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("forcing-clidata-{tag}-{}", std::process::id()));

@@ -4,19 +4,9 @@
 //! output lacks. `--device` lists its values; a mistyped flag keeps clap's
 //! "a similar argument exists" tip, in one line.
 
-use std::process::Command;
+mod common;
 
-fn forcing(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        String::from_utf8_lossy(&out.stderr).to_string(),
-    )
-}
+use common::forcing;
 
 /// Every command path below `cmd`, `cmd` itself included.
 fn walk(cmd: &clap::Command, path: Vec<String>, out: &mut Vec<(Vec<String>, clap::Command)>) {

@@ -3,26 +3,11 @@
 //! matter), for fused and plain models, and a bad name is refused with one
 //! line before the dataset is read.
 
+mod common;
+
+use common::{forcing, ok};
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn forcing(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        String::from_utf8_lossy(&out.stderr).to_string(),
-    )
-}
-
-fn ok(args: &[&str]) -> String {
-    let (code, out, err) = forcing(args);
-    assert_eq!(code, 0, "{args:?}: {err}");
-    out
-}
 
 fn fails(args: &[&str], needle: &str) {
     let (code, _, err) = forcing(args);

@@ -4,13 +4,14 @@
 
 mod common;
 
+use common::{forcing, ok};
+
 use common::fresh_seed;
 use forcing::anomaly::{AnomalyOptions, Scoring};
 use forcing::monitor::{evaluate, Calibration, PlacedLabel};
 use forcing::rng::Rng;
 use forcing::tensors::TensorFile;
 use std::path::Path;
-use std::process::Command;
 
 fn opts() -> AnomalyOptions {
     AnomalyOptions {
@@ -146,24 +147,6 @@ fn bad_calibrations_are_refused() {
     let e = Calibration::load(&p).unwrap_err().to_string();
     assert!(e.contains("windoww"), "{e}");
     let _ = std::fs::remove_dir_all(&d);
-}
-
-fn forcing(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        String::from_utf8_lossy(&out.stderr).to_string(),
-    )
-}
-
-fn ok(args: &[&str]) -> String {
-    let (code, out, err) = forcing(args);
-    assert_eq!(code, 0, "{args:?}: {err}");
-    out
 }
 
 fn fails(args: &[&str], needle: &str) {

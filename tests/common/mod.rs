@@ -5,6 +5,7 @@ pub mod reference;
 
 use forcing::tensors::TensorFile;
 use std::path::PathBuf;
+use std::process::Command;
 
 /// `tests/fixtures/golden/NAME`: the PyTorch golden vectors, kept in the
 /// repository so the tests pass in any clone.
@@ -145,4 +146,24 @@ pub fn random_model(cfg: Config, seed: u64) -> forcing::model::Denoiser {
 
 pub fn to_f64(v: &[f32]) -> Vec<f64> {
     v.iter().map(|&x| x as f64).collect()
+}
+
+/// Runs the `forcing` binary: exit code, stdout, stderr.
+pub fn forcing(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).to_string(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
+}
+
+/// Runs the `forcing` binary, expecting success; its stdout.
+pub fn ok(args: &[&str]) -> String {
+    let (code, out, err) = forcing(args);
+    assert_eq!(code, 0, "{args:?}: {err}");
+    out
 }
