@@ -14,8 +14,10 @@ use std::time::Duration;
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// The policy to serve (`denoiser/1` or `fdp/1`).
     #[arg(long)]
     checkpoint: PathBuf,
+    /// The point cloud tokenizer the policy was trained with: clients send raw `[P, 3]` clouds.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
     /// Loopback by default; 0.0.0.0 serves every interface.
