@@ -67,7 +67,7 @@ pub(crate) fn assemble(
 }
 
 /// The most noise levels a model file may declare (SPEC's K is 1000).
-pub const MAX_LEVELS: usize = 1 << 16;
+pub use crate::config::MAX_LEVELS;
 
 /// Refuses a config whose sizes cannot match the tensors left in `file`,
 /// before any layout is built for it (a corrupt width or layer count of 2^32
@@ -104,14 +104,6 @@ pub(crate) fn check_fits(
             );
         }
     }
-    // The noise schedule holds K + 1 values per table whatever the tensors
-    // are; Config::validate has no upper bound for K yet.
-    ensure!(
-        config.levels <= MAX_LEVELS,
-        "{}: the config's levels (K = {}) exceeds {MAX_LEVELS}",
-        file.path,
-        config.levels
-    );
     ensure!(
         layers <= tensors && config.modalities.len() <= tensors,
         "{}: the config's {layers} layers and {} modalities need more tensors than the file's {tensors}",

@@ -328,3 +328,30 @@ fn relative_to_round_trips_and_is_checked() {
         .to_string();
     assert!(e.contains("not a position"), "{e}");
 }
+
+/// Sizes no machine could allocate are refused before anything is built.
+#[test]
+fn oversized_configs_are_refused_by_their_size() {
+    let base: serde_json::Value = serde_json::from_str(
+        r#"{"modalities":[{"name":"a","dim":3,"role":"observation"}],"d_model":16,"n_layers":1,
+            "n_heads":2,"mlp_ratio":2,"level_embed_dim":8,"max_len":6}"#,
+    )
+    .unwrap();
+    forcing::config::Config::from_json(&base.to_string()).unwrap();
+    for (key, value, needle) in [
+        ("levels", 1usize << 20, "levels (K = 1048576) exceeds 65536"),
+        ("d_model", 1 << 20, "parameters, more than"),
+        ("n_layers", 1 << 24, "parameters, more than"),
+        ("max_len", 1 << 40, "parameters, more than"),
+    ] {
+        let mut v = base.clone();
+        v[key] = serde_json::json!(value);
+        if key == "d_model" {
+            v["n_heads"] = serde_json::json!(1);
+        }
+        let e = forcing::config::Config::from_json(&v.to_string())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(needle), "{key}: {e}");
+    }
+}

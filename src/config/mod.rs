@@ -150,6 +150,12 @@ impl Serialize for Config {
     }
 }
 
+/// The largest K a config may ask for (the schedule holds K + 1 values).
+pub const MAX_LEVELS: usize = 1 << 16;
+
+/// The most parameters a config may ask for: 2^30 f32 values, 4 GiB.
+pub const MAX_PARAMS: usize = 1 << 30;
+
 /// The config keys beside the core ones: a fusion front-end (SPEC §9), an
 /// FDP residual (SPEC §8, only in `fdp/1` files) and a recorded sampler.
 pub const EXTENSION_KEYS: [&str; 3] = [FDP_KEY, "fusion", SAMPLING_KEY];
@@ -298,6 +304,25 @@ impl Config {
             self.levels >= 2,
             "bad config: levels (K) must be at least 2"
         );
+        ensure!(
+            self.levels <= MAX_LEVELS,
+            "bad config: levels (K = {}) exceeds {MAX_LEVELS}",
+            self.levels
+        );
+        // Sizes are checked before anything is allocated for them: a typo
+        // such as `"d_model": 1000000` is refused, not an abort. The count
+        // is a float so that no product can overflow.
+        let (d, h) = (self.d_model as f64, self.mlp_ratio * self.d_model as f64);
+        let d_in = (self.feature_dim() + self.n_modalities() * self.level_embed_dim) as f64;
+        let params = d * (d_in + d + self.max_len as f64)
+            + self.n_layers as f64 * (4.0 * d * d + 2.0 * d * h)
+            + self.feature_dim() as f64 * d
+            + self.levels as f64 * self.level_embed_dim as f64;
+        if params > MAX_PARAMS as f64 {
+            bail!(
+                "bad config: about {params:.3e} parameters, more than the {MAX_PARAMS} forcing allocates"
+            );
+        }
         Fusion::resolve(self)?;
         Ok(())
     }
