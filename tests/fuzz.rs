@@ -684,3 +684,15 @@ fn fuzz_tensors() {
         Ok(())
     });
 }
+
+/// A policy server frame (msgpack-numpy observations or a control frame)
+/// through the server's decoder, as `forcing serve` reads each client frame.
+/// rmpv reserves up to 64 KiB for a declared string or binary length before
+/// reading it, hence the allowance; the server bounds frames at 1 MiB.
+#[test]
+fn fuzz_serve_frame() {
+    fuzz(
+        &target("serve_frame", 256 << 10, no_fields, no_regions),
+        |b| forcing::serve::decode_observation(b).map(|_| ()),
+    );
+}
