@@ -1039,7 +1039,9 @@ fn bad_serve_options_are_refused_by_name() {
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        // A value clap refuses (the device) is a usage error, exit 2.
+        let code = if args[0] == "--device" { 2 } else { 1 };
+        assert_eq!(out.status.code(), Some(code), "{args:?}: {err}");
         assert!(err.contains(&why), "{args:?}: '{err}' does not say '{why}'");
         assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
     }
