@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import secrets
 import struct
 import subprocess
@@ -49,6 +50,8 @@ def cli_error(*args) -> str:
     assert p.returncode != 0, f"forcing {args} succeeded"
     line = p.stderr.strip().splitlines()[-1]
     assert line.startswith("error: "), line
+    # A value clap refuses (a usage error) ends with a pointer to the help.
+    line = re.sub(r" \(see 'forcing [a-z -]+--help'\)$", "", line)
     return line[len("error: ") :]
 
 
