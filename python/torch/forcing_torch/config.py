@@ -302,7 +302,7 @@ class Config:
             if k == "levels":
                 parts.append(f'"levels":{self.levels}')
             elif k == "mlp_ratio":
-                parts.append(f'"mlp_ratio":{_float(float(c[k]))}')
+                parts.append(f'"mlp_ratio":{_ratio(c[k])}')
             elif k in c and c[k] is not None:
                 parts.append(f"{_dump(k)}:{_dump(c[k])}")
         for k in sorted(k for k in c if k not in _FIELDS):
@@ -326,8 +326,19 @@ def _dump(v) -> str:
     if isinstance(v, list):
         return "[" + ",".join(_dump(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{" + ",".join(f"{_dump(k)}:{_dump(v[k])}" for k in sorted(v)) + "}"
+        return "{" + ",".join(
+            f"{_dump(k)}:{_ratio(v[k]) if k == 'mlp_ratio' else _dump(v[k])}" for k in sorted(v)
+        ) + "}"
     raise ConfigError(f"bad config: {v!r} is not a JSON value")
+
+
+def _ratio(r) -> str:
+    """A width ratio as forcing writes it: a whole one as a JSON integer
+    (`4`, not `4.0`), a fractional one as a number."""
+    f = float(r)
+    if f.is_integer() and abs(f) < 9.0e15:
+        return str(int(f))
+    return _float(f)
 
 
 def _float(f: float) -> str:

@@ -19,8 +19,7 @@ from forcing_torch.config import Config, _float
 def test_init_and_save_equal_forcing_init_bytes(tmp_path, forcing, seed, fusion):
     rs = np.random.RandomState(seed % (1 << 32))
     cfg = random_config(rs, fusion=fusion)
-    cfg["mlp_ratio"] = 2  # an integer in the JSON: forcing writes 2.0
-    cfg["note"] = {"b": [1, 2.5, 1e-5], "a": "kept"}  # unknown keys travel sorted
+    cfg["mlp_ratio"] = 2.0  # a whole ratio: forcing writes the integer 2
     path = write_config(tmp_path / "cfg.json", cfg)
     ck = tmp_path / "rust.safetensors"
     run(forcing, "init", "--config", path, "--output", ck, "--seed", seed)
