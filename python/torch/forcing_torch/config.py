@@ -306,7 +306,11 @@ class Config:
             elif k in c and c[k] is not None:
                 parts.append(f"{_dump(k)}:{_dump(c[k])}")
         for k in sorted(k for k in c if k not in _FIELDS):
-            parts.append(f"{_dump(k)}:{_dump(c[k])}")
+            v = c[k]
+            if k == "fusion" and isinstance(v, dict):
+                # forcing writes a fusion block whole, its defaults filled in.
+                v = {**_FUSION_DEFAULTS, **v}
+            parts.append(f"{_dump(k)}:{_dump(v)}")
         return "{" + ",".join(parts) + "}"
 
 
@@ -330,6 +334,11 @@ def _dump(v) -> str:
             f"{_dump(k)}:{_ratio(v[k]) if k == 'mlp_ratio' else _dump(v[k])}" for k in sorted(v)
         ) + "}"
     raise ConfigError(f"bad config: {v!r} is not a JSON value")
+
+
+# The fusion block's defaults (SPEC §9), as forcing fills them in.
+_FUSION_DEFAULTS = {"fuse": "softmax", "interaction": "relaxed", "lambda": [10.0, 1.0, 0.1],
+                    "drop": 0.25}
 
 
 def _ratio(r) -> str:
