@@ -41,9 +41,10 @@ def recorded(scenes, steps):
 
 
 def act_round(tok, obs, steps, best):
-    """One pass over the observations; keeps the best planning and queued call."""
+    """One pass over the observations; keeps the best planning and queued call
+    and the best mean step of a round (what a control loop sees)."""
     pol = forcing.Policy(DEMO / "denoiser.safetensors", tokenizer=tok, device="cpu")
-    checksum = 0.0
+    checksum, total = 0.0, 0.0
     for i, o in enumerate(obs):
         if i % steps == 0:
             pol.reset()
@@ -51,9 +52,11 @@ def act_round(tok, obs, steps, best):
         start = time.perf_counter()
         a = pol.act(o)
         ms = (time.perf_counter() - start) * 1e3
+        total += ms
         checksum += float(a.astype(np.float64).sum())
         key = "plan_ms" if pol.latency["plans"] > plans else "queued_ms"
         best[key] = min(best[key], ms)
+    best["step_ms"] = min(best["step_ms"], total / len(obs))
     return checksum
 
 
@@ -74,7 +77,7 @@ def main():
     obs = recorded(a.scenes, a.steps)
     m = forcing.load(DEMO / "denoiser.safetensors", device="cpu")
     x = np.zeros((1, 10, sum(d for _, d, _ in m.modalities)), np.float32)
-    keys = ["plan_ms", "queued_ms", "sample_ms"]
+    keys = ["plan_ms", "queued_ms", "step_ms", "sample_ms"]
     rust = dict.fromkeys(keys, float("inf"))
     py = dict.fromkeys(keys, float("inf"))
     for _ in range(a.rounds):
@@ -96,6 +99,7 @@ def main():
     for name, key in [
         ("Policy.act, a step that plans (20 DDIM steps)", "plan_ms"),
         ("Policy.act, a step from the queue", "queued_ms"),
+        ("Policy.act, mean of a round's steps (best round)", "step_ms"),
         ("Model.sample, B = 1, T = 10, 50 steps", "sample_ms"),
     ]:
         over = 100 * (py[key] / rust[key] - 1)

@@ -52,12 +52,14 @@ fn main() -> forcing::Result<()> {
     // The best time of a call that planned and of one that took a queued
     // action: under load the best call is the one least disturbed.
     let (mut plan_best, mut queued_best) = (f64::INFINITY, f64::INFINITY);
+    let mut round_best = f64::INFINITY;
     let mut checksum = 0.0f64;
     for _ in 0..rounds {
         let engine = device::open(model.clone(), DeviceChoice::Cpu)?;
         let opts = RuntimeOptions::for_model(&model.config)?;
         let mut rt = PolicyRuntime::with_engine(model.clone(), engine, Some(tok.clone()), opts)?;
         checksum = 0.0;
+        let mut round_ms = 0.0;
         for (i, o) in obs.iter().enumerate() {
             if i % steps == 0 {
                 rt.reset();
@@ -67,6 +69,7 @@ fn main() -> forcing::Result<()> {
             rt.observe_named(o)?;
             let a = rt.act()?;
             let ms = start.elapsed().as_secs_f64() * 1e3;
+            round_ms += ms;
             checksum += a.iter().map(|&v| v as f64).sum::<f64>();
             if rt.latency().plans > plans {
                 plan_best = plan_best.min(ms);
@@ -74,6 +77,7 @@ fn main() -> forcing::Result<()> {
                 queued_best = queued_best.min(ms);
             }
         }
+        round_best = round_best.min(round_ms / obs.len() as f64);
     }
 
     let mut engine = device::open(model.clone(), DeviceChoice::Cpu)?;
@@ -87,7 +91,7 @@ fn main() -> forcing::Result<()> {
         sample_best = sample_best.min(start.elapsed().as_secs_f64() * 1e3);
     }
     println!(
-        "{{\"plan_ms\": {plan_best}, \"queued_ms\": {queued_best}, \"sample_ms\": {sample_best}, \"checksum\": {checksum}}}"
+        "{{\"plan_ms\": {plan_best}, \"queued_ms\": {queued_best}, \"step_ms\": {round_best}, \"sample_ms\": {sample_best}, \"checksum\": {checksum}}}"
     );
     Ok(())
 }

@@ -7,12 +7,12 @@ Run: python -m unittest discover -s python/tests_serve (or pytest), after
 
 import os
 import pathlib
-import subprocess
 import tempfile
 import unittest
 import urllib.request
 
 import numpy as np
+from serving import BIN, DEMO, Server
 
 try:
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
@@ -21,10 +21,6 @@ try:
 except ImportError as e:  # pragma: no cover - reported as a skip
     WebsocketClientPolicy = None
     MISSING = f"openpi-client cannot be imported ({e}); pip install openpi-client typing-extensions"
-
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-BIN = pathlib.Path(os.environ.get("FORCING_BIN", ROOT / "target" / "release" / "forcing"))
-DEMO = ROOT / "assets" / "demo"
 
 
 def observation(rng, points=64, dtype=np.float32):
@@ -46,34 +42,18 @@ class OpenpiClientTest(unittest.TestCase):
         cls.key = "k" + os.urandom(8).hex()
         key_file = pathlib.Path(cls.tmp.name) / "key"
         key_file.write_text(cls.key + "\n")
-        cls.proc = subprocess.Popen(
-            [
-                str(BIN), "serve", "--port", "0", "--device", "cpu", "--steps", "5",
-                "--checkpoint", str(DEMO / "denoiser.safetensors"),
-                "--tokenizer", str(DEMO / "tokenizer.safetensors"),
-                "--api-key-file", str(key_file),
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
+        cls.server = Server(
+            "--steps", 5,
+            "--checkpoint", DEMO / "denoiser.safetensors",
+            "--tokenizer", DEMO / "tokenizer.safetensors",
+            "--api-key-file", key_file,
         )
-        line = cls.proc.stdout.readline()
-        if "ws://" not in line:
-            cls.proc.kill()
-            raise RuntimeError(f"forcing serve did not start: {line}{cls.proc.stderr.read()}")
-        cls.host, cls.port = line.split("ws://")[1].split()[0].rsplit(":", 1)
-        cls.port = int(cls.port)
+        cls.host, cls.port = cls.server.host, cls.server.port
 
     @classmethod
     def tearDownClass(cls):
-        cls.proc.terminate()
-        try:
-            code = cls.proc.wait(timeout=30)
-        finally:
-            cls.proc.kill()
-            cls.proc.stdout.close()
-            cls.proc.stderr.close()
-            cls.tmp.cleanup()
+        code = cls.server.stop()
+        cls.tmp.cleanup()
         assert code == 0, f"forcing serve exited {code} on SIGTERM"
 
     def client(self, key=None):

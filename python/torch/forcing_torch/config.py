@@ -1,7 +1,9 @@
 """The model config (SPEC §1, §3, §6, §8, §9) as forcing reads and writes it.
 
-A config is kept as the parsed JSON object, so unknown keys travel unchanged
-(SPEC §6: "unknown keys are kept and ignored"). `to_json` writes it exactly as
+A config is kept as the parsed JSON object. Unknown keys are refused, naming
+the key, at the top level and in each modality, as forcing refuses them
+(docs/spec-notes.md, "unknown config keys"): a typo must not train another
+model than the one asked for. `to_json` writes it exactly as
 forcing's `Config::to_json` does (serde field order, the other keys sorted,
 integers as integers, floats in Rust's shortest form), so a checkpoint saved
 here is byte-identical to the one forcing writes for the same model.
@@ -17,6 +19,11 @@ from dataclasses import dataclass
 ROLES = ("observation", "privileged", "action", "reward")
 PREDICTIONS = ("epsilon", "v_prediction", "sample")
 FUSES = ("softmax", "mean", "max", "concat")
+CORE_KEYS = ("modalities", "d_model", "n_layers", "n_heads", "mlp_ratio", "level_embed_dim",
+             "max_len", "levels", "prediction")
+# The blocks beside the core keys: FDP's residual (§8), fusion (§9), a recorded sampler.
+EXTENSION_KEYS = ("fdp", "fusion", "sampling")
+MODALITY_KEYS = ("name", "dim", "role", "relative_to")
 INTERACTIONS = ("relaxed", "hard", "none")
 # Fields of forcing's `Config` struct, in declaration (= serialisation) order.
 _FIELDS = (
@@ -182,10 +189,22 @@ class Config:
         mods = c.get("modalities")
         if not isinstance(mods, list) or not mods:
             raise ConfigError("bad config: no modalities")
+        unknown = sorted(k for k in c if k not in CORE_KEYS + EXTENSION_KEYS)
+        if unknown:
+            raise ConfigError(
+                f"bad config: unknown key '{unknown[0]}' (known: "
+                f"{', '.join(CORE_KEYS + EXTENSION_KEYS)})"
+            )
         seen = set()
         for i, m in enumerate(mods):
             if not isinstance(m, dict):
                 raise ConfigError(f"bad config: modality {i} is not an object")
+            extra = [k for k in m if k not in MODALITY_KEYS]
+            if extra:
+                raise ConfigError(
+                    f"bad config: unknown field `{extra[0]}`, expected one of "
+                    + ", ".join(f"`{k}`" for k in MODALITY_KEYS)
+                )
             name = m.get("name")
             if not isinstance(name, str) or not name:
                 raise ConfigError(f"bad config: modality {i} has an empty name")

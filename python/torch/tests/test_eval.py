@@ -122,6 +122,9 @@ def test_config_refusals_name_the_problem():
                         ({"level_embed_dim": 3}, "level_embed_dim must be even"),
                         ({"prediction": "x"}, "prediction 'x'"),
                         ({"modalities": []}, "no modalities"),
+                        ({"predicton": "sample"}, "unknown key 'predicton'"),
+                        ({"modalities": [{"name": "a", "dim": 2, "role": "observation",
+                                          "colour": 1}]}, "unknown field `colour`"),
                         ({"fusion": {"senses": ["a"], "anchor": "a", "hidden": 1, "latent": 1,
                                      "dim": 1}}, "cannot also be a sense")]:
         with pytest.raises(ft.ConfigError, match=msg):

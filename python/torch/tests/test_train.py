@@ -6,12 +6,14 @@ lands on the weights `forcing train` writes."""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 from conftest import DEMO, ROOT, rel_err, run, tensors, write, write_config
+from test_eval import check
 
 import forcing_torch as ft
 import forcing_torch.train
@@ -60,9 +62,12 @@ def test_export_windows_holds_forcings_training_data(windows_file):
     assert (t["std"][2] > 0).all()
 
 
-def test_two_process_ddp_run_resumes_and_forcing_samples_it(tmp_path, forcing, windows_file):
+def test_two_process_ddp_run_resumes_and_forcing_samples_it(tmp_path, forcing, windows_file, seed):
     """The uninterrupted run reads the dataset through forcing (rank 0 exports
-    the windows); the split one reads the fixture's export of the same data."""
+    the windows); the split one reads the fixture's export of the same data.
+    The checkpoint evaluates in the module as in `forcing eval`; with
+    FORCING_TORCHRUN_CHECKPOINT set it is copied there, for the serve test
+    (python/tests_serve) to put behind `forcing serve`."""
     straight, split = tmp_path / "a" / "ck.safetensors", tmp_path / "b" / "ck.safetensors"
     args = ["--steps", 4, "--save-every", 2]
     torchrun(*common(tmp_path, forcing), *args, "--output", straight)
@@ -79,6 +84,12 @@ def test_two_process_ddp_run_resumes_and_forcing_samples_it(tmp_path, forcing, w
         "--tokenizer", DEMO / "tokenizer.safetensors", "--mode", "policy", "--history", 2,
         "--future", 4, "--steps", 5, "--output", out, "--device", "cpu")
     assert np.isfinite(tensors(out)["x"]).all()
+    check(forcing, tmp_path, split, np.random.RandomState(seed % (1 << 32)))
+    if os.environ.get("FORCING_TORCHRUN_CHECKPOINT"):
+        keep = os.environ["FORCING_TORCHRUN_CHECKPOINT"]
+        os.makedirs(os.path.dirname(os.path.abspath(keep)), exist_ok=True)
+        shutil.copyfile(split, keep + ".tmp")
+        os.replace(keep + ".tmp", keep)
 
 
 def test_one_process_with_forcings_noise_follows_forcing_train(tmp_path, forcing, windows_file):
