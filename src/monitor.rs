@@ -249,3 +249,66 @@ pub fn evaluate(
     }
     out
 }
+
+/// The naive detector the monitor must beat: each entry of `x [B, T, D]`
+/// scored by how far it lies from the nearer of its two neighbouring steps
+/// (root mean square over its modality's features), so a one-step jump
+/// scores high and the steps beside it do not; at a window's edge, which has
+/// one neighbour and cannot tell which of the two moved, half the distance
+/// to it. Each modality's scores are then divided by their median over all
+/// windows, so that modalities of different scales compete on equal terms.
+/// Returns scores `[B, T, M]`.
+pub fn neighbour_difference(
+    x: &[f32],
+    batch: usize,
+    steps: usize,
+    spans: &[std::ops::Range<usize>],
+) -> Vec<f32> {
+    let d = spans.last().map_or(0, |s| s.end);
+    let m_count = spans.len();
+    let mut score = vec![0.0f32; batch * steps * m_count];
+    if steps < 2 || batch == 0 {
+        return score;
+    }
+    let at = |b: usize, t: usize| &x[(b * steps + t) * d..(b * steps + t + 1) * d];
+    let distance = |u: &[f32], v: &[f32], span: &std::ops::Range<usize>| {
+        let sq: f64 = span
+            .clone()
+            .map(|i| (u[i] as f64 - v[i] as f64).powi(2))
+            .sum();
+        (sq / span.len().max(1) as f64).sqrt()
+    };
+    for b in 0..batch {
+        for t in 0..steps {
+            for (m, span) in spans.iter().enumerate() {
+                let here = at(b, t);
+                let s = match (t.checked_sub(1), (t + 1 < steps).then_some(t + 1)) {
+                    (Some(p), Some(n)) => {
+                        distance(here, at(b, p), span).min(distance(here, at(b, n), span))
+                    }
+                    (Some(o), None) | (None, Some(o)) => 0.5 * distance(here, at(b, o), span),
+                    (None, None) => 0.0,
+                };
+                score[(b * steps + t) * m_count + m] = s as f32;
+            }
+        }
+    }
+    for m in 0..m_count {
+        let mut v: Vec<f32> = score.iter().skip(m).step_by(m_count).copied().collect();
+        let median = quantile(&mut v, 0.5);
+        // A modality that never changes (a constant reading) scores 0
+        // everywhere and stays 0.
+        let scale = if median > 0.0 {
+            median
+        } else {
+            v.iter()
+                .copied()
+                .fold(0.0f32, f32::max)
+                .max(f32::MIN_POSITIVE)
+        };
+        for s in score.iter_mut().skip(m).step_by(m_count) {
+            *s /= scale;
+        }
+    }
+    score
+}

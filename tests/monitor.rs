@@ -1,5 +1,5 @@
-//! The monitor's calibration against a naive f64 reference on random
-//! scores, and `forcing monitor train|score|eval` end to end on small
+//! The monitor's calibration and the neighbour-difference baseline against
+//! naive f64 references on random inputs, and `forcing monitor train|score|eval` end to end on small
 //! generated insertion datasets, with its bad inputs refused in one line.
 
 mod common;
@@ -8,7 +8,7 @@ use common::{forcing, ok};
 
 use common::fresh_seed;
 use forcing::anomaly::{AnomalyOptions, Scoring};
-use forcing::monitor::{evaluate, Calibration, PlacedLabel};
+use forcing::monitor::{evaluate, neighbour_difference, Calibration, PlacedLabel};
 use forcing::rng::Rng;
 use forcing::tensors::TensorFile;
 use std::path::Path;
@@ -83,6 +83,91 @@ fn calibration_matches_a_naive_reference_and_meets_its_false_alarm_rate() {
         assert_eq!(a == 1, s > c.threshold);
     }
     cal.validate(1000).unwrap();
+}
+
+/// The baseline against a direct f64 computation (the nearer neighbour's
+/// distance, half the one neighbour's at the edges, median by the textbook
+/// rule), on
+/// modalities whose scales differ by six orders of magnitude, with one
+/// spike per window that it must find (windows enough that the medians are
+/// of clean entries).
+#[test]
+fn neighbour_difference_matches_a_naive_reference_and_finds_spikes() {
+    let mut rng = Rng::new(fresh_seed("neighbour difference"));
+    let (batch, steps) = (8 + rng.below(8) as usize, 6 + rng.below(8) as usize);
+    let dims: Vec<usize> = (0..2 + rng.below(4))
+        .map(|_| 1 + rng.below(8) as usize)
+        .collect();
+    let scales: Vec<f64> = dims
+        .iter()
+        .map(|_| 10f64.powf(rng.uniform() * 6.0 - 3.0))
+        .collect();
+    let mut spans = Vec::new();
+    for &d in &dims {
+        let start = spans.last().map_or(0, |s: &std::ops::Range<usize>| s.end);
+        spans.push(start..start + d);
+    }
+    let (d, m_count) = (spans.last().unwrap().end, dims.len());
+    let mut x = vec![0.0f32; batch * steps * d];
+    for (i, v) in x.iter_mut().enumerate() {
+        let m = spans.iter().position(|s| s.contains(&(i % d))).unwrap();
+        *v = (rng.normal() * scales[m]) as f32;
+    }
+    let mut spikes = Vec::new();
+    for b in 0..batch {
+        let (t, m) = (
+            rng.below(steps as u64) as usize,
+            rng.below(m_count as u64) as usize,
+        );
+        for i in spans[m].clone() {
+            x[(b * steps + t) * d + i] += (24.0 * scales[m]) as f32;
+        }
+        spikes.push((t, m));
+    }
+    let got = neighbour_difference(&x, batch, steps, &spans);
+    // The reference.
+    let at = |b: usize, t: usize, i: usize| x[(b * steps + t) * d + i] as f64;
+    let dist = |b: usize, t: usize, n: usize, s: &std::ops::Range<usize>| {
+        let sq: f64 = s.clone().map(|i| (at(b, t, i) - at(b, n, i)).powi(2)).sum();
+        (sq / s.len() as f64).sqrt()
+    };
+    let mut raw = vec![0.0f64; batch * steps * m_count];
+    for b in 0..batch {
+        for t in 0..steps {
+            for (m, s) in spans.iter().enumerate() {
+                raw[(b * steps + t) * m_count + m] = if t == 0 {
+                    dist(b, 0, 1, s) / 2.0
+                } else if t + 1 == steps {
+                    dist(b, t, t - 1, s) / 2.0
+                } else {
+                    dist(b, t, t - 1, s).min(dist(b, t, t + 1, s))
+                };
+            }
+        }
+    }
+    for m in 0..m_count {
+        let median = quantile(raw.iter().skip(m).step_by(m_count).copied().collect(), 0.5);
+        for (i, &r) in raw.iter().enumerate().filter(|(i, _)| i % m_count == m) {
+            let want = r / median;
+            assert!(
+                (got[i] as f64 - want).abs() <= 1e-4 * want.abs().max(1.0),
+                "entry {i}: {} against {want}",
+                got[i]
+            );
+        }
+    }
+    let labels: Vec<PlacedLabel> = spikes
+        .iter()
+        .enumerate()
+        .map(|(window, &(t, m))| PlacedLabel {
+            window,
+            t,
+            m,
+            kind: "spike".into(),
+        })
+        .collect();
+    let r = evaluate(&got, &vec![0; got.len()], steps, m_count, &labels);
+    assert_eq!(r["spike"].time_mod, batch, "every spike is localised");
 }
 
 #[test]

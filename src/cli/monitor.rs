@@ -368,13 +368,16 @@ fn score_dataset(o: &mut Opened, ds: &Dataset, stride: usize) -> Result<Scored> 
 }
 
 /// Each window's first tick as an index into its episode's ticks.
-fn start_ticks(ds: &Dataset, w: &inputs::FromDataset) -> Vec<usize> {
+fn start_ticks(ds: &Dataset, w: &inputs::FromDataset) -> Result<Vec<usize>> {
     (0..w.batch)
         .map(|b| {
             let ticks = &ds.episodes()[w.episode[b]].ticks;
-            ticks
-                .binary_search(&w.stamps[b * w.steps])
-                .unwrap_or_default()
+            let stamp = w.stamps[b * w.steps];
+            ticks.binary_search(&stamp).map_err(|_| {
+                Error::Msg(format!(
+                    "window {b} starts at {stamp} ns, which is not a tick of its episode"
+                ))
+            })
         })
         .collect()
 }
@@ -393,7 +396,7 @@ fn score(a: ScoreArgs, verbose: bool) -> Result<()> {
         .windows
         .episode
         .iter()
-        .zip(start_ticks(&ds, &s.windows))
+        .zip(start_ticks(&ds, &s.windows)?)
         .flat_map(|(&e, start)| [e as i32, start as i32])
         .collect();
     let alarm: Vec<i32> = s.alarms.iter().map(|&v| v as i32).collect();
@@ -519,7 +522,7 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
     let stride = o.cal.window;
     let s = score_dataset(&mut o, &ds, stride)?;
     let (t, m) = (s.windows.steps, names.len());
-    let starts = start_ticks(&ds, &s.windows);
+    let starts = start_ticks(&ds, &s.windows)?;
     let mut placed = Vec::new();
     let mut unplaced = 0;
     for (e, step, mm, kind) in wanted {
@@ -536,6 +539,10 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
         }
     }
     let results = crate::monitor::evaluate(&s.calibrated, &s.alarms, t, m, &placed);
+    // The baseline on the same windows: localisation only (it has no alarms).
+    let spans = o.model.config.spans();
+    let naive = crate::monitor::neighbour_difference(&s.windows.x, s.windows.batch, t, &spans);
+    let naive = crate::monitor::evaluate(&naive, &vec![0; naive.len()], t, m, &placed);
     // False alarms: entries of episodes without anomalies.
     let (mut clean, mut raised) = (0usize, 0usize);
     for b in 0..s.windows.batch {
@@ -551,6 +558,9 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
             "{}",
             serde_json::json!({
                 "kinds": results,
+                "naive": naive.iter().map(|(k, r)| (k.clone(), serde_json::json!({
+                    "anomalies": r.anomalies, "time": r.time, "time_mod": r.time_mod,
+                }))).collect::<serde_json::Map<_, _>>(),
                 "unplaced": unplaced,
                 "chance": 1.0 / (t * m) as f64,
                 "false_alarm": false_alarm,
@@ -564,18 +574,22 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
         s.windows.batch,
         100.0 / (t * m) as f64
     );
-    println!("| anomaly | count | Time | Time-Mod | detected |");
-    println!("| --- | --- | --- | --- | --- |");
+    println!("| anomaly | count | Time | Time-Mod | detected | naive Time | naive Time-Mod |");
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
     let pct = |k: usize, n: usize| 100.0 * k as f64 / n.max(1) as f64;
     for (kind, r) in &results {
+        let n = &naive[kind];
         println!(
-            "| {kind} | {} | {:.1}% | {:.1}% | {:.1}% |",
+            "| {kind} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.1}% |",
             r.anomalies,
             pct(r.time, r.anomalies),
             pct(r.time_mod, r.anomalies),
-            pct(r.detected, r.anomalies)
+            pct(r.detected, r.anomalies),
+            pct(n.time, n.anomalies),
+            pct(n.time_mod, n.anomalies)
         );
     }
+    println!("naive: the neighbour-difference detector on the same windows (docs/monitor.md)");
     if unplaced > 0 {
         println!("{unplaced} labelled anomalies fall outside every scored window (episode tails)");
     }
