@@ -6,7 +6,7 @@ use forcing::level::{Block, Mode, ModeSpec};
 use forcing::model::Denoiser;
 use forcing::rng::Rng;
 use forcing::train::objective::{sample_levels, sample_window_levels, MISSING_RATE};
-use forcing::train::optim::{adamw_step, clip_grad_norm, decay_mask, lr_at, AdamWConfig};
+use forcing::train::optim::{adamw_step, clip_grad_norm, decay_mask, lr_at, AdamWConfig, Rounding};
 use forcing::train::{TrainConfig, Trainer};
 
 #[test]
@@ -28,7 +28,15 @@ fn adamw_matches_hand_computation() {
     for (t, g) in grads.iter().enumerate() {
         let t1 = (t + 1) as i32;
         adamw_step(
-            &cfg, t1 as u64, lr as f32, &decay, &mut p, g, &mut m, &mut v,
+            &cfg,
+            Rounding::F32,
+            t1 as u64,
+            lr as f32,
+            &decay,
+            &mut p,
+            g,
+            &mut m,
+            &mut v,
         );
         for i in 0..3 {
             let gi = g[i] as f64;
@@ -62,9 +70,9 @@ fn schedule_and_clipping() {
     assert!((lr_at(110, 1.0, 10, 110, 0.1) - 0.1).abs() < 1e-7);
     assert!((lr_at(500, 1.0, 10, 110, 0.1) - 0.1).abs() < 1e-7);
     let mut g = [3.0f32, 4.0];
-    assert_eq!(clip_grad_norm(&mut g, 10.0), 5.0);
+    assert_eq!(clip_grad_norm(&mut g, 10.0, Rounding::F32), 5.0);
     assert_eq!(g, [3.0, 4.0], "a norm under the limit is left alone");
-    assert_eq!(clip_grad_norm(&mut g, 1.0), 5.0);
+    assert_eq!(clip_grad_norm(&mut g, 1.0, Rounding::F32), 5.0);
     assert!((g[0] - 0.6).abs() < 1e-6 && (g[1] - 0.8).abs() < 1e-6);
 }
 

@@ -71,9 +71,9 @@ pub fn inspect(path: &Path) -> Result<()> {
             );
             println!("parameters  {}", tok.params.len());
         }
-        train::trainer::STATE_FORMAT | fdp::train::STATE_FORMAT => {
-            let (run, step, shape) = train::trainer::state_run(&file)?;
-            if format == fdp::train::STATE_FORMAT {
+        train::trainer::STATE_FORMAT | fdp::trainer::STATE_FORMAT => {
+            let (run, step, shape) = train::state::state_run(&file)?;
+            if format == fdp::trainer::STATE_FORMAT {
                 let (base, fdp) = fdp::format::split_config(&file)?;
                 print_model(&base, crate::model::Layout::denoiser(&base).len);
                 let (_, _, layout) = fdp::Fdp::check(&base, &fdp)
@@ -101,7 +101,7 @@ pub fn inspect(path: &Path) -> Result<()> {
             fdp::format::FDP_FORMAT,
             tokenizer::format::TOKENIZER_FORMAT,
             train::trainer::STATE_FORMAT,
-            fdp::train::STATE_FORMAT
+            fdp::trainer::STATE_FORMAT
         ),
     }
     println!("tensors");

@@ -13,7 +13,7 @@ use crate::model::{Denoiser, Stats};
 use crate::prepare;
 use crate::runtime::OBS_CLIP;
 use crate::tokenizer::Tokenizer;
-use crate::train::{StepStats, TrainConfig, Trainer};
+use crate::train::{Resumable, StepStats, TrainConfig, Trainer, Training};
 use crate::{bail, ensure};
 use std::path::{Path, PathBuf};
 
@@ -185,61 +185,6 @@ pub(super) fn config_for(
     Ok(cfg)
 }
 
-/// What the loop needs of a trainer (`Trainer` and `FdpTrainer` alike).
-trait Run {
-    fn steps_done(&self) -> u64;
-    fn total(&self) -> u64;
-    fn batch(&self) -> usize;
-    fn params(&self) -> usize;
-    fn advance(&mut self, n: u64, progress: &mut dyn FnMut(&StepStats)) -> Result<()>;
-    /// Saves the EMA weights to `ck` and everything `--resume` needs to `state`.
-    fn save(&self, ck: &Path, state: &Path) -> Result<()>;
-}
-
-impl Run for Trainer {
-    fn steps_done(&self) -> u64 {
-        self.step_count()
-    }
-    fn total(&self) -> u64 {
-        self.config().total_steps
-    }
-    fn batch(&self) -> usize {
-        self.config().batch
-    }
-    fn params(&self) -> usize {
-        self.model().param_count()
-    }
-    fn advance(&mut self, n: u64, progress: &mut dyn FnMut(&StepStats)) -> Result<()> {
-        self.train(n, progress)
-    }
-    fn save(&self, ck: &Path, state: &Path) -> Result<()> {
-        checkpoint::save(&self.ema_model(), ck)?;
-        Trainer::save(self, state)
-    }
-}
-
-impl Run for FdpTrainer {
-    fn steps_done(&self) -> u64 {
-        self.step_count()
-    }
-    fn total(&self) -> u64 {
-        self.config().total_steps
-    }
-    fn batch(&self) -> usize {
-        self.config().batch
-    }
-    fn params(&self) -> usize {
-        self.model().residual_param_count()
-    }
-    fn advance(&mut self, n: u64, progress: &mut dyn FnMut(&StepStats)) -> Result<()> {
-        self.train(n, progress)
-    }
-    fn save(&self, ck: &Path, state: &Path) -> Result<()> {
-        crate::fdp::format::save(&self.ema_model(), ck)?;
-        FdpTrainer::save(self, state)
-    }
-}
-
 /// Dataset windows in model units for `cfg`, and the statistics they were
 /// normalised with (the dataset's own, or `stats` when given).
 fn windows(
@@ -350,46 +295,47 @@ pub fn run_residual(r: ResidualArgs) -> Result<()> {
 }
 
 /// The training loop shared by `train` and `train-residual`.
-fn drive(trainer: &mut dyn Run, a: &Args, state: &Path) -> Result<()> {
+fn drive<T: Resumable>(trainer: &mut Training<T>, a: &Args, state: &Path) -> Result<()> {
     let csv_path = beside(&a.output, "loss.csv");
     let png_path = beside(&a.output, "loss.png");
-    let total = trainer.total();
+    let total = trainer.config().total_steps;
     let until = a.stop_after.unwrap_or(total).min(total);
     ensure!(a.save_every >= 1, "--save-every must be at least 1");
-    let mut log = read_log(&csv_path, trainer.steps_done(), a.resume)?;
+    let mut log = read_log(&csv_path, trainer.step_count(), a.resume)?;
+    let batch = trainer.config().batch;
     eprintln!(
-        "training {} parameters for {total} steps, batch {}",
-        trainer.params(),
-        trainer.batch()
+        "training {} parameters for {total} steps, batch {batch}",
+        trainer.task().params().len(),
     );
     let bar = progress::bar(total, "train");
-    bar.set_position(trainer.steps_done());
+    bar.set_position(trainer.step_count());
     let start = std::time::Instant::now();
-    let first = trainer.steps_done();
-    let batch = trainer.batch() as f64;
-    let save = |t: &dyn Run, log: &[StepStats]| -> Result<()> {
-        t.save(&a.output, state)?;
+    let first = trainer.step_count();
+    let batch = batch as f64;
+    let save = |t: &Training<T>, log: &[StepStats]| -> Result<()> {
+        t.save_checkpoint(&a.output)?;
+        t.save(state)?;
         write_log(&csv_path, &png_path, log)
     };
-    while trainer.steps_done() < until {
-        let done = trainer.steps_done();
+    while trainer.step_count() < until {
+        let done = trainer.step_count();
         let chunk = (until - done).min(a.save_every - done % a.save_every);
-        trainer.advance(chunk, &mut |s: &StepStats| {
+        trainer.train(chunk, |s: &StepStats| {
             log.push(*s);
             let rate = (s.step - first) as f64 * batch / start.elapsed().as_secs_f64().max(1e-9);
             bar.set_position(s.step);
             bar.set_message(format!("loss {:.4} · {rate:.0} windows/s", s.loss));
         })?;
-        save(&*trainer, &log)?;
+        save(trainer, &log)?;
     }
     bar.finish();
-    if trainer.steps_done() == first {
-        save(&*trainer, &log)?;
+    if trainer.step_count() == first {
+        save(trainer, &log)?;
     }
     eprintln!(
         "wrote {} (EMA weights at step {}), {}, {}",
         a.output.display(),
-        trainer.steps_done(),
+        trainer.step_count(),
         csv_path.display(),
         png_path.display()
     );

@@ -262,7 +262,7 @@ impl Learner {
         let mut stats = split_surrogate(&net, parts, episodes, adv, steps, ppo.clip, mb, grads);
         let done = self
             .opt
-            .finish(&self.cfg, stats.loss, &mut self.model.params)?;
+            .finish(&self.cfg.optimiser(), stats.loss, &mut self.model.params)?;
         stats.grad_norm = done.grad_norm;
         stats.updates = 1;
         // A short last minibatch differs in size from iteration to

@@ -7,7 +7,8 @@
 //! - `layout`: the residual's flat parameter layout;
 //! - `format`: the `fdp/1` file, and `load_any` for either model format;
 //! - `cpu`: the composed forward (`CpuFdp`: `Forward` + `Engine`);
-//! - `train`: the composed training forward/backward and `FdpTrainer`;
+//! - `train`: the composed training forward/backward;
+//! - `trainer`: `FdpTrainer`, the residual's run of the shared training loop;
 //! - `baselines`: score composition (PoCo) and modality-level guidance.
 
 pub mod baselines;
@@ -15,13 +16,14 @@ pub mod cpu;
 pub mod format;
 pub mod layout;
 pub mod train;
+pub mod trainer;
 
 pub use crate::model::base_view::{apply_base_view, base_view, hidden_mask};
 pub use baselines::{BaseView, ModalityGuidance, ScoreComposition};
 pub use cpu::CpuFdp;
 pub use format::{load_any, AnyModel};
 pub use layout::ResidualLayout;
-pub use train::FdpTrainer;
+pub use trainer::FdpTrainer;
 
 use crate::config::Config;
 use crate::error::{Error, Result};

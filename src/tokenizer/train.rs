@@ -2,27 +2,37 @@
 //! cloud a step `t ~ U{1 … 200}` and noise `ε ~ N(0, I)`, the decoder
 //! conditioned on the encoder's `z` predicts ε from
 //! `x_t = sqrt(ᾱ_t) x_0 + sqrt(1 − ᾱ_t) ε`, loss = mean squared error over
-//! every coordinate. Encoder and decoder train jointly with Adam (Luo &
-//! Hu's settings: β = (0.9, 0.999), ε = 1e-8, no weight decay, gradient
-//! norm clipped to 10).
+//! every coordinate. Encoder and decoder train jointly in the shared
+//! training loop (`train::Training`) with Luo & Hu's settings: Adam with
+//! β = (0.9, 0.999), ε = 1e-8, no weight decay, gradient norm clipped to 10.
 
 use super::{check_points, net, schedule, Tokenizer};
 use crate::error::Result;
 use crate::rng::Rng;
+use crate::train::optim::{self, AdamWConfig, Optimiser, Rounding};
+use crate::train::{split, Trainable, Training};
 use crate::{bail, ensure};
 
-pub const ADAM_BETA1: f64 = 0.9;
-pub const ADAM_BETA2: f64 = 0.999;
-pub const ADAM_EPS: f64 = 1e-8;
+/// Luo & Hu's Adam: AdamW without weight decay.
+pub const ADAM: AdamWConfig = AdamWConfig {
+    beta1: 0.9,
+    beta2: 0.999,
+    eps: 1e-8,
+    weight_decay: 0.0,
+};
 /// Global gradient-norm clip (Luo & Hu's `max_grad_norm`).
-pub const MAX_GRAD_NORM: f64 = 10.0;
+pub const MAX_GRAD_NORM: f32 = 10.0;
 /// The learning rate Luo & Hu train their autoencoder with; the CLI default.
 pub const DEFAULT_LR: f32 = 1e-3;
+/// The decay of the EMA the training loop keeps of every run; the
+/// tokenizer itself keeps its raw weights, as Luo & Hu's does.
+const EMA_DECAY: f32 = 0.999;
 
-/// The learning rate over a run: `start` for the first half of the steps,
-/// then linear to `end` at the last step, as Luo & Hu decay 1e-3 to 1e-4
-/// over their run's second half (a late decay sharpens the latent after
-/// the fast early progress a high rate buys). `end == start` is constant.
+/// The two learning rates of a run: `start` for the first half of the
+/// steps, then linear to `end` at the last step
+/// (`optim::LrSchedule::HoldLinear`), as Luo & Hu decay 1e-3 to 1e-4 over
+/// their run's second half (a late decay sharpens the latent after the fast
+/// early progress a high rate buys). `end == start` is constant.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LrSchedule {
     pub start: f32,
@@ -48,66 +58,19 @@ impl LrSchedule {
         Ok(())
     }
 
+    /// The schedule of a run of `steps` steps.
+    pub fn over(&self, steps: usize) -> optim::LrSchedule {
+        optim::LrSchedule::HoldLinear {
+            start: self.start,
+            end: self.end,
+            total: steps as u64,
+        }
+    }
+
     /// The rate of step `step` (1-based) of `steps`.
     pub fn at(&self, step: usize, steps: usize) -> f32 {
-        let half = steps / 2;
-        if step <= half {
-            return self.start;
-        }
-        let f = (step - half) as f64 / (steps - half) as f64;
-        (self.start as f64 + (self.end as f64 - self.start as f64) * f) as f32
+        self.over(steps).at(step as u64 - 1)
     }
-}
-
-/// Adam (Kingma & Ba) in PyTorch's form, moments in the parameter layout.
-pub struct Adam {
-    m: Vec<f32>,
-    v: Vec<f32>,
-    step: u64,
-}
-
-impl Adam {
-    pub fn new(len: usize) -> Adam {
-        Adam {
-            m: vec![0.0; len],
-            v: vec![0.0; len],
-            step: 0,
-        }
-    }
-
-    pub fn update(&mut self, params: &mut [f32], grad: &[f32], lr: f32) {
-        self.step += 1;
-        let bc1 = 1.0 - ADAM_BETA1.powi(self.step as i32);
-        let bc2 = 1.0 - ADAM_BETA2.powi(self.step as i32);
-        let step_size = (lr as f64 / bc1) as f32;
-        let inv_bc2 = (1.0 / bc2.sqrt()) as f32;
-        let (b1, b2, eps) = (ADAM_BETA1 as f32, ADAM_BETA2 as f32, ADAM_EPS as f32);
-        for (((p, &g), m), v) in params
-            .iter_mut()
-            .zip(grad)
-            .zip(&mut self.m)
-            .zip(&mut self.v)
-        {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= step_size * *m / (v.sqrt() * inv_bc2 + eps);
-        }
-    }
-}
-
-/// Scales `grad` so its global L2 norm is at most `max` (as PyTorch's
-/// `clip_grad_norm_`); returns the norm before clipping.
-pub fn clip_grad_norm(grad: &mut [f32], max: f64) -> f64 {
-    let norm = grad
-        .iter()
-        .map(|&g| (g as f64) * (g as f64))
-        .sum::<f64>()
-        .sqrt();
-    if norm > max {
-        let coef = (max / (norm + 1e-6)) as f32;
-        grad.iter_mut().for_each(|g| *g *= coef);
-    }
-    norm
 }
 
 /// A training batch: clouds and noise `[batch, n, 3]`, one step in
@@ -272,32 +235,74 @@ impl Tokenizer {
         lr.check()?;
         let mapped = self.affine.map(clouds);
         let per = n_points * 3;
-        let mut rng = Rng::new(seed);
-        let mut adam = Adam::new(self.params.len());
-        let mut grad = vec![0.0f32; self.params.len()];
-        let count = crate::train::split::count_for(batch * n_points).min(batch);
-        let mut parts = vec![vec![0.0f32; self.params.len()]; count];
-        let mut x0 = vec![0.0f32; batch * per];
-        let mut noise = vec![0.0f32; batch * per];
-        for step in 1..=steps {
-            for b in 0..batch {
-                let i = rng.below(n_clouds as u64) as usize;
-                x0[b * per..(b + 1) * per].copy_from_slice(&mapped[i * per..(i + 1) * per]);
-            }
-            let t: Vec<usize> = (0..batch)
-                .map(|_| 1 + rng.below(schedule::STEPS as u64) as usize)
-                .collect();
-            rng.fill_normal(&mut noise);
-            grad.fill(0.0);
-            let loss =
-                self.split_loss_and_grad(&x0, batch, n_points, &t, &noise, &mut parts, &mut grad)?;
-            if !loss.is_finite() || grad.iter().any(|g| !g.is_finite()) {
-                bail!("train: the loss diverged at step {step} (loss {loss}); lower the learning rate");
-            }
-            clip_grad_norm(&mut grad, MAX_GRAD_NORM);
-            adam.update(&mut self.params, &grad, lr.at(step, steps));
-            progress(step, loss);
+        let count = split::count_for(batch * n_points).min(batch);
+        let len = self.params.len();
+        let task = TokenizerTask {
+            tok: self,
+            clouds: mapped,
+            n_clouds,
+            n_points,
+            batch,
+            lr: lr.over(steps),
+            parts: vec![vec![0.0; len]; count],
+            x0: vec![0.0; batch * per],
+            noise: vec![0.0; batch * per],
+        };
+        Training::fresh(task, seed).train(steps as u64, |s| progress(s.step as usize, s.loss))
+    }
+}
+
+/// A tokenizer with its clouds (in model units) and the batch's scratch.
+struct TokenizerTask<'a> {
+    tok: &'a mut Tokenizer,
+    clouds: Vec<f32>,
+    n_clouds: usize,
+    n_points: usize,
+    batch: usize,
+    lr: optim::LrSchedule,
+    /// Per-thread gradients (`Tokenizer::split_loss_and_grad`).
+    parts: Vec<Vec<f32>>,
+    x0: Vec<f32>,
+    noise: Vec<f32>,
+}
+
+impl Trainable for TokenizerTask<'_> {
+    fn params(&self) -> &[f32] {
+        &self.tok.params
+    }
+
+    fn params_mut(&mut self) -> &mut [f32] {
+        &mut self.tok.params
+    }
+
+    /// Nothing decays (Luo & Hu's Adam).
+    fn decay_mask(&self) -> Vec<bool> {
+        vec![false; self.tok.params.len()]
+    }
+
+    fn optimiser(&self) -> Optimiser {
+        Optimiser {
+            schedule: self.lr,
+            adamw: ADAM,
+            rounding: Rounding::F64,
+            grad_clip: MAX_GRAD_NORM,
+            ema_decay: EMA_DECAY,
         }
-        Ok(())
+    }
+
+    /// Draws the `batch` cloud indices, the `batch` steps t, then the noise.
+    fn loss_and_grad(&mut self, rng: &mut Rng, grads: &mut [f32]) -> Result<f32> {
+        let (batch, n) = (self.batch, self.n_points);
+        let per = n * 3;
+        for b in 0..batch {
+            let i = rng.below(self.n_clouds as u64) as usize;
+            self.x0[b * per..(b + 1) * per].copy_from_slice(&self.clouds[i * per..(i + 1) * per]);
+        }
+        let t: Vec<usize> = (0..batch)
+            .map(|_| 1 + rng.below(schedule::STEPS as u64) as usize)
+            .collect();
+        rng.fill_normal(&mut self.noise);
+        self.tok
+            .split_loss_and_grad(&self.x0, batch, n, &t, &self.noise, &mut self.parts, grads)
     }
 }

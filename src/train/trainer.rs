@@ -1,22 +1,22 @@
-//! `Trainer`: MDF training of a `Denoiser` on normalised windows `[N, T, D]`,
-//! deterministic from its seed, with its whole state (step, weights, EMA,
-//! Adam moments, RNG) saved to one safetensors file so that a resumed run
-//! continues bit for bit.
+//! `Trainer`: MDF training of a `Denoiser` on normalised windows `[N, T, D]`
+//! (`DenoiserTask` run by the shared `Training` loop), its run config, and
+//! the loss and gradient of a batch.
 
 use super::batch::Batch;
 use super::net::{Net, Workspace};
 use super::objective::{counted_entries, mse_loss_masked};
-use super::optim::{self, AdamWConfig, OptimState};
+use super::optim::{self, AdamWConfig, LrSchedule, Optimiser, Rounding};
 use super::split::{self, Part};
+use super::state;
+use super::trainable::{Resumable, Trainable, Training};
 use crate::config::Config;
 use crate::cpu::ops::level_embedding_table;
 use crate::error::{Error, Result};
 use crate::model::{Denoiser, Stats};
 use crate::rng::Rng;
-use crate::tensors::{self, Out, TensorFile};
+use crate::tensors::{Out, TensorFile};
 use crate::{bail, ensure};
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
 use std::path::Path;
 
 /// Training hyper-parameters; saved with the state.
@@ -133,17 +133,23 @@ impl TrainConfig {
         );
         Ok(())
     }
-}
 
-/// What one step did, for progress bars and loss logs.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct StepStats {
-    /// Steps done after this one (1-based).
-    pub step: u64,
-    pub loss: f32,
-    /// Global gradient norm before clipping.
-    pub grad_norm: f32,
-    pub lr: f32,
+    /// The optimiser of a run by this config: AdamW, the warm-up and cosine
+    /// schedule, the clip and the EMA, scalars rounded to f32.
+    pub fn optimiser(&self) -> Optimiser {
+        Optimiser {
+            schedule: LrSchedule::WarmupCosine {
+                lr: self.lr,
+                warmup: self.warmup_steps,
+                total: self.total_steps,
+                min_ratio: self.min_lr_ratio,
+            },
+            adamw: self.adamw,
+            rounding: Rounding::F32,
+            grad_clip: self.grad_clip,
+            ema_decay: self.ema_decay,
+        }
+    }
 }
 
 /// The loss of one batch and its gradient, accumulated into `grads`: `x` is
@@ -289,48 +295,9 @@ pub fn split_loss_and_grad(
 }
 
 pub const STATE_FORMAT: &str = "train-state/1";
-const KEY_FORMAT: &str = "forcing.format";
-const KEY_CONFIG: &str = "forcing.config";
-const KEY_TRAIN: &str = "forcing.train";
-const KEY_STEP: &str = "forcing.step";
-const KEY_RNG: &str = "forcing.rng";
-const KEY_DATA: &str = "forcing.data_shape";
 
-#[derive(Serialize, Deserialize)]
-struct RngState {
-    s: [u64; 4],
-    /// The cached Box–Muller normal as f64 bits, so it survives JSON exactly.
-    spare: Option<u64>,
-}
-
-impl RngState {
-    fn of(rng: &Rng) -> RngState {
-        let (s, spare) = rng.state();
-        RngState {
-            s,
-            spare: spare.map(f64::to_bits),
-        }
-    }
-
-    fn rng(&self) -> Rng {
-        Rng::from_state(self.s, self.spare.map(f64::from_bits))
-    }
-}
-
-pub struct Trainer {
-    cfg: TrainConfig,
-    model: Denoiser,
-    opt: OptimState,
-    /// Per modality, hidden by `cfg.hide`; empty when nothing is hidden.
-    hidden: Vec<bool>,
-    table: Vec<f32>,
-    windows: Vec<f32>,
-    shape: [usize; 3],
-    rng: Rng,
-    /// The batch's parts, one per thread (`split`).
-    parts: Vec<Part>,
-    batch: Batch,
-}
+/// MDF training of a `Denoiser`.
+pub type Trainer = Training<DenoiserTask>;
 
 impl Trainer {
     /// A fresh run from `model`'s weights (the EMA starts equal to them) on
@@ -341,9 +308,135 @@ impl Trainer {
         shape: [usize; 3],
         cfg: TrainConfig,
     ) -> Result<Trainer> {
-        let opt = OptimState::fresh(&model.params, optim::decay_mask(&model.layout));
-        let rng = Rng::new(cfg.seed);
-        Self::assemble(model, windows, shape, cfg, opt, rng)
+        let seed = cfg.seed;
+        let task = DenoiserTask::assemble(model, windows, shape, cfg)?;
+        Ok(Training::fresh(task, seed))
+    }
+}
+
+/// A denoiser with its windows, the run config and the batch's scratch.
+pub struct DenoiserTask {
+    cfg: TrainConfig,
+    model: Denoiser,
+    /// Per modality, hidden by `cfg.hide`; empty when nothing is hidden.
+    hidden: Vec<bool>,
+    table: Vec<f32>,
+    windows: Vec<f32>,
+    shape: [usize; 3],
+    /// The batch's parts, one per thread (`split`).
+    parts: Vec<Part>,
+    batch: Batch,
+}
+
+impl Trainable for DenoiserTask {
+    fn params(&self) -> &[f32] {
+        &self.model.params
+    }
+
+    fn params_mut(&mut self) -> &mut [f32] {
+        &mut self.model.params
+    }
+
+    fn decay_mask(&self) -> Vec<bool> {
+        optim::decay_mask(&self.model.layout)
+    }
+
+    fn optimiser(&self) -> Optimiser {
+        self.cfg.optimiser()
+    }
+
+    /// Randomness: `Batch::draw`.
+    fn loss_and_grad(&mut self, rng: &mut Rng, grads: &mut [f32]) -> Result<f32> {
+        let c = &self.model.config;
+        let senses = self.model.layout.fusion.as_ref().map(|f| &f.fusion);
+        let b = &mut self.batch;
+        b.draw(
+            rng,
+            &self.windows,
+            self.shape,
+            &self.cfg,
+            c,
+            &self.model.schedule,
+            senses,
+        )?;
+        if !self.hidden.is_empty() {
+            crate::model::base_view::apply_base_view(c, &self.hidden, &mut b.x, &mut b.levels);
+        }
+        Ok(split_loss_and_grad(
+            &self.model,
+            &self.table,
+            &mut self.parts,
+            &b.x,
+            &b.levels,
+            &b.x0,
+            &b.noise,
+            &self.hidden,
+            grads,
+        ))
+    }
+}
+
+impl Resumable for DenoiserTask {
+    type Model = Denoiser;
+    const FORMAT: &'static str = STATE_FORMAT;
+    const WHAT: &'static str = "a training state";
+
+    fn model(&self) -> &Denoiser {
+        &self.model
+    }
+
+    fn with_params(&self, params: &[f32]) -> Denoiser {
+        Denoiser {
+            params: params.to_vec(),
+            ..self.model.clone()
+        }
+    }
+
+    fn save_model(model: &Denoiser, path: &Path) -> Result<()> {
+        crate::checkpoint::save(model, path)
+    }
+
+    fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    fn model_config(&self) -> String {
+        self.model.config.to_json()
+    }
+
+    fn data_shape(&self) -> [usize; 3] {
+        self.shape
+    }
+
+    fn tensors(&self) -> Vec<(String, Vec<usize>, Out<'_>)> {
+        let (len, d) = (self.model.params.len(), self.model.config.feature_dim());
+        let st = &self.model.stats;
+        vec![
+            (
+                "params".to_string(),
+                vec![len],
+                Out::F32(&self.model.params),
+            ),
+            ("stats.mean".to_string(), vec![d], Out::F32(&st.mean)),
+            ("stats.std".to_string(), vec![d], Out::F32(&st.std)),
+        ]
+    }
+
+    fn take_model(file: &mut TensorFile) -> Result<Denoiser> {
+        let p = file.path.clone();
+        let config = Config::from_json(&state::model_config(file)?)
+            .map_err(|e| Error::Msg(format!("{p}: {e}")))?;
+        crate::checkpoint::check_fits(file, &config, config.d_model, config.n_layers)?;
+        let layout = crate::model::Layout::denoiser(&config);
+        let d = config.feature_dim();
+        let params = file.take_f32("params", &[Some(layout.len)])?.1;
+        let mut take =
+            |name: &str, n: usize| -> Result<Vec<f32>> { Ok(file.take_f32(name, &[Some(n)])?.1) };
+        let stats = Stats {
+            mean: take("stats.mean", d)?,
+            std: take("stats.std", d)?,
+        };
+        Denoiser::from_parts(config, params, stats)
     }
 
     fn assemble(
@@ -351,9 +444,7 @@ impl Trainer {
         windows: Vec<f32>,
         shape: [usize; 3],
         cfg: TrainConfig,
-        opt: OptimState,
-        rng: Rng,
-    ) -> Result<Trainer> {
+    ) -> Result<DenoiserTask> {
         cfg.validate()?;
         let c = &model.config;
         check_windows(c, &windows, shape)?;
@@ -372,182 +463,17 @@ impl Trainer {
         let parts = split::parts(c, model.params.len(), cfg.batch, t, count);
         let table = level_embedding_table(c.levels, c.level_embed_dim);
         let m_count = c.n_modalities();
-        Ok(Trainer {
-            opt,
+        Ok(DenoiserTask {
             hidden,
             table,
             windows,
             shape,
-            rng,
             parts,
             batch: Batch::new(rows, d, m_count),
             cfg,
             model,
         })
     }
-
-    /// One optimiser step (randomness: `Batch::draw`).
-    pub fn step(&mut self) -> Result<StepStats> {
-        let c = &self.model.config;
-        let senses = self.model.layout.fusion.as_ref().map(|f| &f.fusion);
-        let b = &mut self.batch;
-        b.draw(
-            &mut self.rng,
-            &self.windows,
-            self.shape,
-            &self.cfg,
-            c,
-            &self.model.schedule,
-            senses,
-        )?;
-        if !self.hidden.is_empty() {
-            crate::model::base_view::apply_base_view(c, &self.hidden, &mut b.x, &mut b.levels);
-        }
-        let loss = split_loss_and_grad(
-            &self.model,
-            &self.table,
-            &mut self.parts,
-            &b.x,
-            &b.levels,
-            &b.x0,
-            &b.noise,
-            &self.hidden,
-            self.opt.zeroed_grads(),
-        );
-        self.opt.finish(&self.cfg, loss, &mut self.model.params)
-    }
-
-    /// `steps` more steps, calling `progress` after each.
-    pub fn train(&mut self, steps: u64, mut progress: impl FnMut(&StepStats)) -> Result<()> {
-        for _ in 0..steps {
-            let s = self.step()?;
-            progress(&s);
-        }
-        Ok(())
-    }
-
-    /// Steps done so far.
-    pub fn step_count(&self) -> u64 {
-        self.opt.step()
-    }
-
-    pub fn config(&self) -> &TrainConfig {
-        &self.cfg
-    }
-
-    /// The model with the current (raw, not averaged) weights.
-    pub fn model(&self) -> &Denoiser {
-        &self.model
-    }
-
-    /// The model with the EMA weights, what `eval` and `sample` should use.
-    pub fn ema_model(&self) -> Denoiser {
-        Denoiser {
-            params: self.opt.ema().to_vec(),
-            ..self.model.clone()
-        }
-    }
-
-    /// Saves the whole state atomically (temporary file, then rename).
-    pub fn save(&self, path: &Path) -> Result<()> {
-        let len = self.model.params.len();
-        let d = self.model.config.feature_dim();
-        let st = &self.model.stats;
-        let mut list = vec![(
-            "params".to_string(),
-            vec![len],
-            Out::F32(&self.model.params),
-        )];
-        list.extend(self.opt.tensors());
-        list.extend([
-            ("stats.mean".to_string(), vec![d], Out::F32(&st.mean)),
-            ("stats.std".to_string(), vec![d], Out::F32(&st.std)),
-        ]);
-        let config = self.model.config.to_json();
-        let step = self.opt.step();
-        let meta = state_meta(STATE_FORMAT, config, &self.cfg, step, &self.rng, self.shape);
-        tensors::write(path, &list, Some(meta))
-    }
-
-    /// Continues a run saved by `save` on the same windows: the steps that
-    /// follow are bit for bit those the original run would have taken.
-    pub fn resume(path: &Path, windows: Vec<f32>, shape: [usize; 3]) -> Result<Trainer> {
-        let mut file = TensorFile::read(path)?;
-        let p = file.path.clone();
-        check_format(&file, STATE_FORMAT, "a training state")?;
-        let config = Config::from_json(&meta_text(&file, KEY_CONFIG)?)
-            .map_err(|e| Error::Msg(format!("{p}: {e}")))?;
-        let (cfg, step, rng) = read_run(&file, shape)?;
-        crate::checkpoint::check_fits(&file, &config, config.d_model, config.n_layers)?;
-        let layout = crate::model::Layout::denoiser(&config);
-        let d = config.feature_dim();
-        let params = file.take_f32("params", &[Some(layout.len)])?.1;
-        let opt = OptimState::take(&mut file, step, optim::decay_mask(&layout))?;
-        let mut take =
-            |name: &str, n: usize| -> Result<Vec<f32>> { Ok(file.take_f32(name, &[Some(n)])?.1) };
-        let stats = Stats {
-            mean: take("stats.mean", d)?,
-            std: take("stats.std", d)?,
-        };
-        let model = Denoiser::from_parts(config, params, stats)?;
-        Self::assemble(model, windows, shape, cfg, opt, rng)
-    }
-}
-
-/// The metadata of a training state in `format` of a model with the config
-/// `config` (JSON): with it, what the run needs to go on bit for bit (its
-/// config, step, RNG and the shape of its windows).
-pub(crate) fn state_meta(
-    format: &str,
-    config: String,
-    cfg: &TrainConfig,
-    step: u64,
-    rng: &Rng,
-    shape: [usize; 3],
-) -> HashMap<String, String> {
-    HashMap::from([
-        (KEY_FORMAT.to_string(), format.to_string()),
-        (KEY_CONFIG.to_string(), config),
-        (KEY_TRAIN.to_string(), to_json(cfg)),
-        (KEY_STEP.to_string(), step.to_string()),
-        (KEY_RNG.to_string(), to_json(&RngState::of(rng))),
-        (KEY_DATA.to_string(), to_json(&shape)),
-    ])
-}
-
-/// Refuses a file that is not a training state in `format`; `what` names
-/// that kind of state in the error.
-pub(crate) fn check_format(file: &TensorFile, format: &str, what: &str) -> Result<()> {
-    let saved = meta_text(file, KEY_FORMAT)?;
-    ensure!(
-        saved == format,
-        "{}: format '{saved}' is not {what} ({format})",
-        file.path
-    );
-    Ok(())
-}
-
-/// The run a state from `state_meta` goes on with (its config, step and
-/// RNG), refused unless it was trained on windows of `shape`.
-pub(crate) fn read_run(file: &TensorFile, shape: [usize; 3]) -> Result<(TrainConfig, u64, Rng)> {
-    let p = &file.path;
-    let cfg: TrainConfig = meta_json(file, KEY_TRAIN)?;
-    let rng: RngState = meta_json(file, KEY_RNG)?;
-    let saved: [usize; 3] = meta_json(file, KEY_DATA)?;
-    ensure!(
-        saved == shape,
-        "{p}: the run was trained on windows of shape {saved:?}, these are {shape:?}"
-    );
-    let step: u64 = meta_json(file, KEY_STEP)?;
-    Ok((cfg, step, rng.rng()))
-}
-
-/// The run a training state of either format goes on with: its config,
-/// step and the shape of the windows it was trained on (`forcing inspect`).
-pub fn state_run(file: &TensorFile) -> Result<(TrainConfig, u64, [usize; 3])> {
-    let shape: [usize; 3] = meta_json(file, KEY_DATA)?;
-    let (cfg, step, _) = read_run(file, shape)?;
-    Ok((cfg, step, shape))
 }
 
 /// Refuses training windows `[N, T, D]` that do not fit the model `c`.
@@ -577,24 +503,4 @@ pub(crate) fn check_windows(c: &Config, windows: &[f32], shape: [usize; 3]) -> R
         );
     }
     Ok(())
-}
-
-fn to_json<T: Serialize>(v: &T) -> String {
-    serde_json::to_string(v).expect("plain data serialises")
-}
-
-fn meta_text(file: &TensorFile, key: &str) -> Result<String> {
-    match file.metadata.get(key) {
-        Some(v) => Ok(v.clone()),
-        None => bail!(
-            "{}: no '{key}' in the metadata; not a training state",
-            file.path
-        ),
-    }
-}
-
-fn meta_json<T: serde::de::DeserializeOwned>(file: &TensorFile, key: &str) -> Result<T> {
-    let text = meta_text(file, key)?;
-    serde_json::from_str(&text)
-        .map_err(|e| Error::Msg(format!("{}: bad '{key}' in the metadata: {e}", file.path)))
 }
