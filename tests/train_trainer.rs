@@ -6,11 +6,20 @@ use forcing::level::{Block, Mode, ModeSpec};
 use forcing::model::Denoiser;
 use forcing::rng::Rng;
 use forcing::train::objective::{sample_levels, sample_window_levels, MISSING_RATE};
-use forcing::train::optim::{adamw_step, clip_grad_norm, decay_mask, lr_at, AdamWConfig, Rounding};
+use forcing::train::optim::{
+    adamw_step, clip_grad_norm, decay_mask, lr_at, AdamWConfig, LrSchedule, Rounding,
+};
 use forcing::train::{TrainConfig, Trainer};
 
 #[test]
 fn adamw_matches_hand_computation() {
+    // Either rounding of the scalars is the same update to f32 precision.
+    for rounding in [Rounding::F32, Rounding::F64] {
+        adamw_against_reference(rounding);
+    }
+}
+
+fn adamw_against_reference(rounding: Rounding) {
     let cfg = AdamWConfig {
         beta1: 0.9,
         beta2: 0.99,
@@ -28,15 +37,7 @@ fn adamw_matches_hand_computation() {
     for (t, g) in grads.iter().enumerate() {
         let t1 = (t + 1) as i32;
         adamw_step(
-            &cfg,
-            Rounding::F32,
-            t1 as u64,
-            lr as f32,
-            &decay,
-            &mut p,
-            g,
-            &mut m,
-            &mut v,
+            &cfg, rounding, t1 as u64, lr as f32, &decay, &mut p, g, &mut m, &mut v,
         );
         for i in 0..3 {
             let gi = g[i] as f64;
@@ -53,7 +54,7 @@ fn adamw_matches_hand_computation() {
     for i in 0..3 {
         assert!(
             (p[i] as f64 - pr[i]).abs() < 1e-6,
-            "param {i}: {} vs {}",
+            "{rounding:?} param {i}: {} vs {}",
             p[i],
             pr[i]
         );
@@ -69,11 +70,31 @@ fn schedule_and_clipping() {
     assert!((lr_at(60, 1.0, 10, 110, 0.1) - 0.55).abs() < 1e-6);
     assert!((lr_at(110, 1.0, 10, 110, 0.1) - 0.1).abs() < 1e-7);
     assert!((lr_at(500, 1.0, 10, 110, 0.1) - 0.1).abs() < 1e-7);
-    let mut g = [3.0f32, 4.0];
-    assert_eq!(clip_grad_norm(&mut g, 10.0, Rounding::F32), 5.0);
-    assert_eq!(g, [3.0, 4.0], "a norm under the limit is left alone");
-    assert_eq!(clip_grad_norm(&mut g, 1.0, Rounding::F32), 5.0);
-    assert!((g[0] - 0.6).abs() < 1e-6 && (g[1] - 0.8).abs() < 1e-6);
+    for rounding in [Rounding::F32, Rounding::F64] {
+        let mut g = [3.0f32, 4.0];
+        assert_eq!(clip_grad_norm(&mut g, 10.0, rounding), 5.0);
+        assert_eq!(g, [3.0, 4.0], "a norm under the limit is left alone");
+        assert_eq!(clip_grad_norm(&mut g, 1.0, rounding), 5.0);
+        assert!((g[0] - 0.6).abs() < 1e-6 && (g[1] - 0.8).abs() < 1e-6);
+    }
+    // Luo & Hu's schedule: the start rate through the first half, then a
+    // straight line to the end rate at the last step.
+    let hold = LrSchedule::HoldLinear {
+        start: 1.0,
+        end: 0.1,
+        total: 10,
+    };
+    assert_eq!(hold.at(0), 1.0);
+    assert_eq!(hold.at(4), 1.0);
+    assert!((hold.at(5) - 0.82).abs() < 1e-7);
+    assert!((hold.at(9) - 0.1).abs() < 1e-7);
+    let cosine = LrSchedule::WarmupCosine {
+        lr: 1.0,
+        warmup: 10,
+        total: 110,
+        min_ratio: 0.1,
+    };
+    assert_eq!(cosine.at(60), lr_at(60, 1.0, 10, 110, 0.1));
 }
 
 fn config() -> Config {
