@@ -24,9 +24,6 @@ pub const ADAM: AdamWConfig = AdamWConfig {
 pub const MAX_GRAD_NORM: f32 = 10.0;
 /// The learning rate Luo & Hu train their autoencoder with; the CLI default.
 pub const DEFAULT_LR: f32 = 1e-3;
-/// The decay of the EMA the training loop keeps of every run; the
-/// tokenizer itself keeps its raw weights, as Luo & Hu's does.
-const EMA_DECAY: f32 = 0.999;
 
 /// The two learning rates of a run: `start` for the first half of the
 /// steps, then linear to `end` at the last step
@@ -286,7 +283,8 @@ impl Trainable for TokenizerTask<'_> {
             adamw: ADAM,
             rounding: Rounding::F64,
             grad_clip: MAX_GRAD_NORM,
-            ema_decay: EMA_DECAY,
+            // The tokenizer keeps its raw weights, as Luo & Hu's does.
+            ema_decay: None,
         }
     }
 

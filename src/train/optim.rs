@@ -92,8 +92,10 @@ pub struct Optimiser {
     pub rounding: Rounding,
     /// Global gradient-norm clip.
     pub grad_clip: f32,
-    /// The EMA's decay (with the warm-up of `ema_decay_at`).
-    pub ema_decay: f32,
+    /// The EMA's decay (with the warm-up of `ema_decay_at`); `None` for a
+    /// run whose product is its raw weights (the tokenizer), which keeps the
+    /// EMA at its start and spends no pass on it.
+    pub ema_decay: Option<f32>,
 }
 
 /// Which parameters weight decay shrinks: 1 for the weight matrices of the
@@ -292,11 +294,9 @@ impl OptimState {
             &mut self.adam_m,
             &mut self.adam_v,
         );
-        ema_update(
-            &mut self.ema,
-            params,
-            ema_decay_at(opt.ema_decay, self.step),
-        );
+        if let Some(decay) = opt.ema_decay {
+            ema_update(&mut self.ema, params, ema_decay_at(decay, self.step));
+        }
         Ok(StepStats {
             step: self.step,
             loss,

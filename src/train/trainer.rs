@@ -147,7 +147,7 @@ impl TrainConfig {
             adamw: self.adamw,
             rounding: Rounding::F32,
             grad_clip: self.grad_clip,
-            ema_decay: self.ema_decay,
+            ema_decay: Some(self.ema_decay),
         }
     }
 }
