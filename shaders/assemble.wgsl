@@ -7,7 +7,7 @@
 // map: an FDP base sees its hidden modalities as 0 at level K (SPEC §8), and
 // a fused model's sense part of the token is written by fusion.wgsl.
 
-struct Params {
+struct AssembleParams {
     rows: u32,
     din: u32,
     dx: u32,
@@ -18,23 +18,6 @@ struct Params {
     _pad1: u32,
 }
 
-// One sampling step; bound at a dynamic offset, so all steps live in one
-// buffer written once per call.
-struct Step {
-    target_level: u32,
-    z_off: u32,
-    _pad0: u32,
-    _pad1: u32,
-    sqrt_a: f32,
-    sqrt_1ma: f32,
-    c_x0: f32,
-    c_eps: f32,
-    sigma: f32,
-    _pad2: f32,
-    _pad3: f32,
-    _pad4: f32,
-}
-
 // colmap[c] = (modality, source | flags): source is a feature index of x,
 // or an embedding index when EMB is set. HIDE: the modality is hidden from
 // this trunk (value 0, level K). SKIP: another kernel writes the column.
@@ -42,7 +25,8 @@ const EMB: u32 = 0x80000000u;
 const HIDE: u32 = 0x40000000u;
 const SKIP: u32 = 0x20000000u;
 
-@group(0) @binding(0) var<uniform> p: Params;
+// Step is in prelude.wgsl.
+@group(0) @binding(0) var<uniform> p: AssembleParams;
 @group(0) @binding(1) var<uniform> st: Step;
 @group(0) @binding(2) var<storage, read> colmap: array<vec2<u32>>;
 @group(0) @binding(3) var<storage, read> table: array<f32>;

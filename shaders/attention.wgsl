@@ -4,7 +4,7 @@
 // the 16 KiB every device offers). qkv: [B·T, 3d] as [q | k | v], heads are
 // contiguous d_head slices; out: [B·T, d], heads concatenated.
 
-struct Params {
+struct AttentionParams {
     batch: u32,
     steps: u32,
     d: u32,
@@ -17,7 +17,7 @@ struct Params {
 
 const MAX_T: u32 = 48u;
 
-@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(0) var<uniform> p: AttentionParams;
 @group(0) @binding(1) var<storage, read> qkv: array<f32>;
 @group(0) @binding(2) var<storage, read_write> o: array<f32>;
 

@@ -5,7 +5,7 @@
 // The per-step coefficients are computed on the host in f64 exactly as the
 // CPU sampler does and bound at a dynamic offset (one slot per step).
 
-struct Params {
+struct DdimParams {
     n: u32,
     dx: u32,
     m: u32,
@@ -17,22 +17,8 @@ struct Params {
     _pad1: u32,
 }
 
-struct Step {
-    target_level: u32,
-    z_off: u32,
-    _pad0: u32,
-    _pad1: u32,
-    sqrt_a: f32,
-    sqrt_1ma: f32,
-    c_x0: f32,
-    c_eps: f32,
-    sigma: f32,
-    _pad2: f32,
-    _pad3: f32,
-    _pad4: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
+// Step is in prelude.wgsl.
+@group(0) @binding(0) var<uniform> p: DdimParams;
 @group(0) @binding(1) var<uniform> st: Step;
 @group(0) @binding(2) var<storage, read> featmod: array<u32>;
 @group(0) @binding(3) var<storage, read> codes: array<u32>;

@@ -14,7 +14,7 @@
 // the block codes exactly as in assemble.wgsl. Reductions go through
 // workgroup memory, not subgroups (subgroup sizes differ between devices).
 
-struct Params {
+struct FusionParams {
     rows: u32,
     steps: u32,
     m: u32,
@@ -33,22 +33,8 @@ struct Params {
     e: u32,
 }
 
-struct Step {
-    target_level: u32,
-    z_off: u32,
-    _pad0: u32,
-    _pad1: u32,
-    sqrt_a: f32,
-    sqrt_1ma: f32,
-    c_x0: f32,
-    c_eps: f32,
-    sigma: f32,
-    _pad2: f32,
-    _pad3: f32,
-    _pad4: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
+// Step is in prelude.wgsl.
+@group(0) @binding(0) var<uniform> p: FusionParams;
 @group(0) @binding(1) var<uniform> st: Step;
 @group(0) @binding(2) var<storage, read> codes: array<u32>;
 @group(0) @binding(3) var<storage, read> cond: array<u32>;

@@ -5,28 +5,8 @@
 // `accumulate`: score[b, t, m] += Σ_l contrib[l, b, t, m], one thread per
 // score, so no two threads ever write the same value (no atomics needed).
 
-struct Params {
-    windows: u32,
-    steps: u32,
-    dx: u32,
-    m: u32,
-    batch: u32,
-    mode: u32,
-    job0: u32,
-    jobs: u32,
-    // 0 epsilon, 1 v_prediction, 2 sample.
-    prediction: u32,
-    n_levels: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
-struct Level {
-    level: u32,
-    weight: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
+// JobParams and Level are in prelude.wgsl.
+@group(0) @binding(0) var<uniform> p: JobParams;
 @group(0) @binding(1) var<storage, read> abar: array<f32>;
 @group(0) @binding(2) var<storage, read> lv: array<Level>;
 // (feature offset, d_m) per modality.

@@ -4,14 +4,14 @@
 // workgroup memory rather than subgroup operations: subgroup sizes differ
 // between devices (8 on lavapipe, 32 or 64 elsewhere).
 
-struct Params {
+struct LayerNormParams {
     rows: u32,
     dim: u32,
     w_off: u32,
     b_off: u32,
 }
 
-@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(0) var<uniform> p: LayerNormParams;
 @group(0) @binding(1) var<storage, read> wts: array<f32>;
 @group(0) @binding(2) var<storage, read> x: array<f32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;

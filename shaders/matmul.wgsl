@@ -8,7 +8,7 @@
 // x and W value is read from global memory once per tile instead of once
 // per output.
 
-struct Params {
+struct MatmulParams {
     rows: u32,
     inp: u32,
     outd: u32,
@@ -33,7 +33,7 @@ const POS: u32 = 8u;
 // Adds the value y already holds (the transformer's residual stream).
 const RESIDUAL: u32 = 16u;
 
-@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(0) var<uniform> p: MatmulParams;
 @group(0) @binding(1) var<storage, read> wts: array<f32>;
 @group(0) @binding(2) var<storage, read> x: array<f32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;

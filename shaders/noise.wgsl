@@ -7,25 +7,8 @@
 //   sweep (mode 0): window w is job (l, b, t, m): only (t, m) at I[l];
 //   global (mode 1): window w is job (l, b): every entry at I[l].
 
-struct Params {
-    windows: u32,
-    steps: u32,
-    dx: u32,
-    m: u32,
-    batch: u32,
-    mode: u32,
-    // Jobs before this chunk; written before each chunk is submitted.
-    job0: u32,
-    jobs: u32,
-}
-
-struct Level {
-    level: u32,
-    // β(i)² / (2 β̃_i α(i) (1 − ᾱ(i))) over (|I| · samples), for kl.wgsl.
-    weight: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
+// JobParams and Level are in prelude.wgsl.
+@group(0) @binding(0) var<uniform> p: JobParams;
 @group(0) @binding(1) var<storage, read> abar: array<f32>;
 @group(0) @binding(2) var<storage, read> lv: array<Level>;
 @group(0) @binding(3) var<storage, read> featmod: array<u32>;

@@ -5,7 +5,7 @@
 // The earlier per-point layers and the head MLP run through matmul.wgsl
 // with its ReLU epilogue.
 
-struct Params {
+struct PoolParams {
     clouds: u32,
     points: u32,
     inp: u32,
@@ -16,7 +16,7 @@ struct Params {
     _pad1: u32,
 }
 
-@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(0) var<uniform> p: PoolParams;
 @group(0) @binding(1) var<storage, read> wts: array<f32>;
 @group(0) @binding(2) var<storage, read> h: array<f32>;
 @group(0) @binding(3) var<storage, read_write> pooled: array<f32>;

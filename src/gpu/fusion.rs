@@ -8,8 +8,10 @@
 //! the assembly kernel fills. The decoders `g_m` only feed `L_SSL`, a
 //! training loss, so they are not run here.
 
+use super::kernels::{ANCHOR, CONTEXT, FUSE};
 use super::net::Io;
-use super::{epilogue as ep, fold, Cols, Dispatch, Gpu, KernelId};
+use super::params::FusionParams;
+use super::{epilogue as ep, fold, Cols, Dispatch, Gpu};
 use crate::bail;
 use crate::config::Config;
 use crate::error::Result;
@@ -107,9 +109,8 @@ pub(crate) fn record(
         (io.x, anchor_span),
         (&c, dense(a)),
     ));
-    let p = g.uniform("fusion", &params(f, cfg, rows, steps));
+    let p = g.params(&params(f, cfg, rows, steps));
     let bufs = [
-        &p,
         io.step_table,
         io.codes,
         io.cond,
@@ -120,14 +121,14 @@ pub(crate) fn record(
         &z,
         u,
     ];
-    out.push(g.dispatch_threads(KernelId::Context, &bufs, batch * a));
-    out.push(g.dispatch(KernelId::Anchor, &bufs, fold(rows * s)));
-    out.push(g.dispatch(KernelId::Fuse, &bufs, fold(rows)));
+    out.push(g.dispatch_threads(CONTEXT, &p, &bufs, batch * a));
+    out.push(g.dispatch(ANCHOR, &p, &bufs, fold(rows * s)));
+    out.push(g.dispatch(FUSE, &p, &bufs, fold(rows)));
     Ok(out)
 }
 
 /// The parameter block of `fusion.wgsl`.
-fn params(f: &Fusion, cfg: &Config, rows: usize, steps: usize) -> [u32; 12] {
+fn params(f: &Fusion, cfg: &Config, rows: usize, steps: usize) -> FusionParams {
     let din = f.token_dim(cfg);
     let e = cfg.level_embed_dim;
     let fuse = match f.spec.fuse {
@@ -141,18 +142,18 @@ fn params(f: &Fusion, cfg: &Config, rows: usize, steps: usize) -> [u32; 12] {
         Interaction::Hard => 1,
         Interaction::Off => 2,
     };
-    [
-        rows as u32,
-        steps as u32,
-        cfg.n_modalities() as u32,
-        cfg.levels as u32,
-        f.senses.len() as u32,
-        f.dim() as u32,
-        f.anchor as u32,
+    FusionParams {
+        rows: rows as u32,
+        steps: steps as u32,
+        m: cfg.n_modalities() as u32,
+        k: cfg.levels as u32,
+        senses: f.senses.len() as u32,
+        a: f.dim() as u32,
+        anchor: f.anchor as u32,
         fuse,
         interaction,
-        din as u32,
-        (din - f.width() - e) as u32,
-        e as u32,
-    ]
+        din: din as u32,
+        u_off: (din - f.width() - e) as u32,
+        e: e as u32,
+    }
 }

@@ -4,40 +4,38 @@
 //! notes (dispatch counts, buffer reuse, environment variables) are in
 //! `docs/gpu.md`.
 //!
+//! - `kernels`: the kernel table (shader, entry point, parameter block,
+//!   bindings of every kernel) and the pipelines made from it;
+//! - `params`: the parameter blocks and shared structs, mirrors of the WGSL;
 //! - `denoiser`: the engine (plans per shape, sampling, anomaly sweeps);
 //! - `net`: what one forward records (a denoiser, or an FDP model's two trunks);
 //! - `trunk`: the embedding, blocks and head of one transformer trunk;
 //! - `fusion`: the fused-sense front-end of SPEC §9 (inference only);
+//! - `tables`: the lookup tables the kernels read (modality of each feature,
+//!   modality spans);
 //! - `ops`: single kernels for the tests.
 
 mod denoiser;
 mod fusion;
+pub mod kernels;
 mod net;
 pub mod ops;
+pub mod params;
 mod pointnet;
+mod tables;
 mod trunk;
 
-pub use denoiser::{GpuDenoiser, StepCoeffs};
+pub use denoiser::GpuDenoiser;
+pub use params::StepCoeffs;
 pub use pointnet::GpuPointNet;
 
 use crate::bail;
 use crate::error::Result;
+use kernels::{Kernel, KernelRef, Slot};
+use params::{MatmulParams, Mirror};
+use std::marker::PhantomData;
 use std::sync::Arc;
 use wgpu::util::DeviceExt;
-
-/// Every kernel family, one WGSL file each (validated by naga in
-/// `tests/gpu_shaders.rs`).
-pub const SHADER_FILES: [&str; 9] = [
-    "assemble.wgsl",
-    "attention.wgsl",
-    "ddim.wgsl",
-    "fusion.wgsl",
-    "kl.wgsl",
-    "layernorm.wgsl",
-    "matmul.wgsl",
-    "noise.wgsl",
-    "pointnet.wgsl",
-];
 
 /// Set to 1 to let `--device auto` use a software adapter (lavapipe,
 /// SwiftShader, WARP); `--device gpu` always may.
@@ -47,50 +45,16 @@ pub const ALLOW_SOFTWARE_ENV: &str = "FORCING_GPU_ALLOW_SOFTWARE";
 /// in workgroup memory; `attention.wgsl`, MAX_T).
 pub const MAX_STEPS: usize = 48;
 
-/// What a binding of a kernel is.
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum Slot {
-    /// Constant per dispatch, written when the dispatch is built.
-    Uniform,
-    /// One `Step` record per sampling step, bound at a dynamic offset.
-    Step,
-    Read,
-    Write,
-}
-
-/// Bytes of one `Step` record in `assemble.wgsl` / `ddim.wgsl`.
-const STEP_BYTES: u64 = 48;
-
-/// A compute pipeline with its explicit bind group layout.
-pub(crate) struct Kernel {
-    pipeline: wgpu::ComputePipeline,
-    layout: wgpu::BindGroupLayout,
-    slots: &'static [Slot],
-    /// Threads per workgroup along x, for the element-wise grid helper.
-    width: u32,
-}
-
-pub(crate) struct Kernels {
-    matmul: Kernel,
-    layernorm: Kernel,
-    attention: Kernel,
-    assemble: Kernel,
-    ddim: Kernel,
-    noise: Kernel,
-    kl: Kernel,
-    accumulate: Kernel,
-    pool: Kernel,
-    context: Kernel,
-    anchor: Kernel,
-    fuse: Kernel,
-}
+/// Bytes of one prelude `Step` record.
+const STEP_BYTES: u64 = std::mem::size_of::<StepCoeffs>() as u64;
 
 /// An open device with every pipeline built.
 pub struct Gpu {
     device: wgpu::Device,
     queue: wgpu::Queue,
     info: wgpu::AdapterInfo,
-    kernels: Kernels,
+    /// The pipelines of `kernels::KERNELS`, in its order.
+    kernels: Vec<Kernel>,
     /// Stride of `Step` records: the device's dynamic uniform offset alignment.
     step_stride: u64,
 }
@@ -150,7 +114,7 @@ impl Gpu {
         };
         let align = limits.min_uniform_buffer_offset_alignment as u64;
         let step_stride = STEP_BYTES.div_ceil(align) * align;
-        let kernels = Kernels::new(&device);
+        let kernels = kernels::build(&device);
         Ok(Arc::new(Gpu {
             device,
             queue,
@@ -220,15 +184,28 @@ impl Gpu {
         })
     }
 
-    fn uniform(&self, label: &str, words: &[u32]) -> wgpu::Buffer {
-        let mut w = words.to_vec();
-        w.resize(words.len().next_multiple_of(4).max(4), 0);
+    /// A uniform buffer holding `value` (a `Step` record).
+    fn uniform<T: bytemuck::Pod>(&self, label: &str, value: &T) -> wgpu::Buffer {
         self.device
             .create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some(label),
-                contents: bytemuck::cast_slice(&w),
+                contents: bytemuck::bytes_of(value),
                 usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             })
+    }
+
+    /// A kernel's parameter block holding `params`.
+    fn params<P: Mirror>(&self, params: &P) -> ParamBlock<P> {
+        ParamBlock {
+            buffer: self.uniform(P::LAYOUT.name, params),
+            params: PhantomData,
+        }
+    }
+
+    /// Replaces the contents of `block`, ordered before the next submission.
+    fn write_params<P: Mirror>(&self, block: &ParamBlock<P>, params: &P) {
+        self.queue
+            .write_buffer(&block.buffer, 0, bytemuck::bytes_of(params));
     }
 
     /// A buffer the host maps to read results.
@@ -241,26 +218,41 @@ impl Gpu {
         })
     }
 
-    /// A bind group for `kernel`, buffers in binding order.
-    fn bind(&self, kernel: &Kernel, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
-        assert_eq!(buffers.len(), kernel.slots.len(), "bindings of a kernel");
-        let entries: Vec<wgpu::BindGroupEntry> = buffers
-            .iter()
-            .zip(kernel.slots)
-            .enumerate()
-            .map(|(i, (b, slot))| wgpu::BindGroupEntry {
-                binding: i as u32,
-                resource: if *slot == Slot::Step {
-                    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                        buffer: b,
-                        offset: 0,
-                        size: wgpu::BufferSize::new(STEP_BYTES),
-                    })
-                } else {
-                    b.as_entire_binding()
-                },
-            })
-            .collect();
+    /// A bind group for `kernel`: its parameter block, then `buffers` in
+    /// binding order.
+    fn bind(
+        &self,
+        kernel: &Kernel,
+        params: &wgpu::Buffer,
+        buffers: &[&wgpu::Buffer],
+    ) -> wgpu::BindGroup {
+        assert_eq!(
+            buffers.len(),
+            kernel.def.slots.len(),
+            "bindings of a kernel"
+        );
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: params.as_entire_binding(),
+        }];
+        entries.extend(
+            buffers
+                .iter()
+                .zip(kernel.def.slots)
+                .enumerate()
+                .map(|(i, (b, slot))| wgpu::BindGroupEntry {
+                    binding: i as u32 + 1,
+                    resource: if *slot == Slot::Step {
+                        wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                            buffer: b,
+                            offset: 0,
+                            size: wgpu::BufferSize::new(STEP_BYTES),
+                        })
+                    } else {
+                        b.as_entire_binding()
+                    },
+                }),
+        );
         self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,
             layout: &kernel.layout,
@@ -337,185 +329,18 @@ fn ensure_limits(l: &wgpu::Limits, info: &wgpu::AdapterInfo) -> Result<()> {
     Ok(())
 }
 
-impl Kernels {
-    fn new(device: &wgpu::Device) -> Kernels {
-        use Slot::*;
-        let make =
-            |file: &str, src: &str, entry: &str, slots: &'static [Slot], width: u32| -> Kernel {
-                let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                    label: Some(file),
-                    source: wgpu::ShaderSource::Wgsl(src.into()),
-                });
-                let entries: Vec<wgpu::BindGroupLayoutEntry> = slots
-                    .iter()
-                    .enumerate()
-                    .map(|(i, s)| wgpu::BindGroupLayoutEntry {
-                        binding: i as u32,
-                        visibility: wgpu::ShaderStages::COMPUTE,
-                        ty: wgpu::BindingType::Buffer {
-                            ty: match s {
-                                Uniform | Step => wgpu::BufferBindingType::Uniform,
-                                Read => wgpu::BufferBindingType::Storage { read_only: true },
-                                Write => wgpu::BufferBindingType::Storage { read_only: false },
-                            },
-                            has_dynamic_offset: *s == Step,
-                            min_binding_size: None,
-                        },
-                        count: None,
-                    })
-                    .collect();
-                let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                    label: Some(entry),
-                    entries: &entries,
-                });
-                let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                    label: Some(entry),
-                    bind_group_layouts: &[Some(&layout)],
-                    immediate_size: 0,
-                });
-                let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(file),
-                    layout: Some(&pl),
-                    module: &module,
-                    entry_point: Some(entry),
-                    compilation_options: Default::default(),
-                    cache: None,
-                });
-                Kernel {
-                    pipeline,
-                    layout,
-                    slots,
-                    width,
-                }
-            };
-        const LINEAR: &[Slot] = &[Slot::Uniform, Slot::Read, Slot::Read, Slot::Write];
-        // fusion.wgsl: params, step, codes, cond, sense modalities, level
-        // table, c, c̄, z, u (every entry point binds the same set).
-        const FUSION: &[Slot] = &[
-            Slot::Uniform,
-            Slot::Step,
-            Slot::Read,
-            Slot::Read,
-            Slot::Read,
-            Slot::Read,
-            Slot::Read,
-            Slot::Write,
-            Slot::Write,
-            Slot::Write,
-        ];
-        let kl_src = include_str!("../../shaders/kl.wgsl");
-        let fusion_src = include_str!("../../shaders/fusion.wgsl");
-        Kernels {
-            matmul: make(
-                "matmul.wgsl",
-                include_str!("../../shaders/matmul.wgsl"),
-                "main",
-                LINEAR,
-                16,
-            ),
-            layernorm: make(
-                "layernorm.wgsl",
-                include_str!("../../shaders/layernorm.wgsl"),
-                "main",
-                LINEAR,
-                64,
-            ),
-            attention: make(
-                "attention.wgsl",
-                include_str!("../../shaders/attention.wgsl"),
-                "main",
-                &[Uniform, Read, Write],
-                64,
-            ),
-            assemble: make(
-                "assemble.wgsl",
-                include_str!("../../shaders/assemble.wgsl"),
-                "main",
-                &[Uniform, Step, Read, Read, Read, Read, Read, Write],
-                256,
-            ),
-            ddim: make(
-                "ddim.wgsl",
-                include_str!("../../shaders/ddim.wgsl"),
-                "main",
-                &[Uniform, Step, Read, Read, Read, Read, Write],
-                256,
-            ),
-            noise: make(
-                "noise.wgsl",
-                include_str!("../../shaders/noise.wgsl"),
-                "main",
-                &[Uniform, Read, Read, Read, Read, Read, Write, Write],
-                256,
-            ),
-            kl: make(
-                "kl.wgsl",
-                kl_src,
-                "kl",
-                &[Uniform, Read, Read, Read, Read, Read, Read, Write, Write],
-                256,
-            ),
-            accumulate: make(
-                "kl.wgsl",
-                kl_src,
-                "accumulate",
-                &[Uniform, Read, Read, Read, Read, Read, Read, Write, Write],
-                256,
-            ),
-            pool: make(
-                "pointnet.wgsl",
-                include_str!("../../shaders/pointnet.wgsl"),
-                "main",
-                LINEAR,
-                64,
-            ),
-            context: make("fusion.wgsl", fusion_src, "context", FUSION, 64),
-            anchor: make("fusion.wgsl", fusion_src, "anchor", FUSION, 64),
-            fuse: make("fusion.wgsl", fusion_src, "fuse", FUSION, 64),
-        }
-    }
+/// A kernel's parameter block: a uniform buffer that holds a `P`.
+pub(crate) struct ParamBlock<P> {
+    buffer: wgpu::Buffer,
+    params: PhantomData<fn() -> P>,
 }
 
-/// One recorded dispatch: pipeline, bind group (made once) and grid.
+/// One recorded dispatch: pipeline (by its index in the kernel table), bind
+/// group (made once) and grid.
 struct Dispatch {
-    kernel: KernelId,
+    kernel: usize,
     bind: wgpu::BindGroup,
     groups: (u32, u32),
-}
-
-#[derive(Clone, Copy)]
-enum KernelId {
-    Matmul,
-    LayerNorm,
-    Attention,
-    Assemble,
-    Ddim,
-    Noise,
-    Kl,
-    Accumulate,
-    Pool,
-    Context,
-    Anchor,
-    Fuse,
-}
-
-impl Kernels {
-    fn get(&self, id: KernelId) -> &Kernel {
-        match id {
-            KernelId::Matmul => &self.matmul,
-            KernelId::LayerNorm => &self.layernorm,
-            KernelId::Attention => &self.attention,
-            KernelId::Assemble => &self.assemble,
-            KernelId::Ddim => &self.ddim,
-            KernelId::Noise => &self.noise,
-            KernelId::Kl => &self.kl,
-            KernelId::Accumulate => &self.accumulate,
-            KernelId::Pool => &self.pool,
-            KernelId::Context => &self.context,
-            KernelId::Anchor => &self.anchor,
-            KernelId::Fuse => &self.fuse,
-        }
-    }
 }
 
 /// A grid of `groups` workgroups folded into two dimensions, since one
@@ -527,32 +352,46 @@ fn fold(groups: usize) -> (u32, u32) {
 }
 
 impl Gpu {
-    fn dispatch(&self, id: KernelId, buffers: &[&wgpu::Buffer], groups: (u32, u32)) -> Dispatch {
+    /// A dispatch of `kernel` with its parameter block and the buffers of
+    /// its other bindings.
+    fn dispatch<P>(
+        &self,
+        kernel: KernelRef<P>,
+        params: &ParamBlock<P>,
+        buffers: &[&wgpu::Buffer],
+        groups: (u32, u32),
+    ) -> Dispatch {
         Dispatch {
-            kernel: id,
-            bind: self.bind(self.kernels.get(id), buffers),
+            kernel: kernel.index,
+            bind: self.bind(&self.kernels[kernel.index], &params.buffer, buffers),
             groups,
         }
     }
 
     /// An element-wise dispatch over `threads` threads.
-    fn dispatch_threads(
+    fn dispatch_threads<P>(
         &self,
-        id: KernelId,
+        kernel: KernelRef<P>,
+        params: &ParamBlock<P>,
         buffers: &[&wgpu::Buffer],
         threads: usize,
     ) -> Dispatch {
-        let width = self.kernels.get(id).width as usize;
-        self.dispatch(id, buffers, fold(threads.div_ceil(width)))
+        self.dispatch(kernel, params, buffers, self.threads(kernel, threads))
+    }
+
+    /// The grid of an element-wise `kernel` over `threads` threads.
+    fn threads<P>(&self, kernel: KernelRef<P>, threads: usize) -> (u32, u32) {
+        let width = self.kernels[kernel.index].def.width as usize;
+        fold(threads.div_ceil(width))
     }
 
     /// Records `dispatches` into one compute pass; kernels with a `Step`
     /// binding read step record `step`.
     fn record(&self, pass: &mut wgpu::ComputePass, dispatches: &[Dispatch], step: u32) {
         for d in dispatches {
-            let k = self.kernels.get(d.kernel);
+            let k = &self.kernels[d.kernel];
             pass.set_pipeline(&k.pipeline);
-            if k.slots.contains(&Slot::Step) {
+            if k.def.slots.contains(&Slot::Step) {
                 pass.set_bind_group(0, &d.bind, &[step * self.step_stride as u32]);
             } else {
                 pass.set_bind_group(0, &d.bind, &[]);
@@ -582,32 +421,6 @@ impl Cols {
     }
 }
 
-/// The parameter block of one `matmul.wgsl` dispatch; `pos` is (offset of
-/// the `[T, out]` positions, T) for the POS epilogue.
-fn matmul_params(
-    rows: usize,
-    lin: crate::model::Linear,
-    flags: u32,
-    pos: (usize, usize),
-    x: Cols,
-    y: Cols,
-) -> [u32; 12] {
-    [
-        rows as u32,
-        lin.inp as u32,
-        lin.out as u32,
-        lin.w as u32,
-        lin.b as u32,
-        flags,
-        pos.1.max(1) as u32,
-        pos.0 as u32,
-        x.off as u32,
-        x.stride as u32,
-        y.off as u32,
-        y.stride as u32,
-    ]
-}
-
 fn matmul_groups(rows: usize, out: usize) -> (u32, u32) {
     (out.div_ceil(64) as u32, rows.div_ceil(32) as u32)
 }
@@ -629,10 +442,11 @@ impl Gpu {
         x: Side,
         y: Side,
     ) -> Dispatch {
-        let p = self.uniform("matmul", &matmul_params(rows, lin, flags, pos, x.1, y.1));
+        let p = self.params(&MatmulParams::new(rows, lin, flags, pos, x.1, y.1));
         self.dispatch(
-            KernelId::Matmul,
-            &[&p, weights, x.0, y.0],
+            kernels::MATMUL,
+            &p,
+            &[weights, x.0, y.0],
             matmul_groups(rows, lin.out),
         )
     }

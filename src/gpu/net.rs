@@ -7,8 +7,10 @@
 //! with zero `Z_i` it adds exact zeros and the base part is the plain
 //! denoiser's dispatches on the base view, bit for bit.
 
+use super::kernels::ASSEMBLE;
+use super::params::AssembleParams;
 use super::trunk::{self, Trunk};
-use super::{epilogue as ep, fusion, Dispatch, Gpu, KernelId};
+use super::{epilogue as ep, fusion, Dispatch, Gpu};
 use crate::config::Config;
 use crate::error::Result;
 use crate::fdp::{AnyModel, Fdp, ResidualLayout};
@@ -306,30 +308,11 @@ fn assemble(
     rows: usize,
     u: &wgpu::Buffer,
 ) -> Dispatch {
-    let din = c.token_dim();
-    let p = g.uniform(
-        "assemble",
-        &[
-            rows as u32,
-            din as u32,
-            c.feature_dim() as u32,
-            c.n_modalities() as u32,
-            c.level_embed_dim as u32,
-            c.levels as u32,
-        ],
-    );
+    let p = g.params(&AssembleParams::new(c, rows));
     g.dispatch_threads(
-        KernelId::Assemble,
-        &[
-            &p,
-            io.step_table,
-            colmap,
-            io.table,
-            io.x,
-            io.codes,
-            io.cond,
-            u,
-        ],
-        rows * din,
+        ASSEMBLE,
+        &p,
+        &[io.step_table, colmap, io.table, io.x, io.codes, io.cond, u],
+        rows * c.token_dim(),
     )
 }

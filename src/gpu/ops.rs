@@ -4,17 +4,25 @@
 //! same parameter blocks; these entry points exist so every kernel can be
 //! checked against the CPU reference in isolation (`tests/gpu_kernels.rs`).
 
-use super::denoiser::{feature_modality, prediction_code, span_table, StepCoeffs};
+use super::kernels::{
+    KernelRef, Slot, ACCUMULATE, ASSEMBLE, ATTENTION, DDIM, KL, LAYERNORM, MATMUL, NOISE,
+};
 use super::net::{column_map, DenoiserNet, Io};
-use super::{fold, matmul_groups, matmul_params, Cols, Gpu, KernelId, Slot};
-use crate::config::{Config, Prediction};
+use super::params::{
+    level_table, AssembleParams, AttentionParams, DdimParams, JobParams, LayerNormParams,
+    MatmulParams, Mirror, StepCoeffs,
+};
+use super::tables::{feature_modality, span_table};
+use super::{fold, matmul_groups, Cols, Gpu};
+use crate::config::Config;
 use crate::error::Result;
 use crate::model::{Denoiser, Linear, Norm};
 use crate::{bail, ensure};
 
-/// One binding of a single-dispatch run.
+pub use super::params::Jobs;
+
+/// One binding after the parameter block of a single-dispatch run.
 enum Arg<'a> {
-    Uniform(&'a [u32]),
     Step(StepCoeffs),
     F32(&'a [f32]),
     U32(&'a [u32]),
@@ -22,8 +30,14 @@ enum Arg<'a> {
     OutU32(&'a mut [u32]),
 }
 
-fn run(gpu: &Gpu, id: KernelId, args: &mut [Arg], groups: (u32, u32)) -> Result<()> {
-    let slots = gpu.kernels.get(id).slots;
+fn run<P: Mirror>(
+    gpu: &Gpu,
+    kernel: KernelRef<P>,
+    params: &P,
+    args: &mut [Arg],
+    groups: (u32, u32),
+) -> Result<()> {
+    let slots = kernel.def().slots;
     ensure!(
         slots.len() == args.len(),
         "kernel takes {} bindings, got {}",
@@ -32,18 +46,17 @@ fn run(gpu: &Gpu, id: KernelId, args: &mut [Arg], groups: (u32, u32)) -> Result<
     );
     for (a, s) in args.iter().zip(slots) {
         let ok = match a {
-            Arg::Uniform(_) => *s == Slot::Uniform,
             Arg::Step(_) => *s == Slot::Step,
             Arg::F32(_) | Arg::U32(_) => *s == Slot::Read,
             Arg::OutF32(_) | Arg::OutU32(_) => *s == Slot::Write,
         };
         ensure!(ok, "binding kinds do not match the kernel");
     }
+    let params = gpu.params(params);
     let buffers: Vec<wgpu::Buffer> = args
         .iter()
         .map(|a| match a {
-            Arg::Uniform(w) => gpu.uniform("params", w),
-            Arg::Step(s) => gpu.uniform("step", &s.words()),
+            Arg::Step(s) => gpu.uniform("step", s),
             Arg::F32(v) => gpu.upload("in", bytemuck::cast_slice(v)),
             Arg::U32(v) => gpu.upload("in", bytemuck::cast_slice(v)),
             Arg::OutF32(v) => gpu.upload("out", bytemuck::cast_slice(v)),
@@ -51,7 +64,7 @@ fn run(gpu: &Gpu, id: KernelId, args: &mut [Arg], groups: (u32, u32)) -> Result<
         })
         .collect();
     let refs: Vec<&wgpu::Buffer> = buffers.iter().collect();
-    let d = gpu.dispatch(id, &refs, groups);
+    let d = gpu.dispatch(kernel, &params, &refs, groups);
     let mut enc = gpu.encoder();
     {
         let mut pass = enc.begin_compute_pass(&Default::default());
@@ -73,10 +86,6 @@ fn run(gpu: &Gpu, id: KernelId, args: &mut [Arg], groups: (u32, u32)) -> Result<
         }
     }
     Ok(())
-}
-
-fn threads(gpu: &Gpu, id: KernelId, n: usize) -> (u32, u32) {
-    fold(n.div_ceil(gpu.kernels.get(id).width as usize))
 }
 
 /// `matmul.wgsl`: `y (+)= act(x Wᵀ + b) (+ pos)` with the `epilogue` flags;
@@ -118,16 +127,12 @@ pub fn linear_cols(
         fits(xc, lin.inp, x.len()) && fits(yc, lin.out, y.len()),
         "linear: x or y has the wrong size"
     );
-    let p = matmul_params(rows, lin, flags, pos.unwrap_or((0, 1)), xc, yc);
+    let p = MatmulParams::new(rows, lin, flags, pos.unwrap_or((0, 1)), xc, yc);
     run(
         gpu,
-        KernelId::Matmul,
-        &mut [
-            Arg::Uniform(&p),
-            Arg::F32(params),
-            Arg::F32(x),
-            Arg::OutF32(y),
-        ],
+        MATMUL,
+        &p,
+        &mut [Arg::F32(params), Arg::F32(x), Arg::OutF32(y)],
         matmul_groups(rows, lin.out),
     )
 }
@@ -139,16 +144,12 @@ pub fn layer_norm(gpu: &Gpu, params: &[f32], norm: Norm, x: &[f32], y: &mut [f32
         "layer_norm: x or y has the wrong size"
     );
     let rows = x.len() / norm.dim;
-    let p = [rows as u32, norm.dim as u32, norm.w as u32, norm.b as u32];
+    let p = LayerNormParams::new(rows, norm);
     run(
         gpu,
-        KernelId::LayerNorm,
-        &mut [
-            Arg::Uniform(&p),
-            Arg::F32(params),
-            Arg::F32(x),
-            Arg::OutF32(y),
-        ],
+        LAYERNORM,
+        &p,
+        &mut [Arg::F32(params), Arg::F32(x), Arg::OutF32(y)],
         fold(rows),
     )
 }
@@ -174,19 +175,12 @@ pub fn attention(
             && out.len() == batch * steps * d,
         "attention: bad shapes"
     );
-    let dh = d / heads;
-    let p = [
-        batch as u32,
-        steps as u32,
-        d as u32,
-        heads as u32,
-        dh as u32,
-        (1.0 / (dh as f32).sqrt()).to_bits(),
-    ];
+    let p = AttentionParams::new(batch, steps, d, heads);
     run(
         gpu,
-        KernelId::Attention,
-        &mut [Arg::Uniform(&p), Arg::F32(qkv), Arg::OutF32(out)],
+        ATTENTION,
+        &p,
+        &mut [Arg::F32(qkv), Arg::OutF32(out)],
         fold(batch * heads),
     )
 }
@@ -226,23 +220,11 @@ pub fn assemble(
     {
         bail!("assemble: a block code or level is out of range");
     }
-    let p = [
-        rows as u32,
-        din as u32,
-        dx as u32,
-        m as u32,
-        cfg.level_embed_dim as u32,
-        cfg.levels as u32,
-    ];
+    let p = AssembleParams::new(cfg, rows);
     let colmap: Vec<u32> = column_map(cfg, &vec![false; m]).concat();
-    let step = StepCoeffs {
-        target_level,
-        ..Default::default()
-    };
-    let groups = threads(gpu, KernelId::Assemble, rows * din);
+    let groups = gpu.threads(ASSEMBLE, rows * din);
     let mut args = [
-        Arg::Uniform(&p),
-        Arg::Step(step),
+        Arg::Step(StepCoeffs::at_level(target_level)),
         Arg::U32(&colmap),
         Arg::F32(table),
         Arg::F32(x),
@@ -250,7 +232,7 @@ pub fn assemble(
         Arg::U32(cond),
         Arg::OutF32(u),
     ];
-    run(gpu, KernelId::Assemble, &mut args, groups)
+    run(gpu, ASSEMBLE, &p, &mut args, groups)
 }
 
 /// `ddim.wgsl`: one DDIM step of the target entries of `cur [rows, D]`
@@ -276,18 +258,10 @@ pub fn ddim(
         step.sigma <= 0.0 || z.len() >= step.z_off as usize + n,
         "ddim: z is too short"
     );
-    let p = [
-        n as u32,
-        dx as u32,
-        m as u32,
-        prediction_code(cfg.prediction()),
-        clip.is_some() as u32,
-        clip.unwrap_or(0.0).to_bits(),
-    ];
+    let p = DdimParams::new(cfg, n, clip);
     let fm = feature_modality(cfg);
-    let groups = threads(gpu, KernelId::Ddim, n);
+    let groups = gpu.threads(DDIM, n);
     let mut args = [
-        Arg::Uniform(&p),
         Arg::Step(step),
         Arg::U32(&fm),
         Arg::U32(codes),
@@ -295,48 +269,7 @@ pub fn ddim(
         Arg::F32(z),
         Arg::OutF32(cur),
     ];
-    run(gpu, KernelId::Ddim, &mut args, groups)
-}
-
-/// The corruption jobs of an anomaly chunk (see `noise.wgsl`).
-#[derive(Clone, Copy, Debug)]
-pub struct Jobs {
-    /// Windows in the chunk.
-    pub windows: usize,
-    /// B, the clean windows.
-    pub batch: usize,
-    pub sweep: bool,
-    /// The first job of the chunk and the number of jobs in all.
-    pub job0: usize,
-    pub jobs: usize,
-}
-
-fn job_params(
-    cfg: &Config,
-    steps: usize,
-    j: Jobs,
-    prediction: Prediction,
-    n_levels: usize,
-) -> [u32; 12] {
-    [
-        j.windows as u32,
-        steps as u32,
-        cfg.feature_dim() as u32,
-        cfg.n_modalities() as u32,
-        j.batch as u32,
-        (!j.sweep) as u32,
-        j.job0 as u32,
-        j.jobs as u32,
-        prediction_code(prediction),
-        n_levels as u32,
-        0,
-        0,
-    ]
-}
-
-/// (level, weight) pairs as `noise.wgsl` and `kl.wgsl` read them.
-fn level_table(levels: &[(u32, f32)]) -> Vec<u32> {
-    levels.iter().flat_map(|&(l, w)| [l, w.to_bits()]).collect()
+    run(gpu, DDIM, &p, &mut args, groups)
 }
 
 /// `noise.wgsl`: the corrupted windows `xn [W, T, D]` and their level
@@ -367,21 +300,20 @@ pub fn noise(
         levels.iter().all(|&(l, _)| (l as usize) < abar.len()),
         "noise: level outside the schedule"
     );
-    let p = job_params(cfg, steps, jobs, cfg.prediction(), levels.len());
+    let p = JobParams::new(cfg, steps, jobs, levels.len());
     let lv = level_table(levels);
     let fm = feature_modality(cfg);
-    let groups = threads(gpu, KernelId::Noise, xn.len());
+    let groups = gpu.threads(NOISE, xn.len());
     let mut args = [
-        Arg::Uniform(&p),
         Arg::F32(abar),
-        Arg::U32(&lv),
+        Arg::U32(bytemuck::cast_slice(&lv)),
         Arg::U32(&fm),
         Arg::F32(x0),
         Arg::F32(eps),
         Arg::OutF32(xn),
         Arg::OutU32(cond),
     ];
-    run(gpu, KernelId::Noise, &mut args, groups)
+    run(gpu, NOISE, &p, &mut args, groups)
 }
 
 /// `kl.wgsl` `kl`: the weighted KL terms of a chunk's jobs into
@@ -410,16 +342,15 @@ pub fn kl(
         contrib.len() == levels.len() * jobs.batch * steps * m,
         "kl: contrib is not [|I|, B, T, M]"
     );
-    let p = job_params(cfg, steps, jobs, cfg.prediction(), levels.len());
+    let p = JobParams::new(cfg, steps, jobs, levels.len());
     let lv = level_table(levels);
     let sp: Vec<u32> = span_table(cfg).concat();
     let per = if jobs.sweep { 1 } else { steps * m };
-    let groups = threads(gpu, KernelId::Kl, jobs.windows * per);
+    let groups = gpu.threads(KL, jobs.windows * per);
     let mut score = [0f32; 4];
     let mut args = [
-        Arg::Uniform(&p),
         Arg::F32(abar),
-        Arg::U32(&lv),
+        Arg::U32(bytemuck::cast_slice(&lv)),
         Arg::U32(&sp),
         Arg::F32(xn),
         Arg::F32(o),
@@ -427,7 +358,7 @@ pub fn kl(
         Arg::OutF32(contrib),
         Arg::OutF32(&mut score),
     ];
-    run(gpu, KernelId::Kl, &mut args, groups)
+    run(gpu, KL, &p, &mut args, groups)
 }
 
 /// `kl.wgsl` `accumulate`: `score [B, T, M] += Σ_l contrib[l]`.
@@ -452,13 +383,12 @@ pub fn accumulate(
         job0: 0,
         jobs: 0,
     };
-    let p = job_params(cfg, steps, jobs, cfg.prediction(), n_levels);
+    let p = JobParams::new(cfg, steps, jobs, n_levels);
     let mut contrib = contrib.to_vec();
     let empty = [0f32; 4];
     let empty_u = [0u32; 4];
-    let groups = threads(gpu, KernelId::Accumulate, score.len());
+    let groups = gpu.threads(ACCUMULATE, score.len());
     let mut args = [
-        Arg::Uniform(&p),
         Arg::F32(&empty),
         Arg::U32(&empty_u),
         Arg::U32(&empty_u),
@@ -468,7 +398,7 @@ pub fn accumulate(
         Arg::OutF32(&mut contrib),
         Arg::OutF32(score),
     ];
-    run(gpu, KernelId::Accumulate, &mut args, groups)
+    run(gpu, ACCUMULATE, &p, &mut args, groups)
 }
 
 /// The tokens `u [B·T, D_in]` of `model` for `x [B, T, D]` at `levels`
@@ -501,7 +431,7 @@ pub fn tokens(
     let x_buf = gpu.upload("x", bytemuck::cast_slice(x));
     let codes = gpu.upload("codes", bytemuck::cast_slice(&vec![0u32; levels.len()]));
     let cond = gpu.upload("cond", bytemuck::cast_slice(levels));
-    let step = gpu.uniform("step", &StepCoeffs::default().words());
+    let step = gpu.uniform("step", &StepCoeffs::default());
     let table = gpu.upload("table", bytemuck::cast_slice(&table));
     let unused = gpu.scratch("out", 4);
     let u_buf = gpu.upload("u", bytemuck::cast_slice(u));

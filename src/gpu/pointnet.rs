@@ -4,7 +4,9 @@
 //! through `matmul.wgsl`. Weights are uploaded once, as one flat buffer;
 //! the buffers and bind groups of the last (clouds, points) shape are kept.
 
-use super::{epilogue as ep, fold, Cols, Dispatch, Gpu, KernelId};
+use super::kernels::POOL;
+use super::params::PoolParams;
+use super::{epilogue as ep, fold, Cols, Dispatch, Gpu};
 use crate::cpu::pointnet::PointNetEncoder;
 use crate::ensure;
 use crate::error::Result;
@@ -90,20 +92,11 @@ impl GpuPointNet {
             cur = y;
         }
         let pooled = g.scratch("pooled", clouds * last.out);
-        let p = g.uniform(
-            "pool",
-            &[
-                clouds as u32,
-                points as u32,
-                last.inp as u32,
-                last.out as u32,
-                last.w as u32,
-                last.b as u32,
-            ],
-        );
+        let p = g.params(&PoolParams::new(clouds, points, *last));
         dispatches.push(g.dispatch(
-            KernelId::Pool,
-            &[&p, &self.weights, &cur, &pooled],
+            POOL,
+            &p,
+            &[&self.weights, &cur, &pooled],
             fold((clouds * last.out).div_ceil(64)),
         ));
         cur = pooled;

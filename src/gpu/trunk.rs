@@ -4,7 +4,9 @@
 //! denoiser records one trunk; an FDP model records two, block by block
 //! (`net.rs`).
 
-use super::{epilogue as ep, fold, Cols, Dispatch, Gpu, KernelId};
+use super::kernels::{ATTENTION, LAYERNORM};
+use super::params::{AttentionParams, LayerNormParams};
+use super::{epilogue as ep, fold, Cols, Dispatch, Gpu, ParamBlock};
 use crate::config::Config;
 use crate::error::Result;
 use crate::model::{BlockSlots, Linear, Norm};
@@ -31,7 +33,7 @@ pub(crate) struct Acts {
     qkv: wgpu::Buffer,
     att: wgpu::Buffer,
     mlp: wgpu::Buffer,
-    attention: wgpu::Buffer,
+    attention: ParamBlock<AttentionParams>,
 }
 
 impl Trunk<'_> {
@@ -42,17 +44,7 @@ impl Trunk<'_> {
             &format!("a batch of {batch} windows"),
             (rows * (3 * d).max(hidden) * 4) as u64,
         )?;
-        let attention = g.uniform(
-            "attention",
-            &[
-                batch as u32,
-                steps as u32,
-                d as u32,
-                c.n_heads as u32,
-                c.d_head() as u32,
-                (1.0 / (c.d_head() as f32).sqrt()).to_bits(),
-            ],
-        );
+        let attention = g.params(&AttentionParams::new(batch, steps, d, c.n_heads));
         Ok(Acts {
             batch,
             steps,
@@ -88,15 +80,8 @@ impl Trunk<'_> {
 
     fn norm(&self, g: &Gpu, a: &Acts, n: Norm, src: &wgpu::Buffer) -> Dispatch {
         let rows = a.batch * a.steps;
-        let p = g.uniform(
-            "layernorm",
-            &[rows as u32, n.dim as u32, n.w as u32, n.b as u32],
-        );
-        g.dispatch(
-            KernelId::LayerNorm,
-            &[&p, self.weights, src, &a.hn],
-            fold(rows),
-        )
+        let p = g.params(&LayerNormParams::new(rows, n));
+        g.dispatch(LAYERNORM, &p, &[self.weights, src, &a.hn], fold(rows))
     }
 
     /// `h_t = fc2(gelu(fc1(u_t))) + pos[t]`.
@@ -115,8 +100,9 @@ impl Trunk<'_> {
             self.norm(g, a, blk.norm1, &a.h),
             self.linear(g, a, blk.qkv, ep::BIAS, &a.hn, &a.qkv),
             g.dispatch(
-                KernelId::Attention,
-                &[&a.attention, &a.qkv, &a.att],
+                ATTENTION,
+                &a.attention,
+                &[&a.qkv, &a.att],
                 fold(a.batch * self.cfg.n_heads),
             ),
             self.linear(g, a, blk.proj, ep::BIAS | ep::RESIDUAL, &a.att, &a.h),
