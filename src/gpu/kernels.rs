@@ -34,16 +34,6 @@ macro_rules! shader {
     };
 }
 
-const ASSEMBLE_WGSL: Shader = shader!("assemble.wgsl");
-const ATTENTION_WGSL: Shader = shader!("attention.wgsl");
-const DDIM_WGSL: Shader = shader!("ddim.wgsl");
-const FUSION_WGSL: Shader = shader!("fusion.wgsl");
-const KL_WGSL: Shader = shader!("kl.wgsl");
-const LAYERNORM_WGSL: Shader = shader!("layernorm.wgsl");
-const MATMUL_WGSL: Shader = shader!("matmul.wgsl");
-const NOISE_WGSL: Shader = shader!("noise.wgsl");
-const POINTNET_WGSL: Shader = shader!("pointnet.wgsl");
-
 /// What a binding after the parameter block (binding 0, a uniform) is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Slot {
@@ -99,10 +89,10 @@ impl<P: Mirror> KernelRef<P> {
     }
 }
 
-/// The table: `NAME: shader, "entry", Params, width, [slots];` defines the
-/// typed `KernelRef` `NAME` and its row of `KERNELS`.
+/// The table: `NAME: "file.wgsl", "entry", Params, width, [slots];`
+/// defines the typed `KernelRef` `NAME` and its row of `KERNELS`.
 macro_rules! kernels {
-    ($($id:ident: $shader:ident, $entry:literal, $params:ty, $width:literal, [$($slot:ident),*];)*) => {
+    ($($id:ident: $file:literal, $entry:literal, $params:ty, $width:literal, [$($slot:ident),*];)*) => {
         // The rows' positions; variants named as the kernels' constants.
         #[allow(non_camel_case_types, clippy::upper_case_acronyms)]
         enum Index {
@@ -114,7 +104,7 @@ macro_rules! kernels {
         /// Every kernel, in `KernelRef` index order.
         pub const KERNELS: &[KernelDef] = &[$(KernelDef {
             name: stringify!($id),
-            shader: $shader,
+            shader: shader!($file),
             entry: $entry,
             params: <$params as Mirror>::LAYOUT,
             width: $width,
@@ -124,20 +114,20 @@ macro_rules! kernels {
 }
 
 kernels! {
-    MATMUL: MATMUL_WGSL, "main", MatmulParams, 16, [Read, Read, Write];
-    LAYERNORM: LAYERNORM_WGSL, "main", LayerNormParams, 64, [Read, Read, Write];
-    ATTENTION: ATTENTION_WGSL, "main", AttentionParams, 64, [Read, Write];
-    ASSEMBLE: ASSEMBLE_WGSL, "main", AssembleParams, 256, [Step, Read, Read, Read, Read, Read, Write];
-    DDIM: DDIM_WGSL, "main", DdimParams, 256, [Step, Read, Read, Read, Read, Write];
-    NOISE: NOISE_WGSL, "main", JobParams, 256, [Read, Read, Read, Read, Read, Write, Write];
-    KL: KL_WGSL, "kl", JobParams, 256, [Read, Read, Read, Read, Read, Read, Write, Write];
-    ACCUMULATE: KL_WGSL, "accumulate", JobParams, 256, [Read, Read, Read, Read, Read, Read, Write, Write];
-    POOL: POINTNET_WGSL, "main", PoolParams, 64, [Read, Read, Write];
+    MATMUL: "matmul.wgsl", "main", MatmulParams, 16, [Read, Read, Write];
+    LAYERNORM: "layernorm.wgsl", "main", LayerNormParams, 64, [Read, Read, Write];
+    ATTENTION: "attention.wgsl", "main", AttentionParams, 64, [Read, Write];
+    ASSEMBLE: "assemble.wgsl", "main", AssembleParams, 256, [Step, Read, Read, Read, Read, Read, Write];
+    DDIM: "ddim.wgsl", "main", DdimParams, 256, [Step, Read, Read, Read, Read, Write];
+    NOISE: "noise.wgsl", "main", JobParams, 256, [Read, Read, Read, Read, Read, Write, Write];
+    KL: "kl.wgsl", "kl", JobParams, 256, [Read, Read, Read, Read, Read, Read, Write, Write];
+    ACCUMULATE: "kl.wgsl", "accumulate", JobParams, 256, [Read, Read, Read, Read, Read, Read, Write, Write];
+    POOL: "pointnet.wgsl", "main", PoolParams, 64, [Read, Read, Write];
     // fusion.wgsl: step, codes, cond, sense modalities, level table, c, c̄,
     // z, u (every entry point binds the same set).
-    CONTEXT: FUSION_WGSL, "context", FusionParams, 64, [Step, Read, Read, Read, Read, Read, Write, Write, Write];
-    ANCHOR: FUSION_WGSL, "anchor", FusionParams, 64, [Step, Read, Read, Read, Read, Read, Write, Write, Write];
-    FUSE: FUSION_WGSL, "fuse", FusionParams, 64, [Step, Read, Read, Read, Read, Read, Write, Write, Write];
+    CONTEXT: "fusion.wgsl", "context", FusionParams, 64, [Step, Read, Read, Read, Read, Read, Write, Write, Write];
+    ANCHOR: "fusion.wgsl", "anchor", FusionParams, 64, [Step, Read, Read, Read, Read, Read, Write, Write, Write];
+    FUSE: "fusion.wgsl", "fuse", FusionParams, 64, [Step, Read, Read, Read, Read, Read, Write, Write, Write];
 }
 
 /// A compute pipeline with its explicit bind group layout.

@@ -1,4 +1,4 @@
-//! What one forward records, for the engine (`denoiser.rs`) to build into
+//! What one forward records, for the engine (`denoiser/`) to build into
 //! each shape's plan: a denoiser (with the fusion front-end of SPEC §9 when
 //! its config has one), or an FDP model (SPEC §8): the frozen base on the
 //! base view and the residual trunk on the full input, block by block, with
