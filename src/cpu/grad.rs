@@ -162,7 +162,7 @@ pub fn attention_forward(qkv: &[f32], out: &mut [f32], probs: &mut [f32], s: Att
                 for (j, sj) in row.iter_mut().enumerate() {
                     *sj = dot(q, &seq[j * 3 * d + d + h * dh..][..dh]) * scale;
                 }
-                kernels::softmax(row);
+                simd::softmax(row);
                 let o = &mut out[i * d + h * dh..][..dh];
                 o.fill(0.0);
                 for (j, &pij) in row.iter().enumerate() {

@@ -86,19 +86,3 @@ multiversion! {
         }
     }
 }
-
-multiversion! {
-    /// Softmax of one row in place (max-subtracted).
-    pub fn softmax(x: &mut [f32]) {
-        let max = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-        let mut sum = 0.0;
-        for v in x.iter_mut() {
-            *v = exp(*v - max);
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
-        for v in x.iter_mut() {
-            *v *= inv;
-        }
-    }
-}

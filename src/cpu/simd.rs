@@ -234,7 +234,15 @@ multiversion! {
     }
 }
 
-/// Softmax of one row in place.
+multiversion! {
+    /// Softmax of one row in place (max-subtracted), for callers outside a
+    /// multiversioned loop (the training attention, the fusion weights).
+    pub fn softmax(x: &mut [f32]) {
+        softmax_row(x)
+    }
+}
+
+/// Softmax of one row in place (max-subtracted), inlined into `attend`.
 #[inline(always)]
 fn softmax_row(x: &mut [f32]) {
     let max = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));

@@ -13,7 +13,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// libm's `expf` made it 90% of a fused forward.
 fn anchor_row(ci: f32, z: &[f32], p: &mut [f32]) {
     p.iter_mut().zip(z).for_each(|(o, &v)| *o = ci * v);
-    crate::cpu::kernels::softmax(p);
+    crate::cpu::simd::softmax(p);
 }
 
 /// Channel-wise anchoring (eq. 1): `za_j = z_j · s_j`, `s_j = Σ_i
