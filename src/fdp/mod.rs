@@ -26,7 +26,6 @@ pub use train::FdpTrainer;
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::model::Denoiser;
-use crate::rng::Rng;
 use crate::{bail, ensure};
 use serde::{Deserialize, Serialize};
 
@@ -130,32 +129,17 @@ impl Fdp {
             residual,
         };
         let (_, _, layout) = Self::check(&base.config, &fdp)?;
-        let mut params = vec![0.0f32; layout.len];
-        let mut rng = Rng::new(seed);
-        let fan_in: std::collections::HashMap<usize, usize> = layout
-            .trunk_linears()
-            .iter()
-            .flat_map(|l| [(l.w, l.inp), (l.b, l.inp)])
-            .collect();
-        let norm_weights: Vec<usize> = layout.norms().iter().map(|n| n.w).collect();
-        for slot in &layout.tensors {
-            let dst = &mut params[slot.range()];
-            if let Some(&inp) = fan_in.get(&slot.offset) {
-                let bound = 1.0 / (inp as f64).sqrt();
-                for v in dst {
-                    *v = ((2.0 * rng.uniform() - 1.0) * bound) as f32;
-                }
-            } else if slot.offset == layout.pos {
-                for v in dst {
-                    *v = (0.02 * rng.normal()) as f32;
-                }
-            } else if norm_weights.contains(&slot.offset) {
-                dst.fill(1.0);
-            } else {
-                // Biases of the trunk's norms and the whole of every Z_i.
-                dst.fill(0.0);
-            }
-        }
+        // The Z_i are left out of the linears, so they stay zero.
+        let params = crate::model::init::init_params(
+            &crate::model::init::Roles {
+                tensors: &layout.tensors,
+                len: layout.len,
+                linears: &layout.trunk_linears(),
+                norms: &layout.norms(),
+                pos: layout.pos,
+            },
+            seed,
+        );
         Fdp::from_parts(base, fdp, params)
     }
 

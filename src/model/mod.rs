@@ -3,6 +3,7 @@
 
 pub mod base_view;
 mod fusion_slots;
+pub(crate) mod init;
 pub mod layout;
 
 pub use fusion_slots::FusionSlots;
@@ -10,7 +11,6 @@ pub use layout::{BlockSlots, Layout, Linear, Norm, TensorSlot};
 
 use crate::config::Config;
 use crate::error::Result;
-use crate::rng::Rng;
 use crate::schedule::Schedule;
 
 /// Per-feature normalisation, `(raw − mean) / std`, modality spans
@@ -80,39 +80,21 @@ impl Denoiser {
         })
     }
 
-    /// Random weights, as a freshly built PyTorch twin would have them:
-    /// every Linear weight and bias uniform in ±1/sqrt(fan_in) (nn.Linear's
-    /// default), LayerNorm weight 1 and bias 0, `embed.pos` normal with
-    /// std 0.02, statistics mean 0 and std 1. Drawn from the documented RNG
-    /// (`rng.rs`) tensor by tensor in checkpoint order.
+    /// Random weights, as a freshly built PyTorch twin would have them
+    /// (`init`), statistics mean 0 and std 1.
     pub fn init(config: Config, seed: u64) -> Result<Denoiser> {
         config.validate()?;
         let layout = Layout::denoiser(&config);
-        let mut params = vec![0.0f32; layout.len];
-        let mut rng = Rng::new(seed);
-        let fan_in: std::collections::HashMap<usize, usize> = layout
-            .linears()
-            .iter()
-            .flat_map(|l| [(l.w, l.inp), (l.b, l.inp)])
-            .collect();
-        let norm_weights: Vec<usize> = layout.norms().iter().map(|n| n.w).collect();
-        for slot in &layout.tensors {
-            let dst = &mut params[slot.range()];
-            if let Some(&inp) = fan_in.get(&slot.offset) {
-                let bound = 1.0 / (inp as f64).sqrt();
-                for v in dst {
-                    *v = ((2.0 * rng.uniform() - 1.0) * bound) as f32;
-                }
-            } else if slot.offset == layout.pos {
-                for v in dst {
-                    *v = (0.02 * rng.normal()) as f32;
-                }
-            } else if norm_weights.contains(&slot.offset) {
-                dst.fill(1.0);
-            } else {
-                dst.fill(0.0);
-            }
-        }
+        let params = init::init_params(
+            &init::Roles {
+                tensors: &layout.tensors,
+                len: layout.len,
+                linears: &layout.linears(),
+                norms: &layout.norms(),
+                pos: layout.pos,
+            },
+            seed,
+        );
         let stats = Stats::identity(config.feature_dim());
         Denoiser::from_parts(config, params, stats)
     }
