@@ -10,6 +10,8 @@ pub mod ops;
 pub mod pointnet;
 pub mod simd;
 pub mod team;
+pub mod tokens;
+pub mod trunk;
 
 use crate::backend::{Engine, Forward};
 use crate::error::Result;
@@ -18,15 +20,9 @@ use crate::model::Denoiser;
 /// Activations of one batch shape, allocated once and reused by every call
 /// with that shape (a 200-step sampling loop allocates nothing per step).
 struct Workspace {
-    batch: usize,
-    steps: usize,
+    /// The tokens `[B·T, D_in]`.
     u: Vec<f32>,
-    h: Vec<f32>,
-    hn: Vec<f32>,
-    qkv: Vec<f32>,
-    att: Vec<f32>,
-    mlp: Vec<f32>,
-    scores: Vec<f32>,
+    trunk: trunk::InferActs,
     /// The fusion front-end's activations, for a fused model (boxed: the
     /// workspace lives inside `CpuDenoiser`, which should stay small).
     fusion: Option<Box<fusion::Cache>>,
@@ -35,18 +31,9 @@ struct Workspace {
 impl Workspace {
     fn new(model: &Denoiser, batch: usize, steps: usize) -> Workspace {
         let c = &model.config;
-        let rows = batch * steps;
-        let d = c.d_model;
         Workspace {
-            batch,
-            steps,
-            u: vec![0.0; rows * c.token_dim()],
-            h: vec![0.0; rows * d],
-            hn: vec![0.0; rows * d],
-            qkv: vec![0.0; rows * 3 * d],
-            att: vec![0.0; rows * d],
-            mlp: vec![0.0; rows * c.mlp_hidden().max(d)],
-            scores: vec![0.0; batch * steps * steps],
+            u: vec![0.0; batch * steps * c.token_dim()],
+            trunk: trunk::InferActs::new(trunk::Dims::new(c, batch, steps)),
             fusion: model
                 .layout
                 .fusion
@@ -72,7 +59,7 @@ struct Weights {
     /// `[K+1, E]` level embeddings, so token assembly is a copy.
     embedding: Vec<f32>,
     /// Linear weights transposed to `[inp, out]`, by weight offset.
-    wt: std::collections::HashMap<usize, Vec<f32>>,
+    wt: trunk::Transposed,
 }
 
 impl CpuDenoiser {
@@ -97,43 +84,19 @@ impl CpuDenoiser {
 }
 
 impl Weights {
-    /// `u_t = concat_m [x_{t,m}, emb(L_{t,m})]` for every row, or the fused
-    /// token of SPEC §9 when the model has a fusion front-end.
+    /// The tokens of `x` at `levels` into `ws.u` (`tokens::assemble`).
     fn assemble(&self, x: &[f32], levels: &[u32], ws: &mut Workspace) {
         let m = &self.model;
-        if let (Some(slots), Some(cache)) = (&m.layout.fusion, ws.fusion.as_mut()) {
-            fusion::forward(
-                &m.params,
-                slots,
-                &m.config,
-                &self.embedding,
-                x,
-                levels,
-                cache,
-                &mut ws.u,
-            );
-            return;
-        }
-        let u = &mut ws.u;
-        let c = &self.model.config;
-        let (dx, m_count, e) = (c.feature_dim(), c.n_modalities(), c.level_embed_dim);
-        let spans = c.spans();
-        let din = c.token_dim();
-        for ((xr, lr), ur) in x
-            .chunks_exact(dx)
-            .zip(levels.chunks_exact(m_count))
-            .zip(u.chunks_exact_mut(din))
-        {
-            let mut at = 0;
-            for (span, &lvl) in spans.iter().zip(lr) {
-                let n = span.len();
-                ur[at..at + n].copy_from_slice(&xr[span.clone()]);
-                at += n;
-                let k = lvl as usize;
-                ur[at..at + e].copy_from_slice(&self.embedding[k * e..(k + 1) * e]);
-                at += e;
-            }
-        }
+        let fused = m.layout.fusion.as_ref().zip(ws.fusion.as_deref_mut());
+        tokens::assemble(
+            &m.params,
+            fused,
+            &m.config,
+            &self.embedding,
+            x,
+            levels,
+            &mut ws.u,
+        );
     }
 }
 
@@ -168,7 +131,7 @@ impl Forward for CpuDenoiser {
                 .ws
                 .iter()
                 .enumerate()
-                .all(|(i, ws)| ws.batch == windows(i).len() && ws.steps == steps);
+                .all(|(i, ws)| ws.trunk.dims == trunk::Dims::new(c, windows(i).len(), steps));
         if !fits {
             self.ws = (0..count)
                 .map(|i| Workspace::new(&net.model, windows(i).len(), steps))
@@ -210,49 +173,13 @@ impl Weights {
     /// SPEC §3 steps 3–5 on assembled tokens.
     fn run(&self, ws: &mut Workspace, out: &mut [f32], team: Option<&team::Team>) {
         let m = &self.model;
-        let (p, l, c) = (&m.params[..], &m.layout, &m.config);
-        let (rows, d, steps) = (ws.batch * ws.steps, c.d_model, ws.steps);
-        let hidden = c.mlp_hidden();
-        let mlp = &mut ws.mlp[..rows * hidden.max(d)];
-        let linear = |lin: crate::model::Linear, x: &[f32], y: &mut [f32], residual: bool| {
-            ops::linear(p, &self.wt[&lin.w], lin, x, y, rows, residual, team)
+        let net = trunk::Infer {
+            trunk: trunk::Trunk::of(&m.config, &m.params, &m.layout),
+            wt: &self.wt,
+            team,
         };
-
-        // Embed: h_t = fc2(gelu(fc1(u_t))) + pos[t].
-        let e1 = &mut mlp[..rows * d];
-        linear(l.embed_fc1, &ws.u, e1, false);
-        ops::gelu(e1);
-        linear(l.embed_fc2, e1, &mut ws.h, false);
-        let pos = &p[l.pos..l.pos + steps * d];
-        for seq in ws.h.chunks_exact_mut(steps * d) {
-            simd::add_assign(seq, pos);
-        }
-
-        for blk in &l.blocks {
-            // h = h + proj(attn(norm1(h)))
-            ops::layer_norm(p, blk.norm1, &ws.h, &mut ws.hn);
-            linear(blk.qkv, &ws.hn, &mut ws.qkv, false);
-            ops::attention(
-                &ws.qkv,
-                &mut ws.att,
-                ws.batch,
-                steps,
-                d,
-                c.n_heads,
-                &mut ws.scores,
-            );
-            linear(blk.proj, &ws.att, &mut ws.h, true);
-            // h = h + fc2(gelu(fc1(norm2(h))))
-            ops::layer_norm(p, blk.norm2, &ws.h, &mut ws.hn);
-            let m1 = &mut mlp[..rows * hidden];
-            linear(blk.fc1, &ws.hn, m1, false);
-            ops::gelu(m1);
-            linear(blk.fc2, m1, &mut ws.h, true);
-        }
-
-        // Head: o_t = out(norm(h_t)).
-        ops::layer_norm(p, l.head_norm, &ws.h, &mut ws.hn);
-        linear(l.head_out, &ws.hn, out, false);
+        net.forward(&ws.u, &mut ws.trunk);
+        net.head(trunk::Head::of(&m.layout), &mut ws.trunk, out);
     }
 }
 

@@ -143,6 +143,20 @@ impl Fdp {
         Fdp::from_parts(base, fdp, params)
     }
 
+    /// The residual trunk (embedding and blocks, the `Z_i` apart) over the
+    /// residual parameters.
+    pub fn residual_trunk(&self) -> crate::cpu::trunk::Trunk<'_> {
+        let l = &self.layout;
+        crate::cpu::trunk::Trunk {
+            cfg: &self.residual_config,
+            p: &self.params,
+            embed_fc1: l.embed_fc1,
+            embed_fc2: l.embed_fc2,
+            pos: l.pos,
+            blocks: &l.blocks,
+        }
+    }
+
     /// The `fdp/1` config: the base's plus the `fdp` key.
     pub fn config(&self) -> Config {
         let mut cfg = self.base.config.clone();
