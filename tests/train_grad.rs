@@ -310,15 +310,15 @@ fn attention_backward_matches_fd() {
         let mut probs = vec![0.0f32; s.probs_len()];
         ops::attention_forward(&q32, &mut out, &mut probs, s);
         assert_close("attention forward", &out, &attn64(&qkv, s), 1e-5);
-        let mut dqkv = vec![7.0f32; qkv.len()];
+        // The input gradient accumulates: a second call adds it again.
+        let mut dqkv = vec![0.0f32; qkv.len()];
         let mut scratch = vec![0.0f32; s.probs_len()];
+        let want = fd(&qkv, |q| dotr(&attn64(q, s), &r));
         ops::attention_backward(&q32, &probs, &f32s(&r), &mut dqkv, &mut scratch, s);
-        assert_close(
-            "attention dqkv",
-            &dqkv,
-            &fd(&qkv, |q| dotr(&attn64(q, s), &r)),
-            TOL,
-        );
+        assert_close("attention dqkv", &dqkv, &want, TOL);
+        ops::attention_backward(&q32, &probs, &f32s(&r), &mut dqkv, &mut scratch, s);
+        let twice: Vec<f64> = want.iter().map(|v| 2.0 * v).collect();
+        assert_close("attention dqkv, accumulated", &dqkv, &twice, TOL);
     }
 }
 

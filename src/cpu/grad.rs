@@ -2,8 +2,9 @@
 //! style) on flat row-major buffers; rows = B·T. Parameters are read from a
 //! flat buffer through the slots of `model::Layout`, and parameter gradients
 //! are *accumulated* into a buffer of the same layout, so one zeroed gradient
-//! buffer collects a whole step. Input gradients are overwritten (`=`) except
-//! where a residual stream makes `+=` the natural contract (LayerNorm, head).
+//! buffer collects a whole step. Input gradients are accumulated too
+//! (`d_in +=`, as llm.c does): the caller zeroes a buffer once and every path
+//! into an activation adds its share. GELU's backward alone works in place.
 
 use super::kernels;
 use crate::cpu::simd;
@@ -28,7 +29,7 @@ pub fn linear_forward(p: &[f32], lin: Linear, x: &[f32], y: &mut [f32], rows: us
 }
 
 /// Backward of `y = x Wᵀ + b`: `dW += dyᵀ x`, `db += Σ_rows dy` and, when
-/// asked, `dx = dy W`.
+/// asked, `dx += dy W`.
 pub fn linear_backward(
     p: &[f32],
     g: &mut [f32],
@@ -52,8 +53,8 @@ pub fn linear_backward(
     kernels::sum_rows(dy, &mut g[lin.b..lin.b + out]);
 }
 
-/// The input gradient of `y = x Wᵀ + b` alone, `dx = dy W` (overwritten),
-/// for a frozen linear whose parameters get no gradient.
+/// The input gradient of `y = x Wᵀ + b` alone, `dx += dy W`, for a frozen
+/// linear whose parameters get no gradient.
 pub fn linear_backward_input(p: &[f32], lin: Linear, dy: &[f32], dx: &mut [f32], rows: usize) {
     let (inp, out) = (lin.inp, lin.out);
     debug_assert_eq!(dy.len(), rows * out);
@@ -61,7 +62,7 @@ pub fn linear_backward_input(p: &[f32], lin: Linear, dy: &[f32], dx: &mut [f32],
     let dy = MatRef::from_row_major_slice(dy, rows, out);
     let w = MatRef::from_row_major_slice(&p[lin.w..lin.w + out * inp], out, inp);
     let dx = MatMut::from_row_major_slice_mut(dx, rows, inp);
-    faer::linalg::matmul::matmul(dx, Accum::Replace, dy, w, 1.0f32, par_for(rows * inp * out));
+    faer::linalg::matmul::matmul(dx, Accum::Add, dy, w, 1.0f32, par_for(rows * inp * out));
 }
 
 /// LayerNorm (eps 1e-5, affine) over rows of width `norm.dim`, saving the
@@ -192,7 +193,7 @@ pub fn attention_forward(qkv: &[f32], out: &mut [f32], probs: &mut [f32], s: Att
     }
 }
 
-/// Attention backward: `dqkv = ∂/∂[q|k|v]` (overwritten) from `dout` and
+/// Attention backward: `dqkv += ∂/∂[q|k|v]` from `dout` and
 /// the saved probabilities. With `dP = dout vᵀ`, `dS = P ∘ (dP − rowsum(P ∘ dP))`:
 /// `dv = Pᵀ dout`, `dq = scale · dS k`, `dk = scale · dSᵀ q`. `scratch` holds
 /// `probs.len()` values.
@@ -211,7 +212,6 @@ pub fn attention_backward(
         let seq = &qkv[b * t * 3 * d..(b + 1) * t * 3 * d];
         let dob = &dout[b * t * d..(b + 1) * t * d];
         let pb = &probs[b * heads * t * t..(b + 1) * heads * t * t];
-        dseq.fill(0.0);
         for h in 0..heads {
             let ph = &pb[h * t * t..(h + 1) * t * t];
             let dsh = &mut ds[h * t * t..(h + 1) * t * t];
@@ -301,8 +301,8 @@ pub fn fusion_forward(
     }
 }
 
-/// Fusion backward: the `x` part of each token gradient goes back to `dx`
-/// (overwritten); the level part has nothing to flow into (integer levels).
+/// Fusion backward: the `x` part of each token gradient is added to `dx`;
+/// the level part has nothing to flow into (integer levels).
 pub fn fusion_backward(e: usize, spans: &[Range<usize>], du: &[f32], dx: &mut [f32]) {
     let dxw: usize = spans.iter().map(|s| s.len()).sum();
     let din = dxw + spans.len() * e;
@@ -310,7 +310,7 @@ pub fn fusion_backward(e: usize, spans: &[Range<usize>], du: &[f32], dx: &mut [f
         let mut at = 0;
         for span in spans {
             let n = span.len();
-            xr[span.clone()].copy_from_slice(&ur[at..at + n]);
+            simd::add_assign(&mut xr[span.clone()], &ur[at..at + n]);
             at += n + e;
         }
     }
@@ -354,7 +354,7 @@ pub fn head_forward(
 }
 
 /// Head backward: parameter gradients accumulated, `dh += ∂/∂h`; `dhn` is
-/// `[rows, d]` of scratch.
+/// `[rows, d]` of scratch (zeroed here).
 #[allow(clippy::too_many_arguments)]
 pub fn head_backward(
     p: &[f32],
@@ -368,6 +368,7 @@ pub fn head_backward(
     dh: &mut [f32],
     rows: usize,
 ) {
+    dhn.fill(0.0);
     linear_backward(p, g, out, cache.hn, d_o, Some(dhn), rows);
     layer_norm_backward(p, g, norm, h, cache.mean, cache.rstd, dhn, dh);
 }

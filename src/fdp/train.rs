@@ -140,6 +140,7 @@ impl ComposedNet<'_> {
             // Z_i reads r_{i+1} and adds into h_{i+1}: back_b.dh is
             // ∂/∂h_{i+1} here.
             let r_next = &ra.blocks[i].h_out;
+            dz.fill(0.0);
             ops::linear_backward(
                 &m.params,
                 grads,

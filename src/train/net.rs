@@ -85,7 +85,7 @@ impl<'a> Net<'a> {
     /// Backward of the last `forward` on `ws` for the output gradient
     /// `d_out: [B·T, D]`: parameter gradients are accumulated into `grads`
     /// (same layout as the parameters); with `dx` the input gradient
-    /// `∂/∂x: [B, T, D]` is written too.
+    /// `∂/∂x: [B, T, D]` is added to it too.
     pub fn backward(
         &self,
         ws: &mut Workspace,
@@ -103,6 +103,7 @@ impl<'a> Net<'a> {
             ..
         } = ws;
         back.dh.fill(0.0);
+        du.fill(0.0);
         Head::of(l).backward(p, Some(&mut *grads), trunk.h_out(), head, d_out, back);
         if let (Some(slots), Some(cache)) = (&l.fusion, fusion.as_ref()) {
             // The fusion front-end learns: the token gradient is always needed.

@@ -11,7 +11,7 @@ use crate::model::FusionSlots;
 /// Backward of the last `forward` on `cache` for the token gradient
 /// `du: [B·T, D_in]`, adding `λ2·∂L_SSL` and `λ3·∂L_NORM`. Parameter
 /// gradients are accumulated into `grads`; with `dx` the input gradient
-/// `[B, T, D]` is written (overwritten).
+/// `[B, T, D]` is added to it.
 pub fn backward(
     p: &[f32],
     slots: &FusionSlots,
@@ -187,10 +187,13 @@ pub fn backward(
         linear_backward(p, grads, g[0], &sa.latent, &dh0, Some(&mut dlat2), rows);
         dlat.iter_mut().zip(&dlat2).for_each(|(o, &v)| *o += v);
         let ex = &slots.experts[si];
+        dh1.fill(0.0);
         linear_backward(p, grads, ex[3], &sa.e_act[2], &dlat, Some(&mut dh1), rows);
         gelu_backward(&sa.e_pre[2], &mut dh1);
+        dh0.fill(0.0);
         linear_backward(p, grads, ex[2], &sa.e_act[1], &dh1, Some(&mut dh0), rows);
         gelu_backward(&sa.e_pre[1], &mut dh0);
+        dh1.fill(0.0);
         linear_backward(p, grads, ex[1], &sa.e_act[0], &dh0, Some(&mut dh1), rows);
         gelu_backward(&sa.e_pre[0], &mut dh1);
         if want_dx {
@@ -212,7 +215,8 @@ pub fn backward(
             if f.is_sense[m] {
                 continue;
             }
-            xr[span.clone()].copy_from_slice(&ur[at..at + span.len()]);
+            let xs = &mut xr[span.clone()];
+            xs.iter_mut().zip(&ur[at..]).for_each(|(o, &v)| *o += v);
             at += span.len() + e;
         }
         let da = spans[f.anchor].len();
@@ -224,7 +228,10 @@ pub fn backward(
         }
         for (si, &m) in f.senses.iter().enumerate() {
             let d = spans[m].len();
-            xr[spans[m].clone()].copy_from_slice(&dsense[si][r * d..(r + 1) * d]);
+            let xs = &mut xr[spans[m].clone()];
+            xs.iter_mut()
+                .zip(&dsense[si][r * d..])
+                .for_each(|(o, &v)| *o += v);
         }
     }
 }

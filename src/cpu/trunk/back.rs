@@ -1,7 +1,9 @@
 //! The trunk's backward from the activations its training forward kept.
 //! Parameter gradients are accumulated into a buffer laid out like the
-//! parameters; a frozen part (`g = None`) passes gradients to its inputs
-//! and forms no parameter gradient.
+//! parameters, input gradients into their buffers (`cpu::grad`'s rule), so
+//! each scratch buffer is zeroed before the op that fills it; a frozen part
+//! (`g = None`) passes gradients to its inputs and forms no parameter
+//! gradient.
 
 use super::{zeros, Dims, Head, HeadActs, TrainActs, Trunk};
 use crate::cpu::{grad as ops, kernels};
@@ -45,7 +47,7 @@ impl Back {
     }
 }
 
-/// Linear backward; without `g` (a frozen linear) only `dx = dy W`.
+/// Linear backward (`dx += dy W`); without `g` (a frozen linear) nothing else.
 fn lin_back(
     p: &[f32],
     g: Option<&mut [f32]>,
@@ -99,8 +101,10 @@ impl Trunk<'_> {
         // h_out = h_mid + fc2(gelu(fc1(norm2(h_mid)))): dh reaches h_mid
         // unchanged and through the MLP.
         let dm = &mut bk.dwide[..rows * hid];
+        dm.fill(0.0);
         lin_back(p, g.as_deref_mut(), blk.fc2, &b.m_act, dh, dm, rows);
         ops::gelu_backward(&b.m_pre, dm);
+        bk.dhn.fill(0.0);
         lin_back(p, g.as_deref_mut(), blk.fc1, &b.hn2, dm, &mut bk.dhn, rows);
         let st2 = (&b.mean2[..], &b.rstd2[..]);
         ln_back(
@@ -114,6 +118,7 @@ impl Trunk<'_> {
             &mut bk.dwb,
         );
         // h_mid = h_in + proj(attn(norm1(h_in))).
+        bk.datt.fill(0.0);
         lin_back(
             p,
             g.as_deref_mut(),
@@ -124,7 +129,9 @@ impl Trunk<'_> {
             rows,
         );
         let dqkv = &mut bk.dwide[..rows * 3 * d];
+        dqkv.fill(0.0);
         ops::attention_backward(&b.qkv, &b.probs, &bk.datt, dqkv, &mut bk.dscores, s);
+        bk.dhn.fill(0.0);
         lin_back(
             p,
             g.as_deref_mut(),
@@ -139,7 +146,7 @@ impl Trunk<'_> {
     }
 
     /// Backward of the embedding from `bk.dh` (∂/∂h0); with `du` the token
-    /// gradient `[rows, token]` is written too.
+    /// gradient `[rows, token]` is added to it too.
     pub fn embed_backward(
         &self,
         a: &TrainActs,
@@ -149,6 +156,7 @@ impl Trunk<'_> {
     ) {
         let (p, rows, steps, d) = (self.p, a.dims.rows(), a.dims.steps, a.dims.d);
         ops::pos_backward(&bk.dh, &mut g[self.pos..self.pos + steps * d], steps, d);
+        bk.de.fill(0.0);
         ops::linear_backward(
             p,
             g,
@@ -208,6 +216,7 @@ impl Head {
                 );
             }
             None => {
+                bk.dhn.fill(0.0);
                 ops::linear_backward_input(p, self.out, d_out, &mut bk.dhn, rows);
                 let st = (&a.mean[..], &a.rstd[..]);
                 ln_back(p, None, self.norm, h, st, &bk.dhn, &mut bk.dh, &mut bk.dwb);
