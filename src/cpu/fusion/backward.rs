@@ -52,6 +52,7 @@ pub fn backward(
         let prev = &cache.c[prev_r * a..(prev_r + 1) * a];
         let ct = &cache.c[r * a..(r + 1) * a];
         dyp.copy_from_slice(&du[r * din + y_at..r * din + y_at + width]);
+        dy.fill(0.0);
         let yp = &cache.yp[r * width..(r + 1) * width];
         let y = &cache.y[r * width..(r + 1) * width];
         for blk in 0..nb {

@@ -1,6 +1,6 @@
 //! The per-step operations of the fusion front-end (SPEC §9), each with its
-//! backward, on one row at a time. Input gradients written with `=` are
-//! overwritten, those with `+=` accumulated (where several paths meet).
+//! backward, on one row at a time. Input gradients are accumulated (`+=`),
+//! as in `cpu::grad`: the caller zeroes a buffer and every path adds to it.
 
 use crate::config::{Fuse, Interaction};
 
@@ -120,7 +120,7 @@ pub fn fuse_forward(kind: Fuse, v: &[f32], present: &[bool], y: &mut [f32], w: &
     }
 }
 
-/// Backward of `fuse_forward`: `dv = ∂/∂v` (overwritten). For softmax
+/// Backward of `fuse_forward`: `dv += ∂/∂v`. For softmax
 /// `∂y_j/∂v_mj = w_mj (1 + v_mj − y_j)`; the other kinds are linear in `v`
 /// with the saved weights. Value `i` of `v` feeds `y[i % y.len()]` (for
 /// `Concat` y is as wide as v).
@@ -128,7 +128,7 @@ pub fn fuse_backward(kind: Fuse, v: &[f32], y: &[f32], w: &[f32], dy: &[f32], dv
     let a = y.len();
     for (i, d) in dv.iter_mut().enumerate() {
         let j = i % a;
-        *d = match kind {
+        *d += match kind {
             Fuse::Softmax => dy[j] * w[i] * (1.0 + v[i] - y[j]),
             _ => dy[j] * w[i],
         };
@@ -156,8 +156,8 @@ pub fn interact_forward(kind: Interaction, y: &[f32], prev: &[f32], yp: &mut [f3
     project
 }
 
-/// Backward of `interact_forward`: `dy = ∂/∂y` (overwritten), `dprev +=`.
-/// With `α = ⟨y, c⟩/‖c‖²` and `y' = y − α c`: `dy = g − (⟨g, c⟩/‖c‖²) c`
+/// Backward of `interact_forward`: `dy += ∂/∂y`, `dprev += ∂/∂prev`.
+/// With `α = ⟨y, c⟩/‖c‖²` and `y' = y − α c`: `∂/∂y = g − (⟨g, c⟩/‖c‖²) c`
 /// and `dc = −α g − (⟨g, c⟩/‖c‖²)(y − 2α c)`.
 pub fn interact_backward(
     projected: bool,
@@ -167,7 +167,7 @@ pub fn interact_backward(
     dy: &mut [f32],
     dprev: &mut [f32],
 ) {
-    dy.copy_from_slice(dyp);
+    dy.iter_mut().zip(dyp).for_each(|(d, &g)| *d += g);
     if !projected {
         return;
     }
