@@ -287,9 +287,14 @@ fn gelu_backward_matches_fd() {
     let mut y = vec![0.0f32; 64];
     ops::gelu_forward(&f32s(&x), &mut y);
     assert_close("gelu forward", &y, &gelu64(&x), 1e-6);
-    let mut d = f32s(&r);
-    ops::gelu_backward(&f32s(&x), &mut d);
-    assert_close("gelu dx", &d, &fd(&x, |x| dotr(&gelu64(x), &r)), TOL);
+    let want = fd(&x, |x| dotr(&gelu64(x), &r));
+    // The input gradient accumulates: a second call adds it again.
+    let mut d = vec![0.0f32; 64];
+    ops::gelu_backward(&f32s(&x), &f32s(&r), &mut d);
+    assert_close("gelu dx", &d, &want, TOL);
+    ops::gelu_backward(&f32s(&x), &f32s(&r), &mut d);
+    let twice: Vec<f64> = want.iter().map(|v| 2.0 * v).collect();
+    assert_close("gelu dx, accumulated", &d, &twice, TOL);
 }
 
 #[test]

@@ -4,7 +4,7 @@
 //! are *accumulated* into a buffer of the same layout, so one zeroed gradient
 //! buffer collects a whole step. Input gradients are accumulated too
 //! (`d_in +=`, as llm.c does): the caller zeroes a buffer once and every path
-//! into an activation adds its share. GELU's backward alone works in place.
+//! into an activation adds its share.
 
 use super::kernels;
 use crate::cpu::simd;
@@ -117,9 +117,9 @@ pub fn gelu_forward(x: &[f32], y: &mut [f32]) {
     kernels::gelu(x, y);
 }
 
-/// GELU backward in place: `d ← d · gelu'(x)` (`x` the forward input).
-pub fn gelu_backward(x: &[f32], d: &mut [f32]) {
-    kernels::gelu_backward(x, d);
+/// GELU backward: `dx += dy · gelu'(x)` (`x` the forward input).
+pub fn gelu_backward(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    kernels::gelu_backward(x, dy, dx);
 }
 
 /// Shapes of one attention call.

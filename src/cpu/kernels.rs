@@ -17,14 +17,14 @@ multiversion! {
 }
 
 multiversion! {
-    /// `d ← d · gelu'(x)` in place. With `s = σ(2u)` (so `tanh u = 2s − 1`)
+    /// `dx += dy · gelu'(x)`. With `s = σ(2u)` (so `tanh u = 2s − 1`)
     /// gelu(x) = x·s and gelu'(x) = s + 2x·s(1 − s)·u'(x).
-    pub fn gelu_backward(x: &[f32], d: &mut [f32]) {
-        for (g, &v) in d.iter_mut().zip(x) {
+    pub fn gelu_backward(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+        for ((o, &g), &v) in dx.iter_mut().zip(dy).zip(x) {
             let u = GELU_C * (v + GELU_K * v * v * v);
             let s = 1.0 / (1.0 + exp(-2.0 * u));
             let du = GELU_C * (1.0 + 3.0 * GELU_K * v * v);
-            *g *= s + 2.0 * v * s * (1.0 - s) * du;
+            *o += g * (s + 2.0 * v * s * (1.0 - s) * du);
         }
     }
 }

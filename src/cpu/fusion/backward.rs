@@ -6,7 +6,7 @@ use super::forward::Cache;
 use super::ops;
 use crate::config::Config;
 use crate::cpu::grad::{gelu_backward, linear_backward};
-use crate::model::FusionSlots;
+use crate::model::{FusionSlots, Linear};
 
 /// Backward of the last `forward` on `cache` for the token gradient
 /// `du: [B·T, D_in]`, adding `λ2·∂L_SSL` and `λ3·∂L_NORM`. Parameter
@@ -178,33 +178,31 @@ pub fn backward(
             }
         }
         let g = &slots.decoders[si];
-        let mut dh1 = vec![0.0f32; rows * h];
-        let mut dh0 = vec![0.0f32; rows * h];
-        linear_backward(p, grads, g[2], &sa.g_act[1], &drec, Some(&mut dh1), rows);
-        gelu_backward(&sa.g_pre[1], &mut dh1);
-        linear_backward(p, grads, g[1], &sa.g_act[0], &dh1, Some(&mut dh0), rows);
-        gelu_backward(&sa.g_pre[0], &mut dh0);
-        let mut dlat2 = vec![0.0f32; dlat.len()];
-        linear_backward(p, grads, g[0], &sa.latent, &dh0, Some(&mut dlat2), rows);
-        dlat.iter_mut().zip(&dlat2).for_each(|(o, &v)| *o += v);
+        // ∂/∂ a hidden layer's activations (scratch) and inputs (`dp0`,
+        // `dp1` in turn).
+        let mut hb = Hidden {
+            p,
+            rows,
+            da: vec![0.0f32; rows * h],
+        };
+        let (mut dp0, mut dp1) = (vec![0.0f32; rows * h], vec![0.0f32; rows * h]);
+        hb.backward(grads, g[2], (&sa.g_act[1], &sa.g_pre[1]), &drec, &mut dp0);
+        hb.backward(grads, g[1], (&sa.g_act[0], &sa.g_pre[0]), &dp0, &mut dp1);
         let ex = &slots.experts[si];
-        dh1.fill(0.0);
-        linear_backward(p, grads, ex[3], &sa.e_act[2], &dlat, Some(&mut dh1), rows);
-        gelu_backward(&sa.e_pre[2], &mut dh1);
-        dh0.fill(0.0);
-        linear_backward(p, grads, ex[2], &sa.e_act[1], &dh1, Some(&mut dh0), rows);
-        gelu_backward(&sa.e_pre[1], &mut dh0);
-        dh1.fill(0.0);
-        linear_backward(p, grads, ex[1], &sa.e_act[0], &dh0, Some(&mut dh1), rows);
-        gelu_backward(&sa.e_pre[0], &mut dh1);
+        let mut dlat2 = vec![0.0f32; dlat.len()];
+        linear_backward(p, grads, g[0], &sa.latent, &dp1, Some(&mut dlat2), rows);
+        dlat.iter_mut().zip(&dlat2).for_each(|(o, &v)| *o += v);
+        hb.backward(grads, ex[3], (&sa.e_act[2], &sa.e_pre[2]), &dlat, &mut dp0);
+        hb.backward(grads, ex[2], (&sa.e_act[1], &sa.e_pre[1]), &dp0, &mut dp1);
+        hb.backward(grads, ex[1], (&sa.e_act[0], &sa.e_pre[0]), &dp1, &mut dp0);
         if want_dx {
             let mut dxs = vec![0.0f32; rows * d];
-            linear_backward(p, grads, ex[0], &sa.x, &dh1, Some(&mut dxs), rows);
+            linear_backward(p, grads, ex[0], &sa.x, &dp0, Some(&mut dxs), rows);
             // L_SSL also reads x directly: ‖rec − x‖².
             dxs.iter_mut().zip(&drec).for_each(|(o, &v)| *o -= v);
             dsense.push(dxs);
         } else {
-            linear_backward(p, grads, ex[0], &sa.x, &dh1, None, rows);
+            linear_backward(p, grads, ex[0], &sa.x, &dp0, None, rows);
         }
     }
 
@@ -234,5 +232,33 @@ pub fn backward(
                 .zip(&dsense[si][r * d..])
                 .for_each(|(o, &v)| *o += v);
         }
+    }
+}
+
+/// The backward through one hidden layer of an expert or decoder,
+/// `act = gelu(pre)` read by `lin`.
+struct Hidden<'a> {
+    p: &'a [f32],
+    rows: usize,
+    /// ∂/∂act, scratch.
+    da: Vec<f32>,
+}
+
+impl Hidden<'_> {
+    /// From `dy = ∂/∂ lin(act)`: `lin`'s parameter gradients into `grads`
+    /// and `∂/∂pre` into `dp`, which is zeroed first (nothing else flows
+    /// into a hidden layer).
+    fn backward(
+        &mut self,
+        grads: &mut [f32],
+        lin: Linear,
+        (act, pre): (&[f32], &[f32]),
+        dy: &[f32],
+        dp: &mut [f32],
+    ) {
+        self.da.fill(0.0);
+        linear_backward(self.p, grads, lin, act, dy, Some(&mut self.da), self.rows);
+        dp.fill(0.0);
+        gelu_backward(pre, &self.da, dp);
     }
 }

@@ -19,11 +19,14 @@ pub struct Back {
     dhn: Vec<f32>,
     /// `[rows, d]`: ∂/∂ the attention output.
     datt: Vec<f32>,
-    /// `[rows, max(hidden, 3d)]`: ∂/∂ the MLP's hidden rows, then ∂/∂ qkv.
+    /// `[rows, max(hidden, 3d)]`: ∂/∂ the MLP's activations, then ∂/∂ qkv.
     dwide: Vec<f32>,
+    /// `[rows, max(hidden, d)]`: ∂/∂ a GELU's input (the MLP's or the
+    /// embedding's).
+    dpre: Vec<f32>,
     /// `[batch, heads, steps, steps]`: ∂/∂ the attention scores.
     dscores: Vec<f32>,
-    /// `[rows, d]`: ∂/∂ the embedding's hidden rows.
+    /// `[rows, d]`: ∂/∂ the embedding's activations.
     de: Vec<f32>,
     /// `[2d]`: where a frozen LayerNorm's parameter gradients land and are
     /// dropped (they cost O(rows·d), unlike a linear's weight gradient, so
@@ -40,6 +43,7 @@ impl Back {
             dhn: zeros(rows * d),
             datt: zeros(rows * d),
             dwide: zeros(rows * dims.hidden.max(3 * d)),
+            dpre: zeros(rows * dims.hidden.max(d)),
             dscores: zeros(dims.attn().probs_len()),
             de: zeros(rows * d),
             dwb: zeros(2 * d),
@@ -103,9 +107,19 @@ impl Trunk<'_> {
         let dm = &mut bk.dwide[..rows * hid];
         dm.fill(0.0);
         lin_back(p, g.as_deref_mut(), blk.fc2, &b.m_act, dh, dm, rows);
-        ops::gelu_backward(&b.m_pre, dm);
+        let dpre = &mut bk.dpre[..rows * hid];
+        dpre.fill(0.0);
+        ops::gelu_backward(&b.m_pre, dm, dpre);
         bk.dhn.fill(0.0);
-        lin_back(p, g.as_deref_mut(), blk.fc1, &b.hn2, dm, &mut bk.dhn, rows);
+        lin_back(
+            p,
+            g.as_deref_mut(),
+            blk.fc1,
+            &b.hn2,
+            dpre,
+            &mut bk.dhn,
+            rows,
+        );
         let st2 = (&b.mean2[..], &b.rstd2[..]);
         ln_back(
             p,
@@ -166,8 +180,10 @@ impl Trunk<'_> {
             Some(&mut bk.de),
             rows,
         );
-        ops::gelu_backward(&a.e_pre, &mut bk.de);
-        ops::linear_backward(p, g, self.embed_fc1, &a.u, &bk.de, du, rows);
+        let dpre = &mut bk.dpre[..rows * d];
+        dpre.fill(0.0);
+        ops::gelu_backward(&a.e_pre, &bk.de, dpre);
+        ops::linear_backward(p, g, self.embed_fc1, &a.u, dpre, du, rows);
     }
 
     /// Backward of a learning trunk's blocks and embedding from `bk.dh`
