@@ -1,8 +1,9 @@
-//! Token assembly (SPEC §3.1–2): `u_t = concat_m [x_{t,m}, emb(L_{t,m})]`,
-//! or the fused token of SPEC §9 when the model has a fusion front-end.
+//! Token assembly (SPEC §3.1–2) and its backward: `u_t = concat_m [x_{t,m},
+//! emb(L_{t,m})]`, or the fused token of SPEC §9 when the model has a fusion
+//! front-end.
 
 use super::fusion::{self, Cache};
-use super::grad::fusion_forward;
+use super::grad::{fusion_backward, fusion_forward};
 use crate::config::Config;
 use crate::model::FusionSlots;
 
@@ -22,5 +23,24 @@ pub fn assemble(
     match fused {
         Some((slots, cache)) => fusion::forward(p, slots, c, table, x, levels, cache, u),
         None => fusion_forward(table, c.level_embed_dim, &c.spans(), x, levels, u),
+    }
+}
+
+/// Backward of `assemble` for the token gradient `du`: with `fused` the
+/// front-end's parameter gradients are accumulated into `grads`; with `dx`
+/// the input gradient `[B, T, D]` is added to it.
+pub fn assemble_backward(
+    p: &[f32],
+    fused: Option<(&FusionSlots, &Cache)>,
+    c: &Config,
+    du: &[f32],
+    grads: &mut [f32],
+    dx: Option<&mut [f32]>,
+) {
+    match (fused, dx) {
+        (Some((slots, cache)), dx) => fusion::backward(p, slots, c, cache, du, grads, dx),
+        (None, Some(dx)) => fusion_backward(c.level_embed_dim, &c.spans(), du, dx),
+        // The plain token has no parameters.
+        (None, None) => {}
     }
 }

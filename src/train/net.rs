@@ -103,21 +103,16 @@ impl<'a> Net<'a> {
             ..
         } = ws;
         back.dh.fill(0.0);
-        du.fill(0.0);
         Head::of(l).backward(p, Some(&mut *grads), trunk.h_out(), head, d_out, back);
-        if let (Some(slots), Some(cache)) = (&l.fusion, fusion.as_ref()) {
-            // The fusion front-end learns: the token gradient is always needed.
-            self.trunk().backward(trunk, grads, back, Some(du));
-            crate::fusion::backward(p, slots, c, cache, du, grads, dx);
+        let fused = l.fusion.as_ref().zip(fusion.as_ref());
+        if fused.is_none() && dx.is_none() {
+            // Nothing upstream of the tokens learns and no dx is asked for:
+            // skip the token gradient's matmul.
+            self.trunk().backward(trunk, grads, back, None);
             return;
         }
-        match dx {
-            Some(dx) => {
-                self.trunk().backward(trunk, grads, back, Some(du));
-                crate::cpu::grad::fusion_backward(c.level_embed_dim, &c.spans(), du, dx);
-            }
-            // Nothing upstream of the tokens learns: skip the dx matmul.
-            None => self.trunk().backward(trunk, grads, back, None),
-        }
+        du.fill(0.0);
+        self.trunk().backward(trunk, grads, back, Some(du));
+        tokens::assemble_backward(p, fused, c, du, grads, dx);
     }
 }

@@ -44,11 +44,6 @@ impl<'a> Trunk<'a> {
         }
     }
 
-    /// The activation dims of this trunk for `batch` windows of `steps`.
-    pub fn dims(&self, batch: usize, steps: usize) -> Dims {
-        Dims::new(self.cfg, batch, steps)
-    }
-
     /// `embed.pos` for the first `steps` positions, `[steps, d]`.
     fn pos(&self, steps: usize) -> &'a [f32] {
         let d = self.cfg.d_model;
