@@ -287,9 +287,14 @@ fn gelu_backward_matches_fd() {
     let mut y = vec![0.0f32; 64];
     ops::gelu_forward(&f32s(&x), &mut y);
     assert_close("gelu forward", &y, &gelu64(&x), 1e-6);
-    let mut d = f32s(&r);
-    ops::gelu_backward(&f32s(&x), &mut d);
-    assert_close("gelu dx", &d, &fd(&x, |x| dotr(&gelu64(x), &r)), TOL);
+    let want = fd(&x, |x| dotr(&gelu64(x), &r));
+    // The input gradient accumulates: a second call adds it again.
+    let mut d = vec![0.0f32; 64];
+    ops::gelu_backward(&f32s(&x), &f32s(&r), &mut d);
+    assert_close("gelu dx", &d, &want, TOL);
+    ops::gelu_backward(&f32s(&x), &f32s(&r), &mut d);
+    let twice: Vec<f64> = want.iter().map(|v| 2.0 * v).collect();
+    assert_close("gelu dx, accumulated", &d, &twice, TOL);
 }
 
 #[test]
@@ -310,15 +315,15 @@ fn attention_backward_matches_fd() {
         let mut probs = vec![0.0f32; s.probs_len()];
         ops::attention_forward(&q32, &mut out, &mut probs, s);
         assert_close("attention forward", &out, &attn64(&qkv, s), 1e-5);
-        let mut dqkv = vec![7.0f32; qkv.len()];
+        // The input gradient accumulates: a second call adds it again.
+        let mut dqkv = vec![0.0f32; qkv.len()];
         let mut scratch = vec![0.0f32; s.probs_len()];
+        let want = fd(&qkv, |q| dotr(&attn64(q, s), &r));
         ops::attention_backward(&q32, &probs, &f32s(&r), &mut dqkv, &mut scratch, s);
-        assert_close(
-            "attention dqkv",
-            &dqkv,
-            &fd(&qkv, |q| dotr(&attn64(q, s), &r)),
-            TOL,
-        );
+        assert_close("attention dqkv", &dqkv, &want, TOL);
+        ops::attention_backward(&q32, &probs, &f32s(&r), &mut dqkv, &mut scratch, s);
+        let twice: Vec<f64> = want.iter().map(|v| 2.0 * v).collect();
+        assert_close("attention dqkv, accumulated", &dqkv, &twice, TOL);
     }
 }
 
