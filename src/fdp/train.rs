@@ -2,9 +2,10 @@
 //! composed training forward keeps every activation, and the backward runs
 //! the base head and blocks for their input gradients only (no base
 //! parameter gradient is formed), the `Z_i` and the residual trunk with
-//! their parameter gradients. `FdpTrainer` mirrors `train::Trainer`: the
-//! same batches, levels, objective (the ordinary loss of the prediction type
-//! on the composed output, every modality), optimiser, EMA and save/resume.
+//! their parameter gradients. `fdp::trainer` runs it in the shared training
+//! loop: the same batches, levels, objective (the ordinary loss of the
+//! prediction type on the composed output, every modality), optimiser, EMA
+//! and save/resume as the denoiser's.
 
 use super::{apply_base_view, Fdp};
 use crate::cpu::trunk::{Back, Dims, Head, HeadActs, TrainActs, Trunk};
