@@ -288,6 +288,12 @@ def main(argv=None):
     if rank == 0:
         print(f"wrote {a.output} (EMA weights at step {opt.t})", file=sys.stderr)
     if world > 1:
+        # Every rank leaves together, once rank 0's files are written and no
+        # collective is in flight, and DDP's reducer goes before the group:
+        # a rank that tears gloo down while its peer still talks to it, or
+        # with work pending at interpreter exit, aborts (SIGABRT).
+        dist.barrier()
+        del net
         dist.destroy_process_group()
 
 
