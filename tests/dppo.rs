@@ -268,27 +268,50 @@ fn surrogate_gradient_matches_finite_differences() {
     );
     assert_eq!(at.clip_frac, 0.0);
     let mut moved = tuned.clone();
-    let mut loss_along = |dir: &[f32], h: f32| -> f64 {
+    // The loss along `dir` at step `h`; None where the clip binds, since the
+    // clipped objective has a kink there and differences across it mean
+    // nothing.
+    let mut loss_along = |dir: &[f32], h: f32| -> Option<f64> {
         for ((m, p), d) in moved.params.iter_mut().zip(&tuned.params).zip(dir) {
             *m = p + h * d;
         }
-        f.surrogate(&moved, 0.9, None).loss as f64
+        let s = f.surrogate(&moved, 0.9, None);
+        (s.clip_frac == 0.0).then_some(s.loss as f64)
     };
-    for _ in 0..3 {
+    // A random direction's derivative is about the gradient's norm; one
+    // nearly orthogonal to the gradient leaves a derivative within the f32
+    // noise of the differenced loss, hence the floor at 1% of that norm.
+    let floor = 1e-2 * norm(&grads);
+    let mut checked = 0;
+    for _ in 0..30 {
+        if checked == 3 {
+            break;
+        }
         let dir: Vec<f32> = (0..grads.len()).map(|_| rng.normal() as f32).collect();
-        // Small: with σ down to 0.05 the log-likelihood curves fast.
+        // With σ down to 0.05 the log-likelihood curves fast, so a plain
+        // central difference carries an h² bias of several percent while a
+        // smaller h drowns in f32 rounding; Richardson's extrapolation from
+        // h and h/2 cancels the h² term.
         let h = 2e-4f32;
-        let fd = (loss_along(&dir, h) - loss_along(&dir, -h)) / (2.0 * h as f64);
+        let mut central = |h: f32| -> Option<f64> {
+            Some((loss_along(&dir, h)? - loss_along(&dir, -h)?) / (2.0 * h as f64))
+        };
+        let (Some(half), Some(whole)) = (central(h / 2.0), central(h)) else {
+            continue;
+        };
+        let fd = (4.0 * half - whole) / 3.0;
         let an: f64 = grads
             .iter()
             .zip(&dir)
             .map(|(g, d)| *g as f64 * *d as f64)
             .sum();
         assert!(
-            (fd - an).abs() < 2e-2 * an.abs().max(fd.abs()) + 1e-4,
-            "directional derivative {an} vs finite differences {fd}"
+            (fd - an).abs() < 2e-2 * an.abs().max(fd.abs()) + floor,
+            "directional derivative {an} vs finite differences {fd} (floor {floor})"
         );
+        checked += 1;
     }
+    assert_eq!(checked, 3, "the clip bound along most random directions");
 }
 
 fn ep(success: bool, steps: usize, planned_at: Vec<usize>, potential: Vec<f32>) -> Episode {
@@ -485,4 +508,8 @@ fn a_recorded_sampler_sets_the_runtime_defaults() {
     assert!(e.contains("'sampling'"), "{e}");
     c.extra.insert("sampling".into(), serde_json::json!("fast"));
     assert!(c.validate().is_err());
+}
+
+fn norm(v: &[f32]) -> f64 {
+    v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt()
 }
