@@ -5,7 +5,7 @@
 //! and ends by itself. Prints a Markdown table of round-trip plan latency
 //! (p50/p99), throughput, the mean batch of the forwards and errors.
 //!
-//! `cargo bench --bench serve_load [-- --seconds 5 --clients 1,8,16,32 --steps 20 --max-batch 64]`
+//! `cargo bench --bench serve_load [-- --seconds 5 --clients 1,8,16,32 --steps 20 --max-batch 64 --device cpu]`
 
 use forcing::device::DeviceChoice;
 use forcing::evaluate;
@@ -55,6 +55,9 @@ fn main() {
         "1 to 64 clients per setting"
     );
     let steps: usize = arg("--steps").map_or(20, |s| s.parse().expect("--steps N"));
+    let device = arg("--device").map_or(DeviceChoice::Cpu, |s| {
+        DeviceChoice::parse(&s).expect("--device cpu|cpu-f16|gpu|auto")
+    });
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
     let model = forcing::checkpoint::load(&root.join("denoiser.safetensors")).unwrap();
     let tok = forcing::tokenizer::Tokenizer::load(&root.join("tokenizer.safetensors")).unwrap();
@@ -63,7 +66,7 @@ fn main() {
         ..RuntimeOptions::for_model(&model.config).unwrap()
     };
     let frames = frames(&model, 32);
-    engine_alone(&model, &tok, &rt);
+    engine_alone(&model, &tok, &rt, device);
     let policy = Policy::new(&model, Some(tok), rt, model.config.prediction()).unwrap();
     let mut opts = ServeOptions::new("127.0.0.1:0".parse().unwrap());
     if let Some(b) = arg("--max-batch") {
@@ -71,12 +74,7 @@ fn main() {
     }
     let max_batch = opts.max_batch;
     let m = model.clone();
-    let server = Server::start(
-        policy,
-        move || forcing::device::open(m, DeviceChoice::Cpu),
-        opts,
-    )
-    .unwrap();
+    let server = Server::start(policy, move || forcing::device::open(m, device), opts).unwrap();
     let addr = server.addr();
     println!(
         "forcing serve load test: shipped policy, {steps} DDIM steps, {} on loopback, batches of {max_batch} at most, {seconds} s per setting",
@@ -122,10 +120,11 @@ fn engine_alone(
     model: &forcing::model::Denoiser,
     tok: &forcing::tokenizer::Tokenizer,
     rt: &RuntimeOptions,
+    device: DeviceChoice,
 ) {
     let c = &model.config;
     let mut sim = Simulator::new(SimOptions::default()).unwrap();
-    let mut engine = forcing::device::open(model.clone(), DeviceChoice::Cpu).unwrap();
+    let mut engine = forcing::device::open(model.clone(), device).unwrap();
     let mut windows = Vec::new();
     let mut observe_ms = Vec::new();
     for s in 0..32u64 {

@@ -102,14 +102,15 @@ pub struct BenchRow {
 }
 
 enum Bench {
-    Cpu(Box<dyn Engine>),
+    /// An engine on the CPU and the label of its rows.
+    Cpu(&'static str, Box<dyn Engine>),
     Gpu(Box<GpuDenoiser>),
 }
 
 impl Bench {
     fn engine(&mut self) -> &mut dyn Engine {
         match self {
-            Bench::Cpu(c) => c.as_mut(),
+            Bench::Cpu(_, c) => c.as_mut(),
             Bench::Gpu(g) => g.as_mut(),
         }
     }
@@ -151,7 +152,7 @@ fn measure(bench: &mut Bench, model: &str, batch: usize, opts: &BenchOptions) ->
     })?;
     let s = opts.ddim_steps as u32;
     let (dispatches_per_step, encode_per_step) = match bench {
-        Bench::Cpu(_) => (None, None),
+        Bench::Cpu(..) => (None, None),
         Bench::Gpu(g) => (
             Some(g.dispatches_per_step()),
             Some(g.last_encode_time() / s),
@@ -208,7 +209,7 @@ pub fn run(
         "bench: batch sizes must be at least 1"
     );
     let gpu = match device {
-        DeviceChoice::Cpu => None,
+        DeviceChoice::Cpu | DeviceChoice::CpuF16 => None,
         DeviceChoice::Gpu => Some(Gpu::open(true)?),
         DeviceChoice::Auto => Gpu::open(crate::gpu::software_allowed_by_env()).ok(),
     };
@@ -241,14 +242,23 @@ pub fn run(
                 g.clone(),
             )?)));
         }
-        benches.push(Bench::Cpu(model.into_cpu()));
+        // The f16 CPU runs beside the f32 one, for the ratio.
+        if device == DeviceChoice::CpuF16 {
+            benches.push(Bench::Cpu(
+                "cpu-f16",
+                model.clone().into_cpu(crate::cpu::Precision::F16)?,
+            ));
+        }
+        benches.push(Bench::Cpu(
+            "cpu",
+            model.into_cpu(crate::cpu::Precision::F32)?,
+        ));
         for bench in &mut benches {
             for &batch in &opts.batches {
                 let row = measure(bench, &name, batch, opts)?;
-                let kind = if row.dispatches_per_step.is_some() {
-                    "gpu"
-                } else {
-                    "cpu"
+                let kind = match bench {
+                    Bench::Cpu(label, _) => *label,
+                    Bench::Gpu(_) => "gpu",
                 };
                 writeln!(
                     out,

@@ -9,6 +9,7 @@
 
 use crate::backend::Engine;
 use crate::bail;
+use crate::cpu::Precision;
 use crate::error::Result;
 use crate::fdp::AnyModel;
 #[cfg(feature = "gpu")]
@@ -18,6 +19,10 @@ use crate::model::Denoiser;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DeviceChoice {
     Cpu,
+    /// The CPU with the linear weights rounded to f16 (docs/perf.md): half
+    /// the bytes per forward, outputs a few 1e-4 of their scale off the f32
+    /// ones.
+    CpuF16,
     Gpu,
     Auto,
 }
@@ -26,9 +31,10 @@ impl DeviceChoice {
     pub fn parse(s: &str) -> Result<DeviceChoice> {
         match s {
             "cpu" => Ok(DeviceChoice::Cpu),
+            "cpu-f16" => Ok(DeviceChoice::CpuF16),
             "gpu" => Ok(DeviceChoice::Gpu),
             "auto" => Ok(DeviceChoice::Auto),
-            _ => bail!("unknown device '{s}' (expected cpu, gpu or auto)"),
+            _ => bail!("unknown device '{s}' (expected cpu, cpu-f16, gpu or auto)"),
         }
     }
 }
@@ -44,7 +50,8 @@ pub fn open(model: Denoiser, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
 #[cfg(feature = "gpu")]
 pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>> {
     match choice {
-        DeviceChoice::Cpu => Ok(model.into_cpu()),
+        DeviceChoice::Cpu => model.into_cpu(Precision::F32),
+        DeviceChoice::CpuF16 => model.into_cpu(Precision::F16),
         DeviceChoice::Gpu => match Gpu::open(true) {
             Ok(gpu) => Ok(Box::new(GpuDenoiser::from_any(model, gpu)?)),
             Err(e) => bail!("--device gpu: {e}; use --device cpu"),
@@ -53,7 +60,7 @@ pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>
             Ok(gpu) if GpuDenoiser::takes(&model, &gpu) => {
                 Ok(Box::new(GpuDenoiser::from_any(model, gpu)?))
             }
-            _ => Ok(model.into_cpu()),
+            _ => model.into_cpu(Precision::F32),
         },
     }
 }
@@ -65,6 +72,7 @@ pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>
         DeviceChoice::Gpu => {
             bail!("--device gpu: this build of forcing has no GPU backend (the `gpu` feature); use --device cpu")
         }
-        DeviceChoice::Cpu | DeviceChoice::Auto => Ok(model.into_cpu()),
+        DeviceChoice::Cpu | DeviceChoice::Auto => model.into_cpu(Precision::F32),
+        DeviceChoice::CpuF16 => model.into_cpu(Precision::F16),
     }
 }

@@ -8,7 +8,7 @@ use common::*;
 use forcing::backend::Forward;
 use forcing::checkpoint;
 use forcing::config::Prediction;
-use forcing::cpu::CpuDenoiser;
+use forcing::cpu::{CpuDenoiser, Precision};
 use forcing::rng::Rng;
 
 #[test]
@@ -22,16 +22,7 @@ fn forward_matches_f64_reference_on_random_configs() {
         let mut cpu = CpuDenoiser::new(model);
         // Two shapes per model: the workspace must follow shape changes.
         for _ in 0..2 {
-            let batch = 1 + rng.below(4) as usize;
-            let steps = 1 + rng.below(cfg.max_len as u64) as usize;
-            let x = rng.normals(batch * steps * cfg.feature_dim());
-            let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities())
-                .map(|_| rng.below(cfg.levels as u64 + 1) as u32)
-                .collect();
-            let mut out = vec![f32::NAN; x.len()];
-            cpu.forward(&x, &levels, batch, steps, &mut out).unwrap();
-            let want = reference.forward(&to_f64(&x), &levels, batch, steps);
-            let e = rel_err64(&out, &want);
+            let (e, batch, steps) = random_shape_err(&mut rng, &mut cpu, &reference);
             eprintln!("case {case}: rel err {e:.2e}");
             // f32 arithmetic alone: layer norms over as few as 2 features
             // are ill-conditioned (over 3600 random cases the largest was
@@ -42,6 +33,58 @@ fn forward_matches_f64_reference_on_random_configs() {
             );
         }
     }
+}
+
+/// `--device cpu-f16`: the forward on f16 linear weights matches the f64
+/// reference run on the same weights rounded to f16 (by the tests' own
+/// rounding), as closely as the f32 forward matches it on the originals.
+#[test]
+fn f16_weights_forward_matches_f64_reference_on_rounded_weights() {
+    let seed = fresh_seed("forward f16");
+    let mut rng = Rng::new(seed);
+    for case in 0..6 {
+        let cfg = random_config(&mut rng, Prediction::VPrediction);
+        let model = random_model(cfg.clone(), rng.next_u64());
+        let mut rounded = model.clone();
+        for l in model.layout.linears() {
+            for v in &mut rounded.params[l.w..l.w + l.out * l.inp] {
+                *v = to_f16_and_back(*v);
+            }
+        }
+        let reference = RefModel::from_bytes(&checkpoint::to_bytes(&rounded).unwrap());
+        let mut cpu = match CpuDenoiser::with_precision(model, Precision::F16) {
+            Ok(cpu) => cpu,
+            Err(e) => {
+                eprintln!("notice: f16 weights refused on this CPU ({e})");
+                return;
+            }
+        };
+        let (e, batch, steps) = random_shape_err(&mut rng, &mut cpu, &reference);
+        assert!(
+            e < 5e-5,
+            "case {case}: rel err {e} (cfg {cfg:?}, B={batch}, T={steps})"
+        );
+    }
+}
+
+/// The relative error of `cpu` against `reference` on a random batch,
+/// window length, input and levels; with the batch and window length.
+fn random_shape_err(
+    rng: &mut Rng,
+    cpu: &mut CpuDenoiser,
+    reference: &RefModel,
+) -> (f64, usize, usize) {
+    let cfg = cpu.model().config.clone();
+    let batch = 1 + rng.below(4) as usize;
+    let steps = 1 + rng.below(cfg.max_len as u64) as usize;
+    let x = rng.normals(batch * steps * cfg.feature_dim());
+    let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities())
+        .map(|_| rng.below(cfg.levels as u64 + 1) as u32)
+        .collect();
+    let mut out = vec![f32::NAN; x.len()];
+    cpu.forward(&x, &levels, batch, steps, &mut out).unwrap();
+    let want = reference.forward(&to_f64(&x), &levels, batch, steps);
+    (rel_err64(&out, &want), batch, steps)
 }
 
 #[test]

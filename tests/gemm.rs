@@ -1,14 +1,47 @@
-//! The CPU matmul (register-tiled AVX-512 and AVX2 kernels for short
-//! products, faer otherwise) against a naive f64 product, on edge shapes and
-//! outputs poisoned with a known prefill that must be accumulated onto, on
-//! every instruction set this CPU can run.
+//! The CPU matmul (register-tiled AVX-512 and AVX2 kernels on packed
+//! weights, faer on row-major ones) against a naive f64 product, on edge
+//! shapes and outputs poisoned with a known prefill that must be accumulated
+//! onto, for every instruction set this CPU can run.
 
 mod common;
 
 use common::*;
-use forcing::cpu::gemm::{gemm_add, gemm_add_on};
+use forcing::cpu::gemm::{gemm_add, Packed};
 use forcing::cpu::simd::{runs, Isa};
 use forcing::rng::Rng;
+
+/// `prefill + x · Wᵀ` in f64, for `w` as a checkpoint stores it (`[out, inp]`).
+fn naive(x: &[f32], w: &[f32], prefill: &[f32], inp: usize, out: usize) -> Vec<f64> {
+    (0..prefill.len())
+        .map(|i| {
+            let (r, c) = (i / out, i % out);
+            prefill[i] as f64
+                + (0..inp)
+                    .map(|k| x[r * inp + k] as f64 * w[c * inp + k] as f64)
+                    .sum::<f64>()
+        })
+        .collect()
+}
+
+/// `gemm_add` on `packed` against `want`, alone and with the team (which
+/// must not change a bit).
+fn check(
+    label: &str,
+    packed: &Packed,
+    x: &[f32],
+    prefill: &[f32],
+    want: &[f64],
+    rows: usize,
+    team: Option<&forcing::cpu::team::Team>,
+) {
+    let mut y = prefill.to_vec();
+    gemm_add(x, packed, &mut y, rows, None);
+    let e = rel_err64(&y, want);
+    assert!(e < 1e-6, "{label}: rel err {e}");
+    let mut y2 = prefill.to_vec();
+    gemm_add(x, packed, &mut y2, rows, team);
+    assert_eq!(y, y2, "{label}: the team changed the result");
+}
 
 #[test]
 fn gemm_add_matches_naive_f64_on_edge_shapes() {
@@ -29,36 +62,68 @@ fn gemm_add_matches_naive_f64_on_edge_shapes() {
         (48, 20, 31),
         (49, 20, 31),
         (120, 64, 200),
+        (128, 20, 31),
+        (129, 20, 31),
+        (301, 37, 97),
     ];
     for &(rows, inp, out) in &shapes {
         let x = rng.normals(rows * inp);
-        let wt = rng.normals(inp * out);
+        // As a checkpoint stores it: [out, inp].
+        let w = rng.normals(out * inp);
         let prefill = rng.normals(rows * out);
-        let mut y = prefill.clone();
-        gemm_add(&x, &wt, &mut y, rows, inp, out, None);
-        let mut y2 = prefill.clone();
-        gemm_add(&x, &wt, &mut y2, rows, inp, out, team.as_ref());
-        assert_eq!(y, y2, "{rows}x{inp}x{out}: the team changed the result");
-        let want: Vec<f64> = (0..rows * out)
-            .map(|i| {
-                let (r, c) = (i / out, i % out);
-                prefill[i] as f64
-                    + (0..inp)
-                        .map(|k| x[r * inp + k] as f64 * wt[k * out + c] as f64)
-                        .sum::<f64>()
-            })
-            .collect();
-        let e = rel_err64(&y, &want);
-        assert!(e < 1e-6, "{rows}x{inp}x{out}: rel err {e}");
+        let want = naive(&x, &w, &prefill, inp, out);
         // Every kernel this CPU can run, not only the one it picks.
         for on in [Isa::Avx512, Isa::Avx2, Isa::Scalar]
             .into_iter()
             .filter(|&on| runs(on))
         {
-            let mut y = prefill.clone();
-            gemm_add_on(on, &x, &wt, &mut y, rows, inp, out, team.as_ref());
-            let e = rel_err64(&y, &want);
-            assert!(e < 1e-6, "{on:?} {rows}x{inp}x{out}: rel err {e}");
+            let label = format!("{on:?} {rows}x{inp}x{out}");
+            let packed = Packed::new(on, &w, inp, out);
+            check(&label, &packed, &x, &prefill, &want, rows, team.as_ref());
         }
     }
+}
+
+/// f16 weights: the AVX2 kernel on f16 panels, and faer on the rows they
+/// unpack to, against a naive f64 product of the same weights rounded to
+/// f16 here, independently of the F16C instructions the packing uses.
+#[test]
+fn f16_weights_match_naive_f64_on_rounded_weights() {
+    if !runs(Isa::Avx2) {
+        eprintln!("notice: no AVX2/F16C on this CPU; f16 weights are refused here");
+        let w = vec![0.5f32; 6];
+        assert!(Packed::new_f16(&w, 2, 3).is_err());
+        return;
+    }
+    let mut rng = Rng::new(fresh_seed("gemm f16"));
+    let team = forcing::cpu::team::Team::new();
+    for &(rows, inp, out) in &[
+        (1, 1, 1),
+        (1, 7, 17),
+        (10, 128, 149),
+        (12, 40, 16),
+        (49, 20, 31),
+        (128, 9, 33),
+        (129, 9, 33),
+    ] {
+        let x = rng.normals(rows * inp);
+        // Some weights in f16's subnormal range, where its grid is fixed.
+        let w: Vec<f32> = rng
+            .normals(out * inp)
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| if i % 7 == 0 { v * 1e-6 } else { v })
+            .collect();
+        let prefill = rng.normals(rows * out);
+        let rounded: Vec<f32> = w.iter().map(|&v| to_f16_and_back(v)).collect();
+        let want = naive(&x, &rounded, &prefill, inp, out);
+        let packed = Packed::new_f16(&w, inp, out).unwrap();
+        let label = format!("f16 {rows}x{inp}x{out}");
+        check(&label, &packed, &x, &prefill, &want, rows, team.as_ref());
+    }
+    let err = Packed::new_f16(&[1.0, 7e4], 2, 1)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("outside f16's range"), "{err}");
 }

@@ -7,8 +7,8 @@
 mod gpu_common;
 
 use forcing::config::Prediction;
-use forcing::cpu::ops;
 use forcing::cpu::pointnet::PointNetEncoder;
+use forcing::cpu::{ops, Precision};
 use forcing::gpu::{epilogue as ep, ops as gops, GpuPointNet, StepCoeffs};
 use forcing::model::{Linear, Norm};
 use forcing::prediction::{eps_hat, x0_hat, LevelCoeffs};
@@ -50,7 +50,8 @@ fn gpu_matmul_epilogues_match_cpu() {
             } else {
                 vec![0.0; rows * out]
             };
-            let wt = ops::transposed_weights(&params, &[lin])
+            let wt = ops::packed_weights(&params, &[lin], Precision::F32)
+                .unwrap()
                 .remove(&lin.w)
                 .unwrap();
             ops::linear(&params, &wt, lin, &x, &mut want, rows, residual, None);
@@ -120,7 +121,8 @@ fn gpu_matmul_on_column_ranges_matches_cpu() {
             .chunks(xc.1)
             .flat_map(|r| r[xc.0..xc.0 + inp].to_vec())
             .collect();
-        let wt = ops::transposed_weights(&params, &[lin])
+        let wt = ops::packed_weights(&params, &[lin], Precision::F32)
+            .unwrap()
             .remove(&lin.w)
             .unwrap();
         let mut prod = vec![0.0; rows * out];

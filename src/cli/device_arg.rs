@@ -7,7 +7,8 @@ use clap::builder::{PossibleValue, TypedValueParser};
 use clap::error::ErrorKind;
 use std::ffi::OsStr;
 
-/// The value parser of `--device`: `auto`, `cpu` or `gpu`, kept as text.
+/// The value parser of `--device`: `auto`, `cpu`, `cpu-f16` or `gpu`, kept
+/// as text.
 #[derive(Clone, Copy)]
 pub struct DeviceArg;
 
@@ -34,6 +35,10 @@ impl TypedValueParser for DeviceArg {
                      (a software adapter only with FORCING_GPU_ALLOW_SOFTWARE=1)",
                 ),
                 PossibleValue::new("cpu").help("the CPU (faer)"),
+                PossibleValue::new("cpu-f16").help(
+                    "the CPU with weights rounded to f16: half the memory traffic, \
+                     outputs a few 1e-4 off cpu's (AVX2 with F16C)",
+                ),
                 PossibleValue::new("gpu")
                     .help("the best GPU adapter (wgpu), software ones included; fails without one"),
             ]

@@ -1,14 +1,17 @@
-//! `y += x · Wt` for the short, wide products of the denoiser (rows = B·T,
-//! often 10), with Wt `[inp, out]` row-major. On AVX-512 and on AVX2 a
-//! register-tiled kernel streams each weight panel once per tile of rows,
-//! with no packing: at 10 rows faer's general kernels spend their time on
-//! edge tiles (measured 0.36 ms vs the 0.22 ms target for the *small*
-//! forward on AVX-512; 0.60 ms on a 2-core AVX2 EPYC). Taller products, and
-//! CPUs with neither, go to faer.
+//! `y += x · Wᵀ` for the denoiser's linears (rows = B·T, often 10), on
+//! weights packed once at load (`Packed`). On AVX-512 and on AVX2 a
+//! register-tiled kernel streams each packed weight panel once per tile of
+//! rows: at 10 rows faer's general kernels spend their time on edge tiles
+//! (measured 0.36 ms vs the 0.22 ms target for the *small* forward on
+//! AVX-512; 0.60 ms on a 2-core AVX2 EPYC). Taller products, and CPUs with
+//! neither, go to faer.
 
 use super::simd::{isa, runs, Isa};
 use super::team::Team;
+use crate::bail;
+use crate::error::Result;
 use faer::{Accum, MatMut, MatRef, Par};
+use std::sync::OnceLock;
 
 /// Below this many multiply-adds a product stays on one thread.
 const PAR_MIN_MACS: usize = 1 << 21;
@@ -27,118 +30,296 @@ pub fn par_for(macs: usize) -> Par {
     }
 }
 
-/// Above this many rows faer's packed kernels are as fast or faster.
-const SHORT_ROWS: usize = 48;
-
-/// With a `team`, short products share their column panels between its two
-/// threads.
-pub fn gemm_add(
-    x: &[f32],
-    wt: &[f32],
-    y: &mut [f32],
-    rows: usize,
-    inp: usize,
-    out: usize,
-    team: Option<&Team>,
-) {
-    gemm_add_on(isa(), x, wt, y, rows, inp, out, team)
+/// The number format a CPU model's linear weights are held in.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Precision {
+    /// As the checkpoint stores them: outputs within the golden tolerances.
+    #[default]
+    F32,
+    /// Rounded to IEEE f16, accumulated in f32 (`--device cpu-f16`).
+    F16,
 }
 
-/// `gemm_add` on a chosen instruction set, so that one machine can check
-/// every kernel it is able to run. Panics if the CPU lacks `on`.
-#[allow(clippy::too_many_arguments)]
-pub fn gemm_add_on(
-    on: Isa,
-    x: &[f32],
-    wt: &[f32],
-    y: &mut [f32],
-    rows: usize,
+/// A linear's weight in the layouts the kernels read, made once at load.
+///
+/// Short products (the runtime's plans, small batches: up to 128 rows on
+/// AVX2, 48 on AVX-512) run on the register-tiled kernel of the CPU's
+/// instruction set from column panels of the kernel's width (zero padded at
+/// the right edge), each panel stored `[inp, width]` row-major so that a tile
+/// streams one contiguous block. Read from `[inp, out]` row-major instead, a
+/// 16-column tile touched a new cache line `out` floats away at every k, one
+/// page in four at `out` = 1024, and ran at 24–34 GFLOP/s on a Zen 3 core
+/// against 36–50 GFLOP/s from panels (10 rows, weights streamed from L3).
+///
+/// Taller products, and every product on a CPU without such a kernel, run
+/// on faer from `[inp, out]` row-major, made on the first tall product: a
+/// policy that only ever plans one window never holds the second copy.
+///
+/// With f16 weights (`new_f16`) the panels hold IEEE half floats, widened to
+/// f32 in the AVX2 kernel's registers (F16C) and accumulated in f32: half
+/// the bytes a short product streams. Every product of such a weight, tall
+/// ones included, multiplies by the f16-rounded values.
+pub struct Packed {
+    /// `[out / width, inp, width]`; empty with f16.
+    panels: Vec<f32>,
+    /// The same panels in f16; empty unless made by `new_f16`.
+    half: Vec<u16>,
+    /// `[inp, out]` row-major, where the panels are not.
+    row_major: OnceLock<Vec<f32>>,
     inp: usize,
     out: usize,
-    team: Option<&Team>,
-) {
-    assert!(runs(on), "gemm_add_on: this CPU cannot run {on:?}");
+    /// Columns per panel.
+    width: usize,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    on: Isa,
+}
+
+impl Packed {
+    /// `w` as a checkpoint holds it, `[out, inp]` row-major, laid out for the
+    /// kernels of `on`. Panics if the CPU lacks `on`.
+    pub fn new(on: Isa, w: &[f32], inp: usize, out: usize) -> Packed {
+        assert!(runs(on), "Packed: this CPU cannot run {on:?}");
+        assert_eq!(w.len(), inp * out, "Packed: w");
+        // Without a kernel, one panel `out` wide: `[inp, out]` row-major.
+        let width = panel_width(on).unwrap_or(out).max(1);
+        Packed {
+            panels: pack(w, inp, out, width, |v| v),
+            half: Vec::new(),
+            row_major: OnceLock::new(),
+            inp,
+            out,
+            width,
+            on,
+        }
+    }
+
+    /// `w` (`[out, inp]` row-major) rounded to f16 panels for the AVX2
+    /// kernel. Refused on a CPU without AVX2, FMA and F16C, and for a weight
+    /// beyond f16's range (±65504).
+    pub fn new_f16(w: &[f32], inp: usize, out: usize) -> Result<Packed> {
+        assert_eq!(w.len(), inp * out, "Packed: w");
+        #[cfg(target_arch = "x86_64")]
+        if runs(Isa::Avx2) {
+            if let Some(v) = w.iter().find(|v| !v.is_finite() || v.abs() > F16_MAX) {
+                bail!("f16 weights: a weight of {v} is outside f16's range (±{F16_MAX})");
+            }
+            let width = avx2::PANEL;
+            // SAFETY: `runs(Isa::Avx2)` checked for F16C.
+            let half = pack(w, inp, out, width, |v| unsafe { f16c::to_f16(v) });
+            return Ok(Packed {
+                panels: Vec::new(),
+                half,
+                row_major: OnceLock::new(),
+                inp,
+                out,
+                width,
+                on: Isa::Avx2,
+            });
+        }
+        bail!("f16 weights need a CPU with AVX2, FMA and F16C; use --device cpu")
+    }
+
+    /// For the kernels this CPU runs best.
+    pub fn for_this_cpu(w: &[f32], inp: usize, out: usize) -> Packed {
+        Packed::new(isa(), w, inp, out)
+    }
+
+    /// In `precision`, for the kernels this CPU runs best.
+    pub fn with(precision: Precision, w: &[f32], inp: usize, out: usize) -> Result<Packed> {
+        match precision {
+            Precision::F32 => Ok(Packed::for_this_cpu(w, inp, out)),
+            Precision::F16 => Packed::new_f16(w, inp, out),
+        }
+    }
+
+    pub fn inp(&self) -> usize {
+        self.inp
+    }
+
+    pub fn out(&self) -> usize {
+        self.out
+    }
+
+    /// `[inp, out]` row-major: the panels themselves when there is one
+    /// panel of f32 `out` wide, else unpacked from them on first use.
+    fn row_major(&self) -> &[f32] {
+        if self.width == self.out && self.half.is_empty() {
+            return &self.panels;
+        }
+        self.row_major.get_or_init(|| {
+            let (inp, out) = (self.inp, self.out);
+            let mut t = vec![0.0f32; inp * out];
+            for (k, row) in t.chunks_exact_mut(out.max(1)).enumerate() {
+                for (c, v) in row.iter_mut().enumerate() {
+                    *v = self.value(self.at(c) + k * self.width);
+                }
+            }
+            t
+        })
+    }
+
+    /// The panels' value at index `i`, widened from f16 where they hold f16.
+    fn value(&self, i: usize) -> f32 {
+        if self.half.is_empty() {
+            return self.panels[i];
+        }
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: f16 panels exist only where `new_f16` found F16C.
+        return unsafe { f16c::from_f16(self.half[i]) };
+        #[cfg(not(target_arch = "x86_64"))]
+        unreachable!("f16 panels are made on x86 only")
+    }
+
+    /// The index in the panels where column `c`'s weights start; the next k
+    /// is `width` values on. Columns past `out` give an index past the
+    /// panels, whose address the kernels never dereference (they mask it).
+    fn at(&self, c: usize) -> usize {
+        (c / self.width) * self.inp * self.width + c % self.width
+    }
+
+    /// Where column `c`'s f32 weights start in the panels.
+    #[cfg(target_arch = "x86_64")]
+    fn column(&self, c: usize) -> *const f32 {
+        self.panels.as_ptr().wrapping_add(self.at(c))
+    }
+}
+
+/// The largest finite f16.
+const F16_MAX: f32 = 65504.0;
+
+/// `w` (`[out, inp]` row-major) as zero-padded column panels of `width`,
+/// each `[inp, width]` row-major, with `f` applied to every value.
+fn pack<T: Copy + Default>(
+    w: &[f32],
+    inp: usize,
+    out: usize,
+    width: usize,
+    f: impl Fn(f32) -> T,
+) -> Vec<T> {
+    let mut panels = vec![T::default(); out.div_ceil(width) * inp * width];
+    for (c, row) in w.chunks_exact(inp.max(1)).enumerate().take(out) {
+        let panel = &mut panels[(c / width) * inp * width..][..inp * width];
+        for (k, v) in row.iter().enumerate() {
+            panel[k * width + c % width] = f(*v);
+        }
+    }
+    panels
+}
+
+/// Round-to-nearest-even conversions between f32 and IEEE f16 (F16C).
+#[cfg(target_arch = "x86_64")]
+mod f16c {
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "f16c")]
+    pub unsafe fn to_f16(v: f32) -> u16 {
+        _mm_extract_epi16::<0>(_mm_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(_mm_set_ss(v))) as u16
+    }
+
+    #[target_feature(enable = "f16c")]
+    pub unsafe fn from_f16(h: u16) -> f32 {
+        _mm_cvtss_f32(_mm_cvtph_ps(_mm_set1_epi16(h as i16)))
+    }
+}
+
+/// The panel width of a set's register-tiled kernels, if it has any.
+fn panel_width(on: Isa) -> Option<usize> {
+    match on {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => Some(avx512::PANEL),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => Some(avx2::PANEL),
+        _ => None,
+    }
+}
+
+/// `y += x · Wᵀ` for `x: [rows, inp]`, `y: [rows, out]`. With a `team`,
+/// short products share their column tiles between its two threads.
+pub fn gemm_add(x: &[f32], w: &Packed, y: &mut [f32], rows: usize, team: Option<&Team>) {
+    let (inp, out) = (w.inp, w.out);
     // Real checks: the register-tiled kernels read and write through raw
     // pointers sized by these lengths.
     assert_eq!(x.len(), rows * inp, "gemm_add: x");
-    assert_eq!(wt.len(), inp * out, "gemm_add: wt");
     assert_eq!(y.len(), rows * out, "gemm_add: y");
-    let parallel = !matches!(par_for(rows * inp * out), Par::Seq);
     #[cfg(target_arch = "x86_64")]
-    if let (Some((width, panel)), true) = (short_kernel(on, rows), rows <= SHORT_ROWS) {
-        let panels = out.div_ceil(width);
+    if let Some((width, tile)) = kernel(w.on, rows) {
+        let tiles = out.div_ceil(width);
         let y_ptr = SendPtr(y.as_mut_ptr());
         let run = |p: usize| {
             let y_ptr = &y_ptr;
-            // SAFETY: the kernel's instruction set is present (`runs`, asserted
-            // above); every panel writes only its own columns of y, and all
-            // indices stay inside the slices whose lengths are asserted above.
-            unsafe { panel(x, wt, y_ptr.0, rows, inp, out, p * width) }
+            // SAFETY: `Packed::new` checked that the CPU runs the kernel's
+            // instruction set; every tile writes only its own columns of y,
+            // and all indices stay inside the slices whose lengths are
+            // asserted above and in `Packed::new`.
+            unsafe { tile(x, w, y_ptr.0, rows, p * width) }
         };
-        if let (Some(team), true) = (team, panels > 1) {
-            team.run(panels, &run);
-        } else if parallel {
+        if let (Some(team), true) = (team, tiles > 1) {
+            team.run(tiles, &run);
+        } else if !matches!(par_for(rows * inp * out), Par::Seq) {
             use rayon::prelude::*;
-            (0..panels).into_par_iter().for_each(run);
+            (0..tiles).into_par_iter().for_each(run);
         } else {
-            (0..panels).for_each(run);
+            (0..tiles).for_each(run);
         }
         return;
     }
-    let w = MatRef::from_row_major_slice(wt, inp, out);
+    let w = MatRef::from_row_major_slice(w.row_major(), inp, out);
     let x = MatRef::from_row_major_slice(x, rows, inp);
     let y = MatMut::from_row_major_slice_mut(y, rows, out);
     faer::linalg::matmul::matmul(y, Accum::Add, x, w, 1.0f32, par_for(rows * inp * out));
 }
 
-/// A panel kernel: columns `c0 .. c0 + width` of `y += x · Wt` for all rows.
+/// A column-tile kernel: columns `c0 .. c0 + width` of `y += x · Wᵀ` for all
+/// rows.
 #[cfg(target_arch = "x86_64")]
-type Panel = unsafe fn(&[f32], &[f32], *mut f32, usize, usize, usize, usize);
+type Tile = unsafe fn(&[f32], &Packed, *mut f32, usize, usize);
 
-/// The register-tiled kernel of an instruction set and its panel width, if
-/// it has one.
+/// The register-tiled kernel of an instruction set for a product of `rows`
+/// rows and its tile width, if the set has one and the product is short
+/// enough for it.
 #[cfg(target_arch = "x86_64")]
-fn short_kernel(on: Isa, rows: usize) -> Option<(usize, Panel)> {
+fn kernel(on: Isa, rows: usize) -> Option<(usize, Tile)> {
     match on {
-        Isa::Avx512 => Some((avx512::panel_width(rows), avx512::panel as Panel)),
-        Isa::Avx2 => Some((avx2::PANEL, avx2::panel as Panel)),
-        Isa::Scalar => None,
+        Isa::Avx512 if rows <= avx512::SHORT_ROWS => {
+            Some((avx512::tile_width(rows), avx512::panel as Tile))
+        }
+        Isa::Avx2 if rows <= avx2::SHORT_ROWS => Some((avx2::PANEL, avx2::panel as Tile)),
+        _ => None,
     }
 }
 
 struct SendPtr(*mut f32);
-// SAFETY: panels write disjoint columns; see `gemm_add`.
+// SAFETY: tiles write disjoint columns; see `gemm_add`.
 unsafe impl Sync for SendPtr {}
 unsafe impl Send for SendPtr {}
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
+    use super::Packed;
     use std::arch::x86_64::*;
+
+    /// Columns per packed panel: two 16-lane vectors.
+    pub const PANEL: usize = 32;
+    /// Above this many rows faer's packed kernels were as fast or faster
+    /// (measured on the 2-core Xeon, unpacked weights).
+    pub const SHORT_ROWS: usize = 48;
 
     /// The register tiling of a product with `rows` rows: up to 12 rows take
     /// one tile of all rows × 2 vectors (so every weight is loaded once per
-    /// call), taller products tiles of 6 rows × 4 vectors. Returns the panel
-    /// width in columns.
-    pub fn panel_width(rows: usize) -> usize {
+    /// call), taller products tiles of 6 rows × 4 vectors (two panels).
+    /// Returns the tile width in columns.
+    pub fn tile_width(rows: usize) -> usize {
         if rows <= 12 {
-            32
+            PANEL
         } else {
-            64
+            2 * PANEL
         }
     }
 
-    /// Columns `c0 .. c0 + panel_width` (masked at the right edge) for all rows.
+    /// Columns `c0 .. c0 + tile_width` (masked at the right edge) for all rows.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn panel(
-        x: &[f32],
-        wt: &[f32],
-        y: *mut f32,
-        rows: usize,
-        inp: usize,
-        out: usize,
-        c0: usize,
-    ) {
-        let width = (out - c0).min(panel_width(rows));
+    pub unsafe fn panel(x: &[f32], w: &Packed, y: *mut f32, rows: usize, c0: usize) {
+        let width = (w.out - c0).min(tile_width(rows));
         let mut masks = [0u16; 4];
         for (v, m) in masks.iter_mut().enumerate() {
             let lanes = width.saturating_sub(16 * v).min(16);
@@ -151,7 +332,7 @@ mod avx512 {
         macro_rules! one_tile {
             ($($r:literal)*) => {
                 match rows {
-                    $($r => tile::<$r, 2>(x, wt, y, inp, out, c0, 0, &masks),)*
+                    $($r => tile::<$r, 2>(x, w, y, c0, 0, &masks),)*
                     _ => unreachable!("rows ≤ 12 here"),
                 }
             };
@@ -164,12 +345,12 @@ mod avx512 {
         while r0 < rows {
             let rt = (rows - r0).min(6);
             match rt {
-                6 => tile::<6, 4>(x, wt, y, inp, out, c0, r0, &masks),
-                5 => tile::<5, 4>(x, wt, y, inp, out, c0, r0, &masks),
-                4 => tile::<4, 4>(x, wt, y, inp, out, c0, r0, &masks),
-                3 => tile::<3, 4>(x, wt, y, inp, out, c0, r0, &masks),
-                2 => tile::<2, 4>(x, wt, y, inp, out, c0, r0, &masks),
-                _ => tile::<1, 4>(x, wt, y, inp, out, c0, r0, &masks),
+                6 => tile::<6, 4>(x, w, y, c0, r0, &masks),
+                5 => tile::<5, 4>(x, w, y, c0, r0, &masks),
+                4 => tile::<4, 4>(x, w, y, c0, r0, &masks),
+                3 => tile::<3, 4>(x, w, y, c0, r0, &masks),
+                2 => tile::<2, 4>(x, w, y, c0, r0, &masks),
+                _ => tile::<1, 4>(x, w, y, c0, r0, &masks),
             }
             r0 += rt;
         }
@@ -178,35 +359,32 @@ mod avx512 {
     /// R rows × V·16 columns held in registers across the whole k loop
     /// (R·V accumulators + V weights + 1 broadcast ≤ 32 registers).
     #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn tile<const R: usize, const V: usize>(
         x: &[f32],
-        wt: &[f32],
+        w: &Packed,
         y: *mut f32,
-        inp: usize,
-        out: usize,
         c0: usize,
         r0: usize,
         masks: &[u16; 4],
     ) {
+        let (inp, out, stride) = (w.inp, w.out, w.width);
         let mut acc = [[_mm512_setzero_ps(); V]; R];
         for (r, a) in acc.iter_mut().enumerate() {
             for (v, av) in a.iter_mut().enumerate() {
                 *av = _mm512_maskz_loadu_ps(masks[v], y.add((r0 + r) * out + c0 + 16 * v));
             }
         }
+        let bases: [*const f32; V] = std::array::from_fn(|v| w.column(c0 + 16 * v));
         let xp = x.as_ptr().add(r0 * inp);
-        let wp = wt.as_ptr().add(c0);
         for k in 0..inp {
-            let wk = wp.add(k * out);
-            let mut w = [_mm512_setzero_ps(); V];
-            for (v, wv) in w.iter_mut().enumerate() {
-                *wv = _mm512_maskz_loadu_ps(masks[v], wk.add(16 * v));
+            let mut wv = [_mm512_setzero_ps(); V];
+            for (v, wv) in wv.iter_mut().enumerate() {
+                *wv = _mm512_maskz_loadu_ps(masks[v], bases[v].wrapping_add(k * stride));
             }
             for (r, a) in acc.iter_mut().enumerate() {
                 let xb = _mm512_set1_ps(*xp.add(r * inp + k));
                 for v in 0..V {
-                    a[v] = _mm512_fmadd_ps(xb, w[v], a[v]);
+                    a[v] = _mm512_fmadd_ps(xb, wv[v], a[v]);
                 }
             }
         }
@@ -221,27 +399,28 @@ mod avx512 {
 /// AVX2 has 16 vector registers, so a tile cannot hold ten rows of a wide
 /// panel as the AVX-512 kernel does: tiles of 6 rows × 16 columns (12
 /// accumulators, 2 weight vectors, 1 broadcast) re-read each panel's weights
-/// once per tile, from L1 (a panel is `inp` × 64 bytes).
+/// once per tile, from L1 or L2 (a panel is `inp` × 64 bytes).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
+    use super::Packed;
     use std::arch::x86_64::*;
 
-    /// Columns per panel: two 8-lane vectors.
+    /// Columns per panel and per tile: two 8-lane vectors.
     pub const PANEL: usize = 16;
+    /// Up to this many rows the kernel beats faer on both cores of a Zen 3
+    /// EPYC (1.1–1.8× at 40 and 80 rows of 256-wide products, 1.25× for the
+    /// *small* forward at B = 8); at 160 rows the two were within noise of
+    /// each other, and the parts of a split batch (300 rows each at B = 60,
+    /// both cores busy) ran 10–15% slower on the kernel.
+    pub const SHORT_ROWS: usize = 128;
     const TILE_ROWS: usize = 6;
 
-    /// Columns `c0 .. c0 + PANEL` (masked at the right edge) for all rows.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn panel(
-        x: &[f32],
-        wt: &[f32],
-        y: *mut f32,
-        rows: usize,
-        inp: usize,
-        out: usize,
-        c0: usize,
-    ) {
-        let width = (out - c0).min(PANEL);
+    /// Columns `c0 .. c0 + PANEL` (masked at the right edge) for all rows,
+    /// on f32 or f16 panels.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn panel(x: &[f32], w: &Packed, y: *mut f32, rows: usize, c0: usize) {
+        let half = !w.half.is_empty();
+        let width = (w.out - c0).min(PANEL);
         let lane = |v: usize, l: usize| if 8 * v + l < width { -1 } else { 0 };
         let masks = [0, 1].map(|v| {
             _mm256_setr_epi32(
@@ -260,9 +439,11 @@ mod avx2 {
             let rt = (rows - r0).min(TILE_ROWS);
             macro_rules! tiles {
                 ($($r:literal)*) => {
-                    match (rt, width == PANEL) {
-                        $(($r, true) => tile::<$r, false>(x, wt, y, inp, out, c0, r0, &masks),
-                          ($r, false) => tile::<$r, true>(x, wt, y, inp, out, c0, r0, &masks),)*
+                    match (rt, width == PANEL, half) {
+                        $(($r, true, false) => tile::<$r, false, false>(x, w, y, c0, r0, &masks),
+                          ($r, false, false) => tile::<$r, true, false>(x, w, y, c0, r0, &masks),
+                          ($r, true, true) => tile::<$r, false, true>(x, w, y, c0, r0, &masks),
+                          ($r, false, true) => tile::<$r, true, true>(x, w, y, c0, r0, &masks),)*
                         _ => unreachable!("tiles have 1 to {TILE_ROWS} rows"),
                     }
                 };
@@ -273,19 +454,18 @@ mod avx2 {
     }
 
     /// R rows × 16 columns held in registers across the whole k loop; only
-    /// the right-edge panel pays for masked loads.
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const R: usize, const MASKED: bool>(
+    /// the right-edge panel pays for masked loads and stores. With `HALF`
+    /// the weights are f16, widened as they are loaded.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn tile<const R: usize, const MASKED: bool, const HALF: bool>(
         x: &[f32],
-        wt: &[f32],
+        w: &Packed,
         y: *mut f32,
-        inp: usize,
-        out: usize,
         c0: usize,
         r0: usize,
         masks: &[__m256i; 2],
     ) {
+        let (inp, out) = (w.inp, w.out);
         // wrapping_add: a masked-off vector's address may lie past the end
         // of the buffer, and is never dereferenced.
         let load = |p: *const f32, v: usize| {
@@ -301,14 +481,24 @@ mod avx2 {
             *a = [load(yr, 0), load(yr, 1)];
         }
         let xp = x.as_ptr().add(r0 * inp);
-        let wp = wt.as_ptr().add(c0);
+        // A tile is one panel: both vectors' weights are contiguous, and
+        // the padded columns of the edge panel are zeros in the buffer.
+        let off = w.at(c0);
         for k in 0..inp {
-            let wk = wp.wrapping_add(k * out);
-            let w = [load(wk, 0), load(wk, 1)];
+            let wv = if HALF {
+                let wk = w.half.as_ptr().add(off + k * PANEL);
+                [
+                    _mm256_cvtph_ps(_mm_loadu_si128(wk.cast())),
+                    _mm256_cvtph_ps(_mm_loadu_si128(wk.add(8).cast())),
+                ]
+            } else {
+                let wk = w.panels.as_ptr().add(off + k * PANEL);
+                [_mm256_loadu_ps(wk), _mm256_loadu_ps(wk.add(8))]
+            };
             for (r, a) in acc.iter_mut().enumerate() {
                 let xb = _mm256_set1_ps(*xp.add(r * inp + k));
-                a[0] = _mm256_fmadd_ps(xb, w[0], a[0]);
-                a[1] = _mm256_fmadd_ps(xb, w[1], a[1]);
+                a[0] = _mm256_fmadd_ps(xb, wv[0], a[0]);
+                a[1] = _mm256_fmadd_ps(xb, wv[1], a[1]);
             }
         }
         for (r, a) in acc.iter().enumerate() {
@@ -324,10 +514,9 @@ mod avx2 {
     }
 }
 
-/// Each part keeps at least this many rows: well above the short-product
-/// kernels' `SHORT_ROWS` (48), so a part's products stay on faer's packed
-/// kernels, the shapes the split was measured on (docs/perf.md). Smaller
-/// batches, the runtime's plans among them, are not split.
+/// Each part keeps at least this many rows, the shapes the split was
+/// measured on (docs/perf.md). Smaller batches, the runtime's plans among
+/// them, are not split.
 const PART_MIN_ROWS: usize = 128;
 
 /// How many parts a batch of `rows` rows (windows × steps, or points) is

@@ -16,6 +16,15 @@ pub mod trunk;
 use crate::backend::{Engine, Forward};
 use crate::error::Result;
 use crate::model::Denoiser;
+pub use gemm::Precision;
+
+/// What `device_name` adds for the weights' precision.
+pub(crate) fn precision_note(p: Precision) -> &'static str {
+    match p {
+        Precision::F32 => "",
+        Precision::F16 => ", f16 weights",
+    }
+}
 
 /// Activations of one batch shape, allocated once and reused by every call
 /// with that shape (a 200-step sampling loop allocates nothing per step).
@@ -58,24 +67,33 @@ struct Weights {
     model: Denoiser,
     /// `[K+1, E]` level embeddings, so token assembly is a copy.
     embedding: Vec<f32>,
-    /// Linear weights transposed to `[inp, out]`, by weight offset.
-    wt: trunk::Transposed,
+    /// Linear weights packed for this CPU's kernels, by weight offset.
+    w: trunk::PackedWeights,
+    precision: Precision,
 }
 
 impl CpuDenoiser {
+    /// The model with f32 weights, as the checkpoint holds them.
     pub fn new(model: Denoiser) -> CpuDenoiser {
+        CpuDenoiser::with_precision(model, Precision::F32).expect("f32 weights pack on every CPU")
+    }
+
+    /// The model with its linear weights held in `precision` (f16 is
+    /// refused on a CPU without F16C, or for weights beyond f16's range).
+    pub fn with_precision(model: Denoiser, precision: Precision) -> Result<CpuDenoiser> {
         let embedding =
             ops::level_embedding_table(model.config.levels, model.config.level_embed_dim);
-        let wt = ops::transposed_weights(&model.params, &model.layout.linears());
-        CpuDenoiser {
+        let w = ops::packed_weights(&model.params, &model.layout.linears(), precision)?;
+        Ok(CpuDenoiser {
             net: Weights {
                 model,
                 embedding,
-                wt,
+                w,
+                precision,
             },
             team: team::Team::new(),
             ws: Vec::new(),
-        }
+        })
     }
 
     pub fn into_model(self) -> Denoiser {
@@ -175,7 +193,7 @@ impl Weights {
         let m = &self.model;
         let net = trunk::Infer {
             trunk: trunk::Trunk::of(&m.config, &m.params, &m.layout),
-            wt: &self.wt,
+            w: &self.w,
             team,
         };
         net.forward(&ws.u, &mut ws.trunk);
@@ -190,9 +208,10 @@ impl Engine for CpuDenoiser {
 
     fn device_name(&self) -> String {
         format!(
-            "cpu (faer, {:?}, {} threads)",
+            "cpu (faer, {:?}, {} threads{})",
             simd::isa(),
-            rayon::current_num_threads()
+            rayon::current_num_threads(),
+            precision_note(self.net.precision)
         )
     }
 }

@@ -2,17 +2,20 @@
 //! (llm.c style): linear through faer's gemm, LayerNorm, GELU, attention and
 //! the level embedding. Shapes are passed explicitly; rows = B·T.
 
+use super::gemm::{Packed, Precision};
 use super::simd;
+use crate::error::Result;
 use crate::model::{Linear, Norm};
+use std::collections::HashMap;
 
-/// `y (+)= x Wᵀ + b` for `x: [rows, inp]`, `y: [rows, out]`, with `wt` the
-/// weight pre-transposed to `[inp, out]` row-major, so no kernel packs it
-/// per call (packing was 45% of the forward at B·T = 10 rows). With
-/// `residual` the product is added to what `y` holds.
+/// `y (+)= x Wᵀ + b` for `x: [rows, inp]`, `y: [rows, out]`, with `w` the
+/// weight packed once at load, so no kernel packs it per call (packing was
+/// 45% of the forward at B·T = 10 rows). With `residual` the product is
+/// added to what `y` holds.
 #[allow(clippy::too_many_arguments)]
 pub fn linear(
     params: &[f32],
-    wt: &[f32],
+    w: &Packed,
     lin: Linear,
     x: &[f32],
     y: &mut [f32],
@@ -23,32 +26,28 @@ pub fn linear(
     let (inp, out) = (lin.inp, lin.out);
     debug_assert_eq!(x.len(), rows * inp);
     debug_assert_eq!(y.len(), rows * out);
-    debug_assert_eq!(wt.len(), inp * out);
+    debug_assert_eq!((w.inp(), w.out()), (inp, out));
     let bias = &params[lin.b..lin.b + out];
     if residual {
         simd::add_rows(y, bias);
     } else {
         simd::fill_rows(y, bias);
     }
-    super::gemm::gemm_add(x, wt, y, rows, inp, out, team);
+    super::gemm::gemm_add(x, w, y, rows, team);
 }
 
-/// Every linear's weight transposed to `[inp, out]`, keyed by weight offset.
-pub fn transposed_weights(
+/// Every linear's weight in `precision`, packed for this CPU's kernels and
+/// keyed by weight offset.
+pub fn packed_weights(
     params: &[f32],
     linears: &[Linear],
-) -> std::collections::HashMap<usize, Vec<f32>> {
+    precision: Precision,
+) -> Result<HashMap<usize, Packed>> {
     linears
         .iter()
         .map(|l| {
             let w = &params[l.w..l.w + l.out * l.inp];
-            let mut t = vec![0.0f32; l.inp * l.out];
-            for o in 0..l.out {
-                for i in 0..l.inp {
-                    t[i * l.out + o] = w[o * l.inp + i];
-                }
-            }
-            (l.w, t)
+            Ok((l.w, Packed::with(precision, w, l.inp, l.out)?))
         })
         .collect()
 }

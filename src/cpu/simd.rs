@@ -25,8 +25,11 @@ pub fn isa() -> Isa {
             {
                 return Isa::Avx512;
             }
+            // F16C came before AVX2 on every x86 CPU; the AVX2 matmul
+            // kernel reads f16 weights with it.
             if std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
+                && std::arch::is_x86_feature_detected!("f16c")
             {
                 return Isa::Avx2;
             }
@@ -45,6 +48,7 @@ pub fn runs(on: Isa) -> bool {
         Isa::Avx2 => {
             std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
+                && std::arch::is_x86_feature_detected!("f16c")
         }
         #[cfg(not(target_arch = "x86_64"))]
         Isa::Avx2 => false,

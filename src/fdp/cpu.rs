@@ -7,8 +7,8 @@
 
 use super::{base_view, Fdp};
 use crate::backend::{Engine, Forward};
-use crate::cpu::trunk::{Dims, Head, Infer, InferActs, Transposed, Trunk};
-use crate::cpu::{ops, simd, team::Team, tokens};
+use crate::cpu::trunk::{Dims, Head, Infer, InferActs, PackedWeights, Trunk};
+use crate::cpu::{ops, simd, team::Team, tokens, Precision};
 use crate::error::Result;
 use crate::model::Denoiser;
 
@@ -30,26 +30,36 @@ pub struct CpuFdp {
     model: Fdp,
     /// `[K+1, E]` level embeddings (shared by both trunks: same K and E).
     embedding: Vec<f32>,
-    base_wt: Transposed,
-    res_wt: Transposed,
+    base_w: PackedWeights,
+    res_w: PackedWeights,
+    precision: Precision,
     team: Option<Team>,
     ws: Option<Workspace>,
 }
 
 impl CpuFdp {
+    /// The model with f32 weights, as the checkpoint holds them.
     pub fn new(model: Fdp) -> CpuFdp {
+        CpuFdp::with_precision(model, Precision::F32).expect("f32 weights pack on every CPU")
+    }
+
+    /// Both trunks with their linear weights held in `precision`
+    /// (`CpuDenoiser::with_precision`).
+    pub fn with_precision(model: Fdp, precision: Precision) -> Result<CpuFdp> {
         let c = &model.base.config;
         let embedding = ops::level_embedding_table(c.levels, c.level_embed_dim);
-        let base_wt = ops::transposed_weights(&model.base.params, &model.base.layout.linears());
-        let res_wt = ops::transposed_weights(&model.params, &model.layout.linears());
-        CpuFdp {
+        let base_w =
+            ops::packed_weights(&model.base.params, &model.base.layout.linears(), precision)?;
+        let res_w = ops::packed_weights(&model.params, &model.layout.linears(), precision)?;
+        Ok(CpuFdp {
             model,
             embedding,
-            base_wt,
-            res_wt,
+            base_w,
+            res_w,
+            precision,
             team: Team::new(),
             ws: None,
-        }
+        })
     }
 
     pub fn fdp(&self) -> &Fdp {
@@ -65,12 +75,12 @@ impl CpuFdp {
         let bm = &m.base;
         let base = Infer {
             trunk: Trunk::of(&bm.config, &bm.params, &bm.layout),
-            wt: &self.base_wt,
+            w: &self.base_w,
             team,
         };
         let res = Infer {
             trunk: m.residual_trunk(),
-            wt: &self.res_wt,
+            w: &self.res_w,
             team,
         };
         let (c, table) = (&bm.config, &self.embedding);
@@ -129,9 +139,10 @@ impl Engine for CpuFdp {
 
     fn device_name(&self) -> String {
         format!(
-            "cpu (faer, {:?}, {} threads), fdp",
+            "cpu (faer, {:?}, {} threads{}), fdp",
             simd::isa(),
-            rayon::current_num_threads()
+            rayon::current_num_threads(),
+            crate::cpu::precision_note(self.precision)
         )
     }
 }

@@ -12,7 +12,7 @@ use crate::backend::Engine;
 use crate::bail;
 use crate::checkpoint::{self, take_float, CONFIG_KEY, DENOISER_FORMAT, FORMAT_KEY};
 use crate::config::Config;
-use crate::cpu::CpuDenoiser;
+use crate::cpu::{CpuDenoiser, Precision};
 use crate::error::{Error, Result};
 use crate::model::Denoiser;
 use crate::tensors::{self, Out, TensorFile};
@@ -141,12 +141,12 @@ impl AnyModel {
         }
     }
 
-    /// The model on the CPU.
-    pub fn into_cpu(self) -> Box<dyn Engine> {
-        match self {
-            AnyModel::Denoiser(d) => Box::new(CpuDenoiser::new(d)),
-            AnyModel::Fdp(f) => Box::new(CpuFdp::new(f)),
-        }
+    /// The model on the CPU, its linear weights held in `precision`.
+    pub fn into_cpu(self, precision: Precision) -> Result<Box<dyn Engine>> {
+        Ok(match self {
+            AnyModel::Denoiser(d) => Box::new(CpuDenoiser::with_precision(d, precision)?),
+            AnyModel::Fdp(f) => Box::new(CpuFdp::with_precision(f, precision)?),
+        })
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {

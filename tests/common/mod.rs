@@ -167,3 +167,24 @@ pub fn ok(args: &[&str]) -> String {
     assert_eq!(code, 0, "{args:?}: {err}");
     out
 }
+
+/// Round to nearest even on f16's grid: 10 fraction bits for normal values,
+/// a fixed step of 2⁻²⁴ below 2⁻¹⁴.
+pub fn to_f16_and_back(v: f32) -> f32 {
+    let a = v.abs();
+    if a < 2f32.powi(-14) {
+        let step = 2f64.powi(-24);
+        let q = v as f64 / step;
+        let r = q.round();
+        // Ties to even.
+        let r = if (q - q.trunc()).abs() == 0.5 && r % 2.0 != 0.0 {
+            r - q.signum()
+        } else {
+            r
+        };
+        return (r * step) as f32;
+    }
+    let bits = v.to_bits();
+    let lsb = (bits >> 13) & 1;
+    f32::from_bits((bits + 0xfff + lsb) & !0x1fff)
+}

@@ -1,15 +1,15 @@
-//! The trunk's inference forward: every linear on weights transposed once
-//! at load (`ops::linear`), the element-wise kernels of `cpu::simd`, and
+//! The trunk's inference forward: every linear on weights packed once at
+//! load (`ops::linear`), the element-wise kernels of `cpu::simd`, and
 //! activations that are overwritten block after block.
 
 use super::{zeros, Dims, Head, Trunk};
-use crate::cpu::{ops, simd, team::Team};
+use crate::cpu::{gemm::Packed, ops, simd, team::Team};
 use crate::model::Linear;
 use std::collections::HashMap;
 
-/// Every linear's weight transposed to `[inp, out]`, keyed by weight offset
-/// (`ops::transposed_weights`).
-pub type Transposed = HashMap<usize, Vec<f32>>;
+/// Every linear's weight packed for this CPU's kernels, keyed by weight
+/// offset (`ops::packed_weights`).
+pub type PackedWeights = HashMap<usize, Packed>;
 
 /// One trunk's activations for one (batch, steps) shape, reused by every
 /// block and every call with that shape.
@@ -51,12 +51,12 @@ impl InferActs {
     }
 }
 
-/// A trunk ready for inference: its transposed weights and the team that
+/// A trunk ready for inference: its packed weights and the team that
 /// shares the short products of small batches (none inside a split batch,
 /// whose parts run side by side).
 pub struct Infer<'a> {
     pub trunk: Trunk<'a>,
-    pub wt: &'a Transposed,
+    pub w: &'a PackedWeights,
     pub team: Option<&'a Team>,
 }
 
@@ -64,7 +64,7 @@ impl Infer<'_> {
     /// `y (+)= x Wᵀ + b` over `rows` rows, added to `y` with `residual`.
     pub fn linear(&self, lin: Linear, x: &[f32], y: &mut [f32], rows: usize, residual: bool) {
         let p = self.trunk.p;
-        ops::linear(p, &self.wt[&lin.w], lin, x, y, rows, residual, self.team);
+        ops::linear(p, &self.w[&lin.w], lin, x, y, rows, residual, self.team);
     }
 
     /// `h_t = fc2(gelu(fc1(u_t))) + pos[t]` from the tokens `u: [rows, token]`.
@@ -115,7 +115,7 @@ impl Infer<'_> {
     }
 
     /// The head on the stream `a.h`: `out = head.out(head.norm(h))`, with
-    /// this trunk's parameters and transposed weights.
+    /// this trunk's parameters and packed weights.
     pub fn head(&self, head: Head, a: &mut InferActs, out: &mut [f32]) {
         let rows = a.dims.rows();
         ops::layer_norm(self.trunk.p, head.norm, &a.h, &mut a.hn);

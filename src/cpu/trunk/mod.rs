@@ -2,7 +2,7 @@
 //! `h = fc2(gelu(fc1(u))) + pos`, the pre-norm blocks and, apart from them,
 //! the head. The denoiser runs one trunk; an FDP model runs two, block by
 //! block, the base frozen (SPEC §8). A trunk has an inference forward on
-//! pre-transposed weights (`infer`), a training forward that keeps every
+//! weights packed once at load (`infer`), a training forward that keeps every
 //! activation (`train`) and its backward (`back`), in which a frozen trunk
 //! passes gradients to its inputs and forms no parameter gradient.
 
@@ -11,7 +11,7 @@ mod infer;
 mod train;
 
 pub use back::Back;
-pub use infer::{Infer, InferActs, Transposed};
+pub use infer::{Infer, InferActs, PackedWeights};
 pub use train::{BlockActs, HeadActs, TrainActs};
 
 use super::grad::AttnShape;
