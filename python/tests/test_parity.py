@@ -210,3 +210,31 @@ def test_tokenizer_matches_cli(tmp_path):
     )
     want = read_tensors(tmp_path / "d.safetensors")["points"]
     np.testing.assert_array_equal(tok.decode(z, points=32, seed=seed), want)
+
+
+@pytest.mark.parametrize("path", CHECKPOINTS, ids=lambda p: p.stem)
+def test_cpu_f16_matches_cli_and_stays_near_f32(path, tmp_path):
+    """device="cpu-f16" is the CLI's `--device cpu-f16` bit for bit, and a few
+    1e-4 of the output's scale from the f32 weights (docs/perf.md)."""
+    try:
+        m16 = forcing.load(path, device="cpu-f16")
+    except ValueError as e:
+        pytest.skip(f"f16 weights refused on this CPU: {e}")
+    m32 = forcing.load(path, device="cpu")
+    rng = np.random.default_rng(fresh_seed("eval f16"))
+    b, t = 2, int(rng.integers(1, m16.config["max_len"] + 1))
+    x = window(m16, rng, b, t)
+    levels = rng.integers(0, m16.config["levels"] + 1, size=(b, t, len(m16.modalities)),
+                          dtype=np.int32)
+    write_tensors(tmp_path / "in.safetensors", {"x": x, "levels": levels})
+    cli("eval", "--checkpoint", path, "--input", tmp_path / "in.safetensors",
+        "--output", tmp_path / "out.safetensors", "--device", "cpu-f16")
+    want = read_tensors(tmp_path / "out.safetensors")
+    out, eps = m16.eval(x, levels)
+    np.testing.assert_array_equal(out, want["output"])
+    np.testing.assert_array_equal(eps, want["eps"])
+    _, eps32 = m32.eval(x, levels)
+    # The shipped monitor stores f16 weights already: there the two agree.
+    err = np.abs(eps - eps32).max() / np.abs(eps32).max()
+    assert err < 5e-3, err
+    assert "f16 weights" in m16.device, m16.device
