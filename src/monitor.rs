@@ -228,11 +228,12 @@ pub struct PlacedLabel {
     pub kind: String,
 }
 
-/// Counts per kind of how the calibrated scores `[B, T, M]` localise and
-/// detect `labels`.
+/// Counts per kind of how the calibrated scores `[B, T, M]` localise
+/// `labels`, and how the `alarms` `[B, T, M]` detect them (none counted for
+/// a detector without alarms).
 pub fn evaluate(
     calibrated: &[f32],
-    alarms: &[u8],
+    alarms: Option<&[u8]>,
     steps: usize,
     m_count: usize,
     labels: &[PlacedLabel],
@@ -245,7 +246,9 @@ pub fn evaluate(
         r.anomalies += 1;
         r.time += (t == l.t) as usize;
         r.time_mod += (t == l.t && m == l.m) as usize;
-        r.detected += alarms[(l.window * steps + l.t) * m_count + l.m] as usize;
+        if let Some(alarms) = alarms {
+            r.detected += alarms[(l.window * steps + l.t) * m_count + l.m] as usize;
+        }
     }
     out
 }

@@ -166,7 +166,7 @@ fn neighbour_difference_matches_a_naive_reference_and_finds_spikes() {
             kind: "spike".into(),
         })
         .collect();
-    let r = evaluate(&got, &vec![0; got.len()], steps, m_count, &labels);
+    let r = evaluate(&got, None, steps, m_count, &labels);
     assert_eq!(r["spike"].time_mod, batch, "every spike is localised");
 }
 
@@ -187,7 +187,7 @@ fn evaluate_counts_hits_and_detections() {
     };
     let r = evaluate(
         &s,
-        &alarms,
+        Some(&alarms),
         3,
         2,
         &[

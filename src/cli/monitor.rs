@@ -538,11 +538,11 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
             None => unplaced += 1,
         }
     }
-    let results = crate::monitor::evaluate(&s.calibrated, &s.alarms, t, m, &placed);
+    let results = crate::monitor::evaluate(&s.calibrated, Some(&s.alarms), t, m, &placed);
     // The baseline on the same windows: localisation only (it has no alarms).
     let spans = o.model.config.spans();
     let naive = crate::monitor::neighbour_difference(&s.windows.x, s.windows.batch, t, &spans);
-    let naive = crate::monitor::evaluate(&naive, &vec![0; naive.len()], t, m, &placed);
+    let naive = crate::monitor::evaluate(&naive, None, t, m, &placed);
     // False alarms: entries of episodes without anomalies.
     let (mut clean, mut raised) = (0usize, 0usize);
     for b in 0..s.windows.batch {
