@@ -54,7 +54,11 @@ fn composed_forward_matches_the_naive_reference() {
         engine.forward(&x, &levels, batch, steps, &mut out).unwrap();
         let want = reference.forward(&to_f64(&x), &levels, steps);
         let e = rel_err64(&out, &want);
-        assert!(e < 1e-5, "rel err {e} (B={batch}, T={steps})");
+        // f32 arithmetic alone, through two trunks: layer norms over as
+        // few as 2 features are ill-conditioned, and one case in about a
+        // thousand reaches 2.6e-5 (tests/forward.rs allows the plain
+        // forward as much); a wrong formula is off by 1e-2 or more.
+        assert!(e < 5e-5, "rel err {e} (B={batch}, T={steps})");
         // The workspace is reused on a second call of the same shape.
         let mut again = vec![0.0f32; x.len()];
         engine
