@@ -63,6 +63,14 @@ def rel_err(a, b) -> float:
     return float((a - b).norm() / b.norm().clamp(min=1e-30))
 
 
+def f32_tolerance(mine, exact, floor=1e-5) -> float:
+    """How far forcing's f32 result may sit from the twin's f64 one: `floor`,
+    or ten times the twin's own f32 error where the case amplifies rounding
+    (ε-prediction's division by √ᾱ near the top levels, a sum of thousands
+    of terms), since there any f32 implementation lands that far away."""
+    return max(floor, 10 * rel_err(mine, exact))
+
+
 def tensors(path) -> dict:
     return {k: v[2] for k, v in read_tensors(path)[1].items()}
 

@@ -4,10 +4,12 @@ the same batch gives the same loss and gradients (≤ 1e-5) as the engine's
 `loss_and_grad` (`examples/train_step.rs`); a few optimiser steps then land
 on the same weights and EMA."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
-from conftest import random_config, rel_err, run, tensors, write, write_config
+from conftest import f32_tolerance, random_config, rel_err, run, tensors, write, write_config
 
 import forcing_torch as ft
 from forcing_torch.batch import draw
@@ -50,18 +52,25 @@ def compare(model, windows, ref, seed, batch, structured, mode_rate, hidden=None
     assert np.array_equal(b.x0.numpy(), ref["x0"])
     assert np.abs(b.noise.numpy() - ref["noise"]).max() <= 1e-7
     assert rel_err(b.x, ref["x"]) < 1e-6
+    exact = copy.deepcopy(model).double()
+    loss64 = batch_loss(exact, b.x.double(), b.levels, b.x0.double(), b.noise.double(), hidden)
+    loss64.backward()
     loss = batch_loss(model, b.x, b.levels, b.x0, b.noise, hidden)
     loss.backward()
     loss = loss.detach()
     assert abs(float(loss) - float(ref["loss"][0])) <= 1e-5 * abs(float(ref["loss"][0]))
     grads = {n: p.grad for n, p in model.named_parameters() if p.requires_grad}
+    exact_grads = {n: p.grad for n, p in exact.named_parameters() if p.requires_grad}
     assert grads and all(f"grad.{n}" in ref for n in grads)
     for n, g in grads.items():
         r = ref[f"grad.{n}"]
         if np.abs(r).max() == 0:
             assert torch.count_nonzero(g) == 0, n
         else:
-            assert rel_err(g, r) < 1e-5, n
+            # Against the twin's f64 gradient: a weight's gradient sums
+            # batch × steps products, so f32 rounding varies with the order.
+            g64 = exact_grads[n]
+            assert rel_err(r, g64) < f32_tolerance(g, g64), (n, rel_err(g, g64))
     # The same run's first optimiser steps: a fresh stream, as a fresh Trainer.
     model.zero_grad(set_to_none=True)
     opt = Optimiser(model, lr=3e-3, warmup=2, total=10)

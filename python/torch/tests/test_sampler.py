@@ -7,7 +7,16 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import GOLDEN, random_config, rel_err, run, tensors, write, write_config
+from conftest import (
+    GOLDEN,
+    f32_tolerance,
+    random_config,
+    rel_err,
+    run,
+    tensors,
+    write,
+    write_config,
+)
 
 import forcing_torch as ft
 from forcing_torch.rng import Rng
@@ -42,7 +51,7 @@ def test_schedule_matches_golden_and_forcing(forcing, seed):
     assert trailing_steps(k, s) == got["levels"]
 
 
-def sample_both(forcing, tmp_path, ck, x, block, levels, noise, steps, eta, clip, seed):
+def sample_twin_and_forcing(forcing, tmp_path, ck, x, block, levels, noise, steps, eta, clip, seed):
     arrays = {"x": x, "block": block, "levels": levels}
     if noise is not None:
         arrays["noise"] = noise
@@ -52,10 +61,12 @@ def sample_both(forcing, tmp_path, ck, x, block, levels, noise, steps, eta, clip
            "--seed", seed, "--device", "cpu", "--clip", "off" if clip is None else clip]
     run(*cmd)
     model = ft.from_checkpoint(ck)
-    mine = ft.sample(model, torch.from_numpy(x), block, levels,
-                     None if noise is None else torch.from_numpy(noise), steps=steps, eta=eta,
-                     clip=clip, seed=seed)
-    return mine.numpy(), tensors(tmp_path / "out.safetensors")["x"]
+    out = []
+    for dtype in (torch.float32, torch.float64):
+        out.append(ft.sample(model.to(dtype), torch.from_numpy(x).to(dtype), block, levels,
+                             None if noise is None else torch.from_numpy(noise).to(dtype),
+                             steps=steps, eta=eta, clip=clip, seed=seed).numpy())
+    return out[0], out[1], tensors(tmp_path / "out.safetensors")["x"]
 
 
 @pytest.mark.parametrize("prediction", ["epsilon", "v_prediction", "sample"])
@@ -75,9 +86,11 @@ def test_random_model_samples_match_forcing(tmp_path, forcing, seed, prediction)
     steps = int(rs.choice([s for s in (5, 10, 20) if s <= k]))
     clip = 5.0 if prediction == "epsilon" else None
     for noise, eta in ((rs.randn(b, t, d).astype(np.float32), 0.0), (None, 0.0), (None, 0.7)):
-        mine, ref = sample_both(forcing, tmp_path, ck, x, block, levels, noise, steps, eta,
-                                clip, seed)
-        assert rel_err(mine, ref) < 1e-5, (noise is None, eta)
+        mine, exact, theirs = sample_twin_and_forcing(forcing, tmp_path, ck, x, block, levels, noise, steps,
+                                          eta, clip, seed)
+        # The reference is the twin in f64.
+        tol = f32_tolerance(mine, exact)
+        assert rel_err(theirs, exact) < tol, (noise is None, eta, rel_err(mine, exact))
 
 
 def test_rng_normals_are_forcings(tmp_path, forcing, seed):
