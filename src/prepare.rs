@@ -18,7 +18,7 @@ pub fn model_modalities(ds: &Dataset, tok: Option<&Tokenizer>) -> Vec<Modality> 
         .into_iter()
         .zip(ds.out_modalities())
         .map(|(mut m, out)| {
-            if let (true, Some(t)) = (out.points, tok) {
+            if let (true, Some(t)) = (out.is_points(), tok) {
                 m.dim = t.config.z;
             }
             m
@@ -55,7 +55,7 @@ pub fn shifted_features(
         .spans()
         .into_iter()
         .zip(ds.out_modalities().iter().zip(ds.modalities()))
-        .filter(|(_, (o, m))| o.points && m.role == Role::Observation)
+        .filter(|(_, (o, m))| o.is_points() && m.role == Role::Observation)
         .map(|(span, _)| span)
         .collect();
     for window in w.data.chunks_exact_mut(w.steps * w.dim) {
@@ -77,7 +77,7 @@ pub fn shifted_features(
 /// encoded once.
 fn encode(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>, share: bool) -> Result<Vec<f32>> {
     let outs = ds.out_modalities();
-    let Some(tok) = tok.filter(|_| outs.iter().any(|o| o.points)) else {
+    let Some(tok) = tok.filter(|_| outs.iter().any(|o| o.is_points())) else {
         return Ok(w.data.clone());
     };
     let model = model_modalities(ds, Some(tok));
@@ -102,7 +102,7 @@ fn encode(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>, share: bool) -> Re
     let mut out = vec![0.0f32; rows * d_model];
     let (mut src, mut dst) = (0, 0);
     for (o, m) in outs.iter().zip(&model) {
-        if o.points {
+        if o.is_points() {
             let mut clouds = Vec::with_capacity(first_row.len() * o.dim);
             for &r in &first_row {
                 clouds.extend_from_slice(&w.data[r * w.dim + src..r * w.dim + src + o.dim]);

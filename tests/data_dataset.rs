@@ -355,11 +355,11 @@ fn bad_inputs_give_one_line_errors() {
         "{e}"
     );
     let mut image = scalar("/a", 0, 1.0);
-    image.schema_name = "sensor_msgs/msg/Image".into();
+    image.schema_name = "sensor_msgs/msg/CameraInfo".into();
     write_mcap(&dir.join("ep.mcap"), &[image, scalar("/b", 0, 1.0)]);
     let e = one_line(err(Dataset::load(&write_toml(&dir, TWO))));
     assert!(
-        e.contains("ep.mcap") && e.contains("/a") && e.contains("sensor_msgs/msg/Image"),
+        e.contains("ep.mcap") && e.contains("/a") && e.contains("sensor_msgs/msg/CameraInfo"),
         "{e}"
     );
     write_mcap(

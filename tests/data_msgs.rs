@@ -325,7 +325,11 @@ fn schema_texts_have_rosbag2_form_and_check() {
         MsgType::from_name("geometry_msgs/WrenchStamped"),
         Some(MsgType::WrenchStamped)
     );
-    assert_eq!(MsgType::from_name("sensor_msgs/msg/Image"), None);
+    assert_eq!(
+        MsgType::from_name("sensor_msgs/Image"),
+        Some(MsgType::Image)
+    );
+    assert_eq!(MsgType::from_name("sensor_msgs/msg/CameraInfo"), None);
 }
 
 fn f32s(v: &serde_json::Value) -> Vec<f32> {
@@ -384,9 +388,14 @@ fn independent_encoder_fixtures() {
                     assert_eq!(pos, f32s(&e["position"]));
                     assert_eq!(j.velocity.len(), e["velocity"].as_array().unwrap().len());
                     assert!(j.effort.is_empty());
-                    let mut ex =
-                        Extractor::new(ty, None, Some(vec!["j1".into(), "j2".into()]), None)
-                            .unwrap();
+                    let mut ex = Extractor::new(
+                        ty,
+                        None,
+                        Some(vec!["j1".into(), "j2".into()]),
+                        None,
+                        &Default::default(),
+                    )
+                    .unwrap();
                     ex.extract(&m, &mut feats).unwrap();
                     assert_eq!(feats, pos);
                 }
@@ -397,7 +406,7 @@ fn independent_encoder_fixtures() {
                     assert_eq!(pts, want, "{file}");
                 }
                 _ => {
-                    let mut ex = Extractor::new(ty, None, None, None).unwrap();
+                    let mut ex = Extractor::new(ty, None, None, None, &Default::default()).unwrap();
                     ex.extract(&m, &mut feats).unwrap();
                     assert_eq!(feats, f32s(&e["features"]), "{file} {topic}");
                     // Our encoder writes the same bytes the independent one did.
@@ -419,7 +428,14 @@ fn multi_array_features_honour_data_offset_and_length() {
             data,
         })
     };
-    let mut ex = Extractor::new(MsgType::Float32MultiArray, None, None, None).unwrap();
+    let mut ex = Extractor::new(
+        MsgType::Float32MultiArray,
+        None,
+        None,
+        None,
+        &Default::default(),
+    )
+    .unwrap();
     assert_eq!(ex.dim(), None);
     let mut out = vec![];
     ex.extract(&arr(1, vec![9.0, 1.0, 2.0]), &mut out).unwrap();
@@ -427,7 +443,14 @@ fn multi_array_features_honour_data_offset_and_length() {
     let e = ex.extract(&arr(0, vec![1.0]), &mut out).unwrap_err();
     assert!(e.to_string().contains("first one had 2"), "{e}");
     assert!(ex.extract(&arr(4, vec![1.0]), &mut out).is_err());
-    assert!(Extractor::new(MsgType::Float32, None, None, Some(3)).is_err());
-    assert!(Extractor::new(MsgType::PointCloud2, None, None, None).is_err());
-    assert!(Extractor::new(MsgType::PointCloud2, None, None, Some(0)).is_err());
+    assert!(Extractor::new(MsgType::Float32, None, None, Some(3), &Default::default()).is_err());
+    assert!(Extractor::new(MsgType::PointCloud2, None, None, None, &Default::default()).is_err());
+    assert!(Extractor::new(
+        MsgType::PointCloud2,
+        None,
+        None,
+        Some(0),
+        &Default::default()
+    )
+    .is_err());
 }

@@ -10,7 +10,8 @@ mod fuzz_util;
 
 use data_util::Raw;
 use forcing::config::Config;
-use forcing::data::features::Extractor;
+use forcing::data::features::{Extractor, ImageOptions};
+use forcing::data::image::{ImageSpec, Picture};
 use forcing::data::msgs::{self, Header, Msg, MsgType, Time, ALL_TYPES};
 use forcing::data::Dataset;
 use forcing::fdp::{Fdp, ResidualConfig};
@@ -127,7 +128,33 @@ fn message(ty: MsgType, i: usize, t: u64) -> Msg {
             data: vec![9.0, v as f32, 1.0, 2.0],
         }),
         MsgType::Float32 => Msg::Float32(v as f32),
+        MsgType::Image => Msg::Image(msgs::Image {
+            header: header(t),
+            height: 2,
+            width: 3,
+            encoding: "rgb8".into(),
+            is_bigendian: 0,
+            // Two bytes of padding per row, as some drivers write.
+            step: 11,
+            data: (0..22).map(|b| b as u8 * 11 + i as u8).collect(),
+        }),
+        MsgType::CompressedImage => Msg::CompressedImage(msgs::CompressedImage {
+            header: header(t),
+            format: "png".into(),
+            data: tiny_png(i as u8),
+        }),
     }
+}
+
+/// A 3 × 2 grey PNG, written by the png crate.
+fn tiny_png(shade: u8) -> Vec<u8> {
+    let mut out = vec![];
+    let mut enc = png::Encoder::new(&mut out, 3, 2);
+    enc.set_color(png::ColorType::Grayscale);
+    let mut w = enc.write_header().unwrap();
+    w.write_image_data(&[shade, 1, 2, 3, 4, 5]).unwrap();
+    w.finish().unwrap();
+    out
 }
 
 /// Three messages per topic, 0.1 s apart, little- or big-endian CDR.
@@ -529,7 +556,8 @@ fn st_target(name: &str, allowance: usize) -> Target<'_> {
 }
 
 /// A recording through `Dataset::load`: MCAP records, chunks, schemas,
-/// channels and the CDR of all six message types. The allowance covers the
+/// channels and the CDR of the six non-camera message types (camera frames
+/// are the `cdr` and `image` targets'). The allowance covers the
 /// aligned features the tick cap allows (10 000 ticks of the TOML's 33
 /// floats, as a growing vector) and the decoder contexts.
 #[test]
@@ -576,10 +604,79 @@ fn fuzz_cdr() {
         };
         let ty = ALL_TYPES[t as usize % ALL_TYPES.len()];
         let msg = Msg::decode(ty, body)?;
+        // The files inside a CompressedImage are the `image` target's.
+        if ty == MsgType::CompressedImage {
+            return Ok(());
+        }
         let points = (ty == MsgType::PointCloud2).then_some(16);
-        let mut ex = Extractor::new(ty, None, None, points)?;
+        let image = ImageOptions {
+            width: Some(8),
+            height: Some(8),
+            ..Default::default()
+        };
+        let image = if ty == MsgType::Image {
+            image
+        } else {
+            Default::default()
+        };
+        let mut ex = Extractor::new(ty, None, None, points, &image)?;
         let mut out = vec![];
         ex.extract(&msg, &mut out)
+    });
+}
+
+/// The length fields of a PNG (each chunk's, and IHDR's width and height)
+/// or a JPEG (each marker segment's, and the frame's height and width).
+fn image_fields(b: &[u8]) -> Vec<Field> {
+    let be = |at, width| Field {
+        at,
+        width,
+        big: true,
+    };
+    let mut out = vec![];
+    if b.starts_with(b"\x89PNG") {
+        let mut pos = 8;
+        while pos + 8 <= b.len() {
+            out.push(be(pos, 4));
+            if &b[pos + 4..pos + 8] == b"IHDR" {
+                out.extend([be(pos + 8, 4), be(pos + 12, 4)]);
+            }
+            let len = u32::from_be_bytes(b[pos..pos + 4].try_into().unwrap()) as usize;
+            pos += 12 + len;
+        }
+    } else {
+        let mut pos = 2;
+        while pos + 4 <= b.len() && b[pos] == 0xFF {
+            let marker = b[pos + 1];
+            out.push(be(pos + 2, 2));
+            if (0xC0..=0xC2).contains(&marker) {
+                out.extend([be(pos + 5, 2), be(pos + 7, 2)]);
+            }
+            if marker == 0xDA {
+                break;
+            }
+            pos += 2 + u16::from_be_bytes([b[pos + 2], b[pos + 3]]) as usize;
+        }
+    }
+    out
+}
+
+/// A JPEG or PNG file as a CompressedImage's data, decoded and resized as a
+/// dataset does. Headers may declare up to 1024 pixels per file byte (a
+/// PNG's deflate bound is about the same), each held as bytes and as f32
+/// values (15 bytes a pixel): 60 MB for a 4 KB input, within 64 MiB.
+#[test]
+fn fuzz_image() {
+    fuzz(&target("image", 64 << 20, image_fields, no_regions), |b| {
+        let m = msgs::CompressedImage {
+            header: header(0),
+            format: String::new(),
+            data: b.to_vec(),
+        };
+        let pic = Picture::from_compressed(&m)?;
+        let mut spec = ImageSpec::new(Some(16), Some(12), None, None)?;
+        let mut out = vec![];
+        spec.extract(&pic, &mut out)
     });
 }
 

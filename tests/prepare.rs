@@ -31,7 +31,7 @@ fn shared_steps_are_encoded_once_with_unchanged_latents() {
     let (mut src, mut dst) = (0, 0);
     for (o, m) in outs.iter().zip(&model) {
         for r in 0..w.batch * w.steps {
-            let want = if o.points {
+            let want = if o.is_points() {
                 tok.encode(&w.data[r * w.dim + src..][..o.dim], 1, o.dim / 3)
                     .unwrap()
             } else {
@@ -50,7 +50,7 @@ fn shared_steps_are_encoded_once_with_unchanged_latents() {
         dst += m.dim;
     }
     assert!(
-        outs.iter().any(|o| o.points),
+        outs.iter().any(|o| o.is_points()),
         "the fixture has a point cloud"
     );
 }

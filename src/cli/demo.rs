@@ -205,7 +205,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         .map(|m| OutModality {
             name: m.name.clone(),
             dim: m.dim,
-            points: false,
+            kind: crate::data::OutKind::Vector,
         })
         .collect();
     let stamps: Vec<u64> = (0..(h + f) as u64).map(|i| i * 100_000_000).collect();

@@ -192,7 +192,7 @@ pub fn out_modalities(model: &Denoiser) -> Vec<crate::data::OutModality> {
         .map(|m| crate::data::OutModality {
             name: m.name.clone(),
             dim: m.dim,
-            points: false,
+            kind: crate::data::OutKind::Vector,
         })
         .collect()
 }

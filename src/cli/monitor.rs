@@ -168,7 +168,7 @@ fn train(a: TrainArgs, verbose: bool) -> Result<()> {
     };
     let files = MonitorFiles::new(&a.output);
     std::fs::create_dir_all(&files.dir).map_err(|e| Error::io(&files.dir, e))?;
-    let has_clouds = ds.out_modalities().iter().any(|m| m.points);
+    let has_clouds = ds.out_modalities().iter().any(|m| m.is_points());
     ensure!(
         a.checkpoint.is_none() || a.tokenizer.is_some() || !has_clouds,
         "--checkpoint on a dataset with point clouds needs the --tokenizer it was trained with"

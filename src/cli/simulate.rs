@@ -110,7 +110,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let outs = ds.out_modalities();
     let m = match &a.modality {
         Some(name) => c.modality_index(name)?,
-        None => match outs.iter().position(|o| o.points) {
+        None => match outs.iter().position(|o| o.is_points()) {
             Some(i) => i,
             None => bail!(
                 "{}: the dataset has no point cloud modality",
@@ -119,14 +119,14 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         },
     };
     ensure!(
-        outs[m].points,
+        outs[m].is_points(),
         "modality '{}' is not a point cloud",
         c.modalities[m].name
     );
     ensure!(a.windows >= 1, "--windows must be at least 1");
     for &d in &dropped {
         ensure!(
-            !outs[d].points,
+            !outs[d].is_points(),
             "--drop-sense: '{}' is a point cloud, not a sense",
             c.modalities[d].name
         );

@@ -186,7 +186,7 @@ pub(super) fn train_on(
 ) -> Result<(Tokenizer, usize, usize)> {
     let outs = ds.out_modalities();
     let picked: Vec<usize> = (0..outs.len())
-        .filter(|&i| outs[i].points && modality.is_none_or(|m| m == outs[i].name))
+        .filter(|&i| outs[i].is_points() && modality.is_none_or(|m| m == outs[i].name))
         .collect();
     if picked.is_empty() {
         match modality {

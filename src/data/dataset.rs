@@ -2,10 +2,11 @@
 //! modalities, read, decoded and aligned (`docs/data.md` has the format).
 
 use super::align::{self, Series};
-use super::features::{Extractor, JointField};
+use super::features::{Extractor, ImageOptions, JointField};
 use super::frame;
+use super::image::ImageShape;
 use super::mcap_in;
-use super::mcap_out::OutModality;
+use super::mcap_out::{OutKind, OutModality};
 use super::msgs::{Msg, MsgType, ALL_TYPES};
 use super::schema;
 use super::window::{self, Windows};
@@ -37,6 +38,11 @@ struct ModalityToml {
     fields: Option<Vec<JointField>>,
     joints: Option<Vec<String>>,
     points: Option<usize>,
+    /// An image modality's size to resize to, its channels and source crop.
+    width: Option<usize>,
+    height: Option<usize>,
+    channels: Option<usize>,
+    crop: Option<Vec<usize>>,
     /// A PointCloud2 modality's points are taken relative to this
     /// PoseStamped modality's position at the same tick.
     relative_to: Option<String>,
@@ -52,6 +58,8 @@ pub struct ModalityInfo {
     pub dim: usize,
     /// The PoseStamped modality whose position the points are relative to.
     pub relative_to: Option<String>,
+    /// A camera modality's frame layout.
+    pub image: Option<ImageShape>,
     /// Messages on the topic over all episodes.
     pub messages: usize,
     /// Gaps longer than the tolerance over all episodes (`align.rs`).
@@ -191,6 +199,7 @@ impl Dataset {
                 let (ex, _) = s.found.expect("every episode has every topic");
                 ModalityInfo {
                     dim: ex.dim().expect("known after the first message"),
+                    image: ex.image.as_ref().and_then(|s| s.shape()),
                     relative_to: s.toml.relative_to,
                     msg_type: ex.ty,
                     name: s.toml.name,
@@ -223,14 +232,19 @@ impl Dataset {
             .collect()
     }
 
-    /// The modalities as `mcap_out` writes them (point clouds as PointCloud2).
+    /// The modalities as `mcap_out` writes them (point clouds as
+    /// PointCloud2, camera frames as Image).
     pub fn out_modalities(&self) -> Vec<OutModality> {
         self.modalities
             .iter()
             .map(|m| OutModality {
                 name: m.name.clone(),
                 dim: m.dim,
-                points: m.msg_type == MsgType::PointCloud2,
+                kind: match (m.msg_type, m.image) {
+                    (MsgType::PointCloud2, _) => OutKind::Points,
+                    (_, Some(s)) => OutKind::Image(s),
+                    _ => OutKind::Vector,
+                },
             })
             .collect()
     }
@@ -316,6 +330,14 @@ impl Dataset {
                 });
                 if let Some(r) = &m.relative_to {
                     j["relative_to"] = r.as_str().into();
+                }
+                if let Some(s) = m.image {
+                    j["image"] = serde_json::json!({
+                        "width": s.width,
+                        "height": s.height,
+                        "channels": s.channels,
+                        "depth": s.depth,
+                    });
                 }
                 j
             }).collect::<Vec<_>>(),
@@ -548,8 +570,14 @@ fn open_channel(path: &Path, ch: &mcap_in::ChannelInfo, slot: &mut Slot) -> Resu
         Some(_) => {}
         None => {
             let t = &slot.toml;
-            let ex =
-                Extractor::new(ty, t.fields.clone(), t.joints.clone(), t.points).map_err(|e| {
+            let image = ImageOptions {
+                width: t.width,
+                height: t.height,
+                channels: t.channels,
+                crop: t.crop.clone(),
+            };
+            let ex = Extractor::new(ty, t.fields.clone(), t.joints.clone(), t.points, &image)
+                .map_err(|e| {
                     Error::Msg(format!(
                         "{file}: topic {topic} (modality '{}'): {e}",
                         t.name

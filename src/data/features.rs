@@ -8,7 +8,9 @@
 //! | `std_msgs/msg/Float32MultiArray` | `data` after `data_offset` (its length in the first message) |
 //! | `std_msgs/msg/Float32` | `data` (1) |
 //! | `sensor_msgs/msg/PointCloud2` | `points` sampled xyz points, x y z each (3 · points) |
+//! | `sensor_msgs/msg/Image`, `CompressedImage` | the frame resized to `width` × `height`, C × H × W (`image.rs`) |
 
+use super::image::{ImageSpec, Picture};
 use super::msgs::{Msg, MsgType};
 use crate::bail;
 use crate::error::Result;
@@ -42,6 +44,25 @@ pub struct Extractor {
     pub joints: Option<Vec<String>>,
     pub points: usize,
     pub array_len: Option<usize>,
+    pub image: Option<ImageSpec>,
+}
+
+/// An image modality's TOML keys, checked by `Extractor::new`.
+#[derive(Clone, Debug, Default)]
+pub struct ImageOptions {
+    pub width: Option<usize>,
+    pub height: Option<usize>,
+    pub channels: Option<usize>,
+    pub crop: Option<Vec<usize>>,
+}
+
+impl ImageOptions {
+    fn given(&self) -> bool {
+        self.width.is_some()
+            || self.height.is_some()
+            || self.channels.is_some()
+            || self.crop.is_some()
+    }
 }
 
 /// The most points a PointCloud2 modality keeps per message: every tick
@@ -56,6 +77,7 @@ impl Extractor {
         fields: Option<Vec<JointField>>,
         joints: Option<Vec<String>>,
         points: Option<usize>,
+        image: &ImageOptions,
     ) -> Result<Extractor> {
         let ty_name = ty.name();
         if ty != MsgType::JointState && (fields.is_some() || joints.is_some()) {
@@ -70,6 +92,18 @@ impl Extractor {
             (MsgType::PointCloud2, None) => bail!("a {ty_name} modality needs 'points'"),
             (_, Some(_)) => bail!("'points' applies to sensor_msgs/msg/PointCloud2, not {ty_name}"),
             (_, None) => 0,
+        };
+        let image = match ty {
+            MsgType::Image | MsgType::CompressedImage => Some(ImageSpec::new(
+                image.width,
+                image.height,
+                image.channels,
+                image.crop.clone(),
+            )?),
+            _ if image.given() => bail!(
+                "'width', 'height', 'channels' and 'crop' apply to sensor_msgs/msg/Image and CompressedImage, not {ty_name}"
+            ),
+            _ => None,
         };
         let fields = fields.unwrap_or_else(|| vec![JointField::Position]);
         if fields.is_empty() {
@@ -86,6 +120,7 @@ impl Extractor {
             joints,
             points,
             array_len: None,
+            image,
         })
     }
 
@@ -99,6 +134,7 @@ impl Extractor {
             MsgType::PointCloud2 => Some(3 * self.points),
             MsgType::JointState => self.joints.as_ref().map(|j| j.len() * self.fields.len()),
             MsgType::Float32MultiArray => self.array_len,
+            MsgType::Image | MsgType::CompressedImage => self.image.as_ref().and_then(|s| s.dim()),
         }
     }
 
@@ -168,6 +204,10 @@ impl Extractor {
                     }
                 }
             }
+            Msg::Image(m) => self.image_spec().extract(&Picture::from_image(m)?, out)?,
+            Msg::CompressedImage(m) => self
+                .image_spec()
+                .extract(&Picture::from_compressed(m)?, out)?,
             Msg::PointCloud2(m) => {
                 let xyz = m.xyz()?;
                 if xyz.is_empty() {
@@ -179,6 +219,12 @@ impl Extractor {
             }
         }
         Ok(())
+    }
+}
+
+impl Extractor {
+    fn image_spec(&mut self) -> &mut ImageSpec {
+        self.image.as_mut().expect("an image type has its spec")
     }
 }
 

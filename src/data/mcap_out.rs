@@ -5,8 +5,9 @@
 //! Topics (`docs/data.md`):
 //! - `/forcing/prediction/{modality}`: one message per window and step,
 //!   `std_msgs/msg/Float32MultiArray` with one dimension labelled by the
-//!   modality name, or `sensor_msgs/msg/PointCloud2` (float32 x y z) for a
-//!   point cloud modality;
+//!   modality name, `sensor_msgs/msg/PointCloud2` (float32 x y z) for a
+//!   point cloud modality, or `sensor_msgs/msg/Image` for a camera modality
+//!   (`rgb8` or `mono8` from [0, 1], `32FC1` metres for depth);
 //! - `/forcing/anomaly`: one `std_msgs/msg/Float32MultiArray` per window and
 //!   step with the M scores, its dimension labelled `modality`; the channel's
 //!   metadata `modalities` lists the names in order.
@@ -14,8 +15,9 @@
 //! Log and publish time are the step's tick time; the MCAP message sequence
 //! number is the window's index, so overlapping windows stay apart.
 
+use super::image::ImageShape;
 use super::msgs::{
-    Float32MultiArray, Header, Msg, MsgType, MultiArrayDimension, PointCloud2, Time,
+    Float32MultiArray, Header, Image, Msg, MsgType, MultiArrayDimension, PointCloud2, Time,
 };
 use super::schema;
 use crate::error::{Error, Result};
@@ -30,12 +32,26 @@ pub const ANOMALY_TOPIC: &str = "/forcing/anomaly";
 pub const FRAME_ID: &str = "forcing";
 
 /// A modality as written: point cloud modalities (`dim` = 3 · points, raw
-/// xyz) go out as PointCloud2, the others as Float32MultiArray.
+/// xyz) go out as PointCloud2, camera frames (C × H × W) as Image, the
+/// others as Float32MultiArray.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OutModality {
     pub name: String,
     pub dim: usize,
-    pub points: bool,
+    pub kind: OutKind,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OutKind {
+    Vector,
+    Points,
+    Image(ImageShape),
+}
+
+impl OutModality {
+    pub fn is_points(&self) -> bool {
+        self.kind == OutKind::Points
+    }
 }
 
 pub struct McapOut {
@@ -119,16 +135,29 @@ impl McapOut {
         let batch = shape(stamps, steps, x, d, "predictions")?;
         let mut ids = Vec::with_capacity(modalities.len());
         for m in modalities {
-            ensure!(
-                !m.points || m.dim % 3 == 0,
-                "point cloud modality '{}' has dim {}, not a multiple of 3",
-                m.name,
-                m.dim
-            );
-            let ty = if m.points {
-                MsgType::PointCloud2
-            } else {
-                MsgType::Float32MultiArray
+            let ty = match m.kind {
+                OutKind::Points => {
+                    ensure!(
+                        m.dim % 3 == 0,
+                        "point cloud modality '{}' has dim {}, not a multiple of 3",
+                        m.name,
+                        m.dim
+                    );
+                    MsgType::PointCloud2
+                }
+                OutKind::Image(s) => {
+                    ensure!(
+                        m.dim == s.channels * s.width * s.height,
+                        "image modality '{}' has dim {}, not {} × {} × {}",
+                        m.name,
+                        m.dim,
+                        s.channels,
+                        s.height,
+                        s.width
+                    );
+                    MsgType::Image
+                }
+                OutKind::Vector => MsgType::Float32MultiArray,
             };
             ids.push(self.channel(
                 &format!("{PREDICTION_PREFIX}{}", m.name),
@@ -144,10 +173,10 @@ impl McapOut {
                 for (m, &id) in modalities.iter().zip(&ids) {
                     let v = &row[off..off + m.dim];
                     off += m.dim;
-                    let msg = if m.points {
-                        cloud(stamps[i], v)
-                    } else {
-                        array(&m.name, v)
+                    let msg = match m.kind {
+                        OutKind::Points => cloud(stamps[i], v),
+                        OutKind::Image(s) => image(stamps[i], s, v),
+                        OutKind::Vector => array(&m.name, v),
                     };
                     self.write(id, b, stamps[i], &msg)?;
                 }
@@ -234,4 +263,37 @@ fn cloud(stamp: u64, xyz: &[f32]) -> Msg {
         frame_id: FRAME_ID.to_string(),
     };
     Msg::PointCloud2(PointCloud2::from_xyz(header, &points))
+}
+
+/// A C × H × W frame as a `sensor_msgs/msg/Image`: intensity clamped to
+/// [0, 1] and rounded to bytes, depth as float32 metres.
+fn image(stamp: u64, s: ImageShape, chw: &[f32]) -> Msg {
+    let plane = s.width * s.height;
+    let (encoding, bytes) = match (s.depth, s.channels) {
+        (true, _) => ("32FC1", 4),
+        (false, 3) => ("rgb8", 3),
+        _ => ("mono8", 1),
+    };
+    let mut data = Vec::with_capacity(plane * bytes);
+    for p in 0..plane {
+        if s.depth {
+            data.extend_from_slice(&chw[p].to_le_bytes());
+        } else {
+            for c in 0..s.channels {
+                data.push((chw[c * plane + p].clamp(0.0, 1.0) * 255.0).round() as u8);
+            }
+        }
+    }
+    Msg::Image(Image {
+        header: Header {
+            stamp: Time::from_nanos(stamp),
+            frame_id: FRAME_ID.to_string(),
+        },
+        height: s.height as u32,
+        width: s.width as u32,
+        encoding: encoding.to_string(),
+        is_bigendian: 0,
+        step: (s.width * bytes) as u32,
+        data,
+    })
 }

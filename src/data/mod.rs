@@ -2,7 +2,7 @@
 //!
 //! `Dataset::load` reads a TOML dataset config (`docs/data.md`), decodes the
 //! configured topics of every MCAP episode (`msgs`, `cdr`, `schema`), turns
-//! messages into features (`features`), expresses point clouds relative to
+//! messages into features (`features`, camera frames through `image`), expresses point clouds relative to
 //! the end effector where configured (`frame`), aligns them on one clock (`align`)
 //! and cuts windows and statistics (`window`). `mcap_out` writes predictions
 //! and anomaly scores back as ROS 2 messages.
@@ -12,6 +12,7 @@ pub mod cdr;
 pub mod dataset;
 pub mod features;
 pub mod frame;
+pub mod image;
 pub mod mcap_in;
 pub mod mcap_out;
 pub mod msgs;
@@ -19,5 +20,5 @@ pub mod schema;
 pub mod window;
 
 pub use dataset::{Dataset, Episode, ModalityInfo};
-pub use mcap_out::{McapOut, OutModality};
+pub use mcap_out::{McapOut, OutKind, OutModality};
 pub use window::Windows;

@@ -1,4 +1,4 @@
-//! The six ROS 2 message types forcing reads and writes, decoded from and
+//! The eight ROS 2 message types forcing reads and writes, decoded from and
 //! encoded to CDR (`cdr.rs`), with their features.
 
 use super::cdr;
@@ -104,6 +104,27 @@ pub struct Float32MultiArray {
     pub data: Vec<f32>,
 }
 
+/// `sensor_msgs/msg/Image`: `height` rows of `step` bytes, pixels in
+/// `encoding` (`image.rs` reads the encodings forcing knows).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Image {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub encoding: String,
+    pub is_bigendian: u8,
+    pub step: u32,
+    pub data: Vec<u8>,
+}
+
+/// `sensor_msgs/msg/CompressedImage`: a JPEG or PNG file in `data`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CompressedImage {
+    pub header: Header,
+    pub format: String,
+    pub data: Vec<u8>,
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum MsgType {
     PointCloud2,
@@ -112,15 +133,19 @@ pub enum MsgType {
     PoseStamped,
     Float32MultiArray,
     Float32,
+    Image,
+    CompressedImage,
 }
 
-pub const ALL_TYPES: [MsgType; 6] = [
+pub const ALL_TYPES: [MsgType; 8] = [
     MsgType::PointCloud2,
     MsgType::WrenchStamped,
     MsgType::JointState,
     MsgType::PoseStamped,
     MsgType::Float32MultiArray,
     MsgType::Float32,
+    MsgType::Image,
+    MsgType::CompressedImage,
 ];
 
 impl MsgType {
@@ -133,6 +158,8 @@ impl MsgType {
             MsgType::PoseStamped => "geometry_msgs/msg/PoseStamped",
             MsgType::Float32MultiArray => "std_msgs/msg/Float32MultiArray",
             MsgType::Float32 => "std_msgs/msg/Float32",
+            MsgType::Image => "sensor_msgs/msg/Image",
+            MsgType::CompressedImage => "sensor_msgs/msg/CompressedImage",
         }
     }
 
@@ -159,6 +186,8 @@ pub enum Msg {
     PoseStamped(PoseStamped),
     Float32MultiArray(Float32MultiArray),
     Float32(f32),
+    Image(Image),
+    CompressedImage(CompressedImage),
 }
 
 impl Msg {
@@ -170,6 +199,8 @@ impl Msg {
             Msg::PoseStamped(_) => MsgType::PoseStamped,
             Msg::Float32MultiArray(_) => MsgType::Float32MultiArray,
             Msg::Float32(_) => MsgType::Float32,
+            Msg::Image(_) => MsgType::Image,
+            Msg::CompressedImage(_) => MsgType::CompressedImage,
         }
     }
 
@@ -179,6 +210,8 @@ impl Msg {
             Msg::WrenchStamped(m) => Some(&m.header),
             Msg::JointState(m) => Some(&m.header),
             Msg::PoseStamped(m) => Some(&m.header),
+            Msg::Image(m) => Some(&m.header),
+            Msg::CompressedImage(m) => Some(&m.header),
             Msg::Float32MultiArray(_) | Msg::Float32(_) => None,
         }
     }
@@ -247,6 +280,20 @@ impl Msg {
                 })
             }
             MsgType::Float32 => Msg::Float32(r.f32()?),
+            MsgType::Image => Msg::Image(Image {
+                header: read_header(r)?,
+                height: r.u32()?,
+                width: r.u32()?,
+                encoding: r.string()?,
+                is_bigendian: r.u8()?,
+                step: r.u32()?,
+                data: r.bytes()?,
+            }),
+            MsgType::CompressedImage => Msg::CompressedImage(CompressedImage {
+                header: read_header(r)?,
+                format: r.string()?,
+                data: r.bytes()?,
+            }),
         })
     }
 
@@ -300,6 +347,20 @@ impl Msg {
                 w.seq_f32(&m.data);
             }
             Msg::Float32(v) => w.f32(*v),
+            Msg::Image(m) => {
+                write_header(w, &m.header);
+                w.u32(m.height);
+                w.u32(m.width);
+                w.string(&m.encoding);
+                w.u8(m.is_bigendian);
+                w.u32(m.step);
+                w.bytes(&m.data);
+            }
+            Msg::CompressedImage(m) => {
+                write_header(w, &m.header);
+                w.string(&m.format);
+                w.bytes(&m.data);
+            }
         }
         writer.finish()
     }

@@ -75,6 +75,15 @@ fn parts(ty: MsgType) -> (&'static str, Vec<(&'static str, &'static str)>) {
             ],
         ),
         MsgType::Float32 => ("float32 data\n", vec![]),
+        MsgType::Image => (
+            "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n\
+             uint8 is_bigendian\nuint32 step\nuint8[] data\n",
+            header.to_vec(),
+        ),
+        MsgType::CompressedImage => (
+            "std_msgs/Header header\nstring format\nuint8[] data\n",
+            header.to_vec(),
+        ),
     }
 }
 
