@@ -3,6 +3,7 @@
 //! the scripted force-feedback expert (`expert`) and dataset generation
 //! with labelled anomalies (`generate`).
 
+pub mod camera;
 pub mod expert;
 pub mod generate;
 pub mod physics;
