@@ -10,6 +10,7 @@ pub fn modalities() -> Vec<Modality> {
         dim,
         role,
         relative_to: None,
+        image: None,
     };
     vec![
         m("pc_partial", 64, Role::Observation),

@@ -329,6 +329,41 @@ fn relative_to_round_trips_and_is_checked() {
     assert!(e.contains("not a position"), "{e}");
 }
 
+/// A camera modality's `image` layout survives a round trip, is left out of
+/// configs without one, and must account for the modality's dim.
+#[test]
+fn image_layout_round_trips_and_is_checked() {
+    use forcing::config::{Config, ImageShape};
+    let mut rng = Rng::new(fresh_seed("checkpoint-image"));
+    let mut cfg = random_config(&mut rng, Prediction::Epsilon);
+    let (w, h) = (1 + rng.below(6) as usize, 1 + rng.below(6) as usize);
+    cfg.modalities[0].dim = 3 * w * h;
+    let mut m = random_model(cfg, rng.next_u64());
+    assert!(!m.config.to_json().contains("\"image\""));
+    let shape = ImageShape {
+        width: w,
+        height: h,
+        channels: 3,
+        depth: false,
+    };
+    m.config.modalities[0].image = Some(shape);
+    let back = checkpoint::from_bytes(&checkpoint::to_bytes(&m).unwrap(), "ck").unwrap();
+    assert_eq!(back.config, m.config);
+    let json = m.config.to_json();
+    let with = |from: &str, to: &str| {
+        assert!(json.contains(from), "{json}");
+        Config::from_json(&json.replace(from, to))
+            .unwrap_err()
+            .to_string()
+    };
+    let e = with(&format!("\"width\":{w}"), &format!("\"width\":{}", w + 1));
+    assert!(e.contains("but an image of"), "{e}");
+    let e = with("\"depth\":false", "\"depth\":true");
+    assert!(e.contains("(depth)"), "{e}");
+    let e = with("\"channels\":3", "\"channels\":3,\"stride\":1");
+    assert!(e.contains("stride"), "{e}");
+}
+
 /// Sizes no machine could allocate are refused before anything is built.
 #[test]
 fn oversized_configs_are_refused_by_their_size() {

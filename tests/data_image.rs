@@ -7,7 +7,8 @@ mod data_util;
 
 use common::fresh_seed;
 use data_util::{err, fixtures, scratch, write_mcap, write_toml, Raw};
-use forcing::data::image::{ImageShape, ImageSpec, Picture};
+use forcing::config::ImageShape;
+use forcing::data::image::{ImageSpec, Picture};
 use forcing::data::msgs::{CompressedImage, Header, Image, Msg, MsgType, Time};
 use forcing::data::{Dataset, McapOut, OutKind, OutModality};
 use forcing::rng::Rng;

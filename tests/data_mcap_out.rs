@@ -3,7 +3,7 @@
 
 mod data_util;
 
-use forcing::data::image::ImageShape;
+use forcing::config::ImageShape;
 use forcing::data::mcap_out::{
     McapOut, OutKind, OutModality, ANOMALY_TOPIC, FRAME_ID, PREDICTION_PREFIX,
 };

@@ -20,6 +20,7 @@ fn model(seed: u64) -> Fdp {
         dim: 3,
         role: Role::Observation,
         relative_to: None,
+        image: None,
     });
     let mut base = random_model(c, seed);
     for (i, v) in base.stats.mean.iter_mut().enumerate() {

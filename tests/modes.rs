@@ -9,6 +9,7 @@ fn cfg() -> Config {
         dim: 2,
         role,
         relative_to: None,
+        image: None,
     };
     Config {
         modalities: vec![

@@ -349,6 +349,7 @@ fn task_readings_follow_the_modalitys_role() {
         dim,
         role,
         relative_to: None,
+        image: None,
     };
     let full = obs.pc_full.clone();
     assert_eq!(
@@ -387,6 +388,7 @@ fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
             dim,
             role,
             relative_to: None,
+            image: None,
         };
         let mut cloud = m("cloud", 6, Role::Observation);
         cloud.relative_to = relative.then(|| "pose".to_string());

@@ -435,6 +435,7 @@ fn tiny_config(prediction: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        image: None,
     };
     Config {
         modalities: vec![

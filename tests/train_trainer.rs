@@ -103,6 +103,7 @@ fn config() -> Config {
         dim,
         role,
         relative_to: None,
+        image: None,
     };
     Config {
         modalities: vec![m("obs", 3, Role::Observation), m("act", 2, Role::Action)],

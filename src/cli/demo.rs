@@ -199,15 +199,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
 
     // The MCAP: the recorded window, the prediction and the sweep scores.
     let mut mc = McapOut::new()?;
-    let outs: Vec<OutModality> = cfg
-        .modalities
-        .iter()
-        .map(|m| OutModality {
-            name: m.name.clone(),
-            dim: m.dim,
-            kind: crate::data::OutKind::Vector,
-        })
-        .collect();
+    let outs: Vec<OutModality> = cfg.modalities.iter().map(OutModality::of_model).collect();
     let stamps: Vec<u64> = (0..(h + f) as u64).map(|i| i * 100_000_000).collect();
     let mut raw_pred = pred.clone();
     monitor.stats.denormalize(&mut raw_pred);

@@ -183,16 +183,13 @@ pub fn synthetic_stamps(batch: usize, steps: usize) -> Vec<u64> {
         .collect()
 }
 
-/// The model's modalities as the MCAP writer sees them (features, not raw clouds).
+/// The model's modalities as the MCAP writer sees them (features, not raw
+/// clouds; camera frames as images).
 pub fn out_modalities(model: &Denoiser) -> Vec<crate::data::OutModality> {
     model
         .config
         .modalities
         .iter()
-        .map(|m| crate::data::OutModality {
-            name: m.name.clone(),
-            dim: m.dim,
-            kind: crate::data::OutKind::Vector,
-        })
+        .map(crate::data::OutModality::of_model)
         .collect()
 }

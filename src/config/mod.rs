@@ -60,6 +60,23 @@ pub struct Modality {
     /// before the tokenizer sees them (docs/data.md, "relative_to").
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub relative_to: Option<String>,
+    /// A camera modality's frame layout: its features are a C × H × W
+    /// frame (docs/data.md, "Camera frames"). `forcing train` records it
+    /// from the dataset, so predictions are written as images and the
+    /// insertion task's camera renders at the model's size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<ImageShape>,
+}
+
+/// A frame's layout: `channels` (1 or 3) planes of `height` rows of `width`
+/// values, depth in metres or intensity in [0, 1].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageShape {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub depth: bool,
 }
 
 /// Serialised by hand (below) so the keys keep the order every file has had.
@@ -264,6 +281,22 @@ impl Config {
             );
         }
         for m in &self.modalities {
+            if let Some(s) = m.image {
+                ensure!(
+                    (s.channels == 1 || s.channels == 3 && !s.depth)
+                        && s.channels
+                            .checked_mul(s.width)
+                            .and_then(|n| n.checked_mul(s.height))
+                            == Some(m.dim),
+                    "bad config: modality '{}' has dim {} but an image of {} × {} × {}{}",
+                    m.name,
+                    m.dim,
+                    s.channels,
+                    s.height,
+                    s.width,
+                    if s.depth { " (depth)" } else { "" }
+                );
+            }
             if let Some(r) = &m.relative_to {
                 let Some(origin) = self.modalities.iter().find(|o| &o.name == r) else {
                     bail!(

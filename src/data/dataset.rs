@@ -4,12 +4,12 @@
 use super::align::{self, Series};
 use super::features::{Extractor, ImageOptions, JointField};
 use super::frame;
-use super::image::ImageShape;
 use super::mcap_in;
 use super::mcap_out::{OutKind, OutModality};
 use super::msgs::{Msg, MsgType, ALL_TYPES};
 use super::schema;
 use super::window::{self, Windows};
+use crate::config::ImageShape;
 use crate::config::{Modality, Role};
 use crate::error::{Error, Result};
 use crate::model::Stats;
@@ -228,6 +228,7 @@ impl Dataset {
                 dim: m.dim,
                 role: m.role,
                 relative_to: m.relative_to.clone(),
+                image: m.image,
             })
             .collect()
     }

@@ -22,6 +22,7 @@
 //! sampling a few and aliasing.
 
 use super::msgs::{CompressedImage, Image};
+use crate::config::ImageShape;
 use crate::error::Result;
 use crate::{bail, ensure};
 
@@ -64,16 +65,6 @@ pub struct ImageSpec {
     pub crop: Option<Crop>,
     /// Whether the frames are depth, from the first frame.
     pub depth: Option<bool>,
-}
-
-/// An image modality's features as a frame: C × H × W values, depth in
-/// metres or intensity in [0, 1].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ImageShape {
-    pub width: usize,
-    pub height: usize,
-    pub channels: usize,
-    pub depth: bool,
 }
 
 impl ImageSpec {

@@ -15,11 +15,11 @@
 //! Log and publish time are the step's tick time; the MCAP message sequence
 //! number is the window's index, so overlapping windows stay apart.
 
-use super::image::ImageShape;
 use super::msgs::{
     Float32MultiArray, Header, Image, Msg, MsgType, MultiArrayDimension, PointCloud2, Time,
 };
 use super::schema;
+use crate::config::{ImageShape, Modality};
 use crate::error::{Error, Result};
 use crate::{bail, ensure};
 use std::collections::{BTreeMap, HashMap};
@@ -49,6 +49,16 @@ pub enum OutKind {
 }
 
 impl OutModality {
+    /// A model's modality as its features are written: a camera frame as an
+    /// Image, anything else (point cloud latents included) as an array.
+    pub fn of_model(m: &Modality) -> OutModality {
+        OutModality {
+            name: m.name.clone(),
+            dim: m.dim,
+            kind: m.image.map_or(OutKind::Vector, OutKind::Image),
+        }
+    }
+
     pub fn is_points(&self) -> bool {
         self.kind == OutKind::Points
     }

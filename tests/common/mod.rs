@@ -79,6 +79,7 @@ pub fn random_config(rng: &mut Rng, prediction: Prediction) -> Config {
             dim: 1 + rng.below(7) as usize,
             role: roles[rng.below(4) as usize],
             relative_to: None,
+            image: None,
         })
         .collect();
     let n_heads = 1 + rng.below(3) as usize;
@@ -107,6 +108,7 @@ pub fn policy_config(prediction: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        image: None,
     };
     Config {
         modalities: vec![

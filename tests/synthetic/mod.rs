@@ -20,6 +20,7 @@ pub fn config(prediction: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        image: None,
     };
     Config {
         modalities: vec![m("obs", 3, Role::Observation), m("action", 2, Role::Action)],

@@ -23,7 +23,9 @@ CORE_KEYS = ("modalities", "d_model", "n_layers", "n_heads", "mlp_ratio", "level
              "max_len", "levels", "prediction")
 # The blocks beside the core keys: FDP's residual (§8), fusion (§9), a recorded sampler.
 EXTENSION_KEYS = ("fdp", "fusion", "sampling")
-MODALITY_KEYS = ("name", "dim", "role", "relative_to")
+MODALITY_KEYS = ("name", "dim", "role", "relative_to", "image")
+# A camera modality's frame layout, in forcing's `ImageShape` field order.
+IMAGE_KEYS = ("width", "height", "channels", "depth")
 INTERACTIONS = ("relaxed", "hard", "none")
 # Fields of forcing's `Config` struct, in declaration (= serialisation) order.
 _FIELDS = (
@@ -37,7 +39,7 @@ _FIELDS = (
     "levels",
     "prediction",
 )
-_MODALITY_FIELDS = ("name", "dim", "role", "relative_to")
+_MODALITY_FIELDS = ("name", "dim", "role", "relative_to", "image")
 
 
 class ConfigError(ValueError):
@@ -215,6 +217,8 @@ class Config:
             if name in seen:
                 raise ConfigError(f"bad config: modality '{name}' appears twice")
             seen.add(name)
+            if m.get("image") is not None:
+                _check_image(name, m["dim"], m["image"])
         for m in mods:
             r = m.get("relative_to")
             if r is not None:
@@ -313,7 +317,9 @@ class Config:
         mods = []
         for m in c["modalities"]:
             fields = [
-                f"{_dump(k)}:{_dump(m[k])}" for k in _MODALITY_FIELDS if m.get(k) is not None
+                f"{_dump(k)}:{_dump_image(m[k]) if k == 'image' else _dump(m[k])}"
+                for k in _MODALITY_FIELDS
+                if m.get(k) is not None
             ]
             mods.append("{" + ",".join(fields) + "}")
         parts.append('"modalities":[' + ",".join(mods) + "]")
@@ -331,6 +337,27 @@ class Config:
                 v = {**_FUSION_DEFAULTS, **v}
             parts.append(f"{_dump(k)}:{_dump(v)}")
         return "{" + ",".join(parts) + "}"
+
+
+def _check_image(name: str, dim: int, image) -> None:
+    """forcing's check of a camera modality's layout: C × H × W = dim."""
+    if not isinstance(image, dict) or sorted(image) != sorted(IMAGE_KEYS):
+        raise ConfigError(
+            f"bad config: modality '{name}' has image {image!r}, expected the keys "
+            + ", ".join(IMAGE_KEYS)
+        )
+    w, h, c, depth = (image[k] for k in IMAGE_KEYS)
+    if not all(_is_int(v) and v >= 0 for v in (w, h, c)) or not isinstance(depth, bool):
+        raise ConfigError(f"bad config: modality '{name}' has image {image!r}")
+    if not (c == 1 or (c == 3 and not depth)) or c * w * h != dim:
+        raise ConfigError(
+            f"bad config: modality '{name}' has dim {dim} but an image of {c} × {h} × {w}"
+            + (" (depth)" if depth else "")
+        )
+
+
+def _dump_image(image: dict) -> str:
+    return "{" + ",".join(f"{_dump(k)}:{_dump(image[k])}" for k in IMAGE_KEYS) + "}"
 
 
 def _dump(v) -> str:

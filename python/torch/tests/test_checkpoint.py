@@ -28,6 +28,29 @@ def test_init_and_save_equal_forcing_init_bytes(tmp_path, forcing, seed, fusion)
     assert mine.read_bytes() == ck.read_bytes()
 
 
+def test_image_layout_is_written_and_checked_as_forcing_does(tmp_path, forcing, seed):
+    rs = np.random.RandomState(seed % (1 << 32))
+    cfg = random_config(rs)
+    cfg["mlp_ratio"] = 2.0
+    w, h, c = int(rs.randint(1, 5)), int(rs.randint(1, 5)), int(rs.choice([1, 3]))
+    cfg["modalities"][0]["dim"] = w * h * c
+    # Keys in another order than forcing writes them: both sort them back.
+    cfg["modalities"][0]["image"] = {"depth": c == 1, "channels": c, "width": w, "height": h}
+    path = write_config(tmp_path / "cfg.json", cfg)
+    ck = tmp_path / "rust.safetensors"
+    run(forcing, "init", "--config", path, "--output", ck, "--seed", seed)
+    mine = tmp_path / "torch.safetensors"
+    ft.Denoiser.init(Config(json.loads(Path(path).read_text())), seed).save_checkpoint(mine)
+    assert mine.read_bytes() == ck.read_bytes()
+    cfg["modalities"][0]["image"]["width"] = w + 1
+    bad = write_config(tmp_path / "bad.json", cfg)
+    theirs = run(forcing, "init", "--config", bad, "--output", tmp_path / "x", check=False)
+    with pytest.raises(ValueError) as e:
+        Config(json.loads(Path(bad).read_text()))
+    assert theirs.returncode != 0 and "but an image of" in theirs.stderr
+    assert "but an image of" in str(e.value)
+
+
 @pytest.mark.parametrize("name", ["denoiser.safetensors", "fdp.safetensors",
                                   "monitor.safetensors"])
 def test_forcing_files_round_trip_bit_for_bit(tmp_path, forcing, name):
