@@ -299,4 +299,14 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # Even after destroy_process_group, gloo's worker threads can still
+        # hold work whose tensors reference Python objects, and finalising the
+        # interpreter under them aborts the rank ("terminate called without
+        # an active exception", SIGABRT: about one torchrun in a hundred
+        # here, torch 2.16). Every file is written and renamed by now, so
+        # the rank leaves without finalisation.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
