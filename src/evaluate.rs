@@ -4,11 +4,14 @@
 use crate::anomaly::{AnomalyOptions, AnomalyScores, Scoring};
 use crate::backend::Engine;
 use crate::config::Config;
+use crate::data::image::{ImageSpec, Picture};
+use crate::data::msgs::Image;
 use crate::device::DeviceChoice;
 use crate::error::Result;
 use crate::model::Denoiser;
 use crate::rng::Rng;
 use crate::runtime::{percentiles, Latency, PolicyRuntime, Reading, RuntimeOptions};
+use crate::task::camera::{Camera, Frame};
 use crate::task::generate::{episode_seeds, rollout, Tick};
 use crate::task::sim::{Observation, SimOptions, Simulator};
 use crate::tokenizer::Tokenizer;
@@ -35,9 +38,47 @@ pub fn reading(m: &crate::config::Modality, obs: &Observation) -> Result<Reading
         "gripper" => Reading::Features(obs.gripper.to_vec()),
         "commanded" => Reading::Features(obs.commanded_wrench.to_vec()),
         "pc_full" => cloud(&obs.pc_full),
+        "rgb" => match &obs.rgb {
+            Some(f) => Reading::Features(frame_features(f, m)?),
+            None => Reading::Missing,
+        },
         "action" | "reward" => Reading::Missing,
         other => bail!("the insertion task has no sensor for modality '{other}'"),
     })
+}
+
+/// The camera a model's `rgb` modality asks for: its frame size (None when
+/// the model has no such modality).
+pub fn camera_for(cfg: &Config) -> Result<Option<Camera>> {
+    let Some(m) = cfg.modalities.iter().find(|m| m.name == "rgb") else {
+        return Ok(None);
+    };
+    let Some(s) = m.image else {
+        bail!("modality 'rgb' has no image layout: train it from a dataset whose 'rgb' is an Image topic (`task generate --rgb`)");
+    };
+    Ok(Some(Camera::new(s.width, s.height)?))
+}
+
+/// A camera frame as a model's image modality sees it: through the same
+/// decoder and resampler as a recorded `rgb8` frame (`data::image`), so the
+/// policy gets exactly what training read from the episodes.
+pub fn frame_features(f: &Frame, m: &crate::config::Modality) -> Result<Vec<f32>> {
+    let Some(s) = m.image else {
+        bail!("modality '{}' has no image layout", m.name);
+    };
+    let msg = Image {
+        header: Default::default(),
+        height: f.height as u32,
+        width: f.width as u32,
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: (f.width * 3) as u32,
+        data: f.rgb.clone(),
+    };
+    let mut spec = ImageSpec::new(Some(s.width), Some(s.height), Some(s.channels), None)?;
+    let mut out = Vec::with_capacity(m.dim);
+    spec.extract(&Picture::from_image(&msg)?, &mut out)?;
+    Ok(out)
 }
 
 /// One reading per modality of `cfg`, in config order.
@@ -198,6 +239,10 @@ pub fn tick_features(
             "proprio" => tick.obs.proprio.to_vec(),
             "gripper" => tick.obs.gripper.to_vec(),
             "commanded" => tick.obs.commanded_wrench.to_vec(),
+            "rgb" => match &tick.obs.rgb {
+                Some(f) => frame_features(f, m)?,
+                None => bail!("step {}: the episode has no camera frame", tick.obs.step),
+            },
             "action" => tick.action.to_vec(),
             "reward" => vec![tick.obs.progress],
             other => bail!("the insertion task has no modality '{other}'"),

@@ -200,6 +200,43 @@ fn bad_arguments_are_one_line_errors() {
     let e = generate(1, 1, &fresh, &bad).unwrap_err().to_string();
     assert!(e.contains("pc_noise must be a non-negative"), "{e}");
     assert!(!fresh.exists(), "a refused run created its folder");
+    // The image-only corruptions are checked before anything runs.
+    for (bad, want) in [
+        (
+            SimOptions {
+                rgb_color: 0.5,
+                ..SimOptions::default()
+            },
+            "need a camera",
+        ),
+        (
+            SimOptions {
+                camera: Some(forcing::task::camera::Camera::new(8, 8).unwrap()),
+                rgb_distractors: 33,
+                ..SimOptions::default()
+            },
+            "at most 32",
+        ),
+        (
+            SimOptions {
+                camera: Some(forcing::task::camera::Camera::new(8, 8).unwrap()),
+                rgb_occlusion: 1.5,
+                ..SimOptions::default()
+            },
+            "probability",
+        ),
+        (
+            SimOptions {
+                camera: Some(forcing::task::camera::Camera::new(8, 8).unwrap()),
+                rgb_color: f64::NAN,
+                ..SimOptions::default()
+            },
+            "[0, 1]",
+        ),
+    ] {
+        let e = Simulator::new(bad).err().expect("refused").to_string();
+        assert!(e.contains(want) && !e.contains('\n'), "{e}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -235,4 +272,92 @@ fn pc_noise_translates_the_cloud_the_expert_sees() {
             );
         }
     }
+}
+
+/// `--rgb`: every tick's frame is recorded, loads through `dataset_rgb.toml`
+/// as the simulator renders it (the runtime's `frame_features` gives the
+/// same row), and the image-only corruptions change the frames and nothing
+/// else the simulator reports.
+#[test]
+fn camera_frames_record_load_and_corrupt_only_the_image() {
+    use forcing::task::camera::Camera;
+    let dir = scratch("rgb");
+    let (w, h) = (24, 16);
+    let opts = DemoOptions {
+        camera: Some(Camera::new(w, h).unwrap()),
+        ..DemoOptions::default()
+    };
+    generate(1, 7, &dir, &opts).unwrap();
+    let ds = Dataset::load(&dir.join("dataset_rgb.toml")).unwrap();
+    let m = ds.modalities().pop().unwrap();
+    assert_eq!((m.name.as_str(), m.dim), ("rgb", 3 * w * h));
+    let shape = m.image.unwrap();
+    assert_eq!(
+        (shape.width, shape.height, shape.channels, shape.depth),
+        (w, h, 3, false)
+    );
+    let span = ds.spans().pop().unwrap();
+    let ticks = rollout_in(
+        &mut Simulator::new(SimOptions {
+            camera: opts.camera,
+            ..SimOptions::default()
+        })
+        .unwrap(),
+        episode_seeds(7, 1)[0],
+        false,
+    )
+    .unwrap()
+    .ticks;
+    let ep = &ds.episodes()[0];
+    assert_eq!(ep.ticks.len(), ticks.len());
+    for (k, (row, tick)) in ep.data.chunks_exact(ds.dim()).zip(&ticks).enumerate() {
+        let f = tick.obs.rgb.as_ref().unwrap();
+        let want = forcing::evaluate::frame_features(f, &m).unwrap();
+        assert_eq!(&row[span.clone()], want.as_slice(), "tick {k}");
+        // Channel-major bytes over 255: pixel (0, 0)'s red, then its green.
+        assert_eq!(row[span.start], f.rgb[0] as f32 / 255.0);
+        assert_eq!(row[span.start + w * h], f.rgb[1] as f32 / 255.0);
+    }
+    // The corruptions: the same scene, frames that differ (and go black in
+    // stretches), every other reading bit for bit the same.
+    let seed = episode_seeds(7, 1)[0];
+    let run = |rgb_color, rgb_distractors, rgb_occlusion| {
+        let mut sim = Simulator::new(SimOptions {
+            camera: opts.camera,
+            rgb_color,
+            rgb_distractors,
+            rgb_occlusion,
+            ..SimOptions::default()
+        })
+        .unwrap();
+        rollout_in(&mut sim, seed, false).unwrap().ticks
+    };
+    let clean = run(0.0, 0, 0.0);
+    for (name, ticks) in [
+        ("colour", run(1.0, 0, 0.0)),
+        ("distractors", run(0.0, 6, 0.0)),
+        ("occlusion", run(0.0, 0, 0.3)),
+    ] {
+        assert_eq!(ticks.len(), clean.len(), "{name}");
+        let mut changed = 0;
+        let mut black = 0;
+        for (a, b) in ticks.iter().zip(&clean) {
+            let (fa, fb) = (a.obs.rgb.as_ref().unwrap(), b.obs.rgb.as_ref().unwrap());
+            changed += (fa != fb) as usize;
+            black += fa.rgb.iter().all(|&v| v == 0) as usize;
+            let strip = |t: &forcing::task::generate::Tick| {
+                let mut o = t.obs.clone();
+                o.rgb = None;
+                (o, t.action)
+            };
+            assert_eq!(strip(a), strip(b), "{name}: only the image changes");
+        }
+        assert!(changed > 0, "{name} changes frames");
+        assert_eq!(
+            black > 0,
+            name == "occlusion",
+            "{name}: {black} black frames"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
 }

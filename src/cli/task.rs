@@ -7,6 +7,7 @@ use crate::dppo::update::{Credit, PpoConfig};
 use crate::error::Result;
 use crate::evaluate;
 use crate::runtime::RuntimeOptions;
+use crate::task::camera::Camera;
 use crate::task::sim::SimOptions;
 use crate::tokenizer::Tokenizer;
 use std::path::PathBuf;
@@ -31,6 +32,10 @@ pub enum Command {
         /// `task eval --pc-noise`: demonstrations under calibration error.
         #[arg(long, default_value_t = 0.0)]
         pc_noise: f64,
+        /// Record the RGB camera at WIDTHxHEIGHT pixels (`/camera/color/image_raw`,
+        /// and `dataset_rgb.toml` with an `rgb` modality).
+        #[arg(long, value_name = "WxH", value_parser = parse_size)]
+        rgb: Option<(usize, usize)>,
     },
     /// Closed-loop success rate of a policy over random configurations (MDF Table I).
     Eval(EvalArgs),
@@ -214,6 +219,16 @@ pub struct EvalArgs {
     /// The wrench is discarded.
     #[arg(long)]
     no_wrench: bool,
+    /// Block and table colours shifted per episode by this amount in [0, 1],
+    /// in the RGB image only.
+    #[arg(long, default_value_t = 0.0)]
+    rgb_color: f64,
+    /// Unseen coloured objects on the table per episode, in the RGB image only.
+    #[arg(long, default_value_t = 0)]
+    rgb_distractors: usize,
+    /// Per-step probability that the RGB image goes black for a stretch.
+    #[arg(long, default_value_t = 0.0)]
+    rgb_occlusion: f64,
     /// Control steps an episode may take before it counts as failed.
     #[arg(long, default_value_t = crate::task::sim::MAX_STEPS)]
     max_steps: usize,
@@ -282,10 +297,12 @@ pub fn run(c: Command) -> Result<()> {
             output,
             anomalies,
             pc_noise,
+            rgb,
         } => {
             let opts = crate::task::generate::DemoOptions {
                 anomalies,
                 pc_noise,
+                camera: rgb.map(|(w, h)| Camera::new(w, h)).transpose()?,
             };
             let ok = crate::task::generate::generate(episodes, seed, &output, &opts)?;
             eprintln!(
@@ -402,6 +419,13 @@ fn dppo(a: DppoArgs) -> Result<()> {
     Ok(())
 }
 
+/// `WxH` of `--rgb`.
+fn parse_size(s: &str) -> std::result::Result<(usize, usize), String> {
+    let bad = || format!("'{s}' is not WIDTHxHEIGHT (e.g. 64x64)");
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    Ok((w.parse().map_err(|_| bad())?, h.parse().map_err(|_| bad())?))
+}
+
 /// `NAME=LEVEL` of `--noisy`.
 fn parse_noisy(s: &str) -> std::result::Result<(String, usize), String> {
     let (name, level) = s
@@ -415,14 +439,18 @@ fn parse_noisy(s: &str) -> std::result::Result<(String, usize), String> {
 
 fn eval(a: EvalArgs) -> Result<()> {
     let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
     let sim = SimOptions {
         pc_noise: a.pc_noise,
         pc_distractors: a.pc_distractors,
         pc_occlusion: a.pc_occlusion,
         no_wrench: a.no_wrench,
         max_steps: a.max_steps,
+        camera: evaluate::camera_for(&model.config)?,
+        rgb_color: a.rgb_color,
+        rgb_distractors: a.rgb_distractors,
+        rgb_occlusion: a.rgb_occlusion,
     };
-    let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
     let rt = a.runtime.options(&model.config, a.seed, a.noisy)?;
     let bar = progress::bar(a.episodes as u64, "episodes");
     let mut ok = 0;

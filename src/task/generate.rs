@@ -1,12 +1,13 @@
 //! Expert demonstrations as ROS 2 MCAP episodes plus a `dataset.toml`, with
 //! optional labelled anomalies (`docs/task.md`).
 
+use super::camera::{Camera, Frame};
 use super::expert::Expert;
 use super::sensors::{FULL_POINTS, PARTIAL_POINTS};
 use super::sim::{Observation, SimOptions, Simulator};
 use crate::data::msgs::{
-    Float32MultiArray, Header, JointState, Msg, MultiArrayDimension, PointCloud2, PoseStamped,
-    Time, WrenchStamped,
+    Float32MultiArray, Header, Image, JointState, Msg, MultiArrayDimension, PointCloud2,
+    PoseStamped, Time, WrenchStamped,
 };
 use crate::data::schema;
 use crate::error::{Error, Result};
@@ -29,6 +30,9 @@ pub const TOPIC_GRIPPER: &str = "/gripper/joint_states";
 pub const TOPIC_COMMANDED: &str = "/controller/commanded_wrench";
 pub const TOPIC_ACTION: &str = "/action";
 pub const TOPIC_REWARD: &str = "/reward";
+/// The RGB camera's frames (`task generate --rgb`), as a RealSense driver
+/// names them.
+pub const TOPIC_RGB: &str = "/camera/color/image_raw";
 /// The MCAP metadata record holding the anomaly labels, and its key.
 pub const ANOMALY_METADATA: &str = "forcing.anomalies";
 pub const ANOMALY_KEY: &str = "labels";
@@ -238,6 +242,22 @@ topic = "{TOPIC_REWARD}"
     )
 }
 
+/// The same episodes with the RGB camera's frames as an `rgb` observation
+/// of `width` × `height` (recorded by `task generate --rgb`).
+pub fn dataset_rgb_toml(width: usize, height: usize) -> String {
+    format!(
+        r#"{}
+[[modality]]
+name = "rgb"
+role = "observation"
+topic = "{TOPIC_RGB}"
+width = {width}
+height = {height}
+"#,
+        dataset_toml()
+    )
+}
+
 /// The same episodes with the actor's senses as modalities of their own, for
 /// multisensory fusion (SPEC §9, docs/fusion.md): besides the wrench and the
 /// end-effector pose, the gripper's opening and grip effort, and the
@@ -353,6 +373,19 @@ fn wrench(stamp: u64, frame: &str, w: &[f32; 6]) -> Msg {
     })
 }
 
+/// A camera frame as a `sensor_msgs/msg/Image` (`rgb8`).
+fn rgb_image(stamp: u64, f: &Frame) -> Msg {
+    Msg::Image(Image {
+        header: header(stamp, "camera_color_optical_frame"),
+        height: f.height as u32,
+        width: f.width as u32,
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: (f.width * 3) as u32,
+        data: f.rgb.clone(),
+    })
+}
+
 /// The MCAP bytes of one rollout. `labels`: the metadata record, written
 /// when generating with anomalies (an empty list for a clean episode).
 pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Result<Vec<u8>> {
@@ -407,6 +440,9 @@ pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Res
             }),
         )?;
         w.write(TOPIC_REWARD, stamp, &Msg::Float32(o.progress))?;
+        if let Some(rgb) = &o.rgb {
+            w.write(TOPIC_RGB, stamp, &rgb_image(stamp, rgb))?;
+        }
     }
     if let Some(labels) = labels {
         let json = serde_json::to_string(labels)
@@ -430,6 +466,8 @@ pub struct DemoOptions {
     /// `task eval --pc-noise` applies it: demonstrations under calibration
     /// error, perceived and searched through by the expert.
     pub pc_noise: f64,
+    /// Record the RGB camera's frames (`TOPIC_RGB`) and `dataset_rgb.toml`.
+    pub camera: Option<Camera>,
 }
 
 /// Writes `episodes` expert episodes seeded from `seed` into `out_dir`
@@ -441,6 +479,7 @@ pub fn generate(episodes: usize, seed: u64, out_dir: &Path, opts: &DemoOptions) 
     // A bad option is refused before anything is written.
     let mut sim = Simulator::new(SimOptions {
         pc_noise: opts.pc_noise,
+        camera: opts.camera,
         ..SimOptions::default()
     })?;
     let anomalies = opts.anomalies;
@@ -475,6 +514,12 @@ pub fn generate(episodes: usize, seed: u64, out_dir: &Path, opts: &DemoOptions) 
         &out_dir.join("dataset_senses.toml"),
         dataset_senses_toml().as_bytes(),
     )?;
+    if let Some(cam) = opts.camera {
+        crate::tensors::write_atomic(
+            &out_dir.join("dataset_rgb.toml"),
+            dataset_rgb_toml(cam.width(), cam.height()).as_bytes(),
+        )?;
+    }
     if anomalies {
         let json = serde_json::to_string_pretty(&serde_json::json!({ "episodes": sidecar }))
             .map_err(|e| Error::Msg(format!("anomaly labels: {e}")))?;

@@ -1,5 +1,6 @@
 //! The contact-rich insertion task (`docs/task.md`): peg-in-hole physics
-//! (`physics`), the camera (`sensors`), the closed-loop simulator (`sim`),
+//! (`physics`), the depth camera (`sensors`), the RGB camera (`camera`), the
+//! closed-loop simulator (`sim`),
 //! the scripted force-feedback expert (`expert`) and dataset generation
 //! with labelled anomalies (`generate`).
 

@@ -22,8 +22,8 @@ const BLOCK_CANDIDATES: usize = 400;
 const PEG_CANDIDATES: usize = 200;
 /// The gripper's fingers and wrist, a box around the peg's top (half sizes,
 /// m) with its centre this far above the peg's top.
-const GRIPPER_HALF: [f64; 3] = [0.035, 0.012, 0.03];
-const GRIPPER_LIFT: f64 = 0.01;
+pub(super) const GRIPPER_HALF: [f64; 3] = [0.035, 0.012, 0.03];
+pub(super) const GRIPPER_LIFT: f64 = 0.01;
 
 /// A surface sample in its object's frame (block: footprint centre on the
 /// table; peg: the tip), with its outward normal.

@@ -2,6 +2,7 @@
 //! feature layout of the generated dataset (`docs/task.md`), optional sensor
 //! corruptions for robustness evaluation.
 
+use super::camera::{Camera, Frame, Look};
 use super::physics::{Block, Physics, StepOut};
 use super::sensors::{Surfaces, PARTIAL_POINTS};
 use crate::ensure;
@@ -35,6 +36,16 @@ pub struct SimOptions {
     /// The wrench is never delivered.
     pub no_wrench: bool,
     pub max_steps: usize,
+    /// An RGB camera (`camera.rs`): each observation carries its frame.
+    pub camera: Option<Camera>,
+    /// Block and table colours shifted per episode by this amount in [0, 1]
+    /// (`Look::shifted`), in the image only.
+    pub rgb_color: f64,
+    /// Coloured objects on the table per episode, in the image only.
+    pub rgb_distractors: usize,
+    /// Per-step probability that the image goes black for a stretch of 3 to
+    /// 8 steps (the camera still delivers, its view blocked).
+    pub rgb_occlusion: f64,
 }
 
 impl Default for SimOptions {
@@ -45,6 +56,10 @@ impl Default for SimOptions {
             pc_occlusion: 0.0,
             no_wrench: false,
             max_steps: MAX_STEPS,
+            camera: None,
+            rgb_color: 0.0,
+            rgb_distractors: 0,
+            rgb_occlusion: 0.0,
         }
     }
 }
@@ -67,6 +82,8 @@ pub struct Observation {
     pub gripper: [f32; 2],
     /// The impedance controller's commanded force and torque.
     pub commanded_wrench: [f32; 6],
+    /// `rgb`: the camera's frame; None without a camera.
+    pub rgb: Option<Frame>,
     /// `reward`: insertion progress in [0, 1].
     pub progress: f32,
 }
@@ -90,12 +107,19 @@ pub struct Simulator {
     dropout_left: usize,
     done: bool,
     push: [f64; 3],
+    /// The episode's appearance and the image corruptions' own stream.
+    look: Look,
+    rgb_rng: Rng,
+    blank_left: usize,
 }
 
 /// Stream offsets, so sensor noise and corruptions never change the scene or
 /// each other's draws.
 const SENSOR_STREAM: u64 = 0x5EED_0001;
 const OPTION_STREAM: u64 = 0x5EED_0002;
+const RGB_STREAM: u64 = 0x5EED_0003;
+/// The most image-only distractors an episode may have.
+pub const MAX_RGB_DISTRACTORS: usize = 32;
 
 impl Simulator {
     pub fn new(opts: SimOptions) -> Result<Simulator> {
@@ -115,6 +139,27 @@ impl Simulator {
             opts.pc_occlusion
         );
         ensure!(opts.max_steps > 0, "max_steps must be positive");
+        ensure!(
+            (0.0..=1.0).contains(&opts.rgb_color),
+            "rgb_color must be a shift amount in [0, 1], got {}",
+            opts.rgb_color
+        );
+        ensure!(
+            opts.rgb_distractors <= MAX_RGB_DISTRACTORS,
+            "rgb_distractors must be at most {MAX_RGB_DISTRACTORS}, got {}",
+            opts.rgb_distractors
+        );
+        ensure!(
+            (0.0..=1.0).contains(&opts.rgb_occlusion),
+            "rgb_occlusion must be a probability in [0, 1], got {}",
+            opts.rgb_occlusion
+        );
+        let rgb_options =
+            opts.rgb_color > 0.0 || opts.rgb_distractors > 0 || opts.rgb_occlusion > 0.0;
+        ensure!(
+            opts.camera.is_some() || !rgb_options,
+            "the RGB corruptions need a camera"
+        );
         let mut sim = Simulator {
             opts,
             phys: Physics::new(
@@ -134,6 +179,9 @@ impl Simulator {
             dropout_left: 0,
             done: true,
             push: [0.0; 3],
+            look: Look::default(),
+            rgb_rng: Rng::new(0),
+            blank_left: 0,
         };
         sim.reset(0);
         sim.done = true;
@@ -163,6 +211,19 @@ impl Simulator {
         } else {
             [0.0; 3]
         };
+        // The image's corruptions draw from a stream of their own, so they
+        // leave the scene, the sensor noise and the cloud's corruptions as
+        // they were.
+        self.rgb_rng = Rng::new(seed ^ RGB_STREAM);
+        let mut look = Look::default();
+        if self.opts.rgb_color > 0.0 {
+            look = look
+                .shifted(self.rgb_rng.next_u64(), self.opts.rgb_color)
+                .expect("checked by new");
+        }
+        let n = self.opts.rgb_distractors;
+        self.look = look.with_distractors(&block, n, self.rgb_rng.next_u64());
+        self.blank_left = 0;
         self.step = 0;
         self.dropout_left = 0;
         self.done = false;
@@ -209,6 +270,26 @@ impl Simulator {
             obs,
             done: self.done,
             success,
+        })
+    }
+
+    /// The camera's frame of the current state, black during an occlusion.
+    fn frame(&mut self) -> Option<Frame> {
+        let cam = self.opts.camera?;
+        let p = self.opts.rgb_occlusion;
+        if self.blank_left == 0 && p > 0.0 && self.rgb_rng.uniform() < p {
+            self.blank_left = 3 + self.rgb_rng.below(6) as usize;
+        }
+        let rgb = if self.blank_left > 0 {
+            self.blank_left -= 1;
+            vec![0; cam.width() * cam.height() * 3]
+        } else {
+            cam.render(&self.phys, &self.look)
+        };
+        Some(Frame {
+            width: cam.width(),
+            height: cam.height(),
+            rgb,
         })
     }
 
@@ -271,6 +352,7 @@ impl Simulator {
             ],
             commanded_wrench: out.commanded.map(|v| v as f32),
             progress: self.phys.progress() as f32,
+            rgb: self.frame(),
         }
     }
 }
