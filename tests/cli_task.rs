@@ -329,3 +329,76 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
     assert!(std::fs::read(&mcap).unwrap().starts_with(b"\x89MCAP0\r\n"));
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// Cameras from the command line: episodes recorded with `--rgb`, a policy
+/// trained on `dataset_rgb.toml` (its config records the frame layout), and
+/// `task eval` rendering at that size under each image-only shift.
+#[test]
+fn a_camera_policy_trains_and_evaluates_under_image_shifts() {
+    let d = std::env::temp_dir().join(format!("forcing-clitask-rgb-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    ok(&[
+        "task",
+        "generate",
+        "--episodes",
+        "2",
+        "--seed",
+        "9",
+        "--rgb",
+        "16x12",
+        "--output",
+        s(&d),
+    ]);
+    let cfg = d.join("cfg.json");
+    std::fs::write(
+        &cfg,
+        r#"{"d_model":16,"n_layers":1,"n_heads":2,"mlp_ratio":2,"level_embed_dim":8,"max_len":8}"#,
+    )
+    .unwrap();
+    let ck = d.join("rgb.safetensors");
+    ok(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--dataset",
+        s(&d.join("dataset_rgb.toml")),
+        "--output",
+        s(&ck),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--window",
+        "6",
+    ]);
+    let text = ok(&["inspect", s(&ck)]);
+    assert!(
+        text.contains("features 786..1362, image 3 × 12 × 16"),
+        "{text}"
+    );
+    for shift in [
+        &["--rgb-color", "1"][..],
+        &["--rgb-distractors", "4"],
+        &["--rgb-occlusion", "0.5"],
+    ] {
+        let mut a = vec![
+            "task",
+            "eval",
+            "--checkpoint",
+            s(&ck),
+            "--episodes",
+            "1",
+            "--steps",
+            "2",
+            "--max-steps",
+            "8",
+            "--device",
+            "cpu",
+            "--json",
+        ];
+        a.extend(shift);
+        let v: serde_json::Value = serde_json::from_str(&ok(&a)).unwrap();
+        assert_eq!(v["episodes"], 1, "{shift:?}");
+    }
+    std::fs::remove_dir_all(&d).unwrap();
+}

@@ -141,8 +141,16 @@ fn print_model(c: &Config, params: usize) {
         c.token_dim()
     );
     for (m, span) in c.modalities.iter().zip(c.spans()) {
+        let mut extra = String::new();
+        if let Some(r) = &m.relative_to {
+            extra += &format!(", relative to {r}");
+        }
+        if let Some(s) = m.image {
+            let kind = if s.depth { "depth" } else { "image" };
+            extra += &format!(", {kind} {} × {} × {}", s.channels, s.height, s.width);
+        }
         println!(
-            "  {:<16} {:>4}  {:<12} features {}..{}",
+            "  {:<16} {:>4}  {:<12} features {}..{}{extra}",
             m.name,
             m.dim,
             format!("{:?}", m.role).to_lowercase(),
