@@ -5,7 +5,6 @@ use crate::anomaly::{AnomalyOptions, AnomalyScores, Scoring};
 use crate::backend::Engine;
 use crate::config::Config;
 use crate::data::image::{ImageSpec, Picture};
-use crate::data::msgs::Image;
 use crate::device::DeviceChoice;
 use crate::error::Result;
 use crate::model::Denoiser;
@@ -66,15 +65,7 @@ pub fn frame_features(f: &Frame, m: &crate::config::Modality) -> Result<Vec<f32>
     let Some(s) = m.image else {
         bail!("modality '{}' has no image layout", m.name);
     };
-    let msg = Image {
-        header: Default::default(),
-        height: f.height as u32,
-        width: f.width as u32,
-        encoding: "rgb8".into(),
-        is_bigendian: 0,
-        step: (f.width * 3) as u32,
-        data: f.rgb.clone(),
-    };
+    let msg = f.to_image(Default::default());
     let mut spec = ImageSpec::new(Some(s.width), Some(s.height), Some(s.channels), None)?;
     let mut out = Vec::with_capacity(m.dim);
     spec.extract(&Picture::from_image(&msg)?, &mut out)?;

@@ -16,10 +16,11 @@
 //! with `std::time::Instant` over 1000 frames on an AMD EPYC core).
 
 use super::physics::{
-    Block, PegState, Physics, BLOCK_HALF, BLOCK_HEIGHT, HOLE_DEPTH, HOLE_RADIUS, PEG_LENGTH,
-    PEG_RADIUS,
+    cross, dot, Block, PegState, Physics, BLOCK_HALF, BLOCK_HEIGHT, HOLE_DEPTH, HOLE_RADIUS,
+    PEG_LENGTH, PEG_RADIUS,
 };
 use super::sensors::{CAMERA, GRIPPER_HALF, GRIPPER_LIFT};
+use crate::data::msgs::{Header, Image};
 use crate::ensure;
 use crate::error::Result;
 use crate::rng::Rng;
@@ -81,6 +82,22 @@ pub struct Frame {
     pub width: usize,
     pub height: usize,
     pub rgb: Vec<u8>,
+}
+
+impl Frame {
+    /// The frame as a `sensor_msgs/msg/Image` (`rgb8`), as `task generate`
+    /// records it and the runtime decodes it.
+    pub fn to_image(&self, header: Header) -> Image {
+        Image {
+            header,
+            height: self.height as u32,
+            width: self.width as u32,
+            encoding: "rgb8".into(),
+            is_bigendian: 0,
+            step: (self.width * 3) as u32,
+            data: self.rgb.clone(),
+        }
+    }
 }
 
 /// A distractor's geometry about its centre.
@@ -249,18 +266,6 @@ fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 
 fn scale(a: [f64; 3], k: f64) -> [f64; 3] {
     [a[0] * k, a[1] * k, a[2] * k]
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
 }
 
 fn normalise(a: [f64; 3]) -> [f64; 3] {

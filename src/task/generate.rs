@@ -1,13 +1,13 @@
 //! Expert demonstrations as ROS 2 MCAP episodes plus a `dataset.toml`, with
 //! optional labelled anomalies (`docs/task.md`).
 
-use super::camera::{Camera, Frame};
+use super::camera::Camera;
 use super::expert::Expert;
 use super::sensors::{FULL_POINTS, PARTIAL_POINTS};
 use super::sim::{Observation, SimOptions, Simulator};
 use crate::data::msgs::{
-    Float32MultiArray, Header, Image, JointState, Msg, MultiArrayDimension, PointCloud2,
-    PoseStamped, Time, WrenchStamped,
+    Float32MultiArray, Header, JointState, Msg, MultiArrayDimension, PointCloud2, PoseStamped,
+    Time, WrenchStamped,
 };
 use crate::data::schema;
 use crate::error::{Error, Result};
@@ -373,19 +373,6 @@ fn wrench(stamp: u64, frame: &str, w: &[f32; 6]) -> Msg {
     })
 }
 
-/// A camera frame as a `sensor_msgs/msg/Image` (`rgb8`).
-fn rgb_image(stamp: u64, f: &Frame) -> Msg {
-    Msg::Image(Image {
-        header: header(stamp, "camera_color_optical_frame"),
-        height: f.height as u32,
-        width: f.width as u32,
-        encoding: "rgb8".into(),
-        is_bigendian: 0,
-        step: (f.width * 3) as u32,
-        data: f.rgb.clone(),
-    })
-}
-
 /// The MCAP bytes of one rollout. `labels`: the metadata record, written
 /// when generating with anomalies (an empty list for a clean episode).
 pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Result<Vec<u8>> {
@@ -441,7 +428,8 @@ pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Res
         )?;
         w.write(TOPIC_REWARD, stamp, &Msg::Float32(o.progress))?;
         if let Some(rgb) = &o.rgb {
-            w.write(TOPIC_RGB, stamp, &rgb_image(stamp, rgb))?;
+            let frame = rgb.to_image(header(stamp, "camera_color_optical_frame"));
+            w.write(TOPIC_RGB, stamp, &Msg::Image(frame))?;
         }
     }
     if let Some(labels) = labels {
