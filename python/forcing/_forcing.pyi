@@ -121,6 +121,10 @@ class InsertionEnv:
         pc_occlusion: float = 0.0,
         no_wrench: bool = False,
         max_steps: int = 200,
+        rgb: tuple[int, int] | None = None,
+        rgb_color: float = 0.0,
+        rgb_distractors: int = 0,
+        rgb_occlusion: float = 0.0,
     ) -> None: ...
     def reset(self, seed: int | None = None) -> dict[str, _F32]: ...
     def step(

@@ -3,18 +3,22 @@
 
 use crate::convert::{f32_array, to_numpy, value_error, OrRaise};
 use forcing::rng::Rng;
+use forcing::task::camera::Camera;
 use forcing::task::sim::{Observation, SimOptions, Simulator, MAX_STEPS};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 /// `InsertionEnv(seed=0, pc_noise=0.0, pc_distractors=0, pc_occlusion=0.0,
-/// no_wrench=False, max_steps=200)`.
+/// no_wrench=False, max_steps=200, rgb=None, rgb_color=0.0,
+/// rgb_distractors=0, rgb_occlusion=0.0)`.
 ///
 /// `reset()` starts the next scene: the i-th `reset()` of an env seeded `s`
 /// is the scene of episode i of `forcing task eval --seed s` (`reset(seed=n)`
 /// gives scene n itself). Observations are a dict by modality name, in raw
 /// units: `pc_partial` `[128, 3]` (left out on a tick the camera gives
-/// nothing), `wrench` `[6]` (left out with `no_wrench`), `proprio` `[7]`.
+/// nothing), `wrench` `[6]` (left out with `no_wrench`), `proprio` `[7]`,
+/// and with `rgb=(width, height)` the RGB camera's frame `rgb` as uint8
+/// `[height, width, 3]` (`rgb_*` shift it as `task eval --rgb-*` does).
 /// `step(action)` takes `[dx, dy, dz, dyaw]` and returns `(obs, reward,
 /// done, info)`: the reward is insertion progress in [0, 1]; `info` holds
 /// `success`, `step`, and the privileged and unmodelled sensors
@@ -35,6 +39,9 @@ fn obs_dict<'py>(py: Python<'py>, o: &Observation) -> PyResult<Bound<'py, PyDict
         d.set_item("wrench", to_numpy(py, &[6], w.to_vec()))?;
     }
     d.set_item("proprio", to_numpy(py, &[7], o.proprio.to_vec()))?;
+    if let Some(f) = &o.rgb {
+        d.set_item("rgb", to_numpy(py, &[f.height, f.width, 3], f.rgb.clone()))?;
+    }
     Ok(d)
 }
 
@@ -60,7 +67,8 @@ fn info_dict<'py>(
 #[pymethods]
 impl InsertionEnv {
     #[new]
-    #[pyo3(signature = (seed=0, pc_noise=0.0, pc_distractors=0, pc_occlusion=0.0, no_wrench=false, max_steps=MAX_STEPS))]
+    #[pyo3(signature = (seed=0, pc_noise=0.0, pc_distractors=0, pc_occlusion=0.0, no_wrench=false, max_steps=MAX_STEPS, rgb=None, rgb_color=0.0, rgb_distractors=0, rgb_occlusion=0.0))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         seed: u64,
         pc_noise: f64,
@@ -68,13 +76,22 @@ impl InsertionEnv {
         pc_occlusion: f64,
         no_wrench: bool,
         max_steps: usize,
+        rgb: Option<(usize, usize)>,
+        rgb_color: f64,
+        rgb_distractors: usize,
+        rgb_occlusion: f64,
     ) -> PyResult<InsertionEnv> {
+        let camera = rgb.map(|(w, h)| Camera::new(w, h)).transpose().or_raise()?;
         let sim = Simulator::new(SimOptions {
             pc_noise,
             pc_distractors,
             pc_occlusion,
             no_wrench,
             max_steps,
+            camera,
+            rgb_color,
+            rgb_distractors,
+            rgb_occlusion,
         })
         .or_raise()?;
         Ok(InsertionEnv {

@@ -70,3 +70,21 @@ def test_bad_env_input():
         env.step(np.zeros(4))
     with pytest.raises(ValueError, match="not finite"):
         env.step([np.nan, 0, 0, 0])
+
+
+def test_camera_frames_and_image_shifts():
+    seed = fresh_seed("env-rgb")
+    clean, shifted = InsertionEnv(seed=seed, rgb=(20, 12)), InsertionEnv(
+        seed=seed, rgb=(20, 12), rgb_color=1.0, rgb_distractors=3
+    )
+    a, b = clean.reset(), shifted.reset()
+    assert a["rgb"].shape == (12, 20, 3) and a["rgb"].dtype == np.uint8
+    assert not np.array_equal(a["rgb"], b["rgb"])
+    # The image shifts change the image only.
+    for k in ("pc_partial", "wrench", "proprio"):
+        np.testing.assert_array_equal(a[k], b[k])
+    assert "rgb" not in InsertionEnv(seed=seed).reset()
+    with pytest.raises(ValueError, match="need a camera"):
+        InsertionEnv(rgb_distractors=2)
+    with pytest.raises(ValueError, match="side"):
+        InsertionEnv(rgb=(2, 2))
