@@ -74,7 +74,7 @@ common=(--dataset "$out/pcd_vision.toml" --tokenizer "$tok" --steps "$steps" --b
 rate() {
   "$F" task eval --checkpoint "$1" --tokenizer "$tok" --episodes "$episodes" --seed "$eval_seed" \
     --device cpu --max-steps 300 --json "${@:2}" 2>/dev/null |
-    python3 -c 'import json, sys; print(f"{100 * json.load(sys.stdin)["success_rate"]:.0f}%")'
+    python3 -c 'import json, sys; print("%.0f%%" % (100 * json.load(sys.stdin)["success_rate"]))'
 }
 echo "| policy | default | \`--rgb-color 1\` | \`--rgb-distractors 6\` | \`--rgb-occlusion 0.2\` |"
 echo "| --- | --- | --- | --- | --- |"
