@@ -126,4 +126,9 @@ fn f16_weights_match_naive_f64_on_rounded_weights() {
         .unwrap()
         .to_string();
     assert!(err.contains("outside f16's range"), "{err}");
+    let err = Packed::new_f16(&[f32::NAN, 1.0], 2, 1)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("a weight is NaN"), "{err}");
 }

@@ -101,6 +101,9 @@ impl Packed {
         #[cfg(target_arch = "x86_64")]
         if runs(Isa::Avx2) {
             if let Some(v) = w.iter().find(|v| !v.is_finite() || v.abs() > F16_MAX) {
+                if v.is_nan() {
+                    bail!("f16 weights: a weight is NaN");
+                }
                 bail!("f16 weights: a weight of {v} is outside f16's range (±{F16_MAX})");
             }
             let width = avx2::PANEL;
