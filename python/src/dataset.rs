@@ -39,6 +39,20 @@ impl Dataset {
         modality_list(&self.inner.modalities())
     }
 
+    /// The camera modalities' frame layouts, `{name: (channels, height,
+    /// width, depth)}`: a modality's features reshape to `[channels,
+    /// height, width]` (docs/data.md, "Camera frames").
+    #[getter]
+    fn images<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let out = PyDict::new(py);
+        for m in self.inner.modalities() {
+            if let Some(s) = m.image {
+                out.set_item(m.name, (s.channels, s.height, s.width, s.depth))?;
+            }
+        }
+        Ok(out)
+    }
+
     /// The number of episodes.
     #[getter]
     fn episodes(&self) -> usize {

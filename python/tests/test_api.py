@@ -99,3 +99,22 @@ def test_gil_is_released():
     # A call that held the GIL would leave the other thread no time to count.
     assert took > 0.05, "the sample was too short to tell"
     assert during > 10_000, during
+
+
+def test_camera_frames_reshape_to_their_layout():
+    from helpers import ROOT
+
+    ds = forcing.Dataset(ROOT / "tests" / "fixtures" / "images" / "images.toml")
+    images = ds.images
+    assert images["rgb"] == (3, 12, 16, False)
+    assert images["depth32"] == (1, 7, 10, True)
+    assert set(images) == {n for n, _, _ in ds.modalities}
+    x, _, _ = ds.windows(T=2)
+    at = 0
+    for name, dim, _ in ds.modalities:
+        c, h, w, _depth = images[name]
+        assert dim == c * h * w
+        frame = x[0, 0, at:at + dim].reshape(c, h, w)
+        assert np.isfinite(frame).all() and (frame >= 0).all()
+        at += dim
+    assert forcing.Dataset(DATASET).images == {}
