@@ -221,17 +221,27 @@ impl Picture {
     /// anything is allocated for them.
     pub fn from_image(m: &Image) -> Result<Picture> {
         let enc = m.encoding.as_str();
-        let (bytes, channels, depth) = match enc {
-            "rgb8" | "bgr8" => (3, 3, false),
-            "rgba8" | "bgra8" => (4, 3, false),
-            "mono8" | "8UC1" => (1, 1, false),
-            "mono16" => (2, 1, false),
-            "16UC1" => (2, 1, true),
-            "32FC1" => (4, 1, true),
+        // The encoding is matched once per frame, not once per pixel.
+        let layout = match enc {
+            "rgb8" => Layout::Rgb { bytes: 3, bgr: false },
+            "bgr8" => Layout::Rgb { bytes: 3, bgr: true },
+            "rgba8" => Layout::Rgb { bytes: 4, bgr: false },
+            "bgra8" => Layout::Rgb { bytes: 4, bgr: true },
+            "mono8" | "8UC1" => Layout::Mono8,
+            "mono16" => Layout::Mono16 { scale: 65535.0 },
+            "16UC1" => Layout::Mono16 { scale: 1000.0 },
+            "32FC1" => Layout::Float,
             _ => bail!(
                 "Image encoding '{enc}' is not one forcing reads (rgb8, bgr8, rgba8, bgra8, mono8, mono16, 16UC1, 32FC1)"
             ),
         };
+        let (bytes, channels) = match layout {
+            Layout::Rgb { bytes, .. } => (bytes, 3),
+            Layout::Mono8 => (1, 1),
+            Layout::Mono16 { .. } => (2, 1),
+            Layout::Float => (4, 1),
+        };
+        let depth = matches!(enc, "16UC1" | "32FC1");
         let (w, h, step) = (m.width as usize, m.height as usize, m.step as usize);
         check_size(w, h)?;
         ensure!(
@@ -252,36 +262,37 @@ impl Picture {
         let big = m.is_bigendian != 0;
         let mut values = Vec::with_capacity(w * h * channels);
         for row in m.data.chunks(step).take(h) {
-            for px in row[..w * bytes].chunks_exact(bytes) {
-                match enc {
-                    "rgb8" | "rgba8" => values.extend(px[..3].iter().map(|&b| b as f32 / 255.0)),
-                    "bgr8" | "bgra8" => {
-                        values.extend(px[..3].iter().rev().map(|&b| b as f32 / 255.0))
-                    }
-                    "mono8" | "8UC1" => values.push(px[0] as f32 / 255.0),
-                    "mono16" | "16UC1" => {
-                        let b = [px[0], px[1]];
-                        let v = if big {
-                            u16::from_be_bytes(b)
-                        } else {
-                            u16::from_le_bytes(b)
-                        };
-                        values.push(if depth {
-                            v as f32 / 1000.0
-                        } else {
-                            v as f32 / 65535.0
-                        });
-                    }
-                    _ => {
-                        let b = [px[0], px[1], px[2], px[3]];
-                        let v = if big {
-                            f32::from_be_bytes(b)
-                        } else {
-                            f32::from_le_bytes(b)
-                        };
-                        values.push(if v.is_finite() { v } else { 0.0 });
-                    }
+            let px = row[..w * bytes].chunks_exact(bytes);
+            match layout {
+                Layout::Rgb { bgr: false, .. } => {
+                    px.for_each(|p| values.extend(p[..3].iter().map(|&b| b as f32 / 255.0)))
                 }
+                Layout::Rgb { bgr: true, .. } => {
+                    px.for_each(|p| values.extend(p[..3].iter().rev().map(|&b| b as f32 / 255.0)))
+                }
+                Layout::Mono8 => values.extend(px.map(|p| p[0] as f32 / 255.0)),
+                Layout::Mono16 { scale } => values.extend(px.map(|p| {
+                    let b = [p[0], p[1]];
+                    let v = if big {
+                        u16::from_be_bytes(b)
+                    } else {
+                        u16::from_le_bytes(b)
+                    };
+                    v as f32 / scale
+                })),
+                Layout::Float => values.extend(px.map(|p| {
+                    let b = [p[0], p[1], p[2], p[3]];
+                    let v = if big {
+                        f32::from_be_bytes(b)
+                    } else {
+                        f32::from_le_bytes(b)
+                    };
+                    if v.is_finite() {
+                        v
+                    } else {
+                        0.0
+                    }
+                })),
             }
         }
         Ok(Picture {
@@ -314,6 +325,23 @@ impl Picture {
             )
         }
     }
+}
+
+/// A raw encoding's pixel layout.
+#[derive(Clone, Copy)]
+enum Layout {
+    /// 8-bit colour, 3 or 4 bytes a pixel, red first or blue first.
+    Rgb {
+        bytes: usize,
+        bgr: bool,
+    },
+    Mono8,
+    /// 16-bit, divided by `scale` (65535 for intensity, 1000 for mm depth).
+    Mono16 {
+        scale: f32,
+    },
+    /// 32-bit float depth in metres.
+    Float,
 }
 
 fn check_size(w: usize, h: usize) -> Result<()> {
