@@ -226,6 +226,9 @@ pub struct PlacedLabel {
     pub t: usize,
     pub m: usize,
     pub kind: String,
+    /// The anomaly's size in its kind's unit (newtons of a push, points
+    /// moved), where the labels give one.
+    pub magnitude: Option<f64>,
 }
 
 /// Counts per kind of how the calibrated scores `[B, T, M]` localise
@@ -248,6 +251,65 @@ pub fn evaluate(
         r.time_mod += (t == l.t && m == l.m) as usize;
         if let Some(alarms) = alarms {
             r.detected += alarms[(l.window * steps + l.t) * m_count + l.m] as usize;
+        }
+    }
+    out
+}
+
+/// One bin of [`magnitude_curve`]: the labels of one kind whose magnitudes
+/// lie in `lo..=hi`, as the monitor and the naive detector localise them.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MagnitudeBin {
+    pub kind: String,
+    pub lo: f64,
+    pub hi: f64,
+    pub monitor: KindResult,
+    pub naive: KindResult,
+}
+
+/// Localisation and detection against anomaly size: each kind's labels that
+/// carry a magnitude, sorted by it and cut into `bins` bins of (nearly)
+/// equal count, so every point of the curve rests on as many anomalies as
+/// the others. `naive` is the baseline's scores on the same windows.
+pub fn magnitude_curve(
+    calibrated: &[f32],
+    alarms: &[u8],
+    naive: &[f32],
+    steps: usize,
+    m_count: usize,
+    labels: &[PlacedLabel],
+    bins: usize,
+) -> Vec<MagnitudeBin> {
+    let mut kinds: Vec<&str> = labels.iter().map(|l| l.kind.as_str()).collect();
+    kinds.sort_unstable();
+    kinds.dedup();
+    let mut out = Vec::new();
+    for kind in kinds {
+        let mut sized: Vec<&PlacedLabel> = labels
+            .iter()
+            .filter(|l| l.kind == kind && l.magnitude.is_some_and(f64::is_finite))
+            .collect();
+        sized.sort_by(|a, b| a.magnitude.partial_cmp(&b.magnitude).expect("finite"));
+        let n = sized.len();
+        let k = bins.clamp(1, n.max(1));
+        for i in 0..k {
+            let part: Vec<PlacedLabel> = sized[i * n / k..(i + 1) * n / k]
+                .iter()
+                .map(|&l| l.clone())
+                .collect();
+            let (Some(first), Some(last)) = (part.first(), part.last()) else {
+                continue;
+            };
+            let one = |r: std::collections::BTreeMap<String, KindResult>| {
+                r.into_values().next().unwrap_or_default()
+            };
+            out.push(MagnitudeBin {
+                kind: kind.to_string(),
+                lo: first.magnitude.expect("sized"),
+                hi: last.magnitude.expect("sized"),
+                monitor: one(evaluate(calibrated, Some(alarms), steps, m_count, &part)),
+                naive: one(evaluate(naive, None, steps, m_count, &part)),
+            });
         }
     }
     out

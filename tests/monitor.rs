@@ -8,7 +8,7 @@ use common::{forcing, ok};
 
 use common::fresh_seed;
 use forcing::anomaly::{AnomalyOptions, Scoring};
-use forcing::monitor::{evaluate, neighbour_difference, Calibration, PlacedLabel};
+use forcing::monitor::{evaluate, magnitude_curve, neighbour_difference, Calibration, PlacedLabel};
 use forcing::rng::Rng;
 use forcing::tensors::TensorFile;
 use std::path::Path;
@@ -164,6 +164,7 @@ fn neighbour_difference_matches_a_naive_reference_and_finds_spikes() {
             t,
             m,
             kind: "spike".into(),
+            magnitude: None,
         })
         .collect();
     let r = evaluate(&got, None, steps, m_count, &labels);
@@ -184,6 +185,7 @@ fn evaluate_counts_hits_and_detections() {
         t,
         m,
         kind: kind.into(),
+        magnitude: None,
     };
     let r = evaluate(
         &s,
@@ -209,6 +211,79 @@ fn evaluate_counts_hits_and_detections() {
         (r["cloud"].time, r["cloud"].time_mod, r["cloud"].detected),
         (0, 0, 0)
     );
+}
+
+/// The curve's bins hold equal counts in magnitude order and count what the
+/// whole-kind evaluation counts, for the monitor and the baseline apart.
+#[test]
+fn magnitude_curve_bins_by_size_and_counts_each_bin() {
+    let mut rng = Rng::new(fresh_seed("magnitude curve"));
+    let (steps, m_count, batch) = (4, 2, 24);
+    let mut monitor = vec![0.0f32; batch * steps * m_count];
+    let mut naive = vec![0.0f32; batch * steps * m_count];
+    let mut labels = Vec::new();
+    // Window b holds one anomaly of magnitude b (shuffled order); the
+    // monitor finds those of magnitude ≥ 12, the baseline the even ones.
+    let mut sizes: Vec<usize> = (0..batch).collect();
+    for i in (1..batch).rev() {
+        sizes.swap(i, rng.below(i as u64 + 1) as usize);
+    }
+    for (b, &size) in sizes.iter().enumerate() {
+        let (t, m) = (rng.below(steps as u64) as usize, rng.below(2) as usize);
+        let at = (b * steps + t) * m_count + m;
+        let elsewhere = (b * steps + (t + 1) % steps) * m_count + m;
+        monitor[if size >= 12 { at } else { elsewhere }] = 3.0;
+        naive[if size.is_multiple_of(2) {
+            at
+        } else {
+            elsewhere
+        }] = 3.0;
+        labels.push(PlacedLabel {
+            window: b,
+            t,
+            m,
+            kind: if b % 3 == 0 { "a" } else { "b" }.into(),
+            magnitude: Some(size as f64),
+        });
+    }
+    let alarms: Vec<u8> = monitor.iter().map(|&v| (v > 1.0) as u8).collect();
+    let curve = magnitude_curve(&monitor, &alarms, &naive, steps, m_count, &labels, 3);
+    for kind in ["a", "b"] {
+        let mine: Vec<_> = curve.iter().filter(|c| c.kind == kind).collect();
+        let mut want: Vec<f64> = labels
+            .iter()
+            .filter(|l| l.kind == kind)
+            .map(|l| l.magnitude.unwrap())
+            .collect();
+        want.sort_by(f64::total_cmp);
+        assert_eq!(mine.len(), 3, "{kind}");
+        let n = want.len();
+        for (i, c) in mine.iter().enumerate() {
+            let part = &want[i * n / 3..(i + 1) * n / 3];
+            assert_eq!(
+                (c.lo, c.hi),
+                (part[0], *part.last().unwrap()),
+                "{kind} bin {i}"
+            );
+            assert_eq!(c.monitor.anomalies, part.len());
+            let found = part.iter().filter(|&&v| v >= 12.0).count();
+            assert_eq!((c.monitor.time_mod, c.monitor.detected), (found, found));
+            let even = part
+                .iter()
+                .filter(|&&v| (v as usize).is_multiple_of(2))
+                .count();
+            assert_eq!((c.naive.time_mod, c.naive.detected), (even, 0));
+        }
+    }
+    // Labels without a magnitude are left out of the curve.
+    let unsized_: Vec<PlacedLabel> = labels
+        .into_iter()
+        .map(|l| PlacedLabel {
+            magnitude: None,
+            ..l
+        })
+        .collect();
+    assert!(magnitude_curve(&monitor, &alarms, &naive, steps, m_count, &unsized_, 3).is_empty());
 }
 
 #[test]
@@ -378,6 +453,40 @@ fn monitor_trains_scores_and_evaluates_from_the_cli() {
         .sum();
     assert!(counted + v["unplaced"].as_u64().unwrap() >= 1, "{v}");
     assert!(v["false_alarm"].as_f64().unwrap() <= 1.0);
+
+    // Labels with magnitudes: the curve's bins in the JSON and as a PNG.
+    let sized = d.join("sized.json");
+    std::fs::write(
+        &sized,
+        r#"{"episodes":[{"file":"episode_0000.mcap","anomalies":[
+            {"step":3,"modality":"wrench","kind":"push","magnitude":5},
+            {"step":14,"modality":"wrench","kind":"push","magnitude":20.5}]}]}"#,
+    )
+    .unwrap();
+    let curve = d.join("curve.png");
+    let v: serde_json::Value = serde_json::from_str(&ok(&[
+        "monitor",
+        "eval",
+        "--monitor",
+        s(&mon),
+        "--dataset",
+        s(&test_toml),
+        "--labels",
+        s(&sized),
+        "--bins",
+        "2",
+        "--curve",
+        s(&curve),
+        "--json",
+    ]))
+    .unwrap();
+    let bins = v["magnitude"].as_array().unwrap();
+    assert_eq!(bins.len(), 2, "{v}");
+    assert_eq!(
+        (bins[0]["lo"].as_f64(), bins[1]["hi"].as_f64()),
+        (Some(5.0), Some(20.5))
+    );
+    assert!(std::fs::read(&curve).unwrap().starts_with(b"\x89PNG"));
 
     // Bad input: one line each, nothing half-written.
     fails(

@@ -120,6 +120,13 @@ pub struct EvalArgs {
     /// Print the results as JSON instead of a table.
     #[arg(long)]
     json: bool,
+    /// Bins of equal count per kind for localisation against the labels'
+    /// `magnitude`.
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u64).range(1..=100))]
+    bins: u64,
+    /// Also draw Time-Mod against magnitude per kind (monitor and naive) as a PNG.
+    #[arg(long)]
+    curve: Option<PathBuf>,
     /// Where the scores are computed.
     #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
@@ -464,6 +471,57 @@ struct Label {
     step: usize,
     modality: String,
     kind: String,
+    /// The anomaly's size in its kind's own unit (optional): `monitor eval`
+    /// draws localisation against it.
+    #[serde(default)]
+    magnitude: Option<f64>,
+}
+
+/// Time-Mod against magnitude, one panel per kind, the monitor beside the
+/// naive detector.
+fn draw_curve(curve: &[crate::monitor::MagnitudeBin], path: &Path) -> Result<()> {
+    let mut kinds: Vec<&str> = curve.iter().map(|c| c.kind.as_str()).collect();
+    kinds.dedup();
+    ensure!(
+        !kinds.is_empty(),
+        "--curve: no labelled anomaly carries a magnitude"
+    );
+    let pct = |k: usize, n: usize| 100.0 * k as f64 / n.max(1) as f64;
+    let panels: Vec<crate::plot::XyPanel> = kinds
+        .iter()
+        .map(|&kind| {
+            let bins: Vec<_> = curve.iter().filter(|c| c.kind == kind).collect();
+            let mid = |c: &crate::monitor::MagnitudeBin| 0.5 * (c.lo + c.hi);
+            crate::plot::XyPanel {
+                x_label: format!("{kind}: magnitude (bin centre)"),
+                series: vec![
+                    crate::plot::XySeries {
+                        name: "monitor".into(),
+                        colour: [8, 81, 156],
+                        points: bins
+                            .iter()
+                            .map(|c| (mid(c), pct(c.monitor.time_mod, c.monitor.anomalies)))
+                            .collect(),
+                    },
+                    crate::plot::XySeries {
+                        name: "naive".into(),
+                        colour: [230, 85, 13],
+                        points: bins
+                            .iter()
+                            .map(|c| (mid(c), pct(c.naive.time_mod, c.naive.anomalies)))
+                            .collect(),
+                    },
+                ],
+            }
+        })
+        .collect();
+    crate::plot::xy_panels(
+        "anomaly localisation against magnitude",
+        "Time-Mod (%)",
+        (0.0, 100.0),
+        &panels,
+        path,
+    )
 }
 
 fn read_labels(path: &Path) -> Result<LabelFile> {
@@ -516,7 +574,16 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
                     names.join(", ")
                 );
             };
-            wanted.push((e, l.step, m, l.kind.clone()));
+            if let Some(v) = l.magnitude {
+                ensure!(
+                    v.is_finite(),
+                    "{}: '{}' step {}: magnitude {v} is not a finite number",
+                    labels_path.display(),
+                    le.file,
+                    l.step
+                );
+            }
+            wanted.push((e, l.step, m, l.kind.clone(), l.magnitude));
         }
     }
     let stride = o.cal.window;
@@ -525,7 +592,7 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
     let starts = start_ticks(&ds, &s.windows)?;
     let mut placed = Vec::new();
     let mut unplaced = 0;
-    for (e, step, mm, kind) in wanted {
+    for (e, step, mm, kind, magnitude) in wanted {
         match (0..s.windows.batch)
             .find(|&b| s.windows.episode[b] == e && (starts[b]..starts[b] + t).contains(&step))
         {
@@ -534,6 +601,7 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
                 t: step - starts[b],
                 m: mm,
                 kind,
+                magnitude,
             }),
             None => unplaced += 1,
         }
@@ -542,7 +610,19 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
     // The baseline on the same windows: localisation only (it has no alarms).
     let spans = o.model.config.spans();
     let naive = crate::monitor::neighbour_difference(&s.windows.x, s.windows.batch, t, &spans);
+    let curve = crate::monitor::magnitude_curve(
+        &s.calibrated,
+        &s.alarms,
+        &naive,
+        t,
+        m,
+        &placed,
+        a.bins as usize,
+    );
     let naive = crate::monitor::evaluate(&naive, None, t, m, &placed);
+    if let Some(path) = &a.curve {
+        draw_curve(&curve, path)?;
+    }
     // False alarms: entries of episodes without anomalies.
     let (mut clean, mut raised) = (0usize, 0usize);
     for b in 0..s.windows.batch {
@@ -561,6 +641,7 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
                 "naive": naive.iter().map(|(k, r)| (k.clone(), serde_json::json!({
                     "anomalies": r.anomalies, "time": r.time, "time_mod": r.time_mod,
                 }))).collect::<serde_json::Map<_, _>>(),
+                "magnitude": curve,
                 "unplaced": unplaced,
                 "chance": 1.0 / (t * m) as f64,
                 "false_alarm": false_alarm,
@@ -590,6 +671,24 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
         );
     }
     println!("naive: the neighbour-difference detector on the same windows (docs/monitor.md)");
+    if !curve.is_empty() {
+        println!();
+        println!("| anomaly | magnitude | count | Time-Mod | detected | naive Time-Mod |");
+        println!("| --- | --- | --- | --- | --- | --- |");
+        for c in &curve {
+            let r = &c.monitor;
+            println!(
+                "| {} | {}–{} | {} | {:.1}% | {:.1}% | {:.1}% |",
+                c.kind,
+                crate::plot::number(c.lo),
+                crate::plot::number(c.hi),
+                r.anomalies,
+                pct(r.time_mod, r.anomalies),
+                pct(r.detected, r.anomalies),
+                pct(c.naive.time_mod, c.naive.anomalies)
+            );
+        }
+    }
     if unplaced > 0 {
         println!("{unplaced} labelled anomalies fall outside every scored window (episode tails)");
     }

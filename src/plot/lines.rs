@@ -255,3 +255,84 @@ pub fn time_panels(
         Ok(())
     })
 }
+
+/// One curve of an [`XyPanel`]: (x, y) points drawn as a line with markers.
+pub struct XySeries {
+    pub name: String,
+    pub colour: [u8; 3],
+    pub points: Vec<(f64, f64)>,
+}
+
+/// One panel of [`xy_panels`]: its x axis label (with the unit) and its curves.
+pub struct XyPanel {
+    pub x_label: String,
+    pub series: Vec<XySeries>,
+}
+
+/// Panels side by side, each with its own x axis and the shared y axis
+/// `y_label` over `y_range`. (360 · panels + 60) × 420 pixels.
+pub fn xy_panels(
+    title: &str,
+    y_label: &str,
+    y_range: (f64, f64),
+    panels: &[XyPanel],
+    path: &Path,
+) -> Result<()> {
+    ensure!(
+        (1..=8).contains(&panels.len()),
+        "{}: {} panels, expected 1 to 8",
+        path.display(),
+        panels.len()
+    );
+    let size = (60 + 360 * panels.len() as u32, 420);
+    render(path, size, |root| -> Drawn {
+        root.fill(&WHITE)?;
+        let body = root.titled(title, text(22))?;
+        let areas = body.split_evenly((1, panels.len()));
+        for (p, area) in panels.iter().zip(&areas) {
+            let pts = p.series.iter().flat_map(|s| s.points.iter());
+            let (x0, x1) = pts.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &(x, _)| {
+                (a.min(x), b.max(x))
+            });
+            let (x0, x1) = match (x0.is_finite(), x1 > x0) {
+                (true, true) => (x0 - 0.05 * (x1 - x0), x1 + 0.05 * (x1 - x0)),
+                (true, false) => (x0 - 1.0, x0 + 1.0),
+                _ => (0.0, 1.0),
+            };
+            let mut chart = ChartBuilder::on(area)
+                .margin(12)
+                .x_label_area_size(46)
+                .y_label_area_size(60)
+                .build_cartesian_2d(x0..x1, y_range.0..y_range.1)?;
+            chart
+                .configure_mesh()
+                .x_desc(p.x_label.as_str())
+                .y_desc(y_label)
+                .label_style(text(14))
+                .axis_desc_style(text(16))
+                .x_label_formatter(&|v| number(*v))
+                .y_label_formatter(&|v| number(*v))
+                .light_line_style(RGBColor(238, 238, 238))
+                .draw()?;
+            for s in &p.series {
+                let c = RGBColor(s.colour[0], s.colour[1], s.colour[2]);
+                let points = &s.points;
+                chart
+                    .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(2)))?
+                    .label(s.name.as_str())
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                    });
+                chart.draw_series(points.iter().map(|&p| Circle::new(p, 4, c.filled())))?;
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(RGBColor(180, 180, 180))
+                .label_font(text(14))
+                .draw()?;
+        }
+        Ok(())
+    })
+}

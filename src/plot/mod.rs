@@ -12,12 +12,15 @@
 //! - [`loss_curve`]: a training loss over steps, log scale.
 //! - [`Heatmap`]: a modality × step grid of scores with a colour bar.
 //! - [`time_panels`]: stacked time series sharing a time axis.
+//! - [`xy_panels`]: curves of y against x, panels side by side.
 
 mod heatmap;
 mod lines;
 
 pub use heatmap::{colour, Heatmap};
-pub use lines::{loss_curve, panels_size, time_panels, Panel, Series, LOSS_SIZE};
+pub use lines::{
+    loss_curve, panels_size, time_panels, xy_panels, Panel, Series, XyPanel, XySeries, LOSS_SIZE,
+};
 
 use crate::error::{Error, Result};
 use plotters::prelude::*;
@@ -89,7 +92,7 @@ fn save_png(path: &Path, (w, h): (u32, u32), px: &[u8]) -> Result<()> {
 }
 
 /// A tick or colour-bar number in at most four significant digits.
-fn number(v: f64) -> String {
+pub fn number(v: f64) -> String {
     if v == 0.0 {
         return "0".into();
     }
