@@ -547,11 +547,27 @@ fn relative_to_subtracts_the_pose_from_every_point() {
         }
     }
     assert!(moved > 0, "the fixture's poses are not all at the origin");
+    // An array's first three values serve as the position as well.
+    let by_array = toml.replace("points = 4", "points = 4\nrelative_to = \"array\"");
+    let ds = Dataset::load(&write_toml(&dir, &by_array)).unwrap();
+    let a0 = 15; // array 15..18 (x y z first) in the layout above
+    assert!(ds.modalities()[3].dim >= 3);
+    for (a, b) in world.episodes().iter().zip(ds.episodes()) {
+        for (w, r) in a.data.chunks_exact(d).zip(b.data.chunks_exact(d)) {
+            for (i, (wp, rp)) in w[20..].iter().zip(&r[20..]).enumerate() {
+                assert_eq!(*rp, wp - w[a0 + i % 3], "point value {i}");
+            }
+        }
+    }
     for (bad, want) in [
         ("relative_to = \"nope\"", "'nope', which is not a modality"),
         (
             "relative_to = \"wrench\"",
-            "a geometry_msgs/msg/WrenchStamped, not a PoseStamped",
+            "a geometry_msgs/msg/WrenchStamped, not a PoseStamped, JointState or Float32MultiArray",
+        ),
+        (
+            "relative_to = \"joints\"",
+            "'joints', which has 2 values; its first three must be x y z",
         ),
     ] {
         let text = toml.replace("points = 4", &format!("points = 4\n{bad}"));

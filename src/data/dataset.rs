@@ -420,11 +420,23 @@ fn make_relative(path: &Path, slots: &[Slot], data: &mut [f32]) -> Result<()> {
             path.display(),
             kind(slot).name()
         );
+        // A pose's position, or the first three values of a joint vector or
+        // an array that a recording uses for the end effector's x y z (a
+        // Cartesian hand published as JointState, say).
         ensure!(
-            kind(&slots[o]) == MsgType::PoseStamped,
-            "{}: modality '{name}' is relative_to '{r}', a {}, not a PoseStamped",
+            matches!(
+                kind(&slots[o]),
+                MsgType::PoseStamped | MsgType::JointState | MsgType::Float32MultiArray
+            ),
+            "{}: modality '{name}' is relative_to '{r}', a {}, not a PoseStamped, JointState or Float32MultiArray",
             path.display(),
             kind(&slots[o]).name()
+        );
+        ensure!(
+            spans[o].len() >= 3,
+            "{}: modality '{name}' is relative_to '{r}', which has {} values; its first three must be x y z",
+            path.display(),
+            spans[o].len()
         );
         for row in data.chunks_exact_mut(width) {
             let at = spans[o].start;
