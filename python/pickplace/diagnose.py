@@ -1,0 +1,145 @@
+"""Why a policy fails on pick-and-place, measured open loop on expert episodes.
+
+`python -m pickplace.diagnose --checkpoint CK --tokenizer TOK --seed S` replays expert
+episodes (the demonstration draws of `generate --seed S`, which a policy trained on that set
+has seen, and fresh draws it has not), feeds the policy each tick's recorded observation with
+the expert's own history, and compares the action it plans there with the expert's:
+
+- per-dimension mean absolute error and, on ticks where the expert moves (|a| > 0.1), how often
+  the signs agree (chance 50%);
+- smoothness: the mean |a_t - a_{t-1}| of the policy's actions beside the expert's;
+- gripper flips: sign changes of the gripper command per episode, the policy's beside the
+  expert's (who flips twice: close, then open);
+- a probe of what the cloud latent knows: ridge regression from the tokenizer's latent of each
+  tick's cloud to the cube's and the pad's xy, fitted on the seen episodes' ticks and scored on
+  the unseen ones (RMSE in mm, beside the RMSE of always predicting the mean).
+
+Open loop on the expert's states separates "cannot read the scene" from compounding error: a
+policy that cannot steer here cannot steer in closed loop.
+"""
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from . import pickplace as pp
+
+MOVING = 0.1
+
+
+def expert_episodes(seed, count, first_draw=0, successes_only=True):
+    """Expert rollouts of `generate --seed seed`'s draws from `first_draw` on, with the scene's
+    privileged cube and pad positions per tick."""
+    env, expert = pp.PickPlaceEnv(seed), pp.Expert()
+    out, draw = [], first_draw
+    while len(out) < count:
+        entropy = [int(seed), draw]
+        draw += 1
+        obs = env.reset(seed=entropy)
+        ticks = []
+        while True:
+            a = expert.act(env)
+            ticks.append({"obs": {k: obs[k].copy() for k in pp.MODALITIES}, "action": a,
+                          "cube": env.cube[:2].copy(), "pad": env.pad.copy()})
+            obs, _, done, info = env.step(a)
+            if done or expert.finished:
+                break
+        if info["success"] or not successes_only:
+            out.append(ticks)
+    return out, draw
+
+
+def replay(pol, episodes):
+    """The policy's planned action at every tick of each expert episode."""
+    planned = []
+    for ep in episodes:
+        pol.reset()
+        planned.append(np.array([pol.act(t["obs"]) for t in ep], dtype=np.float64))
+    return planned
+
+
+def action_metrics(planned, episodes):
+    exp = [np.array([t["action"] for t in ep], dtype=np.float64) for ep in episodes]
+    p, e = np.concatenate(planned), np.concatenate(exp)
+    p = np.clip(p, -1.0, 1.0)
+    moving = np.abs(e) > MOVING
+    agree = [float(np.mean(np.sign(p[moving[:, i], i]) == np.sign(e[moving[:, i], i])))
+             for i in range(4)]
+
+    def rough(xs):
+        return float(np.mean(np.concatenate([np.abs(np.diff(x, axis=0)) for x in xs])))
+
+    def flips(xs):
+        return float(np.mean([np.sum(np.diff(np.sign(x[:, 3])) != 0) for x in xs]))
+
+    return {"mae": np.abs(p - e).mean(axis=0).round(3).tolist(),
+            "sign_agreement": [round(v, 3) for v in agree],
+            "smoothness": {"policy": round(rough([np.clip(x, -1, 1) for x in planned]), 3),
+                           "expert": round(rough(exp), 3)},
+            "gripper_flips": {"policy": flips(planned), "expert": flips(exp)}}
+
+
+def probe(tok, seen, unseen, ridge=1e-3):
+    """Ridge regression from the cloud latent to the cube's and the pad's xy."""
+    def data(eps):
+        clouds = np.stack([t["obs"]["cloud"] for ep in eps for t in ep])
+        z = np.concatenate([tok.encode(clouds[i:i + 256]) for i in range(0, len(clouds), 256)])
+        y = np.array([[*t["cube"], *t["pad"]] for ep in eps for t in ep])
+        return z.astype(np.float64), y
+
+    (zs, ys), (zu, yu) = data(seen), data(unseen)
+    mu, sd = zs.mean(0), zs.std(0) + 1e-8
+    xs = np.hstack([(zs - mu) / sd, np.ones((len(zs), 1))])
+    xu = np.hstack([(zu - mu) / sd, np.ones((len(zu), 1))])
+    w = np.linalg.solve(xs.T @ xs + ridge * len(xs) * np.eye(xs.shape[1]), xs.T @ ys)
+    err = xu @ w - yu
+    rmse = np.sqrt((err ** 2).mean(0)) * 1000
+    base = np.sqrt(((yu - ys.mean(0)) ** 2).mean(0)) * 1000
+    names = ["cube_x", "cube_y", "pad_x", "pad_y"]
+    return {n: {"rmse_mm": round(float(r), 1), "mean_predictor_mm": round(float(b), 1)}
+            for n, r, b in zip(names, rmse, base)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m pickplace.diagnose",
+                                description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--tokenizer")
+    p.add_argument("--seed", type=int, required=True,
+                   help="the seed the training demonstrations were generated with")
+    p.add_argument("--seen", type=int, default=3, help="training demonstrations replayed")
+    p.add_argument("--unseen", type=int, default=3, help="fresh expert episodes replayed")
+    p.add_argument("--history", type=int)
+    p.add_argument("--steps", type=int)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    forcing = pp._import_forcing()
+    seen, _ = expert_episodes(a.seed, a.seen)
+    # Draws far past any demonstration set's: scenes no policy was trained on.
+    unseen, _ = expert_episodes(a.seed, a.unseen, first_draw=1_000_000)
+    pol = forcing.Policy(a.checkpoint, tokenizer=a.tokenizer, device=a.device,
+                         history=a.history, execute=1, steps=a.steps, seed=0)
+    out = {"seen": action_metrics(replay(pol, seen), seen),
+           "unseen": action_metrics(replay(pol, unseen), unseen)}
+    if a.tokenizer:
+        out["probe"] = probe(forcing.Tokenizer(a.tokenizer), *expert_episodes(a.seed, 20)[:1],
+                             expert_episodes(a.seed, 10, first_draw=1_000_000)[0])
+    if a.json:
+        print(json.dumps(out))
+        return 0
+    for part in ("seen", "unseen"):
+        m = out[part]
+        print(f"{part} episodes: MAE {m['mae']} sign agreement {m['sign_agreement']} "
+              f"|da| policy {m['smoothness']['policy']} expert {m['smoothness']['expert']} "
+              f"gripper flips policy {m['gripper_flips']['policy']:.1f} "
+              f"expert {m['gripper_flips']['expert']:.1f}")
+    for k, v in out.get("probe", {}).items():
+        print(f"probe {k}: RMSE {v['rmse_mm']} mm (mean predictor {v['mean_predictor_mm']} mm)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
