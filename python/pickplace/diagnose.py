@@ -11,7 +11,8 @@ the expert's own history, and compares the action it plans there with the expert
 - gripper flips: sign changes of the gripper command per episode, the policy's beside the
   expert's (who flips twice: close, then open);
 - a probe of what the cloud latent knows: ridge regression from the tokenizer's latent of each
-  tick's cloud to the cube's and the pad's xy, fitted on the seen episodes' ticks and scored on
+  tick's cloud to the cube's and the pad's xy (relative to the hand for a model whose cloud is
+  relative_to the hand), fitted on the seen episodes' ticks and scored on
   the unseen ones (RMSE in mm, beside the RMSE of always predicting the mean).
 
 Open loop on the expert's states separates "cannot read the scene" from compounding error: a
@@ -81,12 +82,18 @@ def action_metrics(planned, episodes):
             "gripper_flips": {"policy": flips(planned), "expert": flips(exp)}}
 
 
-def probe(tok, seen, unseen, ridge=1e-3):
-    """Ridge regression from the cloud latent to the cube's and the pad's xy."""
+def probe(tok, seen, unseen, relative=False, ridge=1e-3):
+    """Ridge regression from the cloud latent to the cube's and the pad's xy. With
+    `relative` (a model whose cloud is relative_to the hand) the clouds are taken relative to
+    the hand, as the policy runtime takes them, and so are the positions to find."""
     def data(eps):
-        clouds = np.stack([t["obs"]["cloud"] for ep in eps for t in ep])
-        z = np.concatenate([tok.encode(clouds[i:i + 256]) for i in range(0, len(clouds), 256)])
+        hand = np.stack([t["obs"]["hand"][:3] for ep in eps for t in ep])
+        origin = hand if relative else np.zeros_like(hand)
+        clouds = np.stack([t["obs"]["cloud"] for ep in eps for t in ep]) - origin[:, None]
+        z = np.concatenate([tok.encode(clouds[i:i + 256].astype(np.float32))
+                            for i in range(0, len(clouds), 256)])
         y = np.array([[*t["cube"], *t["pad"]] for ep in eps for t in ep])
+        y -= np.tile(origin[:, :2], 2)
         return z.astype(np.float64), y
 
     (zs, ys), (zu, yu) = data(seen), data(unseen)
@@ -125,8 +132,10 @@ def main(argv=None):
     out = {"seen": action_metrics(replay(pol, seen), seen),
            "unseen": action_metrics(replay(pol, unseen), unseen)}
     if a.tokenizer:
-        out["probe"] = probe(forcing.Tokenizer(a.tokenizer), *expert_episodes(a.seed, 20)[:1],
-                             expert_episodes(a.seed, 10, first_draw=1_000_000)[0])
+        mods = forcing.load(a.checkpoint, device=a.device).config["modalities"]
+        relative = any(m["name"] == "cloud" and m.get("relative_to") for m in mods)
+        out["probe"] = probe(forcing.Tokenizer(a.tokenizer), expert_episodes(a.seed, 20)[0],
+                             expert_episodes(a.seed, 10, first_draw=1_000_000)[0], relative)
     if a.json:
         print(json.dumps(out))
         return 0

@@ -67,6 +67,9 @@ SETTLE = 10  # ticks recorded after success (or after the expert's script ends)
 
 JOINTS = ["hand_x", "hand_y", "hand_z", "gripper"]
 MODALITIES = ("hand", "wrench", "cloud")
+# The scene's ground truth, recorded for perception upper bounds and probes only (a policy of
+# the default dataset never reads it): cube x y z, pad x y.
+ORACLE = "objects"
 
 
 def streams(seed):
@@ -255,6 +258,7 @@ class PickPlaceEnv:
             "hand": np.array([*self.hand, self.g], dtype=np.float32),
             "wrench": self.wrench.astype(np.float32),
             "cloud": self.cloud,
+            ORACLE: np.array([*self.cube, *self.pad], dtype=np.float32),
         }
 
     def _points(self):
@@ -368,7 +372,8 @@ class Expert:
 def rollout(env, expert, seed, record=True):
     """One expert episode: per-tick arrays of what the recording holds, and its outcome."""
     obs = env.reset(seed=seed)
-    rec = {k: [] for k in ("hand", "wrench", "cloud", "intensity", "action", "progress")}
+    rec = {k: [] for k in ("hand", "wrench", "cloud", "intensity", "action", "progress",
+                           ORACLE)}
     success = False
     while True:
         a = expert.act(env)
@@ -379,6 +384,7 @@ def rollout(env, expert, seed, record=True):
             rec["intensity"].append(env.intensity)
             rec["action"].append(a)
             rec["progress"].append(np.float32(env.progress))
+            rec[ORACLE].append(obs[ORACLE])
         obs, _, done, info = env.step(a)
         success = info["success"]
         if done or expert.finished:
@@ -466,6 +472,7 @@ TOPICS = {
     "/camera/points": "sensor_msgs/msg/PointCloud2",
     "/cmd": "std_msgs/msg/Float32MultiArray",
     "/task/progress": "std_msgs/msg/Float32",
+    "/task/objects": "std_msgs/msg/Float32MultiArray",
 }
 CLOUD_FIELDS = [{"name": n, "offset": 4 * i, "datatype": 7, "count": 1}
                 for i, n in enumerate(["x", "y", "z", "intensity"])]
@@ -517,6 +524,8 @@ def write_episode(path, rec, epoch, rng):
         add("/cmd", tick + DECIDE_NS, {"layout": {"dim": [], "data_offset": 0},
                                        "data": [float(x) for x in rec["action"][k]]})
         add("/task/progress", tick + DECIDE_NS, {"data": float(rec["progress"][k])})
+        add("/task/objects", tick + LATENCY_NS, {"layout": {"dim": [], "data_offset": 0},
+                                                 "data": [float(x) for x in rec[ORACLE][k]]})
     add("/task/progress", epoch + (n - 1) * TICK_NS + TICK_NS // 2 + 2_000_000,
         {"data": float(rec["final_progress"])})
     msgs.sort(key=lambda m: (m[0], m[1]))
@@ -567,6 +576,16 @@ topic = "/task/progress"       # std_msgs/msg/Float32
 """
 
 
+# The same episodes with the scene's ground truth as an observation: the policy of a perfect
+# perception, an upper bound for what the cloud's latent could give.
+ORACLE_TOML = DATASET_TOML.replace("# Pick-and-place", "# Perception upper bound: pick-and-place") + """
+[[modality]]
+name = "objects"
+role = "observation"
+topic = "/task/objects"        # std_msgs/msg/Float32MultiArray: cube x y z, pad x y
+"""
+
+
 def generate(out_dir, episodes, seed, anomalies=False, log=None):
     """Writes `episodes` episodes and dataset.toml into out_dir (and anomalies.json with
     anomalies). A demonstration set keeps only the expert's successes, drawing seeds
@@ -604,6 +623,7 @@ def generate(out_dir, episodes, seed, anomalies=False, log=None):
         if log:
             log(f"{name}: {lengths[-1]} ticks, success {rec['success']}")
     (out / "dataset.toml").write_text(DATASET_TOML)
+    (out / "dataset_oracle.toml").write_text(ORACLE_TOML)
     if anomalies:
         # One episode a line, as docs/monitor.md shows the format.
         body = ",\n".join("  " + json.dumps(e) for e in labels)
@@ -671,7 +691,10 @@ def main(argv=None):
         forcing = _import_forcing()
         pol = forcing.Policy(a.checkpoint, tokenizer=a.tokenizer, device=a.device,
                              history=a.history, execute=a.execute, steps=a.steps, seed=a.seed)
-        r = run_policy(lambda obs, env: pol.act({k: obs[k] for k in MODALITIES}),
+        # The observations the model has: the oracle's ground truth only where it reads it.
+        names = [n for n, _, role in forcing.load(a.checkpoint, device=a.device).modalities
+                 if role == "observation"]
+        r = run_policy(lambda obs, env: pol.act({k: obs[k] for k in names}),
                        a.episodes, a.seed, reset=pol.reset, max_steps=a.max_steps)
     if a.json:
         print(json.dumps({k: r[k] for k in ("episodes", "success_rate", "mean_steps")}))

@@ -25,7 +25,7 @@ from pickplace import pickplace as pp
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning:mcap_ros2.*")
 
 TOPIC_OF = {"hand": "/hand/joint_states", "wrench": "/hand/wrench", "cloud": "/camera/points",
-            "action": "/cmd", "progress": "/task/progress"}
+            "action": "/cmd", "progress": "/task/progress", "objects": "/task/objects"}
 
 
 def sh(args, cwd=None, timeout=300):
@@ -212,6 +212,10 @@ def test_files_decode_with_expected_shapes(demo_set):
         assert hand.shape == (n, 4) and wrench.shape == (n, 6) and cloud.shape == (n, 256, 4)
         assert len(d["/cmd"]) == n and len(d["/task/progress"]) == n + 2
         assert all(len(m.data) == 4 and m.layout.data_offset == 0 for _, m in d["/cmd"])
+        # The ground truth: the cube rests on the table at the start, the pad never moves.
+        objects = np.array([m.data for _, m in d["/task/objects"]])
+        assert objects.shape == (n, 5) and objects[0, 2] == pytest.approx(pp.HALF)
+        assert np.all(objects[:, 3:] == objects[0, 3:])
         assert all(0.0 <= m.data <= 1.0 for _, m in d["/task/progress"])
         assert d["/task/progress"][-2][1].data == pytest.approx(1.0)  # placed
         orders = {tuple(m.name) for _, m in d["/hand/joint_states"]}
@@ -302,6 +306,9 @@ def test_forcing_reads_the_dataset(demo_set):
     # Every tick of every episode is kept, none lost to the stamp jitter.
     assert info["steps"] == sum(summary["lengths"])
     assert all(m["gaps"] == 0 for m in info["modalities"])
+    oracle = inspect(out / "dataset_oracle.toml")
+    assert [(m["name"], m["dim"]) for m in oracle["modalities"]][5:] == [("objects", 5)]
+    assert oracle["steps"] == info["steps"]
 
 
 def test_forcing_reads_the_anomaly_set(anomaly_set):
