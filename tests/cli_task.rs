@@ -400,5 +400,21 @@ fn a_camera_policy_trains_and_evaluates_under_image_shifts() {
         let v: serde_json::Value = serde_json::from_str(&ok(&a)).unwrap();
         assert_eq!(v["episodes"], 1, "{shift:?}");
     }
+    // A frame size without its height, or out of the camera's range: one
+    // line naming the flag's value, nothing written.
+    for (size, want) in [
+        ("64", "'64' is not WIDTHxHEIGHT"),
+        ("4x4", "4x4 is out of range"),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
+            .args(["task", "generate", "--episodes", "1", "--rgb", size])
+            .args(["--output", s(&d.join("bad"))])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(want), "{size}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(!d.join("bad/episode_0000.mcap").exists(), "{size}");
+    }
     std::fs::remove_dir_all(&d).unwrap();
 }
