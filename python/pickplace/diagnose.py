@@ -42,7 +42,7 @@ def expert_episodes(seed, count, first_draw=0, successes_only=True):
         ticks = []
         while True:
             a = expert.act(env)
-            ticks.append({"obs": {k: obs[k].copy() for k in pp.MODALITIES}, "action": a,
+            ticks.append({"obs": {k: v.copy() for k, v in obs.items()}, "action": a,
                           "cube": env.cube[:2].copy(), "pad": env.pad.copy()})
             obs, _, done, info = env.step(a)
             if done or expert.finished:
@@ -52,12 +52,14 @@ def expert_episodes(seed, count, first_draw=0, successes_only=True):
     return out, draw
 
 
-def replay(pol, episodes):
-    """The policy's planned action at every tick of each expert episode."""
+def replay(pol, names, episodes):
+    """The policy's planned action at every tick of each expert episode, fed the observations
+    the model has (`names`)."""
     planned = []
     for ep in episodes:
         pol.reset()
-        planned.append(np.array([pol.act(t["obs"]) for t in ep], dtype=np.float64))
+        planned.append(np.array([pol.act({k: t["obs"][k] for k in names}) for t in ep],
+                                dtype=np.float64))
     return planned
 
 
@@ -129,10 +131,12 @@ def main(argv=None):
     unseen, _ = expert_episodes(a.seed, a.unseen, first_draw=1_000_000)
     pol = forcing.Policy(a.checkpoint, tokenizer=a.tokenizer, device=a.device,
                          history=a.history, execute=1, steps=a.steps, seed=0)
-    out = {"seen": action_metrics(replay(pol, seen), seen),
-           "unseen": action_metrics(replay(pol, unseen), unseen)}
-    if a.tokenizer:
-        mods = forcing.load(a.checkpoint, device=a.device).config["modalities"]
+    model = forcing.load(a.checkpoint, device=a.device)
+    names = [n for n, _, role in model.modalities if role == "observation"]
+    out = {"seen": action_metrics(replay(pol, names, seen), seen),
+           "unseen": action_metrics(replay(pol, names, unseen), unseen)}
+    if a.tokenizer and "cloud" in names:
+        mods = model.config["modalities"]
         relative = any(m["name"] == "cloud" and m.get("relative_to") for m in mods)
         out["probe"] = probe(forcing.Tokenizer(a.tokenizer), expert_episodes(a.seed, 20)[0],
                              expert_episodes(a.seed, 10, first_draw=1_000_000)[0], relative)
