@@ -394,10 +394,12 @@ def rollout(env, expert, seed, record=True):
     return out
 
 
-def run_policy(act, episodes, seed, reset=None, max_steps=MAX_STEPS):
+def run_policy(act, episodes, seed, reset=None, max_steps=MAX_STEPS, hold=1):
     """Closed loop: `act(obs, env) -> action` (a policy uses obs only; the expert reads the
     env's privileged state), `reset()` before each episode; episode i is the scene
-    SeedSequence([seed, i]), as `generate` draws them. Actions are clipped to [-1, 1].
+    SeedSequence([seed, i]), as `generate` draws them. Actions are clipped to [-1, 1]. With
+    `hold` > 1 the policy runs at RATE_HZ / hold (one of its ticks every `hold` ticks, as a
+    policy trained on the recordings aligned at that rate) and its action is held between.
     Returns the success rate, the mean episode length and each episode's outcome."""
     env = PickPlaceEnv(seed, max_steps=max_steps)
     results = []
@@ -406,7 +408,8 @@ def run_policy(act, episodes, seed, reset=None, max_steps=MAX_STEPS):
             reset()
         obs = env.reset(seed=[seed, i])
         while True:
-            a = np.clip(np.asarray(act(obs, env), dtype=np.float64).reshape(4), -1.0, 1.0)
+            if env.t % hold == 0:
+                a = np.clip(np.asarray(act(obs, env), dtype=np.float64).reshape(4), -1.0, 1.0)
             obs, _, done, info = env.step(a)
             if done:
                 break
@@ -670,6 +673,9 @@ def main(argv=None):
     e.add_argument("--steps", type=int)
     e.add_argument("--device", default="cpu")
     e.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    e.add_argument("--policy-hz", type=float, default=RATE_HZ,
+                   help="the rate the policy was trained at (the dataset's rate_hz), dividing "
+                        f"{RATE_HZ:g} Hz; its action is held between its ticks")
     e.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
 
@@ -682,9 +688,14 @@ def main(argv=None):
               f"{int(np.median(ln))} max {ln.max()}, {s['seconds']:.1f} s")
         return 0
 
+    hold = RATE_HZ / a.policy_hz if a.policy_hz > 0 else 0.0
+    if hold < 1 or abs(hold - round(hold)) > 1e-9:
+        p.error(f"--policy-hz must divide {RATE_HZ:g} Hz, not {a.policy_hz:g}")
+    hold = round(hold)
     if a.expert:
         ex = Expert()
-        r = run_policy(lambda obs, env: ex.act(env), a.episodes, a.seed, max_steps=a.max_steps)
+        r = run_policy(lambda obs, env: ex.act(env), a.episodes, a.seed, max_steps=a.max_steps,
+                       hold=hold)
     else:
         if not a.checkpoint:
             p.error("eval needs --checkpoint (or --expert)")
@@ -695,7 +706,7 @@ def main(argv=None):
         names = [n for n, _, role in forcing.load(a.checkpoint, device=a.device).modalities
                  if role == "observation"]
         r = run_policy(lambda obs, env: pol.act({k: obs[k] for k in names}),
-                       a.episodes, a.seed, reset=pol.reset, max_steps=a.max_steps)
+                       a.episodes, a.seed, reset=pol.reset, max_steps=a.max_steps, hold=hold)
     if a.json:
         print(json.dumps({k: r[k] for k in ("episodes", "success_rate", "mean_steps")}))
     else:
