@@ -13,7 +13,9 @@ the expert's own history, and compares the action it plans there with the expert
 - a probe of what the cloud latent knows: ridge regression from the tokenizer's latent of each
   tick's cloud to the cube's and the pad's xy (relative to the hand for a model whose cloud is
   relative_to the hand), fitted on the seen episodes' ticks and scored on
-  the unseen ones (RMSE in mm, beside the RMSE of always predicting the mean).
+  the unseen ones (RMSE in mm, beside the RMSE of always predicting the mean);
+- how far the latent moves when a tenth of the points jump to random workspace positions,
+  against its own median tick-to-tick motion (what an anomaly monitor needs to see a jump).
 
 Open loop on the expert's states separates "cannot read the scene" from compounding error: a
 policy that cannot steer here cannot steer in closed loop.
@@ -111,6 +113,32 @@ def probe(tok, seen, unseen, relative=False, ridge=1e-3):
             for n, r, b in zip(names, rmse, base)}
 
 
+def jump_sensitivity(tok, eps, relative=False, moved=26, seed=0):
+    """How far the latent moves when `moved` of the 256 points (a tenth) jump to random
+    workspace positions, in units of how far it moves from one tick to the next on clean
+    clouds (the median of each): above 1, a jump stands out of the latent's own motion."""
+    rng = np.random.default_rng(seed)
+    hand = np.stack([t["obs"]["hand"][:3] for ep in eps for t in ep])
+    origin = hand if relative else np.zeros_like(hand)
+    clouds = np.stack([t["obs"]["cloud"] for ep in eps for t in ep])
+    jumped = clouds.copy()
+    for c in jumped:
+        c[rng.choice(len(c), moved, replace=False)] = rng.uniform(pp.WS_LO, pp.WS_HI, (moved, 3))
+
+    def enc(x):
+        x = (x - origin[:, None]).astype(np.float32)
+        return np.concatenate([tok.encode(x[i:i + 256]) for i in range(0, len(x), 256)])
+
+    z, zj = enc(clouds), enc(jumped)
+    starts = np.cumsum([0] + [len(ep) for ep in eps])
+    step = np.concatenate([np.linalg.norm(np.diff(z[a:b], axis=0), axis=1)
+                           for a, b in zip(starts[:-1], starts[1:])])
+    shift = np.linalg.norm(zj - z, axis=1)
+    return {"moved_points": moved, "jump_shift": round(float(np.median(shift)), 4),
+            "tick_to_tick": round(float(np.median(step)), 4),
+            "ratio": round(float(np.median(shift) / max(np.median(step), 1e-12)), 2)}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m pickplace.diagnose",
                                 description=__doc__.split("\n")[0])
@@ -138,8 +166,10 @@ def main(argv=None):
     if a.tokenizer and "cloud" in names:
         mods = model.config["modalities"]
         relative = any(m["name"] == "cloud" and m.get("relative_to") for m in mods)
-        out["probe"] = probe(forcing.Tokenizer(a.tokenizer), expert_episodes(a.seed, 20)[0],
-                             expert_episodes(a.seed, 10, first_draw=1_000_000)[0], relative)
+        tok = forcing.Tokenizer(a.tokenizer)
+        fresh = expert_episodes(a.seed, 10, first_draw=1_000_000)[0]
+        out["probe"] = probe(tok, expert_episodes(a.seed, 20)[0], fresh, relative)
+        out["jump"] = jump_sensitivity(tok, fresh[:3], relative)
     if a.json:
         print(json.dumps(out))
         return 0
@@ -151,6 +181,10 @@ def main(argv=None):
               f"expert {m['gripper_flips']['expert']:.1f}")
     for k, v in out.get("probe", {}).items():
         print(f"probe {k}: RMSE {v['rmse_mm']} mm (mean predictor {v['mean_predictor_mm']} mm)")
+    if "jump" in out:
+        j = out["jump"]
+        print(f"latent shift when {j['moved_points']} of 256 points jump: {j['jump_shift']}, "
+              f"{j['ratio']}x its median tick-to-tick change ({j['tick_to_tick']})")
     return 0
 
 
