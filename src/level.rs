@@ -129,7 +129,8 @@ impl Blocks {
 }
 
 /// The named presets of SPEC §4.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Mode {
     Policy,
     WorldAction,

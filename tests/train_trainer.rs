@@ -1,6 +1,9 @@
 //! The optimiser against hand-computed values, the level sampler, and the
 //! `Trainer`'s determinism, resume equivalence and input checks.
 
+mod common;
+
+use common::fresh_seed;
 use forcing::config::{Config, Modality, Role};
 use forcing::level::{Block, Mode, ModeSpec};
 use forcing::model::Denoiser;
@@ -172,12 +175,12 @@ fn mode_levels_are_the_samplers_noise_matrices() {
     let (k, m, t, b) = (c.levels as u32, 2, 5, 4000);
     // mode_rate 0 draws exactly what sample_levels draws.
     let (mut a, mut z) = (vec![0u32; 64 * t * m], vec![0u32; 64 * t * m]);
-    sample_window_levels(&mut Rng::new(3), &c, t, 0.5, 0.0, &mut a).unwrap();
+    sample_window_levels(&mut Rng::new(3), &c, t, 0.5, 0.0, &[], &mut a).unwrap();
     sample_levels(&mut Rng::new(3), c.levels, m, t, 0.5, &mut z);
     assert_eq!(a, z);
 
     let mut lv = vec![u32::MAX; b * t * m];
-    sample_window_levels(&mut Rng::new(11), &c, t, 0.5, 1.0, &mut lv).unwrap();
+    sample_window_levels(&mut Rng::new(11), &c, t, 0.5, 1.0, &[], &mut lv).unwrap();
     let mut seen = [0usize; 5];
     let (mut missing, mut policy_checked) = (0usize, 0usize);
     for w in lv.chunks(t * m) {
@@ -243,6 +246,63 @@ fn mode_levels_are_the_samplers_noise_matrices() {
         rate >= MISSING_RATE - 0.02,
         "observations missing in {rate} of windows"
     );
+}
+
+/// Mode windows restricted to the policy are every one the policy's plan:
+/// no future observation ever clean or a target, no window without a target
+/// action, every history length drawn.
+#[test]
+fn mode_windows_can_be_restricted_to_the_policy() {
+    let c = config();
+    let (k, m, t, b) = (c.levels as u32, 2, 5, 2000);
+    let mut lv = vec![u32::MAX; b * t * m];
+    let seed = fresh_seed("policy windows");
+    sample_window_levels(
+        &mut Rng::new(seed),
+        &c,
+        t,
+        0.5,
+        1.0,
+        &[Mode::Policy],
+        &mut lv,
+    )
+    .unwrap();
+    let mut histories = std::collections::BTreeSet::new();
+    for w in lv.chunks(t * m) {
+        let shared = w[t * m - 1];
+        assert!(
+            (1..=k).contains(&shared),
+            "the last action is a target: {w:?}"
+        );
+        let obs_missing = (0..t).all(|r| w[r * m] == k);
+        let h = if obs_missing {
+            (0..t).take_while(|&r| w[r * m + 1] == 0).count() + 1
+        } else {
+            (0..t).take_while(|&r| w[r * m] == 0).count()
+        };
+        histories.insert(h);
+        for r in 0..t {
+            if !obs_missing {
+                assert_eq!(w[r * m], if r < h { 0 } else { k }, "{w:?}");
+            }
+            let want = if r + 1 < h { 0 } else { shared };
+            assert_eq!(w[r * m + 1], want, "action at step {r}, history {h}: {w:?}");
+        }
+    }
+    assert_eq!(histories.len(), t - 1, "{histories:?}");
+    // The names round-trip through a saved training config.
+    let tc = TrainConfig {
+        modes: vec![Mode::Policy, Mode::WorldAction],
+        ..TrainConfig::default()
+    };
+    let text = serde_json::to_string(&tc).unwrap();
+    assert!(
+        text.contains(r#""modes":["policy","world-action"]"#),
+        "{text}"
+    );
+    assert_eq!(serde_json::from_str::<TrainConfig>(&text).unwrap(), tc);
+    let plain = serde_json::to_string(&TrainConfig::default()).unwrap();
+    assert!(!plain.contains("modes"), "{plain}");
 }
 
 fn setup(seed: u64) -> (Denoiser, Vec<f32>, [usize; 3], TrainConfig) {

@@ -291,6 +291,7 @@ fn train_denoiser(
         save_every: a.steps.max(1),
         hide: Vec::new(),
         mode_rate: 0.0,
+        modes: Vec::new(),
         obs_clip: ObsClip(None),
         cloud_shift: 0.0,
         export_windows: None,

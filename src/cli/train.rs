@@ -69,6 +69,10 @@ pub struct Args {
     /// independent levels.
     #[arg(long, default_value_t = 0.0)]
     pub(super) mode_rate: f64,
+    /// The run-time modes mode windows are drawn from, comma-separated
+    /// (default: all five); `--mode-rate 1 --modes policy` trains a pure policy.
+    #[arg(long, value_delimiter = ',', value_parser = parse_mode)]
+    pub(super) modes: Vec<crate::level::Mode>,
     /// Normalised observations are clipped to ±X training stds (or `off`),
     /// as the policy runtime clips what it feeds the model; keep the two alike.
     #[arg(long, default_value_t = ObsClip(Some(OBS_CLIP)), value_parser = ObsClip::parse)]
@@ -215,6 +219,10 @@ fn windows(
     Ok((x, [w.batch, w.steps, d], stats))
 }
 
+fn parse_mode(s: &str) -> std::result::Result<crate::level::Mode, String> {
+    crate::level::Mode::parse(s).map_err(|e| e.to_string())
+}
+
 fn train_config(a: &Args) -> TrainConfig {
     TrainConfig {
         batch: a.batch,
@@ -224,6 +232,7 @@ fn train_config(a: &Args) -> TrainConfig {
         seed: a.seed,
         hide: a.hide.clone(),
         mode_rate: a.mode_rate,
+        modes: a.modes.clone(),
         ..TrainConfig::default()
     }
 }

@@ -58,6 +58,7 @@ impl Batch {
             t,
             tc.structured_rate,
             tc.mode_rate,
+            &tc.modes,
             &mut self.levels,
         )?;
         if let Some(f) = senses {

@@ -63,12 +63,13 @@ pub fn sample_window_levels(
     steps: usize,
     structured_rate: f64,
     mode_rate: f64,
+    modes: &[Mode],
     out: &mut [u32],
 ) -> Result<()> {
     let (k, m_count) = (cfg.levels, cfg.n_modalities());
     for win in out.chunks_exact_mut(steps * m_count) {
         if mode_rate > 0.0 && rng.uniform() < mode_rate {
-            mode_levels(rng, cfg, steps, win)?;
+            mode_levels(rng, cfg, steps, modes, win)?;
         } else {
             sample_levels(rng, k, m_count, steps, structured_rate, win);
         }
@@ -77,16 +78,27 @@ pub fn sample_window_levels(
 }
 
 /// One window's levels shaped as the sampler feeds a mode (SPEC §4): a mode
-/// uniform over the five, a history of 1..T−1 steps, conditions at 0,
+/// uniform over `modes` (all five when empty), a history of 1..T−1 steps, conditions at 0,
 /// discards at K and the targets sharing one level uniform in 1..=K. In
 /// policy mode the last history step's action is a target too, as the
 /// runtime plans it (that action is not taken yet). Each observation
 /// modality is missing (discarded at every step) with `MISSING_RATE`.
 /// Draw order: mode, history, level, then one uniform per observation
 /// modality.
-pub fn mode_levels(rng: &mut Rng, cfg: &Config, steps: usize, out: &mut [u32]) -> Result<()> {
+pub fn mode_levels(
+    rng: &mut Rng,
+    cfg: &Config,
+    steps: usize,
+    modes: &[Mode],
+    out: &mut [u32],
+) -> Result<()> {
     let m_count = cfg.n_modalities();
-    let mode = Mode::ALL[rng.below(Mode::ALL.len() as u64) as usize];
+    let pool = if modes.is_empty() {
+        &Mode::ALL[..]
+    } else {
+        modes
+    };
+    let mode = pool[rng.below(pool.len() as u64) as usize];
     let history = (1 + rng.below((steps - 1).max(1) as u64) as usize).min(steps);
     let mut plan = ModeSpec::new(mode, history, steps - history).plan(cfg)?;
     if mode == Mode::Policy {

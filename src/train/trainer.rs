@@ -42,6 +42,10 @@ pub struct TrainConfig {
     /// (`objective::mode_levels`), drawn before the structured/uniform choice.
     #[serde(default)]
     pub mode_rate: f64,
+    /// The modes mode windows are drawn from (all five when empty): a pure
+    /// policy trains on `[Policy]` at `mode_rate` 1.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub modes: Vec<crate::level::Mode>,
     pub seed: u64,
     /// Modalities the model never sees (FDP's base, SPEC §8): fed as zeros
     /// at level K and left out of the loss. Empty: the ordinary objective.
@@ -62,6 +66,7 @@ impl Default for TrainConfig {
             ema_decay: 0.999,
             structured_rate: 0.5,
             mode_rate: 0.0,
+            modes: Vec::new(),
             seed: 0,
             hide: Vec::new(),
         }
