@@ -436,16 +436,20 @@ fn monitor_trains_scores_and_evaluates_from_the_cli() {
         .all(|p| (0..10).contains(&p[0]) && (0..6).contains(&p[1])));
     assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
 
-    let v: serde_json::Value = serde_json::from_str(&ok(&[
-        "monitor",
-        "eval",
-        "--monitor",
-        s(&mon),
-        "--dataset",
-        s(&test_toml),
-        "--json",
-    ]))
-    .unwrap();
+    let eval_json = |extra: &[&str]| -> serde_json::Value {
+        let mut a = vec![
+            "monitor",
+            "eval",
+            "--monitor",
+            s(&mon),
+            "--dataset",
+            s(&test_toml),
+        ];
+        a.extend(extra);
+        a.push("--json");
+        serde_json::from_str(&ok(&a)).unwrap()
+    };
+    let v = eval_json(&[]);
     let kinds = v["kinds"].as_object().unwrap();
     let counted: u64 = kinds
         .values()
@@ -464,22 +468,7 @@ fn monitor_trains_scores_and_evaluates_from_the_cli() {
     )
     .unwrap();
     let curve = d.join("curve.png");
-    let v: serde_json::Value = serde_json::from_str(&ok(&[
-        "monitor",
-        "eval",
-        "--monitor",
-        s(&mon),
-        "--dataset",
-        s(&test_toml),
-        "--labels",
-        s(&sized),
-        "--bins",
-        "2",
-        "--curve",
-        s(&curve),
-        "--json",
-    ]))
-    .unwrap();
+    let v = eval_json(&["--labels", s(&sized), "--bins", "2", "--curve", s(&curve)]);
     let bins = v["magnitude"].as_array().unwrap();
     assert_eq!(bins.len(), 2, "{v}");
     assert_eq!(
