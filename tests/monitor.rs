@@ -469,6 +469,19 @@ fn monitor_trains_scores_and_evaluates_from_the_cli() {
     .unwrap();
     let curve = d.join("curve.png");
     let v = eval_json(&["--labels", s(&sized), "--bins", "2", "--curve", s(&curve)]);
+    fails(
+        &[
+            "monitor",
+            "eval",
+            "--monitor",
+            s(&mon),
+            "--dataset",
+            s(&test_toml),
+            "--curve",
+            s(&curve),
+        ],
+        "carries a magnitude",
+    );
     let bins = v["magnitude"].as_array().unwrap();
     assert_eq!(bins.len(), 2, "{v}");
     assert_eq!(

@@ -485,7 +485,7 @@ fn draw_curve(curve: &[crate::monitor::MagnitudeBin], path: &Path) -> Result<()>
     kinds.dedup();
     ensure!(
         !kinds.is_empty(),
-        "--curve: no labelled anomaly carries a magnitude"
+        "--curve: no labelled anomaly with a magnitude falls in a scored window"
     );
     let pct = |k: usize, n: usize| 100.0 * k as f64 / n.max(1) as f64;
     let panels: Vec<crate::plot::XyPanel> = kinds
@@ -539,6 +539,16 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
             .join("anomalies.json")
     });
     let labels = read_labels(&labels_path)?;
+    // Before the scoring, which takes minutes: a curve needs sized labels.
+    ensure!(
+        a.curve.is_none()
+            || labels
+                .episodes
+                .iter()
+                .any(|e| e.anomalies.iter().any(|l| l.magnitude.is_some())),
+        "--curve: no labelled anomaly in {} carries a magnitude",
+        labels_path.display()
+    );
     let mut o = open(&a.monitor, &a.device, verbose)?;
     let ds = Dataset::load(&a.dataset)?;
     let names: Vec<String> = o.cal.modalities.iter().map(|c| c.name.clone()).collect();
