@@ -219,6 +219,57 @@ pub struct KindResult {
     pub detected: usize,
 }
 
+/// The labelled-anomaly file `monitor eval` reads (docs/monitor.md): the
+/// episodes of a dataset by file name, each with its anomalies; `task
+/// generate --anomalies` writes it as `anomalies.json`.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub struct LabelFile {
+    pub episodes: Vec<LabelledEpisode>,
+}
+
+/// One episode of a [`LabelFile`]. Its other keys (the generator writes
+/// `seed`) are ignored.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub struct LabelledEpisode {
+    /// The episode's file name in the dataset.
+    pub file: String,
+    pub anomalies: Vec<Label>,
+}
+
+/// One labelled anomaly. An unknown key is refused, so that a misspelt
+/// `magnitude` fails instead of leaving the anomaly unsized.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Label {
+    /// The tick (index into the episode's kept ticks).
+    pub step: usize,
+    pub modality: String,
+    /// Any name anomalies are grouped by.
+    pub kind: String,
+    /// The anomaly's size in its kind's own unit (optional): `monitor eval`
+    /// draws localisation against it.
+    #[serde(default)]
+    pub magnitude: Option<f64>,
+}
+
+impl LabelFile {
+    /// Reads a label file; a bad one fails with one line naming the file and
+    /// what is wrong (where in it, for bad JSON).
+    pub fn load(path: &Path) -> Result<LabelFile> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        serde_json::from_str(&text).map_err(|e| {
+            // serde quotes an unknown key as written, so a newline in the
+            // key would otherwise break the message's one line.
+            let why: String = e
+                .to_string()
+                .chars()
+                .map(|c| if c.is_control() { ' ' } else { c })
+                .collect();
+            Error::Msg(format!("{}: bad anomaly labels: {why}", path.display()))
+        })
+    }
+}
+
 /// One labelled anomaly placed in a scored window.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PlacedLabel {

@@ -16,6 +16,7 @@ use forcing::data::msgs::{self, Header, Msg, MsgType, Time, ALL_TYPES};
 use forcing::data::Dataset;
 use forcing::fdp::{Fdp, ResidualConfig};
 use forcing::model::Denoiser;
+use forcing::monitor::LabelFile;
 use forcing::tensors::{self, Out, TensorFile};
 use forcing::tokenizer::{Tokenizer, TokenizerConfig};
 use forcing::train::{TrainConfig, Trainer};
@@ -318,6 +319,54 @@ fn write_seeds() {
         "v_relative.json",
         cfg.to_json().as_bytes(),
     );
+
+    // Labelled anomalies: as `task generate --anomalies` writes them
+    // (pretty, with each episode's `seed`), sized ones, and unicode names.
+    let labels = r.join("labels");
+    let generated = r#"{
+  "episodes": [
+    {
+      "file": "episode_0000.mcap",
+      "seed": 11,
+      "anomalies": [
+        {
+          "step": 12,
+          "modality": "pc_partial",
+          "kind": "extra_points"
+        },
+        {
+          "step": 30,
+          "modality": "wrench",
+          "kind": "push"
+        }
+      ]
+    },
+    {
+      "file": "episode_0001.mcap",
+      "seed": 12,
+      "anomalies": []
+    },
+    {
+      "file": "episode_0002.mcap",
+      "seed": 13,
+      "anomalies": [
+        {
+          "step": 8,
+          "modality": "wrench",
+          "kind": "push"
+        }
+      ]
+    }
+  ]
+}"#;
+    write(&labels, "generated.json", generated.as_bytes());
+    let sized = r#"{"episodes":[{"file":"episode_0000.mcap","anomalies":[{"step":3,"modality":"wrench","kind":"push","magnitude":5},{"step":14,"modality":"wrench","kind":"push","magnitude":20.5},{"step":9,"modality":"cube_pose","kind":"jump","magnitude":1.25e-2},{"step":0,"modality":"wrench","kind":"push"}]},{"file":"episode_0001.mcap","anomalies":[{"step":41,"modality":"cube_pose","kind":"jump","magnitude":0.075}]}]}"#;
+    write(&labels, "sized.json", sized.as_bytes());
+    let unicode = "{\"episodes\": [{\"file\": \"épisode_01.mcap\", \"anomalies\": [\
+                   {\"step\": 2, \"modality\": \"wrench\", \"kind\": \"stoß\", \"magnitude\": -3.5},\
+                   {\"step\": 5, \"modality\": \"pc\", \"kind\": \"雲の点\"},\
+                   {\"step\": 7, \"modality\": \"pc\", \"kind\": \"\\u00e9cho \\ud83e\\udd16\", \"magnitude\": 0}]}]}";
+    write(&labels, "unicode.json", unicode.as_bytes());
 
     let tmp = std::env::temp_dir().join(format!("forcing-fuzz-seeds-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
@@ -780,6 +829,27 @@ fn fuzz_tensors() {
         forcing::ensure!(file.remaining().is_empty(), "extra tensors");
         Ok(())
     });
+}
+
+/// The labelled-anomaly JSON `forcing monitor eval` reads, through the same
+/// `LabelFile::load`; its error must stay one line (serde quotes a key as
+/// written). JSON declares no sizes: what is built grows with the input, at
+/// most about 6 bytes per input byte (a 34-byte label is a 72-byte struct in
+/// a doubling vector), and the mutator keeps inputs within a few KiB.
+#[test]
+fn fuzz_labels() {
+    let path = scratch("labels").join("anomalies.json");
+    fuzz(
+        &target("labels", 64 << 10, no_fields, no_regions),
+        move |b| {
+            std::fs::write(&path, b).unwrap();
+            let r = LabelFile::load(&path).map(|_| ());
+            if let Err(e) = &r {
+                assert!(!e.to_string().contains(['\n', '\r']), "{e:?}");
+            }
+            r
+        },
+    );
 }
 
 /// A policy server frame (msgpack-numpy observations or a control frame)

@@ -8,7 +8,10 @@ use common::{forcing, ok};
 
 use common::fresh_seed;
 use forcing::anomaly::{AnomalyOptions, Scoring};
-use forcing::monitor::{evaluate, magnitude_curve, neighbour_difference, Calibration, PlacedLabel};
+use forcing::monitor::{
+    evaluate, magnitude_curve, neighbour_difference, Calibration, Label, LabelFile,
+    LabelledEpisode, PlacedLabel,
+};
 use forcing::rng::Rng;
 use forcing::tensors::TensorFile;
 use std::path::Path;
@@ -306,6 +309,90 @@ fn bad_calibrations_are_refused() {
     std::fs::write(&p, text).unwrap();
     let e = Calibration::load(&p).unwrap_err().to_string();
     assert!(e.contains("windoww"), "{e}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn label_files_parse_and_bad_ones_fail_in_one_line() {
+    let d = std::env::temp_dir().join(format!("forcing-monitor-labels-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    let p = d.join("anomalies.json");
+    let load = |text: &str| {
+        std::fs::write(&p, text).unwrap();
+        LabelFile::load(&p)
+    };
+    // The generator's extra `seed` is ignored; `magnitude` is optional.
+    let got = load(
+        r#"{"episodes": [
+            {"file": "episode_0002.mcap", "seed": 7, "anomalies": [
+                {"step": 33, "modality": "pc_partial", "kind": "extra_points"},
+                {"step": 4, "modality": "wrench", "kind": "push", "magnitude": 12.5}]},
+            {"file": "episode_0003.mcap", "anomalies": []}]}"#,
+    )
+    .unwrap();
+    let label = |step, modality: &str, kind: &str, magnitude| Label {
+        step,
+        modality: modality.into(),
+        kind: kind.into(),
+        magnitude,
+    };
+    assert_eq!(
+        got,
+        LabelFile {
+            episodes: vec![
+                LabelledEpisode {
+                    file: "episode_0002.mcap".into(),
+                    anomalies: vec![
+                        label(33, "pc_partial", "extra_points", None),
+                        label(4, "wrench", "push", Some(12.5)),
+                    ],
+                },
+                LabelledEpisode {
+                    file: "episode_0003.mcap".into(),
+                    anomalies: vec![],
+                },
+            ],
+        }
+    );
+    let anomaly =
+        |a: &str| format!(r#"{{"episodes": [{{"file": "e.mcap", "anomalies": [{a}]}}]}}"#);
+    for (text, needle) in [
+        ("{\"episodes\": [".to_string(), "EOF while parsing"),
+        ("{}".into(), "missing field `episodes`"),
+        (
+            anomaly(r#"{"step": 1, "modality": "m", "kind": "k", "magnitud": 2}"#),
+            "unknown field `magnitud`",
+        ),
+        (
+            anomaly(r#"{"step": -1, "modality": "m", "kind": "k"}"#),
+            "invalid value: integer `-1`",
+        ),
+        (
+            anomaly(r#"{"step": 1, "modality": "m", "kind": "k", "magnitude": "big"}"#),
+            "invalid type: string \"big\"",
+        ),
+        (
+            anomaly(r#"{"step": 1, "modality": "m", "kind": "k", "magnitude": 1e999}"#),
+            "number out of range",
+        ),
+        // serde quotes an unknown key as written, newline included.
+        (
+            anomaly(r#"{"step": 1, "modality": "m", "kind": "k", "a\nb": 0}"#),
+            "unknown field `a b`",
+        ),
+    ] {
+        let e = load(&text).unwrap_err().to_string();
+        assert!(
+            e.starts_with(&format!("{}: bad anomaly labels: ", p.display())),
+            "{e}"
+        );
+        assert!(e.contains(needle), "'{e}' lacks '{needle}'");
+        assert!(!e.contains(['\n', '\r']), "{e:?}");
+    }
+    let e = LabelFile::load(&d.join("absent.json"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("absent.json") && !e.contains('\n'), "{e}");
     let _ = std::fs::remove_dir_all(&d);
 }
 

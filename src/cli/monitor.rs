@@ -6,7 +6,7 @@ use super::inputs;
 use super::obs_clip::ObsClip;
 use crate::data::Dataset;
 use crate::error::{Error, Result};
-use crate::monitor::{Calibration, MonitorFiles, PlacedLabel};
+use crate::monitor::{Calibration, LabelFile, MonitorFiles, PlacedLabel};
 use crate::tensors::{self, Out};
 use crate::tokenizer::{LrSchedule, Tokenizer, TokenizerConfig};
 use crate::{bail, ensure};
@@ -451,33 +451,6 @@ fn score(a: ScoreArgs, verbose: bool) -> Result<()> {
     Ok(())
 }
 
-/// The labelled-anomaly file (docs/monitor.md): the episodes of a dataset
-/// by file name, each with its anomalies; `task generate --anomalies`
-/// writes it as `anomalies.json`.
-#[derive(serde::Deserialize)]
-struct LabelFile {
-    episodes: Vec<LabelledEpisode>,
-}
-
-#[derive(serde::Deserialize)]
-struct LabelledEpisode {
-    file: String,
-    anomalies: Vec<Label>,
-}
-
-#[derive(serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Label {
-    /// The tick (index into the episode's kept ticks).
-    step: usize,
-    modality: String,
-    kind: String,
-    /// The anomaly's size in its kind's own unit (optional): `monitor eval`
-    /// draws localisation against it.
-    #[serde(default)]
-    magnitude: Option<f64>,
-}
-
 /// Time-Mod against magnitude, one panel per kind, the monitor beside the
 /// naive detector.
 fn draw_curve(curve: &[crate::monitor::MagnitudeBin], path: &Path) -> Result<()> {
@@ -525,12 +498,6 @@ fn draw_curve(curve: &[crate::monitor::MagnitudeBin], path: &Path) -> Result<()>
     )
 }
 
-fn read_labels(path: &Path) -> Result<LabelFile> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    serde_json::from_str(&text)
-        .map_err(|e| Error::Msg(format!("{}: bad anomaly labels: {e}", path.display())))
-}
-
 fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
     let labels_path = a.labels.clone().unwrap_or_else(|| {
         a.dataset
@@ -538,7 +505,7 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
             .unwrap_or(Path::new("."))
             .join("anomalies.json")
     });
-    let labels = read_labels(&labels_path)?;
+    let labels = LabelFile::load(&labels_path)?;
     // Before the scoring, which takes minutes: a curve needs sized labels.
     ensure!(
         a.curve.is_none()
@@ -585,15 +552,6 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
                     names.join(", ")
                 );
             };
-            if let Some(v) = l.magnitude {
-                ensure!(
-                    v.is_finite(),
-                    "{}: '{}' step {}: magnitude {v} is not a finite number",
-                    labels_path.display(),
-                    le.file,
-                    l.step
-                );
-            }
             wanted.push((e, l.step, m, l.kind.clone(), l.magnitude));
         }
     }

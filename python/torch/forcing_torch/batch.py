@@ -1,9 +1,9 @@
 """One training batch, drawn as forcing's `Batch::draw` draws it: B window
-indices (uniform with replacement), the level matrix, the fused senses'
-drops, then ε for every value, all from forcing's `Rng`; then the noised
-input. `exact_noise=False` takes ε from torch's generator instead (the
-Python RNG costs about a microsecond per value; indices and levels stay
-forcing's)."""
+indices (uniform with replacement), the level matrix (mode windows from
+`modes`, all five when empty), the fused senses' drops, then ε for every
+value, all from forcing's `Rng`; then the noised input. `exact_noise=False`
+takes ε from torch's generator instead (the Python RNG costs about a
+microsecond per value; indices and levels stay forcing's)."""
 
 from __future__ import annotations
 
@@ -26,10 +26,10 @@ class Batch:
 
 def draw(rng, windows, batch: int, cfg: Config, abar, structured_rate: float = 0.5,
          mode_rate: float = 0.0, hidden=None, exact_noise: bool = True,
-         generator=None, device="cpu") -> Batch:
+         generator=None, device="cpu", modes=()) -> Batch:
     n, t, d = windows.shape
     idx = [rng.below(n) for _ in range(batch)]
-    levels = sample_window_levels(rng, cfg, batch, t, structured_rate, mode_rate)
+    levels = sample_window_levels(rng, cfg, batch, t, structured_rate, mode_rate, modes)
     if cfg.fusion() is not None:
         drop_senses(rng, cfg, levels)
     if exact_noise:

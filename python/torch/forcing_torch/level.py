@@ -27,7 +27,15 @@ def _block(mode: str, role: str, past: bool) -> int:
         return {"observation": c, "action": t}.get(role, d)
     if mode == "state-estimation":
         return {"observation": c, "privileged": t}.get(role, d)
-    raise ConfigError(f"unknown mode '{mode}' (expected {', '.join(MODES)})")
+    parse_mode(mode)  # every known mode returned above, so this raises
+
+
+def parse_mode(name: str) -> str:
+    """`name` when it names a mode, otherwise the error of forcing's
+    `Mode::parse`."""
+    if name in MODES:
+        return name
+    raise ConfigError(f"unknown mode '{name}' (expected {', '.join(MODES[:-1])} or {MODES[-1]})")
 
 
 def mode_plan(cfg: Config, mode: str, history: int, future: int, missing=(), targets=()):

@@ -1,9 +1,9 @@
 """The MDF training objective (SPEC §3, docs/training.md) as forcing's
 `src/train/objective.rs` and `src/train/batch.rs` compute it: the level
 matrix of a batch (uniform entries, structured windows at `structured_rate`,
-mode windows at `mode_rate`, the fused senses' drops), forward noising, and
-the mean squared error between the prediction type's target and the head
-output over every scalar of the entries with level ≥ 1.
+mode windows of the chosen modes at `mode_rate`, the fused senses' drops),
+forward noising, and the mean squared error between the prediction type's
+target and the head output over every scalar of the entries with level ≥ 1.
 
 The draws come from forcing's `Rng` in forcing's order, so the same seed
 gives the same window indices, levels and ε as `forcing train`.
@@ -36,14 +36,16 @@ def sample_levels(rng, k: int, m_count: int, steps: int, structured_rate: float)
                     dtype=np.int64).reshape(steps, m_count)
 
 
-def mode_levels(rng, cfg: Config, steps: int) -> np.ndarray:
-    """One window shaped as a run-time mode feeds it: a mode uniform over the
-    five, a history of 1..T−1 steps, conditions at 0, discards at K, targets
-    at one shared level in 1..=K; in policy mode the last history step's
-    action is a target too; each observation modality missing with
+def mode_levels(rng, cfg: Config, steps: int, modes=()) -> np.ndarray:
+    """One window shaped as a run-time mode feeds it: a mode uniform over
+    `modes` (all five when empty; a name given twice counts twice, as in
+    forcing), a history of 1..T−1 steps, conditions at 0, discards at K,
+    targets at one shared level in 1..=K; in policy mode the last history
+    step's action is a target too; each observation modality missing with
     `MISSING_RATE`. Draw order: mode, history, level, one uniform per
     observation modality."""
-    mode = MODES[rng.below(len(MODES))]
+    pool = tuple(modes) or MODES
+    mode = pool[rng.below(len(pool))]
     history = min(1 + rng.below(max(steps - 1, 1)), steps)
     plan = mode_plan(cfg, mode, history, steps - history)
     roles = cfg.roles()
@@ -63,13 +65,13 @@ def mode_levels(rng, cfg: Config, steps: int) -> np.ndarray:
 
 
 def sample_window_levels(rng, cfg: Config, batch: int, steps: int, structured_rate: float,
-                         mode_rate: float) -> np.ndarray:
-    """`[B, T, M]`: per window a mode window with `mode_rate` (no draw at all
-    when it is 0), otherwise `sample_levels`."""
+                         mode_rate: float, modes=()) -> np.ndarray:
+    """`[B, T, M]`: per window a mode window from `modes` with `mode_rate` (no
+    draw at all when it is 0), otherwise `sample_levels`."""
     out = []
     for _ in range(batch):
         if mode_rate > 0.0 and rng.uniform() < mode_rate:
-            out.append(mode_levels(rng, cfg, steps))
+            out.append(mode_levels(rng, cfg, steps, modes))
         else:
             out.append(sample_levels(rng, cfg.levels, cfg.n_modalities(), steps, structured_rate))
     return np.stack(out)

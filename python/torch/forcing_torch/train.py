@@ -35,6 +35,7 @@ from .checkpoint import CheckpointError, read_tensors, write_atomic
 from .config import Config, ConfigError
 from .denoiser import Denoiser
 from .fdp import Fdp, hidden_mask
+from .level import parse_mode
 from .objective import loss as batch_loss
 from .optim import Optimiser
 from .rng import Rng
@@ -68,6 +69,9 @@ def parse_args(argv=None):
     p.add_argument("--save-every", type=int, default=500)
     p.add_argument("--hide", default="", help="modalities the model never sees (comma-separated)")
     p.add_argument("--mode-rate", type=float, default=0.0)
+    p.add_argument("--modes", type=parse_modes, action="extend", default=[],
+                   help="the run-time modes mode windows are drawn from, comma-separated "
+                        "(default: all five); `--mode-rate 1 --modes policy` trains a pure policy")
     p.add_argument("--structured-rate", type=float, default=0.5)
     p.add_argument("--obs-clip", default="3")
     p.add_argument("--cloud-shift", default="0")
@@ -84,6 +88,15 @@ def parse_args(argv=None):
     if a.windows is None and a.dataset is None:
         p.error("give --dataset (with --config) or --windows")
     return a
+
+
+def parse_modes(text: str) -> list:
+    """`--modes a,b`: every comma-separated name must be a mode, as forcing's
+    clap parser (an empty name included) requires."""
+    try:
+        return [parse_mode(m) for m in text.split(",")]
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def beside(path: str, suffix: str) -> str:
@@ -269,7 +282,7 @@ def main(argv=None):
     first = opt.t
     while opt.t < until:
         b = draw(rng, shard, local_batch, mcfg, model.abar, a.structured_rate, a.mode_rate,
-                 hidden, exact_noise=a.exact_noise, generator=gen, device=dev)
+                 hidden, exact_noise=a.exact_noise, generator=gen, device=dev, modes=a.modes)
         with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=amp):
             loss = batch_loss(model, b.x, b.levels, b.x0, b.noise, hidden, forward=net)
         loss.backward()

@@ -14,7 +14,9 @@ from conftest import f32_tolerance, random_config, rel_err, run, tensors, write,
 import forcing_torch as ft
 from forcing_torch.batch import draw
 from forcing_torch.fdp import hidden_mask
+from forcing_torch.level import MODES
 from forcing_torch.objective import loss as batch_loss
+from forcing_torch.objective import sample_window_levels
 from forcing_torch.optim import Optimiser
 from forcing_torch.rng import Rng
 
@@ -170,3 +172,41 @@ def test_fdp_step_matches_forcing(tmp_path, forcing, train_step_bin, seed):
     model.save_checkpoint(fck)
     ref = engine_step(train_step_bin, tmp_path, fck, seed, 4, 0.5, 0.0)
     compare(ft.from_checkpoint(fck), windows, ref, seed, 4, 0.5, 0.0)
+
+
+def policy_window(roles, k, window) -> bool:
+    """Is `window [T, M]` the policy's matrix (SPEC §4), written out here on
+    its own: some history h in 1..T−1 and level s in 1..=K with
+    observations 0 before h and K after, actions 0 before h − 1 (the last
+    history step's action is planned too) and s after, privileged s before h
+    and K after, rewards K; an observation may be missing (K throughout)."""
+    steps = window.shape[0]
+    s = window[-1, roles.index("action")] if "action" in roles else \
+        window[0, roles.index("privileged")]
+    for h in range(1, steps):
+        t = np.arange(steps)[:, None]
+        want = np.select(
+            [np.array(roles) == "observation", np.array(roles) == "action",
+             np.array(roles) == "privileged"],
+            [np.where(t < h, 0, k), np.where(t < h - 1, 0, s), np.where(t < h, s, k)], k)
+        missing = [m for m, r in enumerate(roles) if r == "observation"
+                   and (window[:, m] == k).all()]
+        want[:, missing] = k
+        if 1 <= s <= k and np.array_equal(window, want):
+            return True
+    return False
+
+
+def test_modes_restrict_mode_windows(seed):
+    """`--modes policy` at `--mode-rate 1`: every window is the policy's
+    matrix; with every name given, the draws are those of the default (all
+    five, forcing's order)."""
+    rs = np.random.RandomState(seed % (1 << 32))
+    cfg = ft.Config(random_config(rs))
+    steps = int(rs.randint(2, cfg.max_len + 1))
+    levels = sample_window_levels(Rng(seed), cfg, 64, steps, 0.5, 1.0, ("policy",))
+    for w in levels:
+        assert policy_window(cfg.roles(), cfg.levels, w), w
+    mixed = sample_window_levels(Rng(seed), cfg, 64, steps, 0.5, 0.6)
+    assert not all(policy_window(cfg.roles(), cfg.levels, w) for w in mixed)
+    assert np.array_equal(sample_window_levels(Rng(seed), cfg, 64, steps, 0.5, 0.6, MODES), mixed)

@@ -92,21 +92,39 @@ def test_two_process_ddp_run_resumes_and_forcing_samples_it(tmp_path, forcing, w
         os.replace(keep + ".tmp", keep)
 
 
-def test_one_process_with_forcings_noise_follows_forcing_train(tmp_path, forcing, windows_file):
+@pytest.mark.parametrize("levels", [[], ["--mode-rate", "0.7", "--modes", "world-action,policy"]],
+                         ids=["independent", "modes"])
+def test_one_process_with_forcings_noise_follows_forcing_train(tmp_path, forcing, windows_file,
+                                                               levels):
     """With `--exact-noise` a single process draws forcing train's stream:
-    after a few steps both EMA checkpoints hold the same weights."""
+    after a few steps both EMA checkpoints hold the same weights, with MDF's
+    levels and with mode windows drawn from the named modes (in the order
+    given, as forcing draws them)."""
     a = common(tmp_path, forcing)
     ours, theirs = tmp_path / "t.safetensors", tmp_path / "r.safetensors"
     ft.train.main([*map(str, a), "--windows", str(windows_file), "--steps", "3",
-                   "--output", str(ours), "--exact-noise", "--device", "cpu"])
+                   "--output", str(ours), "--exact-noise", "--device", "cpu", *levels])
     run(forcing, "train", *a[:6], "--window", 6, "--stride", 6, "--batch", 8, "--seed", 3,
-        "--steps", 3, "--output", theirs)
+        "--steps", 3, "--output", theirs, *levels)
     mine, ref = tensors(ours), tensors(theirs)
     assert sorted(mine) == sorted(ref)
     for n in ref:
         assert rel_err(mine[n], ref[n]) < 1e-4, n
     assert json.loads(ft.checkpoint.read_tensors(ours)[0]["forcing.config"]) == \
         json.loads(ft.checkpoint.read_tensors(theirs)[0]["forcing.config"])
+
+
+@pytest.mark.parametrize("modes", ["policy,nope", "", "policy,"])
+def test_bad_modes_are_refused_as_forcing_refuses_them(tmp_path, forcing, capsys, modes):
+    theirs = run(forcing, "train", "--dataset", DEMO / "dataset.toml", "--output",
+                 tmp_path / "ck.safetensors", "--modes", modes, check=False)
+    assert theirs.returncode != 0
+    with pytest.raises(SystemExit) as e:
+        ft.train.parse_args(["--windows", "w.safetensors", "--output", "ck.safetensors",
+                             "--modes", modes])
+    assert e.value.code == 2
+    why = capsys.readouterr().err.strip().splitlines()[-1].split("--modes: ", 1)[1]
+    assert why.startswith("unknown mode '") and why in theirs.stderr, (why, theirs.stderr)
 
 
 def test_fine_tuning_a_forcing_checkpoint_keeps_its_format(tmp_path, windows_file, forcing):
