@@ -70,6 +70,9 @@ MODALITIES = ("hand", "wrench", "cloud")
 # The scene's ground truth, recorded for perception upper bounds and probes only (a policy of
 # the default dataset never reads it): cube x y z, pad x y.
 ORACLE = "objects"
+# The same ground truth relative to the hand (cube - hand x y z, pad - hand x y): the frame a
+# policy steers in, which a transformer does not learn to difference to a grasp's millimetres.
+ORACLE_HAND = "objects_hand"
 
 
 def streams(seed):
@@ -259,6 +262,8 @@ class PickPlaceEnv:
             "wrench": self.wrench.astype(np.float32),
             "cloud": self.cloud,
             ORACLE: np.array([*self.cube, *self.pad], dtype=np.float32),
+            ORACLE_HAND: np.array([*(self.cube - self.hand), *(self.pad - self.hand[:2])],
+                                  dtype=np.float32),
         }
 
     def _points(self):
@@ -373,7 +378,7 @@ def rollout(env, expert, seed, record=True):
     """One expert episode: per-tick arrays of what the recording holds, and its outcome."""
     obs = env.reset(seed=seed)
     rec = {k: [] for k in ("hand", "wrench", "cloud", "intensity", "action", "progress",
-                           ORACLE)}
+                           ORACLE, ORACLE_HAND)}
     success = False
     while True:
         a = expert.act(env)
@@ -385,6 +390,7 @@ def rollout(env, expert, seed, record=True):
             rec["action"].append(a)
             rec["progress"].append(np.float32(env.progress))
             rec[ORACLE].append(obs[ORACLE])
+            rec[ORACLE_HAND].append(obs[ORACLE_HAND])
         obs, _, done, info = env.step(a)
         success = info["success"]
         if done or expert.finished:
@@ -476,6 +482,7 @@ TOPICS = {
     "/cmd": "std_msgs/msg/Float32MultiArray",
     "/task/progress": "std_msgs/msg/Float32",
     "/task/objects": "std_msgs/msg/Float32MultiArray",
+    "/task/objects_hand": "std_msgs/msg/Float32MultiArray",
 }
 CLOUD_FIELDS = [{"name": n, "offset": 4 * i, "datatype": 7, "count": 1}
                 for i, n in enumerate(["x", "y", "z", "intensity"])]
@@ -527,8 +534,9 @@ def write_episode(path, rec, epoch, rng):
         add("/cmd", tick + DECIDE_NS, {"layout": {"dim": [], "data_offset": 0},
                                        "data": [float(x) for x in rec["action"][k]]})
         add("/task/progress", tick + DECIDE_NS, {"data": float(rec["progress"][k])})
-        add("/task/objects", tick + LATENCY_NS, {"layout": {"dim": [], "data_offset": 0},
-                                                 "data": [float(x) for x in rec[ORACLE][k]]})
+        for key in (ORACLE, ORACLE_HAND):
+            add(f"/task/{key}", tick + LATENCY_NS, {"layout": {"dim": [], "data_offset": 0},
+                                                    "data": [float(x) for x in rec[key][k]]})
     add("/task/progress", epoch + (n - 1) * TICK_NS + TICK_NS // 2 + 2_000_000,
         {"data": float(rec["final_progress"])})
     msgs.sort(key=lambda m: (m[0], m[1]))
@@ -589,6 +597,18 @@ topic = "/task/objects"        # std_msgs/msg/Float32MultiArray: cube x y z, pad
 """
 
 
+# A perfect perception in the frame the policy steers in, and nothing else of the scene: the
+# hand, the wrench and the objects relative to the hand, no cloud.
+STATE_TOML = "\n[[modality]]".join(
+    b for b in DATASET_TOML.replace("# Pick-and-place", "# Hand-frame ground truth: pick-and-place")
+    .split("\n[[modality]]") if 'name = "cloud"' not in b) + """
+[[modality]]
+name = "objects_hand"
+role = "observation"
+topic = "/task/objects_hand"   # std_msgs/msg/Float32MultiArray: cube - hand x y z, pad - hand x y
+"""
+
+
 def generate(out_dir, episodes, seed, anomalies=False, log=None):
     """Writes `episodes` episodes and dataset.toml into out_dir (and anomalies.json with
     anomalies). A demonstration set keeps only the expert's successes, drawing seeds
@@ -627,6 +647,7 @@ def generate(out_dir, episodes, seed, anomalies=False, log=None):
             log(f"{name}: {lengths[-1]} ticks, success {rec['success']}")
     (out / "dataset.toml").write_text(DATASET_TOML)
     (out / "dataset_oracle.toml").write_text(ORACLE_TOML)
+    (out / "dataset_state.toml").write_text(STATE_TOML)
     if anomalies:
         # One episode a line, as docs/monitor.md shows the format.
         body = ",\n".join("  " + json.dumps(e) for e in labels)

@@ -25,7 +25,8 @@ from pickplace import pickplace as pp
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning:mcap_ros2.*")
 
 TOPIC_OF = {"hand": "/hand/joint_states", "wrench": "/hand/wrench", "cloud": "/camera/points",
-            "action": "/cmd", "progress": "/task/progress", "objects": "/task/objects"}
+            "action": "/cmd", "progress": "/task/progress", "objects": "/task/objects",
+            "objects_hand": "/task/objects_hand"}
 
 
 def sh(args, cwd=None, timeout=300):
@@ -216,6 +217,11 @@ def test_files_decode_with_expected_shapes(demo_set):
         objects = np.array([m.data for _, m in d["/task/objects"]])
         assert objects.shape == (n, 5) and objects[0, 2] == pytest.approx(pp.HALF)
         assert np.all(objects[:, 3:] == objects[0, 3:])
+        # The same, relative to the hand: what dataset_state.toml observes.
+        rel = np.array([m.data for _, m in d["/task/objects_hand"]])
+        assert rel.shape == (n, 5)
+        np.testing.assert_allclose(rel, objects - np.hstack([hand[:, :3], hand[:, :2]]),
+                                   atol=1e-6)
         assert all(0.0 <= m.data <= 1.0 for _, m in d["/task/progress"])
         assert d["/task/progress"][-2][1].data == pytest.approx(1.0)  # placed
         orders = {tuple(m.name) for _, m in d["/hand/joint_states"]}
@@ -309,6 +315,9 @@ def test_forcing_reads_the_dataset(demo_set):
     oracle = inspect(out / "dataset_oracle.toml")
     assert [(m["name"], m["dim"]) for m in oracle["modalities"]][5:] == [("objects", 5)]
     assert oracle["steps"] == info["steps"]
+    state = inspect(out / "dataset_state.toml")
+    assert [(m["name"], m["dim"]) for m in state["modalities"]] == [
+        ("hand", 4), ("wrench", 6), ("action", 4), ("progress", 1), ("objects_hand", 5)]
 
 
 def test_forcing_reads_the_anomaly_set(anomaly_set):
