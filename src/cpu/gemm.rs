@@ -42,8 +42,7 @@ pub enum Precision {
 
 /// A linear's weight in the layouts the kernels read, made once at load.
 ///
-/// Short products (the runtime's plans, small batches: up to 128 rows on
-/// AVX2, 48 on AVX-512) run on the register-tiled kernel of the CPU's
+/// Short products (the runtime's plans, small batches: up to 128 rows) run on the register-tiled kernel of the CPU's
 /// instruction set from column panels of the kernel's width (zero padded at
 /// the right edge), each panel stored `[inp, width]` row-major so that a tile
 /// streams one contiguous block. Read from `[inp, out]` row-major instead, a
@@ -303,9 +302,10 @@ mod avx512 {
 
     /// Columns per packed panel: two 16-lane vectors.
     pub const PANEL: usize = 32;
-    /// Above this many rows faer's packed kernels were as fast or faster
-    /// (measured on the 2-core Xeon, unpacked weights).
-    pub const SHORT_ROWS: usize = 48;
+    /// Up to this many rows the kernel on packed panels beats faer on a
+    /// 2-core Zen 5 EPYC: the small forward at B = 8 (80 rows) 0.87 →
+    /// 0.63 ms alone, 0.44 ms as two 40-row parts (`part_min_rows`).
+    pub const SHORT_ROWS: usize = 128;
 
     /// The register tiling of a product with `rows` rows: up to 12 rows take
     /// one tile of all rows × 2 vectors (so every weight is loaded once per
@@ -519,13 +519,21 @@ mod avx2 {
 
 /// Each part keeps at least this many rows, the shapes the split was
 /// measured on (docs/perf.md). Smaller batches, the runtime's plans among
-/// them, are not split.
-const PART_MIN_ROWS: usize = 128;
+/// them, are not split. On AVX-512 two 40-row parts, each on the kernel on
+/// its own core, beat the team sharing one 80-row product's tiles (the
+/// small forward at B = 8: 0.63 → 0.44 ms; B = 16 1.55 → 0.84 ms on a
+/// Zen 5 EPYC); on AVX2 the split was measured from 128 rows (Zen 3).
+fn part_min_rows() -> usize {
+    match isa() {
+        Isa::Avx512 => 40,
+        _ => 128,
+    }
+}
 
 /// How many parts a batch of `rows` rows (windows × steps, or points) is
-/// split into: one per thread, as long as each part keeps `PART_MIN_ROWS`.
+/// split into: one per thread, as long as each part keeps `part_min_rows`.
 pub fn count_for(rows: usize) -> usize {
     rayon::current_num_threads()
-        .min(rows / PART_MIN_ROWS)
+        .min(rows / part_min_rows())
         .max(1)
 }
