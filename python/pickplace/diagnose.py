@@ -33,24 +33,20 @@ MOVING = 0.1
 
 
 def expert_episodes(seed, count, first_draw=0, successes_only=True):
-    """Expert rollouts of `generate --seed seed`'s draws from `first_draw` on, with the scene's
-    privileged cube and pad positions per tick."""
+    """Expert rollouts of `generate --seed seed`'s draws from `first_draw` on: per tick the
+    observation, the expert's action and the scene's cube and pad xy."""
     env, expert = pp.PickPlaceEnv(seed), pp.Expert()
     out, draw = [], first_draw
     while len(out) < count:
-        entropy = [int(seed), draw]
+        rec = pp.rollout(env, expert, [int(seed), draw])
         draw += 1
-        obs = env.reset(seed=entropy)
-        ticks = []
-        while True:
-            a = expert.act(env)
-            ticks.append({"obs": {k: v.copy() for k, v in obs.items()}, "action": a,
-                          "cube": env.cube[:2].copy(), "pad": env.pad.copy()})
-            obs, _, done, info = env.step(a)
-            if done or expert.finished:
-                break
-        if info["success"] or not successes_only:
-            out.append(ticks)
+        if rec["success"] or not successes_only:
+            obs = {k: rec[k].astype(np.float32)
+                   for k in ("hand", "wrench", "cloud", pp.ORACLE, pp.ORACLE_HAND)}
+            truth = rec[pp.ORACLE]  # cube x y z, pad x y
+            out.append([{"obs": {k: v[i] for k, v in obs.items()}, "action": rec["action"][i],
+                         "cube": truth[i, :2], "pad": truth[i, 3:]}
+                        for i in range(len(rec["action"]))])
     return out, draw
 
 

@@ -357,6 +357,33 @@ def test_eval_drives_a_forcing_policy(demo_set, tmp_path):
     assert res["episodes"] == 2 and res["mean_steps"] == 20.0 and res["success_rate"] == 0.0
 
 
+def test_diagnose_compares_a_policy_with_the_expert(demo_set, tmp_path):
+    exe, py = forcing_bin(), eval_python()
+    if exe is None:
+        pytest.skip("no forcing CLI at ../target/release/forcing (set FORCING_BIN)")
+    if py is None:
+        pytest.skip("forcing cannot be imported (set PICKPLACE_EVAL_PYTHON)")
+    out, _ = demo_set
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps({"d_model": 32, "n_layers": 1, "n_heads": 2, "mlp_ratio": 2,
+                               "level_embed_dim": 8, "max_len": 8, "levels": 100}))
+    ck = tmp_path / "state.safetensors"
+    train = sh([exe, "train", "--dataset", out / "dataset_state.toml", "--config", cfg,
+                "--output", ck, "--steps", 2, "--batch", 4, "--window", 4, "--save-every", 2])
+    assert train.returncode == 0, train.stderr.strip().splitlines()[-1:]
+    run = sh([py, "-m", "pickplace.diagnose", "--checkpoint", ck, "--seed", 3, "--seen", 1,
+              "--unseen", 1, "--steps", 2, "--json"], cwd=PYTHON_DIR)
+    assert run.returncode == 0, run.stderr
+    res = json.loads(run.stdout)
+    for part in ("seen", "unseen"):
+        m = res[part]
+        assert len(m["mae"]) == 4 and all(0.0 <= v <= 2.0 for v in m["mae"])
+        assert all(0.0 <= v <= 1.0 for v in m["sign_agreement"])
+        # The expert closes on the cube and opens over the pad: two flips.
+        assert m["gripper_flips"]["expert"] == 2.0
+        assert 0.0 < m["smoothness"]["expert"] < m["smoothness"]["policy"]
+
+
 def test_cli_generate_and_expert_eval(tmp_path):
     run = sh([sys.executable, "-m", "pickplace", "generate", "--output", tmp_path / "d",
               "--episodes", 1, "--seed", 4, "--quiet"], cwd=PYTHON_DIR)
