@@ -335,20 +335,26 @@ def eval_python():
     return None
 
 
-def test_eval_drives_a_forcing_policy(demo_set, tmp_path):
+def tiny_policy(dataset, tmp_path):
+    """A 2-step forcing policy on `dataset` and an interpreter that imports forcing, or a skip
+    where the CLI or the package is missing."""
     exe, py = forcing_bin(), eval_python()
     if exe is None:
         pytest.skip("no forcing CLI at ../target/release/forcing (set FORCING_BIN)")
     if py is None:
         pytest.skip("forcing cannot be imported (set PICKPLACE_EVAL_PYTHON)")
-    out, _ = demo_set
     cfg = tmp_path / "tiny.json"
     cfg.write_text(json.dumps({"d_model": 32, "n_layers": 1, "n_heads": 2, "mlp_ratio": 2,
                                "level_embed_dim": 8, "max_len": 8, "levels": 100}))
     ck = tmp_path / "tiny.safetensors"
-    train = sh([exe, "train", "--dataset", out / "dataset.toml", "--config", cfg,
+    train = sh([exe, "train", "--dataset", dataset, "--config", cfg,
                 "--output", ck, "--steps", 2, "--batch", 4, "--window", 4, "--save-every", 2])
     assert train.returncode == 0, train.stderr.strip().splitlines()[-1:]
+    return ck, py
+
+
+def test_eval_drives_a_forcing_policy(demo_set, tmp_path):
+    ck, py = tiny_policy(demo_set[0] / "dataset.toml", tmp_path)
     run = sh([py, "-m", "pickplace", "eval", "--checkpoint", ck, "--episodes", 2, "--seed", 0,
               "--history", 1, "--execute", 2, "--steps", 2, "--max-steps", 20, "--json"],
              cwd=PYTHON_DIR)
@@ -358,19 +364,7 @@ def test_eval_drives_a_forcing_policy(demo_set, tmp_path):
 
 
 def test_diagnose_compares_a_policy_with_the_expert(demo_set, tmp_path):
-    exe, py = forcing_bin(), eval_python()
-    if exe is None:
-        pytest.skip("no forcing CLI at ../target/release/forcing (set FORCING_BIN)")
-    if py is None:
-        pytest.skip("forcing cannot be imported (set PICKPLACE_EVAL_PYTHON)")
-    out, _ = demo_set
-    cfg = tmp_path / "tiny.json"
-    cfg.write_text(json.dumps({"d_model": 32, "n_layers": 1, "n_heads": 2, "mlp_ratio": 2,
-                               "level_embed_dim": 8, "max_len": 8, "levels": 100}))
-    ck = tmp_path / "state.safetensors"
-    train = sh([exe, "train", "--dataset", out / "dataset_state.toml", "--config", cfg,
-                "--output", ck, "--steps", 2, "--batch", 4, "--window", 4, "--save-every", 2])
-    assert train.returncode == 0, train.stderr.strip().splitlines()[-1:]
+    ck, py = tiny_policy(demo_set[0] / "dataset_state.toml", tmp_path)
     run = sh([py, "-m", "pickplace.diagnose", "--checkpoint", ck, "--seed", 3, "--seen", 1,
               "--unseen", 1, "--steps", 2, "--json"], cwd=PYTHON_DIR)
     assert run.returncode == 0, run.stderr
