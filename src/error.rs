@@ -5,9 +5,9 @@ use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{0}")]
+    #[error("{}", one_line(.0))]
     Msg(String),
-    #[error("{path}: {source}")]
+    #[error("{}: {}", one_line(.path), one_line(&.source.to_string()))]
     Io {
         path: String,
         #[source]
@@ -24,6 +24,21 @@ impl Error {
             source,
         }
     }
+}
+
+/// `s` with its control characters escaped (`\n` for a newline): messages
+/// quote what they were given (serde an unknown key as written, a path, a
+/// modality name), and a newline there must not break the one line.
+fn one_line(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        if c.is_control() {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
 /// `bail!("...")` returns early with a formatted one-line error.

@@ -257,16 +257,8 @@ impl LabelFile {
     /// what is wrong (where in it, for bad JSON).
     pub fn load(path: &Path) -> Result<LabelFile> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        serde_json::from_str(&text).map_err(|e| {
-            // serde quotes an unknown key as written, so a newline in the
-            // key would otherwise break the message's one line.
-            let why: String = e
-                .to_string()
-                .chars()
-                .map(|c| if c.is_control() { ' ' } else { c })
-                .collect();
-            Error::Msg(format!("{}: bad anomaly labels: {why}", path.display()))
-        })
+        serde_json::from_str(&text)
+            .map_err(|e| Error::Msg(format!("{}: bad anomaly labels: {e}", path.display())))
     }
 }
 

@@ -766,3 +766,37 @@ fn a_closed_stdout_pipe_is_no_panic() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// A message quotes what it was given (an unknown key as written, a path):
+/// a newline there comes out escaped, keeping the error on one line.
+#[test]
+fn control_characters_in_quoted_input_stay_on_one_line() {
+    let d = tmp("control");
+    let cfg = d.join("config.json");
+    std::fs::write(
+        &cfg,
+        r#"{"d_model": 32, "n_layers": 1, "n_heads": 2, "mlp_ratio": 2, "level_embed_dim": 8,
+            "max_len": 8, "levels": 100, "bad\nkey": 1,
+            "modalities": [{"name": "a", "dim": 2, "role": "observation"},
+                           {"name": "b", "dim": 1, "role": "action"}]}"#,
+    )
+    .unwrap();
+    let out = d.join("o.safetensors");
+    fails(
+        &["init", "--config", s(&cfg), "--output", s(&out)],
+        r"unknown key 'bad\nkey'",
+    );
+    let toml = d.join("dataset.toml");
+    std::fs::write(
+        &toml,
+        "rate_hz = 10.0\nepisodes = [\"e.mcap\"]\n\"tab\\there\" = 1\n",
+    )
+    .unwrap();
+    fails(&["data", "inspect", "--dataset", s(&toml)], r"tab\there");
+    let missing = d.join("no\nsuch.json");
+    fails(
+        &["init", "--config", s(&missing), "--output", s(&out)],
+        r"no\nsuch.json",
+    );
+    assert!(!out.exists());
+}

@@ -375,10 +375,11 @@ fn label_files_parse_and_bad_ones_fail_in_one_line() {
             anomaly(r#"{"step": 1, "modality": "m", "kind": "k", "magnitude": 1e999}"#),
             "number out of range",
         ),
-        // serde quotes an unknown key as written, newline included.
+        // serde quotes an unknown key as written; its newline comes out
+        // escaped.
         (
             anomaly(r#"{"step": 1, "modality": "m", "kind": "k", "a\nb": 0}"#),
-            "unknown field `a b`",
+            r"unknown field `a\nb`",
         ),
     ] {
         let e = load(&text).unwrap_err().to_string();
