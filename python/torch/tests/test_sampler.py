@@ -91,8 +91,8 @@ def test_random_model_samples_match_forcing(tmp_path, forcing, seed, prediction)
         # The reference is the twin in f64. Up to 20 DDIM steps compound each
         # step's rounding, and the twin's own f32 error on one draw can sit
         # far below what another f32 order of sums gives (forcing 1.8e-5 and
-        # 2.3e-5 where 10x the twin's was 1.1e-5 and 1.9e-5, 2 of 120 random
-        # models), hence a floor of 4e-5.
+        # 2.3e-5 where 10x the twin's was 1.1e-5 and 1.9e-5: one CI draw, and
+        # one of 120 in a sweep of random models), hence a floor of 4e-5.
         tol = f32_tolerance(mine, exact, floor=4e-5)
         assert rel_err(theirs, exact) < tol, (noise is None, eta, rel_err(mine, exact))
 
