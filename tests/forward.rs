@@ -172,3 +172,30 @@ fn large_batches_agree_with_one_window_at_a_time() {
         assert!(e < 1e-5, "window {b}: rel err {e}");
     }
 }
+
+#[test]
+fn mid_size_batches_match_the_f64_reference() {
+    // B = 9 windows of T = 10: 90 rows. On AVX-512 the batch runs as two
+    // uneven parts (40 and 50 rows), each on the short-product kernel on its
+    // own thread; on AVX2 as one product on the kernel shared by the team.
+    // B = 13 (130 rows) puts each AVX-512 part past 48 rows, the kernel's
+    // taller tiles.
+    let seed = fresh_seed("forward-mid-batch");
+    let mut rng = Rng::new(seed);
+    let cfg = forcing::presets::small();
+    let model = random_model(cfg.clone(), seed);
+    let reference = RefModel::from_bytes(&checkpoint::to_bytes(&model).unwrap());
+    let mut cpu = CpuDenoiser::new(model);
+    for batch in [9, 13] {
+        let steps = 10;
+        let x = rng.normals(batch * steps * cfg.feature_dim());
+        let levels: Vec<u32> = (0..batch * steps * cfg.n_modalities())
+            .map(|_| rng.below(1001) as u32)
+            .collect();
+        let mut out = vec![f32::NAN; x.len()];
+        cpu.forward(&x, &levels, batch, steps, &mut out).unwrap();
+        let want = reference.forward(&to_f64(&x), &levels, batch, steps);
+        let e = rel_err64(&out, &want);
+        assert!(e < 5e-5, "B = {batch}: rel err {e}");
+    }
+}

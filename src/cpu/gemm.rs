@@ -46,10 +46,10 @@ pub enum Precision {
 /// on the register-tiled kernel of the CPU's instruction set from column
 /// panels of the kernel's width (zero padded at the right edge), each panel
 /// stored `[inp, width]` row-major so that a tile streams one contiguous
-/// block. Read from `[inp, out]` row-major instead, a
-/// 16-column tile touched a new cache line `out` floats away at every k, one
-/// page in four at `out` = 1024, and ran at 24–34 GFLOP/s on a Zen 3 core
-/// against 36–50 GFLOP/s from panels (10 rows, weights streamed from L3).
+/// block. Read from `[inp, out]` row-major instead, a 16-column tile touched
+/// a new cache line `out` floats away at every k, one page in four at `out`
+/// = 1024, and ran at 24–34 GFLOP/s on a Zen 3 core against 36–50 GFLOP/s
+/// from panels (10 rows, weights streamed from L3).
 ///
 /// Taller products, and every product on a CPU without such a kernel, run
 /// on faer from `[inp, out]` row-major, made on the first tall product: a
