@@ -17,7 +17,7 @@ cd "$root"
 export FORCING_FUZZ_INPUTS=${FORCING_FUZZ_INPUTS:-100000}
 targets=("$@")
 if [ ${#targets[@]} -eq 0 ]; then
-  targets=(mcap cdr image dataset_toml config_json denoiser fdp tokenizer train_state tensors serve_frame labels)
+  targets=(mcap cdr image dataset_toml config_json denoiser fdp tokenizer image_tokenizer train_state tensors serve_frame labels)
 fi
 cargo test --release --test fuzz --no-run || exit 1
 status=0

@@ -67,7 +67,7 @@ fn main() {
     };
     let frames = frames(&model, 32);
     engine_alone(&model, &tok, &rt, device);
-    let policy = Policy::new(&model, Some(tok), rt, model.config.prediction()).unwrap();
+    let policy = Policy::new(&model, tok.into(), rt, model.config.prediction()).unwrap();
     let mut opts = ServeOptions::new("127.0.0.1:0".parse().unwrap());
     if let Some(b) = arg("--max-batch") {
         opts.max_batch = b.parse().expect("--max-batch N");
@@ -129,7 +129,7 @@ fn engine_alone(
     let mut observe_ms = Vec::new();
     for s in 0..32u64 {
         let mut h = History::new(model.clone(), Some(tok.clone()), rt.clone()).unwrap();
-        let readings = evaluate::readings(c, &sim.reset(2_000_000 + s)).unwrap();
+        let readings = evaluate::readings(c, h.encoders(), &sim.reset(2_000_000 + s)).unwrap();
         let start = Instant::now();
         h.observe(&readings).unwrap();
         observe_ms.push(start.elapsed().as_secs_f64() * 1e3);
@@ -175,7 +175,7 @@ fn frames(model: &forcing::model::Denoiser, n: usize) -> Vec<Vec<u8>> {
     (0..n as u64)
         .map(|s| {
             let obs = sim.reset(1_000_000 + s);
-            let readings = evaluate::readings(c, &obs).unwrap();
+            let readings = evaluate::readings(c, &Default::default(), &obs).unwrap();
             let entries = c
                 .modalities
                 .iter()
@@ -185,7 +185,8 @@ fn frames(model: &forcing::model::Denoiser, n: usize) -> Vec<Vec<u8>> {
                     Reading::Points(p) => {
                         Some((m.name.as_str(), ndarray_f32(&[p.len() / 3, 3], &p)))
                     }
-                    Reading::Missing => None,
+                    // The load test's model reads no camera.
+                    Reading::Frame(_) | Reading::Missing => None,
                 })
                 .collect();
             encode(&map(entries))

@@ -31,7 +31,7 @@ fn main() -> forcing::Result<()> {
     let tok = Tokenizer::load(Path::new("assets/demo/tokenizer.safetensors"))?;
     let cfg = &model.config;
     let (steps, mm) = (10, cfg.n_modalities());
-    let windows = anomaly_windows(&model, Some(&tok), steps, 60, 2000)?;
+    let windows = anomaly_windows(&model, &tok.into(), steps, 60, 2000)?;
     let batch: Vec<f32> = windows.iter().flat_map(|w| w.x.iter().copied()).collect();
     let opts = AnomalyOptions {
         levels,

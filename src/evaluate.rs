@@ -3,7 +3,7 @@
 
 use crate::anomaly::{AnomalyOptions, AnomalyScores, Scoring};
 use crate::backend::Engine;
-use crate::config::Config;
+use crate::config::{Config, ImageShape};
 use crate::data::image::{ImageSpec, Picture};
 use crate::device::DeviceChoice;
 use crate::error::Result;
@@ -13,14 +13,14 @@ use crate::runtime::{percentiles, Latency, PolicyRuntime, Reading, RuntimeOption
 use crate::task::camera::{Camera, Frame};
 use crate::task::generate::{episode_seeds, rollout, Tick};
 use crate::task::sim::{Observation, SimOptions, Simulator};
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::Encoders;
 use crate::{bail, ensure};
 
 /// A reading of one modality at run time. Actions, the reward and
 /// privileged modalities are not sensed, so they are missing (the policy
 /// discards or predicts them). The privileged cloud exists in simulation, so
 /// a model that takes it as an observation (a perception upper bound) gets it.
-pub fn reading(m: &crate::config::Modality, obs: &Observation) -> Result<Reading> {
+pub fn reading(m: &crate::config::Modality, enc: &Encoders, obs: &Observation) -> Result<Reading> {
     let name = m.name.as_str();
     if m.role == crate::config::Role::Privileged {
         return Ok(Reading::Missing);
@@ -38,7 +38,7 @@ pub fn reading(m: &crate::config::Modality, obs: &Observation) -> Result<Reading
         "commanded" => Reading::Features(obs.commanded_wrench.to_vec()),
         "pc_full" => cloud(&obs.pc_full),
         "rgb" => match &obs.rgb {
-            Some(f) => Reading::Features(frame_features(f, m)?),
+            Some(f) => Reading::Frame(frame_features(f, frame_shape(m, enc)?)?),
             None => Reading::Missing,
         },
         "action" | "reward" => Reading::Missing,
@@ -46,35 +46,52 @@ pub fn reading(m: &crate::config::Modality, obs: &Observation) -> Result<Reading
     })
 }
 
+/// The frame layout of a camera modality: the model's own (raw frames), or
+/// the image tokenizer's (a model that takes its latents).
+pub fn frame_shape(m: &crate::config::Modality, enc: &Encoders) -> Result<ImageShape> {
+    match (m.image, &enc.image) {
+        (Some(s), _) => Ok(s),
+        (None, Some(t)) => Ok(ImageShape {
+            channels: t.config.channels,
+            height: t.config.height,
+            width: t.config.width,
+            depth: false,
+        }),
+        (None, None) => bail!(
+            "modality '{}' has no image layout: train it from a dataset whose '{}' is an Image topic (`task generate --rgb`), or pass the image tokenizer it was trained with",
+            m.name,
+            m.name
+        ),
+    }
+}
+
 /// The camera a model's `rgb` modality asks for: its frame size (None when
 /// the model has no such modality).
-pub fn camera_for(cfg: &Config) -> Result<Option<Camera>> {
+pub fn camera_for(cfg: &Config, enc: &Encoders) -> Result<Option<Camera>> {
     let Some(m) = cfg.modalities.iter().find(|m| m.name == "rgb") else {
         return Ok(None);
     };
-    let Some(s) = m.image else {
-        bail!("modality 'rgb' has no image layout: train it from a dataset whose 'rgb' is an Image topic (`task generate --rgb`)");
-    };
+    let s = frame_shape(m, enc)?;
     Ok(Some(Camera::new(s.width, s.height)?))
 }
 
 /// A camera frame as a model's image modality sees it: through the same
 /// decoder and resampler as a recorded `rgb8` frame (`data::image`), so the
 /// policy gets exactly what training read from the episodes.
-pub fn frame_features(f: &Frame, m: &crate::config::Modality) -> Result<Vec<f32>> {
-    let Some(s) = m.image else {
-        bail!("modality '{}' has no image layout", m.name);
-    };
+pub fn frame_features(f: &Frame, s: ImageShape) -> Result<Vec<f32>> {
     let msg = f.to_image(Default::default());
     let mut spec = ImageSpec::new(Some(s.width), Some(s.height), Some(s.channels), None)?;
-    let mut out = Vec::with_capacity(m.dim);
+    let mut out = Vec::with_capacity(s.channels * s.width * s.height);
     spec.extract(&Picture::from_image(&msg)?, &mut out)?;
     Ok(out)
 }
 
 /// One reading per modality of `cfg`, in config order.
-pub fn readings(cfg: &Config, obs: &Observation) -> Result<Vec<Reading>> {
-    cfg.modalities.iter().map(|m| reading(m, obs)).collect()
+pub fn readings(cfg: &Config, enc: &Encoders, obs: &Observation) -> Result<Vec<Reading>> {
+    cfg.modalities
+        .iter()
+        .map(|m| reading(m, enc, obs))
+        .collect()
 }
 
 /// A policy's action (raw units) as the task's `[dx, dy, dz, dyaw]`.
@@ -89,7 +106,8 @@ pub fn task_action(a: &[f32]) -> Result<[f32; 4]> {
 
 /// Feeds one observation to the runtime and returns the task action it plans.
 pub fn policy_action(rt: &mut PolicyRuntime, cfg: &Config, obs: &Observation) -> Result<[f32; 4]> {
-    rt.observe(&readings(cfg, obs)?)?;
+    let r = readings(cfg, rt.encoders(), obs)?;
+    rt.observe(&r)?;
     task_action(&rt.act()?)
 }
 
@@ -115,7 +133,7 @@ pub struct ClosedLoop {
 /// Runs the policy on random configurations and counts insertions.
 pub fn closed_loop(
     model: &Denoiser,
-    tok: Option<&Tokenizer>,
+    enc: &Encoders,
     device: DeviceChoice,
     run: &ClosedLoop,
     mut progress: impl FnMut(usize, bool),
@@ -127,7 +145,7 @@ pub fn closed_loop(
         runtime: rt_opts,
     } = run.clone();
     ensure!(episodes > 0, "--episodes must be positive");
-    let rt = PolicyRuntime::new(model.clone(), tok.cloned(), device, rt_opts)?;
+    let rt = PolicyRuntime::new(model.clone(), enc.clone(), device, rt_opts)?;
     run_episodes(rt, &model.config, episodes, seed, sim_opts, &mut progress)
 }
 
@@ -136,12 +154,12 @@ pub fn closed_loop(
 pub fn closed_loop_with(
     model: &Denoiser,
     engine: Box<dyn crate::backend::Engine>,
-    tok: Option<&Tokenizer>,
+    enc: &Encoders,
     run: &ClosedLoop,
     mut progress: impl FnMut(usize, bool),
 ) -> Result<ClosedLoopReport> {
     ensure!(run.episodes > 0, "--episodes must be positive");
-    let rt = PolicyRuntime::with_engine(model.clone(), engine, tok.cloned(), run.runtime.clone())?;
+    let rt = PolicyRuntime::with_engine(model.clone(), engine, enc.clone(), run.runtime.clone())?;
     run_episodes(
         rt,
         &model.config,
@@ -189,13 +207,14 @@ fn run_episodes(
 
 /// The model features of one recorded tick, in config order (raw units);
 /// point clouds are taken relative to the tip where the model says so and go
-/// through the tokenizer when the model takes latents. A
+/// through the tokenizer when the model takes latents, and so do camera
+/// frames. A
 /// tick without a partial cloud keeps the last one, as dataset alignment does.
 pub fn tick_features(
     cfg: &Config,
     tick: &Tick,
     last_cloud: &mut Option<Vec<f32>>,
-    tok: Option<&Tokenizer>,
+    enc: &Encoders,
 ) -> Result<Vec<f32>> {
     let mut out = Vec::with_capacity(cfg.feature_dim());
     for m in &cfg.modalities {
@@ -221,7 +240,7 @@ pub fn tick_features(
                     );
                     crate::data::frame::relative_to(&mut pts, &tick.obs.proprio[..3]);
                 }
-                match tok {
+                match &enc.cloud {
                     Some(t) if pts.len() != m.dim => t.encode(&pts, 1, pts.len() / 3)?,
                     _ => pts,
                 }
@@ -231,7 +250,13 @@ pub fn tick_features(
             "gripper" => tick.obs.gripper.to_vec(),
             "commanded" => tick.obs.commanded_wrench.to_vec(),
             "rgb" => match &tick.obs.rgb {
-                Some(f) => frame_features(f, m)?,
+                Some(f) => {
+                    let px = frame_features(f, frame_shape(m, enc)?)?;
+                    match &enc.image {
+                        Some(t) if px.len() != m.dim => t.encode(&px, 1)?,
+                        _ => px,
+                    }
+                }
                 None => bail!("step {}: the episode has no camera frame", tick.obs.step),
             },
             "action" => tick.action.to_vec(),
@@ -264,7 +289,7 @@ pub struct LabelledWindow {
 /// holding one injected anomaly at a random position.
 pub fn anomaly_windows(
     model: &Denoiser,
-    tok: Option<&Tokenizer>,
+    enc: &Encoders,
     steps: usize,
     count: usize,
     seed: u64,
@@ -304,7 +329,7 @@ pub fn anomaly_windows(
         }
         let mut x = Vec::with_capacity(steps * cfg.feature_dim());
         for tick in &r.ticks[start..start + steps] {
-            x.extend(tick_features(cfg, tick, &mut last, tok)?);
+            x.extend(tick_features(cfg, tick, &mut last, enc)?);
         }
         model.stats.normalize(&mut x);
         let kind = if label.modality == "wrench" {

@@ -1,29 +1,47 @@
-//! From a dataset to the model's feature space: point cloud modalities are
-//! encoded by a frozen tokenizer into latents (SPEC §5: "the encoder is
-//! frozen while the denoiser trains"), every other modality passes through.
+//! From a dataset to the model's feature space: point cloud and camera
+//! modalities are encoded by frozen tokenizers into latents (SPEC §5: "the
+//! encoder is frozen while the denoiser trains"), every other modality
+//! passes through.
 //! Normalisation by the checkpoint's statistics happens after this.
 
 use crate::config::{Config, Modality, Role};
+use crate::data::OutKind;
 use crate::data::{Dataset, Windows};
 use crate::ensure;
 use crate::error::Result;
 use crate::model::Stats;
 use crate::rng::Rng;
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::Encoders;
 
 /// The modalities the model sees: a point cloud becomes `z` latent features
-/// when a tokenizer is given, and stays raw xyz (3 · points) otherwise.
-pub fn model_modalities(ds: &Dataset, tok: Option<&Tokenizer>) -> Vec<Modality> {
+/// when a point cloud tokenizer is given, and stays raw xyz (3 · points)
+/// otherwise; a camera frame becomes the image tokenizer's `z` latents (no
+/// longer a frame layout) when one is given, and stays C × H × W otherwise.
+pub fn model_modalities(ds: &Dataset, enc: &Encoders) -> Vec<Modality> {
     ds.modalities()
         .into_iter()
         .zip(ds.out_modalities())
         .map(|(mut m, out)| {
-            if let (true, Some(t)) = (out.is_points(), tok) {
-                m.dim = t.config.z;
+            match (out.kind, &enc.cloud, &enc.image) {
+                (OutKind::Points, Some(t), _) => m.dim = t.config.z,
+                (OutKind::Image(_), _, Some(t)) => {
+                    m.dim = t.config.z;
+                    m.image = None;
+                }
+                _ => {}
             }
             m
         })
         .collect()
+}
+
+/// Whether `enc` turns a dataset modality of this kind into latents.
+fn encodes(kind: OutKind, enc: &Encoders) -> bool {
+    match kind {
+        OutKind::Points => enc.cloud.is_some(),
+        OutKind::Image(_) => enc.image.is_some(),
+        OutKind::Vector => false,
+    }
 }
 
 /// `[N, T, D_model]` features of dataset windows (raw units, latents as
@@ -31,8 +49,8 @@ pub fn model_modalities(ds: &Dataset, tok: Option<&Tokenizer>) -> Vec<Modality> 
 /// times), so each distinct (episode, tick) cloud is encoded once, in one
 /// batch per modality (the encoder treats clouds independently, so only f32
 /// rounding of the batched matmuls can differ).
-pub fn features(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>) -> Result<Vec<f32>> {
-    encode(ds, w, tok, true)
+pub fn features(ds: &Dataset, w: &Windows, enc: &Encoders) -> Result<Vec<f32>> {
+    encode(ds, w, enc, true)
 }
 
 /// [`features`] with every window's observed point clouds translated by
@@ -45,7 +63,7 @@ pub fn features(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>) -> Result<Ve
 pub fn shifted_features(
     ds: &Dataset,
     w: &Windows,
-    tok: Option<&Tokenizer>,
+    enc: &Encoders,
     sigma: f32,
     seed: u64,
 ) -> Result<Vec<f32>> {
@@ -70,17 +88,17 @@ pub fn shifted_features(
             }
         }
     }
-    encode(ds, &w, tok, false)
+    encode(ds, &w, enc, false)
 }
 
-/// The features of `w`; with `share`, each distinct (episode, tick) cloud is
-/// encoded once.
-fn encode(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>, share: bool) -> Result<Vec<f32>> {
+/// The features of `w`; with `share`, each distinct (episode, tick) cloud
+/// or frame is encoded once.
+fn encode(ds: &Dataset, w: &Windows, enc: &Encoders, share: bool) -> Result<Vec<f32>> {
     let outs = ds.out_modalities();
-    let Some(tok) = tok.filter(|_| outs.iter().any(|o| o.is_points())) else {
+    if !outs.iter().any(|o| encodes(o.kind, enc)) {
         return Ok(w.data.clone());
-    };
-    let model = model_modalities(ds, Some(tok));
+    }
+    let model = model_modalities(ds, enc);
     let d_model: usize = model.iter().map(|m| m.dim).sum();
     let rows = w.batch * w.steps;
     // The distinct steps among the rows, and which one each row is.
@@ -102,20 +120,42 @@ fn encode(ds: &Dataset, w: &Windows, tok: Option<&Tokenizer>, share: bool) -> Re
     let mut out = vec![0.0f32; rows * d_model];
     let (mut src, mut dst) = (0, 0);
     for (o, m) in outs.iter().zip(&model) {
-        if o.is_points() {
-            let mut clouds = Vec::with_capacity(first_row.len() * o.dim);
+        let inputs = || {
+            let mut v = Vec::with_capacity(first_row.len() * o.dim);
             for &r in &first_row {
-                clouds.extend_from_slice(&w.data[r * w.dim + src..r * w.dim + src + o.dim]);
+                v.extend_from_slice(&w.data[r * w.dim + src..r * w.dim + src + o.dim]);
             }
-            let z = tok.encode(&clouds, first_row.len(), o.dim / 3)?;
-            for (r, &u) in unique_of.iter().enumerate() {
-                out[r * d_model + dst..r * d_model + dst + m.dim]
-                    .copy_from_slice(&z[u * m.dim..(u + 1) * m.dim]);
+            v
+        };
+        let n = first_row.len();
+        let z = match (o.kind, &enc.cloud, &enc.image) {
+            (OutKind::Points, Some(t), _) => Some(t.encode(&inputs(), n, o.dim / 3)?),
+            (OutKind::Image(_), _, Some(t)) => {
+                ensure!(
+                    t.config.frame_dim() == o.dim,
+                    "modality '{}': frames of {} values, the image tokenizer reads {} × {} × {}",
+                    o.name,
+                    o.dim,
+                    t.config.channels,
+                    t.config.height,
+                    t.config.width
+                );
+                Some(t.encode(&inputs(), n)?)
             }
-        } else {
-            for r in 0..rows {
-                out[r * d_model + dst..r * d_model + dst + m.dim]
-                    .copy_from_slice(&w.data[r * w.dim + src..r * w.dim + src + o.dim]);
+            _ => None,
+        };
+        match z {
+            Some(z) => {
+                for (r, &u) in unique_of.iter().enumerate() {
+                    out[r * d_model + dst..r * d_model + dst + m.dim]
+                        .copy_from_slice(&z[u * m.dim..(u + 1) * m.dim]);
+                }
+            }
+            None => {
+                for r in 0..rows {
+                    out[r * d_model + dst..r * d_model + dst + m.dim]
+                        .copy_from_slice(&w.data[r * w.dim + src..r * w.dim + src + o.dim]);
+                }
             }
         }
         src += o.dim;

@@ -18,7 +18,7 @@ use crate::level::{Block, Blocks, Mode, ModeSpec};
 use crate::model::Denoiser;
 use crate::rng::Rng;
 use crate::sampler::SampleOptions;
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::Encoders;
 use crate::{bail, ensure};
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -33,6 +33,10 @@ pub enum Reading {
     /// tokenizer into the modality's latent (a model trained on raw xyz
     /// takes them as they are).
     Points(Vec<f32>),
+    /// A camera frame C × H × W (bytes / 255, depth in metres): encoded by
+    /// the image tokenizer into the modality's latent (a model trained on
+    /// raw frames takes it as it is).
+    Frame(Vec<f32>),
     /// Nothing this step (sensor down or dropped): the entry is discarded.
     Missing,
 }
@@ -130,7 +134,7 @@ struct Row {
 /// engine and samples all their plans in one batch.
 pub struct History {
     model: Denoiser,
-    tokenizer: Option<Tokenizer>,
+    encoders: Encoders,
     opts: RuntimeOptions,
     action: usize,
     /// `opts.noisy` resolved: the condition level of each modality.
@@ -149,12 +153,12 @@ pub struct PolicyRuntime {
 impl PolicyRuntime {
     pub fn new(
         model: Denoiser,
-        tokenizer: Option<Tokenizer>,
+        encoders: impl Into<Encoders>,
         device: DeviceChoice,
         opts: RuntimeOptions,
     ) -> Result<PolicyRuntime> {
         let engine = device::open(model.clone(), device)?;
-        Self::with_engine(model, engine, tokenizer, opts)
+        Self::with_engine(model, engine, encoders, opts)
     }
 
     /// A runtime over any engine (an FDP model, a baseline wrapper); `model`
@@ -162,14 +166,19 @@ impl PolicyRuntime {
     pub fn with_engine(
         model: Denoiser,
         engine: Box<dyn Engine>,
-        tokenizer: Option<Tokenizer>,
+        encoders: impl Into<Encoders>,
         opts: RuntimeOptions,
     ) -> Result<PolicyRuntime> {
         Ok(PolicyRuntime {
             engine,
-            history: History::new(model, tokenizer, opts)?,
+            history: History::new(model, encoders, opts)?,
             latencies: Vec::new(),
         })
+    }
+
+    /// The encoders the runtime reads clouds and frames through.
+    pub fn encoders(&self) -> &Encoders {
+        self.history.encoders()
     }
 
     pub fn device_name(&self) -> String {
@@ -220,11 +229,16 @@ impl PolicyRuntime {
 }
 
 impl History {
+    /// The encoders observations are read through.
+    pub fn encoders(&self) -> &Encoders {
+        &self.encoders
+    }
+
     /// `model` describes the planner's inputs and outputs (config,
     /// statistics, schedule); the options are checked against it.
     pub fn new(
         model: Denoiser,
-        tokenizer: Option<Tokenizer>,
+        encoders: impl Into<Encoders>,
         opts: RuntimeOptions,
     ) -> Result<History> {
         let c = &model.config;
@@ -279,7 +293,7 @@ impl History {
         }
         Ok(History {
             model,
-            tokenizer,
+            encoders: encoders.into(),
             opts,
             action,
             cond_level,
@@ -340,7 +354,7 @@ impl History {
                             _ => bail!("modality '{name}' is relative_to '{r}', whose reading is not a position (x y z features)"),
                         }
                     }
-                    match &self.tokenizer {
+                    match &self.encoders.cloud {
                         // Raw xyz features: a model trained without a tokenizer.
                         _ if p.len() == span.len() => p,
                         Some(tok) => {
@@ -356,6 +370,35 @@ impl History {
                         None => bail!("modality '{name}': point clouds need a tokenizer"),
                     }
                 }
+                Reading::Frame(f) => match &self.encoders.image {
+                    // A model trained on raw frames.
+                    _ if f.len() == span.len() => f.clone(),
+                    Some(tok) => {
+                        let t = &tok.config;
+                        ensure!(
+                            f.len() == t.frame_dim(),
+                            "modality '{name}': a frame of {} values; the image tokenizer reads {} × {} × {} = {}",
+                            f.len(),
+                            t.channels,
+                            t.height,
+                            t.width,
+                            t.frame_dim()
+                        );
+                        let z = tok.encode(f, 1)?;
+                        ensure!(
+                            z.len() == span.len(),
+                            "modality '{name}': the image tokenizer gives {} latents, the model expects {}",
+                            z.len(),
+                            span.len()
+                        );
+                        z
+                    }
+                    None => bail!(
+                        "modality '{name}': a frame of {} values, the model expects {} (an image tokenizer's latents: pass the tokenizer)",
+                        f.len(),
+                        span.len()
+                    ),
+                },
             };
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                 bail!("modality '{name}': value {i} is not finite");

@@ -330,6 +330,181 @@ fn generate_train_evaluate_and_bench_from_the_cli() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
+/// The image tokenizer from the command line: trained on a camera modality
+/// (with its reconstruction grid), `encode` and `decode` on frame tensors, a
+/// policy trained on its latents, and `task eval` encoding the rendered
+/// frames through it; without it, the policy cannot place its camera.
+#[test]
+fn an_image_tokenizer_trains_and_drives_a_camera_policy() {
+    let d = std::env::temp_dir().join(format!("forcing-clitask-imgtok-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    ok(&[
+        "task",
+        "generate",
+        "--episodes",
+        "2",
+        "--seed",
+        "11",
+        "--rgb",
+        "16x12",
+        "--output",
+        s(&d),
+    ]);
+    let ds = d.join("dataset_rgb.toml");
+    let tcfg = d.join("img.json");
+    std::fs::write(&tcfg, r#"{"embed":4,"hidden":16,"z":6}"#).unwrap();
+    let img = d.join("img.safetensors");
+    let grid = d.join("grid.png");
+    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
+        .args([
+            "tokenizer",
+            "train",
+            "--dataset",
+            s(&ds),
+            "--modality",
+            "rgb",
+        ])
+        .args(["--config", s(&tcfg), "--steps", "30", "--batch", "8"])
+        .args(["--output", s(&img), "--grid", s(&grid)])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("frames of 3 × 12 × 16: reconstruction MSE"),
+        "{err}"
+    );
+    assert!(std::fs::read(&grid).unwrap().starts_with(b"\x89PNG"));
+    // encode → decode keeps the shapes; the latents are the library's.
+    let frames: Vec<f32> = (0..2 * 3 * 12 * 16).map(|i| (i % 7) as f32 / 7.0).collect();
+    let fin = d.join("frames.safetensors");
+    forcing::tensors::write(
+        &fin,
+        &[(
+            "frames".into(),
+            vec![2, 3, 12, 16],
+            forcing::tensors::Out::F32(&frames),
+        )],
+        None,
+    )
+    .unwrap();
+    let (zf, back) = (d.join("z.safetensors"), d.join("back.safetensors"));
+    ok(&[
+        "tokenizer",
+        "encode",
+        "--tokenizer",
+        s(&img),
+        "--input",
+        s(&fin),
+        "--output",
+        s(&zf),
+    ]);
+    ok(&[
+        "tokenizer",
+        "decode",
+        "--tokenizer",
+        s(&img),
+        "--input",
+        s(&zf),
+        "--output",
+        s(&back),
+    ]);
+    let tok = forcing::tokenizer::ImageTokenizer::load(&img).unwrap();
+    let mut zt = forcing::tensors::TensorFile::read(&zf).unwrap();
+    let (shape, z) = zt.take_f32("z", &[None, None]).unwrap();
+    assert_eq!(shape, vec![2, 6]);
+    assert_eq!(z, tok.encode(&frames, 2).unwrap());
+    let mut bt = forcing::tensors::TensorFile::read(&back).unwrap();
+    let (shape, _) = bt.take_f32("frames", &[None, None, None, None]).unwrap();
+    assert_eq!(shape, vec![2, 3, 12, 16]);
+
+    let cfg = d.join("cfg.json");
+    std::fs::write(
+        &cfg,
+        r#"{"d_model":16,"n_layers":1,"n_heads":2,"mlp_ratio":2,"level_embed_dim":8,"max_len":8}"#,
+    )
+    .unwrap();
+    let ck = d.join("policy.safetensors");
+    ok(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--dataset",
+        s(&ds),
+        "--tokenizer",
+        s(&img),
+        "--output",
+        s(&ck),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--window",
+        "6",
+    ]);
+    let text = ok(&["inspect", s(&ck)]);
+    assert!(
+        text.contains("rgb") && !text.contains("image 3 × 12 × 16"),
+        "{text}"
+    );
+    let eval = |extra: &[&str]| {
+        let mut a = vec![
+            "task",
+            "eval",
+            "--checkpoint",
+            s(&ck),
+            "--episodes",
+            "1",
+            "--steps",
+            "2",
+            "--max-steps",
+            "8",
+            "--device",
+            "cpu",
+            "--json",
+            "--rgb-color",
+            "1",
+        ];
+        a.extend(extra);
+        Command::new(env!("CARGO_BIN_EXE_forcing"))
+            .args(a)
+            .output()
+            .unwrap()
+    };
+    let out = eval(&["--tokenizer", s(&img)]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["episodes"], 1);
+    let out = eval(&[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("pass the image tokenizer"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    // The grid is for frames; two image tokenizers are one too many.
+    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
+        .args([
+            "tokenizer",
+            "train",
+            "--dataset",
+            s(&ds),
+            "--output",
+            s(&d.join("x")),
+        ])
+        .args(["--grid", s(&grid), "--steps", "1"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--grid draws camera frames"), "{err}");
+    let out = eval(&["--tokenizer", s(&img), "--tokenizer", s(&img)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("a second image tokenizer"), "{err}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
 /// Cameras from the command line: episodes recorded with `--rgb`, a policy
 /// trained on `dataset_rgb.toml` (its config records the frame layout), and
 /// `task eval` rendering at that size under each image-only shift.

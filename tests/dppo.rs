@@ -442,7 +442,17 @@ fn lockstep_rollouts_plan_as_the_streaming_runtime() {
     let steps = Steps::new(&model.schedule, p, &opts(4, 0)).unwrap();
     let scenes = [rng.next_u64(), rng.next_u64()];
     let mut cpu = CpuDenoiser::new(model.clone());
-    let eps = rollouts(&mut cpu, &model, Some(&tok), &scenes, 2, &rt, &sim, &steps).unwrap();
+    let eps = rollouts(
+        &mut cpu,
+        &model,
+        &tok.clone().into(),
+        &scenes,
+        2,
+        &rt,
+        &sim,
+        &steps,
+    )
+    .unwrap();
     assert_eq!(eps.len(), 4);
     for (e, ep) in eps.iter().enumerate() {
         assert_eq!(ep.scene, scenes[e / 2]);

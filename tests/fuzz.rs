@@ -18,7 +18,9 @@ use forcing::fdp::{Fdp, ResidualConfig};
 use forcing::model::Denoiser;
 use forcing::monitor::LabelFile;
 use forcing::tensors::{self, Out, TensorFile};
-use forcing::tokenizer::{Tokenizer, TokenizerConfig};
+use forcing::tokenizer::{
+    Encoders, ImageTokenizer, ImageTokenizerConfig, Tokenizer, TokenizerConfig,
+};
 use forcing::train::{TrainConfig, Trainer};
 use fuzz_util::{fuzz, root, Field, Region, Target};
 use std::collections::BTreeMap;
@@ -239,6 +241,15 @@ fn tiny_tokenizer_config() -> TokenizerConfig {
     }
 }
 
+fn tiny_image_tokenizer_config() -> ImageTokenizerConfig {
+    ImageTokenizerConfig {
+        embed: 2,
+        hidden: 3,
+        z: 2,
+        ..ImageTokenizerConfig::for_frame(3, 4, 8)
+    }
+}
+
 fn write(dir: &Path, name: &str, bytes: &[u8]) {
     std::fs::create_dir_all(dir).unwrap();
     std::fs::write(dir.join(name), bytes).unwrap();
@@ -405,6 +416,13 @@ fn write_seeds() {
         &r.join("tokenizer"),
         "tiny.safetensors",
         &std::fs::read(&tp).unwrap(),
+    );
+
+    let img = ImageTokenizer::init(tiny_image_tokenizer_config(), 3).unwrap();
+    write(
+        &r.join("image_tokenizer"),
+        "tiny.safetensors",
+        &img.to_bytes().unwrap(),
     );
 
     let (windows, shape) = train_windows();
@@ -782,6 +800,20 @@ fn fuzz_tokenizer() {
         move |b| {
             std::fs::write(&path, b).unwrap();
             Tokenizer::load(&path).map(|_| ())
+        },
+    );
+}
+
+/// Either kind of tokenizer file through `Encoders::load` (what every
+/// `--tokenizer` flag does); the seed is an image tokenizer.
+#[test]
+fn fuzz_image_tokenizer() {
+    let path = scratch("image_tokenizer").join("img.safetensors");
+    fuzz(
+        &st_target("image_tokenizer", model_allowance("image_tokenizer")),
+        move |b| {
+            std::fs::write(&path, b).unwrap();
+            Encoders::load(&[&path]).map(|_| ())
         },
     );
 }

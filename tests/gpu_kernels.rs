@@ -521,3 +521,60 @@ fn gpu_pointnet_matches_cpu() {
         );
     }
 }
+
+#[test]
+fn gpu_image_encoder_matches_cpu() {
+    use forcing::gpu::GpuImageEncoder;
+    use forcing::tokenizer::{ImageTokenizer, ImageTokenizerConfig};
+    let Some(g) = gpu("gpu_image_encoder_matches_cpu") else {
+        return;
+    };
+    let mut rng = Rng::new(fresh_seed("gpu_image_encoder_matches_cpu"));
+    // Ragged widths (not multiples of the matmul tiles), both channel counts.
+    for cfg in [
+        ImageTokenizerConfig {
+            embed: 5,
+            hidden: 19,
+            z: 7,
+            ..ImageTokenizerConfig::for_frame(3, 8, 12)
+        },
+        ImageTokenizerConfig {
+            patch: 3,
+            embed: 9,
+            hidden: 33,
+            z: 6,
+            ..ImageTokenizerConfig::for_frame(1, 9, 6)
+        },
+    ] {
+        let mut tok = ImageTokenizer::init(cfg.clone(), rng.next_u64()).unwrap();
+        for v in &mut tok.params {
+            *v = (rng.normal() * 0.3) as f32;
+        }
+        tok.norm
+            .mean
+            .iter_mut()
+            .for_each(|m| *m = rng.uniform() as f32);
+        tok.norm
+            .std
+            .iter_mut()
+            .for_each(|s| *s = 0.2 + rng.uniform() as f32);
+        let mut gpu_enc = GpuImageEncoder::new(&tok, g.clone()).unwrap();
+        for frames in [3usize, 3, 1] {
+            let x: Vec<f32> = (0..frames * cfg.frame_dim())
+                .map(|_| rng.uniform() as f32)
+                .collect();
+            let want = tok.encode(&x, frames).unwrap();
+            let got = gpu_enc.encode(&x, frames).unwrap();
+            assert_close(
+                &format!("image encoder {cfg:?}, {frames} frames"),
+                &got,
+                &want,
+                TOL,
+            );
+        }
+        assert!(
+            gpu_enc.encode(&[0.5; 7], 1).is_err(),
+            "a short frame is an error"
+        );
+    }
+}

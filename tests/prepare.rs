@@ -9,7 +9,7 @@ use forcing::config::{Prediction, Role};
 use forcing::data::Dataset;
 use forcing::prepare;
 use forcing::rng::Rng;
-use forcing::tokenizer::{Tokenizer, TokenizerConfig};
+use forcing::tokenizer::{Encoders, Tokenizer, TokenizerConfig};
 
 #[test]
 fn shared_steps_are_encoded_once_with_unchanged_latents() {
@@ -24,9 +24,9 @@ fn shared_steps_are_encoded_once_with_unchanged_latents() {
     let tok = Tokenizer::init(cfg, 3).unwrap();
     // Stride 1: every step appears in up to 3 windows.
     let w = ds.windows(3, 1).unwrap();
-    let got = prepare::features(&ds, &w, Some(&tok)).unwrap();
+    let got = prepare::features(&ds, &w, &Encoders::from(tok.clone())).unwrap();
     let outs = ds.out_modalities();
-    let model = prepare::model_modalities(&ds, Some(&tok));
+    let model = prepare::model_modalities(&ds, &Encoders::from(tok.clone()));
     let d_model: usize = model.iter().map(|m| m.dim).sum();
     let (mut src, mut dst) = (0, 0);
     for (o, m) in outs.iter().zip(&model) {
@@ -102,7 +102,7 @@ fn shifted_clouds_move_by_one_draw_per_window() {
     let w = ds.windows(4, 2).unwrap();
     let sigma = 0.005;
     let seed = fresh_seed("shift");
-    let got = prepare::shifted_features(&ds, &w, None, sigma, seed).unwrap();
+    let got = prepare::shifted_features(&ds, &w, &Encoders::none(), sigma, seed).unwrap();
     assert_eq!(got.len(), w.data.len());
     let (partial, full) = (0..384, 384..768);
     assert_eq!(ds.modalities()[0].role, Role::Observation);
@@ -132,7 +132,7 @@ fn shifted_clouds_move_by_one_draw_per_window() {
     // The same seed draws the same shifts; with a tokenizer, each row's
     // latent is that of its own shifted cloud.
     assert_eq!(
-        prepare::shifted_features(&ds, &w, None, sigma, seed).unwrap(),
+        prepare::shifted_features(&ds, &w, &Encoders::none(), sigma, seed).unwrap(),
         got
     );
     let cfg = TokenizerConfig::from_json(
@@ -140,7 +140,7 @@ fn shifted_clouds_move_by_one_draw_per_window() {
     )
     .unwrap();
     let tok = Tokenizer::init(cfg, seed).unwrap();
-    let z = prepare::shifted_features(&ds, &w, Some(&tok), sigma, seed).unwrap();
+    let z = prepare::shifted_features(&ds, &w, &Encoders::from(tok.clone()), sigma, seed).unwrap();
     let dz = 3 + 3 + (w.dim - 768);
     for (r, row) in got.chunks_exact(w.dim).enumerate().step_by(7) {
         let want = tok.encode(&row[partial.clone()], 1, 128).unwrap();

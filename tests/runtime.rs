@@ -10,6 +10,7 @@ use forcing::level::{Block, Blocks};
 use forcing::rng::Rng;
 use forcing::runtime::{percentiles, PolicyRuntime, Reading, RuntimeOptions};
 use forcing::sampler::{sample, SampleOptions};
+use forcing::tokenizer::Encoders;
 
 fn cfg() -> Config {
     policy_config(Prediction::VPrediction)
@@ -353,22 +354,37 @@ fn task_readings_follow_the_modalitys_role() {
     };
     let full = obs.pc_full.clone();
     assert_eq!(
-        reading(&m("pc_full", full.len(), Role::Privileged), &obs).unwrap(),
+        reading(
+            &m("pc_full", full.len(), Role::Privileged),
+            &Encoders::none(),
+            &obs
+        )
+        .unwrap(),
         Reading::Missing
     );
     assert_eq!(
-        reading(&m("pc_full", full.len(), Role::Observation), &obs).unwrap(),
+        reading(
+            &m("pc_full", full.len(), Role::Observation),
+            &Encoders::none(),
+            &obs
+        )
+        .unwrap(),
         Reading::Points(full)
     );
     assert_eq!(
-        reading(&m("commanded", 6, Role::Observation), &obs).unwrap(),
+        reading(
+            &m("commanded", 6, Role::Observation),
+            &Encoders::none(),
+            &obs
+        )
+        .unwrap(),
         Reading::Features(obs.commanded_wrench.to_vec())
     );
     assert_eq!(
-        reading(&m("gripper", 2, Role::Observation), &obs).unwrap(),
+        reading(&m("gripper", 2, Role::Observation), &Encoders::none(), &obs).unwrap(),
         Reading::Features(obs.gripper.to_vec())
     );
-    let err = reading(&m("sonar", 1, Role::Observation), &obs).unwrap_err();
+    let err = reading(&m("sonar", 1, Role::Observation), &Encoders::none(), &obs).unwrap_err();
     assert!(
         err.to_string().contains("no sensor for modality 'sonar'"),
         "{err}"

@@ -313,7 +313,7 @@ fn mutated_frames_never_panic() {
     let mut rng = Rng::new(fresh_seed("serve mutations"));
     let (model, tok) = shipped();
     let policy = std::sync::Arc::new(
-        Policy::new(&model, Some(tok), quick(0), model.config.prediction()).unwrap(),
+        Policy::new(&model, tok.into(), quick(0), model.config.prediction()).unwrap(),
     );
     let mut session = forcing::serve::session::Session::new(policy).unwrap();
     let mut sim = Simulator::new(SimOptions::default()).unwrap();
@@ -447,7 +447,7 @@ fn start(rt: RuntimeOptions, tweak: impl FnOnce(&mut ServeOptions)) -> Server {
     let (model, tok) = shipped();
     let mut opts = ServeOptions::new("127.0.0.1:0".parse().unwrap());
     tweak(&mut opts);
-    let policy = Policy::new(&model, Some(tok), rt, model.config.prediction()).unwrap();
+    let policy = Policy::new(&model, tok.into(), rt, model.config.prediction()).unwrap();
     Server::start(
         policy,
         move || forcing::device::open(model, DeviceChoice::Cpu),
@@ -460,7 +460,7 @@ fn start(rt: RuntimeOptions, tweak: impl FnOnce(&mut ServeOptions)) -> Server {
 /// features `[d]` and clouds `[P, 3]` as float32; missing sensors left out.
 fn obs_frame(model: &Denoiser, obs: &Observation) -> Vec<u8> {
     let c = &model.config;
-    let readings = evaluate::readings(c, obs).unwrap();
+    let readings = evaluate::readings(c, &Default::default(), obs).unwrap();
     let entries = c
         .modalities
         .iter()
@@ -468,7 +468,8 @@ fn obs_frame(model: &Denoiser, obs: &Observation) -> Vec<u8> {
         .filter_map(|(m, r)| match r {
             Reading::Features(v) => Some((m.name.as_str(), f32_array(&[v.len()], &v))),
             Reading::Points(p) => Some((m.name.as_str(), f32_array(&[p.len() / 3, 3], &p))),
-            Reading::Missing => None,
+            // The served models read no camera.
+            Reading::Frame(_) | Reading::Missing => None,
         })
         .collect();
     frame(entries)
@@ -902,9 +903,13 @@ fn closed_loop_through_the_server_is_task_eval() {
         runtime: rt.clone(),
     };
     let mut eval_success = Vec::new();
-    let report = evaluate::closed_loop(&model, Some(&tok), DeviceChoice::Cpu, &run, |_, s| {
-        eval_success.push(s)
-    })
+    let report = evaluate::closed_loop(
+        &model,
+        &tok.clone().into(),
+        DeviceChoice::Cpu,
+        &run,
+        |_, s| eval_success.push(s),
+    )
     .unwrap();
     let server = start(rt.clone(), |_| {});
     let mut c = connect(server.addr(), None).unwrap();

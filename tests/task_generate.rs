@@ -80,7 +80,8 @@ fn dataset_matches_simulator_observations() {
         let ticks = rollout(seed, false).unwrap().ticks;
         assert_eq!(ticks.len(), ep.ticks.len());
         for (k, (tick, row)) in ticks.iter().zip(ep.data.chunks_exact(d)).enumerate() {
-            let x = forcing::evaluate::tick_features(&cfg, tick, &mut last, None).unwrap();
+            let x = forcing::evaluate::tick_features(&cfg, tick, &mut last, &Default::default())
+                .unwrap();
             assert_eq!(x, row, "tick {k}");
         }
     }
@@ -312,7 +313,7 @@ fn camera_frames_record_load_and_corrupt_only_the_image() {
     assert_eq!(ep.ticks.len(), ticks.len());
     for (k, (row, tick)) in ep.data.chunks_exact(ds.dim()).zip(&ticks).enumerate() {
         let f = tick.obs.rgb.as_ref().unwrap();
-        let want = forcing::evaluate::frame_features(f, &m).unwrap();
+        let want = forcing::evaluate::frame_features(f, m.image.unwrap()).unwrap();
         assert_eq!(&row[span.clone()], want.as_slice(), "tick {k}");
         // Channel-major bytes over 255: pixel (0, 0)'s red, then its green.
         assert_eq!(row[span.start], f.rgb[0] as f32 / 255.0);

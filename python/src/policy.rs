@@ -5,9 +5,10 @@ use crate::convert::{err, f32_array, to_numpy, value_error};
 use crate::model::{open, Locked};
 use crate::tokenizer::Tokenizer;
 use forcing::runtime::{PolicyRuntime, Reading, RuntimeOptions, OBS_CLIP};
+use forcing::tokenizer::Encoders;
 use numpy::PyArrayDyn;
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyDict, PyList, PyTuple};
 use std::collections::HashMap;
 use std::path::PathBuf;
 
@@ -15,10 +16,14 @@ use std::path::PathBuf;
 /// future=7, execute=2, steps=20, eta=None, min_sigma=None, seed=0,
 /// clip=3.0, noisy=None)`.
 ///
+/// `tokenizer` is a path or a `Tokenizer`, or a list of them: a point cloud
+/// tokenizer (`pointnet-ae/1`) and an image tokenizer (`patch-ae/1`).
+///
 /// Each control step, `act(obs)` takes the observations by modality name
-/// (raw units: a feature vector `[d]`, or a point cloud `[P, 3]` that the
+/// (raw units: a feature vector `[d]`, a point cloud `[P, 3]` that the
 /// tokenizer encodes, relative to its pose modality where the model says
-/// so) and returns the action (raw units). A modality left out, or given
+/// so, or a camera frame `[C, H, W]` in [0, 1] that the image tokenizer
+/// encodes) and returns the action (raw units). A modality left out, or given
 /// as None, is a missing sensor (a discard block). Plans of `future` + 1
 /// actions are sampled every `execute` steps from a history of `history`
 /// steps; plan i is seeded `seed + i`. `eta` and `min_sigma` default to
@@ -31,7 +36,42 @@ pub struct Policy {
     runtime: Locked<PolicyRuntime>,
 }
 
-/// One observation value: a feature vector `[d]` or points `[P, 3]`.
+/// The encoders of `tokenizer`: a Tokenizer object is reused, a path is
+/// loaded (either kind), a list holds one of each kind.
+fn encoders(py: Python<'_>, tokenizer: Option<&Bound<'_, PyAny>>) -> PyResult<Encoders> {
+    let Some(t) = tokenizer else {
+        return Ok(Encoders::none());
+    };
+    let items: Vec<Bound<'_, PyAny>> =
+        if t.is_instance_of::<PyList>() || t.is_instance_of::<PyTuple>() {
+            t.try_iter()?.collect::<PyResult<_>>()?
+        } else {
+            vec![t.clone()]
+        };
+    let mut objects = Vec::new();
+    let mut paths = Vec::new();
+    for item in &items {
+        match item.cast::<Tokenizer>() {
+            Ok(t) => objects.push(t.get().inner.clone()),
+            Err(_) => paths.push(item.extract::<PathBuf>().map_err(|_| {
+                value_error("tokenizer takes a path or a forcing.Tokenizer, or a list of them")
+            })?),
+        }
+    }
+    let mut enc = py.detach(|| Encoders::load(&paths)).map_err(err)?;
+    for t in objects {
+        if enc.cloud.is_some() {
+            return Err(value_error(
+                "tokenizer: two point cloud tokenizers; give one per kind",
+            ));
+        }
+        enc.cloud = Some(t);
+    }
+    Ok(enc)
+}
+
+/// One observation value: a feature vector `[d]`, points `[P, 3]` or a
+/// frame `[C, H, W]`.
 fn reading(name: &str, v: &Bound<'_, PyAny>) -> PyResult<Reading> {
     if v.is_none() {
         return Ok(Reading::Missing);
@@ -40,8 +80,9 @@ fn reading(name: &str, v: &Bound<'_, PyAny>) -> PyResult<Reading> {
     match shape[..] {
         [_] => Ok(Reading::Features(values)),
         [_, 3] => Ok(Reading::Points(values)),
+        [_, _, _] => Ok(Reading::Frame(values)),
         _ => Err(value_error(format!(
-            "observation '{name}' has shape {shape:?}, expected a feature vector [d] or points [P, 3]"
+            "observation '{name}' has shape {shape:?}, expected a feature vector [d], points [P, 3] or a frame [C, H, W]"
         ))),
     }
 }
@@ -66,22 +107,7 @@ impl Policy {
         clip: Option<f32>,
         noisy: Option<HashMap<String, usize>>,
     ) -> PyResult<Policy> {
-        // A Tokenizer object is reused; a path is loaded.
-        let tok = match tokenizer {
-            None => None,
-            Some(t) => match t.cast::<Tokenizer>() {
-                Ok(t) => Some(t.get().inner.clone()),
-                Err(_) => {
-                    let path: PathBuf = t.extract().map_err(|_| {
-                        value_error("tokenizer takes a path or a forcing.Tokenizer")
-                    })?;
-                    Some(
-                        py.detach(|| forcing::tokenizer::Tokenizer::load(&path))
-                            .map_err(err)?,
-                    )
-                }
-            },
-        };
+        let tok = encoders(py, tokenizer)?;
         let mut noisy: Vec<(String, usize)> = noisy.unwrap_or_default().into_iter().collect();
         noisy.sort();
         let runtime = py

@@ -5,7 +5,7 @@ import re
 
 import numpy as np
 import pytest
-from helpers import DENOISER, TOKENIZER, cli, fresh_seed
+from helpers import DENOISER, ROOT, TOKENIZER, cli, fresh_seed
 
 import forcing
 from forcing.task import InsertionEnv
@@ -130,3 +130,42 @@ def test_missing_files():
         forcing.Policy("nope.safetensors", device="cpu")
     with pytest.raises(FileNotFoundError, match="nope-tok.safetensors"):
         forcing.Policy(DENOISER, tokenizer="nope-tok.safetensors", device="cpu")
+
+
+def test_camera_policy_through_both_tokenizers_matches_task_eval():
+    """The shipped vision FDP reads a point cloud and an RGB frame through the
+    two tokenizers given as a list; fed the env's frames as [3, H, W] floats
+    it replays `task eval` on the same seed."""
+    vision = ROOT / "assets" / "demo" / "vision"
+    fdp, image = vision / "fdp.safetensors", vision / "image_tokenizer.safetensors"
+    seed = fresh_seed("camera closed loop") % 100_000
+    episodes = 3
+    out = cli(
+        "task", "eval", "--checkpoint", fdp, "--tokenizer", TOKENIZER, "--tokenizer", image,
+        "--episodes", episodes, "--seed", seed, "--device", "cpu", "--rgb-color", "1",
+    ).stdout
+    inserted = int(re.search(r"\((\d+) inserted\)", out).group(1))
+    mean_steps = float(re.search(r"steps / ep\s+([\d.]+)", out).group(1))
+    pol = forcing.Policy(fdp, tokenizer=[str(TOKENIZER), image], device="cpu", seed=seed)
+    env = InsertionEnv(seed=seed, rgb=(24, 24), rgb_color=1.0)
+    successes = steps = 0
+    for _ in range(episodes):
+        pol.reset()
+        obs = env.reset()
+        while True:
+            obs["rgb"] = np.asarray(obs["rgb"], np.float32).transpose(2, 0, 1) / 255
+            obs, _reward, done, info = env.step(pol.act(obs))
+            steps += 1
+            if done:
+                successes += info["success"]
+                break
+    assert successes == inserted
+    assert steps == round(mean_steps * episodes)
+    # Frames need the image tokenizer; two of a kind are refused.
+    with pytest.raises(ValueError, match="a second image tokenizer"):
+        forcing.Policy(fdp, tokenizer=[image, image])
+    pol = forcing.Policy(fdp, tokenizer=TOKENIZER, device="cpu")
+    obs = InsertionEnv(seed=seed, rgb=(24, 24)).reset()
+    obs["rgb"] = np.asarray(obs["rgb"], np.float32).transpose(2, 0, 1) / 255
+    with pytest.raises(ValueError, match="pass the tokenizer"):
+        pol.act(obs)

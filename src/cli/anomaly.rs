@@ -18,9 +18,10 @@ pub struct Args {
     /// Windows from a dataset config instead of --input (raw units, normalised by the checkpoint).
     #[arg(long)]
     dataset: Option<PathBuf>,
-    /// Point cloud tokenizer for --dataset point cloud modalities.
+    /// Tokenizers for --dataset clouds and frames: `pointnet-ae/1` for point clouds,
+    /// `patch-ae/1` for camera frames (repeat the flag for both).
     #[arg(long, requires = "dataset")]
-    tokenizer: Option<PathBuf>,
+    tokenizer: Vec<PathBuf>,
     /// Window length with --dataset.
     #[arg(long, default_value_t = 10)]
     window: usize,
@@ -74,7 +75,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let (b, t, x, noise, stamps) = if let Some(ds) = &a.dataset {
         let w = inputs::from_dataset(
             ds,
-            a.tokenizer.as_deref(),
+            &a.tokenizer,
             &model,
             a.window,
             a.stride.unwrap_or(a.window),

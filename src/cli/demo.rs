@@ -14,7 +14,7 @@ use crate::runtime::RuntimeOptions;
 use crate::sampler::SampleOptions;
 use crate::task::generate::{episode_seeds, rollout};
 use crate::task::sim::SimOptions;
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::{Encoders, Tokenizer};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -58,6 +58,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let dir = assets_dir(&a.assets);
     let model = checkpoint::load(&dir.join("denoiser.safetensors"))?;
     let tok = Tokenizer::load(&dir.join("tokenizer.safetensors"))?;
+    let enc = Encoders::from(tok.clone());
     // Anomaly localisation and world-action prediction run on the monitor:
     // MDF trained on raw observations (clipping them hides the tails that
     // anomalies live in), wider and twice as long (docs/benchmarks.md). A
@@ -111,7 +112,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         sim: SimOptions::default(),
         runtime: rt,
     };
-    let closed = evaluate::closed_loop(&model, Some(&tok), device, &run, |i, ok| {
+    let closed = evaluate::closed_loop(&model, &enc, device, &run, |i, ok| {
         println!(
             "  episode {i}: {}",
             if ok { "inserted" } else { "not inserted" }
@@ -127,7 +128,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
 
     // 2. Anomaly localisation on labelled windows (on the monitor).
     let t1 = Instant::now();
-    let windows = evaluate::anomaly_windows(&monitor, Some(&tok), 10, a.windows, a.seed)?;
+    let windows = evaluate::anomaly_windows(&monitor, &enc, 10, a.windows, a.seed)?;
     let mut engine = device::open(monitor.clone(), device)?;
     let bench = evaluate::anomaly_bench(
         engine.as_mut(),
@@ -168,7 +169,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let mut last = None;
     let mut x = Vec::new();
     for tick in r.ticks.iter().take(h + f) {
-        x.extend(evaluate::tick_features(&cfg, tick, &mut last, Some(&tok))?);
+        x.extend(evaluate::tick_features(&cfg, tick, &mut last, &enc)?);
     }
     monitor.stats.normalize(&mut x);
     let plan = ModeSpec::new(Mode::WorldAction, h, f).plan(&cfg)?;

@@ -136,35 +136,33 @@ pub struct FromDataset {
 }
 
 /// Windows of `steps` ticks every `stride` from a dataset, point clouds
-/// encoded by the tokenizer when given, normalised by the model's stats.
+/// and frames encoded by the tokenizers given, normalised by the model's stats.
 pub fn from_dataset(
     path: &Path,
-    tokenizer: Option<&Path>,
+    tokenizers: &[std::path::PathBuf],
     model: &Denoiser,
     steps: usize,
     stride: usize,
 ) -> Result<FromDataset> {
     let ds = crate::data::Dataset::load(path)?;
-    let tok = tokenizer
-        .map(crate::tokenizer::Tokenizer::load)
-        .transpose()?;
-    from_loaded(&ds, tok.as_ref(), model, steps, stride)
+    let enc = crate::tokenizer::Encoders::load(tokenizers)?;
+    from_loaded(&ds, &enc, model, steps, stride)
 }
 
-/// [`from_dataset`] of a dataset and tokenizer already loaded.
+/// [`from_dataset`] of a dataset and tokenizers already loaded.
 pub fn from_loaded(
     ds: &crate::data::Dataset,
-    tok: Option<&crate::tokenizer::Tokenizer>,
+    enc: &crate::tokenizer::Encoders,
     model: &Denoiser,
     steps: usize,
     stride: usize,
 ) -> Result<FromDataset> {
     crate::prepare::check_modalities(
         &model.config.modalities,
-        &crate::prepare::model_modalities(ds, tok),
+        &crate::prepare::model_modalities(ds, enc),
     )?;
     let w = ds.windows(steps, stride)?;
-    let mut x = crate::prepare::features(ds, &w, tok)?;
+    let mut x = crate::prepare::features(ds, &w, enc)?;
     model.stats.normalize(&mut x);
     Ok(FromDataset {
         x,

@@ -8,7 +8,7 @@ use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::monitor::{Calibration, LabelFile, MonitorFiles, PlacedLabel};
 use crate::tensors::{self, Out};
-use crate::tokenizer::{LrSchedule, Tokenizer, TokenizerConfig};
+use crate::tokenizer::{Encoders, LrSchedule, Tokenizer, TokenizerConfig};
 use crate::{bail, ensure};
 use std::path::{Path, PathBuf};
 
@@ -216,21 +216,22 @@ fn train(a: TrainArgs, verbose: bool) -> Result<()> {
     if let Some(t) = &tok {
         t.save(&files.tokenizer())?;
     }
+    let enc = Encoders::from(tok);
     match &a.checkpoint {
         Some(ck) => {
             let model = crate::checkpoint::load(ck)?;
             crate::prepare::check_modalities(
                 &model.config.modalities,
-                &crate::prepare::model_modalities(&ds, tok.as_ref()),
+                &crate::prepare::model_modalities(&ds, &enc),
             )
             .map_err(|e| Error::Msg(format!("{}: {e}", ck.display())))?;
             crate::checkpoint::save(&model, &files.denoiser())?;
         }
-        None => train_denoiser(&a, &ds, tok.as_ref(), &files)?,
+        None => train_denoiser(&a, &ds, &enc, &files)?,
     }
     let (model, mut engine) = inputs::open(&files.denoiser(), &a.device, verbose)?;
     opts.validate(model.config.levels)?;
-    let w = inputs::from_loaded(&calib, tok.as_ref(), &model, a.window, a.window)?;
+    let w = inputs::from_loaded(&calib, &enc, &model, a.window, a.window)?;
     ensure!(
         w.batch >= 1,
         "the {held_out} held-out episodes hold no window of {} steps",
@@ -260,12 +261,7 @@ fn train(a: TrainArgs, verbose: bool) -> Result<()> {
 
 /// Trains the monitor's denoiser into the folder on raw observations (no
 /// clip: a clip would hide the very outliers the monitor must find).
-fn train_denoiser(
-    a: &TrainArgs,
-    ds: &Dataset,
-    tok: Option<&Tokenizer>,
-    files: &MonitorFiles,
-) -> Result<()> {
+fn train_denoiser(a: &TrainArgs, ds: &Dataset, enc: &Encoders, files: &MonitorFiles) -> Result<()> {
     let cfg_json: serde_json::Value = match &a.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
@@ -274,12 +270,12 @@ fn train_denoiser(
         }
         None => serde_json::from_str(MONITOR_CONFIG).expect("the built-in config is JSON"),
     };
-    let cfg = super::train::config_for(cfg_json, ds, tok)?;
+    let cfg = super::train::config_for(cfg_json, ds, enc)?;
     let targs = super::train::Args {
         dataset: a.dataset.clone(),
         config: None,
         output: files.denoiser(),
-        tokenizer: None,
+        tokenizer: Vec::new(),
         steps: a.steps,
         batch: a.batch,
         window: a.window,
@@ -296,7 +292,7 @@ fn train_denoiser(
         cloud_shift: 0.0,
         export_windows: None,
     };
-    super::train::train_on(ds, tok, cfg, &targs)?;
+    super::train::train_on(ds, enc, cfg, &targs)?;
     // The trainer writes its resumable state beside the checkpoint; a
     // monitor folder keeps only what scoring needs.
     let _ = std::fs::remove_file(files.dir.join("denoiser.state.safetensors"));
@@ -308,7 +304,7 @@ fn train_denoiser(
 struct Opened {
     model: crate::model::Denoiser,
     engine: Box<dyn crate::backend::Engine>,
-    tok: Option<Tokenizer>,
+    enc: Encoders,
     cal: Calibration,
 }
 
@@ -330,15 +326,15 @@ fn open(dir: &Path, device: &str, verbose: bool) -> Result<Opened> {
         "{}: calibrated for modalities {cal_names:?}, the model has {names:?}",
         files.calibration().display()
     );
-    let tok = if files.tokenizer().exists() {
+    let enc = Encoders::from(if files.tokenizer().exists() {
         Some(Tokenizer::load(&files.tokenizer())?)
     } else {
         None
-    };
+    });
     Ok(Opened {
         model,
         engine,
-        tok,
+        enc,
         cal,
     })
 }
@@ -351,7 +347,7 @@ struct Scored {
 }
 
 fn score_dataset(o: &mut Opened, ds: &Dataset, stride: usize) -> Result<Scored> {
-    let windows = inputs::from_loaded(ds, o.tok.as_ref(), &o.model, o.cal.window, stride)?;
+    let windows = inputs::from_loaded(ds, &o.enc, &o.model, o.cal.window, stride)?;
     ensure!(
         windows.batch >= 1,
         "the dataset holds no window of {} steps",

@@ -22,9 +22,10 @@ pub struct Args {
     /// units in and out through the checkpoint's statistics).
     #[arg(long, requires = "mode")]
     dataset: Option<PathBuf>,
-    /// Point cloud tokenizer for --dataset point cloud modalities.
+    /// Tokenizers for --dataset clouds and frames: `pointnet-ae/1` for point clouds,
+    /// `patch-ae/1` for camera frames (repeat the flag for both).
     #[arg(long, requires = "dataset")]
-    tokenizer: Option<PathBuf>,
+    tokenizer: Vec<PathBuf>,
     /// Window start every this many ticks with --dataset (default: T).
     #[arg(long, requires = "dataset")]
     stride: Option<usize>,
@@ -127,13 +128,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         let (Some(h), Some(f)) = (a.history, a.future) else {
             bail!("--dataset needs --history and --future (the window is history + future steps)");
         };
-        let w = inputs::from_dataset(
-            ds,
-            a.tokenizer.as_deref(),
-            &model,
-            h + f,
-            a.stride.unwrap_or(h + f),
-        )?;
+        let w = inputs::from_dataset(ds, &a.tokenizer, &model, h + f, a.stride.unwrap_or(h + f))?;
         let spec = mode_spec(w.steps)?;
         let blocks = sample_blocks(c, w.batch, w.steps, spec.as_ref(), None, None)?;
         (w.batch, w.steps, w.x, blocks, None, Some(w.stamps))

@@ -1,11 +1,11 @@
-//! `forcing serve`: a checkpoint (and tokenizer) served over openpi's
+//! `forcing serve`: a checkpoint (and tokenizers) served over openpi's
 //! websocket protocol until SIGINT or SIGTERM (docs/serve.md).
 
 use super::task::RuntimeArgs;
 use crate::device::{self, DeviceChoice};
 use crate::error::{Error, Result};
 use crate::serve::{Policy, ServeOptions, Server};
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::Encoders;
 use crate::{bail, ensure};
 use std::io::Write;
 use std::net::{IpAddr, SocketAddr};
@@ -17,9 +17,11 @@ pub struct Args {
     /// The policy to serve (`denoiser/1` or `fdp/1`).
     #[arg(long)]
     checkpoint: PathBuf,
-    /// The point cloud tokenizer the policy was trained with: clients send raw `[P, 3]` clouds.
+    /// Tokenizers the policy was trained with (`pointnet-ae/1`: clients send
+    /// raw `[P, 3]` clouds; `patch-ae/1`: raw `[C, H, W]` frames); repeat the
+    /// flag for both.
     #[arg(long)]
-    tokenizer: Option<PathBuf>,
+    tokenizer: Vec<PathBuf>,
     /// Loopback by default; 0.0.0.0 serves every interface.
     #[arg(long, default_value = "127.0.0.1")]
     host: IpAddr,
@@ -54,7 +56,7 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let choice = DeviceChoice::parse(&a.device)?;
-    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let enc = Encoders::load(&a.tokenizer)?;
     let any = crate::fdp::load_any(&a.checkpoint)?;
     let model = any.denoiser().clone();
     let opts = a.runtime.options(&model.config, a.seed, Vec::new())?;
@@ -72,7 +74,7 @@ pub fn run(a: Args) -> Result<()> {
         ..ServeOptions::new(SocketAddr::new(a.host, a.port))
     };
     let prediction = model.config.prediction();
-    let policy = Policy::new(&model, tok, opts, prediction)?;
+    let policy = Policy::new(&model, enc, opts, prediction)?;
     let server = Server::start(policy, move || device::open_any(any, choice), serve)?;
     server.stop_on_signals()?;
     let mut out = std::io::stdout();

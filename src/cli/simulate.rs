@@ -14,7 +14,7 @@ use crate::data::{Dataset, McapOut};
 use crate::error::{Error, Result};
 use crate::level::{Mode, ModeSpec};
 use crate::sampler::SampleOptions;
-use crate::tokenizer::{chamfer, Tokenizer};
+use crate::tokenizer::{chamfer, Encoders, Tokenizer};
 use crate::{bail, ensure, prepare};
 use std::path::PathBuf;
 
@@ -105,8 +105,9 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     let c = &model.config;
     let dropped = dropped_senses(c, &a.drop_sense)?;
     let tok = Tokenizer::load(&a.tokenizer)?;
+    let enc = Encoders::from(tok.clone());
     let ds = Dataset::load(&a.dataset)?;
-    prepare::check_modalities(&c.modalities, &prepare::model_modalities(&ds, Some(&tok)))?;
+    prepare::check_modalities(&c.modalities, &prepare::model_modalities(&ds, &enc))?;
     let outs = ds.out_modalities();
     let m = match &a.modality {
         Some(name) => c.modality_index(name)?,
@@ -143,7 +144,7 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         stamps: all.stamps[first * steps..].to_vec(),
         episode: all.episode[first..].to_vec(),
     };
-    let mut x = prepare::features(&ds, &w, Some(&tok))?;
+    let mut x = prepare::features(&ds, &w, &enc)?;
     let truth_latent = x.clone();
     model.stats.normalize(&mut x);
     let mut spec = ModeSpec::new(Mode::Dynamics, a.history, a.future);

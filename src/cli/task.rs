@@ -9,7 +9,7 @@ use crate::evaluate;
 use crate::runtime::RuntimeOptions;
 use crate::task::camera::Camera;
 use crate::task::sim::SimOptions;
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::Encoders;
 use std::path::PathBuf;
 
 #[derive(clap::Subcommand)]
@@ -52,9 +52,10 @@ pub struct DppoArgs {
     /// The policy to tune (`denoiser/1`, v_prediction or sample).
     #[arg(long)]
     checkpoint: PathBuf,
-    /// A point cloud tokenizer (`pointnet-ae/1`), needed when the model reads point clouds as latents.
+    /// Tokenizers the model reads through: `pointnet-ae/1` for point clouds,
+    /// `patch-ae/1` for camera frames (repeat the flag for both).
     #[arg(long)]
-    tokenizer: Option<PathBuf>,
+    tokenizer: Vec<PathBuf>,
     /// Where the tuned weights go, rewritten after every iteration.
     #[arg(long)]
     output: PathBuf,
@@ -114,9 +115,10 @@ pub struct DaggerArgs {
     /// The policy that drives (`denoiser/1` or `fdp/1`).
     #[arg(long)]
     checkpoint: PathBuf,
-    /// A point cloud tokenizer (`pointnet-ae/1`), needed when the model reads point clouds as latents.
+    /// Tokenizers the model reads through: `pointnet-ae/1` for point clouds,
+    /// `patch-ae/1` for camera frames (repeat the flag for both).
     #[arg(long)]
-    tokenizer: Option<PathBuf>,
+    tokenizer: Vec<PathBuf>,
     /// Episodes to run and relabel.
     #[arg(long)]
     episodes: usize,
@@ -198,9 +200,10 @@ pub struct EvalArgs {
     /// The policy (`denoiser/1` or `fdp/1`).
     #[arg(long)]
     checkpoint: PathBuf,
-    /// A point cloud tokenizer (`pointnet-ae/1`), needed when the model reads point clouds as latents.
+    /// Tokenizers the model reads through: `pointnet-ae/1` for point clouds,
+    /// `patch-ae/1` for camera frames (repeat the flag for both).
     #[arg(long)]
-    tokenizer: Option<PathBuf>,
+    tokenizer: Vec<PathBuf>,
     /// Episodes, each from a random configuration.
     #[arg(long, default_value_t = 50)]
     episodes: usize,
@@ -263,9 +266,10 @@ pub struct BenchArgs {
     /// The monitor (`denoiser/1` or `fdp/1`) that scores the windows.
     #[arg(long)]
     checkpoint: PathBuf,
-    /// A point cloud tokenizer (`pointnet-ae/1`), needed when the model reads point clouds as latents.
+    /// Tokenizers the model reads through: `pointnet-ae/1` for point clouds,
+    /// `patch-ae/1` for camera frames (repeat the flag for both).
     #[arg(long)]
-    tokenizer: Option<PathBuf>,
+    tokenizer: Vec<PathBuf>,
     /// Labelled windows to score (60: the protocol docs/benchmarks.md reports).
     #[arg(long, default_value_t = 60)]
     windows: usize,
@@ -319,11 +323,10 @@ pub fn run(c: Command) -> Result<()> {
 }
 
 fn dagger(a: DaggerArgs) -> Result<()> {
-    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let enc = Encoders::load(&a.tokenizer)?;
     let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
     let opts = a.runtime.options(&model.config, a.seed, Vec::new())?;
-    let mut rt =
-        crate::runtime::PolicyRuntime::with_engine(model.clone(), engine, tok.clone(), opts)?;
+    let mut rt = crate::runtime::PolicyRuntime::with_engine(model.clone(), engine, enc, opts)?;
     let run = crate::dagger::DaggerRun {
         episodes: a.episodes,
         seed: a.seed,
@@ -357,7 +360,7 @@ fn dagger(a: DaggerArgs) -> Result<()> {
 
 fn dppo(a: DppoArgs) -> Result<()> {
     let device = crate::device::DeviceChoice::parse(&a.device)?;
-    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let enc = Encoders::load(&a.tokenizer)?;
     let model = crate::checkpoint::load(&a.checkpoint)?;
     let run = crate::dppo::DppoRun {
         iterations: a.iterations,
@@ -389,7 +392,7 @@ fn dppo(a: DppoArgs) -> Result<()> {
     };
     let bar = progress::bar(a.iterations as u64, "iterations");
     let start = std::time::Instant::now();
-    crate::dppo::finetune(model, tok.as_ref(), device, &run, |it, model| {
+    crate::dppo::finetune(model, &enc, device, &run, |it, model| {
         crate::checkpoint::save(model, &a.output)?;
         let u = &it.update;
         bar.suspend(|| eprintln!(
@@ -438,7 +441,7 @@ fn parse_noisy(s: &str) -> std::result::Result<(String, usize), String> {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
-    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let enc = Encoders::load(&a.tokenizer)?;
     let (model, engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
     let sim = SimOptions {
         pc_noise: a.pc_noise,
@@ -446,7 +449,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         pc_occlusion: a.pc_occlusion,
         no_wrench: a.no_wrench,
         max_steps: a.max_steps,
-        camera: evaluate::camera_for(&model.config)?,
+        camera: evaluate::camera_for(&model.config, &enc)?,
         rgb_color: a.rgb_color,
         rgb_distractors: a.rgb_distractors,
         rgb_occlusion: a.rgb_occlusion,
@@ -473,7 +476,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         &a.device,
         a.seed,
     )?;
-    let r = evaluate::closed_loop_with(&model, engine, tok.as_ref(), &run, progress)?;
+    let r = evaluate::closed_loop_with(&model, engine, &enc, &run, progress)?;
     bar.finish_and_clear();
     if a.json {
         println!(
@@ -498,13 +501,13 @@ fn eval(a: EvalArgs) -> Result<()> {
 
 fn bench(a: BenchArgs) -> Result<()> {
     let (model, mut engine) = super::inputs::open(&a.checkpoint, &a.device, false)?;
-    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let enc = Encoders::load(&a.tokenizer)?;
     let levels = match &a.levels {
         Some(l) => super::anomaly::parse_levels(l)?,
         None => evaluate::BENCH_LEVELS.to_vec(),
     };
     let spinner = progress::spinner(format!("rolling out {} anomalous windows", a.windows));
-    let windows = evaluate::anomaly_windows(&model, tok.as_ref(), a.window, a.windows, a.seed)?;
+    let windows = evaluate::anomaly_windows(&model, &enc, a.window, a.windows, a.seed)?;
     spinner.finish_and_clear();
     let r = evaluate::anomaly_bench(engine.as_mut(), &windows, &levels, a.samples, a.seed)?;
     if a.json {

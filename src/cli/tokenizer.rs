@@ -1,28 +1,39 @@
-//! `forcing tokenizer train|encode|decode` (SPEC §5).
+//! `forcing tokenizer train|encode|decode` (SPEC §5; the image tokenizer of
+//! docs/tokenizer.md for camera modalities).
 
-use crate::data::Dataset;
+use crate::data::{Dataset, OutKind};
 use crate::error::{Error, Result};
 use crate::tensors::{self, Out, TensorFile};
-use crate::tokenizer::{LrSchedule, Tokenizer, TokenizerConfig};
+use crate::tokenizer::image::metrics;
+use crate::tokenizer::{
+    Encoders, ImageTokenizer, ImageTokenizerConfig, LrSchedule, Tokenizer, TokenizerConfig,
+};
 use crate::{bail, ensure};
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Subcommand)]
 pub enum Command {
-    /// Train a PointNet + diffusion-decoder autoencoder on a dataset's point clouds.
+    /// Train a PointNet + diffusion-decoder autoencoder on a dataset's point
+    /// clouds, or a patch autoencoder on one of its camera modalities.
     Train {
-        /// The dataset config (TOML) whose point clouds it learns.
+        /// The dataset config (TOML) whose point clouds or frames it learns.
         #[arg(long)]
         dataset: PathBuf,
-        /// The point cloud modality to learn from (default: every point cloud modality).
+        /// The modality to learn from: a camera modality trains an image
+        /// tokenizer (default: every point cloud modality).
         #[arg(long)]
         modality: Option<String>,
-        /// Tokenizer config JSON (widths, z, points); defaults of docs/tokenizer.md otherwise.
+        /// Tokenizer config JSON (point clouds: widths, z, points; frames:
+        /// patch, embed, hidden, z); defaults of docs/tokenizer.md otherwise.
         #[arg(long)]
         config: Option<PathBuf>,
-        /// Where the `pointnet-ae/1` tokenizer goes.
+        /// Where the tokenizer goes (`pointnet-ae/1`, or `patch-ae/1` for frames).
         #[arg(long)]
         output: PathBuf,
+        /// Frames only: a PNG of eight training frames above their
+        /// reconstructions.
+        #[arg(long)]
+        grid: Option<PathBuf>,
         /// Optimiser steps.
         #[arg(long, default_value_t = 2000)]
         steps: usize,
@@ -45,27 +56,48 @@ pub enum Command {
         #[arg(long, default_value_t = 0.0, value_parser = super::train::parse_cloud_shift)]
         cloud_shift: f32,
     },
-    /// Encode point clouds `points [B,N,3]` (raw units) into latents `z [B,Z]`.
+    /// Encode point clouds `points [B,N,3]` (raw units), or frames
+    /// `frames [B,C,H,W]` with an image tokenizer, into latents `z [B,Z]`.
     Encode {
-        /// The tokenizer (`pointnet-ae/1`).
+        /// The tokenizer (`pointnet-ae/1` or `patch-ae/1`).
         #[arg(long)]
         tokenizer: PathBuf,
-        /// Tensor `points [B,N,3]` (f32, raw units).
+        /// Tensor `points [B,N,3]` or `frames [B,C,H,W]` (f32, raw units).
         #[arg(long)]
         input: PathBuf,
         /// Where tensor `z [B,Z]` goes.
         #[arg(long)]
         output: PathBuf,
     },
-    /// DDPM-sample point clouds `points [B,N,3]` from latents `z [B,Z]`.
+    /// Reconstruction error of an image tokenizer on a dataset's frames
+    /// (MSE, PSNR and SSIM over every frame of the camera modality).
+    Eval {
+        /// The image tokenizer (`patch-ae/1`).
+        #[arg(long)]
+        tokenizer: PathBuf,
+        /// The dataset config (TOML), e.g. held-out episodes.
+        #[arg(long)]
+        dataset: PathBuf,
+        /// The camera modality.
+        #[arg(long)]
+        modality: String,
+        /// A PNG of eight frames above their reconstructions.
+        #[arg(long)]
+        grid: Option<PathBuf>,
+        /// One JSON object on stdout instead of the line on stderr.
+        #[arg(long)]
+        json: bool,
+    },
+    /// DDPM-sample point clouds `points [B,N,3]` from latents `z [B,Z]`, or
+    /// decode frames `frames [B,C,H,W]` with an image tokenizer.
     Decode {
-        /// The tokenizer (`pointnet-ae/1`).
+        /// The tokenizer (`pointnet-ae/1` or `patch-ae/1`).
         #[arg(long)]
         tokenizer: PathBuf,
         /// Tensor `z [B,Z]` (f32).
         #[arg(long)]
         input: PathBuf,
-        /// Where tensor `points [B,N,3]` goes.
+        /// Where tensor `points [B,N,3]` (or `frames [B,C,H,W]`) goes.
         #[arg(long)]
         output: PathBuf,
         /// Points per cloud (default: the tokenizer's `points`).
@@ -84,6 +116,7 @@ pub fn run(c: Command) -> Result<()> {
             modality,
             config,
             output,
+            grid,
             steps,
             batch,
             lr,
@@ -97,6 +130,37 @@ pub fn run(c: Command) -> Result<()> {
             };
             lr.check()?;
             let ds = Dataset::load(&dataset)?;
+            let o = TrainOptions {
+                steps,
+                batch,
+                lr,
+                seed,
+                cloud_shift,
+            };
+            let outs = ds.out_modalities();
+            let camera = outs.iter().position(|m| {
+                matches!(m.kind, OutKind::Image(_)) && modality.as_deref() == Some(&m.name)
+            });
+            if let Some(i) = camera {
+                ensure!(
+                    cloud_shift == 0.0,
+                    "--cloud-shift applies to point clouds, not the camera modality '{}'",
+                    outs[i].name
+                );
+                let tok = train_image_on(&ds, i, config.as_deref(), &o)?;
+                tok.save(&output)?;
+                eprintln!("wrote {}", output.display());
+                let r = Reconstruction::of(&tok, &ds, i)?;
+                eprintln!("{}", r.line(&outs[i].name));
+                if let Some(g) = &grid {
+                    r.grid(&tok, &outs[i].name, g)?;
+                }
+                return Ok(());
+            }
+            ensure!(
+                grid.is_none(),
+                "--grid draws camera frames; pick a camera modality with --modality"
+            );
             let cfg = match config {
                 Some(p) => {
                     let text = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
@@ -105,27 +169,58 @@ pub fn run(c: Command) -> Result<()> {
                 }
                 None => TokenizerConfig::default(),
             };
-            let (tok, count, n) = train_on(
-                &ds,
-                &dataset,
-                modality.as_deref(),
-                cfg,
-                &TrainOptions {
-                    steps,
-                    batch,
-                    lr,
-                    seed,
-                    cloud_shift,
-                },
-            )?;
+            let (tok, count, n) = train_on(&ds, &dataset, modality.as_deref(), cfg, &o)?;
             tok.save(&output)?;
             eprintln!("wrote {} ({count} clouds of {n} points)", output.display());
+        }
+        Command::Eval {
+            tokenizer,
+            dataset,
+            modality,
+            grid,
+            json,
+        } => {
+            let Some(tok) = Encoders::load(&[&tokenizer])?.image else {
+                bail!(
+                    "{}: not an image tokenizer; eval measures patch-ae/1 files",
+                    tokenizer.display()
+                );
+            };
+            let ds = Dataset::load(&dataset)?;
+            let outs = ds.out_modalities();
+            let Some(i) = outs.iter().position(|m| m.name == modality) else {
+                bail!("{}: no modality named '{modality}'", dataset.display());
+            };
+            let r = Reconstruction::of(&tok, &ds, i)?;
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "frames": r.n, "mse": r.mse, "psnr_db": r.psnr(), "ssim": r.ssim
+                    })
+                );
+            } else {
+                eprintln!("{}", r.line(&modality));
+            }
+            if let Some(g) = &grid {
+                r.grid(&tok, &modality, g)?;
+            }
         }
         Command::Encode {
             tokenizer,
             input,
             output,
         } => {
+            if let Some(tok) = Encoders::load(&[&tokenizer])?.image {
+                let c = &tok.config;
+                let mut f = TensorFile::read(&input)?;
+                let want = [None, Some(c.channels), Some(c.height), Some(c.width)];
+                let (shape, frames) = f.take_f32("frames", &want)?;
+                super::inputs::no_extra(&f)?;
+                let z = tok.encode(&frames, shape[0])?;
+                let out = [("z".into(), vec![shape[0], c.z], Out::F32(&z))];
+                return tensors::write(&output, &out, None);
+            }
             let tok = Tokenizer::load(&tokenizer)?;
             let mut f = TensorFile::read(&input)?;
             let (shape, pts) = f.take_f32("points", &[None, None, Some(3)])?;
@@ -144,6 +239,24 @@ pub fn run(c: Command) -> Result<()> {
             points,
             seed,
         } => {
+            if let Some(tok) = Encoders::load(&[&tokenizer])?.image {
+                let c = &tok.config;
+                ensure!(
+                    points.is_none(),
+                    "--points applies to point cloud tokenizers, not the image tokenizer {}",
+                    tokenizer.display()
+                );
+                let mut f = TensorFile::read(&input)?;
+                let (shape, z) = f.take_f32("z", &[None, Some(c.z)])?;
+                super::inputs::no_extra(&f)?;
+                let frames = tok.decode(&z, shape[0])?;
+                let dims = vec![shape[0], c.channels, c.height, c.width];
+                return tensors::write(
+                    &output,
+                    &[("frames".into(), dims, Out::F32(&frames))],
+                    None,
+                );
+            }
             let tok = Tokenizer::load(&tokenizer)?;
             let mut f = TensorFile::read(&input)?;
             let (shape, z) = f.take_f32("z", &[None, Some(tok.config.z)])?;
@@ -205,7 +318,13 @@ pub(super) fn train_on(
     cfg.points = n;
     let w = ds.windows(1, 1)?;
     let data = if o.cloud_shift > 0.0 {
-        crate::prepare::shifted_features(ds, &w, None, o.cloud_shift, o.seed ^ 0xC10D)?
+        crate::prepare::shifted_features(
+            ds,
+            &w,
+            &Default::default(),
+            o.cloud_shift,
+            o.seed ^ 0xC10D,
+        )?
     } else {
         w.data.clone()
     };
@@ -235,4 +354,145 @@ pub(super) fn train_on(
     )?;
     bar.finish();
     Ok((tok, count, n))
+}
+
+/// Every frame of the camera modality `i` of `ds` (`[n, C, H, W]`), with
+/// its layout.
+fn camera_frames(ds: &Dataset, i: usize) -> Result<(Vec<f32>, usize, crate::config::ImageShape)> {
+    let outs = ds.out_modalities();
+    let OutKind::Image(s) = outs[i].kind else {
+        bail!("modality '{}' is not a camera modality", outs[i].name);
+    };
+    let w = ds.windows(1, 1)?;
+    let span = ds.spans()[i].clone();
+    let frames = w
+        .data
+        .chunks_exact(w.dim)
+        .flat_map(|row| row[span.clone()].iter().copied())
+        .collect();
+    Ok((frames, w.batch, s))
+}
+
+/// Trains an image tokenizer on every frame of the camera modality `i` of
+/// `ds`, with the widths of the JSON at `config` (defaults otherwise).
+fn train_image_on(
+    ds: &Dataset,
+    i: usize,
+    config: Option<&Path>,
+    o: &TrainOptions,
+) -> Result<ImageTokenizer> {
+    let (frames, n, s) = camera_frames(ds, i)?;
+    let cfg = match config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
+            ImageTokenizerConfig::from_json_for(&text, s.channels, s.height, s.width)
+                .map_err(|e| Error::Msg(format!("{}: {e}", p.display())))?
+        }
+        None => ImageTokenizerConfig::for_frame(s.channels, s.height, s.width),
+    };
+    cfg.validate()?;
+    let mut tok = ImageTokenizer::init(cfg, o.seed)?;
+    tok.fit_norm(&frames, n)?;
+    let bar = super::progress::bar(o.steps as u64, "image tokenizer");
+    tok.train(&frames, n, o.steps, o.batch, o.lr, o.seed, |step, loss| {
+        bar.set_position(step as u64);
+        bar.set_message(format!("loss {loss:.4}"));
+    })?;
+    bar.finish();
+    Ok(tok)
+}
+
+/// An image tokenizer's reconstructions of a camera modality's frames.
+struct Reconstruction {
+    frames: Vec<f32>,
+    recon: Vec<f32>,
+    n: usize,
+    shape: crate::config::ImageShape,
+    mse: f64,
+    /// Mean SSIM over the frames.
+    ssim: f64,
+}
+
+impl Reconstruction {
+    fn of(tok: &ImageTokenizer, ds: &Dataset, i: usize) -> Result<Reconstruction> {
+        let (frames, n, shape) = camera_frames(ds, i)?;
+        let c = &tok.config;
+        ensure!(
+            (shape.channels, shape.height, shape.width) == (c.channels, c.height, c.width),
+            "modality '{}' has frames of {} × {} × {}, the tokenizer reads {} × {} × {}",
+            ds.out_modalities()[i].name,
+            shape.channels,
+            shape.height,
+            shape.width,
+            c.channels,
+            c.height,
+            c.width
+        );
+        let recon = tok.decode(&tok.encode(&frames, n)?, n)?;
+        let dim = c.frame_dim();
+        let ssim = frames
+            .chunks_exact(dim)
+            .zip(recon.chunks_exact(dim))
+            .map(|(a, b)| metrics::ssim(a, b, c.channels, c.height, c.width))
+            .sum::<f64>()
+            / n as f64;
+        Ok(Reconstruction {
+            mse: metrics::mse(&frames, &recon),
+            frames,
+            recon,
+            n,
+            shape,
+            ssim,
+        })
+    }
+
+    fn psnr(&self) -> f64 {
+        metrics::psnr(self.mse)
+    }
+
+    fn line(&self, name: &str) -> String {
+        let s = self.shape;
+        format!(
+            "'{name}': {} frames of {} × {} × {}: reconstruction MSE {:.5}, PSNR {:.1} dB, SSIM {:.3}",
+            self.n,
+            s.channels,
+            s.height,
+            s.width,
+            self.mse,
+            self.psnr(),
+            self.ssim
+        )
+    }
+
+    /// Eight frames, evenly spaced, above their reconstructions.
+    fn grid(&self, tok: &ImageTokenizer, name: &str, path: &Path) -> Result<()> {
+        let dim = tok.config.frame_dim();
+        let cols = 8.min(self.n);
+        let picks: Vec<usize> = (0..cols).map(|k| k * self.n / cols).collect();
+        let take = |v: &[f32]| -> Vec<f32> {
+            picks
+                .iter()
+                .flat_map(|&f| v[f * dim..(f + 1) * dim].iter().copied())
+                .collect()
+        };
+        let columns: Vec<String> = picks.iter().map(|f| format!("frame {f}")).collect();
+        crate::plot::FrameGrid {
+            title: &format!(
+                "'{name}': frames and their reconstructions (PSNR {:.1} dB, SSIM {:.3})",
+                self.psnr(),
+                self.ssim
+            ),
+            rows: &[
+                ("frame".to_string(), take(&self.frames)),
+                ("reconstruction".to_string(), take(&self.recon)),
+            ],
+            channels: self.shape.channels,
+            height: self.shape.height,
+            width: self.shape.width,
+            columns: &columns,
+        }
+        .write(path)?;
+        eprintln!("wrote {}", path.display());
+        Ok(())
+    }
 }

@@ -12,7 +12,7 @@ use crate::fdp::{FdpTrainer, ResidualConfig};
 use crate::model::{Denoiser, Stats};
 use crate::prepare;
 use crate::runtime::OBS_CLIP;
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::Encoders;
 use crate::train::{Resumable, StepStats, TrainConfig, Trainer, Training};
 use crate::{bail, ensure};
 use std::path::{Path, PathBuf};
@@ -30,9 +30,10 @@ pub struct Args {
     /// (everything `--resume` needs), `NAME.loss.csv`, `NAME.loss.png`.
     #[arg(long)]
     pub(super) output: PathBuf,
-    /// A frozen point cloud tokenizer: point cloud modalities become latents.
+    /// Tokenizers frozen while the denoiser trains: `pointnet-ae/1` for point clouds,
+    /// `patch-ae/1` for camera frames (repeat the flag for both).
     #[arg(long)]
-    pub(super) tokenizer: Option<PathBuf>,
+    pub(super) tokenizer: Vec<PathBuf>,
     /// Total optimiser steps (the length of the learning-rate schedule).
     #[arg(long, default_value_t = 2000)]
     pub(super) steps: u64,
@@ -162,24 +163,20 @@ fn beside(path: &Path, suffix: &str) -> PathBuf {
     path.with_file_name(format!("{stem}.{suffix}"))
 }
 
-fn model_config(path: &Path, ds: &Dataset, tok: Option<&Tokenizer>) -> Result<Config> {
+fn model_config(path: &Path, ds: &Dataset, enc: &Encoders) -> Result<Config> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let v: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| Error::Msg(format!("{}: bad config: {e}", path.display())))?;
-    config_for(v, ds, tok).map_err(|e| Error::Msg(format!("{}: {e}", path.display())))
+    config_for(v, ds, enc).map_err(|e| Error::Msg(format!("{}: {e}", path.display())))
 }
 
 /// A model config JSON completed for the dataset: `modalities` from the
 /// dataset when left out, `prediction` `v_prediction` by default.
-pub(super) fn config_for(
-    mut v: serde_json::Value,
-    ds: &Dataset,
-    tok: Option<&Tokenizer>,
-) -> Result<Config> {
+pub(super) fn config_for(mut v: serde_json::Value, ds: &Dataset, enc: &Encoders) -> Result<Config> {
     let Some(obj) = v.as_object_mut() else {
         bail!("bad config: not a JSON object");
     };
-    let data_mods = prepare::model_modalities(ds, tok);
+    let data_mods = prepare::model_modalities(ds, enc);
     obj.entry("modalities")
         .or_insert_with(|| serde_json::to_value(&data_mods).expect("JSON"));
     obj.entry("prediction")
@@ -195,7 +192,7 @@ fn windows(
     a: &Args,
     cfg: &Config,
     ds: &Dataset,
-    tok: Option<&Tokenizer>,
+    enc: &Encoders,
     stats: Option<&Stats>,
 ) -> Result<(Vec<f32>, [usize; 3], Stats)> {
     ensure!(
@@ -206,9 +203,9 @@ fn windows(
     );
     let w = ds.windows(a.window, a.stride)?;
     let mut x = if a.cloud_shift > 0.0 {
-        prepare::shifted_features(ds, &w, tok, a.cloud_shift, a.seed ^ 0xC10D)?
+        prepare::shifted_features(ds, &w, enc, a.cloud_shift, a.seed ^ 0xC10D)?
     } else {
-        prepare::features(ds, &w, tok)?
+        prepare::features(ds, &w, enc)?
     };
     let d = cfg.feature_dim();
     let stats = stats.cloned().unwrap_or_else(|| prepare::stats(&x, d));
@@ -239,17 +236,17 @@ fn train_config(a: &Args) -> TrainConfig {
 
 pub fn run(a: Args) -> Result<()> {
     let ds = Dataset::load(&a.dataset)?;
-    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let enc = Encoders::load(&a.tokenizer)?;
     let Some(config) = &a.config else {
         bail!("forcing train needs --config CFG.json");
     };
-    let cfg = model_config(config, &ds, tok.as_ref())?;
-    train_on(&ds, tok.as_ref(), cfg, &a)
+    let cfg = model_config(config, &ds, &enc)?;
+    train_on(&ds, &enc, cfg, &a)
 }
 
 /// `train` of a loaded dataset and tokenizer, for the model `cfg`.
-pub(super) fn train_on(ds: &Dataset, tok: Option<&Tokenizer>, cfg: Config, a: &Args) -> Result<()> {
-    let (x, shape, stats) = windows(a, &cfg, ds, tok, None)?;
+pub(super) fn train_on(ds: &Dataset, enc: &Encoders, cfg: Config, a: &Args) -> Result<()> {
+    let (x, shape, stats) = windows(a, &cfg, ds, enc, None)?;
     if let Some(p) = &a.export_windows {
         return export_windows(p, &cfg, &x, shape, &stats);
     }
@@ -273,15 +270,15 @@ pub(super) fn train_on(ds: &Dataset, tok: Option<&Tokenizer>, cfg: Config, a: &A
 pub fn run_residual(r: ResidualArgs) -> Result<()> {
     let a = &r.common;
     let ds = Dataset::load(&a.dataset)?;
-    let tok = a.tokenizer.as_deref().map(Tokenizer::load).transpose()?;
+    let enc = Encoders::load(&a.tokenizer)?;
     let base = checkpoint::load(&r.base)?;
     prepare::check_modalities(
         &base.config.modalities,
-        &prepare::model_modalities(&ds, tok.as_ref()),
+        &prepare::model_modalities(&ds, &enc),
     )
     .map_err(|e| Error::Msg(format!("{}: {e}", r.base.display())))?;
     // The base's statistics, so the residual sees the units the base was trained in.
-    let (x, shape, _) = windows(a, &base.config, &ds, tok.as_ref(), Some(&base.stats))?;
+    let (x, shape, _) = windows(a, &base.config, &ds, &enc, Some(&base.stats))?;
     if let Some(p) = &a.export_windows {
         return export_windows(p, &base.config, &x, shape, &base.stats);
     }

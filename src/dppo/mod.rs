@@ -19,7 +19,7 @@ use crate::runtime::RuntimeOptions;
 use crate::sampler::SampleOptions;
 use crate::task::generate::episode_seeds;
 use crate::task::sim::SimOptions;
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::Encoders;
 use chain::Steps;
 use std::time::Instant;
 use update::{advantages, Credit, Learner, PpoConfig, UpdateStats};
@@ -61,7 +61,7 @@ pub struct Iteration {
 /// the runtime plans with it by default.
 pub fn finetune(
     model: Denoiser,
-    tok: Option<&Tokenizer>,
+    enc: &Encoders,
     device: DeviceChoice,
     run: &DppoRun,
     mut after: impl FnMut(&Iteration, &Denoiser) -> Result<()>,
@@ -106,7 +106,7 @@ pub fn finetune(
         let episodes = rollout::rollouts(
             engine.as_forward(),
             &learner.model,
-            tok,
+            enc,
             &scenes,
             run.group,
             &runtime,

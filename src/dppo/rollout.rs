@@ -9,7 +9,7 @@ use crate::evaluate::{readings, task_action};
 use crate::model::Denoiser;
 use crate::runtime::{History, RuntimeOptions};
 use crate::task::sim::{SimOptions, Simulator};
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::Encoders;
 use std::collections::BTreeMap;
 
 /// One episode: which scene, how it ended, and every plan's chain.
@@ -51,7 +51,7 @@ pub const PLAN_STRIDE: u64 = 1 << 20;
 pub fn rollouts(
     f: &mut dyn Forward,
     model: &Denoiser,
-    tok: Option<&Tokenizer>,
+    enc: &Encoders,
     scenes: &[u64],
     group: usize,
     runtime: &RuntimeOptions,
@@ -71,7 +71,7 @@ pub fn rollouts(
             seed: runtime.seed.wrapping_add(e as u64 * PLAN_STRIDE),
             ..runtime.clone()
         };
-        let history = History::new(model.clone(), tok.cloned(), opts)?;
+        let history = History::new(model.clone(), enc.clone(), opts)?;
         let mut s = Simulator::new(sim.clone())?;
         let obs = s.reset(scene);
         episodes.push(Episode {
@@ -89,7 +89,8 @@ pub fn rollouts(
         let mut due: BTreeMap<usize, Vec<(usize, Window)>> = BTreeMap::new();
         for (e, (_, history, obs)) in envs.iter_mut().enumerate() {
             let Some(obs) = obs else { continue };
-            history.observe(&readings(cfg, obs)?)?;
+            let r = readings(cfg, history.encoders(), obs)?;
+            history.observe(&r)?;
             if history.needs_plan() {
                 let (x, blocks, opts) = history.plan_window(prediction)?;
                 due.entry(blocks.steps)

@@ -11,12 +11,14 @@
 //! - `net`: what one forward records (a denoiser, or an FDP model's two trunks);
 //! - `trunk`: the embedding, blocks and head of one transformer trunk;
 //! - `fusion`: the fused-sense front-end of SPEC §9 (inference only);
+//! - `pointnet`, `image`: the point cloud and image tokenizers' encoders;
 //! - `tables`: the lookup tables the kernels read (modality of each feature,
 //!   modality spans);
 //! - `ops`: single kernels for the tests.
 
 mod denoiser;
 mod fusion;
+mod image;
 pub mod kernels;
 mod net;
 pub mod ops;
@@ -26,6 +28,7 @@ mod tables;
 mod trunk;
 
 pub use denoiser::GpuDenoiser;
+pub use image::GpuImageEncoder;
 pub use params::StepCoeffs;
 pub use pointnet::GpuPointNet;
 

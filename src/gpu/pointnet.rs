@@ -160,7 +160,7 @@ impl GpuPointNet {
 }
 
 /// A matmul over whole rows of `x` into whole rows of `y`.
-fn dense(
+pub(super) fn dense(
     g: &Gpu,
     weights: &wgpu::Buffer,
     l: Linear,

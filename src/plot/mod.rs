@@ -13,10 +13,13 @@
 //! - [`Heatmap`]: a modality × step grid of scores with a colour bar.
 //! - [`time_panels`]: stacked time series sharing a time axis.
 //! - [`xy_panels`]: curves of y against x, panels side by side.
+//! - [`FrameGrid`]: labelled rows of camera frames.
 
+mod frames;
 mod heatmap;
 mod lines;
 
+pub use frames::FrameGrid;
 pub use heatmap::{colour, Heatmap};
 pub use lines::{
     loss_curve, panels_size, time_panels, xy_panels, Panel, Series, XyPanel, XySeries, LOSS_SIZE,

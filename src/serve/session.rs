@@ -10,19 +10,19 @@ use crate::level::Blocks;
 use crate::model::Denoiser;
 use crate::runtime::{History, Reading, RuntimeOptions};
 use crate::sampler::SampleOptions;
-use crate::tokenizer::Tokenizer;
+use crate::tokenizer::Encoders;
 use crate::{bail, ensure};
 use rmpv::Value;
 use std::sync::Arc;
 
 /// What every connection shares: the model's description (config,
 /// statistics, schedule; its weights live in the batcher's engine), the
-/// tokenizer and the runtime options.
+/// tokenizers and the runtime options.
 pub struct Policy {
     /// The planner's inputs and outputs, without weights: `History` reads
     /// only the config, statistics and schedule.
     pub model: Denoiser,
-    pub tokenizer: Option<Tokenizer>,
+    pub encoders: Encoders,
     /// The runtime's options as given (`execute` is advertised to clients).
     pub opts: RuntimeOptions,
     /// What the planning engine answers with.
@@ -34,7 +34,7 @@ pub struct Policy {
 impl Policy {
     pub fn new(
         model: &Denoiser,
-        tokenizer: Option<Tokenizer>,
+        encoders: Encoders,
         opts: RuntimeOptions,
         prediction: Prediction,
     ) -> Result<Policy> {
@@ -43,10 +43,10 @@ impl Policy {
             ..model.clone()
         };
         // Checks the options against the model once, before any client.
-        History::new(model.clone(), tokenizer.clone(), opts.clone())?;
+        History::new(model.clone(), encoders.clone(), opts.clone())?;
         Ok(Policy {
             model,
-            tokenizer,
+            encoders,
             opts,
             prediction,
             device: String::new(),
@@ -110,7 +110,18 @@ impl Policy {
             ("eta", Value::F64(o.eta as f64)),
             ("min_sigma", Value::F64(o.min_sigma as f64)),
             ("seed", Value::from(o.seed)),
-            ("tokenizer", Value::Boolean(self.tokenizer.is_some())),
+            ("tokenizer", Value::Boolean(self.encoders.cloud.is_some())),
+            (
+                "image_tokenizer",
+                match &self.encoders.image {
+                    Some(t) => protocol::map(vec![
+                        ("channels", Value::from(t.config.channels as u64)),
+                        ("height", Value::from(t.config.height as u64)),
+                        ("width", Value::from(t.config.width as u64)),
+                    ]),
+                    None => Value::Nil,
+                },
+            ),
             ("device", Value::from(self.device.as_str())),
             ("max_frame_bytes", Value::from(max_frame_bytes as u64)),
         ]))
@@ -158,7 +169,7 @@ impl Session {
             seed,
             ..policy.opts.clone()
         };
-        History::new(policy.model.clone(), policy.tokenizer.clone(), opts)
+        History::new(policy.model.clone(), policy.encoders.clone(), opts)
     }
 
     /// Handles one decoded frame.
@@ -276,8 +287,9 @@ pub fn to_readings(
                 [] if m.dim == 1 => Reading::Features(values),
                 [d] if *d == m.dim => Reading::Features(values),
                 [_, 3] if !values.is_empty() => Reading::Points(values),
+                [_, _, _] if !values.is_empty() => Reading::Frame(values),
                 _ => bail!(
-                    "modality '{name}': shape {shape:?}; expected [{}] features or [P, 3] points",
+                    "modality '{name}': shape {shape:?}; expected [{}] features, [P, 3] points or a [C, H, W] frame",
                     m.dim
                 ),
             },

@@ -64,7 +64,7 @@ impl Tokenizer {
     }
 }
 
-fn from_file(mut file: TensorFile) -> Result<Tokenizer> {
+pub(crate) fn from_file(mut file: TensorFile) -> Result<Tokenizer> {
     let path = file.path.clone();
     match file.metadata.get(FORMAT_KEY).map(String::as_str) {
         Some(TOKENIZER_FORMAT) => {}

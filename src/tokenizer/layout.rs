@@ -39,12 +39,20 @@ pub struct TokLayout {
     pub len: usize,
 }
 
-struct Builder {
-    tensors: Vec<TensorSlot>,
-    len: usize,
+/// Lays tensors out one after another in one flat buffer.
+pub(super) struct Builder {
+    pub tensors: Vec<TensorSlot>,
+    pub len: usize,
 }
 
 impl Builder {
+    pub fn new() -> Builder {
+        Builder {
+            tensors: Vec::new(),
+            len: 0,
+        }
+    }
+
     fn push(&mut self, name: String, shape: Vec<usize>) -> usize {
         let offset = self.len;
         self.len += shape.iter().product::<usize>();
@@ -56,7 +64,7 @@ impl Builder {
         offset
     }
 
-    fn lin(&mut self, prefix: &str, out: usize, inp: usize, bias: bool) -> Lin {
+    pub fn lin(&mut self, prefix: &str, out: usize, inp: usize, bias: bool) -> Lin {
         let w = self.push(format!("{prefix}.weight"), vec![out, inp]);
         let b = bias.then(|| self.push(format!("{prefix}.bias"), vec![out]));
         Lin { w, b, out, inp }
@@ -70,10 +78,7 @@ fn pairs(widths: &[usize]) -> impl Iterator<Item = (usize, usize)> + '_ {
 
 impl TokLayout {
     pub fn new(cfg: &TokenizerConfig) -> TokLayout {
-        let mut b = Builder {
-            tensors: Vec::new(),
-            len: 0,
-        };
+        let mut b = Builder::new();
         let mlp_w: Vec<usize> = std::iter::once(3)
             .chain(cfg.encoder_mlp.iter().copied())
             .collect();
@@ -122,4 +127,25 @@ impl TokLayout {
         }
         out
     }
+}
+
+/// PyTorch's default `nn.Linear` initialisation of every linear in `lins`
+/// (weights and biases uniform in ±1/sqrt(fan_in)), drawn from `seed` in
+/// the order given, weight before bias, into a buffer of `len` values.
+pub(super) fn init_linears(lins: &[Lin], len: usize, seed: u64) -> Vec<f32> {
+    let mut params = vec![0.0f32; len];
+    let mut rng = crate::rng::Rng::new(seed);
+    for l in lins {
+        let bound = 1.0 / (l.inp as f64).sqrt();
+        let mut fill = |range: std::ops::Range<usize>| {
+            for v in &mut params[range] {
+                *v = ((2.0 * rng.uniform() - 1.0) * bound) as f32;
+            }
+        };
+        fill(l.w..l.w + l.out * l.inp);
+        if let Some(b) = l.b {
+            fill(b..b + l.out);
+        }
+    }
+    params
 }

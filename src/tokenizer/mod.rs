@@ -10,7 +10,9 @@
 
 pub mod chamfer;
 pub mod config;
+pub mod encoders;
 pub mod format;
+pub mod image;
 pub mod layout;
 pub mod net;
 pub mod ops;
@@ -19,6 +21,8 @@ pub mod train;
 
 pub use chamfer::chamfer;
 pub use config::TokenizerConfig;
+pub use encoders::Encoders;
+pub use image::{ImageTokenizer, ImageTokenizerConfig};
 pub use layout::TokLayout;
 pub use schedule::PointSchedule;
 pub use train::LrSchedule;
@@ -105,21 +109,8 @@ impl Tokenizer {
     pub fn init(config: TokenizerConfig, seed: u64) -> Result<Tokenizer> {
         config.validate()?;
         let layout = TokLayout::new(&config);
-        let mut params = vec![0.0f32; layout.len];
-        let mut rng = Rng::new(seed);
-        // `lins()` lists the linears in file order, weight before bias.
-        for l in layout.lins() {
-            let bound = 1.0 / (l.inp as f64).sqrt();
-            let mut fill = |range: std::ops::Range<usize>| {
-                for v in &mut params[range] {
-                    *v = ((2.0 * rng.uniform() - 1.0) * bound) as f32;
-                }
-            };
-            fill(l.w..l.w + l.out * l.inp);
-            if let Some(b) = l.b {
-                fill(b..b + l.out);
-            }
-        }
+        // `lins()` lists the linears in file order.
+        let params = layout::init_linears(&layout.lins(), layout.len, seed);
         Ok(Tokenizer {
             config,
             layout,
