@@ -27,6 +27,12 @@
 # Environment (defaults = the measured setup of docs/fusion.md): STEPS=1500
 # BATCH=32 WINDOW=8 SEEDS="1 2" SINGLE_SEEDS="1" SIM_WINDOWS=12 SIM_STEPS=20
 # SIM_SEED=0 EXTRA_SIM_SEEDS="1 2" NICE=19 FORCING=target/release/forcing.
+# IMAGE_TOKENIZER=IMG (a `patch-ae/1` file; the folders recorded with
+# `task generate --rgb`): every view also holds the `rgb` camera modality of
+# the folders' dataset_rgb.toml, the models read it through IMG, and
+# `simulate --modality rgb` predicts the future frames, scored by frame MSE,
+# PSNR and SSIM (METRICS, `key:label:digits` of simulate's JSON, comma-separated;
+# default latent MSE and Chamfer, or those three with IMAGE_TOKENIZER).
 # Checkpoints and simulate outputs already in OUT_DIR are reused, so an
 # interrupted run continues where it stopped. Everything runs sequentially
 # under `nice -n $NICE`; wall times go to OUT_DIR/times.tsv, the tables to
@@ -62,6 +68,21 @@ FORCING=${FORCING:-$root/target/release/forcing}
 [ -x "$FORCING" ] || die "no forcing binary at $FORCING (cargo build --release)"
 command -v python3 >/dev/null || die "python3 is needed for the tables"
 SENSES=(wrench proprio gripper commanded)
+IMG=${IMAGE_TOKENIZER:-}
+tok_args=(--tokenizer "$TOK")
+sim_args=()
+if [ -n "$IMG" ]; then
+    [ -f "$IMG" ] || die "no image tokenizer file $IMG"
+    IMG=$(cd "$(dirname "$IMG")" && pwd)/$(basename "$IMG")
+    tok_args+=(--tokenizer "$IMG")
+    sim_args=(--modality rgb)
+    for d in "$TRAIN" "$HELD"; do
+        [ -f "$d/dataset_rgb.toml" ] || die "$d has no dataset_rgb.toml (make it with forcing task generate --rgb)"
+    done
+    METRICS=${METRICS:-mse:frame MSE:5,psnr_db:PSNR (dB):2,ssim:SSIM:3}
+else
+    METRICS=${METRICS:-latent_mse:latent MSE:4,chamfer:Chamfer:5}
+fi
 mkdir -p "$OUT/configs" "$OUT/data" "$OUT/models" "$OUT/eval"
 
 # Configs: the small config of docs/fusion.md's measured section.
@@ -87,12 +108,20 @@ done
 
 # Datasets: the senses view, and per sense a view without the other senses
 # (absolute episode globs, written under OUT/data).
-python3 - "$TRAIN" "$HELD" "$OUT/data" "${SENSES[@]}" <<'EOF'
+python3 - "$TRAIN" "$HELD" "$OUT/data" "$IMG" "${SENSES[@]}" <<'EOF'
 import json, os, re, sys, tomllib
-train, held, out, senses = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]
+train, held, out, img, senses = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5:]
 for tag, d in (("train", train), ("held", held)):
     src = os.path.join(d, "dataset_senses.toml")
     text = open(src).read()
+    if img:
+        # The camera block of dataset_rgb.toml, appended to every view.
+        rgb = open(os.path.join(d, "dataset_rgb.toml")).read()
+        blocks = re.split(r"(?m)^\[\[modality\]\]\s*$", rgb)[1:]
+        cam = [b for b in blocks if tomllib.loads("[[modality]]" + b)["modality"][0]["name"] == "rgb"]
+        if not cam:
+            sys.exit(f"fusion-ablations: {d}/dataset_rgb.toml has no rgb modality")
+        text = text.rstrip() + "\n\n[[modality]]" + cam[0]
     spec = tomllib.loads(text)
     names = [m["name"] for m in spec.get("modality", [])]
     missing = [s for s in senses if s not in names]
@@ -122,7 +151,7 @@ train() { # NAME SEED DATA_TAG
         echo "fusion-ablations: training $1 (seed $2)" >&2
         local t0=$SECONDS
         nice -n "$NICE" "$FORCING" train --dataset "$OUT/data/train_$3.toml" \
-            --config "$OUT/configs/$1.json" --tokenizer "$TOK" --output "$ck" \
+            --config "$OUT/configs/$1.json" "${tok_args[@]}" --output "$ck" \
             --steps "$STEPS" --batch "$BATCH" --window "$WINDOW" --seed "$2" \
             >"$OUT/models/$1_s$2/train.log" 2>&1 ||
             die "training $1 seed $2 failed: $(tail -n 1 "$OUT/models/$1_s$2/train.log")"
@@ -138,7 +167,7 @@ evaluate() { # NAME SEED DATA_TAG EVAL DROP [SIM_SEED]
         [ -z "$5" ] || drop=(--drop-sense "$5")
         local t0=$SECONDS
         nice -n "$NICE" "$FORCING" simulate --checkpoint "$OUT/models/$1_s$2/m.safetensors" \
-            --tokenizer "$TOK" --dataset "$OUT/data/held_$3.toml" --windows "$SIM_WINDOWS" \
+            "${tok_args[@]}" "${sim_args[@]}" --dataset "$OUT/data/held_$3.toml" --windows "$SIM_WINDOWS" \
             --steps "$SIM_STEPS" --seed "$sim_seed" "${drop[@]}" --json \
             >"$f.tmp" 2>"$OUT/eval/last.err" ||
             die "simulate $1 seed $2 ($4) failed: $(tail -n 1 "$OUT/eval/last.err")"
@@ -193,10 +222,16 @@ for s in "${SENSES[@]}"; do
     done
 done
 
-python3 - "$manifest" "$SIM_SEED" "${SENSES[@]}" <<'EOF' | tee "$OUT/tables.md"
+python3 - "$manifest" "$SIM_SEED" "$METRICS" "${SENSES[@]}" <<'EOF' | tee "$OUT/tables.md"
 import json, sys
 from collections import defaultdict
-manifest, sim_seed, senses = sys.argv[1], sys.argv[2], sys.argv[3:]
+manifest, sim_seed, metrics, senses = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]
+# (key in simulate's JSON, column label, digits)
+KEYS = [(k, l, int(d)) for k, l, d in (m.split(":") for m in metrics.split(","))]
+LABELS = [l for _, l, _ in KEYS]
+
+def heads(prefix):
+    return [f"{prefix}: {LABELS[0]}"] + LABELS[1:]
 runs = defaultdict(dict)  # (model, eval, sim seed) -> {train seed: per-step rows}
 for line in open(manifest):
     model, seed, ev, sseed, path = line.rstrip("\n").split("\t")
@@ -227,7 +262,7 @@ def cell(model, ev, key, digits):
     return f"{m:.{digits}f} ({', '.join(f'{p:.{digits}f}' for p in per)})"
 
 def cells(model, ev):
-    return [cell(model, ev, "latent_mse", 4), cell(model, ev, "chamfer", 5)]
+    return [cell(model, ev, k, d) for k, _, d in KEYS]
 
 def seeds(model, ev="all"):
     r = runs.get((model, ev, sim_seed), {})
@@ -247,16 +282,16 @@ rows = [["all 4 senses"] + cells("main", "all") + cells("plain", "all")]
 rows += [[f"no {s}"] + cells("main", f"no_{s}") + cells("plain", f"no_{s}") for s in senses]
 rows += [[f"{s} alone"] + cells("main", f"alone_{s}") + cells("plain", f"alone_{s}") for s in senses]
 rows += [["no sense"] + cells("main", "nothing") + cells("plain", "nothing")]
-table(["test-time senses", "fused (softmax, relaxed): latent MSE", "Chamfer",
-       "plain MDF, senses raw: latent MSE", "Chamfer"], rows)
+table(["test-time senses"] + heads("fused (softmax, relaxed)")
+      + heads("plain MDF, senses raw"), rows)
 
 print("**One-sense models** (trained with `senses` = [that one], the other senses "
       "not in the dataset) vs the 4-sense model given that sense alone.\n")
 rows = [[s, seeds(f"only_{s}")] + cells(f"only_{s}", "all") + cells("main", f"alone_{s}")
         for s in senses]
-rows.append(["all 4 (main)", seeds("main")] + cells("main", "all") + ["", ""])
-table(["sense", "seeds", "trained on it alone: latent MSE", "Chamfer",
-       "4-sense model, it alone at test: latent MSE", "Chamfer"], rows)
+rows.append(["all 4 (main)", seeds("main")] + cells("main", "all") + [""] * len(KEYS))
+table(["sense", "seeds"] + heads("trained on it alone")
+      + heads("4-sense model, it alone at test"), rows)
 
 print("**Table 1d: fusion and interaction.** The middle columns pool every simulate seed "
       "(sampling noise) with the training seeds; the last columns are the means over the 4 "
@@ -288,16 +323,16 @@ def spread(model, key, digits):
     sd = (sum((x - mu) ** 2 for x in v) / (len(v) - 1)) ** 0.5
     return f"{mu:.{digits}f} ± {sd:.{digits}f} ({len(v)})"
 rows = [[name, seeds(m)] + cells(m, "all")
-        + [spread(m, "latent_mse", 4), spread(m, "chamfer", 5)]
-        + [missing_seeds(m), missing_mean(m, "latent_mse", 4), missing_mean(m, "chamfer", 5)]
+        + [spread(m, k, d) for k, _, d in KEYS]
+        + [missing_seeds(m)] + [missing_mean(m, k, d) for k, _, d in KEYS]
         for m, name in variants]
-table(["variant", "training seeds", f"latent MSE (simulate seed {sim_seed})", "Chamfer",
-       "latent MSE, mean ± sd over training × simulate seeds (runs)", "Chamfer",
-       "seeds", "one sense missing: latent MSE", "Chamfer"], rows)
+table(["variant", "training seeds", f"{LABELS[0]} (simulate seed {sim_seed})"] + LABELS[1:]
+      + [f"{LABELS[0]}, mean ± sd over training × simulate seeds (runs)"] + LABELS[1:]
+      + ["seeds"] + heads("one sense missing"), rows)
 
 extra = sorted({k[2] for k in runs if k[0] == "main" and k[2] != sim_seed}, key=int)
 if extra:
-    print("**Training seed vs sampling noise**: latent MSE / Chamfer of every all-senses run.\n")
+    print(f"**Training seed vs sampling noise**: {' / '.join(LABELS)} of every all-senses run.\n")
     sims = [sim_seed] + extra
     rows = []
     for m, name in variants:
@@ -306,13 +341,12 @@ if extra:
             row = [name, k]
             for ss in sims:
                 st = runs.get((m, "all", ss), {}).get(k)
-                row.append("–" if st is None else
-                           f"{mean([s['latent_mse'] for s in st]):.4f} / "
-                           f"{mean([s['chamfer'] for s in st]):.5f}")
+                row.append("–" if st is None else " / ".join(
+                    f"{mean([s[k] for s in st]):.{d}f}" for k, _, d in KEYS))
             rows.append(row)
     table(["variant", "training seed"] + [f"simulate seed {ss}" for ss in sims], rows)
 
-print("**Per future step**, all senses present (mean over training seeds): latent MSE / Chamfer.\n")
+print(f"**Per future step**, all senses present (mean over training seeds): {' / '.join(LABELS)}.\n")
 n = max(len(v) for r in runs.values() for v in r.values())
 models = [(m, name) for m, name in variants] + [(f"only_{s}", f"only {s}") for s in senses]
 rows = []
@@ -322,9 +356,7 @@ for m, name in models:
         continue
     row = [name]
     for t in range(n):
-        l = mean([r[k][t]["latent_mse"] for k in r])
-        c = mean([r[k][t]["chamfer"] for k in r])
-        row.append(f"{l:.4f} / {c:.5f}")
+        row.append(" / ".join(f"{mean([r[s][t][k] for s in r]):.{d}f}" for k, _, d in KEYS))
     rows.append(row)
 table(["model"] + [f"step {t + 1}" for t in range(n)], rows)
 EOF

@@ -484,6 +484,66 @@ fn an_image_tokenizer_trains_and_drives_a_camera_policy() {
     assert!(!out.status.success(), "{err}");
     assert!(err.contains("pass the image tokenizer"), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
+    // The model as a frame simulator: predicted future frames decoded and
+    // scored, written as Images and drawn.
+    let (strip, mcap) = (d.join("strip.png"), d.join("sim.mcap"));
+    let v: serde_json::Value = serde_json::from_str(&ok(&[
+        "simulate",
+        "--checkpoint",
+        s(&ck),
+        "--tokenizer",
+        s(&img),
+        "--dataset",
+        s(&ds),
+        "--modality",
+        "rgb",
+        "--history",
+        "2",
+        "--future",
+        "3",
+        "--windows",
+        "2",
+        "--steps",
+        "2",
+        "--device",
+        "cpu",
+        "--json",
+        "--frames-png",
+        s(&strip),
+        "--output-mcap",
+        s(&mcap),
+    ]))
+    .unwrap();
+    let future = v["future"].as_array().unwrap();
+    assert_eq!(future.len(), 3, "{v}");
+    for f in future {
+        let (mse, psnr, ssim) = (
+            f["mse"].as_f64().unwrap(),
+            f["psnr_db"].as_f64().unwrap(),
+            f["ssim"].as_f64().unwrap(),
+        );
+        assert!(
+            mse > 0.0 && psnr.is_finite() && ssim > -1.0 && ssim <= 1.0,
+            "{f}"
+        );
+    }
+    assert!(std::fs::read(&strip).unwrap().starts_with(b"\x89PNG"));
+    assert!(std::fs::read(&mcap).unwrap().starts_with(b"\x89MCAP0\r\n"));
+    let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
+        .args([
+            "simulate",
+            "--checkpoint",
+            s(&ck),
+            "--tokenizer",
+            s(&img),
+            "--dataset",
+            s(&ds),
+        ])
+        .args(["--modality", "pc_partial", "--device", "cpu"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("pass its tokenizer (pointnet-ae/1)"), "{err}");
     // The grid is for frames; two image tokenizers are one too many.
     let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
         .args([

@@ -472,3 +472,65 @@ fn configs_and_inputs_are_checked() {
     let err = tok.decode(&[f32::NAN; 4], 1).unwrap_err().to_string();
     assert!(err.contains("non-finite latent"), "{err}");
 }
+
+/// SSIM of two planes written two-pass (means first, then centred sums),
+/// another order of the same sums than the library's one-pass moments.
+fn ref_ssim(a: &[f32], b: &[f32], c: usize, h: usize, w: usize) -> f64 {
+    let (c1, c2) = (1e-4, 9e-4);
+    let (wh, ww) = (7.min(h), 7.min(w));
+    let n = (wh * ww) as f64;
+    let mut per_channel = Vec::new();
+    for ch in 0..c {
+        let at = |v: &[f32], y: usize, x: usize| v[(ch * h + y) * w + x] as f64;
+        let mut vals = Vec::new();
+        for y0 in 0..=h - wh {
+            for x0 in 0..=w - ww {
+                let pts: Vec<(f64, f64)> = (y0..y0 + wh)
+                    .flat_map(|y| (x0..x0 + ww).map(move |x| (y, x)))
+                    .map(|(y, x)| (at(a, y, x), at(b, y, x)))
+                    .collect();
+                let ma = pts.iter().map(|p| p.0).sum::<f64>() / n;
+                let mb = pts.iter().map(|p| p.1).sum::<f64>() / n;
+                let va = pts.iter().map(|p| (p.0 - ma).powi(2)).sum::<f64>() / (n - 1.0);
+                let vb = pts.iter().map(|p| (p.1 - mb).powi(2)).sum::<f64>() / (n - 1.0);
+                let cov = pts.iter().map(|p| (p.0 - ma) * (p.1 - mb)).sum::<f64>() / (n - 1.0);
+                vals.push(
+                    (2.0 * ma * mb + c1) * (2.0 * cov + c2)
+                        / ((ma * ma + mb * mb + c1) * (va + vb + c2)),
+                );
+            }
+        }
+        per_channel.push(vals.iter().sum::<f64>() / vals.len() as f64);
+    }
+    per_channel.iter().sum::<f64>() / c as f64
+}
+
+#[test]
+fn frame_scores_match_their_definitions() {
+    use forcing::tokenizer::image::metrics;
+    let mut rng = Rng::new(fresh_seed("frame scores"));
+    for (c, h, w) in [(3, 12, 16), (1, 7, 7), (3, 24, 24), (1, 5, 9)] {
+        let a: Vec<f32> = (0..c * h * w).map(|_| rng.uniform() as f32).collect();
+        let b: Vec<f32> = a
+            .iter()
+            .map(|&v| (v + 0.2 * rng.normal() as f32).clamp(0.0, 1.0))
+            .collect();
+        let got = metrics::ssim(&a, &b, c, h, w);
+        let want = ref_ssim(&a, &b, c, h, w);
+        assert!(
+            (got - want).abs() < 1e-9,
+            "{c}×{h}×{w}: ssim {got} vs {want}"
+        );
+        assert!(got < 0.9, "noisy frames are not similar: {got}");
+        assert!((metrics::ssim(&a, &a, c, h, w) - 1.0).abs() < 1e-9);
+        let mse = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| ((x - y) as f64).powi(2))
+            .sum::<f64>()
+            / a.len() as f64;
+        assert!((metrics::mse(&a, &b) - mse).abs() < 1e-12);
+    }
+    assert!((metrics::psnr(0.01) - 20.0).abs() < 1e-12);
+    assert!((metrics::psnr(1e-4) - 40.0).abs() < 1e-9);
+}

@@ -1,35 +1,40 @@
 //! `forcing simulate`: the model as an action-conditioned simulator (§3 of
 //! "Multimodal Representation Learning for Multisensory Video Simulation").
 //! Over held-out dataset windows, the `dynamics` mode predicts the
-//! future point cloud latents from the history and the recorded actions (a
-//! fused model's senses are discarded in the future, never predicted); the
-//! tokenizer decodes them, and the per-step latent MSE and Chamfer distance
-//! to the recorded clouds show how the prediction drifts (that paper's Fig. 3b).
+//! future point cloud or camera frame latents from the history and the
+//! recorded actions (a fused model's senses are discarded in the future,
+//! never predicted); the tokenizer decodes them, and the per-step latent MSE
+//! and Chamfer distance to the recorded clouds, or the frames' MSE, PSNR and
+//! SSIM (that paper's Tables 1, 3 and 6), show how the prediction drifts
+//! (its Fig. 3b).
 //! `--drop-sense` discards named senses at every step, the test-time missing
 //! modalities of its Table 1b and Table 6.
 
 use super::inputs;
-use crate::config::{Config, Role};
-use crate::data::{Dataset, McapOut};
+use crate::config::{Config, ImageShape, Role};
+use crate::data::{Dataset, McapOut, OutKind};
 use crate::error::{Error, Result};
 use crate::level::{Mode, ModeSpec};
 use crate::sampler::SampleOptions;
-use crate::tokenizer::{chamfer, Encoders, Tokenizer};
+use crate::tokenizer::image::metrics;
+use crate::tokenizer::{chamfer, Encoders, ImageTokenizer, Tokenizer};
 use crate::{bail, ensure, prepare};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The model (`denoiser/1`) whose `dynamics` mode predicts the clouds.
+    /// The model (`denoiser/1`) whose `dynamics` mode predicts the clouds or frames.
     #[arg(long)]
     checkpoint: PathBuf,
-    /// The point cloud tokenizer the model was trained with (decodes the latents).
-    #[arg(long)]
-    tokenizer: PathBuf,
+    /// The tokenizers the model was trained with (they decode the latents):
+    /// `pointnet-ae/1` for clouds, `patch-ae/1` for frames; repeat the flag for both.
+    #[arg(long, required = true)]
+    tokenizer: Vec<PathBuf>,
     /// The dataset config (TOML) the windows come from.
     #[arg(long)]
     dataset: PathBuf,
-    /// The point cloud modality to predict (default: the first one).
+    /// The point cloud or camera modality to predict (default: the first
+    /// point cloud, else the first camera modality).
     #[arg(long)]
     modality: Option<String>,
     /// History steps given to the model (recorded observations and actions).
@@ -47,13 +52,19 @@ pub struct Args {
     /// Seed of the sampler's noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Predicted and recorded clouds as PointCloud2 on /forcing/simulate/{predicted,recorded}.
+    /// Predicted and recorded clouds (PointCloud2) or frames (Image) on
+    /// /forcing/simulate/{predicted,recorded}.
     #[arg(long)]
     output_mcap: Option<PathBuf>,
+    /// Frames only: a PNG strip of the first windows' recorded and predicted
+    /// future frames.
+    #[arg(long)]
+    frames_png: Option<PathBuf>,
     /// Where the model runs.
     #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
-    /// Print `{"windows", "modality", "dropped", "future": [{"step", "latent_mse", "chamfer"}]}` instead of a table.
+    /// Print `{"windows", "modality", "dropped", "future": [{"step", "latent_mse", "chamfer"}]}`
+    /// (frames: `"mse", "psnr_db", "ssim"` for `"chamfer"`) instead of a table.
     #[arg(long)]
     json: bool,
     /// Senses to discard at test time, comma-separated: their entries are
@@ -100,35 +111,62 @@ fn dropped_senses(c: &Config, names: &[String]) -> Result<Vec<usize>> {
     Ok(out)
 }
 
+/// What decodes the predicted modality, and how a prediction is scored.
+enum Decoded<'a> {
+    Cloud(&'a Tokenizer),
+    Frame(&'a ImageTokenizer, ImageShape),
+}
+
 pub fn run(a: Args, verbose: bool) -> Result<()> {
     let (model, mut engine) = inputs::open(&a.checkpoint, &a.device, verbose)?;
     let c = &model.config;
     let dropped = dropped_senses(c, &a.drop_sense)?;
-    let tok = Tokenizer::load(&a.tokenizer)?;
-    let enc = Encoders::from(tok.clone());
+    let enc = Encoders::load(&a.tokenizer)?;
     let ds = Dataset::load(&a.dataset)?;
     prepare::check_modalities(&c.modalities, &prepare::model_modalities(&ds, &enc))?;
     let outs = ds.out_modalities();
+    let is_frame = |i: usize| matches!(outs[i].kind, OutKind::Image(_));
     let m = match &a.modality {
         Some(name) => c.modality_index(name)?,
-        None => match outs.iter().position(|o| o.is_points()) {
+        None => match (0..outs.len()).find(|&i| outs[i].is_points()) {
             Some(i) => i,
-            None => bail!(
-                "{}: the dataset has no point cloud modality",
-                a.dataset.display()
-            ),
+            None => match (0..outs.len()).find(|&i| is_frame(i)) {
+                Some(i) => i,
+                None => bail!(
+                    "{}: the dataset has no point cloud or camera modality",
+                    a.dataset.display()
+                ),
+            },
         },
     };
+    let name = &c.modalities[m].name;
+    let decoded = match (outs[m].kind, &enc.cloud, &enc.image) {
+        (OutKind::Points, Some(t), _) => Decoded::Cloud(t),
+        (OutKind::Image(s), _, Some(t)) => Decoded::Frame(t, s),
+        (OutKind::Points, None, _) => {
+            bail!("modality '{name}' is a point cloud: pass its tokenizer (pointnet-ae/1)")
+        }
+        (OutKind::Image(_), _, None) => {
+            bail!("modality '{name}' is a camera modality: pass its image tokenizer (patch-ae/1)")
+        }
+        (OutKind::Vector, _, _) => {
+            bail!("modality '{name}' is not a point cloud or camera modality")
+        }
+    };
     ensure!(
-        outs[m].is_points(),
-        "modality '{}' is not a point cloud",
-        c.modalities[m].name
+        a.frames_png.is_none() || matches!(decoded, Decoded::Frame(..)),
+        "--frames-png draws camera frames; '{name}' is a point cloud"
     );
     ensure!(a.windows >= 1, "--windows must be at least 1");
     for &d in &dropped {
+        let what = if outs[d].is_points() {
+            "a point cloud"
+        } else {
+            "the predicted modality"
+        };
         ensure!(
-            !outs[d].is_points(),
-            "--drop-sense: '{}' is a point cloud, not a sense",
+            !outs[d].is_points() && d != m,
+            "--drop-sense: '{}' is {what}, not a sense",
             c.modalities[d].name
         );
     }
@@ -159,13 +197,26 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
 
     let (dx, span) = (c.feature_dim(), c.span(m));
     let raw_off: usize = outs[..m].iter().map(|o| o.dim).sum();
-    let n_points = outs[m].dim / 3;
+    let raw_dim = outs[m].dim;
     let mut mc = a.output_mcap.as_ref().map(|_| McapOut::new()).transpose()?;
     let bar = super::progress::bar((take * a.future) as u64, "decoding");
-    let mut rows = Vec::new();
+    // Per future step: latent MSE and the decoded scores (Chamfer, or
+    // frame MSE, PSNR and SSIM), each averaged over the windows.
+    let mut rows: Vec<(usize, f64, Vec<f64>)> = Vec::new();
+    // The strip's frames: per window drawn, recorded then predicted.
+    let strip_windows = take.min(2);
+    let mut strip: Vec<(Vec<f32>, Vec<f32>)> = vec![(Vec::new(), Vec::new()); strip_windows];
     for f in 0..a.future {
         let t = a.history + f;
-        let (mut mse, mut cd) = (0.0f64, 0.0f64);
+        let mut mse = 0.0f64;
+        let mut scores = vec![
+            0.0f64;
+            if matches!(decoded, Decoded::Cloud(_)) {
+                1
+            } else {
+                3
+            }
+        ];
         for b in 0..take {
             let at = (b * steps + t) * dx;
             let z = &pred[at + span.start..at + span.end];
@@ -176,32 +227,81 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
                 .map(|(p, q)| ((p - q) as f64).powi(2))
                 .sum::<f64>()
                 / span.len() as f64;
-            let cloud = tok.decode(z, 1, n_points, a.seed.wrapping_add((b * steps + t) as u64))?;
-            let truth = &w.data[(b * steps + t) * w.dim + raw_off..][..outs[m].dim];
-            cd += chamfer(&cloud, n_points, truth, n_points)? as f64;
-            if let Some(mc) = mc.as_mut() {
-                let stamp = w.stamps[b * steps + t];
-                mc.point_cloud("/forcing/simulate/predicted", stamp, &cloud)?;
-                mc.point_cloud("/forcing/simulate/recorded", stamp, truth)?;
+            let truth = &w.data[(b * steps + t) * w.dim + raw_off..][..raw_dim];
+            let stamp = w.stamps[b * steps + t];
+            match decoded {
+                Decoded::Cloud(tok) => {
+                    let n = raw_dim / 3;
+                    let seed = a.seed.wrapping_add((b * steps + t) as u64);
+                    let cloud = tok.decode(z, 1, n, seed)?;
+                    scores[0] += chamfer(&cloud, n, truth, n)? as f64;
+                    if let Some(mc) = mc.as_mut() {
+                        mc.point_cloud("/forcing/simulate/predicted", stamp, &cloud)?;
+                        mc.point_cloud("/forcing/simulate/recorded", stamp, truth)?;
+                    }
+                }
+                Decoded::Frame(tok, s) => {
+                    let frame = tok.decode(z, 1)?;
+                    let e = metrics::mse(&frame, truth);
+                    scores[0] += e;
+                    scores[1] += metrics::psnr(e);
+                    scores[2] += metrics::ssim(&frame, truth, s.channels, s.height, s.width);
+                    if let Some(mc) = mc.as_mut() {
+                        mc.frame("/forcing/simulate/predicted", stamp, s, &frame)?;
+                        mc.frame("/forcing/simulate/recorded", stamp, s, truth)?;
+                    }
+                    if let Some((rec, prd)) = strip.get_mut(b) {
+                        rec.extend_from_slice(truth);
+                        prd.extend_from_slice(&frame);
+                    }
+                }
             }
             bar.inc(1);
         }
-        rows.push((f + 1, mse / take as f64, cd / take as f64));
+        scores.iter_mut().for_each(|v| *v /= take as f64);
+        rows.push((f + 1, mse / take as f64, scores));
     }
     bar.finish_and_clear();
     if let (Some(mc), Some(path)) = (mc, &a.output_mcap) {
         mc.finish(path)?;
     }
+    if let (Decoded::Frame(_, s), Some(path)) = (&decoded, &a.frames_png) {
+        let mut grid_rows = Vec::new();
+        for (k, (rec, prd)) in strip.into_iter().enumerate() {
+            grid_rows.push((format!("window {} recorded", k + 1), rec));
+            grid_rows.push((format!("window {} predicted", k + 1), prd));
+        }
+        let columns: Vec<String> = (1..=a.future).map(|f| format!("step +{f}")).collect();
+        crate::plot::FrameGrid {
+            title: &format!(
+                "'{name}': recorded and predicted future frames ({} history steps)",
+                a.history
+            ),
+            rows: &grid_rows,
+            channels: s.channels,
+            height: s.height,
+            width: s.width,
+            columns: &columns,
+        }
+        .write(path)?;
+    }
+    let frames = matches!(decoded, Decoded::Frame(..));
     if a.json {
         let v: Vec<serde_json::Value> = rows
             .iter()
-            .map(|&(s, l, ch)| serde_json::json!({"step": s, "latent_mse": l, "chamfer": ch}))
+            .map(|(s, l, sc)| {
+                if frames {
+                    serde_json::json!({"step": s, "latent_mse": l, "mse": sc[0], "psnr_db": sc[1], "ssim": sc[2]})
+                } else {
+                    serde_json::json!({"step": s, "latent_mse": l, "chamfer": sc[0]})
+                }
+            })
             .collect();
         println!(
             "{}",
             serde_json::json!({
                 "windows": take,
-                "modality": c.modalities[m].name,
+                "modality": name,
                 "dropped": a.drop_sense,
                 "future": v
             })
@@ -213,13 +313,24 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
             format!(", without {}", a.drop_sense.join(", "))
         };
         println!(
-            "action-conditioned simulation of '{}' over {take} held-out windows ({} history steps{dropped})",
-            c.modalities[m].name, a.history
+            "action-conditioned simulation of '{name}' over {take} held-out windows ({} history steps{dropped})",
+            a.history
         );
-        println!("| future step | latent MSE | Chamfer |");
-        println!("| --- | --- | --- |");
-        for (s, l, ch) in rows {
-            println!("| {s} | {l:.4} | {ch:.5} |");
+        if frames {
+            println!("| future step | latent MSE | frame MSE | PSNR (dB) | SSIM |");
+            println!("| --- | --- | --- | --- | --- |");
+            for (s, l, sc) in rows {
+                println!(
+                    "| {s} | {l:.4} | {:.5} | {:.2} | {:.3} |",
+                    sc[0], sc[1], sc[2]
+                );
+            }
+        } else {
+            println!("| future step | latent MSE | Chamfer |");
+            println!("| --- | --- | --- |");
+            for (s, l, sc) in rows {
+                println!("| {s} | {l:.4} | {:.5} |", sc[0]);
+            }
         }
     }
     Ok(())

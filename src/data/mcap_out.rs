@@ -232,6 +232,26 @@ impl McapOut {
         self.write(id, 0, stamp, &cloud(stamp, xyz))
     }
 
+    /// One camera frame (`values` C × H × W as `shape` lays them out) on `topic`.
+    pub fn frame(
+        &mut self,
+        topic: &str,
+        stamp: u64,
+        shape: crate::config::ImageShape,
+        values: &[f32],
+    ) -> Result<()> {
+        ensure!(
+            values.len() == shape.channels * shape.height * shape.width,
+            "a frame of {} values is not {} × {} × {}",
+            values.len(),
+            shape.channels,
+            shape.height,
+            shape.width
+        );
+        let id = self.channel(topic, MsgType::Image, BTreeMap::new())?;
+        self.write(id, 0, stamp, &image(stamp, shape, values))
+    }
+
     /// Writes the file (through a temporary file and a rename).
     pub fn finish(mut self, path: &Path) -> Result<()> {
         self.writer.finish().map_err(mcap_err)?;
