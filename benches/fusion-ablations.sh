@@ -130,8 +130,17 @@ for tag, d in (("train", train), ("held", held)):
     globs = json.dumps([os.path.join(d, p) for p in spec["episodes"]])
     head, *blocks = re.split(r"(?m)^\[\[modality\]\]\s*$", text)
     head = re.sub(r"(?m)^episodes\s*=.*$", lambda _: f"episodes = {globs}", head)
+    # A cloud loaded relative_to a sense keeps that sense in the data as
+    # privileged (the origin of its points, never fed at run time, where
+    # `simulate` discards it), so a view without it still reads the clouds.
+    origins = {m["relative_to"] for m in spec["modality"] if "relative_to" in m}
     def view(keep):
-        kept = [b for b, n in zip(blocks, names) if n not in senses or n in keep]
+        kept = []
+        for b, n in zip(blocks, names):
+            if n not in senses or n in keep:
+                kept.append(b)
+            elif n in origins:
+                kept.append(re.sub(r'(?m)^role\s*=\s*"observation"', 'role = "privileged"', b))
         return head + "".join("[[modality]]" + b for b in kept)
     open(os.path.join(out, f"{tag}_all.toml"), "w").write(view(senses))
     for s in senses:

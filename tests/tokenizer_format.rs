@@ -1,10 +1,11 @@
 //! `pointnet-ae/1` files: a round trip keeps everything, and every bad file
 //! is refused with one line naming the problem. Also bad inputs to the API.
 
+mod common;
+
 use forcing::rng::Rng;
 use forcing::tensors::{self, Out};
 use forcing::tokenizer::{chamfer, LrSchedule, Tokenizer, TokenizerConfig};
-use std::collections::HashMap;
 
 fn small_config() -> TokenizerConfig {
     TokenizerConfig {
@@ -26,43 +27,18 @@ fn trained_like() -> Tokenizer {
     tok
 }
 
-type Entry = (String, Vec<usize>, Vec<f32>);
+type Entry = common::StEntry;
 
 /// The tensors and metadata of a tokenizer, to edit into bad files.
-fn parts(tok: &Tokenizer) -> (Vec<Entry>, HashMap<String, String>) {
-    let file = forcing::tensors::TensorFile::parse(&tok.to_bytes().unwrap(), "t").unwrap();
-    let entries = file
-        .tensors
-        .iter()
-        .map(|(n, t)| match &t.data {
-            forcing::tensors::Data::F32(v) => (n.clone(), t.shape.clone(), v.clone()),
-            forcing::tensors::Data::I32(_) => panic!("no i32 tensors in a tokenizer"),
-        })
-        .collect();
-    (entries, file.metadata)
+fn parts(tok: &Tokenizer) -> (Vec<Entry>, common::StMeta) {
+    common::st_parts(&tok.to_bytes().unwrap())
 }
 
-fn bytes(entries: &[Entry], meta: HashMap<String, String>) -> Vec<u8> {
-    let out: Vec<(String, Vec<usize>, Out<'_>)> = entries
-        .iter()
-        .map(|(n, s, v)| (n.clone(), s.clone(), Out::F32(v)))
-        .collect();
-    tensors::to_bytes(&out, Some(meta)).unwrap()
-}
+use common::st_bytes as bytes;
 
 fn refused(bytes: &[u8], want: &str) {
-    let err = Tokenizer::from_bytes(bytes, "bad.safetensors")
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains(want),
-        "error '{err}' does not mention '{want}'"
-    );
-    assert!(
-        err.starts_with("bad.safetensors: "),
-        "error '{err}' does not name the file"
-    );
-    assert!(!err.contains('\n'), "error '{err}' is not one line");
+    let err = Tokenizer::from_bytes(bytes, "bad.safetensors").unwrap_err();
+    common::assert_refused(&err.to_string(), "bad.safetensors", want);
 }
 
 #[test]

@@ -7,11 +7,9 @@ mod common;
 
 use common::fresh_seed;
 use forcing::rng::Rng;
-use forcing::tensors::{self, Out};
 use forcing::tokenizer::image::ImageLayout;
 use forcing::tokenizer::layout::Lin;
 use forcing::tokenizer::{Encoders, ImageTokenizer, ImageTokenizerConfig, LrSchedule};
-use std::collections::HashMap;
 
 fn small(channels: usize, side: usize, patch: usize) -> ImageTokenizerConfig {
     ImageTokenizerConfig {
@@ -295,28 +293,11 @@ fn training_lowers_the_reconstruction_error_and_repeats_bit_for_bit() {
     assert!((tok.norm.mean[0] - mean0).abs() < 1e-5);
 }
 
-type Entry = (String, Vec<usize>, Vec<f32>);
-type Meta = HashMap<String, String>;
+type Entry = common::StEntry;
+type Meta = common::StMeta;
 
-fn parts(tok: &ImageTokenizer) -> (Vec<Entry>, HashMap<String, String>) {
-    let file = tensors::TensorFile::parse(&tok.to_bytes().unwrap(), "t").unwrap();
-    let entries = file
-        .tensors
-        .iter()
-        .map(|(n, t)| match &t.data {
-            tensors::Data::F32(v) => (n.clone(), t.shape.clone(), v.clone()),
-            tensors::Data::I32(_) => panic!("no i32 tensors in a tokenizer"),
-        })
-        .collect();
-    (entries, file.metadata)
-}
-
-fn bytes(entries: &[Entry], meta: HashMap<String, String>) -> Vec<u8> {
-    let out: Vec<(String, Vec<usize>, Out<'_>)> = entries
-        .iter()
-        .map(|(n, s, v)| (n.clone(), s.clone(), Out::F32(v)))
-        .collect();
-    tensors::to_bytes(&out, Some(meta)).unwrap()
+fn parts(tok: &ImageTokenizer) -> (Vec<Entry>, Meta) {
+    common::st_parts(&tok.to_bytes().unwrap())
 }
 
 #[test]
@@ -349,7 +330,7 @@ fn files_round_trip_and_bad_files_are_refused_in_one_line() {
     let edit = |f: &dyn Fn(&mut Vec<Entry>, &mut Meta)| {
         let (mut e, mut m) = (entries.clone(), meta.clone());
         f(&mut e, &mut m);
-        bytes(&e, m)
+        common::st_bytes(&e, m)
     };
     let cases: Vec<(Vec<u8>, &str)> = vec![
         (
@@ -410,18 +391,8 @@ fn files_round_trip_and_bad_files_are_refused_in_one_line() {
         ),
     ];
     for (b, want) in cases {
-        let err = ImageTokenizer::from_bytes(&b, "bad.safetensors")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains(want),
-            "error '{err}' does not mention '{want}'"
-        );
-        assert!(
-            err.starts_with("bad.safetensors: "),
-            "'{err}' does not name the file"
-        );
-        assert!(!err.contains('\n'), "'{err}' is not one line");
+        let err = ImageTokenizer::from_bytes(&b, "bad.safetensors").unwrap_err();
+        common::assert_refused(&err.to_string(), "bad.safetensors", want);
     }
 }
 

@@ -64,7 +64,8 @@ pub struct Args {
     #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
     /// Print `{"windows", "modality", "dropped", "future": [{"step", "latent_mse", "chamfer"}]}`
-    /// (frames: `"mse", "psnr_db", "ssim"` for `"chamfer"`) instead of a table.
+    /// (frames: `"mse", "psnr_db", "ssim"` for `"chamfer"`, and the same of the tokenizer's
+    /// reconstruction, `recon_*`, and of the last history frame held, `last_*`) instead of a table.
     #[arg(long)]
     json: bool,
     /// Senses to discard at test time, comma-separated: their entries are
@@ -209,14 +210,14 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
     for f in 0..a.future {
         let t = a.history + f;
         let mut mse = 0.0f64;
-        let mut scores = vec![
-            0.0f64;
-            if matches!(decoded, Decoded::Cloud(_)) {
-                1
-            } else {
-                3
-            }
-        ];
+        // Clouds: Chamfer. Frames: MSE, PSNR and SSIM of the prediction, of
+        // the tokenizer's reconstruction and of the last history frame.
+        let n_scores = if matches!(decoded, Decoded::Cloud(_)) {
+            1
+        } else {
+            9
+        };
+        let mut scores = vec![0.0f64; n_scores];
         for b in 0..take {
             let at = (b * steps + t) * dx;
             let z = &pred[at + span.start..at + span.end];
@@ -242,10 +243,19 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
                 }
                 Decoded::Frame(tok, s) => {
                     let frame = tok.decode(z, 1)?;
-                    let e = metrics::mse(&frame, truth);
-                    scores[0] += e;
-                    scores[1] += metrics::psnr(e);
-                    scores[2] += metrics::ssim(&frame, truth, s.channels, s.height, s.width);
+                    // Two references: the tokenizer's own reconstruction of
+                    // the recorded frame (the best a latent can score) and
+                    // the last history frame held (the trivial predictor).
+                    let recon = tok.decode(z_true, 1)?;
+                    let last_at = (b * steps + a.history - 1) * w.dim + raw_off;
+                    let last = &w.data[last_at..last_at + raw_dim];
+                    for (k, guess) in [&frame[..], &recon, last].into_iter().enumerate() {
+                        let e = metrics::mse(guess, truth);
+                        scores[3 * k] += e;
+                        scores[3 * k + 1] += metrics::psnr(e);
+                        scores[3 * k + 2] +=
+                            metrics::ssim(guess, truth, s.channels, s.height, s.width);
+                    }
                     if let Some(mc) = mc.as_mut() {
                         mc.frame("/forcing/simulate/predicted", stamp, s, &frame)?;
                         mc.frame("/forcing/simulate/recorded", stamp, s, truth)?;
@@ -291,7 +301,11 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
             .iter()
             .map(|(s, l, sc)| {
                 if frames {
-                    serde_json::json!({"step": s, "latent_mse": l, "mse": sc[0], "psnr_db": sc[1], "ssim": sc[2]})
+                    serde_json::json!({
+                        "step": s, "latent_mse": l, "mse": sc[0], "psnr_db": sc[1], "ssim": sc[2],
+                        "recon_mse": sc[3], "recon_psnr_db": sc[4], "recon_ssim": sc[5],
+                        "last_mse": sc[6], "last_psnr_db": sc[7], "last_ssim": sc[8]
+                    })
                 } else {
                     serde_json::json!({"step": s, "latent_mse": l, "chamfer": sc[0]})
                 }
@@ -317,12 +331,12 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
             a.history
         );
         if frames {
-            println!("| future step | latent MSE | frame MSE | PSNR (dB) | SSIM |");
-            println!("| --- | --- | --- | --- | --- |");
+            println!("| future step | latent MSE | frame MSE | PSNR (dB) | SSIM | tokenizer's reconstruction: PSNR | SSIM | last frame held: PSNR | SSIM |");
+            println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
             for (s, l, sc) in rows {
                 println!(
-                    "| {s} | {l:.4} | {:.5} | {:.2} | {:.3} |",
-                    sc[0], sc[1], sc[2]
+                    "| {s} | {l:.4} | {:.5} | {:.2} | {:.3} | {:.2} | {:.3} | {:.2} | {:.3} |",
+                    sc[0], sc[1], sc[2], sc[4], sc[5], sc[7], sc[8]
                 );
             }
         } else {

@@ -11,6 +11,7 @@ use super::{Affine, TokLayout, Tokenizer, TokenizerConfig};
 use crate::bail;
 use crate::checkpoint::{CONFIG_KEY, FORMAT_KEY};
 use crate::error::{Error, Result};
+use crate::model::TensorSlot;
 use crate::tensors::{self, Out, TensorFile};
 use std::collections::HashMap;
 use std::path::Path;
@@ -29,18 +30,7 @@ impl Tokenizer {
     }
 
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        let mut out: Vec<(String, Vec<usize>, Out<'_>)> = self
-            .layout
-            .tensors
-            .iter()
-            .map(|s| {
-                (
-                    s.name.clone(),
-                    s.shape.clone(),
-                    Out::F32(&self.params[s.range()]),
-                )
-            })
-            .collect();
+        let mut out = layout_tensors(&self.layout.tensors, &self.params);
         out.push((
             AFFINE_SCALE.to_string(),
             vec![3],
@@ -51,11 +41,10 @@ impl Tokenizer {
             vec![3],
             Out::F32(&self.affine.shift),
         ));
-        let meta = HashMap::from([
-            (FORMAT_KEY.to_string(), TOKENIZER_FORMAT.to_string()),
-            (CONFIG_KEY.to_string(), self.config.to_json()),
-        ]);
-        tensors::to_bytes(&out, Some(meta))
+        tensors::to_bytes(
+            &out,
+            Some(metadata(TOKENIZER_FORMAT, self.config.to_json())),
+        )
     }
 
     /// Saves atomically (temporary file, then rename).
@@ -64,31 +53,73 @@ impl Tokenizer {
     }
 }
 
-pub(crate) fn from_file(mut file: TensorFile) -> Result<Tokenizer> {
-    let path = file.path.clone();
+/// Every tensor of a layout, by name, for writing.
+pub(super) fn layout_tensors<'a>(
+    slots: &'a [TensorSlot],
+    params: &'a [f32],
+) -> Vec<(String, Vec<usize>, Out<'a>)> {
+    slots
+        .iter()
+        .map(|s| {
+            (
+                s.name.clone(),
+                s.shape.clone(),
+                Out::F32(&params[s.range()]),
+            )
+        })
+        .collect()
+}
+
+/// A tokenizer file's `__metadata__`.
+pub(super) fn metadata(format: &str, config: String) -> HashMap<String, String> {
+    HashMap::from([
+        (FORMAT_KEY.to_string(), format.to_string()),
+        (CONFIG_KEY.to_string(), config),
+    ])
+}
+
+/// The config text of a file whose format must be `format`.
+pub(super) fn config_text(file: &TensorFile, format: &str) -> Result<String> {
+    let path = &file.path;
     match file.metadata.get(FORMAT_KEY).map(String::as_str) {
-        Some(TOKENIZER_FORMAT) => {}
-        Some(other) => {
-            bail!("{path}: format '{other}' is not supported (expected {TOKENIZER_FORMAT})")
-        }
+        Some(f) if f == format => {}
+        Some(other) => bail!("{path}: format '{other}' is not supported (expected {format})"),
         None => bail!("{path}: no '{FORMAT_KEY}' in the metadata; not a forcing tokenizer"),
     }
-    let Some(cfg_text) = file.metadata.get(CONFIG_KEY) else {
-        bail!("{path}: no '{CONFIG_KEY}' in the metadata");
-    };
-    let config =
-        TokenizerConfig::from_json(cfg_text).map_err(|e| Error::Msg(format!("{path}: {e}")))?;
-    let layout = TokLayout::new(&config);
-    // The config's widths are declared sizes: the parameters are allocated
-    // only once every tensor was found with its shape, so they are the size
-    // of tensors the file really holds.
-    let mut taken = Vec::with_capacity(layout.tensors.len());
-    for slot in &layout.tensors {
+    match file.metadata.get(CONFIG_KEY) {
+        Some(text) => Ok(text.clone()),
+        None => bail!("{path}: no '{CONFIG_KEY}' in the metadata"),
+    }
+}
+
+/// Takes every tensor of a layout of `len` values out of `file`. The
+/// config's widths are declared sizes: the parameters are allocated only
+/// once every tensor was found with its shape, so they are the size of
+/// tensors the file really holds.
+pub(super) fn take_layout(
+    file: &mut TensorFile,
+    slots: &[TensorSlot],
+    len: usize,
+) -> Result<Vec<f32>> {
+    let mut taken = Vec::with_capacity(slots.len());
+    for slot in slots {
         let shape: Vec<Option<usize>> = slot.shape.iter().map(|&d| Some(d)).collect();
         taken.push(file.take_f32(&slot.name, &shape)?.1);
     }
-    let params =
-        crate::checkpoint::assemble(layout.len, layout.tensors.iter().map(|s| s.range()), taken);
+    Ok(crate::checkpoint::assemble(
+        len,
+        slots.iter().map(|s| s.range()),
+        taken,
+    ))
+}
+
+pub(crate) fn from_file(mut file: TensorFile) -> Result<Tokenizer> {
+    let path = file.path.clone();
+    let cfg_text = config_text(&file, TOKENIZER_FORMAT)?;
+    let config =
+        TokenizerConfig::from_json(&cfg_text).map_err(|e| Error::Msg(format!("{path}: {e}")))?;
+    let layout = TokLayout::new(&config);
+    let params = take_layout(&mut file, &layout.tensors, layout.len)?;
     let (_, scale) = file.take_f32(AFFINE_SCALE, &[Some(3)])?;
     if let Some(i) = scale.iter().position(|&s| s <= 0.0) {
         bail!("{path}: tensor '{AFFINE_SCALE}' has a non-positive value at index {i}");

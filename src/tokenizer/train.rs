@@ -22,6 +22,19 @@ pub const ADAM: AdamWConfig = AdamWConfig {
 };
 /// Global gradient-norm clip (Luo & Hu's `max_grad_norm`).
 pub const MAX_GRAD_NORM: f32 = 10.0;
+/// The optimiser both tokenizers train with: Luo & Hu's Adam on the raw
+/// weights (no EMA: the tokenizer keeps its raw weights, as Luo & Hu's does),
+/// the gradient norm clipped, f64 moments' rounding, at the rates of `schedule`.
+pub fn optimiser(schedule: optim::LrSchedule) -> Optimiser {
+    Optimiser {
+        schedule,
+        adamw: ADAM,
+        rounding: Rounding::F64,
+        grad_clip: MAX_GRAD_NORM,
+        ema_decay: None,
+    }
+}
+
 /// The learning rate Luo & Hu train their autoencoder with; the CLI default.
 pub const DEFAULT_LR: f32 = 1e-3;
 
@@ -278,14 +291,7 @@ impl Trainable for TokenizerTask<'_> {
     }
 
     fn optimiser(&self) -> Optimiser {
-        Optimiser {
-            schedule: self.lr,
-            adamw: ADAM,
-            rounding: Rounding::F64,
-            grad_clip: MAX_GRAD_NORM,
-            // The tokenizer keeps its raw weights, as Luo & Hu's does.
-            ema_decay: None,
-        }
+        optimiser(self.lr)
     }
 
     /// Draws the `batch` cloud indices, the `batch` steps t, then the noise.

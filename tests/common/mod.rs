@@ -190,3 +190,44 @@ pub fn to_f16_and_back(v: f32) -> f32 {
     let lsb = (bits >> 13) & 1;
     f32::from_bits((bits + 0xfff + lsb) & !0x1fff)
 }
+
+/// A safetensors file's tensors as (name, shape, f32 values).
+pub type StEntry = (String, Vec<usize>, Vec<f32>);
+pub type StMeta = std::collections::HashMap<String, String>;
+
+/// The tensors and metadata of a file's bytes, to edit into bad files.
+pub fn st_parts(bytes: &[u8]) -> (Vec<StEntry>, StMeta) {
+    let file = TensorFile::parse(bytes, "t").unwrap();
+    let entries = file
+        .tensors
+        .iter()
+        .map(|(n, t)| match &t.data {
+            forcing::tensors::Data::F32(v) => (n.clone(), t.shape.clone(), v.clone()),
+            forcing::tensors::Data::I32(_) => panic!("an i32 tensor in '{n}'"),
+        })
+        .collect();
+    (entries, file.metadata)
+}
+
+/// Edited tensors and metadata back to bytes.
+pub fn st_bytes(entries: &[StEntry], meta: StMeta) -> Vec<u8> {
+    let out: Vec<(String, Vec<usize>, forcing::tensors::Out<'_>)> = entries
+        .iter()
+        .map(|(n, s, v)| (n.clone(), s.clone(), forcing::tensors::Out::F32(v)))
+        .collect();
+    forcing::tensors::to_bytes(&out, Some(meta)).unwrap()
+}
+
+/// A load error of the file `name`: it names the file, mentions `want`
+/// and is one line.
+pub fn assert_refused(err: &str, name: &str, want: &str) {
+    assert!(
+        err.contains(want),
+        "error '{err}' does not mention '{want}'"
+    );
+    assert!(
+        err.starts_with(&format!("{name}: ")),
+        "error '{err}' does not name the file"
+    );
+    assert!(!err.contains('\n'), "error '{err}' is not one line");
+}

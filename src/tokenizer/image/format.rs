@@ -8,10 +8,9 @@
 
 use super::{ChannelNorm, ImageLayout, ImageTokenizer, ImageTokenizerConfig};
 use crate::bail;
-use crate::checkpoint::{CONFIG_KEY, FORMAT_KEY};
 use crate::error::{Error, Result};
 use crate::tensors::{self, Out, TensorFile};
-use std::collections::HashMap;
+use crate::tokenizer::format::{config_text, layout_tensors, metadata, take_layout};
 use std::path::Path;
 
 pub const IMAGE_TOKENIZER_FORMAT: &str = "patch-ae/1";
@@ -29,24 +28,10 @@ impl ImageTokenizer {
 
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let c = self.config.channels;
-        let mut out: Vec<(String, Vec<usize>, Out<'_>)> = self
-            .layout
-            .tensors
-            .iter()
-            .map(|s| {
-                (
-                    s.name.clone(),
-                    s.shape.clone(),
-                    Out::F32(&self.params[s.range()]),
-                )
-            })
-            .collect();
+        let mut out = layout_tensors(&self.layout.tensors, &self.params);
         out.push((NORM_MEAN.into(), vec![c], Out::F32(&self.norm.mean)));
         out.push((NORM_STD.into(), vec![c], Out::F32(&self.norm.std)));
-        let meta = HashMap::from([
-            (FORMAT_KEY.to_string(), IMAGE_TOKENIZER_FORMAT.to_string()),
-            (CONFIG_KEY.to_string(), self.config.to_json()),
-        ]);
+        let meta = metadata(IMAGE_TOKENIZER_FORMAT, self.config.to_json());
         tensors::to_bytes(&out, Some(meta))
     }
 
@@ -58,28 +43,11 @@ impl ImageTokenizer {
 
 pub(crate) fn from_file(mut file: TensorFile) -> Result<ImageTokenizer> {
     let path = file.path.clone();
-    match file.metadata.get(FORMAT_KEY).map(String::as_str) {
-        Some(IMAGE_TOKENIZER_FORMAT) => {}
-        Some(other) => {
-            bail!("{path}: format '{other}' is not supported (expected {IMAGE_TOKENIZER_FORMAT})")
-        }
-        None => bail!("{path}: no '{FORMAT_KEY}' in the metadata; not a forcing tokenizer"),
-    }
-    let Some(cfg_text) = file.metadata.get(CONFIG_KEY) else {
-        bail!("{path}: no '{CONFIG_KEY}' in the metadata");
-    };
-    let config = ImageTokenizerConfig::from_json(cfg_text)
+    let cfg_text = config_text(&file, IMAGE_TOKENIZER_FORMAT)?;
+    let config = ImageTokenizerConfig::from_json(&cfg_text)
         .map_err(|e| Error::Msg(format!("{path}: {e}")))?;
     let layout = ImageLayout::new(&config);
-    // Declared sizes: the parameters are allocated only once every tensor
-    // was found with its shape.
-    let mut taken = Vec::with_capacity(layout.tensors.len());
-    for slot in &layout.tensors {
-        let shape: Vec<Option<usize>> = slot.shape.iter().map(|&d| Some(d)).collect();
-        taken.push(file.take_f32(&slot.name, &shape)?.1);
-    }
-    let params =
-        crate::checkpoint::assemble(layout.len, layout.tensors.iter().map(|s| s.range()), taken);
+    let params = take_layout(&mut file, &layout.tensors, layout.len)?;
     let c = Some(config.channels);
     let (_, mean) = file.take_f32(NORM_MEAN, &[c])?;
     let (_, std) = file.take_f32(NORM_STD, &[c])?;

@@ -8,8 +8,8 @@ use super::{net, ImageTokenizer};
 use crate::ensure;
 use crate::error::Result;
 use crate::rng::Rng;
-use crate::tokenizer::train::{LrSchedule, ADAM, MAX_GRAD_NORM};
-use crate::train::optim::{self, Optimiser, Rounding};
+use crate::tokenizer::train::LrSchedule;
+use crate::train::optim::{self, Optimiser};
 use crate::train::{Trainable, Training};
 
 impl ImageTokenizer {
@@ -102,13 +102,7 @@ impl Trainable for FrameTask<'_> {
     }
 
     fn optimiser(&self) -> Optimiser {
-        Optimiser {
-            schedule: self.lr,
-            adamw: ADAM,
-            rounding: Rounding::F64,
-            grad_clip: MAX_GRAD_NORM,
-            ema_decay: None,
-        }
+        crate::tokenizer::train::optimiser(self.lr)
     }
 
     /// Draws the `batch` frame indices.
