@@ -76,7 +76,7 @@ class Policy:
     def __init__(
         self,
         checkpoint: _Path,
-        tokenizer: _Path | Tokenizer | None = None,
+        tokenizer: _Path | Tokenizer | Sequence[_Path | Tokenizer] | None = None,
         device: str = "auto",
         history: int | None = None,
         future: int | None = None,
