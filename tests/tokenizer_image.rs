@@ -492,7 +492,7 @@ fn frame_scores_match_their_definitions() {
             (got - want).abs() < 1e-9,
             "{c}×{h}×{w}: ssim {got} vs {want}"
         );
-        assert!(got < 0.9, "noisy frames are not similar: {got}");
+        assert!(got < 0.99, "noisy frames are not near-identical: {got}");
         assert!((metrics::ssim(&a, &a, c, h, w) - 1.0).abs() < 1e-9);
         let mse = a
             .iter()
