@@ -109,7 +109,7 @@ def test_bad_observations():
         pol.act({**obs, "wrench": obs["wrench"].astype(np.float64)})
     with pytest.raises(ValueError, match=r"modality 'wrench': 5 values, expected 6"):
         pol.act({**obs, "wrench": obs["wrench"][:5]})
-    with pytest.raises(ValueError, match=r"expected a feature vector \[d\] or points \[P, 3\]"):
+    with pytest.raises(ValueError, match=r"expected a feature vector \[d\], points \[P, 3\] or a frame \[C, H, W\]"):
         pol.act({**obs, "pc_partial": obs["pc_partial"].reshape(-1, 6)})
     with pytest.raises(ValueError, match="modality 'wrench': value 0 is not finite"):
         pol.act({**obs, "wrench": np.full(6, np.nan, np.float32)})
