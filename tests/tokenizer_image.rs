@@ -317,6 +317,16 @@ fn files_round_trip_and_bad_files_are_refused_in_one_line() {
     assert_eq!(enc.image.unwrap().params, tok.params);
     let err = Encoders::load(&[&path, &path]).unwrap_err().to_string();
     assert!(err.contains("a second image tokenizer"), "{err}");
+    // A model file is not a tokenizer of either kind.
+    let err = Encoders::load(&[std::path::Path::new("assets/demo/denoiser.safetensors")])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(
+            "format 'denoiser/1' is not a tokenizer (expected pointnet-ae/1 or patch-ae/1)"
+        ),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 
     let (entries, meta) = parts(&tok);

@@ -16,6 +16,7 @@ from . import task
 from ._forcing import (
     AnomalyScores,
     Dataset,
+    ImageTokenizer,
     Model,
     Policy,
     Tokenizer,
@@ -26,6 +27,7 @@ from ._forcing import (
 __all__ = [
     "AnomalyScores",
     "Dataset",
+    "ImageTokenizer",
     "Model",
     "Policy",
     "Tokenizer",

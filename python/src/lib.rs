@@ -28,6 +28,7 @@ fn _forcing(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<model::Model>()?;
     m.add_class::<model::AnomalyScores>()?;
     m.add_class::<tokenizer::Tokenizer>()?;
+    m.add_class::<tokenizer::ImageTokenizer>()?;
     m.add_class::<policy::Policy>()?;
     m.add_class::<dataset::Dataset>()?;
     m.add_class::<task::InsertionEnv>()?;

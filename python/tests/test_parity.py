@@ -7,6 +7,7 @@ from helpers import (
     DENOISER,
     FDP,
     MONITOR,
+    ROOT,
     TOKENIZER,
     cli,
     fresh_seed,
@@ -210,6 +211,29 @@ def test_tokenizer_matches_cli(tmp_path):
     )
     want = read_tensors(tmp_path / "d.safetensors")["points"]
     np.testing.assert_array_equal(tok.decode(z, points=32, seed=seed), want)
+
+
+def test_image_tokenizer_matches_cli(tmp_path):
+    seed = fresh_seed("image tokenizer")
+    rng = np.random.default_rng(seed)
+    path = ROOT / "assets" / "demo" / "vision" / "image_tokenizer.safetensors"
+    tok = forcing.ImageTokenizer(path)
+    assert tok.frame == (3, 24, 24) and tok.latent_dim == 32
+    frames = rng.random((3, 3, 24, 24), dtype=np.float32)
+    write_tensors(tmp_path / "f.safetensors", {"frames": frames})
+    zf, df = tmp_path / "z.safetensors", tmp_path / "d.safetensors"
+    cli("tokenizer", "encode", "--tokenizer", path, "--input", tmp_path / "f.safetensors",
+        "--output", zf)
+    z = read_tensors(zf)["z"]
+    np.testing.assert_array_equal(tok.encode(frames), z)
+    np.testing.assert_array_equal(tok.encode(frames[1]), tok.encode(frames[1:2])[0])
+    cli("tokenizer", "decode", "--tokenizer", path, "--input", zf, "--output", df)
+    np.testing.assert_array_equal(tok.decode(z), read_tensors(df)["frames"])
+    assert tok.decode(z[0]).shape == (3, 24, 24)
+    with pytest.raises(ValueError, match=r"frames has shape \[3, 24, 23\]"):
+        tok.encode(frames[0, :, :, :23])
+    with pytest.raises(ValueError, match="not supported"):
+        forcing.ImageTokenizer(TOKENIZER)
 
 
 @pytest.mark.parametrize("path", CHECKPOINTS, ids=lambda p: p.stem)

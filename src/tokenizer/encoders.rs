@@ -3,6 +3,7 @@
 //! modalities. Each tokenizer file says which it is (`forcing.format`), so
 //! the command line takes them in any order (`--tokenizer` repeated).
 
+use super::format::TOKENIZER_FORMAT;
 use super::image::format::IMAGE_TOKENIZER_FORMAT;
 use super::{ImageTokenizer, Tokenizer};
 use crate::bail;
@@ -36,13 +37,16 @@ impl Encoders {
                     }
                     out.image = Some(super::image::format::from_file(file)?);
                 }
-                // The point cloud loader names any other format.
-                _ => {
+                Some(TOKENIZER_FORMAT) => {
                     if out.cloud.is_some() {
                         bail!("{path}: a second point cloud tokenizer; give one per kind");
                     }
                     out.cloud = Some(super::format::from_file(file)?);
                 }
+                Some(other) => bail!(
+                    "{path}: format '{other}' is not a tokenizer (expected {TOKENIZER_FORMAT} or {IMAGE_TOKENIZER_FORMAT})"
+                ),
+                None => bail!("{path}: no '{FORMAT_KEY}' in the metadata; not a forcing tokenizer"),
             }
         }
         Ok(out)
