@@ -1053,3 +1053,99 @@ fn bad_serve_options_are_refused_by_name() {
     drop(taken);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A camera policy served: a `[C, H, W]` frame in an observation goes
+/// through the image tokenizer, so the session plans the window the
+/// streaming runtime builds from the same simulator observation; a frame of
+/// another size is one line naming the tokenizer's.
+#[test]
+fn a_camera_policy_takes_frames() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let any = forcing::fdp::load_any(&root.join("vision/fdp.safetensors")).unwrap();
+    let model = any.denoiser().clone();
+    let enc = forcing::tokenizer::Encoders::load(&[
+        root.join("tokenizer.safetensors"),
+        root.join("vision/image_tokenizer.safetensors"),
+    ])
+    .unwrap();
+    let seed = fresh_seed("serve camera") >> 1;
+    let rt = RuntimeOptions {
+        steps: 3,
+        seed,
+        ..RuntimeOptions::for_model(&model.config).unwrap()
+    };
+    let policy = Policy::new(&model, enc.clone(), rt.clone(), model.config.prediction()).unwrap();
+    let img = get_image_meta(&policy);
+    assert_eq!(img, (3, 24, 24));
+    let mut session = forcing::serve::session::Session::new(std::sync::Arc::new(policy)).unwrap();
+    let camera = evaluate::camera_for(&model.config, &enc).unwrap();
+    let mut sim = Simulator::new(SimOptions {
+        camera,
+        ..SimOptions::default()
+    })
+    .unwrap();
+    let obs = sim.reset(seed);
+    let c = &model.config;
+    let readings = evaluate::readings(c, &enc, &obs).unwrap();
+    let entries: Vec<(&str, Value)> = c
+        .modalities
+        .iter()
+        .zip(&readings)
+        .filter_map(|(m, r)| match r {
+            Reading::Features(v) => Some((m.name.as_str(), f32_array(&[v.len()], v))),
+            Reading::Points(p) => Some((m.name.as_str(), f32_array(&[p.len() / 3, 3], p))),
+            Reading::Frame(f) => Some((m.name.as_str(), f32_array(&[3, 24, 24], f))),
+            Reading::Missing => None,
+        })
+        .collect();
+    assert!(
+        entries.iter().any(|(n, _)| *n == "rgb"),
+        "the sim renders the camera"
+    );
+    let forcing::serve::session::Step::Plan(job) = session
+        .step(decode_observation(&frame(entries.clone())).unwrap())
+        .unwrap()
+    else {
+        panic!("an observation is planned")
+    };
+    let mut history = forcing::runtime::History::new(
+        model.clone(),
+        enc.clone(),
+        RuntimeOptions { execute: 1, ..rt },
+    )
+    .unwrap();
+    history.observe(&readings).unwrap();
+    let (x, _, _) = history.plan_window(c.prediction()).unwrap();
+    assert_eq!(job.x, x, "the served window is the runtime's");
+    // A frame of the wrong size, as openpi clients would send an HWC image.
+    let bad: Vec<(&str, Value)> = entries
+        .into_iter()
+        .map(|(n, v)| {
+            if n == "rgb" {
+                (n, f32_array(&[24, 24, 4], &[0.5; 24 * 24 * 4]))
+            } else {
+                (n, v)
+            }
+        })
+        .collect();
+    let err = match session.step(decode_observation(&frame(bad)).unwrap()) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a wrong frame size is refused"),
+    };
+    assert!(
+        err.contains("the image tokenizer reads 3 × 24 × 24"),
+        "{err}"
+    );
+    assert!(!err.contains('\n'), "{err}");
+}
+
+/// The image tokenizer's frame size from a policy's metadata.
+fn get_image_meta(policy: &Policy) -> (u64, u64, u64) {
+    let meta: Value = rmpv::decode::read_value(&mut &policy.metadata(1 << 20)[..]).unwrap();
+    let img = get(&meta, "image_tokenizer");
+    (
+        get(img, "channels").as_u64().unwrap(),
+        get(img, "height").as_u64().unwrap(),
+        get(img, "width").as_u64().unwrap(),
+    )
+}
