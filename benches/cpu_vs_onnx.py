@@ -8,9 +8,11 @@ The checkpoints are the *small* and *base* presets (docs/perf.md) with
 random weights from `forcing init`; the ONNX graph is
 `forcing_torch.export_onnx` of the same file, and PyTorch eager is
 `forcing_torch`'s model, so every engine runs the same weights. T = 10 (the
-policy window), D = 149, six modalities. `forcing-f16` is the same
+policy window), D = 149, six modalities. `forcing cpu-f16` is the same
 checkpoint on `--device cpu-f16` (weights rounded to f16, accumulated in
-f32).
+f32) and `forcing cpu-bf16` on `--device cpu-bf16` (weights and every
+product's input rounded to bf16, accumulated in f32); a column whose device
+this CPU refuses (`--reduced` lists them) is left out with a notice.
 
 Each engine runs in a process of its own, and they take turns: each round
 times a block of calls on every engine in turn, so all of them see the same
@@ -59,9 +61,9 @@ def cpu_name():
 
 def engine(kind, ck, onnx_path, threads):
     """The forward of one engine, `f(x, levels) -> eps`."""
-    if kind in ("forcing", "forcing-f16"):
+    if kind == "forcing" or kind.startswith("forcing-"):
         import forcing
-        m = forcing.load(ck, device="cpu" if kind == "forcing" else "cpu-f16")
+        m = forcing.load(ck, device=kind.removeprefix("forcing-") if "-" in kind else "cpu")
         return lambda x, lv: m.eval(x, lv)[1]
     if kind == "onnxruntime":
         import onnxruntime as ort
@@ -131,6 +133,8 @@ def main():
     ap.add_argument("--batches", default="1,60")
     ap.add_argument("--rounds", type=int, default=9)
     ap.add_argument("--block-ms", type=float, default=150.0)
+    ap.add_argument("--reduced", default="cpu-f16,cpu-bf16",
+                    help="forcing's reduced-precision devices to time beside cpu")
     ap.add_argument("--json", help="also write the rows here")
     ap.add_argument("--worker", nargs=4, metavar=("ENGINE", "PRESET", "CK", "ONNX"),
                     help=argparse.SUPPRESS)
@@ -145,11 +149,25 @@ def main():
     env = dict(os.environ, RAYON_NUM_THREADS=str(threads))
     print(f"CPU: {cpu_name()}, {threads} threads each; torch {torch.__version__}, "
           f"onnxruntime {ort.__version__}; {time.strftime('%Y-%m-%d')}")
+    import forcing
+    reduced = []
+    for dev in filter(None, a.reduced.split(",")):
+        try:
+            forcing.load(Path(__file__).parent.parent / "assets/demo/denoiser.safetensors",
+                         device=dev)
+            reduced.append(dev)
+        except (ValueError, RuntimeError, OSError) as e:
+            print(f"notice: no {dev} column: {e}")
+    head = "".join(f" forcing {d} (ms) | {d} vs ORT |" for d in reduced)
     print("| config | B | PyTorch eager (ms) | ONNX Runtime (ms) | forcing (ms) | "
-          "forcing vs ORT | forcing vs PyTorch | forcing cpu-f16 (ms) | cpu-f16 vs ORT |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          f"forcing vs ORT | forcing vs PyTorch |{head}")
+    print("| --- " * (7 + 2 * len(reduced)) + "|")
     rows = []
-    kinds = ("forcing", "onnxruntime", "pytorch", "forcing-f16")
+    kinds = ("forcing", "onnxruntime", "pytorch", *(f"forcing-{d}" for d in reduced))
+    # Reduced precision moves the outputs: f16 weights by a few 1e-4 of
+    # their scale, bf16 weights and inputs by a few 1e-3.
+    tols = {"onnxruntime": 1e-4, "pytorch": 1e-4, "forcing-cpu-f16": 5e-3,
+            "forcing-cpu-bf16": 5e-2}
     with tempfile.TemporaryDirectory() as tmp:
         for name in a.models.split(","):
             cfg = Path(tmp, f"{name}.json")
@@ -174,8 +192,8 @@ def main():
                     path = Path(tmp, f"{k}.npy")
                     ask(procs[k], f"check {b} {path}")
                     outs[k] = np.load(path)
-                # f16 weights move the outputs by a few 1e-4 of their scale.
-                for k, tol in (("onnxruntime", 1e-4), ("pytorch", 1e-4), ("forcing-f16", 5e-3)):
+                for k in kinds[1:]:
+                    tol = tols[k]
                     err = np.abs(outs[k] - outs["forcing"]).max() / (
                         np.abs(outs["forcing"]).max() + 1e-12)
                     assert err < tol, f"{name} B={b}: {k} differs from forcing by {err:.2e}"
@@ -189,10 +207,11 @@ def main():
                 spread = {k: float(np.median(v)) / min(v) - 1 for k, v in means.items()}
                 cell = {k: f"{best[k]:.3f} (+{100 * spread[k]:.0f}%)" for k in best}
                 ort_ms = best["onnxruntime"]
+                tail = "".join(f" {cell['forcing-' + d]} | {ort_ms / best['forcing-' + d]:.2f}× |"
+                               for d in reduced)
                 print(f"| {name} | {b} | {cell['pytorch']} | {cell['onnxruntime']} | "
                       f"{cell['forcing']} | {ort_ms / best['forcing']:.2f}× | "
-                      f"{best['pytorch'] / best['forcing']:.2f}× | {cell['forcing-f16']} | "
-                      f"{ort_ms / best['forcing-f16']:.2f}× |", flush=True)
+                      f"{best['pytorch'] / best['forcing']:.2f}× |{tail}", flush=True)
                 rows.append({"config": name, "batch": b, "best_ms": best,
                              "median_over_best": spread})
             for p in procs.values():

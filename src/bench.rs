@@ -209,7 +209,7 @@ pub fn run(
         "bench: batch sizes must be at least 1"
     );
     let gpu = match device {
-        DeviceChoice::Cpu | DeviceChoice::CpuF16 => None,
+        DeviceChoice::Cpu | DeviceChoice::CpuF16 | DeviceChoice::CpuBf16 => None,
         DeviceChoice::Gpu => Some(Gpu::open(true)?),
         DeviceChoice::Auto => Gpu::open(crate::gpu::software_allowed_by_env()).ok(),
     };
@@ -242,12 +242,14 @@ pub fn run(
                 g.clone(),
             )?)));
         }
-        // The f16 CPU runs beside the f32 one, for the ratio.
-        if device == DeviceChoice::CpuF16 {
-            benches.push(Bench::Cpu(
-                "cpu-f16",
-                model.clone().into_cpu(crate::cpu::Precision::F16)?,
-            ));
+        // The f16 and bf16 CPUs run beside the f32 one, for the ratio.
+        let reduced = match device {
+            DeviceChoice::CpuF16 => Some(("cpu-f16", crate::cpu::Precision::F16)),
+            DeviceChoice::CpuBf16 => Some(("cpu-bf16", crate::cpu::Precision::Bf16)),
+            _ => None,
+        };
+        if let Some((label, precision)) = reduced {
+            benches.push(Bench::Cpu(label, model.clone().into_cpu(precision)?));
         }
         benches.push(Bench::Cpu(
             "cpu",

@@ -23,6 +23,10 @@ pub enum DeviceChoice {
     /// the bytes per forward, outputs a few 1e-4 of their scale off the f32
     /// ones.
     CpuF16,
+    /// The CPU with the linear weights and inputs rounded to bfloat16
+    /// (docs/perf.md): twice the multiply-adds per instruction on AVX-512
+    /// BF16, outputs a few 1e-3 of their scale off the f32 ones.
+    CpuBf16,
     Gpu,
     Auto,
 }
@@ -32,9 +36,10 @@ impl DeviceChoice {
         match s {
             "cpu" => Ok(DeviceChoice::Cpu),
             "cpu-f16" => Ok(DeviceChoice::CpuF16),
+            "cpu-bf16" => Ok(DeviceChoice::CpuBf16),
             "gpu" => Ok(DeviceChoice::Gpu),
             "auto" => Ok(DeviceChoice::Auto),
-            _ => bail!("unknown device '{s}' (expected cpu, cpu-f16, gpu or auto)"),
+            _ => bail!("unknown device '{s}' (expected cpu, cpu-f16, cpu-bf16, gpu or auto)"),
         }
     }
 }
@@ -52,6 +57,7 @@ pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>
     match choice {
         DeviceChoice::Cpu => model.into_cpu(Precision::F32),
         DeviceChoice::CpuF16 => model.into_cpu(Precision::F16),
+        DeviceChoice::CpuBf16 => model.into_cpu(Precision::Bf16),
         DeviceChoice::Gpu => match Gpu::open(true) {
             Ok(gpu) => Ok(Box::new(GpuDenoiser::from_any(model, gpu)?)),
             Err(e) => bail!("--device gpu: {e}; use --device cpu"),
@@ -74,5 +80,6 @@ pub fn open_any(model: AnyModel, choice: DeviceChoice) -> Result<Box<dyn Engine>
         }
         DeviceChoice::Cpu | DeviceChoice::Auto => model.into_cpu(Precision::F32),
         DeviceChoice::CpuF16 => model.into_cpu(Precision::F16),
+        DeviceChoice::CpuBf16 => model.into_cpu(Precision::Bf16),
     }
 }

@@ -67,6 +67,44 @@ fn f16_weights_forward_matches_f64_reference_on_rounded_weights() {
     }
 }
 
+/// `--device cpu-bf16`: every product's weights and inputs are rounded to
+/// bf16, so no exact reference exists; the forward stays near the f64
+/// reference on the f32 weights, and away from it, so the bf16 path ran.
+/// Random models are sensitive to rounding: the f64 reference on the same
+/// weights rounded to bf16, inputs exact, is off by as much (a few 1e-3
+/// typically, 5e-2 in the tail), so the bound is on the median of the
+/// cases and a loose one on each (a wrong kernel is off by O(1)). Heads are
+/// at least 32 wide: a LayerNorm over a few values flips with any rounding.
+#[test]
+fn bf16_forward_stays_near_the_f64_reference() {
+    let seed = fresh_seed("forward bf16");
+    let mut rng = Rng::new(seed);
+    let mut errs = Vec::new();
+    for case in 0..9 {
+        let mut cfg = random_config(&mut rng, Prediction::VPrediction);
+        cfg.d_model = cfg.n_heads * (cfg.d_model / cfg.n_heads).max(32);
+        let model = random_model(cfg.clone(), rng.next_u64());
+        let reference = RefModel::from_bytes(&checkpoint::to_bytes(&model).unwrap());
+        let mut cpu = match CpuDenoiser::with_precision(model, Precision::Bf16) {
+            Ok(cpu) => cpu,
+            Err(e) => {
+                eprintln!("notice: bf16 refused on this CPU ({e})");
+                assert!(e.to_string().contains("AVX-512 BF16"), "{e}");
+                return;
+            }
+        };
+        let (e, batch, steps) = random_shape_err(&mut rng, &mut cpu, &reference);
+        assert!(
+            e > 1e-4 && e < 0.2,
+            "case {case}: rel err {e} (cfg {cfg:?}, B={batch}, T={steps})"
+        );
+        errs.push(e);
+    }
+    errs.sort_by(f64::total_cmp);
+    let median = errs[errs.len() / 2];
+    assert!(median < 1.5e-2, "median rel err {median} over {errs:?}");
+}
+
 /// The relative error of `cpu` against `reference` on a random batch,
 /// window length, input and levels; with the batch and window length.
 fn random_shape_err(

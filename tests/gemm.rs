@@ -6,7 +6,7 @@
 mod common;
 
 use common::*;
-use forcing::cpu::gemm::{gemm_add, Packed};
+use forcing::cpu::gemm::{gemm_add, runs_bf16, Packed};
 use forcing::cpu::simd::{runs, Isa};
 use forcing::rng::Rng;
 
@@ -34,10 +34,25 @@ fn check(
     rows: usize,
     team: Option<&forcing::cpu::team::Team>,
 ) {
+    check_within(label, 1e-6, packed, x, prefill, want, rows, team)
+}
+
+/// `check` within relative error `tol`.
+#[allow(clippy::too_many_arguments)]
+fn check_within(
+    label: &str,
+    tol: f64,
+    packed: &Packed,
+    x: &[f32],
+    prefill: &[f32],
+    want: &[f64],
+    rows: usize,
+    team: Option<&forcing::cpu::team::Team>,
+) {
     let mut y = prefill.to_vec();
     gemm_add(x, packed, &mut y, rows, None);
     let e = rel_err64(&y, want);
-    assert!(e < 1e-6, "{label}: rel err {e}");
+    assert!(e < tol, "{label}: rel err {e}");
     let mut y2 = prefill.to_vec();
     gemm_add(x, packed, &mut y2, rows, team);
     assert_eq!(y, y2, "{label}: the team changed the result");
@@ -131,4 +146,77 @@ fn f16_weights_match_naive_f64_on_rounded_weights() {
         .unwrap()
         .to_string();
     assert!(err.contains("a weight is NaN"), "{err}");
+}
+
+/// bf16 weights: the AVX-512 BF16 kernel, on short and tall products, odd
+/// depths (the last k paired with a zero) and ragged right edges, against a
+/// naive f64 product of the input and the weights both rounded to bf16 here
+/// by the `half` crate. Products of two bf16 values are exact in f32, so
+/// only the f32 accumulation separates the two.
+#[test]
+fn bf16_weights_and_inputs_match_naive_f64_on_rounded_values() {
+    if !runs_bf16() {
+        eprintln!("notice: no AVX-512 BF16 on this CPU; bf16 weights are refused here");
+        let err = Packed::new_bf16(&[0.5f32; 6], 2, 3)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("AVX-512 BF16"), "{err}");
+        return;
+    }
+    let mut rng = Rng::new(fresh_seed("gemm bf16"));
+    let team = forcing::cpu::team::Team::new();
+    for &(rows, inp, out) in &[
+        (1, 1, 1),
+        (1, 7, 17),
+        (3, 2, 33),
+        (10, 128, 149),
+        (12, 31, 16),
+        (13, 9, 130),
+        (49, 20, 31),
+        (128, 64, 65),
+        (129, 9, 33),
+        (300, 33, 97),
+    ] {
+        // Scales from 1e-3 to 1e3, where bf16 keeps 8 bits whatever the
+        // exponent.
+        let scaled = |rng: &mut Rng, n: usize| -> Vec<f32> {
+            rng.normals(n)
+                .into_iter()
+                .enumerate()
+                .map(|(i, v)| v * 10f32.powi((i % 7) as i32 - 3))
+                .collect()
+        };
+        let x = scaled(&mut rng, rows * inp);
+        let w = scaled(&mut rng, out * inp);
+        let prefill = rng.normals(rows * out);
+        let round = |v: &[f32]| v.iter().map(|&v| to_bf16_and_back(v)).collect::<Vec<_>>();
+        let want = naive(&round(&x), &round(&w), &prefill, inp, out);
+        let packed = Packed::new_bf16(&w, inp, out).unwrap();
+        let label = format!("bf16 {rows}x{inp}x{out}");
+        check_within(
+            &label,
+            1e-5,
+            &packed,
+            &x,
+            &prefill,
+            &want,
+            rows,
+            team.as_ref(),
+        );
+        // And the rounding is real: from 7 terms per output on, the product
+        // of the unrounded values is ten times further off.
+        if inp >= 7 {
+            let mut y = prefill.clone();
+            gemm_add(&x, &packed, &mut y, rows, None);
+            let (rounded, exact) = (
+                rel_err64(&y, &want),
+                rel_err64(&y, &naive(&x, &w, &prefill, inp, out)),
+            );
+            assert!(
+                exact > 10.0 * rounded && exact < 2e-2,
+                "{label}: rel err {exact} against the f32 values, {rounded} against the rounded"
+            );
+        }
+    }
 }

@@ -7,7 +7,8 @@ use clap::builder::{PossibleValue, TypedValueParser};
 use clap::error::ErrorKind;
 use std::ffi::OsStr;
 
-/// The value parser of `--device`: `auto`, `cpu`, `cpu-f16` or `gpu`, kept
+/// The value parser of `--device`: `auto`, `cpu`, `cpu-f16`, `cpu-bf16` or
+/// `gpu`, kept
 /// as text.
 #[derive(Clone, Copy)]
 pub struct DeviceArg;
@@ -38,6 +39,10 @@ impl TypedValueParser for DeviceArg {
                 PossibleValue::new("cpu-f16").help(
                     "the CPU with weights rounded to f16: half the memory traffic, \
                      outputs a few 1e-4 off cpu's (AVX2 with F16C)",
+                ),
+                PossibleValue::new("cpu-bf16").help(
+                    "the CPU with weights and inputs of every product rounded to bf16: \
+                     up to twice the speed, outputs a few 1e-3 off cpu's (AVX-512 BF16)",
                 ),
                 PossibleValue::new("gpu")
                     .help("the best GPU adapter (wgpu), software ones included; fails without one"),

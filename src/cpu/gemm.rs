@@ -38,6 +38,11 @@ pub enum Precision {
     F32,
     /// Rounded to IEEE f16, accumulated in f32 (`--device cpu-f16`).
     F16,
+    /// Weights and every product's input rounded to bfloat16, the products
+    /// accumulated in f32 (`--device cpu-bf16`): AVX-512 BF16 multiplies
+    /// twice the pairs per instruction that f32 FMAs do, a documented mode
+    /// outside the golden tolerances (docs/perf.md).
+    Bf16,
 }
 
 /// A linear's weight in the layouts the kernels read, made once at load.
@@ -59,11 +64,21 @@ pub enum Precision {
 /// f32 in the AVX2 kernel's registers (F16C) and accumulated in f32: half
 /// the bytes a short product streams. Every product of such a weight, tall
 /// ones included, multiplies by the f16-rounded values.
+///
+/// With bf16 weights (`new_bf16`) a panel row holds a pair of k, two
+/// bfloat16 in one u32, as VDPBF16PS multiplies them; every product, of
+/// any height, runs on the AVX-512 BF16 kernel.
 pub struct Packed {
-    /// `[out / width, inp, width]`; empty with f16.
+    /// `[out / width, depth, width]`; empty with f16 and bf16.
     panels: Vec<f32>,
     /// The same panels in f16; empty unless made by `new_f16`.
     half: Vec<u16>,
+    /// The panels as bf16 pairs of k (`[out / width, inp / 2, width]`,
+    /// low half the even k); empty unless made by `new_bf16`.
+    pairs: Vec<u32>,
+    /// Rows per panel: `inp`, or the pairs of k (`inp / 2` rounded up).
+    depth: usize,
+    precision: Precision,
     /// `[inp, out]` row-major, where the panels are not.
     row_major: OnceLock<Vec<f32>>,
     inp: usize,
@@ -85,6 +100,9 @@ impl Packed {
         Packed {
             panels: pack(w, inp, out, width, |v| v),
             half: Vec::new(),
+            pairs: Vec::new(),
+            depth: inp,
+            precision: Precision::F32,
             row_major: OnceLock::new(),
             inp,
             out,
@@ -112,6 +130,9 @@ impl Packed {
             return Ok(Packed {
                 panels: Vec::new(),
                 half,
+                pairs: Vec::new(),
+                depth: inp,
+                precision: Precision::F16,
                 row_major: OnceLock::new(),
                 inp,
                 out,
@@ -120,6 +141,45 @@ impl Packed {
             });
         }
         bail!("f16 weights need a CPU with AVX2, FMA and F16C; use --device cpu")
+    }
+
+    /// `w` (`[out, inp]` row-major) rounded to bfloat16 (to nearest, ties to
+    /// even) in pairs of k for the AVX-512 BF16 kernel. Refused on a CPU
+    /// without it. bf16 keeps f32's exponent range, so no weight is out of
+    /// range.
+    pub fn new_bf16(w: &[f32], inp: usize, out: usize) -> Result<Packed> {
+        assert_eq!(w.len(), inp * out, "Packed: w");
+        if !runs_bf16() {
+            bail!(
+                "bf16 weights need a CPU with AVX-512 BF16 (AMD Zen 4 or later, \
+                 Intel Cooper Lake or Sapphire Rapids or later); use --device cpu"
+            );
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            let (width, depth) = (avx512bf16::PANEL, inp.div_ceil(2));
+            let mut pairs = vec![0u32; out.div_ceil(width) * depth * width];
+            for (c, row) in w.chunks_exact(inp.max(1)).enumerate().take(out) {
+                let panel = &mut pairs[(c / width) * depth * width..][..depth * width];
+                for (k, v) in row.iter().enumerate() {
+                    panel[(k / 2) * width + c % width] |= u32::from(to_bf16(*v)) << (16 * (k % 2));
+                }
+            }
+            Ok(Packed {
+                panels: Vec::new(),
+                half: Vec::new(),
+                pairs,
+                depth,
+                precision: Precision::Bf16,
+                row_major: OnceLock::new(),
+                inp,
+                out,
+                width,
+                on: Isa::Avx512,
+            })
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        unreachable!("runs_bf16 is false off x86")
     }
 
     /// For the kernels this CPU runs best.
@@ -132,6 +192,7 @@ impl Packed {
         match precision {
             Precision::F32 => Ok(Packed::for_this_cpu(w, inp, out)),
             Precision::F16 => Packed::new_f16(w, inp, out),
+            Precision::Bf16 => Packed::new_bf16(w, inp, out),
         }
     }
 
@@ -144,9 +205,10 @@ impl Packed {
     }
 
     /// `[inp, out]` row-major: the panels themselves when there is one
-    /// panel of f32 `out` wide, else unpacked from them on first use.
+    /// panel of f32 `out` wide, else unpacked from f16 panels on first use
+    /// (bf16 weights never reach faer).
     fn row_major(&self) -> &[f32] {
-        if self.width == self.out && self.half.is_empty() {
+        if self.width == self.out && self.precision == Precision::F32 {
             return &self.panels;
         }
         self.row_major.get_or_init(|| {
@@ -161,9 +223,10 @@ impl Packed {
         })
     }
 
-    /// The panels' value at index `i`, widened from f16 where they hold f16.
+    /// The f32 or f16 panels' value at index `i`, widened from f16 where
+    /// they hold f16.
     fn value(&self, i: usize) -> f32 {
-        if self.half.is_empty() {
+        if self.precision == Precision::F32 {
             return self.panels[i];
         }
         #[cfg(target_arch = "x86_64")]
@@ -177,7 +240,7 @@ impl Packed {
     /// is `width` values on. Columns past `out` give an index past the
     /// panels, whose address the kernels never dereference (they mask it).
     fn at(&self, c: usize) -> usize {
-        (c / self.width) * self.inp * self.width + c % self.width
+        (c / self.width) * self.depth * self.width + c % self.width
     }
 
     /// Where column `c`'s f32 weights start in the panels.
@@ -189,6 +252,24 @@ impl Packed {
 
 /// The largest finite f16.
 const F16_MAX: f32 = 65504.0;
+
+/// Whether this CPU runs the bf16 kernel: AVX-512 with its BF16 extension.
+pub fn runs_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return runs(Isa::Avx512) && std::arch::is_x86_feature_detected!("avx512bf16");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// `v` rounded to the nearest bfloat16 (ties to even, NaN kept quiet), as
+/// VCVTNEPS2BF16 rounds the activations; its top 16 bits.
+pub fn to_bf16(v: f32) -> u16 {
+    let b = v.to_bits();
+    if v.is_nan() {
+        return ((b >> 16) | 0x40) as u16;
+    }
+    ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
 
 /// `w` (`[out, inp]` row-major) as zero-padded column panels of `width`,
 /// each `[inp, width]` row-major, with `f` applied to every value.
@@ -245,8 +326,27 @@ pub fn gemm_add(x: &[f32], w: &Packed, y: &mut [f32], rows: usize, team: Option<
     assert_eq!(x.len(), rows * inp, "gemm_add: x");
     assert_eq!(y.len(), rows * out, "gemm_add: y");
     #[cfg(target_arch = "x86_64")]
+    if w.precision == Precision::Bf16 {
+        BF16_ROWS.with_borrow_mut(|xs| {
+            xs.clear();
+            xs.resize(rows * w.depth, 0);
+            // SAFETY: bf16 panels exist only where `new_bf16` found AVX-512
+            // BF16; `xs` holds `rows` rows of `depth` pairs.
+            unsafe { avx512bf16::round_rows(x, xs, rows, inp) };
+            let xs: &[u32] = xs;
+            let width = avx512bf16::tile_width(rows);
+            let y_ptr = SendPtr(y.as_mut_ptr());
+            // SAFETY: as for the f32 kernels below.
+            let run = |p: usize| unsafe {
+                let y_ptr = &y_ptr;
+                avx512bf16::panel(xs, w, y_ptr.0, rows, p * width)
+            };
+            over_tiles(out.div_ceil(width), rows * inp * out, team, &run);
+        });
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if let Some((width, tile)) = kernel(w.on, rows) {
-        let tiles = out.div_ceil(width);
         let y_ptr = SendPtr(y.as_mut_ptr());
         let run = |p: usize| {
             let y_ptr = &y_ptr;
@@ -256,20 +356,35 @@ pub fn gemm_add(x: &[f32], w: &Packed, y: &mut [f32], rows: usize, team: Option<
             // asserted above and in `Packed::new`.
             unsafe { tile(x, w, y_ptr.0, rows, p * width) }
         };
-        if let (Some(team), true) = (team, tiles > 1) {
-            team.run(tiles, &run);
-        } else if !matches!(par_for(rows * inp * out), Par::Seq) {
-            use rayon::prelude::*;
-            (0..tiles).into_par_iter().for_each(run);
-        } else {
-            (0..tiles).for_each(run);
-        }
+        over_tiles(out.div_ceil(width), rows * inp * out, team, &run);
         return;
     }
     let w = MatRef::from_row_major_slice(w.row_major(), inp, out);
     let x = MatRef::from_row_major_slice(x, rows, inp);
     let y = MatMut::from_row_major_slice_mut(y, rows, out);
     faer::linalg::matmul::matmul(y, Accum::Add, x, w, 1.0f32, par_for(rows * inp * out));
+}
+
+/// Runs the column tiles `0..tiles` of a product of `macs` multiply-adds:
+/// on the team when there is one and more than one tile, across the pool
+/// when the product is large enough (`par_for`), else in order here.
+#[cfg(target_arch = "x86_64")]
+fn over_tiles(tiles: usize, macs: usize, team: Option<&Team>, run: &(dyn Fn(usize) + Sync)) {
+    if let (Some(team), true) = (team, tiles > 1) {
+        team.run(tiles, run);
+    } else if !matches!(par_for(macs), Par::Seq) {
+        use rayon::prelude::*;
+        (0..tiles).into_par_iter().for_each(run);
+    } else {
+        (0..tiles).for_each(run);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    /// The rows of a bf16 product's input, rounded once per call and read
+    /// by every column tile: reused, so a sampling loop allocates nothing.
+    static BF16_ROWS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// A column-tile kernel: columns `c0 .. c0 + width` of `y += x · Wᵀ` for all
@@ -395,6 +510,138 @@ mod avx512 {
         for (r, a) in acc.iter().enumerate() {
             for (v, av) in a.iter().enumerate() {
                 _mm512_mask_storeu_ps(y.add((r0 + r) * out + c0 + 16 * v), masks[v], *av);
+            }
+        }
+    }
+}
+
+/// The f32 AVX-512 kernel's tiling on bf16 pairs: VDPBF16PS multiplies
+/// two k per lane and instruction, so a tile's k loop runs over `depth`
+/// pairs with one 64-byte weight load per vector, as many as the f32 kernel
+/// loads for one k.
+#[cfg(target_arch = "x86_64")]
+mod avx512bf16 {
+    use super::Packed;
+    use std::arch::x86_64::*;
+
+    /// The same 512 bits as 32 bf16 (no instruction: a type change).
+    #[inline(always)]
+    fn bh(v: __m512i) -> __m512bh {
+        // SAFETY: both are 64 bytes of plain data, every bit pattern valid.
+        unsafe { std::mem::transmute::<__m512i, __m512bh>(v) }
+    }
+
+    /// Columns per packed panel: two 16-lane vectors.
+    pub const PANEL: usize = 32;
+
+    /// As the f32 kernel tiles: all rows × 2 vectors up to 12 rows, tiles
+    /// of 6 rows × 4 vectors (two panels) above, for any height.
+    pub fn tile_width(rows: usize) -> usize {
+        super::avx512::tile_width(rows)
+    }
+
+    /// Each of `rows` rows of `x` (`inp` wide) rounded to bfloat16 by
+    /// VCVTNEPS2BF16 into `xs`, two k to a u32 (`inp / 2` rounded up per
+    /// row, the odd last k paired with a zero).
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub unsafe fn round_rows(x: &[f32], xs: &mut [u32], rows: usize, inp: usize) {
+        let depth = inp.div_ceil(2);
+        debug_assert_eq!(xs.len(), rows * depth);
+        for r in 0..rows {
+            let src = x.as_ptr().add(r * inp);
+            let dst = xs.as_mut_ptr().add(r * depth);
+            let mut k = 0;
+            while k < inp {
+                let n = (inp - k).min(32);
+                let lo = _mm512_maskz_loadu_ps(lanes(n.min(16)), src.add(k));
+                let hi =
+                    _mm512_maskz_loadu_ps(lanes(n.saturating_sub(16)), src.wrapping_add(k + 16));
+                let pairs = std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(hi, lo));
+                _mm512_mask_storeu_epi32(dst.add(k / 2).cast(), lanes(n.div_ceil(2)), pairs);
+                k += 32;
+            }
+        }
+    }
+
+    /// The mask of the first `n ≤ 16` lanes.
+    fn lanes(n: usize) -> u16 {
+        if n >= 16 {
+            u16::MAX
+        } else {
+            (1u16 << n) - 1
+        }
+    }
+
+    /// Columns `c0 .. c0 + tile_width` (masked at the right edge) for all
+    /// rows of the rounded input `xs`.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub unsafe fn panel(xs: &[u32], w: &Packed, y: *mut f32, rows: usize, c0: usize) {
+        let width = (w.out - c0).min(tile_width(rows));
+        let masks: [u16; 4] = std::array::from_fn(|v| lanes(width.saturating_sub(16 * v)));
+        macro_rules! one_tile {
+            ($($r:literal)*) => {
+                match rows {
+                    $($r => tile::<$r, 2>(xs, w, y, c0, 0, &masks),)*
+                    _ => unreachable!("rows ≤ 12 here"),
+                }
+            };
+        }
+        if rows <= 12 {
+            one_tile!(1 2 3 4 5 6 7 8 9 10 11 12);
+            return;
+        }
+        let mut r0 = 0;
+        while r0 < rows {
+            let rt = (rows - r0).min(6);
+            match rt {
+                6 => tile::<6, 4>(xs, w, y, c0, r0, &masks),
+                5 => tile::<5, 4>(xs, w, y, c0, r0, &masks),
+                4 => tile::<4, 4>(xs, w, y, c0, r0, &masks),
+                3 => tile::<3, 4>(xs, w, y, c0, r0, &masks),
+                2 => tile::<2, 4>(xs, w, y, c0, r0, &masks),
+                _ => tile::<1, 4>(xs, w, y, c0, r0, &masks),
+            }
+            r0 += rt;
+        }
+    }
+
+    /// R rows × V·16 columns in registers across the whole loop over pairs
+    /// of k; masked-off lanes (past `out`) are neither loaded nor stored.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn tile<const R: usize, const V: usize>(
+        xs: &[u32],
+        w: &Packed,
+        y: *mut f32,
+        c0: usize,
+        r0: usize,
+        masks: &[u16; 4],
+    ) {
+        let (depth, out, stride) = (w.depth, w.out, w.width);
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
+        for (r, a) in acc.iter_mut().enumerate() {
+            for (v, av) in a.iter_mut().enumerate() {
+                *av = _mm512_maskz_loadu_ps(masks[v], y.wrapping_add((r0 + r) * out + c0 + 16 * v));
+            }
+        }
+        let bases: [*const u32; V] =
+            std::array::from_fn(|v| w.pairs.as_ptr().wrapping_add(w.at(c0 + 16 * v)));
+        let xp = xs.as_ptr().add(r0 * depth);
+        for p in 0..depth {
+            let mut wv = [bh(_mm512_setzero_si512()); V];
+            for (v, wv) in wv.iter_mut().enumerate() {
+                let at = bases[v].wrapping_add(p * stride);
+                *wv = bh(_mm512_maskz_loadu_epi32(masks[v], at.cast()));
+            }
+            for (r, a) in acc.iter_mut().enumerate() {
+                let xb = bh(_mm512_set1_epi32(*xp.add(r * depth + p) as i32));
+                for v in 0..V {
+                    a[v] = _mm512_dpbf16_ps(a[v], xb, wv[v]);
+                }
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            for (v, av) in a.iter().enumerate() {
+                _mm512_mask_storeu_ps(y.wrapping_add((r0 + r) * out + c0 + 16 * v), masks[v], *av);
             }
         }
     }

@@ -23,6 +23,7 @@ pub(crate) fn precision_note(p: Precision) -> &'static str {
     match p {
         Precision::F32 => "",
         Precision::F16 => ", f16 weights",
+        Precision::Bf16 => ", bf16 weights and inputs",
     }
 }
 

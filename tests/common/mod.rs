@@ -172,6 +172,12 @@ pub fn ok(args: &[&str]) -> String {
 
 /// Round to nearest even on f16's grid: 10 fraction bits for normal values,
 /// a fixed step of 2⁻²⁴ below 2⁻¹⁴.
+/// `v` rounded to bfloat16 and widened back, by the `half` crate's
+/// rounding (to nearest, ties to even): independent of forcing's packing.
+pub fn to_bf16_and_back(v: f32) -> f32 {
+    half::bf16::from_f32(v).to_f32()
+}
+
 pub fn to_f16_and_back(v: f32) -> f32 {
     let a = v.abs();
     if a < 2f32.powi(-14) {
