@@ -98,7 +98,7 @@ fn device_lists_its_values_wherever_it_is_taken() {
         let (code, out, _) = forcing(&args);
         assert_eq!(code, 0);
         assert!(
-            squash(&out).contains("[possible values: auto, cpu, cpu-f16, gpu]"),
+            squash(&out).contains("[possible values: auto, cpu, cpu-f16, cpu-bf16, gpu]"),
             "forcing {} -h: {out}",
             path.join(" ")
         );
@@ -109,7 +109,7 @@ fn device_lists_its_values_wherever_it_is_taken() {
     assert_eq!(code, 2);
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
     assert!(
-        err.contains("unknown device 'tpu' (expected cpu, cpu-f16, gpu or auto)"),
+        err.contains("unknown device 'tpu' (expected cpu, cpu-f16, cpu-bf16, gpu or auto)"),
         "{err}"
     );
 }
