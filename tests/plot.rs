@@ -6,7 +6,7 @@
 mod common;
 
 use common::fresh_seed;
-use forcing::plot::{self, Heatmap, Panel, Series};
+use forcing::plot::{self, FrameGrid, Heatmap, Panel, Series};
 use forcing::rng::Rng;
 use std::path::{Path, PathBuf};
 
@@ -361,4 +361,113 @@ fn time_panels_draw_every_series_and_refuse_bad_ranges() {
         .to_string();
     assert!(e.contains("0 panels"), "{e}");
     assert!(!path.exists());
+}
+
+/// Every frame pixel is drawn as a square of its colour (values clamped to
+/// 0..1, grey for one channel), with the row names left of the rows, the
+/// column names under the columns and the title on top.
+#[test]
+fn frame_grid_draws_every_pixel_and_its_labels() {
+    let mut rng = Rng::new(fresh_seed("frame grid"));
+    for channels in [3, 1] {
+        let (height, width) = (4 + rng.below(13) as usize, 4 + rng.below(13) as usize);
+        let (rows, cols) = (1 + rng.below(3) as usize, 1 + rng.below(4) as usize);
+        let dim = channels * height * width;
+        // Values past both ends of 0..1 too, which the picture clamps.
+        let grid_rows: Vec<(String, Vec<f32>)> = (0..rows)
+            .map(|r| {
+                let frames = (0..cols * dim)
+                    .map(|_| (rng.uniform() * 1.4 - 0.2) as f32)
+                    .collect();
+                (format!("row {r}"), frames)
+            })
+            .collect();
+        let columns: Vec<String> = (0..cols).map(|c| format!("step +{c}")).collect();
+        let grid = FrameGrid {
+            title: "Predicted frames",
+            rows: &grid_rows,
+            channels,
+            height,
+            width,
+            columns: &columns,
+        };
+        let d = tmp(&format!("frames{channels}"));
+        let path = d.join("frames.png");
+        grid.write(&path).unwrap();
+        let pic = Picture::read(&path);
+        assert_eq!((pic.w, pic.h), grid.size());
+        let byte = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        let plane = height * width;
+        for (r, (_, frames)) in grid_rows.iter().enumerate() {
+            for c in 0..cols {
+                for y in 0..height {
+                    for x in 0..width {
+                        let at = |ch: usize| byte(frames[c * dim + ch * plane + y * width + x]);
+                        let want = if channels == 3 {
+                            [at(0), at(1), at(2)]
+                        } else {
+                            [at(0); 3]
+                        };
+                        let (px, py, z) = grid.pixel(r, c, y, x);
+                        for (dx, dy) in [(0, 0), (z - 1, z - 1)] {
+                            assert_eq!(
+                                pic.at(px + dx, py + dy),
+                                want,
+                                "{channels} channels: row {r} column {c} pixel ({y}, {x})"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        // Text: the title above the first row, each row's name left of it,
+        // each column's name under the last row.
+        let (fx, fy, _) = grid.pixel(0, 0, 0, 0);
+        assert!(pic.dark_in((0, pic.w), (0, fy)) > 20, "no title");
+        for r in 0..rows {
+            let (_, y0, _) = grid.pixel(r, 0, 0, 0);
+            let (_, y1, z) = grid.pixel(r, 0, height - 1, 0);
+            assert!(
+                pic.dark_in((0, fx), (y0, y1 + z)) > 10,
+                "no name for row {r}"
+            );
+        }
+        let (_, below, z) = grid.pixel(rows - 1, 0, height - 1, 0);
+        for c in 0..cols {
+            let (x0, _, _) = grid.pixel(0, c, 0, 0);
+            let (x1, _, _) = grid.pixel(0, c, 0, width - 1);
+            assert!(
+                pic.dark_in((x0, x1 + z), (below + z, pic.h)) > 10,
+                "no name under column {c}"
+            );
+        }
+    }
+}
+
+/// Frames that cannot be drawn are refused in one line, nothing written.
+#[test]
+fn frame_grid_refuses_bad_shapes_in_one_line() {
+    let d = tmp("frames-bad");
+    let path = d.join("frames.png");
+    let one = vec![("a".to_string(), vec![0.5f32; 2 * 4 * 4])];
+    let cols = vec!["x".to_string()];
+    let none: &[String] = &[];
+    let cases = [
+        (2, &one, &cols[..], "channels cannot be drawn"),
+        (1, &one, none, "one column name each"),
+        (3, &one, &cols[..], "whole frames"),
+    ];
+    for (channels, rows, columns, want) in cases {
+        let grid = FrameGrid {
+            title: "t",
+            rows,
+            channels,
+            height: 4,
+            width: 4,
+            columns,
+        };
+        let err = grid.write(&path).unwrap_err().to_string();
+        assert!(err.contains(want) && !err.contains('\n'), "{err}");
+        assert!(!path.exists(), "{err}: a file was written");
+    }
 }

@@ -147,10 +147,11 @@ pub fn run(c: Command) -> Result<()> {
                     "--cloud-shift applies to point clouds, not the camera modality '{}'",
                     outs[i].name
                 );
-                let tok = train_image_on(&ds, i, config.as_deref(), &o)?;
+                let (frames, n, shape) = camera_frames(&ds, i)?;
+                let tok = train_image_on(&frames, n, shape, config.as_deref(), &o)?;
                 tok.save(&output)?;
                 eprintln!("wrote {}", output.display());
-                let r = Reconstruction::of(&tok, &ds, i)?;
+                let r = Reconstruction::of(&tok, &outs[i].name, frames, n, shape)?;
                 eprintln!("{}", r.line(&outs[i].name));
                 if let Some(g) = &grid {
                     r.grid(&tok, &outs[i].name, g)?;
@@ -191,7 +192,8 @@ pub fn run(c: Command) -> Result<()> {
             let Some(i) = outs.iter().position(|m| m.name == modality) else {
                 bail!("{}: no modality named '{modality}'", dataset.display());
             };
-            let r = Reconstruction::of(&tok, &ds, i)?;
+            let (frames, n, shape) = camera_frames(&ds, i)?;
+            let r = Reconstruction::of(&tok, &modality, frames, n, shape)?;
             if json {
                 println!(
                     "{}",
@@ -373,15 +375,15 @@ fn camera_frames(ds: &Dataset, i: usize) -> Result<(Vec<f32>, usize, crate::conf
     Ok((frames, w.batch, s))
 }
 
-/// Trains an image tokenizer on every frame of the camera modality `i` of
-/// `ds`, with the widths of the JSON at `config` (defaults otherwise).
+/// Trains an image tokenizer on `n` camera frames of shape `s`, with the
+/// widths of the JSON at `config` (defaults otherwise).
 fn train_image_on(
-    ds: &Dataset,
-    i: usize,
+    frames: &[f32],
+    n: usize,
+    s: crate::config::ImageShape,
     config: Option<&Path>,
     o: &TrainOptions,
 ) -> Result<ImageTokenizer> {
-    let (frames, n, s) = camera_frames(ds, i)?;
     let cfg = match config {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
@@ -390,11 +392,10 @@ fn train_image_on(
         }
         None => ImageTokenizerConfig::for_frame(s.channels, s.height, s.width),
     };
-    cfg.validate()?;
     let mut tok = ImageTokenizer::init(cfg, o.seed)?;
-    tok.fit_norm(&frames, n)?;
+    tok.fit_norm(frames, n)?;
     let bar = super::progress::bar(o.steps as u64, "image tokenizer");
-    tok.train(&frames, n, o.steps, o.batch, o.lr, o.seed, |step, loss| {
+    tok.train(frames, n, o.steps, o.batch, o.lr, o.seed, |step, loss| {
         bar.set_position(step as u64);
         bar.set_message(format!("loss {loss:.4}"));
     })?;
@@ -414,13 +415,19 @@ struct Reconstruction {
 }
 
 impl Reconstruction {
-    fn of(tok: &ImageTokenizer, ds: &Dataset, i: usize) -> Result<Reconstruction> {
-        let (frames, n, shape) = camera_frames(ds, i)?;
+    /// `tok`'s reconstructions of `n` frames of the camera modality `name`.
+    fn of(
+        tok: &ImageTokenizer,
+        name: &str,
+        frames: Vec<f32>,
+        n: usize,
+        shape: crate::config::ImageShape,
+    ) -> Result<Reconstruction> {
         let c = &tok.config;
         ensure!(
             (shape.channels, shape.height, shape.width) == (c.channels, c.height, c.width),
             "modality '{}' has frames of {} × {} × {}, the tokenizer reads {} × {} × {}",
-            ds.out_modalities()[i].name,
+            name,
             shape.channels,
             shape.height,
             shape.width,

@@ -46,6 +46,30 @@ impl FrameGrid<'_> {
         (MIN_SIDE as usize).div_ceil(self.height.max(1)).max(1) as u32
     }
 
+    /// One frame's size on screen.
+    fn frame_size(&self) -> (u32, u32) {
+        let z = self.zoom();
+        (self.width as u32 * z, self.height as u32 * z)
+    }
+
+    /// The picture's width and height in pixels.
+    pub fn size(&self) -> (u32, u32) {
+        let (fw, fh) = self.frame_size();
+        let (rows, cols) = (self.rows.len() as u32, self.cols() as u32);
+        (
+            NAMES + cols * (fw + GAP) + GAP,
+            TOP + rows * (fh + GAP) + BOTTOM,
+        )
+    }
+
+    /// The top-left corner and side of the square that draws pixel (`y`,
+    /// `x`) of the frame in row `r`, column `c`.
+    pub fn pixel(&self, r: usize, c: usize, y: usize, x: usize) -> (u32, u32, u32) {
+        let ((fw, fh), z) = (self.frame_size(), self.zoom());
+        let (x0, y0) = (NAMES + c as u32 * (fw + GAP), TOP + r as u32 * (fh + GAP));
+        (x0 + x as u32 * z, y0 + y as u32 * z, z)
+    }
+
     /// Draws the grid to `path` as a PNG.
     pub fn write(&self, path: &Path) -> Result<()> {
         let (rows, cols, dim) = (self.rows.len(), self.cols(), self.frame_dim());
@@ -70,10 +94,8 @@ impl FrameGrid<'_> {
             self.height,
             self.width
         );
-        let z = self.zoom();
-        let (fw, fh) = (self.width as u32 * z, self.height as u32 * z);
-        let w = NAMES + cols as u32 * (fw + GAP) + GAP;
-        let h = TOP + rows as u32 * (fh + GAP) + BOTTOM;
+        let (fw, fh) = self.frame_size();
+        let (w, h) = self.size();
         let plane = self.height * self.width;
         render(path, (w, h), |root| {
             root.fill(&WHITE)?;
@@ -90,7 +112,6 @@ impl FrameGrid<'_> {
                     text(14).pos(Pos::new(HPos::Right, VPos::Center)),
                 ))?;
                 for c in 0..cols {
-                    let x0 = NAMES + c as u32 * (fw + GAP);
                     let f = &frames[c * dim..(c + 1) * dim];
                     for y in 0..self.height {
                         for x in 0..self.width {
@@ -103,11 +124,9 @@ impl FrameGrid<'_> {
                             } else {
                                 RGBColor(at(0), at(0), at(0))
                             };
-                            let (px, py) = ((x0 + x as u32 * z) as i32, (y0 + y as u32 * z) as i32);
-                            root.draw(&Rectangle::new(
-                                [(px, py), (px + z as i32, py + z as i32)],
-                                rgb.filled(),
-                            ))?;
+                            let (px, py, z) = self.pixel(r, c, y, x);
+                            let (px, py, z) = (px as i32, py as i32, z as i32);
+                            root.draw(&Rectangle::new([(px, py), (px + z, py + z)], rgb.filled()))?;
                         }
                     }
                 }
