@@ -529,6 +529,54 @@ fn an_image_tokenizer_trains_and_drives_a_camera_policy() {
     }
     assert!(std::fs::read(&strip).unwrap().starts_with(b"\x89PNG"));
     assert!(std::fs::read(&mcap).unwrap().starts_with(b"\x89MCAP0\r\n"));
+    // `sample` from the dataset writes the camera's predicted latents as
+    // frames the image tokenizer decodes: rgb8 Images of the dataset's size.
+    let (sx, smcap) = (d.join("sample.safetensors"), d.join("sample.mcap"));
+    ok(&[
+        "sample",
+        "--checkpoint",
+        s(&ck),
+        "--tokenizer",
+        s(&img),
+        "--dataset",
+        s(&ds),
+        "--mode",
+        "world-action",
+        "--history",
+        "2",
+        "--future",
+        "3",
+        "--steps",
+        "2",
+        "--device",
+        "cpu",
+        "--output",
+        s(&sx),
+        "--output-mcap",
+        s(&smcap),
+    ]);
+    let bytes = std::fs::read(&smcap).unwrap();
+    let mut frames = 0;
+    for msg in mcap::MessageStream::new(&bytes).unwrap() {
+        let msg = msg.unwrap();
+        if msg.channel.topic != "/forcing/prediction/rgb" {
+            continue;
+        }
+        let sch = msg.channel.schema.as_ref().unwrap();
+        let ty = forcing::data::msgs::MsgType::from_name(&sch.name).unwrap();
+        match forcing::data::msgs::Msg::decode(ty, &msg.data).unwrap() {
+            forcing::data::msgs::Msg::Image(im) => {
+                assert_eq!(
+                    (im.width, im.height, im.encoding.as_str()),
+                    (16, 12, "rgb8")
+                );
+                assert_eq!(im.data.len(), 3 * 12 * 16);
+            }
+            other => panic!("rgb written as {other:?}"),
+        }
+        frames += 1;
+    }
+    assert!(frames > 0, "no predicted frames in the MCAP");
     let out = Command::new(env!("CARGO_BIN_EXE_forcing"))
         .args([
             "simulate",

@@ -450,7 +450,7 @@ fn frame_grid_refuses_bad_shapes_in_one_line() {
     let d = tmp("frames-bad");
     let path = d.join("frames.png");
     let one = vec![("a".to_string(), vec![0.5f32; 2 * 4 * 4])];
-    let cols = vec!["x".to_string()];
+    let cols = ["x".to_string()];
     let none: &[String] = &[];
     let cases = [
         (2, &one, &cols[..], "channels cannot be drawn"),

@@ -191,3 +191,61 @@ pub fn out_modalities(model: &Denoiser) -> Vec<crate::data::OutModality> {
         .map(crate::data::OutModality::of_model)
         .collect()
 }
+
+/// Sampled rows `x [rows, D]` (raw units) as the MCAP writer takes them,
+/// with every camera modality of `ds` that the image tokenizer encodes
+/// decoded back to frames, so the recording's camera topic plays beside its
+/// prediction. Point cloud latents stay arrays: their decoding needs the
+/// cloud's frame (`relative_to`) and a point count the latent does not
+/// carry.
+pub fn decoded_outputs(
+    ds: &crate::data::Dataset,
+    enc: &crate::tokenizer::Encoders,
+    model: &Denoiser,
+    x: &[f32],
+) -> Result<(Vec<crate::data::OutModality>, Vec<f32>)> {
+    use crate::data::{OutKind, OutModality};
+    let mods = &model.config.modalities;
+    let d = model.config.feature_dim();
+    let cameras = ds.out_modalities();
+    // Tokenized: an Image topic in the dataset, the image tokenizer's latent
+    // in the model (docs/spec-notes.md).
+    let frame = |m: &crate::config::Modality| {
+        let tok = enc
+            .image
+            .as_ref()
+            .filter(|t| m.image.is_none() && m.dim == t.config.z)?;
+        cameras.iter().find_map(|o| match o.kind {
+            OutKind::Image(s) if o.name == m.name => Some((tok, s)),
+            _ => None,
+        })
+    };
+    let outs: Vec<OutModality> = mods
+        .iter()
+        .map(|m| match frame(m) {
+            Some((t, s)) => OutModality {
+                name: m.name.clone(),
+                dim: t.config.frame_dim(),
+                kind: OutKind::Image(s),
+            },
+            None => OutModality::of_model(m),
+        })
+        .collect();
+    if mods.iter().all(|m| frame(m).is_none()) {
+        return Ok((outs, x.to_vec()));
+    }
+    let wide: usize = outs.iter().map(|o| o.dim).sum();
+    let mut y = Vec::with_capacity(x.len() / d.max(1) * wide);
+    for row in x.chunks_exact(d) {
+        let mut off = 0;
+        for m in mods {
+            let v = &row[off..off + m.dim];
+            off += m.dim;
+            match frame(m) {
+                Some((t, _)) => y.extend(t.decode(v, 1)?),
+                None => y.extend_from_slice(v),
+            }
+        }
+    }
+    Ok((outs, y))
+}

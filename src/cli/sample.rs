@@ -124,14 +124,25 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         spec.targets = a.targets.clone();
         Ok(Some(spec))
     };
-    let (b, t, x, blocks, noise, stamps) = if let Some(ds) = &a.dataset {
+    let (b, t, x, blocks, noise, from) = if let Some(ds) = &a.dataset {
         let (Some(h), Some(f)) = (a.history, a.future) else {
             bail!("--dataset needs --history and --future (the window is history + future steps)");
         };
-        let w = inputs::from_dataset(ds, &a.tokenizer, &model, h + f, a.stride.unwrap_or(h + f))?;
+        let (ds, enc) = (
+            crate::data::Dataset::load(ds)?,
+            crate::tokenizer::Encoders::load(&a.tokenizer)?,
+        );
+        let w = inputs::from_loaded(&ds, &enc, &model, h + f, a.stride.unwrap_or(h + f))?;
         let spec = mode_spec(w.steps)?;
         let blocks = sample_blocks(c, w.batch, w.steps, spec.as_ref(), None, None)?;
-        (w.batch, w.steps, w.x, blocks, None, Some(w.stamps))
+        (
+            w.batch,
+            w.steps,
+            w.x,
+            blocks,
+            None,
+            Some((w.stamps, ds, enc)),
+        )
     } else {
         let input = a
             .input
@@ -191,9 +202,17 @@ pub fn run(a: Args, verbose: bool) -> Result<()> {
         model.stats.denormalize(&mut out);
     }
     if let Some(path) = &a.output_mcap {
-        let stamps = stamps.unwrap_or_else(|| inputs::synthetic_stamps(b, t));
         let mut mc = crate::data::McapOut::new()?;
-        mc.predictions(&inputs::out_modalities(&model), &stamps, t, &out)?;
+        match &from {
+            Some((stamps, ds, enc)) => {
+                let (outs, values) = inputs::decoded_outputs(ds, enc, &model, &out)?;
+                mc.predictions(&outs, stamps, t, &values)?;
+            }
+            None => {
+                let stamps = inputs::synthetic_stamps(b, t);
+                mc.predictions(&inputs::out_modalities(&model), &stamps, t, &out)?;
+            }
+        }
         mc.finish(path)?;
     }
     tensors::write(

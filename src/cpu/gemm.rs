@@ -411,6 +411,61 @@ struct SendPtr(*mut f32);
 unsafe impl Sync for SendPtr {}
 unsafe impl Send for SendPtr {}
 
+/// Columns `c0 .. c0 + tile_width(rows)` of a product on the AVX-512
+/// kernels' tiling, with `$tile::<R, V>` the register tile of R rows × V
+/// vectors: up to 12 rows one tile of all rows × 2 vectors (so every weight
+/// is loaded once per call), taller products tiles of 6 rows × 4 vectors
+/// (two panels). Lanes past `out` are masked.
+#[cfg(target_arch = "x86_64")]
+macro_rules! row_tiles {
+    ($tile:ident, $x:expr, $w:expr, $y:expr, $rows:expr, $c0:expr) => {{
+        let (x, w, y, rows, c0) = ($x, $w, $y, $rows, $c0);
+        let width = (w.out - c0).min(super::avx512::tile_width(rows));
+        let masks: [u16; 4] = std::array::from_fn(|v| super::lanes(width.saturating_sub(16 * v)));
+        if rows <= 12 {
+            match rows {
+                1 => $tile::<1, 2>(x, w, y, c0, 0, &masks),
+                2 => $tile::<2, 2>(x, w, y, c0, 0, &masks),
+                3 => $tile::<3, 2>(x, w, y, c0, 0, &masks),
+                4 => $tile::<4, 2>(x, w, y, c0, 0, &masks),
+                5 => $tile::<5, 2>(x, w, y, c0, 0, &masks),
+                6 => $tile::<6, 2>(x, w, y, c0, 0, &masks),
+                7 => $tile::<7, 2>(x, w, y, c0, 0, &masks),
+                8 => $tile::<8, 2>(x, w, y, c0, 0, &masks),
+                9 => $tile::<9, 2>(x, w, y, c0, 0, &masks),
+                10 => $tile::<10, 2>(x, w, y, c0, 0, &masks),
+                11 => $tile::<11, 2>(x, w, y, c0, 0, &masks),
+                12 => $tile::<12, 2>(x, w, y, c0, 0, &masks),
+                _ => unreachable!("rows ≤ 12 here"),
+            }
+        } else {
+            let mut r0 = 0;
+            while r0 < rows {
+                let rt = (rows - r0).min(6);
+                match rt {
+                    6 => $tile::<6, 4>(x, w, y, c0, r0, &masks),
+                    5 => $tile::<5, 4>(x, w, y, c0, r0, &masks),
+                    4 => $tile::<4, 4>(x, w, y, c0, r0, &masks),
+                    3 => $tile::<3, 4>(x, w, y, c0, r0, &masks),
+                    2 => $tile::<2, 4>(x, w, y, c0, r0, &masks),
+                    _ => $tile::<1, 4>(x, w, y, c0, r0, &masks),
+                }
+                r0 += rt;
+            }
+        }
+    }};
+}
+
+/// The mask of the first `n` lanes of 16 (all of them from 16 on).
+#[cfg(target_arch = "x86_64")]
+fn lanes(n: usize) -> u16 {
+    if n >= 16 {
+        u16::MAX
+    } else {
+        (1u16 << n) - 1
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::Packed;
@@ -438,41 +493,7 @@ mod avx512 {
     /// Columns `c0 .. c0 + tile_width` (masked at the right edge) for all rows.
     #[target_feature(enable = "avx512f")]
     pub unsafe fn panel(x: &[f32], w: &Packed, y: *mut f32, rows: usize, c0: usize) {
-        let width = (w.out - c0).min(tile_width(rows));
-        let mut masks = [0u16; 4];
-        for (v, m) in masks.iter_mut().enumerate() {
-            let lanes = width.saturating_sub(16 * v).min(16);
-            *m = if lanes == 16 {
-                u16::MAX
-            } else {
-                (1u16 << lanes) - 1
-            };
-        }
-        macro_rules! one_tile {
-            ($($r:literal)*) => {
-                match rows {
-                    $($r => tile::<$r, 2>(x, w, y, c0, 0, &masks),)*
-                    _ => unreachable!("rows ≤ 12 here"),
-                }
-            };
-        }
-        if rows <= 12 {
-            one_tile!(1 2 3 4 5 6 7 8 9 10 11 12);
-            return;
-        }
-        let mut r0 = 0;
-        while r0 < rows {
-            let rt = (rows - r0).min(6);
-            match rt {
-                6 => tile::<6, 4>(x, w, y, c0, r0, &masks),
-                5 => tile::<5, 4>(x, w, y, c0, r0, &masks),
-                4 => tile::<4, 4>(x, w, y, c0, r0, &masks),
-                3 => tile::<3, 4>(x, w, y, c0, r0, &masks),
-                2 => tile::<2, 4>(x, w, y, c0, r0, &masks),
-                _ => tile::<1, 4>(x, w, y, c0, r0, &masks),
-            }
-            r0 += rt;
-        }
+        row_tiles!(tile, x, w, y, rows, c0);
     }
 
     /// R rows × V·16 columns held in registers across the whole k loop
@@ -553,22 +574,15 @@ mod avx512bf16 {
             let mut k = 0;
             while k < inp {
                 let n = (inp - k).min(32);
-                let lo = _mm512_maskz_loadu_ps(lanes(n.min(16)), src.add(k));
-                let hi =
-                    _mm512_maskz_loadu_ps(lanes(n.saturating_sub(16)), src.wrapping_add(k + 16));
+                let lo = _mm512_maskz_loadu_ps(super::lanes(n.min(16)), src.add(k));
+                let hi = _mm512_maskz_loadu_ps(
+                    super::lanes(n.saturating_sub(16)),
+                    src.wrapping_add(k + 16),
+                );
                 let pairs = std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(hi, lo));
-                _mm512_mask_storeu_epi32(dst.add(k / 2).cast(), lanes(n.div_ceil(2)), pairs);
+                _mm512_mask_storeu_epi32(dst.add(k / 2).cast(), super::lanes(n.div_ceil(2)), pairs);
                 k += 32;
             }
-        }
-    }
-
-    /// The mask of the first `n ≤ 16` lanes.
-    fn lanes(n: usize) -> u16 {
-        if n >= 16 {
-            u16::MAX
-        } else {
-            (1u16 << n) - 1
         }
     }
 
@@ -576,33 +590,7 @@ mod avx512bf16 {
     /// rows of the rounded input `xs`.
     #[target_feature(enable = "avx512f,avx512bf16")]
     pub unsafe fn panel(xs: &[u32], w: &Packed, y: *mut f32, rows: usize, c0: usize) {
-        let width = (w.out - c0).min(tile_width(rows));
-        let masks: [u16; 4] = std::array::from_fn(|v| lanes(width.saturating_sub(16 * v)));
-        macro_rules! one_tile {
-            ($($r:literal)*) => {
-                match rows {
-                    $($r => tile::<$r, 2>(xs, w, y, c0, 0, &masks),)*
-                    _ => unreachable!("rows ≤ 12 here"),
-                }
-            };
-        }
-        if rows <= 12 {
-            one_tile!(1 2 3 4 5 6 7 8 9 10 11 12);
-            return;
-        }
-        let mut r0 = 0;
-        while r0 < rows {
-            let rt = (rows - r0).min(6);
-            match rt {
-                6 => tile::<6, 4>(xs, w, y, c0, r0, &masks),
-                5 => tile::<5, 4>(xs, w, y, c0, r0, &masks),
-                4 => tile::<4, 4>(xs, w, y, c0, r0, &masks),
-                3 => tile::<3, 4>(xs, w, y, c0, r0, &masks),
-                2 => tile::<2, 4>(xs, w, y, c0, r0, &masks),
-                _ => tile::<1, 4>(xs, w, y, c0, r0, &masks),
-            }
-            r0 += rt;
-        }
+        row_tiles!(tile, xs, w, y, rows, c0);
     }
 
     /// R rows × V·16 columns in registers across the whole loop over pairs
