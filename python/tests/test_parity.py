@@ -236,29 +236,36 @@ def test_image_tokenizer_matches_cli(tmp_path):
         forcing.ImageTokenizer(TOKENIZER)
 
 
+# Each reduced-precision CPU device, its bound on the distance from the f32
+# weights' ε̂ (of its scale) and what its device name says: f16 weights move
+# it a few 1e-4, bf16 weights and inputs a few 1e-3 (docs/perf.md).
+REDUCED = [("cpu-f16", 5e-3, "f16 weights"), ("cpu-bf16", 3e-2, "bf16 weights")]
+
+
+@pytest.mark.parametrize("device,bound,note", REDUCED, ids=[r[0] for r in REDUCED])
 @pytest.mark.parametrize("path", CHECKPOINTS, ids=lambda p: p.stem)
-def test_cpu_f16_matches_cli_and_stays_near_f32(path, tmp_path):
-    """device="cpu-f16" is the CLI's `--device cpu-f16` bit for bit, and a few
-    1e-4 of the output's scale from the f32 weights (docs/perf.md)."""
+def test_reduced_precision_matches_cli_and_stays_near_f32(path, device, bound, note, tmp_path):
+    """device="cpu-f16" / "cpu-bf16" is the CLI's `--device` of that name
+    bit for bit, and near the f32 weights' output."""
     try:
-        m16 = forcing.load(path, device="cpu-f16")
+        mr = forcing.load(path, device=device)
     except ValueError as e:
-        pytest.skip(f"f16 weights refused on this CPU: {e}")
+        pytest.skip(f"{device} refused on this CPU: {e}")
     m32 = forcing.load(path, device="cpu")
-    rng = np.random.default_rng(fresh_seed("eval f16"))
-    b, t = 2, int(rng.integers(1, m16.config["max_len"] + 1))
-    x = window(m16, rng, b, t)
-    levels = rng.integers(0, m16.config["levels"] + 1, size=(b, t, len(m16.modalities)),
+    rng = np.random.default_rng(fresh_seed(f"eval {device}"))
+    b, t = 2, int(rng.integers(1, mr.config["max_len"] + 1))
+    x = window(mr, rng, b, t)
+    levels = rng.integers(0, mr.config["levels"] + 1, size=(b, t, len(mr.modalities)),
                           dtype=np.int32)
     write_tensors(tmp_path / "in.safetensors", {"x": x, "levels": levels})
     cli("eval", "--checkpoint", path, "--input", tmp_path / "in.safetensors",
-        "--output", tmp_path / "out.safetensors", "--device", "cpu-f16")
+        "--output", tmp_path / "out.safetensors", "--device", device)
     want = read_tensors(tmp_path / "out.safetensors")
-    out, eps = m16.eval(x, levels)
+    out, eps = mr.eval(x, levels)
     np.testing.assert_array_equal(out, want["output"])
     np.testing.assert_array_equal(eps, want["eps"])
     _, eps32 = m32.eval(x, levels)
-    # The shipped monitor stores f16 weights already: there the two agree.
+    # The shipped monitor stores f16 weights already: on cpu-f16 the two agree.
     err = np.abs(eps - eps32).max() / np.abs(eps32).max()
-    assert err < 5e-3, err
-    assert "f16 weights" in m16.device, m16.device
+    assert err < bound, err
+    assert note in mr.device, mr.device
