@@ -11,8 +11,9 @@
 //            eq. 3, none) and the fused part of the token, [y'_t,
 //            emb(L_t^senses)]; one 64-thread workgroup per row.
 // A sense is present at a step when its level is below K; levels come from
-// the block codes exactly as in assemble.wgsl. Reductions go through
-// workgroup memory, not subgroups (subgroup sizes differ between devices).
+// the block codes exactly as in matmul.wgsl's token gather. Reductions go
+// through workgroup memory, not subgroups (subgroup sizes differ between
+// devices).
 
 struct FusionParams {
     rows: u32,
@@ -52,7 +53,7 @@ const MAX_W: u32 = 1024u;
 const NEG_MAX: f32 = -3.4028235e38;
 
 // The level entry (row, modality) is fed at: a condition at its own level,
-// a target at the step's level, a discard at K (as assemble.wgsl).
+// a target at the step's level, a discard at K (as matmul.wgsl's token).
 fn level_of(entry: u32) -> u32 {
     let code = codes[entry];
     if (code == 0u) {

@@ -3,7 +3,7 @@
 // level from the level matrix, x^k = sqrt(ᾱ(k))·x0 + sqrt(1 − ᾱ(k))·ε, and
 // level 0 returns x0 unchanged. ᾱ is read from the schedule table on the
 // device. The level matrix is generated here as well, one thread per entry,
-// and written as the condition levels the assembly kernel reads:
+// and written as the condition levels the embedding's token gather reads:
 //   sweep (mode 0): window w is job (l, b, t, m): only (t, m) at I[l];
 //   global (mode 1): window w is job (l, b): every entry at I[l].
 

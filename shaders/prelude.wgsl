@@ -3,7 +3,7 @@
 // each struct's Rust mirror is in src/gpu/params.rs, and
 // tests/gpu_shaders.rs checks both layouts agree.
 
-// One sampling step (assemble.wgsl, ddim.wgsl, fusion.wgsl); bound at a
+// One sampling step (matmul.wgsl's embed and ddim, fusion.wgsl); bound at a
 // dynamic offset, so all steps live in one buffer written once per call.
 struct Step {
     target_level: u32,

@@ -54,6 +54,34 @@ fn gpu_forward_matches_cpu() {
     assert!(!gpu.device_name().is_empty());
 }
 
+/// The dispatch budget of one DDIM step of a plain denoiser: at most four
+/// per block and three outside them, for the benchmark's small (4 blocks)
+/// and base (8) presets. A forward of one step builds the plan, whose
+/// recording checks that it has `dispatches_per_step` dispatches.
+#[test]
+fn gpu_dispatches_per_step_fit_the_budget() {
+    let Some(g) = gpu("gpu_dispatches_per_step_fit_the_budget") else {
+        return;
+    };
+    for (cfg, layers) in [
+        (forcing::presets::small(), 4),
+        (forcing::presets::base(), 8),
+    ] {
+        assert_eq!(cfg.n_layers, layers);
+        let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
+        let mut gpu = GpuDenoiser::new(Denoiser::init(cfg, 1).unwrap(), g.clone()).unwrap();
+        let mut out = vec![0.0; dx];
+        gpu.forward(&vec![0.5; dx], &vec![3; m], 1, 1, &mut out)
+            .unwrap();
+        assert!(
+            gpu.dispatches_per_step() <= 4 * layers + 3,
+            "{} dispatches per step for {layers} blocks",
+            gpu.dispatches_per_step()
+        );
+        assert_eq!(gpu.dispatches_per_step(), 4 * layers + 3);
+    }
+}
+
 #[test]
 fn gpu_forward_rejects_bad_input() {
     let (_, Some(mut gpu)) = pair("gpu_forward_rejects_bad_input", Prediction::Epsilon, 13) else {

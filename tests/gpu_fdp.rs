@@ -76,7 +76,9 @@ fn gpu_fdp_forward_matches_cpu() {
         let fdp = strong_fdp(base, &mut rng);
         let mut gpu = GpuDenoiser::new_fdp(fdp.clone(), g.clone()).unwrap();
         let layers = c.n_layers;
-        assert_eq!(gpu.dispatches_per_step(), 2 + 4 + 15 * layers + 2 + 1);
+        // Two embeddings of two dispatches, per block both trunks' blocks
+        // and Z_i, the head with the DDIM step.
+        assert_eq!(gpu.dispatches_per_step(), 2 * 2 + 9 * layers + 1);
         let mut cpu = CpuFdp::new(fdp);
         let (batch, steps) = (
             1 + rng.below(3) as usize,

@@ -107,7 +107,7 @@ fn gpu_fused_forward_matches_cpu() {
         let senses = SENSES.len();
         assert_eq!(
             gpu.dispatches_per_step(),
-            1 + (5 * senses + 4) + 2 + 7 * c.n_layers + 2 + 1
+            (5 * senses + 4) + 2 + 4 * c.n_layers + 1
         );
         let mut cpu = CpuDenoiser::new(m);
         let (batch, steps) = (2, 5);

@@ -9,7 +9,7 @@ mod gpu_common;
 use forcing::config::Prediction;
 use forcing::cpu::pointnet::PointNetEncoder;
 use forcing::cpu::{ops, Precision};
-use forcing::gpu::{epilogue as ep, ops as gops, GpuPointNet, StepCoeffs};
+use forcing::gpu::{flags as fl, ops as gops, GpuPointNet, StepCoeffs};
 use forcing::model::{Linear, Norm};
 use forcing::prediction::{eps_hat, x0_hat, LevelCoeffs};
 use forcing::rng::Rng;
@@ -38,11 +38,11 @@ fn gpu_matmul_epilogues_match_cpu() {
         let x = randn(&mut rng, rows * inp, 1.0);
         let base = randn(&mut rng, rows * out, 1.0);
         let cases: [(&str, u32, bool); 5] = [
-            ("bias", ep::BIAS, false),
-            ("bias+gelu", ep::BIAS | ep::GELU, false),
-            ("bias+relu", ep::BIAS | ep::RELU, false),
-            ("bias+pos", ep::BIAS | ep::POS, false),
-            ("bias+residual", ep::BIAS | ep::RESIDUAL, true),
+            ("bias", fl::BIAS, false),
+            ("bias+gelu", fl::BIAS | fl::GELU, false),
+            ("bias+relu", fl::BIAS | fl::RELU, false),
+            ("bias+pos", fl::BIAS | fl::POS, false),
+            ("bias+residual", fl::BIAS | fl::RESIDUAL, true),
         ];
         for (name, flags, residual) in cases {
             let mut want = if residual {
@@ -55,13 +55,13 @@ fn gpu_matmul_epilogues_match_cpu() {
                 .remove(&lin.w)
                 .unwrap();
             ops::linear(&params, &wt, lin, &x, &mut want, rows, residual, None);
-            if flags & ep::GELU != 0 {
+            if flags & fl::GELU != 0 {
                 ops::gelu(&mut want);
             }
-            if flags & ep::RELU != 0 {
+            if flags & fl::RELU != 0 {
                 want.iter_mut().for_each(|v| *v = v.max(0.0));
             }
-            if flags & ep::POS != 0 {
+            if flags & fl::POS != 0 {
                 for (r, row) in want.chunks_mut(out).enumerate() {
                     for (c, v) in row.iter_mut().enumerate() {
                         *v += params[pos + (r % steps) * out + c];
@@ -140,7 +140,7 @@ fn gpu_matmul_on_column_ranges_matches_cpu() {
             lin,
             (&x, cols(xc)),
             rows,
-            ep::BIAS | ep::GELU,
+            fl::BIAS | fl::GELU,
             None,
             (&mut got, cols(yc)),
         )
@@ -156,44 +156,123 @@ fn gpu_matmul_on_column_ranges_matches_cpu() {
     }
 }
 
+/// The NORM prologue: `act(norm(x) Wᵀ + b)` with each workgroup's row
+/// statistics over the full row, ragged rows (not multiples of 32), inp not
+/// a multiple of 16 and wider than the 8 lanes × 16 a row's statistics
+/// take in one pass, and a large mean that a one-pass variance would lose.
 #[test]
-fn gpu_layernorm_matches_cpu() {
-    let Some(g) = gpu("gpu_layernorm_matches_cpu") else {
+fn gpu_matmul_norm_prologue_matches_cpu() {
+    let Some(g) = gpu("gpu_matmul_norm_prologue_matches_cpu") else {
         return;
     };
-    let mut rng = Rng::new(fresh_seed("gpu_layernorm_matches_cpu"));
-    for &(rows, dim) in &[(3, 16), (7, 100), (2, 257)] {
-        let norm = Norm { w: 0, b: dim, dim };
-        let params = randn(&mut rng, 2 * dim, 1.0);
-        // A large mean: the two-pass variance must not cancel.
-        let x: Vec<f32> = randn(&mut rng, rows * dim, 2.0)
+    let mut rng = Rng::new(fresh_seed("gpu_matmul_norm_prologue_matches_cpu"));
+    for &(rows, inp, out) in &[(5, 7, 3), (37, 19, 70), (33, 257, 65), (3, 16, 8)] {
+        let norm = Norm {
+            w: 0,
+            b: inp,
+            dim: inp,
+        };
+        let lin = Linear {
+            w: 2 * inp,
+            b: 2 * inp + out * inp,
+            out,
+            inp,
+        };
+        let params = randn(&mut rng, lin.b + out, 0.5);
+        let x: Vec<f32> = randn(&mut rng, rows * inp, 2.0)
             .iter()
             .map(|v| v + 30.0)
             .collect();
-        let mut want = vec![0.0; rows * dim];
-        ops::layer_norm(&params, norm, &x, &mut want);
-        let mut got = vec![POISON; rows * dim];
-        gops::layer_norm(&g, &params, norm, &x, &mut got).unwrap();
-        assert_close(&format!("layernorm {rows}x{dim}"), &got, &want, TOL);
+        let base = randn(&mut rng, rows * out, 1.0);
+        let mut xn = vec![0.0; rows * inp];
+        ops::layer_norm(&params, norm, &x, &mut xn);
+        let wt = ops::packed_weights(&params, &[lin], Precision::F32)
+            .unwrap()
+            .remove(&lin.w)
+            .unwrap();
+        for (name, flags) in [
+            ("bias", fl::BIAS),
+            ("bias+gelu", fl::BIAS | fl::GELU),
+            ("bias+residual", fl::BIAS | fl::RESIDUAL),
+        ] {
+            let residual = flags & fl::RESIDUAL != 0;
+            let mut want = if residual {
+                base.clone()
+            } else {
+                vec![0.0; rows * out]
+            };
+            ops::linear(&params, &wt, lin, &xn, &mut want, rows, residual, None);
+            if flags & fl::GELU != 0 {
+                ops::gelu(&mut want);
+            }
+            let mut got = if residual {
+                base.clone()
+            } else {
+                vec![POISON; rows * out]
+            };
+            gops::normed_linear(&g, &params, norm, lin, &x, rows, flags, &mut got).unwrap();
+            assert_close(
+                &format!("norm prologue {name} {rows}x{inp}x{out}"),
+                &got,
+                &want,
+                TOL,
+            );
+        }
     }
 }
 
+/// norm1 → qkv → attention in one dispatch, one workgroup per head and
+/// group of windows that fill a 32-row tile: k and v in their columns, the
+/// attention output over q. Ragged rows and widths (d not a multiple of
+/// 16), one head wider than a 64-column tile, windows longer than a 32-row
+/// tile, T = 48 (the longest), and groups of several windows, the last one
+/// short (B = 7 of T = 5: 6 + 1; B = 40 of T = 1: 32 + 8).
 #[test]
-fn gpu_attention_matches_cpu() {
-    let Some(g) = gpu("gpu_attention_matches_cpu") else {
+fn gpu_fused_qkv_attention_matches_cpu() {
+    let Some(g) = gpu("gpu_fused_qkv_attention_matches_cpu") else {
         return;
     };
-    let mut rng = Rng::new(fresh_seed("gpu_attention_matches_cpu"));
-    for &(batch, steps, d, heads) in &[(1, 1, 8, 2), (3, 10, 16, 2), (2, 13, 24, 3), (1, 48, 8, 1)]
-    {
-        let qkv = randn(&mut rng, batch * steps * 3 * d, 1.5);
-        let mut want = vec![0.0; batch * steps * d];
+    let mut rng = Rng::new(fresh_seed("gpu_fused_qkv_attention_matches_cpu"));
+    for &(batch, steps, d, heads) in &[
+        (1, 1, 8, 2),
+        (3, 10, 16, 2),
+        (2, 13, 24, 3),
+        (1, 48, 8, 1),
+        (2, 40, 72, 2),
+        (7, 5, 16, 2),
+        (40, 1, 8, 2),
+    ] {
+        let rows = batch * steps;
+        let norm = Norm { w: 0, b: d, dim: d };
+        let lin = Linear {
+            w: 2 * d,
+            b: 2 * d + 3 * d * d,
+            out: 3 * d,
+            inp: d,
+        };
+        let params = randn(&mut rng, lin.b + 3 * d, 0.5);
+        let h: Vec<f32> = randn(&mut rng, rows * d, 1.5)
+            .iter()
+            .map(|v| v + 20.0)
+            .collect();
+        let mut hn = vec![0.0; rows * d];
+        ops::layer_norm(&params, norm, &h, &mut hn);
+        let wt = ops::packed_weights(&params, &[lin], Precision::F32)
+            .unwrap()
+            .remove(&lin.w)
+            .unwrap();
+        let mut want = vec![0.0; rows * 3 * d];
+        ops::linear(&params, &wt, lin, &hn, &mut want, rows, false, None);
+        let mut att = vec![0.0; rows * d];
         let mut scratch = vec![0.0; batch * steps * steps];
-        ops::attention(&qkv, &mut want, batch, steps, d, heads, &mut scratch);
-        let mut got = vec![POISON; batch * steps * d];
-        gops::attention(&g, &qkv, batch, steps, d, heads, &mut got).unwrap();
+        ops::attention(&want, &mut att, batch, steps, d, heads, &mut scratch);
+        for (row, a) in want.chunks_mut(3 * d).zip(att.chunks(d)) {
+            row[..d].copy_from_slice(a);
+        }
+        let mut got = vec![POISON; rows * 3 * d];
+        gops::attention(&g, &params, norm, lin, &h, batch, steps, heads, &mut got).unwrap();
         assert_close(
-            &format!("attention B{batch} T{steps} d{d} h{heads}"),
+            &format!("qkv+attention B{batch} T{steps} d{d} h{heads}"),
             &got,
             &want,
             TOL,
@@ -206,53 +285,98 @@ fn gpu_attention_rejects_long_windows() {
     let Some(g) = gpu("gpu_attention_rejects_long_windows") else {
         return;
     };
-    let mut out = vec![0.0; 49 * 8];
-    let err = gops::attention(&g, &vec![0.0; 49 * 24], 1, 49, 8, 1, &mut out).unwrap_err();
+    let d = 8;
+    let norm = Norm { w: 0, b: d, dim: d };
+    let lin = Linear {
+        w: 2 * d,
+        b: 2 * d + 3 * d * d,
+        out: 3 * d,
+        inp: d,
+    };
+    let params = vec![0.0; lin.b + 3 * d];
+    let mut out = vec![0.0; 49 * 3 * d];
+    let err =
+        gops::attention(&g, &params, norm, lin, &[0.0; 49 * 8], 1, 49, 1, &mut out).unwrap_err();
     assert!(err.to_string().contains("at most 48"), "{err}");
 }
 
-#[test]
-fn gpu_assemble_matches_reference() {
-    let Some(g) = gpu("gpu_assemble_matches_reference") else {
-        return;
-    };
-    let cfg = tiny_config(None);
-    let (dx, m, e, din) = (
-        cfg.feature_dim(),
-        cfg.n_modalities(),
-        cfg.level_embed_dim,
-        cfg.token_dim(),
-    );
-    let k = cfg.levels as u32;
-    let table = ops::level_embedding_table(cfg.levels, e);
-    let mut rng = Rng::new(fresh_seed("gpu_assemble_matches_reference"));
-    let rows = 7;
-    let x = randn(&mut rng, rows * dx, 1.0);
-    let codes: Vec<u32> = (0..rows * m).map(|_| rng.below(3) as u32).collect();
-    let cond: Vec<u32> = (0..rows * m)
-        .map(|_| rng.below(k as u64 + 1) as u32)
-        .collect();
-    let target = 637;
-    // Reference: SPEC §3 step 2 with SPEC §4's level per block.
-    let mut want = Vec::with_capacity(rows * din);
+/// SPEC §3 step 2 with SPEC §4's level per block: the tokens of `x`.
+fn reference_tokens(
+    cfg: &forcing::config::Config,
+    table: &[f32],
+    x: &[f32],
+    codes: &[u32],
+    cond: &[u32],
+    target: u32,
+) -> Vec<f32> {
+    let (dx, m, e) = (cfg.feature_dim(), cfg.n_modalities(), cfg.level_embed_dim);
+    let rows = x.len() / dx;
+    let mut want = Vec::with_capacity(rows * cfg.token_dim());
     for r in 0..rows {
         for (mi, span) in cfg.spans().iter().enumerate() {
             want.extend_from_slice(&x[r * dx..][span.clone()]);
             let lvl = match codes[r * m + mi] {
                 0 => cond[r * m + mi],
                 1 => target,
-                _ => k,
+                _ => cfg.levels as u32,
             } as usize;
             want.extend_from_slice(&table[lvl * e..(lvl + 1) * e]);
         }
     }
-    let mut got = vec![POISON; rows * din];
-    gops::assemble(&g, &cfg, &table, &x, &codes, &cond, target, &mut got).unwrap();
-    assert_close("assemble", &got, &want, TOL);
-    assert!(
-        gops::assemble(&g, &cfg, &table, &x, &codes, &cond, k + 1, &mut got).is_err(),
-        "a level above K is refused"
-    );
+    want
+}
+
+/// The tokens as the embedding's fc1 gathers them, read through an
+/// identity product (exact), then that fc1 itself: D_in = 33 (not a
+/// multiple of 16), 37 rows (two row tiles), out = 70 (two column tiles).
+#[test]
+fn gpu_embed_gathers_the_tokens() {
+    let Some(g) = gpu("gpu_embed_gathers_the_tokens") else {
+        return;
+    };
+    let cfg = tiny_config(None);
+    let (dx, m, din) = (cfg.feature_dim(), cfg.n_modalities(), cfg.token_dim());
+    let k = cfg.levels as u32;
+    let table = ops::level_embedding_table(cfg.levels, cfg.level_embed_dim);
+    let mut rng = Rng::new(fresh_seed("gpu_embed_gathers_the_tokens"));
+    for rows in [7, 37] {
+        let x = randn(&mut rng, rows * dx, 1.0);
+        let codes: Vec<u32> = (0..rows * m).map(|_| rng.below(3) as u32).collect();
+        let cond: Vec<u32> = (0..rows * m)
+            .map(|_| rng.below(k as u64 + 1) as u32)
+            .collect();
+        let target = 637;
+        let u = reference_tokens(&cfg, &table, &x, &codes, &cond, target);
+        let mut got = vec![POISON; rows * din];
+        gops::assemble(&g, &cfg, &table, &x, &codes, &cond, target, &mut got).unwrap();
+        assert_eq!(got, u, "tokens of {rows} rows");
+        let out = 70;
+        let lin = Linear {
+            w: 0,
+            b: out * din,
+            out,
+            inp: din,
+        };
+        let params = randn(&mut rng, lin.b + out, 0.5);
+        let wt = ops::packed_weights(&params, &[lin], Precision::F32)
+            .unwrap()
+            .remove(&lin.w)
+            .unwrap();
+        let mut want = vec![0.0; rows * out];
+        ops::linear(&params, &wt, lin, &u, &mut want, rows, false, None);
+        ops::gelu(&mut want);
+        let mut got = vec![POISON; rows * out];
+        let flags = fl::BIAS | fl::GELU;
+        gops::embed(
+            &g, &cfg, &params, lin, flags, &table, &x, &codes, &cond, target, &mut got,
+        )
+        .unwrap();
+        assert_close(&format!("embed fc1 of {rows} rows"), &got, &want, TOL);
+        assert!(
+            gops::assemble(&g, &cfg, &table, &x, &codes, &cond, k + 1, &mut got).is_err(),
+            "a level above K is refused"
+        );
+    }
 }
 
 #[test]

@@ -3,7 +3,9 @@
 //! `forcing::gpu::kernels` builds it) parses and validates, so a shader
 //! error fails here with its file and line instead of as a panic inside
 //! pipeline creation; every row of the kernel table names an entry point of
-//! its module with the row's workgroup width and the row's bindings; and
+//! its module with the row's workgroup width and bindings that cover what
+//! the entry point uses (a module's entry points may bind different sets,
+//! two variables sharing a number when no entry point uses both); and
 //! every Rust mirror of a WGSL struct (`forcing::gpu::params`) has the size,
 //! alignment, field names, offsets and scalar types that naga's `Layouter`
 //! computes for the WGSL struct of the same name.
@@ -11,6 +13,7 @@
 use forcing::gpu::kernels::{KernelDef, Shader, Slot, KERNELS, PRELUDE_FILE};
 use forcing::gpu::params::{Layout, Scalar, PRELUDE_STRUCTS};
 use naga::proc::Layouter;
+use naga::valid::ModuleInfo;
 use naga::{AddressSpace, Handle, Module, StorageAccess, Type, TypeInner};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -30,8 +33,9 @@ fn shaders() -> Vec<Shader> {
     out
 }
 
-/// A module parsed and validated, or naga's report.
-fn parse(shader: &Shader) -> Result<Module, String> {
+/// A module parsed and validated (with what each function uses), or
+/// naga's report.
+fn parse(shader: &Shader) -> Result<(Module, ModuleInfo), String> {
     let prelude = std::fs::read_to_string(shader_dir().join(PRELUDE_FILE)).unwrap();
     let shown = format!(
         "shaders/{} (after the {} lines of {PRELUDE_FILE})",
@@ -44,17 +48,18 @@ fn parse(shader: &Shader) -> Result<Module, String> {
         naga::valid::ValidationFlags::all(),
         naga::valid::Capabilities::all(),
     );
-    v.validate(&module)
+    let info = v
+        .validate(&module)
         .map_err(|e| e.emit_to_string_with_path(shader.source, &shown))?;
-    Ok(module)
+    Ok((module, info))
 }
 
-fn parsed() -> Vec<(Shader, Module)> {
+fn parsed() -> Vec<(Shader, Module, ModuleInfo)> {
     shaders()
         .into_iter()
         .map(|s| {
-            let m = parse(&s).unwrap_or_else(|e| panic!("{e}"));
-            (s, m)
+            let (m, info) = parse(&s).unwrap_or_else(|e| panic!("{e}"));
+            (s, m, info)
         })
         .collect()
 }
@@ -94,11 +99,14 @@ fn type_name(module: &Module, ty: Handle<Type>) -> String {
     }
 }
 
-/// Where a row of the table disagrees with its module.
-fn kernel_errors(k: &KernelDef, module: &Module) -> Vec<String> {
+/// Where a row of the table disagrees with its module: every variable the
+/// entry point uses must be bound by the row with the row's address space
+/// and type, and every binding of the row must be declared so in the module.
+fn kernel_errors(k: &KernelDef, module: &Module, info: &ModuleInfo) -> Vec<String> {
     let mut errors = Vec::new();
     let at = |what: String| format!("{} ({}, {}): {what}", k.name, k.shader.file, k.entry);
-    match module.entry_points.iter().find(|e| e.name == k.entry) {
+    let entry = module.entry_points.iter().position(|e| e.name == k.entry);
+    match entry.map(|i| &module.entry_points[i]) {
         None => errors.push(at("no such entry point".into())),
         Some(e) => {
             if e.stage != naga::ShaderStage::Compute {
@@ -112,19 +120,18 @@ fn kernel_errors(k: &KernelDef, module: &Module) -> Vec<String> {
             }
         }
     }
-    let mut bound: Vec<(u32, &naga::GlobalVariable)> = module
-        .global_variables
-        .iter()
-        .filter_map(|(_, g)| g.binding.as_ref().map(|b| (b, g)))
-        .map(|(b, g)| {
-            if b.group != 0 {
-                errors.push(at(format!("binding in group {}", b.group)));
-            }
-            (b.binding, g)
-        })
-        .collect();
-    bound.sort_by_key(|(b, _)| *b);
-    // (binding, address space, type name) as the table says and as the WGSL has them.
+    // (binding, address space, type name, used by the entry point).
+    let mut bound: Vec<(u32, AddressSpace, String, bool)> = Vec::new();
+    for (h, g) in module.global_variables.iter() {
+        let Some(b) = &g.binding else { continue };
+        if b.group != 0 {
+            errors.push(at(format!("binding in group {}", b.group)));
+        }
+        let used = entry.is_some_and(|i| !info.get_entry_point(i)[h].is_empty());
+        bound.push((b.binding, g.space, type_name(module, g.ty), used));
+    }
+    bound.sort_by_key(|b| b.0);
+    // (binding, address space, type name) as the table says them.
     let uniform = AddressSpace::Uniform;
     let read = AddressSpace::Storage {
         access: StorageAccess::LOAD,
@@ -141,19 +148,22 @@ fn kernel_errors(k: &KernelDef, module: &Module) -> Vec<String> {
         };
         (i as u32 + 1, space, ty)
     }));
-    let have: Vec<(u32, AddressSpace, String)> = bound
-        .iter()
-        .map(|(b, g)| (*b, g.space, type_name(module, g.ty)))
-        .collect();
-    let matches = have.len() == want.len()
-        && have
-            .iter()
-            .zip(&want)
-            .all(|(h, w)| h.0 == w.0 && h.1 == w.1 && w.2.as_ref().is_none_or(|name| *name == h.2));
-    if !matches {
-        errors.push(at(format!(
-            "bindings {have:?}, the table says {want:?} (None: any type)"
-        )));
+    let fits = |b: &(u32, AddressSpace, String, bool), w: &(u32, AddressSpace, Option<String>)| {
+        b.0 == w.0 && b.1 == w.1 && w.2.as_ref().is_none_or(|name| *name == b.2)
+    };
+    for b in bound.iter().filter(|b| b.3) {
+        if !want.iter().any(|w| fits(b, w)) {
+            errors.push(at(format!(
+                "uses binding {b:?}, the table says {want:?} (None: any type)"
+            )));
+        }
+    }
+    for w in &want {
+        if !bound.iter().any(|b| fits(b, w)) {
+            errors.push(at(format!(
+                "the table's binding {w:?} is not in the module, which has {bound:?}"
+            )));
+        }
     }
     errors
 }
@@ -163,11 +173,11 @@ fn gpu_kernel_table_matches_the_wgsl() {
     let modules = parsed();
     let mut errors = Vec::new();
     for k in KERNELS {
-        let (_, module) = modules
+        let (_, module, info) = modules
             .iter()
-            .find(|(s, _)| s.file == k.shader.file)
+            .find(|(s, _, _)| s.file == k.shader.file)
             .expect("every file of the table is parsed");
-        errors.extend(kernel_errors(k, module));
+        errors.extend(kernel_errors(k, module, info));
     }
     let names: BTreeSet<&str> = KERNELS.iter().map(|k| k.name).collect();
     assert_eq!(names.len(), KERNELS.len(), "kernel names are unique");
@@ -253,7 +263,7 @@ fn gpu_param_structs_match_the_wgsl_layout() {
     let mut errors = Vec::new();
     for rust in mirrors() {
         let mut seen = false;
-        for (shader, module) in &modules {
+        for (shader, module, _) in &modules {
             let Some(ty) = find_struct(module, rust.name) else {
                 continue;
             };
@@ -277,7 +287,7 @@ fn gpu_param_structs_match_the_wgsl_layout() {
 #[test]
 fn gpu_layout_check_catches_mismatches() {
     let modules = parsed();
-    let (_, module) = &modules[0];
+    let (_, module, _) = &modules[0];
     let layouter = layouter(module);
     let step = PRELUDE_STRUCTS
         .iter()

@@ -4,14 +4,15 @@
 //! projection writes the sense's slot of `z [R, S, a]`); the anchor
 //! projection reads the anchor's span the same way. `fusion.wgsl` then
 //! forms c̄, anchors (eq. 1), fuses over the present senses, interacts with
-//! `c_{t−1}` and writes the fused tail of the token, whose other columns
-//! the assembly kernel fills. The decoders `g_m` only feed `L_SSL`, a
-//! training loss, so they are not run here.
+//! `c_{t−1}` and writes the fused tail of the token, which the embedding
+//! reads beside the columns it gathers itself (`matmul.wgsl` `embed`). The
+//! decoders `g_m` only feed `L_SSL`, a training loss, so they are not run
+//! here.
 
 use super::kernels::{ANCHOR, CONTEXT, FUSE};
 use super::net::Io;
 use super::params::FusionParams;
-use super::{epilogue as ep, fold, Cols, Dispatch, Gpu};
+use super::{flags as fl, fold, Cols, Dispatch, Gpu};
 use crate::bail;
 use crate::config::Config;
 use crate::error::Result;
@@ -75,7 +76,7 @@ pub(crate) fn record(
     let lin = |l: crate::model::Linear, flags, x: super::Side, y: super::Side| {
         g.matmul(weights, l, flags, rows, (0, steps), x, y)
     };
-    let act = ep::BIAS | ep::GELU;
+    let act = fl::BIAS | fl::GELU;
     let spans = cfg.spans();
     let mut out = Vec::with_capacity(dispatches(slots));
     for (si, &m) in f.senses.iter().enumerate() {
@@ -87,14 +88,14 @@ pub(crate) fn record(
         out.push(lin(ex[0], act, (io.x, span), (&e1, dense(h))));
         out.push(lin(ex[1], act, (&e1, dense(h)), (&e2, dense(h))));
         out.push(lin(ex[2], act, (&e2, dense(h)), (&e1, dense(h))));
-        out.push(lin(ex[3], ep::BIAS, (&e1, dense(h)), (&latent, dense(zl))));
+        out.push(lin(ex[3], fl::BIAS, (&e1, dense(h)), (&latent, dense(zl))));
         let slot = Cols {
             off: si * a,
             stride: s * a,
         };
         out.push(lin(
             slots.proj[si],
-            ep::BIAS,
+            fl::BIAS,
             (&latent, dense(zl)),
             (&z, slot),
         ));
@@ -105,7 +106,7 @@ pub(crate) fn record(
     };
     out.push(lin(
         slots.anchor,
-        ep::BIAS,
+        fl::BIAS,
         (io.x, anchor_span),
         (&c, dense(a)),
     ));

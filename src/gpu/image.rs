@@ -8,7 +8,7 @@
 //! once; the buffers and bind groups of the last frame count are kept.
 
 use super::pointnet::dense;
-use super::{epilogue as ep, Dispatch, Gpu};
+use super::{flags as fl, Dispatch, Gpu};
 use crate::error::Result;
 use crate::model::Linear;
 use crate::tokenizer::image::net::patchify;
@@ -80,9 +80,9 @@ impl GpuImageEncoder {
         let output = g.scratch("image latents", frames * z.out);
         let w = &self.weights;
         let dispatches = vec![
-            dense(g, w, patch, ep::BIAS | ep::RELU, rows, &input, &feat),
-            dense(g, w, fc, ep::BIAS | ep::RELU, frames, &feat, &hidden),
-            dense(g, w, z, ep::BIAS, frames, &hidden, &output),
+            dense(g, w, patch, fl::BIAS | fl::RELU, rows, &input, &feat),
+            dense(g, w, fc, fl::BIAS | fl::RELU, frames, &feat, &hidden),
+            dense(g, w, z, fl::BIAS, frames, &hidden, &output),
         ];
         Ok(Shape {
             frames,

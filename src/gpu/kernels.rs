@@ -4,10 +4,7 @@
 //! plus its parameter struct in `params.rs`. The table is public so that
 //! `tests/gpu_shaders.rs` can check every row against its WGSL.
 
-use super::params::{
-    AssembleParams, AttentionParams, DdimParams, FusionParams, JobParams, LayerNormParams, Layout,
-    MatmulParams, Mirror, PoolParams,
-};
+use super::params::{FusionParams, JobParams, Layout, MatmulParams, Mirror, PoolParams};
 use std::marker::PhantomData;
 
 /// A WGSL file of `shaders/`, embedded at build time with the prelude in
@@ -114,11 +111,13 @@ macro_rules! kernels {
 }
 
 kernels! {
+    // matmul.wgsl: weights, x, y, then per entry point: step, codes, cond,
+    // column map, level embeddings, window (embed); step, codes, feature
+    // modalities, z (ddim).
     MATMUL: "matmul.wgsl", "main", MatmulParams, 16, [Read, Read, Write];
-    LAYERNORM: "layernorm.wgsl", "main", LayerNormParams, 64, [Read, Read, Write];
-    ATTENTION: "attention.wgsl", "main", AttentionParams, 64, [Read, Write];
-    ASSEMBLE: "assemble.wgsl", "main", AssembleParams, 256, [Step, Read, Read, Read, Read, Read, Write];
-    DDIM: "ddim.wgsl", "main", DdimParams, 256, [Step, Read, Read, Read, Read, Write];
+    EMBED: "matmul.wgsl", "embed", MatmulParams, 16, [Read, Read, Write, Step, Read, Read, Read, Read, Read];
+    ATTENTION: "matmul.wgsl", "attention", MatmulParams, 16, [Read, Read, Write];
+    DDIM: "matmul.wgsl", "ddim", MatmulParams, 16, [Read, Read, Write, Step, Read, Read, Read];
     NOISE: "noise.wgsl", "main", JobParams, 256, [Read, Read, Read, Read, Read, Write, Write];
     KL: "kl.wgsl", "kl", JobParams, 256, [Read, Read, Read, Read, Read, Read, Write, Write];
     ACCUMULATE: "kl.wgsl", "accumulate", JobParams, 256, [Read, Read, Read, Read, Read, Read, Write, Write];

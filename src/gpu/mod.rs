@@ -45,7 +45,7 @@ use wgpu::util::DeviceExt;
 pub const ALLOW_SOFTWARE_ENV: &str = "FORCING_GPU_ALLOW_SOFTWARE";
 
 /// The longest window the fused attention kernel takes (its T×T scores live
-/// in workgroup memory; `attention.wgsl`, MAX_T).
+/// in workgroup memory beside the product's tiles; `matmul.wgsl`, MAX_T).
 pub const MAX_STEPS: usize = 48;
 
 /// Bytes of one prelude `Step` record.
@@ -321,13 +321,14 @@ fn quiet_device_select() {
 }
 
 fn ensure_limits(l: &wgpu::Limits, info: &wgpu::AdapterInfo) -> Result<()> {
-    // kl.wgsl and fusion.wgsl bind 8 storage buffers, attention.wgsl keeps 9 KiB of scores
-    // in workgroup memory, matmul.wgsl runs 256 threads per workgroup.
+    // kl.wgsl, fusion.wgsl and matmul.wgsl's embed bind 8 storage buffers; matmul.wgsl's
+    // attention keeps its tiles, row statistics and 48² scores in 15 616 bytes of workgroup
+    // memory (WebGPU's default is 16 KiB) and runs 256 threads per workgroup.
     if l.max_storage_buffers_per_shader_stage < 8
-        || l.max_compute_workgroup_storage_size < 9216
+        || l.max_compute_workgroup_storage_size < 15_616
         || l.max_compute_invocations_per_workgroup < 256
     {
-        bail!("GPU '{}' lacks the compute limits the kernels need (8 storage buffers, 9 KiB workgroup memory, 256 threads)", info.name);
+        bail!("GPU '{}' lacks the compute limits the kernels need (8 storage buffers, 15.25 KiB workgroup memory, 256 threads)", info.name);
     }
     Ok(())
 }
@@ -445,21 +446,31 @@ impl Gpu {
         x: Side,
         y: Side,
     ) -> Dispatch {
-        let p = self.params(&MatmulParams::new(rows, lin, flags, pos, x.1, y.1));
-        self.dispatch(
-            kernels::MATMUL,
-            &p,
-            &[weights, x.0, y.0],
-            matmul_groups(rows, lin.out),
-        )
+        let p = MatmulParams::new(rows, lin, flags, pos, x.1, y.1);
+        self.product(weights, &p, x.0, y.0)
+    }
+
+    /// A `matmul.wgsl` `main` dispatch of the parameters `p` (a product
+    /// with the NORM prologue, say).
+    fn product(
+        &self,
+        weights: &wgpu::Buffer,
+        p: &MatmulParams,
+        x: &wgpu::Buffer,
+        y: &wgpu::Buffer,
+    ) -> Dispatch {
+        let groups = matmul_groups(p.rows as usize, p.outd as usize);
+        self.dispatch(kernels::MATMUL, &self.params(p), &[weights, x, y], groups)
     }
 }
 
-/// Epilogue flags of `matmul.wgsl`.
-pub mod epilogue {
+/// Flags of `matmul.wgsl`'s product: its epilogues, and NORM, the
+/// LayerNorm of x's rows as its prologue.
+pub mod flags {
     pub const BIAS: u32 = 1;
     pub const GELU: u32 = 2;
     pub const RELU: u32 = 4;
     pub const POS: u32 = 8;
     pub const RESIDUAL: u32 = 16;
+    pub const NORM: u32 = 32;
 }

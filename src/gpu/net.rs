@@ -7,18 +7,17 @@
 //! with zero `Z_i` it adds exact zeros and the base part is the plain
 //! denoiser's dispatches on the base view, bit for bit.
 
-use super::kernels::ASSEMBLE;
-use super::params::AssembleParams;
-use super::trunk::{self, Trunk};
-use super::{epilogue as ep, fusion, Dispatch, Gpu};
+use super::trunk::{self, Head, Tokens, Trunk};
+use super::{flags as fl, fusion, Dispatch, Gpu};
 use crate::config::Config;
 use crate::error::Result;
 use crate::fdp::{AnyModel, Fdp, ResidualLayout};
 use crate::model::Denoiser;
 
-/// Flags in the source word of `assemble.wgsl`'s column map: an embedding
-/// column; a modality hidden from this trunk (fed as 0 at level K, the FDP
-/// base view); a column another kernel writes (the fused senses' part).
+/// Flags in the source word of the column map that `matmul.wgsl`'s `embed`
+/// gathers the tokens by: an embedding column; a modality hidden from this
+/// trunk (fed as 0 at level K, the FDP base view); a column another kernel
+/// writes (the fused senses' part).
 const EMB: u32 = 0x8000_0000;
 const HIDE: u32 = 0x4000_0000;
 const SKIP: u32 = 0x2000_0000;
@@ -55,6 +54,13 @@ pub(crate) struct Io<'a> {
     pub table: &'a wgpu::Buffer,
 }
 
+/// One forward as recorded for a shape: its dispatches, the head's last,
+/// and that head, which the sampler records with the DDIM step instead.
+pub(crate) struct Recorded {
+    pub dispatches: Vec<Dispatch>,
+    pub head: Head,
+}
+
 /// A model's forward on the device, its weights uploaded once.
 pub(crate) enum Net {
     Denoiser(DenoiserNet),
@@ -86,11 +92,18 @@ fn upload_colmap(g: &Gpu, cfg: &Config, hidden: &[bool]) -> wgpu::Buffer {
     g.upload("column map", bytemuck::cast_slice(&column_map(cfg, hidden)))
 }
 
-/// The token buffer of one trunk, `[B·T, D_in]`.
+/// The token buffer of a fused model, `[B·T, D_in]`, whose sense columns
+/// `fusion.wgsl` writes for the embedding to read.
 fn tokens_buffer(g: &Gpu, c: &Config, batch: usize, steps: usize) -> Result<wgpu::Buffer> {
     let n = batch * steps * c.token_dim();
     g.check_size(&format!("the tokens of {batch} windows"), (n * 4) as u64)?;
     Ok(g.scratch("u", n))
+}
+
+/// The `written` buffer of `Tokens` for a column map without SKIP columns
+/// (a binding cannot be left out).
+fn unwritten(g: &Gpu) -> wgpu::Buffer {
+    g.scratch("no written columns", 4)
 }
 
 /// A trunk over the tensors of a `denoiser/1` layout (an FDP's base).
@@ -124,33 +137,41 @@ impl DenoiserNet {
         })
     }
 
-    /// The dispatches that fill the tokens `u`: the assembly, then the
-    /// fusion front-end when the model has one.
-    pub fn tokens(
+    /// The fusion front-end's dispatches, when the model has one, and the
+    /// buffer its sense columns of the tokens go to (`Tokens::written`).
+    pub fn front(
         &self,
         g: &Gpu,
         model: &Denoiser,
         io: &Io,
         batch: usize,
         steps: usize,
-        u: &wgpu::Buffer,
-    ) -> Result<Vec<Dispatch>> {
+    ) -> Result<(Vec<Dispatch>, wgpu::Buffer)> {
         let c = &model.config;
-        let mut out = vec![assemble(g, c, &self.colmap, io, batch * steps, u)];
-        if let (Some(slots), Some(sense_of)) = (&model.layout.fusion, &self.sense_of) {
-            out.extend(fusion::record(
-                g,
-                &self.weights,
-                slots,
-                c,
-                io,
-                sense_of,
-                batch,
-                steps,
-                u,
-            )?);
+        match (&model.layout.fusion, &self.sense_of) {
+            (Some(slots), Some(sense_of)) => {
+                let u = tokens_buffer(g, c, batch, steps)?;
+                let front =
+                    fusion::record(g, &self.weights, slots, c, io, sense_of, batch, steps, &u)?;
+                Ok((front, u))
+            }
+            _ => Ok((Vec::new(), unwritten(g))),
         }
-        Ok(out)
+    }
+
+    /// Where the embedding gathers the tokens of `model` from.
+    pub fn tokens<'a>(
+        &'a self,
+        model: &'a Denoiser,
+        io: &'a Io<'a>,
+        written: &'a wgpu::Buffer,
+    ) -> Tokens<'a> {
+        Tokens {
+            io,
+            cfg: &model.config,
+            colmap: &self.colmap,
+            written,
+        }
     }
 
     fn record(
@@ -160,18 +181,21 @@ impl DenoiserNet {
         io: &Io,
         batch: usize,
         steps: usize,
-    ) -> Result<Vec<Dispatch>> {
+    ) -> Result<Recorded> {
         let l = &model.layout;
-        let u = tokens_buffer(g, &model.config, batch, steps)?;
-        let mut out = self.tokens(g, model, io, batch, steps, &u)?;
+        let (mut out, written) = self.front(g, model, io, batch, steps)?;
         let t = denoiser_trunk(model, &self.weights);
         let a = t.acts(g, batch, steps)?;
-        out.extend(t.embed(g, &a, &u));
+        out.extend(t.embed(g, &a, &self.tokens(model, io, &written)));
         for i in 0..model.config.n_layers {
             out.extend(t.block(g, &a, i));
         }
-        out.extend(t.head(g, &a, l.head_norm, l.head_out, io.out));
-        Ok(out)
+        let head = t.head(&a, l.head_norm, l.head_out);
+        out.push(head.forward(g, io.out));
+        Ok(Recorded {
+            dispatches: out,
+            head,
+        })
     }
 }
 
@@ -200,9 +224,8 @@ impl FdpNet {
         io: &Io,
         batch: usize,
         steps: usize,
-    ) -> Result<Vec<Dispatch>> {
+    ) -> Result<Recorded> {
         let (c, l, rl) = (&base_model.config, &base_model.layout, &self.layout);
-        let rows = batch * steps;
         let base = denoiser_trunk(base_model, &self.base);
         let res = Trunk {
             weights: &self.residual,
@@ -212,23 +235,37 @@ impl FdpNet {
             pos: rl.pos,
             blocks: &rl.blocks,
         };
-        let ub = tokens_buffer(g, c, batch, steps)?;
-        let ur = tokens_buffer(g, c, batch, steps)?;
-        let mut out = vec![
-            assemble(g, c, &self.base_colmap, io, rows, &ub),
-            assemble(g, c, &self.colmap, io, rows, &ur),
-        ];
+        // Both trunks gather their tokens from the same window, under
+        // their own column maps; an FDP base has no fusion front-end.
+        let written = unwritten(g);
+        let tokens = |colmap| Tokens {
+            io,
+            cfg: c,
+            colmap,
+            written: &written,
+        };
         let (ba, ra) = (base.acts(g, batch, steps)?, res.acts(g, batch, steps)?);
-        out.extend(base.embed(g, &ba, &ub));
-        out.extend(res.embed(g, &ra, &ur));
+        let mut out = Vec::with_capacity(self.dispatches(c.n_layers));
+        out.extend(base.embed(g, &ba, &tokens(&self.base_colmap)));
+        out.extend(res.embed(g, &ra, &tokens(&self.colmap)));
         for (i, &z) in rl.zero.iter().enumerate() {
             out.extend(res.block(g, &ra, i));
             out.extend(base.block(g, &ba, i));
             // h += Z_i(r_{i+1}).
-            out.push(res.linear(g, &ra, z, ep::BIAS | ep::RESIDUAL, &ra.h, &ba.h));
+            out.push(res.linear(g, &ra, z, fl::BIAS | fl::RESIDUAL, &ra.h, &ba.h));
         }
-        out.extend(base.head(g, &ba, l.head_norm, l.head_out, io.out));
-        Ok(out)
+        let head = base.head(&ba, l.head_norm, l.head_out);
+        out.push(head.forward(g, io.out));
+        Ok(Recorded {
+            dispatches: out,
+            head,
+        })
+    }
+
+    /// Dispatches of one forward of `layers` blocks per trunk: both
+    /// embeddings, both trunks' blocks and the `Z_i`, the base head.
+    fn dispatches(&self, layers: usize) -> usize {
+        2 * trunk::EMBED + layers * (2 * trunk::BLOCK + 1) + trunk::HEAD
     }
 }
 
@@ -267,16 +304,16 @@ impl Net {
         Ok((base, Net::Fdp(Box::new(net))))
     }
 
-    /// Dispatches of one forward.
+    /// Dispatches of one forward, and of one sampling step (whose head
+    /// carries the DDIM update).
     pub fn dispatches(&self, model: &Denoiser) -> usize {
         let layers = model.config.n_layers;
         match self {
             Net::Denoiser(_) => {
                 let front = model.layout.fusion.as_ref().map_or(0, fusion::dispatches);
-                1 + front + trunk::EMBED + layers * trunk::BLOCK + trunk::HEAD
+                front + trunk::EMBED + layers * trunk::BLOCK + trunk::HEAD
             }
-            // Two assemblies and embeddings, both trunks' blocks and the Z_i.
-            Net::Fdp(_) => 2 + 2 * trunk::EMBED + layers * (2 * trunk::BLOCK + 1) + trunk::HEAD,
+            Net::Fdp(n) => n.dispatches(layers),
         }
     }
 
@@ -289,30 +326,18 @@ impl Net {
         io: &Io,
         batch: usize,
         steps: usize,
-    ) -> Result<Vec<Dispatch>> {
+    ) -> Result<Recorded> {
         let out = match self {
             Net::Denoiser(n) => n.record(g, model, io, batch, steps)?,
             Net::Fdp(n) => n.record(g, model, io, batch, steps)?,
         };
-        debug_assert_eq!(out.len(), self.dispatches(model), "dispatch count");
+        // Once per shape, so always checked: `dispatches` is what the
+        // benchmark reports.
+        assert_eq!(
+            out.dispatches.len(),
+            self.dispatches(model),
+            "dispatch count"
+        );
         Ok(out)
     }
-}
-
-/// The token assembly (`assemble.wgsl`) of `x` into `u` under a column map.
-fn assemble(
-    g: &Gpu,
-    c: &Config,
-    colmap: &wgpu::Buffer,
-    io: &Io,
-    rows: usize,
-    u: &wgpu::Buffer,
-) -> Dispatch {
-    let p = g.params(&AssembleParams::new(c, rows));
-    g.dispatch_threads(
-        ASSEMBLE,
-        &p,
-        &[io.step_table, colmap, io.table, io.x, io.codes, io.cond, u],
-        rows * c.token_dim(),
-    )
 }

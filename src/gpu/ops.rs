@@ -3,17 +3,14 @@
 //! read the outputs back. The denoiser records the same kernels with the
 //! same parameter blocks; these entry points exist so every kernel can be
 //! checked against the CPU reference in isolation (`tests/gpu_kernels.rs`).
+//! A prologue or epilogue of the product (the token gather, the DDIM step)
+//! is read on its own through an identity product, which is exact.
 
-use super::kernels::{
-    KernelRef, Slot, ACCUMULATE, ASSEMBLE, ATTENTION, DDIM, KL, LAYERNORM, MATMUL, NOISE,
-};
+use super::kernels::{KernelRef, Slot, ACCUMULATE, ATTENTION, DDIM, EMBED, KL, MATMUL, NOISE};
 use super::net::{column_map, DenoiserNet, Io};
-use super::params::{
-    level_table, AssembleParams, AttentionParams, DdimParams, JobParams, LayerNormParams,
-    MatmulParams, Mirror, StepCoeffs,
-};
+use super::params::{level_table, JobParams, MatmulParams, Mirror, StepCoeffs};
 use super::tables::{feature_modality, span_table};
-use super::{fold, matmul_groups, Cols, Gpu};
+use super::{flags, fold, matmul_groups, Cols, Gpu};
 use crate::config::Config;
 use crate::error::Result;
 use crate::model::{Denoiser, Linear, Norm};
@@ -137,57 +134,190 @@ pub fn linear_cols(
     )
 }
 
-/// `layernorm.wgsl` over rows of width `norm.dim`.
-pub fn layer_norm(gpu: &Gpu, params: &[f32], norm: Norm, x: &[f32], y: &mut [f32]) -> Result<()> {
+/// `matmul.wgsl` with the NORM prologue: `y (+)= act(norm(x) Wᵀ + b)` over
+/// whole rows (`norm.dim` is `lin.inp`), the other flags as `linear`.
+#[allow(clippy::too_many_arguments)]
+pub fn normed_linear(
+    gpu: &Gpu,
+    params: &[f32],
+    norm: Norm,
+    lin: Linear,
+    x: &[f32],
+    rows: usize,
+    flags: u32,
+    y: &mut [f32],
+) -> Result<()> {
     ensure!(
-        x.len().is_multiple_of(norm.dim) && y.len() == x.len(),
-        "layer_norm: x or y has the wrong size"
+        norm.dim == lin.inp && x.len() == rows * lin.inp && y.len() == rows * lin.out,
+        "normed_linear: x, y or the norm has the wrong size"
     );
-    let rows = x.len() / norm.dim;
-    let p = LayerNormParams::new(rows, norm);
+    let p = MatmulParams::new(
+        rows,
+        lin,
+        flags,
+        (0, 1),
+        Cols::dense(lin.inp),
+        Cols::dense(lin.out),
+    )
+    .normed(norm);
     run(
         gpu,
-        LAYERNORM,
+        MATMUL,
         &p,
         &mut [Arg::F32(params), Arg::F32(x), Arg::OutF32(y)],
-        fold(rows),
+        matmul_groups(rows, lin.out),
     )
 }
 
-/// `attention.wgsl` over `qkv [B·T, 3d]` into `out [B·T, d]`.
+/// `matmul.wgsl` `attention`: `qkv = norm(h) Wᵀ + b` for `lin` (`d → 3d`)
+/// over `h [B·T, d]`, then the attention of `heads` heads. `qkv [B·T, 3d]`
+/// receives k and v in their columns and the attention output in the q
+/// columns.
+#[allow(clippy::too_many_arguments)]
 pub fn attention(
     gpu: &Gpu,
-    qkv: &[f32],
+    params: &[f32],
+    norm: Norm,
+    lin: Linear,
+    h: &[f32],
     batch: usize,
     steps: usize,
-    d: usize,
     heads: usize,
-    out: &mut [f32],
+    qkv: &mut [f32],
 ) -> Result<()> {
     ensure!(
         steps <= super::MAX_STEPS,
         "attention: at most {} steps",
         super::MAX_STEPS
     );
+    let (rows, d) = (batch * steps, lin.inp);
     ensure!(
-        d.is_multiple_of(heads)
-            && qkv.len() == batch * steps * 3 * d
-            && out.len() == batch * steps * d,
+        steps >= 1
+            && heads >= 1
+            && d.is_multiple_of(heads)
+            && lin.out == 3 * d
+            && norm.dim == d
+            && h.len() == rows * d
+            && qkv.len() == rows * 3 * d,
         "attention: bad shapes"
     );
-    let p = AttentionParams::new(batch, steps, d, heads);
+    let p = MatmulParams::new(
+        rows,
+        lin,
+        flags::BIAS,
+        (0, 1),
+        Cols::dense(d),
+        Cols::dense(3 * d),
+    )
+    .normed(norm)
+    .attention(steps, heads);
     run(
         gpu,
         ATTENTION,
         &p,
-        &mut [Arg::F32(qkv), Arg::OutF32(out)],
-        fold(batch * heads),
+        &mut [Arg::F32(params), Arg::F32(h), Arg::OutF32(qkv)],
+        fold(p.attention_groups()),
     )
 }
 
-/// `assemble.wgsl`: the tokens `u [rows, D_in]` of `x [rows, D]` with the
+/// `W = I` of `n × n` and a zero bias, as a flat buffer and its `Linear`:
+/// a product that passes its input through exactly (each output is one
+/// `fma` with 1 and zeros), so the prologues and epilogues of
+/// `matmul.wgsl` can be read on their own.
+fn identity(n: usize) -> (Vec<f32>, Linear) {
+    let mut w = vec![0.0; n * n + n];
+    for i in 0..n {
+        w[i * n + i] = 1.0;
+    }
+    let lin = Linear {
+        w: 0,
+        b: n * n,
+        out: n,
+        inp: n,
+    };
+    (w, lin)
+}
+
+/// Refuses windows, blocks or levels the token gather cannot take.
+fn check_tokens(
+    cfg: &Config,
+    table: &[f32],
+    x: &[f32],
+    codes: &[u32],
+    cond: &[u32],
+    target_level: u32,
+) -> Result<usize> {
+    let (dx, m) = (cfg.feature_dim(), cfg.n_modalities());
+    let rows = x.len() / dx;
+    ensure!(
+        x.len() == rows * dx && codes.len() == rows * m && cond.len() == rows * m,
+        "tokens: bad shapes"
+    );
+    ensure!(
+        table.len() == (cfg.levels + 1) * cfg.level_embed_dim,
+        "tokens: the table is not [K+1, E]"
+    );
+    if codes.iter().any(|&c| c > 2)
+        || cond
+            .iter()
+            .chain([&target_level])
+            .any(|&l| l as usize > cfg.levels)
+    {
+        bail!("tokens: a block code or level is out of range");
+    }
+    Ok(rows)
+}
+
+/// `matmul.wgsl` `embed`: `y = act(u Wᵀ + b)` for `lin` (`D_in → out`)
+/// over the tokens `u [rows, D_in]` of `x [rows, D]`, gathered with the
 /// levels given by block `codes` (condition levels `cond`, targets at
 /// `target_level`, discards at K) and the embedding `table [K+1, E]`.
+#[allow(clippy::too_many_arguments)]
+pub fn embed(
+    gpu: &Gpu,
+    cfg: &Config,
+    params: &[f32],
+    lin: Linear,
+    flags: u32,
+    table: &[f32],
+    x: &[f32],
+    codes: &[u32],
+    cond: &[u32],
+    target_level: u32,
+    y: &mut [f32],
+) -> Result<()> {
+    let rows = check_tokens(cfg, table, x, codes, cond, target_level)?;
+    let din = cfg.token_dim();
+    ensure!(
+        lin.inp == din && y.len() == rows * lin.out,
+        "embed: the product is not D_in → out over the rows"
+    );
+    let p = MatmulParams::new(
+        rows,
+        lin,
+        flags,
+        (0, 1),
+        Cols::dense(din),
+        Cols::dense(lin.out),
+    )
+    .tokens(cfg);
+    let colmap: Vec<u32> = column_map(cfg, &vec![false; cfg.n_modalities()]).concat();
+    let mut args = [
+        Arg::F32(params),
+        Arg::F32(&[0.0; 4]),
+        Arg::OutF32(y),
+        Arg::Step(StepCoeffs::at_level(target_level)),
+        Arg::U32(codes),
+        Arg::U32(cond),
+        Arg::U32(&colmap),
+        Arg::F32(table),
+        Arg::F32(x),
+    ];
+    run(gpu, EMBED, &p, &mut args, matmul_groups(rows, lin.out))
+}
+
+/// The tokens `u [rows, D_in]` as `embed` gathers them, read out through
+/// an identity product (exact).
 #[allow(clippy::too_many_arguments)]
 pub fn assemble(
     gpu: &Gpu,
@@ -199,44 +329,26 @@ pub fn assemble(
     target_level: u32,
     u: &mut [f32],
 ) -> Result<()> {
-    let (dx, m, din) = (cfg.feature_dim(), cfg.n_modalities(), cfg.token_dim());
-    let rows = x.len() / dx;
-    ensure!(
-        x.len() == rows * dx
-            && codes.len() == rows * m
-            && cond.len() == rows * m
-            && u.len() == rows * din,
-        "assemble: bad shapes"
-    );
-    ensure!(
-        table.len() == (cfg.levels + 1) * cfg.level_embed_dim,
-        "assemble: the table is not [K+1, E]"
-    );
-    if codes.iter().any(|&c| c > 2)
-        || cond
-            .iter()
-            .chain([&target_level])
-            .any(|&l| l as usize > cfg.levels)
-    {
-        bail!("assemble: a block code or level is out of range");
-    }
-    let p = AssembleParams::new(cfg, rows);
-    let colmap: Vec<u32> = column_map(cfg, &vec![false; m]).concat();
-    let groups = gpu.threads(ASSEMBLE, rows * din);
-    let mut args = [
-        Arg::Step(StepCoeffs::at_level(target_level)),
-        Arg::U32(&colmap),
-        Arg::F32(table),
-        Arg::F32(x),
-        Arg::U32(codes),
-        Arg::U32(cond),
-        Arg::OutF32(u),
-    ];
-    run(gpu, ASSEMBLE, &p, &mut args, groups)
+    let (eye, lin) = identity(cfg.token_dim());
+    embed(
+        gpu,
+        cfg,
+        &eye,
+        lin,
+        0,
+        table,
+        x,
+        codes,
+        cond,
+        target_level,
+        u,
+    )
 }
 
-/// `ddim.wgsl`: one DDIM step of the target entries of `cur [rows, D]`
-/// (in place) given the head output `o` and, when `step.sigma > 0`, `z`.
+/// `matmul.wgsl` `ddim`: one DDIM step of the target entries of
+/// `cur [rows, D]` (in place) given the head output `o` and, when
+/// `step.sigma > 0`, `z`; `o` goes through an identity product, so the
+/// epilogue sees it exactly.
 #[allow(clippy::too_many_arguments)]
 pub fn ddim(
     gpu: &Gpu,
@@ -258,18 +370,21 @@ pub fn ddim(
         step.sigma <= 0.0 || z.len() >= step.z_off as usize + n,
         "ddim: z is too short"
     );
-    let p = DdimParams::new(cfg, n, clip);
+    let rows = n / dx;
+    let (eye, lin) = identity(dx);
+    let p =
+        MatmulParams::new(rows, lin, 0, (0, 1), Cols::dense(dx), Cols::dense(dx)).ddim(cfg, clip);
     let fm = feature_modality(cfg);
-    let groups = gpu.threads(DDIM, n);
     let mut args = [
-        Arg::Step(step),
-        Arg::U32(&fm),
-        Arg::U32(codes),
+        Arg::F32(&eye),
         Arg::F32(o),
-        Arg::F32(z),
         Arg::OutF32(cur),
+        Arg::Step(step),
+        Arg::U32(codes),
+        Arg::U32(&fm),
+        Arg::F32(z),
     ];
-    run(gpu, DDIM, &p, &mut args, groups)
+    run(gpu, DDIM, &p, &mut args, matmul_groups(rows, dx))
 }
 
 /// `noise.wgsl`: the corrupted windows `xn [W, T, D]` and their level
@@ -402,9 +517,10 @@ pub fn accumulate(
 }
 
 /// The tokens `u [B·T, D_in]` of `model` for `x [B, T, D]` at `levels`
-/// (every entry a condition at its level): the assembly and, for a fused
-/// model, the fusion front-end, recorded exactly as the engine records
-/// them. `u` holds the initial contents (poison) and receives the result.
+/// (every entry a condition at its level): for a fused model the fusion
+/// front-end, recorded exactly as the engine records it, then the gather of
+/// the embedding's fc1 (`embed`), read out through an identity product.
+/// `u` holds the initial contents (poison) and receives the result.
 pub fn tokens(
     gpu: &Gpu,
     model: &Denoiser,
@@ -415,11 +531,11 @@ pub fn tokens(
     u: &mut [f32],
 ) -> Result<()> {
     let c = &model.config;
-    let rows = batch * steps;
+    let (rows, din) = (batch * steps, c.token_dim());
     ensure!(
         x.len() == rows * c.feature_dim()
             && levels.len() == rows * c.n_modalities()
-            && u.len() == rows * c.token_dim(),
+            && u.len() == rows * din,
         "tokens: bad shapes"
     );
     ensure!(
@@ -443,7 +559,14 @@ pub fn tokens(
         out: &unused,
         table: &table,
     };
-    let dispatches = net.tokens(gpu, model, &io, batch, steps, &u_buf)?;
+    let (mut dispatches, written) = net.front(gpu, model, &io, batch, steps)?;
+    let (eye, lin) = identity(din);
+    let eye = gpu.upload("identity", bytemuck::cast_slice(&eye));
+    let p = MatmulParams::new(rows, lin, 0, (0, 1), Cols::dense(din), Cols::dense(din));
+    dispatches.push(
+        net.tokens(model, &io, &written)
+            .product(gpu, &eye, &p, &u_buf),
+    );
     let mut enc = gpu.encoder();
     {
         let mut pass = enc.begin_compute_pass(&Default::default());

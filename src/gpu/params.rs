@@ -106,6 +106,12 @@ macro_rules! mirror {
 /// in the kernel table.
 pub const PRELUDE_STRUCTS: [Layout; 3] = [StepCoeffs::LAYOUT, JobParams::LAYOUT, Level::LAYOUT];
 
+/// Windows of `steps` that one `attention` workgroup takes: as many as
+/// fill the product's 32-row tile, at least one.
+fn attention_group(steps: usize) -> usize {
+    (32 / steps.max(1)).max(1)
+}
+
 pub(crate) fn prediction_code(p: Prediction) -> u32 {
     match p {
         Prediction::Epsilon => 0,
@@ -115,7 +121,9 @@ pub(crate) fn prediction_code(p: Prediction) -> u32 {
 }
 
 mirror! {
-    /// `matmul.wgsl`.
+    /// `matmul.wgsl`, every entry point: the product, then the fields of
+    /// the NORM prologue and of the `embed`, `attention` and `ddim` entry
+    /// points (zero where unused).
     pub struct MatmulParams {
         pub rows: u32,
         pub inp: u32,
@@ -129,12 +137,28 @@ mirror! {
         pub x_stride: u32,
         pub y_off: u32,
         pub y_stride: u32,
+        pub norm_w: u32,
+        pub norm_b: u32,
+        pub m: u32,
+        pub dx: u32,
+        pub e: u32,
+        pub k: u32,
+        pub heads: u32,
+        pub dh: u32,
+        pub scale: f32,
+        pub group: u32,
+        pub prediction: u32,
+        pub clip_on: u32,
+        pub clip: f32,
+        _pad0: u32,
+        _pad1: u32,
+        _pad2: u32,
     }
 }
 
 impl MatmulParams {
-    /// `y (+)= act(x Wᵀ + b) (+ pos)` over `rows` rows with the `epilogue`
-    /// flags; `pos` is (offset of the `[T, out]` positions, T) for POS.
+    /// `y (+)= act(x Wᵀ + b) (+ pos)` over `rows` rows with the `flags`
+    /// epilogues; `pos` is (offset of the `[T, out]` positions, T) for POS.
     pub fn new(
         rows: usize,
         lin: Linear,
@@ -156,114 +180,63 @@ impl MatmulParams {
             x_stride: x.stride as u32,
             y_off: y.off as u32,
             y_stride: y.stride as u32,
+            ..Default::default()
         }
     }
-}
 
-mirror! {
-    /// `layernorm.wgsl`.
-    pub struct LayerNormParams {
-        pub rows: u32,
-        pub dim: u32,
-        pub w_off: u32,
-        pub b_off: u32,
-    }
-}
-
-impl LayerNormParams {
-    pub fn new(rows: usize, norm: Norm) -> Self {
-        LayerNormParams {
-            rows: rows as u32,
-            dim: norm.dim as u32,
-            w_off: norm.w as u32,
-            b_off: norm.b as u32,
+    /// The product of `norm(x)`: the NORM prologue (`norm.dim` is `inp`).
+    pub fn normed(self, norm: Norm) -> Self {
+        debug_assert_eq!(norm.dim, self.inp as usize, "the norm's width is inp");
+        MatmulParams {
+            flags: self.flags | super::flags::NORM,
+            norm_w: norm.w as u32,
+            norm_b: norm.b as u32,
+            ..self
         }
     }
-}
 
-mirror! {
-    /// `attention.wgsl`.
-    pub struct AttentionParams {
-        pub batch: u32,
-        pub steps: u32,
-        pub d: u32,
-        pub heads: u32,
-        pub dh: u32,
-        pub scale: f32,
-        _pad0: u32,
-        _pad1: u32,
+    /// For `embed`: x is the token of `cfg` (inp = D_in), gathered from
+    /// the window, the blocks and the level embeddings.
+    pub fn tokens(self, cfg: &Config) -> Self {
+        MatmulParams {
+            m: cfg.n_modalities() as u32,
+            dx: cfg.feature_dim() as u32,
+            e: cfg.level_embed_dim as u32,
+            k: cfg.levels as u32,
+            ..self
+        }
     }
-}
 
-impl AttentionParams {
-    /// `batch` windows of `steps`, width `d` in `heads` heads.
-    pub fn new(batch: usize, steps: usize, d: usize, heads: usize) -> Self {
-        let dh = d / heads;
-        AttentionParams {
-            batch: batch as u32,
+    /// For `attention`: the product is qkv (out = 3d) over windows of
+    /// `steps`, followed by the attention of `heads` heads.
+    pub fn attention(self, steps: usize, heads: usize) -> Self {
+        let dh = self.outd as usize / 3 / heads;
+        MatmulParams {
             steps: steps as u32,
-            d: d as u32,
             heads: heads as u32,
             dh: dh as u32,
             scale: 1.0 / (dh as f32).sqrt(),
-            ..Default::default()
+            group: attention_group(steps) as u32,
+            ..self
         }
     }
-}
 
-mirror! {
-    /// `assemble.wgsl`.
-    pub struct AssembleParams {
-        pub rows: u32,
-        pub din: u32,
-        pub dx: u32,
-        pub m: u32,
-        pub e: u32,
-        pub k: u32,
-        _pad0: u32,
-        _pad1: u32,
+    /// The workgroups of `attention` (one per head and group of windows).
+    pub fn attention_groups(&self) -> usize {
+        let windows = (self.rows / self.steps) as usize;
+        windows.div_ceil(self.group as usize) * self.heads as usize
     }
-}
 
-impl AssembleParams {
-    pub fn new(cfg: &Config, rows: usize) -> Self {
-        AssembleParams {
-            rows: rows as u32,
-            din: cfg.token_dim() as u32,
-            dx: cfg.feature_dim() as u32,
+    /// For `ddim`: the product is the head output of `cfg` (out = D, y the
+    /// dense state), followed by a DDIM step with x̂0 clipped to ±`clip`.
+    pub fn ddim(self, cfg: &Config, clip: Option<f32>) -> Self {
+        MatmulParams {
             m: cfg.n_modalities() as u32,
-            e: cfg.level_embed_dim as u32,
-            k: cfg.levels as u32,
-            ..Default::default()
-        }
-    }
-}
-
-mirror! {
-    /// `ddim.wgsl`.
-    pub struct DdimParams {
-        pub n: u32,
-        pub dx: u32,
-        pub m: u32,
-        pub prediction: u32,
-        pub clip_on: u32,
-        pub clip: f32,
-        _pad0: u32,
-        _pad1: u32,
-    }
-}
-
-impl DdimParams {
-    /// A step over `n` values of `[rows, D]`, x̂0 clipped to ±`clip`.
-    pub fn new(cfg: &Config, n: usize, clip: Option<f32>) -> Self {
-        DdimParams {
-            n: n as u32,
             dx: cfg.feature_dim() as u32,
-            m: cfg.n_modalities() as u32,
             prediction: prediction_code(cfg.prediction()),
             clip_on: clip.is_some() as u32,
             clip: clip.unwrap_or(0.0),
-            ..Default::default()
+            ..self
         }
     }
 }
@@ -383,8 +356,8 @@ pub(crate) fn level_table(levels: &[(u32, f32)]) -> Vec<Level> {
 }
 
 mirror! {
-    /// The prelude's `Step` record of `assemble.wgsl`, `ddim.wgsl` and
-    /// `fusion.wgsl`.
+    /// The prelude's `Step` record of `matmul.wgsl` (`embed`, `ddim`)
+    /// and `fusion.wgsl`.
     pub struct StepCoeffs as "Step" {
         /// The level targets are fed at (k).
         pub target_level: u32,
@@ -424,8 +397,8 @@ impl StepCoeffs {
         }
     }
 
-    /// Targets fed at `target_level`, no update coefficients (the assembly
-    /// alone).
+    /// Targets fed at `target_level`, no update coefficients (the token
+    /// gather alone).
     pub fn at_level(target_level: u32) -> StepCoeffs {
         StepCoeffs {
             target_level,

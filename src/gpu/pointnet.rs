@@ -6,7 +6,7 @@
 
 use super::kernels::POOL;
 use super::params::PoolParams;
-use super::{epilogue as ep, fold, Cols, Dispatch, Gpu};
+use super::{flags as fl, fold, Cols, Dispatch, Gpu};
 use crate::cpu::pointnet::PointNetEncoder;
 use crate::ensure;
 use crate::error::Result;
@@ -84,7 +84,7 @@ impl GpuPointNet {
                 g,
                 &self.weights,
                 *l,
-                ep::BIAS | ep::RELU,
+                fl::BIAS | fl::RELU,
                 rows,
                 &cur,
                 &y,
@@ -101,13 +101,13 @@ impl GpuPointNet {
         ));
         cur = pooled;
         for (j, l) in self.head.iter().enumerate() {
-            let relu = if j + 1 < self.head.len() { ep::RELU } else { 0 };
+            let relu = if j + 1 < self.head.len() { fl::RELU } else { 0 };
             let y = g.scratch("head", clouds * l.out);
             dispatches.push(dense(
                 g,
                 &self.weights,
                 *l,
-                ep::BIAS | relu,
+                fl::BIAS | relu,
                 clouds,
                 &cur,
                 &y,

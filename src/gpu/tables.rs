@@ -3,7 +3,7 @@
 
 use crate::config::Config;
 
-/// The modality of every feature of x (`ddim.wgsl`, `noise.wgsl`).
+/// The modality of every feature of x (`matmul.wgsl` `ddim`, `noise.wgsl`).
 pub(crate) fn feature_modality(cfg: &Config) -> Vec<u32> {
     cfg.spans()
         .iter()

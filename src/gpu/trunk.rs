@@ -1,12 +1,15 @@
-//! One transformer trunk on the device (SPEC §3 steps 3–5): the embedding,
-//! the pre-norm blocks and the head, as `matmul` / `layernorm` /
-//! `attention` dispatches over activation buffers made once per shape. A
-//! denoiser records one trunk; an FDP model records two, block by block
-//! (`net.rs`).
+//! One transformer trunk on the device (SPEC §3 steps 2–5): the embedding,
+//! the pre-norm blocks and the head, as `matmul.wgsl` dispatches over
+//! activation buffers made once per shape. Each LayerNorm is the prologue
+//! of the product that reads it, the token assembly is the embedding fc1's,
+//! and the attention shares its dispatch with qkv, so a block is four
+//! dispatches (docs/gpu.md). A denoiser records one trunk; an FDP model
+//! records two, block by block (`net.rs`).
 
-use super::kernels::{ATTENTION, LAYERNORM};
-use super::params::{AttentionParams, LayerNormParams};
-use super::{epilogue as ep, fold, Cols, Dispatch, Gpu, ParamBlock};
+use super::kernels::{ATTENTION, DDIM, EMBED as EMBED_KERNEL};
+use super::net::Io;
+use super::params::MatmulParams;
+use super::{flags as fl, fold, matmul_groups, Cols, Dispatch, Gpu, ParamBlock};
 use crate::config::Config;
 use crate::error::Result;
 use crate::model::{BlockSlots, Linear, Norm};
@@ -24,16 +27,62 @@ pub(crate) struct Trunk<'a> {
 }
 
 /// A trunk's activations for one (batch, steps) shape. `h` is the residual
-/// stream, which the blocks update in place.
+/// stream, which the blocks update in place; `qkv` holds a block's
+/// `[q | k | v]` rows, the attention output over q.
 pub(crate) struct Acts {
     batch: usize,
     steps: usize,
     pub h: wgpu::Buffer,
-    pub hn: wgpu::Buffer,
     qkv: wgpu::Buffer,
-    att: wgpu::Buffer,
     mlp: wgpu::Buffer,
-    attention: ParamBlock<AttentionParams>,
+}
+
+impl Acts {
+    fn rows(&self) -> usize {
+        self.batch * self.steps
+    }
+}
+
+/// Where the embedding's fc1 gathers its tokens from (SPEC §3 steps 1–2):
+/// the plan's window, blocks and level embeddings under a column map.
+pub(crate) struct Tokens<'a> {
+    pub io: &'a Io<'a>,
+    /// The config the column map was made for (an FDP's base).
+    pub cfg: &'a Config,
+    pub colmap: &'a wgpu::Buffer,
+    /// `[B·T, D_in]` holding the columns another kernel writes (a fused
+    /// model's senses, `fusion.wgsl`); any buffer when the map has none.
+    pub written: &'a wgpu::Buffer,
+}
+
+impl Tokens<'_> {
+    /// `y (+)= act(u Wᵀ + b)` (`embed`) with the product of `p` (inp = D_in,
+    /// x and y whole rows), gathering the tokens `u` as it stages them.
+    pub fn product(
+        &self,
+        g: &Gpu,
+        weights: &wgpu::Buffer,
+        p: &MatmulParams,
+        y: &wgpu::Buffer,
+    ) -> Dispatch {
+        let io = self.io;
+        g.dispatch(
+            EMBED_KERNEL,
+            &g.params(&p.tokens(self.cfg)),
+            &[
+                weights,
+                self.written,
+                y,
+                io.step_table,
+                io.codes,
+                io.cond,
+                self.colmap,
+                io.table,
+                io.x,
+            ],
+            matmul_groups(p.rows as usize, p.outd as usize),
+        )
+    }
 }
 
 impl Trunk<'_> {
@@ -44,17 +93,25 @@ impl Trunk<'_> {
             &format!("a batch of {batch} windows"),
             (rows * (3 * d).max(hidden) * 4) as u64,
         )?;
-        let attention = g.params(&AttentionParams::new(batch, steps, d, c.n_heads));
         Ok(Acts {
             batch,
             steps,
             h: g.scratch("h", rows * d),
-            hn: g.scratch("hn", rows * d),
             qkv: g.scratch("qkv", rows * 3 * d),
-            att: g.scratch("att", rows * d),
             mlp: g.scratch("mlp", rows * hidden.max(d)),
-            attention,
         })
+    }
+
+    /// The parameters of `dst (+)= act(src Wᵀ + b)` over whole rows.
+    fn params(&self, a: &Acts, lin: Linear, flags: u32) -> MatmulParams {
+        MatmulParams::new(
+            a.rows(),
+            lin,
+            flags,
+            (self.pos, a.steps),
+            Cols::dense(lin.inp),
+            Cols::dense(lin.out),
+        )
     }
 
     /// `dst (+)= act(src Wᵀ + b)` over whole rows.
@@ -67,68 +124,114 @@ impl Trunk<'_> {
         src: &wgpu::Buffer,
         dst: &wgpu::Buffer,
     ) -> Dispatch {
-        g.matmul(
-            self.weights,
-            lin,
-            flags,
-            a.batch * a.steps,
-            (self.pos, a.steps),
-            (src, Cols::dense(lin.inp)),
-            (dst, Cols::dense(lin.out)),
-        )
+        g.product(self.weights, &self.params(a, lin, flags), src, dst)
     }
 
-    fn norm(&self, g: &Gpu, a: &Acts, n: Norm, src: &wgpu::Buffer) -> Dispatch {
-        let rows = a.batch * a.steps;
-        let p = g.params(&LayerNormParams::new(rows, n));
-        g.dispatch(LAYERNORM, &p, &[self.weights, src, &a.hn], fold(rows))
-    }
-
-    /// `h_t = fc2(gelu(fc1(u_t))) + pos[t]`.
-    pub fn embed(&self, g: &Gpu, a: &Acts, u: &wgpu::Buffer) -> [Dispatch; 2] {
+    /// `h_t = fc2(gelu(fc1(u_t))) + pos[t]`, fc1 gathering the tokens `u`.
+    pub fn embed(&self, g: &Gpu, a: &Acts, t: &Tokens) -> [Dispatch; EMBED] {
+        let fc1 = self.params(a, self.embed_fc1, fl::BIAS | fl::GELU);
         [
-            self.linear(g, a, self.embed_fc1, ep::BIAS | ep::GELU, u, &a.mlp),
-            self.linear(g, a, self.embed_fc2, ep::BIAS | ep::POS, &a.mlp, &a.h),
+            t.product(g, self.weights, &fc1, &a.mlp),
+            self.linear(g, a, self.embed_fc2, fl::BIAS | fl::POS, &a.mlp, &a.h),
         ]
     }
 
     /// Block `i` on the stream: `h += proj(attn(norm1(h)))`, then
     /// `h += fc2(gelu(fc1(norm2(h))))`.
-    pub fn block(&self, g: &Gpu, a: &Acts, i: usize) -> [Dispatch; 7] {
+    pub fn block(&self, g: &Gpu, a: &Acts, i: usize) -> [Dispatch; BLOCK] {
         let blk = self.blocks[i];
+        let (rows, d, heads) = (a.rows(), self.cfg.d_model, self.cfg.n_heads);
+        let qkv = self
+            .params(a, blk.qkv, fl::BIAS)
+            .normed(blk.norm1)
+            .attention(a.steps, heads);
+        // The attention output is the q columns of the qkv rows.
+        let att = Cols {
+            off: 0,
+            stride: 3 * d,
+        };
+        let fc1 = self
+            .params(a, blk.fc1, fl::BIAS | fl::GELU)
+            .normed(blk.norm2);
         [
-            self.norm(g, a, blk.norm1, &a.h),
-            self.linear(g, a, blk.qkv, ep::BIAS, &a.hn, &a.qkv),
             g.dispatch(
                 ATTENTION,
-                &a.attention,
-                &[&a.qkv, &a.att],
-                fold(a.batch * self.cfg.n_heads),
+                &g.params(&qkv),
+                &[self.weights, &a.h, &a.qkv],
+                fold(qkv.attention_groups()),
             ),
-            self.linear(g, a, blk.proj, ep::BIAS | ep::RESIDUAL, &a.att, &a.h),
-            self.norm(g, a, blk.norm2, &a.h),
-            self.linear(g, a, blk.fc1, ep::BIAS | ep::GELU, &a.hn, &a.mlp),
-            self.linear(g, a, blk.fc2, ep::BIAS | ep::RESIDUAL, &a.mlp, &a.h),
+            g.matmul(
+                self.weights,
+                blk.proj,
+                fl::BIAS | fl::RESIDUAL,
+                rows,
+                (0, 1),
+                (&a.qkv, att),
+                (&a.h, Cols::dense(d)),
+            ),
+            g.product(self.weights, &fc1, &a.h, &a.mlp),
+            self.linear(g, a, blk.fc2, fl::BIAS | fl::RESIDUAL, &a.mlp, &a.h),
         ]
     }
 
-    /// `o_t = out(norm(h_t))` into `out`.
-    pub fn head(
-        &self,
-        g: &Gpu,
-        a: &Acts,
-        norm: Norm,
-        lin: Linear,
-        out: &wgpu::Buffer,
-    ) -> [Dispatch; 2] {
-        [
-            self.norm(g, a, norm, &a.h),
-            self.linear(g, a, lin, ep::BIAS, &a.hn, out),
-        ]
+    /// The head `o_t = out(norm(h_t))` on this trunk's stream.
+    pub fn head(&self, a: &Acts, norm: Norm, lin: Linear) -> Head {
+        Head {
+            weights: self.weights.clone(),
+            h: a.h.clone(),
+            params: self.params(a, lin, fl::BIAS).normed(norm),
+        }
     }
 }
 
-/// Dispatches of a trunk's embedding, of one block, and of the head.
+/// A trunk's head for one shape, `o = out(norm(h))` with the norm as the
+/// product's prologue: recorded into the forward's output, and by the
+/// sampler with the DDIM step as its epilogue instead.
+pub(crate) struct Head {
+    weights: wgpu::Buffer,
+    h: wgpu::Buffer,
+    params: MatmulParams,
+}
+
+impl Head {
+    /// `o` into `out`.
+    pub fn forward(&self, g: &Gpu, out: &wgpu::Buffer) -> Dispatch {
+        g.product(&self.weights, &self.params, &self.h, out)
+    }
+
+    /// The parameters of `ddim` for `cfg`'s prediction type and `clip`.
+    pub fn ddim_params(&self, cfg: &Config, clip: Option<f32>) -> MatmulParams {
+        self.params.ddim(cfg, clip)
+    }
+
+    /// `o`, then one DDIM step of the target entries of the state `x`
+    /// (`[B·T, D]`, in place); the step's record at its dynamic offset in
+    /// `step_table`, `codes` the block codes, `featmod` the modality of
+    /// each feature, `z` the noise of the steps with σ > 0.
+    #[allow(clippy::too_many_arguments)]
+    pub fn ddim(
+        &self,
+        g: &Gpu,
+        params: &ParamBlock<MatmulParams>,
+        x: &wgpu::Buffer,
+        step_table: &wgpu::Buffer,
+        codes: &wgpu::Buffer,
+        featmod: &wgpu::Buffer,
+        z: &wgpu::Buffer,
+    ) -> Dispatch {
+        let p = &self.params;
+        g.dispatch(
+            DDIM,
+            params,
+            &[&self.weights, &self.h, x, step_table, codes, featmod, z],
+            matmul_groups(p.rows as usize, p.outd as usize),
+        )
+    }
+}
+
+/// Dispatches of a trunk's embedding (the token assembly is fc1's
+/// prologue), of one block, and of the head (which carries the DDIM step
+/// when sampling).
 pub(crate) const EMBED: usize = 2;
-pub(crate) const BLOCK: usize = 7;
-pub(crate) const HEAD: usize = 2;
+pub(crate) const BLOCK: usize = 4;
+pub(crate) const HEAD: usize = 1;

@@ -92,9 +92,10 @@ impl GpuDenoiser {
         &self.gpu
     }
 
-    /// Dispatches in one denoising step (a forward plus the DDIM update).
+    /// Dispatches in one denoising step: a forward, whose head carries the
+    /// DDIM update.
     pub fn dispatches_per_step(&self) -> usize {
-        self.net.dispatches(&self.model) + 1
+        self.net.dispatches(&self.model)
     }
 
     /// Host time spent recording commands in the last call (not waiting).

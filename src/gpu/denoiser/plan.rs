@@ -5,7 +5,8 @@
 use super::GpuDenoiser;
 use crate::ensure;
 use crate::error::Result;
-use crate::gpu::net::Io;
+use crate::gpu::net::{Io, Recorded};
+use crate::gpu::trunk::Head;
 use crate::gpu::{Dispatch, MAX_STEPS};
 
 /// Shapes kept in the plan pool; a sampling loop and an anomaly sweep of
@@ -25,8 +26,12 @@ pub(super) struct Plan {
     pub(super) readback: wgpu::Buffer,
     /// One `Step` record per sampling step (K + 1 slots), dynamic offsets.
     pub(super) step_table: wgpu::Buffer,
-    /// Assembly, embed, blocks, head: the dispatches of one forward.
+    /// Embed (with the assembly), blocks, head: the dispatches of one
+    /// forward, the head's last.
     pub(super) forward: Vec<Dispatch>,
+    /// The head, which sampling records with the DDIM step in place of the
+    /// forward's last dispatch.
+    pub(super) head: Head,
     pub(super) sample: Option<super::sample::SampleRes>,
     pub(super) anomaly: Option<super::anomaly::AnomalyRes>,
 }
@@ -78,7 +83,10 @@ impl GpuDenoiser {
             out: &out,
             table: &self.table,
         };
-        let forward = self.net.record(g, &self.model, &io, batch, steps)?;
+        let Recorded {
+            dispatches: forward,
+            head,
+        } = self.net.record(g, &self.model, &io, batch, steps)?;
         Ok(Plan {
             batch,
             steps,
@@ -89,6 +97,7 @@ impl GpuDenoiser {
             out,
             step_table,
             forward,
+            head,
             sample: None,
             anomaly: None,
         })

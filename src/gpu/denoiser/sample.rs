@@ -1,11 +1,11 @@
 //! Sampling on the GPU: the whole S-step call as pre-built dispatches (a
-//! forward and the DDIM update per step) reading per-step records from the
-//! plan's step table, with host noise drawn as the CPU sampler draws it.
+//! forward whose head carries the DDIM update, per step) reading per-step
+//! records from the plan's step table, with host noise drawn as the CPU
+//! sampler draws it.
 
 use super::GpuDenoiser;
 use crate::error::Result;
-use crate::gpu::kernels::DDIM;
-use crate::gpu::params::{DdimParams, StepCoeffs};
+use crate::gpu::params::{MatmulParams, StepCoeffs};
 use crate::gpu::{Dispatch, ParamBlock};
 use crate::level::{Block, Blocks};
 use crate::rng::Rng;
@@ -13,9 +13,10 @@ use crate::sampler::SampleOptions;
 use crate::{bail, ensure};
 use std::time::{Duration, Instant};
 
-/// What sampling adds to a plan: the DDIM parameters and z.
+/// What sampling adds to a plan: the head with the DDIM step, its
+/// parameters (written per call) and z.
 pub(super) struct SampleRes {
-    params: ParamBlock<DdimParams>,
+    params: ParamBlock<MatmulParams>,
     z: wgpu::Buffer,
     z_floats: usize,
     ddim: Dispatch,
@@ -28,21 +29,16 @@ impl GpuDenoiser {
         if plan.sample.as_ref().is_some_and(|s| s.z_floats >= z_floats) {
             return;
         }
-        let n = plan.batch * plan.steps * self.model.config.feature_dim();
-        let params = g.params(&DdimParams::default());
+        let params = g.params(&MatmulParams::default());
         let z = g.scratch("z", z_floats);
-        let ddim = g.dispatch_threads(
-            DDIM,
+        let ddim = plan.head.ddim(
+            &g,
             &params,
-            &[
-                &plan.step_table,
-                &self.featmod,
-                &plan.codes,
-                &plan.out,
-                &z,
-                &plan.x,
-            ],
-            n,
+            &plan.x,
+            &plan.step_table,
+            &plan.codes,
+            &self.featmod,
+            &z,
         );
         plan.sample = Some(SampleRes {
             params,
@@ -148,7 +144,7 @@ impl GpuDenoiser {
             .write_buffer(&plan.codes, 0, bytemuck::cast_slice(&codes));
         g.queue
             .write_buffer(&plan.cond, 0, bytemuck::cast_slice(&blocks.cond_level));
-        g.write_params(&res.params, &DdimParams::new(&c, n, opts.clip));
+        g.write_params(&res.params, &plan.head.ddim_params(&c, opts.clip));
         // Split the steps into groups whose z fits; without η one group.
         let mut groups: Vec<std::ops::Range<usize>> = Vec::new();
         let mut start = 0;
@@ -190,8 +186,12 @@ impl GpuDenoiser {
             let mut enc = g.encoder();
             {
                 let mut pass = enc.begin_compute_pass(&Default::default());
+                let (_, body) = plan
+                    .forward
+                    .split_last()
+                    .expect("a forward ends in its head");
                 for j in range {
-                    g.record(&mut pass, &plan.forward, j as u32);
+                    g.record(&mut pass, body, j as u32);
                     g.record(&mut pass, std::slice::from_ref(&res.ddim), j as u32);
                 }
             }
