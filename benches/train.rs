@@ -14,6 +14,7 @@ fn small_config() -> Config {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     Config {

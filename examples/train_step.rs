@@ -128,7 +128,7 @@ fn run(a: Args) -> Result<()> {
             let mut grads = vec![0.0f32; m.params.len()];
             let loss = forcing::train::loss_and_grad_masked(
                 m, &table, &mut ws, &b.x, &b.levels, &b.x0, &b.noise, &hidden, &mut d_out,
-                &mut grads,
+                &mut grads, None,
             );
             (loss, grads, m.layout.tensors.clone())
         }

@@ -231,7 +231,17 @@ pub fn tick_features(
                         None => bail!("step {}: no partial point cloud yet", tick.obs.step),
                     }
                 };
-                let mut pts = pts;
+                let mut pts = match &m.bounds {
+                    Some(b) => match crate::data::frame::crop(&pts, b, pts.len() / 3) {
+                        Some(kept) => kept,
+                        None => bail!(
+                            "step {}: no point of '{}' inside the bounds {b:?}",
+                            tick.obs.step,
+                            m.name
+                        ),
+                    },
+                    None => pts,
+                };
                 if let Some(r) = &m.relative_to {
                     ensure!(
                         r == "proprio",

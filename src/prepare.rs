@@ -12,6 +12,7 @@ use crate::error::Result;
 use crate::model::Stats;
 use crate::rng::Rng;
 use crate::tokenizer::Encoders;
+use crate::train::end_to_end::WindowClouds;
 
 /// The modalities the model sees: a point cloud becomes `z` latent features
 /// when a point cloud tokenizer is given, and stays raw xyz (3 · points)
@@ -101,22 +102,7 @@ fn encode(ds: &Dataset, w: &Windows, enc: &Encoders, share: bool) -> Result<Vec<
     let model = model_modalities(ds, enc);
     let d_model: usize = model.iter().map(|m| m.dim).sum();
     let rows = w.batch * w.steps;
-    // The distinct steps among the rows, and which one each row is.
-    let mut first_row = Vec::new();
-    let mut unique_of = Vec::with_capacity(rows);
-    let mut seen = std::collections::HashMap::new();
-    for r in 0..rows {
-        let key = if share {
-            (w.episode[r / w.steps], w.stamps[r])
-        } else {
-            (r, 0)
-        };
-        let u = *seen.entry(key).or_insert_with(|| {
-            first_row.push(r);
-            first_row.len() - 1
-        });
-        unique_of.push(u);
-    }
+    let (first_row, unique_of) = distinct_rows(w, share);
     let mut out = vec![0.0f32; rows * d_model];
     let (mut src, mut dst) = (0, 0);
     for (o, m) in outs.iter().zip(&model) {
@@ -162,6 +148,55 @@ fn encode(ds: &Dataset, w: &Windows, enc: &Encoders, share: bool) -> Result<Vec<
         dst += m.dim;
     }
     Ok(out)
+}
+
+/// The distinct steps among the rows of `w` (with `share`, one per
+/// (episode, tick); without, every row its own): the first row of each, and
+/// which one each row is.
+fn distinct_rows(w: &Windows, share: bool) -> (Vec<usize>, Vec<usize>) {
+    let rows = w.batch * w.steps;
+    let mut first_row = Vec::new();
+    let mut unique_of = Vec::with_capacity(rows);
+    let mut seen = std::collections::HashMap::new();
+    for r in 0..rows {
+        let key = if share {
+            (w.episode[r / w.steps], w.stamps[r])
+        } else {
+            (r, 0)
+        };
+        let u = *seen.entry(key).or_insert_with(|| {
+            first_row.push(r);
+            first_row.len() - 1
+        });
+        unique_of.push(u);
+    }
+    (first_row, unique_of)
+}
+
+/// The raw clouds of every observed point cloud modality of `w`, each
+/// distinct (episode, tick) cloud once, for training the encoder with the
+/// denoiser (`train::end_to_end`).
+pub fn window_clouds(ds: &Dataset, w: &Windows) -> Vec<WindowClouds> {
+    let (first_row, unique_of) = distinct_rows(w, true);
+    let of_row: Vec<u32> = unique_of.iter().map(|&u| u as u32).collect();
+    ds.spans()
+        .into_iter()
+        .zip(ds.out_modalities().iter().zip(ds.modalities()))
+        .enumerate()
+        .filter(|(_, (_, (o, m)))| o.is_points() && m.role == Role::Observation)
+        .map(|(modality, (span, (o, _)))| {
+            let mut clouds = Vec::with_capacity(first_row.len() * span.len());
+            for &r in &first_row {
+                clouds.extend_from_slice(&w.data[r * w.dim + span.start..r * w.dim + span.end]);
+            }
+            WindowClouds {
+                modality,
+                points: o.dim / 3,
+                clouds,
+                of_row: of_row.clone(),
+            }
+        })
+        .collect()
 }
 
 /// Per-feature statistics over every step of `[N, T, D]` features, with the

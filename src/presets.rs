@@ -10,6 +10,7 @@ pub fn modalities() -> Vec<Modality> {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     vec![

@@ -342,7 +342,14 @@ impl History {
                         p.len() % 3 == 0 && !p.is_empty(),
                         "modality '{name}': points are not x y z triples"
                     );
-                    let mut p = p.clone();
+                    let mut p = match &c.modalities[m].bounds {
+                        // Cropped as the dataset reader cropped the training clouds.
+                        Some(b) => match crate::data::frame::crop(p, b, p.len() / 3) {
+                            Some(kept) => kept,
+                            None => bail!("modality '{name}': no point inside the bounds {b:?}"),
+                        },
+                        None => p.clone(),
+                    };
                     if let Some(r) = &c.modalities[m].relative_to {
                         // A cloud cannot be placed relative to a pose that is
                         // missing this step: it is discarded with it.

@@ -327,6 +327,22 @@ fn relative_to_round_trips_and_is_checked() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("not a position"), "{e}");
+    // A crop box rides along the same way and must be a box.
+    assert!(!json.contains("bounds"));
+    m.config.modalities[cloud].bounds = Some([[-1.0, -2.0, 0.005], [1.0, 2.0, 0.5]]);
+    let back = checkpoint::from_bytes(&checkpoint::to_bytes(&m).unwrap(), "ck").unwrap();
+    assert_eq!(back.config, m.config);
+    let json = m.config.to_json();
+    assert!(
+        json.contains("\"bounds\":[[-1.0,-2.0,0.005],[1.0,2.0,0.5]]"),
+        "{json}"
+    );
+    let flipped = json.replace(
+        "[[-1.0,-2.0,0.005],[1.0,2.0,0.5]]",
+        "[[1.0,-2.0,0.005],[-1.0,2.0,0.5]]",
+    );
+    let e = Config::from_json(&flipped).unwrap_err().to_string();
+    assert!(e.contains("not a box"), "{e}");
 }
 
 /// A camera modality's `image` layout survives a round trip, is left out of

@@ -381,6 +381,64 @@ fn tokenizer_trains_encodes_decodes_and_feeds_training() {
         .find(|l| l.trim_start().starts_with("cloud"))
         .unwrap();
     assert!(cloud.contains(" 5 "), "cloud latent of 5: {cloud}");
+
+    // `--train-encoder`: the encoder trains with the policy, the decoder
+    // stays, and the trained tokenizer is written beside the checkpoint.
+    let e2e = d.join("e2e.safetensors");
+    let fx = fixture();
+    let end_to_end = |extra: &[&str]| {
+        let mut a = vec![
+            "train",
+            "--dataset",
+            &fx,
+            "--config",
+            s(&cfg),
+            "--output",
+            s(&e2e),
+            "--steps",
+            "3",
+            "--batch",
+            "2",
+            "--window",
+            "2",
+            "--mode-rate",
+            "1",
+            "--modes",
+            "policy",
+            "--train-encoder",
+        ];
+        a.extend(extra);
+        forcing(&a)
+    };
+    refused(
+        end_to_end(&[]),
+        &e2e,
+        "--train-encoder needs a point cloud tokenizer",
+    );
+    refused(
+        end_to_end(&["--tokenizer", s(&tok), "--resume"]),
+        &e2e,
+        "cannot be resumed",
+    );
+    let (code, _, err) = end_to_end(&["--tokenizer", s(&tok)]);
+    assert_eq!(code, 0, "{err}");
+    let load = |p: &Path| {
+        forcing::tokenizer::Encoders::load(&[p])
+            .unwrap()
+            .cloud
+            .unwrap()
+    };
+    let (before, after) = (load(&tok), load(&d.join("e2e.tokenizer.safetensors")));
+    for slot in &before.layout.tensors {
+        let same = before.tensor(&slot.name) == after.tensor(&slot.name);
+        if slot.name.starts_with("encoder.") {
+            assert!(!same, "{} did not train", slot.name);
+        } else {
+            assert!(same, "{} changed", slot.name);
+        }
+    }
+    assert_eq!(before.affine, after.affine);
+    ok(&["inspect", s(&e2e)]);
     std::fs::remove_dir_all(&d).unwrap();
 }
 

@@ -1,5 +1,6 @@
 //! Dataset configs, alignment, windows, statistics and bad inputs.
 
+mod common;
 mod data_util;
 
 use data_util::{err, scratch, write_mcap, write_toml, Raw};
@@ -587,4 +588,116 @@ fn relative_to_subtracts_the_pose_from_every_point() {
         "{e}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `bounds` crops a cloud to a box before its points are sampled: every
+/// point kept is inside, a box around everything changes nothing, and an
+/// empty box, a box on another message type or a box that is not one are
+/// refused in one line.
+#[test]
+fn bounds_crop_the_cloud_before_sampling() {
+    let fixtures = data_util::fixtures();
+    let dir = scratch("bounds");
+    let toml = std::fs::read_to_string(fixtures.join("fixture.toml"))
+        .unwrap()
+        .replace(
+            "ros2_*.mcap",
+            &fixtures.join("ros2_*.mcap").display().to_string(),
+        );
+    let world = Dataset::load(&write_toml(&dir, &toml)).unwrap();
+    let d = world.dim();
+    let cloud = d - 12..d;
+    let xs: Vec<f32> = world
+        .episodes()
+        .iter()
+        .flat_map(|e| e.data.chunks_exact(d))
+        .flat_map(|r| {
+            r[cloud.clone()]
+                .chunks_exact(3)
+                .map(|p| p[0])
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let (lo, hi) = xs
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+    let with = |b: &str| toml.replace("points = 4", &format!("points = 4\nbounds = {b}"));
+    let all = format!("[[{}, -1e9, -1e9], [{}, 1e9, 1e9]]", lo - 1.0, hi + 1.0);
+    let ds = Dataset::load(&write_toml(&dir, &with(&all))).unwrap();
+    assert_eq!(ds.modalities()[5].bounds.map(|b| b[0][1]), Some(-1e9));
+    assert!(ds.inspect_json()["modalities"][5]["bounds"].is_array());
+    for (a, b) in world.episodes().iter().zip(ds.episodes()) {
+        assert_eq!(a.data, b.data, "a box around every point changed the cloud");
+    }
+    // A box that keeps the points from the middle of the x range up.
+    let mid = 0.5 * (lo + hi);
+    let half = format!("[[{mid}, -1e9, -1e9], [1e9, 1e9, 1e9]]");
+    let ds = Dataset::load(&write_toml(&dir, &with(&half))).unwrap();
+    let mut moved = 0;
+    for (a, b) in world.episodes().iter().zip(ds.episodes()) {
+        for (w, r) in a.data.chunks_exact(d).zip(b.data.chunks_exact(d)) {
+            assert_eq!(w[..cloud.start], r[..cloud.start]);
+            for p in r[cloud.clone()].chunks_exact(3) {
+                assert!(p[0] >= mid, "point {p:?} outside the box");
+            }
+            moved += (w[cloud.clone()] != r[cloud.clone()]) as usize;
+        }
+    }
+    assert!(moved > 0, "the box kept every point");
+    for (bad, want) in [
+        (
+            "[[1e9, 1e9, 1e9], [2e9, 2e9, 2e9]]".to_string(),
+            "no point inside the bounds",
+        ),
+        ("[[1, 0, 0], [0, 1, 1]]".to_string(), "not a box"),
+    ] {
+        let e = err(Dataset::load(&write_toml(&dir, &with(&bad))));
+        assert!(e.contains(want) && !e.contains('\n'), "{e}");
+    }
+    let text = toml.replace(
+        "topic = \"/scalar\"",
+        "topic = \"/scalar\"\nbounds = [[0, 0, 0], [1, 1, 1]]",
+    );
+    let e = err(Dataset::load(&write_toml(&dir, &text)));
+    assert!(
+        e.contains("'bounds' applies to sensor_msgs/msg/PointCloud2") && !e.contains('\n'),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `frame::crop` against a direct reading of its definition on random
+/// clouds and boxes: the points inside, in order, point i of the result
+/// being kept point ⌊i·n / count⌋.
+#[test]
+fn crop_keeps_the_points_inside_spread_evenly() {
+    let seed = common::fresh_seed("crop");
+    let mut rng = forcing::rng::Rng::new(seed);
+    for _ in 0..50 {
+        let n = 1 + rng.below(40) as usize;
+        let pts: Vec<f32> = (0..3 * n).map(|_| rng.normal() as f32).collect();
+        let c: [f32; 3] = [0, 1, 2].map(|_| rng.normal() as f32);
+        let h: [f32; 3] = [0, 1, 2].map(|_| rng.uniform() as f32 * 1.5);
+        let b = [
+            [0, 1, 2].map(|a| c[a] - h[a]),
+            [0, 1, 2].map(|a| c[a] + h[a]),
+        ];
+        let count = 1 + rng.below(60) as usize;
+        let inside: Vec<[f32; 3]> = pts
+            .chunks_exact(3)
+            .filter(|p| (0..3).all(|a| b[0][a] <= p[a] && p[a] <= b[1][a]))
+            .map(|p| [p[0], p[1], p[2]])
+            .collect();
+        let got = forcing::data::frame::crop(&pts, &b, count);
+        if inside.is_empty() {
+            assert!(got.is_none());
+            continue;
+        }
+        let got = got.unwrap();
+        assert_eq!(got.len(), 3 * count);
+        for (i, p) in got.chunks_exact(3).enumerate() {
+            let k = (i as f64 * inside.len() as f64 / count as f64).floor() as usize;
+            assert_eq!(p, inside[k], "seed {seed}: point {i}");
+        }
+    }
 }

@@ -68,6 +68,7 @@ fn config(p: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     Config {

@@ -20,6 +20,7 @@ fn model(seed: u64) -> Fdp {
         dim: 3,
         role: Role::Observation,
         relative_to: None,
+        bounds: None,
         image: None,
     });
     let mut base = random_model(c, seed);

@@ -22,6 +22,7 @@ fn config(p: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     Config {

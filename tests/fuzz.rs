@@ -302,6 +302,16 @@ fn write_seeds() {
         "one_modality.toml",
         short.as_bytes(),
     );
+    write(
+        &r.join("dataset_toml"),
+        "cropped.toml",
+        DATASET_TOML
+            .replace(
+                "relative_to = \"pose\"",
+                "relative_to = \"pose\"\nbounds = [[-10.0, -10.0, -10.0], [10.0, 10.0, 10.0]]",
+            )
+            .as_bytes(),
+    );
 
     let cdr = r.join("cdr");
     for ty in ALL_TYPES {
@@ -328,6 +338,12 @@ fn write_seeds() {
     write(
         &r.join("config_json"),
         "v_relative.json",
+        cfg.to_json().as_bytes(),
+    );
+    cfg.modalities[0].bounds = Some([[-1.0, -1.0, 0.0], [1.0, 1.0, 0.5]]);
+    write(
+        &r.join("config_json"),
+        "v_cropped.json",
         cfg.to_json().as_bytes(),
     );
 

@@ -350,6 +350,7 @@ fn task_readings_follow_the_modalitys_role() {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     let full = obs.pc_full.clone();
@@ -404,6 +405,7 @@ fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
             dim,
             role,
             relative_to: None,
+            bounds: None,
             image: None,
         };
         let mut cloud = m("cloud", 6, Role::Observation);

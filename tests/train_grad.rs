@@ -435,6 +435,7 @@ fn tiny_config(prediction: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     Config {
@@ -645,13 +646,23 @@ fn split_batch_gradient_matches_fd_and_the_whole_batch() {
             part.grads.fill(f32::NAN);
         }
         let mut grads = vec![0.0f32; p.len()];
+        let mut dx = vec![0.0f32; x.len()];
         let loss = split_loss_and_grad(
-            &model, &table, &mut parts, &x, &levels, &x0, &noise, hidden, &mut grads,
+            &model,
+            &table,
+            &mut parts,
+            &x,
+            &levels,
+            &x0,
+            &noise,
+            hidden,
+            &mut grads,
+            Some(&mut dx),
         );
-        (loss, grads)
+        (loss, grads, dx)
     };
     for count in [2, 3, 8] {
-        let (loss, grads) = run(count, &[]);
+        let (loss, grads, _) = run(count, &[]);
         assert!(
             ((loss as f64) - want_loss).abs() < 1e-5 * want_loss,
             "{count} parts: loss {loss} vs {want_loss}"
@@ -664,8 +675,18 @@ fn split_batch_gradient_matches_fd_and_the_whole_batch() {
         );
     }
     let hidden = [false, true, false];
-    let (whole_loss, whole) = run(1, &hidden);
-    let (loss, grads) = run(3, &hidden);
+    let (whole_loss, whole, whole_dx) = run(1, &hidden);
+    let (loss, grads, dx) = run(3, &hidden);
+    // The input gradient of the parts, each weighted by its share, is the
+    // whole batch's.
+    let dx_scale = whole_dx.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+    assert!(dx_scale > 0.0, "no input gradient");
+    for (i, (a, b)) in dx.iter().zip(&whole_dx).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-5 * dx_scale,
+            "hidden: input gradient {i}: {a} vs {b}"
+        );
+    }
     assert!(
         (loss - whole_loss).abs() <= 1e-6 * whole_loss,
         "hidden: {loss} vs {whole_loss}"

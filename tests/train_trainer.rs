@@ -106,6 +106,7 @@ fn config() -> Config {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     Config {

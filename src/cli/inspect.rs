@@ -142,6 +142,9 @@ fn print_model(c: &Config, params: usize) {
     );
     for (m, span) in c.modalities.iter().zip(c.spans()) {
         let mut extra = String::new();
+        if let Some(b) = &m.bounds {
+            extra += &format!(", cropped to {:?}–{:?}", b[0], b[1]);
+        }
         if let Some(r) = &m.relative_to {
             extra += &format!(", relative to {r}");
         }

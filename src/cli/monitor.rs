@@ -291,6 +291,7 @@ fn train_denoiser(a: &TrainArgs, ds: &Dataset, enc: &Encoders, files: &MonitorFi
         obs_clip: ObsClip(None),
         cloud_shift: 0.0,
         export_windows: None,
+        train_encoder: false,
     };
     super::train::train_on(ds, enc, cfg, &targs)?;
     // The trainer writes its resumable state beside the checkpoint; a

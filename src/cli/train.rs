@@ -13,7 +13,8 @@ use crate::model::{Denoiser, Stats};
 use crate::prepare;
 use crate::runtime::OBS_CLIP;
 use crate::tokenizer::Encoders;
-use crate::train::{Resumable, StepStats, TrainConfig, Trainer, Training};
+use crate::train::end_to_end::EndToEndTask;
+use crate::train::{Resumable, StepStats, TrainConfig, Trainable, Trainer, Training};
 use crate::{bail, ensure};
 use std::path::{Path, PathBuf};
 
@@ -89,6 +90,12 @@ pub struct Args {
     /// trainer (the PyTorch twin, docs/torch.md).
     #[arg(long)]
     pub(super) export_windows: Option<PathBuf>,
+    /// Train the point cloud tokenizer's encoder with the denoiser's loss
+    /// (end to end, as the 3D Diffusion Policy does) instead of freezing it;
+    /// the trained tokenizer is written as `NAME.tokenizer.safetensors`
+    /// beside the checkpoint, for the runtime's `--tokenizer`.
+    #[arg(long)]
+    pub(super) train_encoder: bool,
 }
 
 /// The `forcing.format` of an `--export-windows` file.
@@ -235,8 +242,12 @@ fn train_config(a: &Args) -> TrainConfig {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let ds = Dataset::load(&a.dataset)?;
     let enc = Encoders::load(&a.tokenizer)?;
+    if a.train_encoder {
+        // Before the dataset is read: a wrong flag costs nothing.
+        check_end_to_end(&a, &enc)?;
+    }
+    let ds = Dataset::load(&a.dataset)?;
     let Some(config) = &a.config else {
         bail!("forcing train needs --config CFG.json");
     };
@@ -249,6 +260,9 @@ pub(super) fn train_on(ds: &Dataset, enc: &Encoders, cfg: Config, a: &Args) -> R
     let (x, shape, stats) = windows(a, &cfg, ds, enc, None)?;
     if let Some(p) = &a.export_windows {
         return export_windows(p, &cfg, &x, shape, &stats);
+    }
+    if a.train_encoder {
+        return train_end_to_end(ds, enc, cfg, a, x, shape, stats);
     }
     let state = beside(&a.output, "state.safetensors");
     let mut trainer = if a.resume {
@@ -264,7 +278,61 @@ pub(super) fn train_on(ds: &Dataset, enc: &Encoders, cfg: Config, a: &Args) -> R
         model.stats = stats;
         Trainer::new(model, x, shape, train_config(a))?
     };
-    drive(&mut trainer, a, &state)
+    let cfg = trainer.config().clone();
+    drive(&mut trainer, &cfg, a, |t| save_resumable(t, a, &state))
+}
+
+/// `train --train-encoder`: the denoiser and the point cloud encoder
+/// trained together (`train::end_to_end`) on windows `x` prepared with the
+/// encoder as given.
+fn train_end_to_end(
+    ds: &Dataset,
+    enc: &Encoders,
+    cfg: Config,
+    a: &Args,
+    x: Vec<f32>,
+    shape: [usize; 3],
+    stats: Stats,
+) -> Result<()> {
+    check_end_to_end(a, enc)?;
+    let tok = enc.cloud.clone().expect("checked");
+    let clouds = prepare::window_clouds(ds, &ds.windows(a.window, a.stride)?);
+    let mut model = Denoiser::init(cfg, a.seed)?;
+    model.stats = stats;
+    let tc = train_config(a);
+    let task = EndToEndTask::new(model, tok, x, shape, clouds, a.obs_clip.0, tc.clone())?;
+    let mut trainer = Training::fresh(task, tc.seed);
+    let tok_path = beside(&a.output, "tokenizer.safetensors");
+    drive(&mut trainer, &tc, a, |t| {
+        let (model, tok) = t.task().models(t.ema());
+        checkpoint::save(&model, &a.output)?;
+        tok.save(&tok_path)
+    })?;
+    eprintln!("wrote {} (the trained encoder)", tok_path.display());
+    Ok(())
+}
+
+/// What `--train-encoder` needs of the other flags.
+fn check_end_to_end(a: &Args, enc: &Encoders) -> Result<()> {
+    ensure!(
+        enc.cloud.is_some(),
+        "--train-encoder needs a point cloud tokenizer (--tokenizer TOK.safetensors)"
+    );
+    ensure!(
+        !a.resume,
+        "--train-encoder runs cannot be resumed; start the run again without --resume"
+    );
+    ensure!(
+        a.cloud_shift == 0.0,
+        "--train-encoder reads the recorded clouds; it does not take --cloud-shift"
+    );
+    Ok(())
+}
+
+/// Saves a resumable run's checkpoint and its whole state.
+fn save_resumable<T: Resumable>(t: &Training<T>, a: &Args, state: &Path) -> Result<()> {
+    t.save_checkpoint(&a.output)?;
+    t.save(state)
 }
 
 pub fn run_residual(r: ResidualArgs) -> Result<()> {
@@ -297,18 +365,25 @@ pub fn run_residual(r: ResidualArgs) -> Result<()> {
         );
         FdpTrainer::new(base, &a.hide, residual, x, shape, train_config(a))?
     };
-    drive(&mut trainer, a, &state)
+    let cfg = trainer.config().clone();
+    drive(&mut trainer, &cfg, a, |t| save_resumable(t, a, &state))
 }
 
-/// The training loop shared by `train` and `train-residual`.
-fn drive<T: Resumable>(trainer: &mut Training<T>, a: &Args, state: &Path) -> Result<()> {
+/// The training loop shared by `train` and `train-residual`: `save` writes
+/// the run's files at every interval.
+fn drive<T: Trainable>(
+    trainer: &mut Training<T>,
+    cfg: &TrainConfig,
+    a: &Args,
+    save_run: impl Fn(&Training<T>) -> Result<()>,
+) -> Result<()> {
     let csv_path = beside(&a.output, "loss.csv");
     let png_path = beside(&a.output, "loss.png");
-    let total = trainer.config().total_steps;
+    let total = cfg.total_steps;
     let until = a.stop_after.unwrap_or(total).min(total);
     ensure!(a.save_every >= 1, "--save-every must be at least 1");
     let mut log = read_log(&csv_path, trainer.step_count(), a.resume)?;
-    let batch = trainer.config().batch;
+    let batch = cfg.batch;
     eprintln!(
         "training {} parameters for {total} steps, batch {batch}",
         trainer.task().params().len(),
@@ -319,8 +394,7 @@ fn drive<T: Resumable>(trainer: &mut Training<T>, a: &Args, state: &Path) -> Res
     let first = trainer.step_count();
     let batch = batch as f64;
     let save = |t: &Training<T>, log: &[StepStats]| -> Result<()> {
-        t.save_checkpoint(&a.output)?;
-        t.save(state)?;
+        save_run(t)?;
         write_log(&csv_path, &png_path, log)
     };
     while trainer.step_count() < until {

@@ -60,6 +60,11 @@ pub struct Modality {
     /// before the tokenizer sees them (docs/data.md, "relative_to").
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub relative_to: Option<String>,
+    /// A point cloud cropped to this box (`[[x, y, z] min, [x, y, z] max]`,
+    /// the recorded frame, before `relative_to`) and resampled to its point
+    /// count (docs/data.md, "bounds").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bounds: Option<crate::data::frame::Bounds>,
     /// A camera modality's frame layout: its features are a C × H × W
     /// frame (docs/data.md, "Camera frames"). `forcing train` records it
     /// from the dataset, so predictions are written as images and the
@@ -295,6 +300,13 @@ impl Config {
                     s.height,
                     s.width,
                     if s.depth { " (depth)" } else { "" }
+                );
+            }
+            if let Some(b) = &m.bounds {
+                ensure!(
+                    crate::data::frame::valid_bounds(b),
+                    "bad config: modality '{}' has bounds {b:?}, not a box (finite, min ≤ max per axis)",
+                    m.name
                 );
             }
             if let Some(r) = &m.relative_to {

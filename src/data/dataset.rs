@@ -3,7 +3,7 @@
 
 use super::align::{self, Series};
 use super::features::{Extractor, ImageOptions, JointField};
-use super::frame;
+use super::frame::{self, valid_bounds, Bounds};
 use super::mcap_in;
 use super::mcap_out::{OutKind, OutModality};
 use super::msgs::{Msg, MsgType, ALL_TYPES};
@@ -46,6 +46,8 @@ struct ModalityToml {
     /// A PointCloud2 modality's points are taken relative to this
     /// PoseStamped modality's position at the same tick.
     relative_to: Option<String>,
+    /// A PointCloud2 modality's points outside this box are dropped.
+    bounds: Option<Bounds>,
 }
 
 /// A configured modality, with what was learned from the files.
@@ -58,6 +60,8 @@ pub struct ModalityInfo {
     pub dim: usize,
     /// The PoseStamped modality whose position the points are relative to.
     pub relative_to: Option<String>,
+    /// The box a point cloud is cropped to.
+    pub bounds: Option<Bounds>,
     /// A camera modality's frame layout.
     pub image: Option<ImageShape>,
     /// Messages on the topic over all episodes.
@@ -148,6 +152,13 @@ impl Dataset {
                 "{file}: topic {} is used by two modalities",
                 m.topic
             );
+            if let Some(b) = &m.bounds {
+                ensure!(
+                    valid_bounds(b),
+                    "{file}: modality '{}' has bounds {b:?}, not a box (finite, [[x, y, z] min, [x, y, z] max] with min ≤ max)",
+                    m.name
+                );
+            }
             if let Some(r) = &m.relative_to {
                 ensure!(
                     cfg.modality.iter().any(|o| &o.name == r && o.relative_to.is_none()),
@@ -201,6 +212,7 @@ impl Dataset {
                     dim: ex.dim().expect("known after the first message"),
                     image: ex.image.as_ref().and_then(|s| s.shape()),
                     relative_to: s.toml.relative_to,
+                    bounds: s.toml.bounds,
                     msg_type: ex.ty,
                     name: s.toml.name,
                     role: s.toml.role,
@@ -228,6 +240,7 @@ impl Dataset {
                 dim: m.dim,
                 role: m.role,
                 relative_to: m.relative_to.clone(),
+                bounds: m.bounds,
                 image: m.image,
             })
             .collect()
@@ -331,6 +344,9 @@ impl Dataset {
                 });
                 if let Some(r) = &m.relative_to {
                     j["relative_to"] = r.as_str().into();
+                }
+                if let Some(b) = &m.bounds {
+                    j["bounds"] = serde_json::json!(b);
                 }
                 if let Some(s) = m.image {
                     j["image"] = serde_json::json!({
@@ -590,6 +606,7 @@ fn open_channel(path: &Path, ch: &mcap_in::ChannelInfo, slot: &mut Slot) -> Resu
                 crop: t.crop.clone(),
             };
             let ex = Extractor::new(ty, t.fields.clone(), t.joints.clone(), t.points, &image)
+                .and_then(|e| e.with_bounds(t.bounds))
                 .map_err(|e| {
                     Error::Msg(format!(
                         "{file}: topic {topic} (modality '{}'): {e}",

@@ -10,6 +10,7 @@
 //! | `sensor_msgs/msg/PointCloud2` | `points` sampled xyz points, x y z each (3 · points) |
 //! | `sensor_msgs/msg/Image`, `CompressedImage` | the frame resized to `width` × `height`, C × H × W (`image.rs`) |
 
+use super::frame::{crop, Bounds};
 use super::image::{ImageSpec, Picture};
 use super::msgs::{Msg, MsgType};
 use crate::bail;
@@ -45,6 +46,8 @@ pub struct Extractor {
     pub points: usize,
     pub array_len: Option<usize>,
     pub image: Option<ImageSpec>,
+    /// The box a point cloud is cropped to before its points are sampled.
+    pub bounds: Option<Bounds>,
 }
 
 /// An image modality's TOML keys, checked by `Extractor::new`.
@@ -121,7 +124,20 @@ impl Extractor {
             points,
             array_len: None,
             image,
+            bounds: None,
         })
+    }
+
+    /// The extractor with a point cloud's crop box.
+    pub fn with_bounds(mut self, bounds: Option<Bounds>) -> Result<Extractor> {
+        if bounds.is_some() && self.ty != MsgType::PointCloud2 {
+            bail!(
+                "'bounds' applies to sensor_msgs/msg/PointCloud2, not {}",
+                self.ty.name()
+            );
+        }
+        self.bounds = bounds;
+        Ok(self)
     }
 
     /// The feature size, once known (JointState and Float32MultiArray learn
@@ -213,8 +229,19 @@ impl Extractor {
                 if xyz.is_empty() {
                     bail!("PointCloud2 has no finite point");
                 }
-                for i in 0..self.points {
-                    out.extend_from_slice(&xyz[sample_index(i, self.points, xyz.len())]);
+                match &self.bounds {
+                    Some(b) => {
+                        let flat: Vec<f32> = xyz.iter().flatten().copied().collect();
+                        match crop(&flat, b, self.points) {
+                            Some(kept) => out.extend_from_slice(&kept),
+                            None => bail!("PointCloud2 has no point inside the bounds {b:?}"),
+                        }
+                    }
+                    None => {
+                        for i in 0..self.points {
+                            out.extend_from_slice(&xyz[sample_index(i, self.points, xyz.len())]);
+                        }
+                    }
                 }
             }
         }

@@ -6,6 +6,36 @@
 //! directly (docs/benchmarks.md: 84% → 90% closed-loop on the task). Only
 //! the translation is removed; the axes stay the world's.
 
+/// A workspace box, `[[x, y, z] min, [x, y, z] max]`, in the cloud's own
+/// (recorded) frame.
+pub type Bounds = [[f32; 3]; 2];
+
+/// Whether `b` is a box: finite corners, min ≤ max on every axis.
+pub fn valid_bounds(b: &Bounds) -> bool {
+    (0..3).all(|a| b[0][a].is_finite() && b[1][a].is_finite() && b[0][a] <= b[1][a])
+}
+
+/// The points of `points` (x y z triples) inside `bounds` (inclusive),
+/// resampled to `count` points as the dataset reader samples a cloud
+/// (`features::sample_index`): the workspace crop of the 3D Diffusion
+/// Policy, which drops the table and the room before the encoder sees the
+/// scene. A max-pooling encoder reads the resampled cloud as the points
+/// kept, repeats or not. `None` when no point is inside.
+pub fn crop(points: &[f32], bounds: &Bounds, count: usize) -> Option<Vec<f32>> {
+    let kept: Vec<&[f32]> = points
+        .chunks_exact(3)
+        .filter(|p| (0..3).all(|a| p[a] >= bounds[0][a] && p[a] <= bounds[1][a]))
+        .collect();
+    if kept.is_empty() {
+        return None;
+    }
+    let mut out = Vec::with_capacity(count * 3);
+    for i in 0..count {
+        out.extend_from_slice(kept[super::features::sample_index(i, count, kept.len())]);
+    }
+    Some(out)
+}
+
 /// Subtracts `origin`'s first three values (x y z) from every point of
 /// `points` (x y z triples).
 pub fn relative_to(points: &mut [f32], origin: &[f32]) {

@@ -85,6 +85,12 @@ impl Policy {
                 if let Some(r) = &m.relative_to {
                     e.push(("relative_to", Value::from(r.as_str())));
                 }
+                if let Some(b) = &m.bounds {
+                    let corner = |c: &[f32; 3]| {
+                        Value::Array(c.iter().map(|&v| Value::from(v as f64)).collect())
+                    };
+                    e.push(("bounds", Value::Array(vec![corner(&b[0]), corner(&b[1])])));
+                }
                 protocol::map(e)
             })
             .collect();

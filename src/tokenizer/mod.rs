@@ -48,10 +48,18 @@ impl Affine {
 
     /// Raw units to model units.
     pub fn map(&self, points: &[f32]) -> Vec<f32> {
-        points
-            .chunks_exact(3)
-            .flat_map(|p| (0..3).map(move |a| p[a] * self.scale[a] + self.shift[a]))
-            .collect()
+        let mut out = points.to_vec();
+        self.map_in_place(&mut out);
+        out
+    }
+
+    /// [`Affine::map`] in place.
+    pub fn map_in_place(&self, points: &mut [f32]) {
+        for p in points.chunks_exact_mut(3) {
+            for ((v, &s), &h) in p.iter_mut().zip(&self.scale).zip(&self.shift) {
+                *v = *v * s + h;
+            }
+        }
     }
 
     /// Model units to raw units, in place.

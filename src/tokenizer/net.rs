@@ -6,7 +6,11 @@
 use super::layout::TokLayout;
 use super::ops::{self, CslSaved};
 
-/// Activations of one encoder forward.
+/// Activations of one encoder forward, and the backward's scratch. A
+/// trainer keeps one and runs `encoder_forward_into` on it every step: the
+/// per-point buffers are tens of megabytes, and allocating them afresh
+/// each step costs more in page faults than the products themselves.
+#[derive(Default)]
 pub struct EncoderActs {
     /// Output of every per-point layer, `[batch·n, w_j]` (after its ReLU).
     pub mlp: Vec<Vec<f32>>,
@@ -16,12 +20,21 @@ pub struct EncoderActs {
     pub pooled: Vec<f32>,
     /// Output of every head layer, `[batch, ·]`; the last is `z`.
     pub head: Vec<Vec<f32>>,
+    /// The backward's per-point gradients, two buffers used in turn.
+    back: [Vec<f32>; 2],
 }
 
 impl EncoderActs {
     pub fn z(&self) -> &[f32] {
         self.head.last().expect("the head has at least one layer")
     }
+}
+
+/// `buf` holding `len` values, reusing its allocation; the values are the
+/// caller's to overwrite.
+fn sized(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    buf.resize(len, 0.0);
+    &mut buf[..len]
 }
 
 /// Encodes affine-mapped points `x: [batch, n, 3]`.
@@ -32,43 +45,62 @@ pub fn encoder_forward(
     batch: usize,
     n: usize,
 ) -> EncoderActs {
+    let mut acts = EncoderActs::default();
+    encoder_forward_into(params, lay, x, batch, n, &mut acts);
+    acts
+}
+
+/// [`encoder_forward`] into the buffers of `acts`.
+pub fn encoder_forward_into(
+    params: &[f32],
+    lay: &TokLayout,
+    x: &[f32],
+    batch: usize,
+    n: usize,
+    acts: &mut EncoderActs,
+) {
     let rows = batch * n;
-    let mut mlp: Vec<Vec<f32>> = Vec::with_capacity(lay.mlp.len());
+    let EncoderActs {
+        mlp,
+        arg,
+        pooled,
+        head,
+        ..
+    } = acts;
+    mlp.resize_with(lay.mlp.len(), Vec::new);
     for (j, &l) in lay.mlp.iter().enumerate() {
-        let input = if j == 0 { x } else { &mlp[j - 1] };
-        let mut y = vec![0.0; rows * l.out];
-        ops::linear(params, l, input, &mut y, rows);
+        let (done, rest) = mlp.split_at_mut(j);
+        let input = if j == 0 { x } else { &done[j - 1][..] };
+        let y = sized(&mut rest[0], rows * l.out);
+        ops::linear(params, l, input, y, rows);
         if j + 1 < lay.mlp.len() {
-            ops::relu(&mut y);
+            ops::relu(y);
         }
-        mlp.push(y);
     }
     let c = lay.mlp.last().expect("at least one mlp layer").out;
-    let mut pooled = vec![0.0; batch * c];
-    let mut arg = vec![0u32; batch * c];
+    let pooled = sized(pooled, batch * c);
+    arg.resize(batch * c, 0);
     ops::max_pool(
         mlp.last().expect("at least one mlp layer"),
         batch,
         n,
         c,
-        &mut pooled,
-        &mut arg,
-    );
-    let mut head: Vec<Vec<f32>> = Vec::with_capacity(lay.head.len());
-    for (j, &l) in lay.head.iter().enumerate() {
-        let input = if j == 0 { &pooled } else { &head[j - 1] };
-        let mut y = vec![0.0; batch * l.out];
-        ops::linear(params, l, input, &mut y, batch);
-        if j + 1 < lay.head.len() {
-            ops::relu(&mut y);
-        }
-        head.push(y);
-    }
-    EncoderActs {
-        mlp,
-        arg,
         pooled,
-        head,
+        &mut arg[..batch * c],
+    );
+    head.resize_with(lay.head.len(), Vec::new);
+    for (j, &l) in lay.head.iter().enumerate() {
+        let (done, rest) = head.split_at_mut(j);
+        let input = if j == 0 {
+            &pooled[..]
+        } else {
+            &done[j - 1][..]
+        };
+        let y = sized(&mut rest[0], batch * l.out);
+        ops::linear(params, l, input, y, batch);
+        if j + 1 < lay.head.len() {
+            ops::relu(y);
+        }
     }
 }
 
@@ -78,7 +110,7 @@ pub fn encoder_backward(
     params: &[f32],
     lay: &TokLayout,
     x: &[f32],
-    acts: &EncoderActs,
+    acts: &mut EncoderActs,
     dz: &[f32],
     batch: usize,
     n: usize,
@@ -101,36 +133,40 @@ pub fn encoder_backward(
     }
     let rows = batch * n;
     let last = lay.mlp.len() - 1;
-    let input = if last == 0 { x } else { &acts.mlp[last - 1] };
+    let EncoderActs { mlp, arg, back, .. } = acts;
+    let input = if last == 0 { x } else { &mlp[last - 1][..] };
     if last == 0 {
         // The points are data: their gradient is not needed.
-        ops::linear_max_pool_backward(
-            params, lay.mlp[0], input, &acts.arg, &dy, batch, n, grad, None,
-        );
+        ops::linear_max_pool_backward(params, lay.mlp[0], input, arg, &dy, batch, n, grad, None);
         return;
     }
-    let mut dpt = vec![0.0; rows * lay.mlp[last].inp];
+    let [a, b] = back;
+    let (mut dpt, mut next) = (a, b);
+    let d = sized(dpt, rows * lay.mlp[last].inp);
+    d.fill(0.0);
     ops::linear_max_pool_backward(
         params,
         lay.mlp[last],
         input,
-        &acts.arg,
+        arg,
         &dy,
         batch,
         n,
         grad,
-        Some(&mut dpt),
+        Some(d),
     );
     for j in (0..last).rev() {
         let l = lay.mlp[j];
-        ops::relu_backward(&acts.mlp[j], &mut dpt);
-        let input = if j == 0 { x } else { &acts.mlp[j - 1] };
+        let d = &mut dpt[..rows * l.out];
+        ops::relu_backward(&mlp[j], d);
+        let input = if j == 0 { x } else { &mlp[j - 1][..] };
         if j == 0 {
-            ops::linear_backward(params, l, input, &dpt, rows, grad, None);
+            ops::linear_backward(params, l, input, d, rows, grad, None);
         } else {
-            let mut dx = vec![0.0; rows * l.inp];
-            ops::linear_backward(params, l, input, &dpt, rows, grad, Some(&mut dx));
-            dpt = dx;
+            let dx = sized(next, rows * l.inp);
+            dx.fill(0.0);
+            ops::linear_backward(params, l, input, &dpt[..rows * l.out], rows, grad, Some(dx));
+            std::mem::swap(&mut dpt, &mut next);
         }
     }
 }

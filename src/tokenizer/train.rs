@@ -121,7 +121,7 @@ impl Tokenizer {
         );
         let lay = &self.layout;
         let zdim = self.config.z;
-        let enc = net::encoder_forward(&self.params, lay, x0, batch, n);
+        let mut enc = net::encoder_forward(&self.params, lay, x0, batch, n);
         let betas: Vec<f32> = t.iter().map(|&s| self.schedule.beta(s) as f32).collect();
         let ctx = net::context(&betas, enc.z(), zdim);
         let per = n * 3;
@@ -161,7 +161,7 @@ impl Tokenizer {
             .chunks_exact(3 + zdim)
             .flat_map(|row| row[3..].iter().copied())
             .collect();
-        net::encoder_backward(&self.params, lay, x0, &enc, &dz, batch, n, grad);
+        net::encoder_backward(&self.params, lay, x0, &mut enc, &dz, batch, n, grad);
         Ok((loss / count as f64) as f32)
     }
 

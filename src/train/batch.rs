@@ -19,6 +19,8 @@ pub struct Batch {
     pub x: Vec<f32>,
     /// Levels `[B, T, M]`.
     pub levels: Vec<u32>,
+    /// The window index each of the B windows was copied from.
+    pub picked: Vec<usize>,
 }
 
 impl Batch {
@@ -28,6 +30,7 @@ impl Batch {
             noise: vec![0.0; rows * d],
             x: vec![0.0; rows * d],
             levels: vec![0; rows * m],
+            picked: Vec::new(),
         }
     }
 
@@ -48,8 +51,10 @@ impl Batch {
     ) -> Result<()> {
         let [n, t, d] = shape;
         let win = t * d;
+        self.picked.clear();
         for b in 0..tc.batch {
             let i = rng.below(n as u64) as usize;
+            self.picked.push(i);
             self.x0[b * win..(b + 1) * win].copy_from_slice(&windows[i * win..(i + 1) * win]);
         }
         sample_window_levels(

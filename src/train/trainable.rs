@@ -118,6 +118,11 @@ impl<T: Trainable> Training<T> {
     pub fn task(&self) -> &T {
         &self.task
     }
+
+    /// The EMA of the parameters, in the task's layout.
+    pub fn ema(&self) -> &[f32] {
+        self.opt.ema()
+    }
 }
 
 impl<T: Resumable> Training<T> {

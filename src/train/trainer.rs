@@ -172,12 +172,25 @@ pub fn loss_and_grad(
     d_out: &mut [f32],
     grads: &mut [f32],
 ) -> f32 {
-    loss_and_grad_masked(model, table, ws, x, levels, x0, noise, &[], d_out, grads)
+    loss_and_grad_masked(
+        model,
+        table,
+        ws,
+        x,
+        levels,
+        x0,
+        noise,
+        &[],
+        d_out,
+        grads,
+        None,
+    )
 }
 
 /// `loss_and_grad` with the modalities flagged in `hidden` (one flag per
 /// modality, or empty for none) left out of the loss
-/// (`objective::mse_loss_masked`).
+/// (`objective::mse_loss_masked`); with `dx` the gradient with respect to
+/// the input `x: [B, T, D]` is added to it.
 #[allow(clippy::too_many_arguments)]
 pub fn loss_and_grad_masked(
     model: &Denoiser,
@@ -190,6 +203,7 @@ pub fn loss_and_grad_masked(
     hidden: &[bool],
     d_out: &mut [f32],
     grads: &mut [f32],
+    dx: Option<&mut [f32]>,
 ) -> f32 {
     let net = Net::of(model, table);
     net.forward(ws, x, levels);
@@ -225,13 +239,14 @@ pub fn loss_and_grad_masked(
         (Some(cache), Some(f)) => cache.total_loss(f.fusion.spec.lambda, mse, d_out),
         _ => mse,
     };
-    net.backward(ws, d_out, grads, None);
+    net.backward(ws, d_out, grads, dx);
     loss
 }
 
 /// `loss_and_grad_masked` over a batch split into `parts` run in parallel
 /// (`split`; a single part runs as the whole batch): `grads +=` the whole
-/// batch's gradient. A fused model's SSL and norm terms are means of their
+/// batch's gradient, and with `dx` (zeroed, `[B, T, D]`) the gradient with
+/// respect to `x`. A fused model's SSL and norm terms are means of their
 /// own, so it must come as one part.
 #[allow(clippy::too_many_arguments)]
 pub fn split_loss_and_grad(
@@ -244,6 +259,7 @@ pub fn split_loss_and_grad(
     noise: &[f32],
     hidden: &[bool],
     grads: &mut [f32],
+    dx: Option<&mut [f32]>,
 ) -> f32 {
     use rayon::prelude::*;
     assert!(
@@ -265,11 +281,28 @@ pub fn split_loss_and_grad(
             hidden,
             &mut one.d_out,
             grads,
+            dx,
         );
     }
+    // Each part's share of dx: the rows of its windows.
+    let mut dx_parts: Vec<Option<&mut [f32]>> = match dx {
+        Some(all) => {
+            let mut rest = all;
+            parts
+                .iter()
+                .map(|p| {
+                    let (mine, tail) = std::mem::take(&mut rest).split_at_mut(p.windows.len() * w);
+                    rest = tail;
+                    Some(mine)
+                })
+                .collect()
+        }
+        None => parts.iter().map(|_| None).collect(),
+    };
     let losses: Vec<f32> = parts
         .par_iter_mut()
-        .map(|p| {
+        .zip(dx_parts.par_iter_mut())
+        .map(|(p, dxp)| {
             let (r, rl) = (
                 p.windows.start * w..p.windows.end * w,
                 p.windows.start * wl..p.windows.end * wl,
@@ -286,6 +319,7 @@ pub fn split_loss_and_grad(
                 hidden,
                 &mut p.d_out,
                 &mut p.grads,
+                dxp.as_deref_mut(),
             )
         })
         .collect();
@@ -296,6 +330,11 @@ pub fn split_loss_and_grad(
     let total = counts.iter().sum::<usize>().max(1) as f32;
     let shares: Vec<f32> = counts.iter().map(|&n| n as f32 / total).collect();
     split::combine(&split::grads_of(parts), &shares, grads);
+    for (dxp, &share) in dx_parts.iter_mut().zip(&shares) {
+        if let Some(d) = dxp {
+            d.iter_mut().for_each(|v| *v *= share);
+        }
+    }
     losses.iter().zip(&shares).map(|(l, s)| l * s).sum()
 }
 
@@ -377,6 +416,7 @@ impl Trainable for DenoiserTask {
             &b.noise,
             &self.hidden,
             grads,
+            None,
         ))
     }
 }

@@ -79,6 +79,7 @@ pub fn random_config(rng: &mut Rng, prediction: Prediction) -> Config {
             dim: 1 + rng.below(7) as usize,
             role: roles[rng.below(4) as usize],
             relative_to: None,
+            bounds: None,
             image: None,
         })
         .collect();
@@ -108,6 +109,7 @@ pub fn policy_config(prediction: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     Config {

@@ -407,6 +407,7 @@ pub fn config(senses: &[&str], extra: Value) -> Config {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     let mut fusion = json!({

@@ -56,6 +56,7 @@ pub fn tiny_config(prediction: Option<forcing::config::Prediction>) -> Config {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     Config {

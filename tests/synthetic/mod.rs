@@ -20,6 +20,7 @@ pub fn config(prediction: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        bounds: None,
         image: None,
     };
     Config {
