@@ -479,6 +479,103 @@ fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
     );
 }
 
+/// A cloud with `bounds` is cropped in its recorded frame, resampled to the
+/// count it came with, then placed relative to its pose: the model sees what
+/// a runtime without the box sees when fed the cropped and shifted points.
+#[test]
+fn a_cropped_cloud_keeps_the_points_inside_before_it_is_placed() {
+    let mut rng = Rng::new(fresh_seed("runtime-bounds"));
+    let seed = rng.next_u64();
+    let bounds = [[0.0f32, -10.0, -10.0], [10.0, 10.0, 10.0]];
+    let cfg = |cropped: bool| {
+        let m = |name: &str, dim, role| Modality {
+            name: name.into(),
+            dim,
+            role,
+            relative_to: None,
+            bounds: None,
+            image: None,
+        };
+        let mut cloud = m("cloud", 6, Role::Observation);
+        if cropped {
+            cloud.relative_to = Some("pose".to_string());
+            cloud.bounds = Some(bounds);
+        }
+        Config {
+            modalities: vec![
+                cloud,
+                m("action", 2, Role::Action),
+                m("pose", 3, Role::Observation),
+            ],
+            ..cfg()
+        }
+    };
+    let weights = random_model(cfg(true), seed);
+    let mut by_hand = weights.clone();
+    by_hand.config = cfg(false);
+    let opts = RuntimeOptions {
+        history: 2,
+        future: 1,
+        execute: 1,
+        steps: 4,
+        eta: 0.0,
+        min_sigma: 0.0,
+        seed,
+        ..RuntimeOptions::default()
+    };
+    let mut rt = PolicyRuntime::new(weights, None, DeviceChoice::Cpu, opts.clone()).unwrap();
+    let mut reference = PolicyRuntime::new(by_hand, None, DeviceChoice::Cpu, opts).unwrap();
+    for t in 0..4 {
+        // Two points, the first inside the box (x ≥ 0), the second inside
+        // on even steps only.
+        let mut points = rng.normals(6);
+        points[0] = points[0].abs();
+        points[3] = if t % 2 == 0 {
+            points[3].abs()
+        } else {
+            -1.0 - points[3].abs()
+        };
+        let pose = rng.normals(3);
+        let kept: Vec<f32> = if t % 2 == 0 {
+            points.clone()
+        } else {
+            [&points[..3], &points[..3]].concat()
+        };
+        let placed: Vec<f32> = kept
+            .iter()
+            .enumerate()
+            .map(|(i, p)| p - pose[i % 3])
+            .collect();
+        rt.observe(&[
+            Reading::Points(points),
+            Reading::Missing,
+            Reading::Features(pose.clone()),
+        ])
+        .unwrap();
+        reference
+            .observe(&[
+                Reading::Points(placed),
+                Reading::Missing,
+                Reading::Features(pose),
+            ])
+            .unwrap();
+        assert_eq!(rt.act().unwrap(), reference.act().unwrap(), "step {t}");
+    }
+    let outside = vec![-1.0, 0.0, 0.0, -2.0, 0.0, 0.0];
+    let e = rt
+        .observe(&[
+            Reading::Points(outside),
+            Reading::Missing,
+            Reading::Features(vec![0.0; 3]),
+        ])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("no point inside the bounds") && e.contains("'cloud'"),
+        "{e}"
+    );
+}
+
 /// Readings by name plan exactly as the same readings by position: names in
 /// any order, an absent name a missing sensor; unknown and repeated names
 /// are refused with the name.
