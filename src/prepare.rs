@@ -11,8 +11,8 @@ use crate::ensure;
 use crate::error::Result;
 use crate::model::Stats;
 use crate::rng::Rng;
+use crate::tokenizer::end_to_end::WindowClouds;
 use crate::tokenizer::Encoders;
-use crate::train::end_to_end::WindowClouds;
 
 /// The modalities the model sees: a point cloud becomes `z` latent features
 /// when a point cloud tokenizer is given, and stays raw xyz (3 · points)
@@ -175,7 +175,7 @@ fn distinct_rows(w: &Windows, share: bool) -> (Vec<usize>, Vec<usize>) {
 
 /// The raw clouds of every observed point cloud modality of `w`, each
 /// distinct (episode, tick) cloud once, for training the encoder with the
-/// denoiser (`train::end_to_end`).
+/// denoiser (`tokenizer::end_to_end`).
 pub fn window_clouds(ds: &Dataset, w: &Windows) -> Vec<WindowClouds> {
     let (first_row, unique_of) = distinct_rows(w, true);
     let of_row: Vec<u32> = unique_of.iter().map(|&u| u as u32).collect();

@@ -1,4 +1,4 @@
-//! The denoiser trained with the point cloud encoder (`train::end_to_end`):
+//! The denoiser trained with the point cloud encoder (`tokenizer::end_to_end`):
 //! the encoder's gradient against central differences of the loss, the
 //! batch's fresh latents against the frozen trainer's when the encoder is
 //! the one the windows were prepared with, and the CLI's refusals.
@@ -10,8 +10,8 @@ use forcing::config::{Config, Modality, Prediction, Role};
 use forcing::level::Mode;
 use forcing::model::{Denoiser, Stats};
 use forcing::rng::Rng;
+use forcing::tokenizer::end_to_end::{encoder_len, EndToEndTask, WindowClouds};
 use forcing::tokenizer::{Tokenizer, TokenizerConfig};
-use forcing::train::end_to_end::{encoder_len, EndToEndTask, WindowClouds};
 use forcing::train::{TrainConfig, Trainable, Trainer, Training};
 
 const POINTS: usize = 6;

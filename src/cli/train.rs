@@ -12,8 +12,8 @@ use crate::fdp::{FdpTrainer, ResidualConfig};
 use crate::model::{Denoiser, Stats};
 use crate::prepare;
 use crate::runtime::OBS_CLIP;
+use crate::tokenizer::end_to_end::EndToEndTask;
 use crate::tokenizer::Encoders;
-use crate::train::end_to_end::EndToEndTask;
 use crate::train::{Resumable, StepStats, TrainConfig, Trainable, Trainer, Training};
 use crate::{bail, ensure};
 use std::path::{Path, PathBuf};
@@ -283,7 +283,7 @@ pub(super) fn train_on(ds: &Dataset, enc: &Encoders, cfg: Config, a: &Args) -> R
 }
 
 /// `train --train-encoder`: the denoiser and the point cloud encoder
-/// trained together (`train::end_to_end`) on windows `x` prepared with the
+/// trained together (`tokenizer::end_to_end`) on windows `x` prepared with the
 /// encoder as given.
 fn train_end_to_end(
     ds: &Dataset,

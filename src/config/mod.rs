@@ -49,6 +49,15 @@ impl Prediction {
     }
 }
 
+/// A point cloud's workspace box, `[[x, y, z] min, [x, y, z] max]`, in the
+/// cloud's own (recorded) frame (`data::frame::crop`).
+pub type Bounds = [[f32; 3]; 2];
+
+/// Whether `b` is a box: finite corners, min ≤ max on every axis.
+pub fn valid_bounds(b: &Bounds) -> bool {
+    (0..3).all(|a| b[0][a].is_finite() && b[1][a].is_finite() && b[0][a] <= b[1][a])
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Modality {
@@ -64,7 +73,7 @@ pub struct Modality {
     /// the recorded frame, before `relative_to`) and resampled to its point
     /// count (docs/data.md, "bounds").
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub bounds: Option<crate::data::frame::Bounds>,
+    pub bounds: Option<Bounds>,
     /// A camera modality's frame layout: its features are a C × H × W
     /// frame (docs/data.md, "Camera frames"). `forcing train` records it
     /// from the dataset, so predictions are written as images and the
@@ -304,7 +313,7 @@ impl Config {
             }
             if let Some(b) = &m.bounds {
                 ensure!(
-                    crate::data::frame::valid_bounds(b),
+                    valid_bounds(b),
                     "bad config: modality '{}' has bounds {b:?}, not a box (finite, min ≤ max per axis)",
                     m.name
                 );

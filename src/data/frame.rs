@@ -6,14 +6,7 @@
 //! directly (docs/benchmarks.md: 84% → 90% closed-loop on the task). Only
 //! the translation is removed; the axes stay the world's.
 
-/// A workspace box, `[[x, y, z] min, [x, y, z] max]`, in the cloud's own
-/// (recorded) frame.
-pub type Bounds = [[f32; 3]; 2];
-
-/// Whether `b` is a box: finite corners, min ≤ max on every axis.
-pub fn valid_bounds(b: &Bounds) -> bool {
-    (0..3).all(|a| b[0][a].is_finite() && b[1][a].is_finite() && b[0][a] <= b[1][a])
-}
+pub use crate::config::{valid_bounds, Bounds};
 
 /// The points of `points` (x y z triples) inside `bounds` (inclusive),
 /// resampled to `count` points as the dataset reader samples a cloud

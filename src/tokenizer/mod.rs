@@ -3,6 +3,8 @@
 //! a PointNet encoder maps a cloud to a latent `z`; a conditional point
 //! diffusion decoder turns `z` back into points by DDPM sampling. Point
 //! cloud modalities enter the MDF denoiser as these latents.
+//! `end_to_end` trains the encoder with a denoiser's loss instead of
+//! freezing it.
 //!
 //! Points are `[B, N, 3]` row-major f32 in raw (dataset) units; the stored
 //! per-axis affine maps them to model units before the networks see them,
@@ -11,6 +13,7 @@
 pub mod chamfer;
 pub mod config;
 pub mod encoders;
+pub mod end_to_end;
 pub mod format;
 pub mod image;
 pub mod layout;

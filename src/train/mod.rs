@@ -1,14 +1,12 @@
 //! Training on the CPU: hand-written forward/backward passes per op
 //! (`ops`, `kernels`), the whole-model training forward and backward (`net`),
-//! one batch draw shared by the trainers (`batch`), the denoiser trained
-//! together with the point cloud encoder (`end_to_end`),
+//! one batch draw shared by the trainers (`batch`),
 //! the MDF objective (`objective`), AdamW with its schedule, clipping and EMA
 //! (`optim`), the batch split across threads (`split`), the one training
 //! loop over anything `Trainable` (`trainable`) and the training-state file
 //! it saves and resumes (`state`), and the denoiser's `Trainer` (`trainer`).
 
 pub mod batch;
-pub mod end_to_end;
 pub mod net;
 pub mod objective;
 pub mod optim;

@@ -25,18 +25,18 @@
 //! checkpoint keeps the final statistics, so the runtime normalises as the
 //! last steps did.
 
-use super::batch::Batch;
-use super::optim::{self, Optimiser};
-use super::split::{self, Part};
-use super::trainable::Trainable;
-use super::trainer::{check_windows, split_loss_and_grad, TrainConfig};
+use super::{net, Tokenizer};
 use crate::cpu::ops::level_embedding_table;
 use crate::data::window::STD_FLOOR;
 use crate::ensure;
 use crate::error::Result;
 use crate::model::Denoiser;
 use crate::rng::Rng;
-use crate::tokenizer::{net, Tokenizer};
+use crate::train::batch::Batch;
+use crate::train::optim::{self, Optimiser};
+use crate::train::split::{self, Part};
+use crate::train::trainer::{check_windows, split_loss_and_grad, TrainConfig};
+use crate::train::Trainable;
 
 /// The raw clouds of one point cloud modality for every window row.
 pub struct WindowClouds {
