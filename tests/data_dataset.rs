@@ -516,18 +516,23 @@ fn example_config_loads() {
     assert_eq!(row[3 * 255], 298.0);
 }
 
-/// `relative_to` takes every point of a cloud relative to the pose's
-/// position at the same tick; nothing else changes.
-#[test]
-fn relative_to_subtracts_the_pose_from_every_point() {
+/// The committed fixture's dataset TOML with its episodes' absolute path.
+fn fixture_toml() -> String {
     let fixtures = data_util::fixtures();
-    let dir = scratch("relative");
-    let toml = std::fs::read_to_string(fixtures.join("fixture.toml"))
+    std::fs::read_to_string(fixtures.join("fixture.toml"))
         .unwrap()
         .replace(
             "ros2_*.mcap",
             &fixtures.join("ros2_*.mcap").display().to_string(),
-        );
+        )
+}
+
+/// `relative_to` takes every point of a cloud relative to the pose's
+/// position at the same tick; nothing else changes.
+#[test]
+fn relative_to_subtracts_the_pose_from_every_point() {
+    let dir = scratch("relative");
+    let toml = fixture_toml();
     let world = Dataset::load(&write_toml(&dir, &toml)).unwrap();
     let relative = toml.replace("points = 4", "points = 4\nrelative_to = \"pose\"");
     let ds = Dataset::load(&write_toml(&dir, &relative)).unwrap();
@@ -596,14 +601,8 @@ fn relative_to_subtracts_the_pose_from_every_point() {
 /// refused in one line.
 #[test]
 fn bounds_crop_the_cloud_before_sampling() {
-    let fixtures = data_util::fixtures();
     let dir = scratch("bounds");
-    let toml = std::fs::read_to_string(fixtures.join("fixture.toml"))
-        .unwrap()
-        .replace(
-            "ros2_*.mcap",
-            &fixtures.join("ros2_*.mcap").display().to_string(),
-        );
+    let toml = fixture_toml();
     let world = Dataset::load(&write_toml(&dir, &toml)).unwrap();
     let d = world.dim();
     let cloud = d - 12..d;

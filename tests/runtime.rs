@@ -395,11 +395,11 @@ fn task_readings_follow_the_modalitys_role() {
 /// A cloud `relative_to` a pose is fed raw: the runtime subtracts the pose's
 /// position from every point, and a step without the pose discards the
 /// cloud. Checked against the same weights fed the shifted points by hand.
-#[test]
-fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
-    let mut rng = Rng::new(fresh_seed("runtime-relative"));
-    let seed = rng.next_u64();
-    let cfg = |relative: bool| {
+/// Two runtimes on the same weights over a 2-point `cloud`, an `action` and
+/// a `pose`: the first with the cloud's modality changed by `place`, the
+/// reference with the plain cloud.
+fn cloud_runtimes(seed: u64, place: impl Fn(&mut Modality)) -> (PolicyRuntime, PolicyRuntime) {
+    let cfg = |placed: bool| {
         let m = |name: &str, dim, role| Modality {
             name: name.into(),
             dim,
@@ -409,7 +409,9 @@ fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
             image: None,
         };
         let mut cloud = m("cloud", 6, Role::Observation);
-        cloud.relative_to = relative.then(|| "pose".to_string());
+        if placed {
+            place(&mut cloud);
+        }
         Config {
             modalities: vec![
                 cloud,
@@ -432,8 +434,18 @@ fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
         seed,
         ..RuntimeOptions::default()
     };
-    let mut rt = PolicyRuntime::new(weights, None, DeviceChoice::Cpu, opts.clone()).unwrap();
-    let mut reference = PolicyRuntime::new(by_hand, None, DeviceChoice::Cpu, opts).unwrap();
+    (
+        PolicyRuntime::new(weights, None, DeviceChoice::Cpu, opts.clone()).unwrap(),
+        PolicyRuntime::new(by_hand, None, DeviceChoice::Cpu, opts).unwrap(),
+    )
+}
+
+#[test]
+fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
+    let mut rng = Rng::new(fresh_seed("runtime-relative"));
+    let seed = rng.next_u64();
+    let (mut rt, mut reference) =
+        cloud_runtimes(seed, |c| c.relative_to = Some("pose".to_string()));
     for t in 0..4 {
         let (points, pose) = (rng.normals(6), rng.normals(3));
         let shifted: Vec<f32> = points
@@ -487,44 +499,10 @@ fn a_cropped_cloud_keeps_the_points_inside_before_it_is_placed() {
     let mut rng = Rng::new(fresh_seed("runtime-bounds"));
     let seed = rng.next_u64();
     let bounds = [[0.0f32, -10.0, -10.0], [10.0, 10.0, 10.0]];
-    let cfg = |cropped: bool| {
-        let m = |name: &str, dim, role| Modality {
-            name: name.into(),
-            dim,
-            role,
-            relative_to: None,
-            bounds: None,
-            image: None,
-        };
-        let mut cloud = m("cloud", 6, Role::Observation);
-        if cropped {
-            cloud.relative_to = Some("pose".to_string());
-            cloud.bounds = Some(bounds);
-        }
-        Config {
-            modalities: vec![
-                cloud,
-                m("action", 2, Role::Action),
-                m("pose", 3, Role::Observation),
-            ],
-            ..cfg()
-        }
-    };
-    let weights = random_model(cfg(true), seed);
-    let mut by_hand = weights.clone();
-    by_hand.config = cfg(false);
-    let opts = RuntimeOptions {
-        history: 2,
-        future: 1,
-        execute: 1,
-        steps: 4,
-        eta: 0.0,
-        min_sigma: 0.0,
-        seed,
-        ..RuntimeOptions::default()
-    };
-    let mut rt = PolicyRuntime::new(weights, None, DeviceChoice::Cpu, opts.clone()).unwrap();
-    let mut reference = PolicyRuntime::new(by_hand, None, DeviceChoice::Cpu, opts).unwrap();
+    let (mut rt, mut reference) = cloud_runtimes(seed, |c| {
+        c.relative_to = Some("pose".to_string());
+        c.bounds = Some(bounds);
+    });
     for t in 0..4 {
         // Two points, the first inside the box (x ≥ 0), the second inside
         // on even steps only.
