@@ -82,14 +82,32 @@ def action_metrics(planned, episodes):
             "gripper_flips": {"policy": flips(planned), "expert": flips(exp)}}
 
 
-def probe(tok, seen, unseen, relative=False, ridge=1e-3):
+def crop(clouds, bounds):
+    """Each cloud `[P, 3]` cut to the model's `bounds` box and resampled to P points (kept
+    point floor(i * n / P)), as forcing's dataset reader and runtime crop a cloud (docs/data.md,
+    "Crop box"); `None` leaves the clouds as they are."""
+    if bounds is None:
+        return clouds
+    lo, hi = np.asarray(bounds[0], np.float32), np.asarray(bounds[1], np.float32)
+    out = np.empty_like(clouds)
+    for k, c in enumerate(clouds):
+        kept = c[np.all((c >= lo) & (c <= hi), axis=1)]
+        if len(kept) == 0:
+            raise ValueError(f"cloud {k} has no point inside the bounds {bounds}")
+        out[k] = kept[(np.arange(len(c)) * len(kept)) // len(c)]
+    return out
+
+
+def probe(tok, seen, unseen, relative=False, ridge=1e-3, bounds=None):
     """Ridge regression from the cloud latent to the cube's and the pad's xy. With
     `relative` (a model whose cloud is relative_to the hand) the clouds are taken relative to
-    the hand, as the policy runtime takes them, and so are the positions to find."""
+    the hand, as the policy runtime takes them, and so are the positions to find; with `bounds`
+    they are cropped first, as the runtime crops them."""
     def data(eps):
         hand = np.stack([t["obs"]["hand"][:3] for ep in eps for t in ep])
         origin = hand if relative else np.zeros_like(hand)
-        clouds = np.stack([t["obs"]["cloud"] for ep in eps for t in ep]) - origin[:, None]
+        clouds = crop(np.stack([t["obs"]["cloud"] for ep in eps for t in ep]), bounds)
+        clouds = clouds - origin[:, None]
         z = np.concatenate([tok.encode(clouds[i:i + 256].astype(np.float32))
                             for i in range(0, len(clouds), 256)])
         y = np.array([[*t["cube"], *t["pad"]] for ep in eps for t in ep])
@@ -109,7 +127,7 @@ def probe(tok, seen, unseen, relative=False, ridge=1e-3):
             for n, r, b in zip(names, rmse, base)}
 
 
-def jump_sensitivity(tok, eps, relative=False, moved=26, seed=0):
+def jump_sensitivity(tok, eps, relative=False, moved=26, seed=0, bounds=None):
     """How far the latent moves when `moved` of the 256 points (a tenth) jump to random
     workspace positions, in units of how far it moves from one tick to the next on clean
     clouds (the median of each): above 1, a jump stands out of the latent's own motion."""
@@ -122,7 +140,7 @@ def jump_sensitivity(tok, eps, relative=False, moved=26, seed=0):
         c[rng.choice(len(c), moved, replace=False)] = rng.uniform(pp.WS_LO, pp.WS_HI, (moved, 3))
 
     def enc(x):
-        x = (x - origin[:, None]).astype(np.float32)
+        x = (crop(x, bounds) - origin[:, None]).astype(np.float32)
         return np.concatenate([tok.encode(x[i:i + 256]) for i in range(0, len(x), 256)])
 
     z, zj = enc(clouds), enc(jumped)
@@ -161,11 +179,12 @@ def main(argv=None):
            "unseen": action_metrics(replay(pol, names, unseen), unseen)}
     if a.tokenizer and "cloud" in names:
         mods = model.config["modalities"]
-        relative = any(m["name"] == "cloud" and m.get("relative_to") for m in mods)
+        cloud = next(m for m in mods if m["name"] == "cloud")
+        relative, bounds = bool(cloud.get("relative_to")), cloud.get("bounds")
         tok = forcing.Tokenizer(a.tokenizer)
         fresh = expert_episodes(a.seed, 10, first_draw=1_000_000)[0]
-        out["probe"] = probe(tok, expert_episodes(a.seed, 20)[0], fresh, relative)
-        out["jump"] = jump_sensitivity(tok, fresh[:3], relative)
+        out["probe"] = probe(tok, expert_episodes(a.seed, 20)[0], fresh, relative, bounds=bounds)
+        out["jump"] = jump_sensitivity(tok, fresh[:3], relative, bounds=bounds)
     if a.json:
         print(json.dumps(out))
         return 0
