@@ -12,7 +12,7 @@ use crate::fdp::{FdpTrainer, ResidualConfig};
 use crate::model::{Denoiser, Stats};
 use crate::prepare;
 use crate::runtime::OBS_CLIP;
-use crate::tokenizer::end_to_end::EndToEndTask;
+use crate::tokenizer::end_to_end::{EndToEndTask, WindowClouds};
 use crate::tokenizer::Encoders;
 use crate::train::{Resumable, StepStats, TrainConfig, Trainable, Trainer, Training};
 use crate::{bail, ensure};
@@ -194,14 +194,15 @@ pub(super) fn config_for(mut v: serde_json::Value, ds: &Dataset, enc: &Encoders)
 }
 
 /// Dataset windows in model units for `cfg`, and the statistics they were
-/// normalised with (the dataset's own, or `stats` when given).
+/// normalised with (the dataset's own, or `stats` when given), and the raw
+/// clouds `--train-encoder` needs.
 fn windows(
     a: &Args,
     cfg: &Config,
     ds: &Dataset,
     enc: &Encoders,
     stats: Option<&Stats>,
-) -> Result<(Vec<f32>, [usize; 3], Stats)> {
+) -> Result<Windows> {
     ensure!(
         a.window <= cfg.max_len,
         "--window {} exceeds the config's max_len {}",
@@ -220,8 +221,20 @@ fn windows(
     if let Some(clip) = a.obs_clip.0 {
         prepare::clip_observations(cfg, &mut x, clip);
     }
-    Ok((x, [w.batch, w.steps, d], stats))
+    // The raw clouds `--train-encoder` encodes afresh, taken from the same
+    // windows before they are dropped.
+    let clouds = if a.train_encoder {
+        prepare::window_clouds(ds, &w)
+    } else {
+        Vec::new()
+    };
+    Ok((x, [w.batch, w.steps, d], stats, clouds))
 }
+
+/// What `windows()` prepares: features `[N, T, D]` in model units, their
+/// shape, the statistics they were normalised with and, for
+/// `--train-encoder`, the raw clouds of their rows.
+type Windows = (Vec<f32>, [usize; 3], Stats, Vec<WindowClouds>);
 
 fn parse_mode(s: &str) -> std::result::Result<crate::level::Mode, String> {
     crate::level::Mode::parse(s).map_err(|e| e.to_string())
@@ -257,12 +270,12 @@ pub fn run(a: Args) -> Result<()> {
 
 /// `train` of a loaded dataset and tokenizer, for the model `cfg`.
 pub(super) fn train_on(ds: &Dataset, enc: &Encoders, cfg: Config, a: &Args) -> Result<()> {
-    let (x, shape, stats) = windows(a, &cfg, ds, enc, None)?;
+    let (x, shape, stats, clouds) = windows(a, &cfg, ds, enc, None)?;
     if let Some(p) = &a.export_windows {
         return export_windows(p, &cfg, &x, shape, &stats);
     }
     if a.train_encoder {
-        return train_end_to_end(ds, enc, cfg, a, x, shape, stats);
+        return train_end_to_end(enc, cfg, a, (x, shape, stats, clouds));
     }
     let state = beside(&a.output, "state.safetensors");
     let mut trainer = if a.resume {
@@ -283,20 +296,12 @@ pub(super) fn train_on(ds: &Dataset, enc: &Encoders, cfg: Config, a: &Args) -> R
 }
 
 /// `train --train-encoder`: the denoiser and the point cloud encoder
-/// trained together (`tokenizer::end_to_end`) on windows `x` prepared with the
-/// encoder as given.
-fn train_end_to_end(
-    ds: &Dataset,
-    enc: &Encoders,
-    cfg: Config,
-    a: &Args,
-    x: Vec<f32>,
-    shape: [usize; 3],
-    stats: Stats,
-) -> Result<()> {
+/// trained together (`tokenizer::end_to_end`) on `windows` as `windows()`
+/// prepares them with the encoder as given, and their raw clouds.
+fn train_end_to_end(enc: &Encoders, cfg: Config, a: &Args, windows: Windows) -> Result<()> {
     check_end_to_end(a, enc)?;
     let tok = enc.cloud.clone().expect("checked");
-    let clouds = prepare::window_clouds(ds, &ds.windows(a.window, a.stride)?);
+    let (x, shape, stats, clouds) = windows;
     let mut model = Denoiser::init(cfg, a.seed)?;
     model.stats = stats;
     let tc = train_config(a);
@@ -346,7 +351,7 @@ pub fn run_residual(r: ResidualArgs) -> Result<()> {
     )
     .map_err(|e| Error::Msg(format!("{}: {e}", r.base.display())))?;
     // The base's statistics, so the residual sees the units the base was trained in.
-    let (x, shape, _) = windows(a, &base.config, &ds, &enc, Some(&base.stats))?;
+    let (x, shape, _, _) = windows(a, &base.config, &ds, &enc, Some(&base.stats))?;
     if let Some(p) = &a.export_windows {
         return export_windows(p, &base.config, &x, shape, &base.stats);
     }
