@@ -7,6 +7,7 @@
 mod gpu_common;
 
 use forcing::config::Prediction;
+use forcing::cpu::grad::{self, AttnShape};
 use forcing::cpu::pointnet::PointNetEncoder;
 use forcing::cpu::{ops, Precision};
 use forcing::gpu::{flags as fl, ops as gops, GpuPointNet, StepCoeffs};
@@ -264,8 +265,14 @@ fn gpu_fused_qkv_attention_matches_cpu() {
         let mut want = vec![0.0; rows * 3 * d];
         ops::linear(&params, &wt, lin, &hn, &mut want, rows, false, None);
         let mut att = vec![0.0; rows * d];
-        let mut scratch = vec![0.0; batch * steps * steps];
-        ops::attention(&want, &mut att, batch, steps, d, heads, &mut scratch);
+        let shape = AttnShape {
+            batch,
+            steps,
+            d,
+            heads,
+        };
+        let mut probs = vec![0.0; shape.probs_len()];
+        grad::attention_forward(&want, &mut att, &mut probs, shape);
         for (row, a) in want.chunks_mut(3 * d).zip(att.chunks(d)) {
             row[..d].copy_from_slice(a);
         }

@@ -297,6 +297,47 @@ fn gelu_backward_matches_fd() {
     assert_close("gelu dx, accumulated", &d, &twice, TOL);
 }
 
+/// The attention forward (training's and inference's) on windows shorter
+/// than, equal to and longer than a vector of lanes, with head widths of
+/// whole and ragged lanes, against the f64 reference; outputs and
+/// probabilities are poisoned first, so every value must be written.
+#[test]
+fn attention_forward_matches_f64_across_lane_edges() {
+    let seed = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64;
+    eprintln!("attention forward seed {seed}");
+    let mut rng = Rng::new(seed);
+    for (batch, steps, d, heads) in [
+        (1, 1, 64, 2),
+        (3, 10, 128, 4),
+        (9, 16, 40, 2),
+        (2, 17, 96, 3),
+        (1, 33, 6, 3),
+    ] {
+        let s = AttnShape {
+            batch,
+            steps,
+            d,
+            heads,
+        };
+        let qkv = randn(&mut rng, batch * steps * 3 * d, 2.0);
+        let mut out = vec![f32::NAN; batch * steps * d];
+        let mut probs = vec![f32::NAN; s.probs_len()];
+        ops::attention_forward(&f32s(&qkv), &mut out, &mut probs, s);
+        let name = format!("attention forward B{batch} T{steps} d{d} h{heads}");
+        assert_close(&name, &out, &attn64(&qkv, s), 1e-5);
+        for row in probs.chunks(steps) {
+            let total: f32 = row.iter().sum();
+            assert!(
+                (total - 1.0).abs() < 1e-5 && row.iter().all(|p| *p >= 0.0),
+                "{name}: a probability row sums to {total}"
+            );
+        }
+    }
+}
+
 #[test]
 fn attention_backward_matches_fd() {
     // batch 9 also runs the threaded path (it starts at 8 sequences).

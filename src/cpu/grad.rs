@@ -148,47 +148,33 @@ const PAR_MIN_BATCH: usize = 8;
 
 /// `out = softmax(q kᵀ / sqrt(d_head)) v` per head over `qkv: [B·T, 3d]`
 /// (`[q | k | v]`, heads as contiguous `d_head` slices), saving the
-/// probabilities `probs: [B, H, T, T]`.
+/// probabilities `probs: [B, H, T, T]`: the attention of training, of
+/// inference (which overwrites them block after block) and of the backward.
 pub fn attention_forward(qkv: &[f32], out: &mut [f32], probs: &mut [f32], s: AttnShape) {
     let (t, d, heads) = (s.steps, s.d, s.heads);
-    let dh = d / heads;
-    let scale = 1.0 / (dh as f32).sqrt();
-    let run = |b: usize, out: &mut [f32], pr: &mut [f32]| {
-        let seq = &qkv[b * t * 3 * d..(b + 1) * t * 3 * d];
-        for h in 0..heads {
-            let ph = &mut pr[h * t * t..(h + 1) * t * t];
-            for i in 0..t {
-                let q = &seq[i * 3 * d + h * dh..][..dh];
-                let row = &mut ph[i * t..(i + 1) * t];
-                for (j, sj) in row.iter_mut().enumerate() {
-                    *sj = dot(q, &seq[j * 3 * d + d + h * dh..][..dh]) * scale;
-                }
-                simd::softmax(row);
-                let o = &mut out[i * d + h * dh..][..dh];
-                o.fill(0.0);
-                for (j, &pij) in row.iter().enumerate() {
-                    let v = &seq[j * 3 * d + 2 * d + h * dh..][..dh];
-                    for (a, &vv) in o.iter_mut().zip(v) {
-                        *a += pij * vv;
-                    }
-                }
-            }
-        }
+    thread_local! {
+        static KEYS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+    let run = |seq: &[f32], out: &mut [f32], pr: &mut [f32]| {
+        KEYS.with_borrow_mut(|kt| {
+            kt.resize(simd::attend_scratch_len(t, d, heads), 0.0);
+            simd::attend(seq, out, pr, kt, t, d, heads);
+        })
     };
     let per_p = heads * t * t;
     if s.batch >= PAR_MIN_BATCH && rayon::current_num_threads() > 1 {
         use rayon::prelude::*;
         out.par_chunks_mut(t * d)
             .zip(probs.par_chunks_mut(per_p))
-            .enumerate()
-            .for_each(|(b, (o, pr))| run(b, o, pr));
+            .zip(qkv.par_chunks(t * 3 * d))
+            .for_each(|((o, pr), seq)| run(seq, o, pr));
     } else {
-        for (b, (o, pr)) in out
+        for ((o, pr), seq) in out
             .chunks_mut(t * d)
             .zip(probs.chunks_mut(per_p))
-            .enumerate()
+            .zip(qkv.chunks(t * 3 * d))
         {
-            run(b, o, pr);
+            run(seq, o, pr);
         }
     }
 }

@@ -86,33 +86,6 @@ pub fn gelu(x: &mut [f32]) {
     }
 }
 
-/// Bidirectional multi-head attention over `qkv: [B·T, 3d]` (`[q | k | v]`,
-/// heads as contiguous slices of `d_head`) into `out: [B·T, d]`. `scores`
-/// holds T·T values of scratch per batch element.
-pub fn attention(
-    qkv: &[f32],
-    out: &mut [f32],
-    batch: usize,
-    steps: usize,
-    d: usize,
-    heads: usize,
-    scores: &mut [f32],
-) {
-    let per_seq = steps * 3 * d;
-    let tt = steps * steps;
-    if batch >= 8 && rayon::current_num_threads() > 1 {
-        use rayon::prelude::*;
-        out.par_chunks_mut(steps * d)
-            .zip(scores.par_chunks_mut(tt))
-            .zip(qkv.par_chunks(per_seq))
-            .for_each(|((o, s), seq)| simd::attend(seq, o, s, steps, d, heads));
-    } else {
-        for (o, seq) in out.chunks_mut(steps * d).zip(qkv.chunks(per_seq)) {
-            simd::attend(seq, o, &mut scores[..tt], steps, d, heads);
-        }
-    }
-}
-
 /// The sinusoidal level embedding of every level 0..=K, `[K+1, E]`:
 /// `emb(k)[i] = sin(k·f_i)`, `emb(k)[E/2+i] = cos(k·f_i)`,
 /// `f_i = exp(−ln(10000)·i/(E/2))`. The frequencies and the products k·f_i

@@ -211,53 +211,155 @@ multiversion! {
     }
 }
 
+/// Scratch values `attend` needs for one sequence: one head's keys
+/// transposed, `[d_head, P]`, and one score row of `P` lanes, where `P` is
+/// `steps` rounded up to whole lanes.
+pub fn attend_scratch_len(steps: usize, d: usize, heads: usize) -> usize {
+    let lanes = steps.div_ceil(LANES) * LANES;
+    (d / heads + 1) * lanes
+}
+
 multiversion! {
     /// Attention of one sequence, all heads: `seq [T, 3d]` (`[q | k | v]`)
-    /// into `out [T, d]`, with `s` T·T scratch for the scores.
-    pub fn attend(seq: &[f32], out: &mut [f32], s: &mut [f32], steps: usize, d: usize, heads: usize) {
+    /// into `out [T, d]`, the probabilities into `probs [H, T, T]`. Each
+    /// head's keys are first transposed into `kt` (`attend_scratch_len`
+    /// values), so a query's scores are d_head broadcast multiply-adds over
+    /// whole lanes of keys, and its softmax runs on those lanes: a dot
+    /// product per (query, key) pair ends in a horizontal sum, which cost
+    /// more than all of the pair's multiply-adds at d_head 32.
+    pub fn attend(seq: &[f32], out: &mut [f32], probs: &mut [f32], kt: &mut [f32], steps: usize, d: usize, heads: usize) {
         let dh = d / heads;
+        let stride = 3 * d;
+        let lanes = steps.div_ceil(LANES) * LANES;
         let scale = 1.0 / (dh as f32).sqrt();
+        let (kt, row) = kt[..(dh + 1) * lanes].split_at_mut(dh * lanes);
+        // The padding lanes are masked to −∞ below; zeroed, they hold no
+        // stale values of an earlier call.
+        kt.fill(0.0);
         for h in 0..heads {
-            for i in 0..steps {
-                let q = &seq[i * 3 * d + h * dh..][..dh];
-                let row = &mut s[i * steps..(i + 1) * steps];
-                for (j, sj) in row.iter_mut().enumerate() {
-                    *sj = dot(q, &seq[j * 3 * d + d + h * dh..][..dh]) * scale;
+            for (j, r) in seq.chunks_exact(stride).enumerate() {
+                for (c, &kc) in r[d + h * dh..][..dh].iter().enumerate() {
+                    kt[c * lanes + j] = kc;
                 }
-                softmax_row(row);
-                let o = &mut out[i * d + h * dh..][..dh];
-                o.fill(0.0);
-                for (j, &p) in row.iter().enumerate() {
-                    let v = &seq[j * 3 * d + 2 * d + h * dh..][..dh];
-                    for (a, &vv) in o.iter_mut().zip(v) {
-                        *a += p * vv;
+            }
+            let ph = &mut probs[h * steps * steps..][..steps * steps];
+            for (r, p) in seq.chunks_exact(stride).zip(ph.chunks_exact_mut(steps)) {
+                let q = &r[h * dh..][..dh];
+                // Four partial sums in registers: one sum kept in `row` is
+                // a store-to-load chain, and a single register one waits on
+                // each multiply-add's latency.
+                for (lc, rch) in row.chunks_exact_mut(LANES).enumerate() {
+                    let key = |c: usize| lane_array(&kt[c * lanes + lc * LANES..]);
+                    let mut acc = [[0.0f32; LANES]; 4];
+                    let mut quads = q.chunks_exact(4);
+                    for (g, qq) in (&mut quads).enumerate() {
+                        let [a0, a1, a2, a3] = &mut acc;
+                        axpy(a0, qq[0], key(4 * g));
+                        axpy(a1, qq[1], key(4 * g + 1));
+                        axpy(a2, qq[2], key(4 * g + 2));
+                        axpy(a3, qq[3], key(4 * g + 3));
                     }
+                    let done = dh - quads.remainder().len();
+                    for (c, &qc) in quads.remainder().iter().enumerate() {
+                        axpy(&mut acc[0], qc, key(done + c));
+                    }
+                    // Padding lanes are −∞: their exp is not read.
+                    for l in 0..LANES {
+                        let v = ((acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l])) * scale;
+                        rch[l] = if lc * LANES + l < steps { v } else { f32::NEG_INFINITY };
+                    }
+                }
+                let mut top = [f32::NEG_INFINITY; LANES];
+                for ch in row.chunks_exact(LANES) {
+                    for l in 0..LANES {
+                        top[l] = if ch[l] > top[l] { ch[l] } else { top[l] };
+                    }
+                }
+                let max = max_lanes(top);
+                for r in row.iter_mut() {
+                    *r = exp(*r - max);
+                }
+                let inv = 1.0 / sum(&row[..steps]);
+                for (pj, &r) in p.iter_mut().zip(row.iter()) {
+                    *pj = r * inv;
+                }
+            }
+            // Two partial sums over the keys, in registers, for each whole
+            // lane of a query's output.
+            let value = |j: usize, c: usize| lane_array(&seq[j * stride + 2 * d + h * dh + c..]);
+            for (o, p) in out.chunks_exact_mut(d).zip(ph.chunks_exact(steps)) {
+                let o = &mut o[h * dh..][..dh];
+                let whole = dh - dh % LANES;
+                for c in (0..whole).step_by(LANES) {
+                    let mut acc = [[0.0f32; LANES]; 2];
+                    let mut pairs = p.chunks_exact(2);
+                    for (g, pp) in (&mut pairs).enumerate() {
+                        let [a0, a1] = &mut acc;
+                        axpy(a0, pp[0], value(2 * g, c));
+                        axpy(a1, pp[1], value(2 * g + 1, c));
+                    }
+                    if let [pl] = pairs.remainder() {
+                        axpy(&mut acc[0], *pl, value(steps - 1, c));
+                    }
+                    for l in 0..LANES {
+                        o[c + l] = acc[0][l] + acc[1][l];
+                    }
+                }
+                for (c, oc) in o.iter_mut().enumerate().skip(whole) {
+                    *oc = p
+                        .iter()
+                        .zip(seq.chunks_exact(stride))
+                        .map(|(pj, r)| pj * r[2 * d + h * dh + c])
+                        .sum();
                 }
             }
         }
     }
 }
 
-multiversion! {
-    /// Softmax of one row in place (max-subtracted), for callers outside a
-    /// multiversioned loop (the training attention, the fusion weights).
-    pub fn softmax(x: &mut [f32]) {
-        softmax_row(x)
+/// The first LANES values of `x` as an array, which the loops over it
+/// need to be unrolled into whole vectors.
+#[inline(always)]
+fn lane_array(x: &[f32]) -> &[f32; LANES] {
+    x[..LANES].try_into().expect("LANES values")
+}
+
+/// `acc += a · k`, lane by lane.
+#[inline(always)]
+fn axpy(acc: &mut [f32; LANES], a: f32, k: &[f32; LANES]) {
+    for l in 0..LANES {
+        acc[l] += a * k[l];
     }
 }
 
-/// Softmax of one row in place (max-subtracted), inlined into `attend`.
+/// The largest of the lanes, pairwise in halves as `reduce` sums them.
 #[inline(always)]
-fn softmax_row(x: &mut [f32]) {
-    let max = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-    let mut sum = 0.0;
-    for v in x.iter_mut() {
-        *v = exp(*v - max);
-        sum += *v;
+fn max_lanes(acc: [f32; LANES]) -> f32 {
+    let m = |a: f32, b: f32| if a > b { a } else { b };
+    let mut a8 = [0.0f32; 8];
+    for l in 0..8 {
+        a8[l] = m(acc[l], acc[l + 8]);
     }
-    let inv = 1.0 / sum;
-    for v in x.iter_mut() {
-        *v *= inv;
+    let mut a4 = [0.0f32; 4];
+    for l in 0..4 {
+        a4[l] = m(a8[l], a8[l + 4]);
+    }
+    m(m(a4[0], a4[2]), m(a4[1], a4[3]))
+}
+
+multiversion! {
+    /// Softmax of one row in place (max-subtracted): the fusion weights.
+    pub fn softmax(x: &mut [f32]) {
+        let max = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        let mut sum = 0.0;
+        for v in x.iter_mut() {
+            *v = exp(*v - max);
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        for v in x.iter_mut() {
+            *v *= inv;
+        }
     }
 }
 

@@ -3,7 +3,7 @@
 //! activations that are overwritten block after block.
 
 use super::{zeros, Dims, Head, Trunk};
-use crate::cpu::{gemm::Packed, ops, simd, team::Team};
+use crate::cpu::{gemm::Packed, grad, ops, simd, team::Team};
 use crate::model::Linear;
 use std::collections::HashMap;
 
@@ -25,19 +25,13 @@ pub struct InferActs {
     att: Vec<f32>,
     /// `[rows, max(hidden, d)]`: the MLP's and the embedding's hidden rows.
     mlp: Vec<f32>,
-    /// `[batch, steps, steps]`: attention scores, one sequence's per element.
-    scores: Vec<f32>,
+    /// `[batch, heads, steps, steps]`: the attention probabilities.
+    probs: Vec<f32>,
 }
 
 impl InferActs {
     pub fn new(dims: Dims) -> InferActs {
-        let Dims {
-            batch,
-            steps,
-            d,
-            hidden,
-            ..
-        } = dims;
+        let Dims { d, hidden, .. } = dims;
         let rows = dims.rows();
         InferActs {
             dims,
@@ -46,7 +40,7 @@ impl InferActs {
             qkv: zeros(rows * 3 * d),
             att: zeros(rows * d),
             mlp: zeros(rows * hidden.max(d)),
-            scores: zeros(batch * steps * steps),
+            probs: zeros(dims.attn().probs_len()),
         }
     }
 }
@@ -86,18 +80,11 @@ impl Infer<'_> {
     /// `h += proj(attn(norm1(h)))`, then `h += fc2(gelu(fc1(norm2(h))))`.
     pub fn block(&self, i: usize, a: &mut InferActs) {
         let (p, blk) = (self.trunk.p, self.trunk.blocks[i]);
-        let Dims {
-            batch,
-            steps,
-            d,
-            heads,
-            hidden,
-            ..
-        } = a.dims;
+        let hidden = a.dims.hidden;
         let rows = a.dims.rows();
         ops::layer_norm(p, blk.norm1, &a.h, &mut a.hn);
         self.linear(blk.qkv, &a.hn, &mut a.qkv, rows, false);
-        ops::attention(&a.qkv, &mut a.att, batch, steps, d, heads, &mut a.scores);
+        grad::attention_forward(&a.qkv, &mut a.att, &mut a.probs, a.dims.attn());
         self.linear(blk.proj, &a.att, &mut a.h, rows, true);
         ops::layer_norm(p, blk.norm2, &a.h, &mut a.hn);
         let m1 = &mut a.mlp[..rows * hidden];
