@@ -340,8 +340,14 @@ fn attention_forward_matches_f64_across_lane_edges() {
 
 #[test]
 fn attention_backward_matches_fd() {
-    // batch 9 also runs the threaded path (it starts at 8 sequences).
-    for (batch, steps, d, heads, seed) in [(2, 3, 8, 2, 4), (9, 4, 6, 3, 5)] {
+    // batch 9 also runs the threaded path (it starts at 8 sequences); d_head
+    // 32 and 20 and 17 steps run whole and ragged vector lanes.
+    for (batch, steps, d, heads, seed) in [
+        (2, 3, 8, 2, 4),
+        (9, 4, 6, 3, 5),
+        (1, 17, 64, 2, 6),
+        (2, 10, 60, 3, 7),
+    ] {
         let mut rng = Rng::new(seed);
         let s = AttnShape {
             batch,

@@ -138,13 +138,14 @@ impl AttnShape {
     }
 }
 
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
 /// Batches at least this large split over threads (one sequence each).
 const PAR_MIN_BATCH: usize = 8;
+
+thread_local! {
+    /// Each thread's scratch for one head's keys or values transposed
+    /// (`simd::attend_scratch_len`).
+    static TRANSPOSED: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
 
 /// `out = softmax(q kᵀ / sqrt(d_head)) v` per head over `qkv: [B·T, 3d]`
 /// (`[q | k | v]`, heads as contiguous `d_head` slices), saving the
@@ -152,11 +153,8 @@ const PAR_MIN_BATCH: usize = 8;
 /// inference (which overwrites them block after block) and of the backward.
 pub fn attention_forward(qkv: &[f32], out: &mut [f32], probs: &mut [f32], s: AttnShape) {
     let (t, d, heads) = (s.steps, s.d, s.heads);
-    thread_local! {
-        static KEYS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-    }
     let run = |seq: &[f32], out: &mut [f32], pr: &mut [f32]| {
-        KEYS.with_borrow_mut(|kt| {
+        TRANSPOSED.with_borrow_mut(|kt| {
             kt.resize(simd::attend_scratch_len(t, d, heads), 0.0);
             simd::attend(seq, out, pr, kt, t, d, heads);
         })
@@ -179,10 +177,9 @@ pub fn attention_forward(qkv: &[f32], out: &mut [f32], probs: &mut [f32], s: Att
     }
 }
 
-/// Attention backward: `dqkv += ∂/∂[q|k|v]` from `dout` and
-/// the saved probabilities. With `dP = dout vᵀ`, `dS = P ∘ (dP − rowsum(P ∘ dP))`:
-/// `dv = Pᵀ dout`, `dq = scale · dS k`, `dk = scale · dSᵀ q`. `scratch` holds
-/// `probs.len()` values.
+/// Attention backward: `dqkv += ∂/∂[q|k|v]` from `dout` and the saved
+/// probabilities (`simd::attend_backward`, one sequence at a time).
+/// `scratch` holds `probs.len()` values.
 pub fn attention_backward(
     qkv: &[f32],
     probs: &[f32],
@@ -192,66 +189,30 @@ pub fn attention_backward(
     s: AttnShape,
 ) {
     let (t, d, heads) = (s.steps, s.d, s.heads);
-    let dh = d / heads;
-    let scale = 1.0 / (dh as f32).sqrt();
-    let run = |b: usize, dseq: &mut [f32], ds: &mut [f32]| {
-        let seq = &qkv[b * t * 3 * d..(b + 1) * t * 3 * d];
-        let dob = &dout[b * t * d..(b + 1) * t * d];
-        let pb = &probs[b * heads * t * t..(b + 1) * heads * t * t];
-        for h in 0..heads {
-            let ph = &pb[h * t * t..(h + 1) * t * t];
-            let dsh = &mut ds[h * t * t..(h + 1) * t * t];
-            for i in 0..t {
-                let go = &dob[i * d + h * dh..][..dh];
-                let prow = &ph[i * t..(i + 1) * t];
-                let drow = &mut dsh[i * t..(i + 1) * t];
-                let mut acc = 0.0f32;
-                for (j, dj) in drow.iter_mut().enumerate() {
-                    *dj = dot(go, &seq[j * 3 * d + 2 * d + h * dh..][..dh]);
-                    acc += prow[j] * *dj;
-                }
-                for (dj, &pj) in drow.iter_mut().zip(prow) {
-                    *dj = pj * (*dj - acc) * scale;
-                }
-            }
-            // dq[i] = Σ_j dS[i,j] k[j]
-            for i in 0..t {
-                let dq = &mut dseq[i * 3 * d + h * dh..][..dh];
-                for j in 0..t {
-                    let dsij = dsh[i * t + j];
-                    let kj = &seq[j * 3 * d + d + h * dh..][..dh];
-                    dq.iter_mut().zip(kj).for_each(|(a, &k)| *a += dsij * k);
-                }
-            }
-            // dk[j] = Σ_i dS[i,j] q[i];  dv[j] = Σ_i P[i,j] dout[i]
-            for j in 0..t {
-                let (dk, dv) = dseq[j * 3 * d + d..(j + 1) * 3 * d].split_at_mut(d);
-                let dk = &mut dk[h * dh..][..dh];
-                let dv = &mut dv[h * dh..][..dh];
-                for i in 0..t {
-                    let (dsij, pij) = (dsh[i * t + j], ph[i * t + j]);
-                    let qi = &seq[i * 3 * d + h * dh..][..dh];
-                    let go = &dob[i * d + h * dh..][..dh];
-                    dk.iter_mut().zip(qi).for_each(|(a, &q)| *a += dsij * q);
-                    dv.iter_mut().zip(go).for_each(|(a, &g)| *a += pij * g);
-                }
-            }
-        }
+    let run = |seq: &[f32], dob: &[f32], pb: &[f32], dseq: &mut [f32], ds: &mut [f32]| {
+        TRANSPOSED.with_borrow_mut(|vt| {
+            vt.resize(simd::attend_scratch_len(t, d, heads), 0.0);
+            simd::attend_backward(seq, dob, pb, dseq, ds, vt, (t, d, heads));
+        })
     };
     let per_p = heads * t * t;
     if s.batch >= PAR_MIN_BATCH && rayon::current_num_threads() > 1 {
         use rayon::prelude::*;
         dqkv.par_chunks_mut(t * 3 * d)
             .zip(scratch.par_chunks_mut(per_p))
-            .enumerate()
-            .for_each(|(b, (dq, ds))| run(b, dq, ds));
+            .zip(qkv.par_chunks(t * 3 * d))
+            .zip(dout.par_chunks(t * d))
+            .zip(probs.par_chunks(per_p))
+            .for_each(|((((dq, ds), seq), dob), pb)| run(seq, dob, pb, dq, ds));
     } else {
-        for (b, (dq, ds)) in dqkv
+        for ((((dq, ds), seq), dob), pb) in dqkv
             .chunks_mut(t * 3 * d)
             .zip(scratch.chunks_mut(per_p))
-            .enumerate()
+            .zip(qkv.chunks(t * 3 * d))
+            .zip(dout.chunks(t * d))
+            .zip(probs.chunks(per_p))
         {
-            run(b, dq, ds);
+            run(seq, dob, pb, dq, ds);
         }
     }
 }

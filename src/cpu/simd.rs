@@ -160,26 +160,6 @@ pub fn sum(x: &[f32]) -> f32 {
     reduce(acc) + tail
 }
 
-/// Σ a·b in LANES independent partial sums.
-#[inline(always)]
-pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let mut ca = a.chunks_exact(LANES);
-    let mut cb = b.chunks_exact(LANES);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        for l in 0..LANES {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    reduce(acc) + tail
-}
-
 /// Σ (x − c)² in LANES independent partial sums.
 #[inline(always)]
 fn sum_sq_dev(x: &[f32], c: f32) -> f32 {
@@ -211,9 +191,9 @@ multiversion! {
     }
 }
 
-/// Scratch values `attend` needs for one sequence: one head's keys
-/// transposed, `[d_head, P]`, and one score row of `P` lanes, where `P` is
-/// `steps` rounded up to whole lanes.
+/// Scratch values `attend` and `attend_backward` need for one sequence:
+/// one head's keys (or values) transposed, `[d_head, P]`, and one score
+/// row of `P` lanes, where `P` is `steps` rounded up to whole lanes.
 pub fn attend_scratch_len(steps: usize, d: usize, heads: usize) -> usize {
     let lanes = steps.div_ceil(LANES) * LANES;
     (d / heads + 1) * lanes
@@ -233,41 +213,14 @@ multiversion! {
         let lanes = steps.div_ceil(LANES) * LANES;
         let scale = 1.0 / (dh as f32).sqrt();
         let (kt, row) = kt[..(dh + 1) * lanes].split_at_mut(dh * lanes);
-        // The padding lanes are masked to −∞ below; zeroed, they hold no
-        // stale values of an earlier call.
-        kt.fill(0.0);
         for h in 0..heads {
-            for (j, r) in seq.chunks_exact(stride).enumerate() {
-                for (c, &kc) in r[d + h * dh..][..dh].iter().enumerate() {
-                    kt[c * lanes + j] = kc;
-                }
-            }
+            transpose_rows(&seq[d + h * dh..], stride, steps, dh, lanes, kt);
             let ph = &mut probs[h * steps * steps..][..steps * steps];
             for (r, p) in seq.chunks_exact(stride).zip(ph.chunks_exact_mut(steps)) {
-                let q = &r[h * dh..][..dh];
-                // Four partial sums in registers: one sum kept in `row` is
-                // a store-to-load chain, and a single register one waits on
-                // each multiply-add's latency.
-                for (lc, rch) in row.chunks_exact_mut(LANES).enumerate() {
-                    let key = |c: usize| lane_array(&kt[c * lanes + lc * LANES..]);
-                    let mut acc = [[0.0f32; LANES]; 4];
-                    let mut quads = q.chunks_exact(4);
-                    for (g, qq) in (&mut quads).enumerate() {
-                        let [a0, a1, a2, a3] = &mut acc;
-                        axpy(a0, qq[0], key(4 * g));
-                        axpy(a1, qq[1], key(4 * g + 1));
-                        axpy(a2, qq[2], key(4 * g + 2));
-                        axpy(a3, qq[3], key(4 * g + 3));
-                    }
-                    let done = dh - quads.remainder().len();
-                    for (c, &qc) in quads.remainder().iter().enumerate() {
-                        axpy(&mut acc[0], qc, key(done + c));
-                    }
-                    // Padding lanes are −∞: their exp is not read.
-                    for l in 0..LANES {
-                        let v = ((acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l])) * scale;
-                        rch[l] = if lc * LANES + l < steps { v } else { f32::NEG_INFINITY };
-                    }
+                lane_dots(&r[h * dh..][..dh], kt, lanes, row);
+                // Padding lanes are −∞: their exp is not read.
+                for (l, v) in row.iter_mut().enumerate() {
+                    *v = if l < steps { *v * scale } else { f32::NEG_INFINITY };
                 }
                 let mut top = [f32::NEG_INFINITY; LANES];
                 for ch in row.chunks_exact(LANES) {
@@ -284,36 +237,136 @@ multiversion! {
                     *pj = r * inv;
                 }
             }
-            // Two partial sums over the keys, in registers, for each whole
-            // lane of a query's output.
-            let value = |j: usize, c: usize| lane_array(&seq[j * stride + 2 * d + h * dh + c..]);
+            let values = &seq[2 * d + h * dh..];
             for (o, p) in out.chunks_exact_mut(d).zip(ph.chunks_exact(steps)) {
                 let o = &mut o[h * dh..][..dh];
-                let whole = dh - dh % LANES;
-                for c in (0..whole).step_by(LANES) {
-                    let mut acc = [[0.0f32; LANES]; 2];
-                    let mut pairs = p.chunks_exact(2);
-                    for (g, pp) in (&mut pairs).enumerate() {
-                        let [a0, a1] = &mut acc;
-                        axpy(a0, pp[0], value(2 * g, c));
-                        axpy(a1, pp[1], value(2 * g + 1, c));
-                    }
-                    if let [pl] = pairs.remainder() {
-                        axpy(&mut acc[0], *pl, value(steps - 1, c));
-                    }
-                    for l in 0..LANES {
-                        o[c + l] = acc[0][l] + acc[1][l];
-                    }
-                }
-                for (c, oc) in o.iter_mut().enumerate().skip(whole) {
-                    *oc = p
-                        .iter()
-                        .zip(seq.chunks_exact(stride))
-                        .map(|(pj, r)| pj * r[2 * d + h * dh + c])
-                        .sum();
-                }
+                o.fill(0.0);
+                add_weighted_rows(o, values, stride, steps, |j| p[j]);
             }
         }
+    }
+}
+
+multiversion! {
+    /// The backward of `attend` for one sequence: `dseq [T, 3d] +=
+    /// ∂/∂[q | k | v]` from `dout [T, d]` and the saved `probs [H, T, T]`.
+    /// With `dP = dout vᵀ` and `dS = P ∘ (dP − rowsum(P ∘ dP))`: `dv = Pᵀ dout`,
+    /// `dq = scale · dS k`, `dk = scale · dSᵀ q`. `ds` holds H·T·T values of
+    /// scratch for dS, `vt` `attend_scratch_len` for one head's values
+    /// transposed (as `attend` transposes the keys). `dims` is (T, d, heads).
+    pub fn attend_backward(seq: &[f32], dout: &[f32], probs: &[f32], dseq: &mut [f32], ds: &mut [f32], vt: &mut [f32], dims: (usize, usize, usize)) {
+        let (steps, d, heads) = dims;
+        let dh = d / heads;
+        let stride = 3 * d;
+        let lanes = steps.div_ceil(LANES) * LANES;
+        let scale = 1.0 / (dh as f32).sqrt();
+        let (vt, row) = vt[..(dh + 1) * lanes].split_at_mut(dh * lanes);
+        for h in 0..heads {
+            let ph = &probs[h * steps * steps..][..steps * steps];
+            let dsh = &mut ds[h * steps * steps..][..steps * steps];
+            transpose_rows(&seq[2 * d + h * dh..], stride, steps, dh, lanes, vt);
+            for ((go, p), dsr) in dout.chunks_exact(d).zip(ph.chunks_exact(steps)).zip(dsh.chunks_exact_mut(steps)) {
+                lane_dots(&go[h * dh..][..dh], vt, lanes, row);
+                let along: f32 = p.iter().zip(row.iter()).map(|(pj, dj)| pj * dj).sum();
+                for ((dsj, &pj), &dj) in dsr.iter_mut().zip(p).zip(row.iter()) {
+                    *dsj = pj * (dj - along) * scale;
+                }
+            }
+            let dsh = &*dsh;
+            let (keys, queries, grads) = (&seq[d + h * dh..], &seq[h * dh..], &dout[h * dh..]);
+            for (i, dr) in dseq.chunks_exact_mut(stride).enumerate() {
+                let (dq, rest) = dr.split_at_mut(d);
+                let (dk, dv) = rest.split_at_mut(d);
+                let dsr = &dsh[i * steps..][..steps];
+                add_weighted_rows(&mut dq[h * dh..][..dh], keys, stride, steps, |j| dsr[j]);
+                // Row i of dseq also takes key i's and value i's gradients.
+                add_weighted_rows(&mut dk[h * dh..][..dh], queries, stride, steps, |r| dsh[r * steps + i]);
+                add_weighted_rows(&mut dv[h * dh..][..dh], grads, d, steps, |r| ph[r * steps + i]);
+            }
+        }
+    }
+}
+
+/// `kt[c·lanes + j] = x[j·stride + c]` for `j < rows`, `c < width`: rows of
+/// `width` values, transposed into columns of `lanes`; the padding lanes are
+/// zeroed so they hold no stale values of an earlier call.
+#[inline(always)]
+fn transpose_rows(
+    x: &[f32],
+    stride: usize,
+    rows: usize,
+    width: usize,
+    lanes: usize,
+    kt: &mut [f32],
+) {
+    for col in kt[..width * lanes].chunks_exact_mut(lanes) {
+        col[rows..].fill(0.0);
+    }
+    for j in 0..rows {
+        for (c, &v) in x[j * stride..][..width].iter().enumerate() {
+            kt[c * lanes + j] = v;
+        }
+    }
+}
+
+/// `row[l] = Σ_c x[c] · kt[c·lanes + l]` over every lane: four partial sums
+/// in registers (one kept in `row` would be a store-to-load chain, and a
+/// single register one waits on each multiply-add's latency).
+#[inline(always)]
+fn lane_dots(x: &[f32], kt: &[f32], lanes: usize, row: &mut [f32]) {
+    let n = x.len();
+    for (lc, rch) in row[..lanes].chunks_exact_mut(LANES).enumerate() {
+        let col = |c: usize| lane_array(&kt[c * lanes + lc * LANES..]);
+        let mut acc = [[0.0f32; LANES]; 4];
+        let mut quads = x.chunks_exact(4);
+        for (g, xx) in (&mut quads).enumerate() {
+            let [a0, a1, a2, a3] = &mut acc;
+            axpy(a0, xx[0], col(4 * g));
+            axpy(a1, xx[1], col(4 * g + 1));
+            axpy(a2, xx[2], col(4 * g + 2));
+            axpy(a3, xx[3], col(4 * g + 3));
+        }
+        let done = n - quads.remainder().len();
+        for (c, &xc) in quads.remainder().iter().enumerate() {
+            axpy(&mut acc[0], xc, col(done + c));
+        }
+        for l in 0..LANES {
+            rch[l] = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]);
+        }
+    }
+}
+
+/// `out[c] += Σ_j w(j) · x[j·stride + c]` for `j < rows`, `c < out.len()`:
+/// whole lanes in two partial sums in registers, then the ragged rest.
+#[inline(always)]
+fn add_weighted_rows(
+    out: &mut [f32],
+    x: &[f32],
+    stride: usize,
+    rows: usize,
+    w: impl Fn(usize) -> f32,
+) {
+    let width = out.len();
+    let whole = width - width % LANES;
+    for c in (0..whole).step_by(LANES) {
+        let at = |j: usize| lane_array(&x[j * stride + c..]);
+        let mut acc = [[0.0f32; LANES]; 2];
+        let mut j = 0;
+        while j + 1 < rows {
+            let [a0, a1] = &mut acc;
+            axpy(a0, w(j), at(j));
+            axpy(a1, w(j + 1), at(j + 1));
+            j += 2;
+        }
+        if j < rows {
+            axpy(&mut acc[0], w(j), at(j));
+        }
+        for l in 0..LANES {
+            out[c + l] += acc[0][l] + acc[1][l];
+        }
+    }
+    for (c, o) in out.iter_mut().enumerate().skip(whole) {
+        *o += (0..rows).map(|j| w(j) * x[j * stride + c]).sum::<f32>();
     }
 }
 
