@@ -1,9 +1,12 @@
 //! CPU benchmarks of the denoiser: one forward and a 200-step policy
 //! sample for the *small* and *base* presets at B = 1 and B = 60 (T = 10).
-//! Prints a Markdown table; `cargo bench --bench denoiser`.
+//! Then the attention of one window (forward, and backward from saved
+//! probabilities) on one core, for both presets' widths.
+//! Prints Markdown tables; `cargo bench --bench denoiser`.
 //! `FORCING_BENCH_QUICK=1` runs fewer repetitions.
 
 use forcing::backend::{Engine, Forward};
+use forcing::cpu::grad::{attention_backward, attention_forward, AttnShape};
 use forcing::cpu::CpuDenoiser;
 use forcing::level::{Mode, ModeSpec};
 use forcing::model::Denoiser;
@@ -73,5 +76,50 @@ fn main() {
                 smp / 200.0
             );
         }
+    }
+    attention(quick);
+}
+
+/// One window's attention (T = 10) at the presets' widths; a single window
+/// runs on the calling thread.
+fn attention(quick: bool) {
+    println!();
+    println!("| attention, one window, T = 10 | forward (µs) | backward (µs) |");
+    println!("| --- | --- | --- |");
+    for (name, d, heads) in [
+        ("small: d 128, 4 heads", 128, 4),
+        ("base: d 256, 8 heads", 256, 8),
+    ] {
+        let s = AttnShape {
+            batch: 1,
+            steps: 10,
+            d,
+            heads,
+        };
+        let mut rng = Rng::new(11);
+        let qkv = rng.normals(s.steps * 3 * d);
+        let dout = rng.normals(s.steps * d);
+        let mut out = vec![0.0; s.steps * d];
+        let mut probs = vec![0.0; s.probs_len()];
+        let mut dqkv = vec![0.0; qkv.len()];
+        let mut scratch = vec![0.0; s.probs_len()];
+        // Each timed run is 1000 calls, so the clock's resolution does not show.
+        let calls = 1000;
+        let reps = if quick { 3 } else { 21 };
+        let fwd = median_ms(reps, || {
+            for _ in 0..calls {
+                attention_forward(&qkv, &mut out, &mut probs, s);
+            }
+        });
+        let bwd = median_ms(reps, || {
+            for _ in 0..calls {
+                attention_backward(&qkv, &probs, &dout, &mut dqkv, &mut scratch, s);
+            }
+        });
+        println!(
+            "| {name} | {:.2} | {:.2} |",
+            fwd * 1e3 / calls as f64,
+            bwd * 1e3 / calls as f64
+        );
     }
 }

@@ -219,8 +219,11 @@ multiversion! {
             for (r, p) in seq.chunks_exact(stride).zip(ph.chunks_exact_mut(steps)) {
                 lane_dots(&r[h * dh..][..dh], kt, lanes, row);
                 // Padding lanes are −∞: their exp is not read.
-                for (l, v) in row.iter_mut().enumerate() {
-                    *v = if l < steps { *v * scale } else { f32::NEG_INFINITY };
+                for (lc, ch) in row.chunks_exact_mut(LANES).enumerate() {
+                    let ch: &mut [f32; LANES] = ch.try_into().expect("LANES values");
+                    for l in 0..LANES {
+                        ch[l] = if lc * LANES + l < steps { ch[l] * scale } else { f32::NEG_INFINITY };
+                    }
                 }
                 let mut top = [f32::NEG_INFINITY; LANES];
                 for ch in row.chunks_exact(LANES) {
@@ -241,7 +244,7 @@ multiversion! {
             for (o, p) in out.chunks_exact_mut(d).zip(ph.chunks_exact(steps)) {
                 let o = &mut o[h * dh..][..dh];
                 o.fill(0.0);
-                add_weighted_rows(o, values, stride, steps, |j| p[j]);
+                add_weighted_rows(o, values, stride, p);
             }
         }
     }
@@ -277,11 +280,18 @@ multiversion! {
             for (i, dr) in dseq.chunks_exact_mut(stride).enumerate() {
                 let (dq, rest) = dr.split_at_mut(d);
                 let (dk, dv) = rest.split_at_mut(d);
-                let dsr = &dsh[i * steps..][..steps];
-                add_weighted_rows(&mut dq[h * dh..][..dh], keys, stride, steps, |j| dsr[j]);
-                // Row i of dseq also takes key i's and value i's gradients.
-                add_weighted_rows(&mut dk[h * dh..][..dh], queries, stride, steps, |r| dsh[r * steps + i]);
-                add_weighted_rows(&mut dv[h * dh..][..dh], grads, d, steps, |r| ph[r * steps + i]);
+                add_weighted_rows(&mut dq[h * dh..][..dh], keys, stride, &dsh[i * steps..][..steps]);
+                // Row i of dseq also takes key i's and value i's gradients:
+                // column i of dS and of P, gathered into `row`.
+                let col = &mut row[..steps];
+                for (cv, dsr) in col.iter_mut().zip(dsh.chunks_exact(steps)) {
+                    *cv = dsr[i];
+                }
+                add_weighted_rows(&mut dk[h * dh..][..dh], queries, stride, col);
+                for (cv, pr) in col.iter_mut().zip(ph.chunks_exact(steps)) {
+                    *cv = pr[i];
+                }
+                add_weighted_rows(&mut dv[h * dh..][..dh], grads, d, col);
             }
         }
     }
@@ -336,37 +346,34 @@ fn lane_dots(x: &[f32], kt: &[f32], lanes: usize, row: &mut [f32]) {
     }
 }
 
-/// `out[c] += Σ_j w(j) · x[j·stride + c]` for `j < rows`, `c < out.len()`:
-/// whole lanes in two partial sums in registers, then the ragged rest.
+/// `out[c] += Σ_j w[j] · x[j·stride + c]` for `c < out.len()`: whole lanes
+/// in two partial sums in registers, then the ragged rest.
 #[inline(always)]
-fn add_weighted_rows(
-    out: &mut [f32],
-    x: &[f32],
-    stride: usize,
-    rows: usize,
-    w: impl Fn(usize) -> f32,
-) {
+fn add_weighted_rows(out: &mut [f32], x: &[f32], stride: usize, w: &[f32]) {
     let width = out.len();
     let whole = width - width % LANES;
     for c in (0..whole).step_by(LANES) {
         let at = |j: usize| lane_array(&x[j * stride + c..]);
         let mut acc = [[0.0f32; LANES]; 2];
-        let mut j = 0;
-        while j + 1 < rows {
+        let mut pairs = w.chunks_exact(2);
+        for (g, ww) in (&mut pairs).enumerate() {
             let [a0, a1] = &mut acc;
-            axpy(a0, w(j), at(j));
-            axpy(a1, w(j + 1), at(j + 1));
-            j += 2;
+            axpy(a0, ww[0], at(2 * g));
+            axpy(a1, ww[1], at(2 * g + 1));
         }
-        if j < rows {
-            axpy(&mut acc[0], w(j), at(j));
+        if let [wl] = pairs.remainder() {
+            axpy(&mut acc[0], *wl, at(w.len() - 1));
         }
         for l in 0..LANES {
             out[c + l] += acc[0][l] + acc[1][l];
         }
     }
     for (c, o) in out.iter_mut().enumerate().skip(whole) {
-        *o += (0..rows).map(|j| w(j) * x[j * stride + c]).sum::<f32>();
+        *o += w
+            .iter()
+            .enumerate()
+            .map(|(j, wj)| wj * x[j * stride + c])
+            .sum::<f32>();
     }
 }
 
