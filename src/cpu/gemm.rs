@@ -328,7 +328,8 @@ pub fn gemm_add(x: &[f32], w: &Packed, y: &mut [f32], rows: usize, team: Option<
     #[cfg(target_arch = "x86_64")]
     if w.precision == Precision::Bf16 {
         BF16_ROWS.with_borrow_mut(|xs| {
-            xs.clear();
+            // No clearing: `round_rows` writes every pair (zeroing them
+            // first was a memset of the whole input per product).
             xs.resize(rows * w.depth, 0);
             // SAFETY: bf16 panels exist only where `new_bf16` found AVX-512
             // BF16; `xs` holds `rows` rows of `depth` pairs.
