@@ -221,8 +221,8 @@ multiversion! {
                 // Padding lanes are −∞: their exp is not read.
                 for (lc, ch) in row.chunks_exact_mut(LANES).enumerate() {
                     let ch: &mut [f32; LANES] = ch.try_into().expect("LANES values");
-                    for l in 0..LANES {
-                        ch[l] = if lc * LANES + l < steps { ch[l] * scale } else { f32::NEG_INFINITY };
+                    for (l, v) in ch.iter_mut().enumerate() {
+                        *v = if lc * LANES + l < steps { *v * scale } else { f32::NEG_INFINITY };
                     }
                 }
                 let mut top = [f32::NEG_INFINITY; LANES];
