@@ -149,8 +149,9 @@ thread_local! {
 
 /// `out = softmax(q kᵀ / sqrt(d_head)) v` per head over `qkv: [B·T, 3d]`
 /// (`[q | k | v]`, heads as contiguous `d_head` slices), saving the
-/// probabilities `probs: [B, H, T, T]`: the attention of training, of
-/// inference (which overwrites them block after block) and of the backward.
+/// probabilities `probs: [B, H, T, T]`. Training and inference share this
+/// forward: training keeps the probabilities for the backward, inference
+/// overwrites them block after block.
 pub fn attention_forward(qkv: &[f32], out: &mut [f32], probs: &mut [f32], s: AttnShape) {
     let (t, d, heads) = (s.steps, s.d, s.heads);
     let run = |seq: &[f32], out: &mut [f32], pr: &mut [f32]| {
