@@ -8,6 +8,9 @@ use forcing::rng::Rng;
 use forcing::train::ops::{self, AttnShape, HeadCache};
 use forcing::train::{loss_and_grad, Workspace};
 
+mod common;
+use common::fresh_seed;
+
 // ---------- f64 reference ops ----------
 
 fn lin64(p: &[f64], l: Linear, x: &[f64], rows: usize) -> Vec<f64> {
@@ -303,12 +306,9 @@ fn gelu_backward_matches_fd() {
 /// probabilities are poisoned first, so every value must be written.
 #[test]
 fn attention_forward_matches_f64_across_lane_edges() {
-    let seed = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_nanos() as u64;
-    eprintln!("attention forward seed {seed}");
-    let mut rng = Rng::new(seed);
+    let mut rng = Rng::new(fresh_seed(
+        "attention_forward_matches_f64_across_lane_edges",
+    ));
     for (batch, steps, d, heads) in [
         (1, 1, 64, 2),
         (3, 10, 128, 4),

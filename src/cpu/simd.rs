@@ -218,17 +218,14 @@ multiversion! {
             let ph = &mut probs[h * steps * steps..][..steps * steps];
             for (r, p) in seq.chunks_exact(stride).zip(ph.chunks_exact_mut(steps)) {
                 lane_dots(&r[h * dh..][..dh], kt, lanes, row);
-                // Padding lanes are −∞: their exp is not read.
+                // Scaled, and the running maximum in the same pass; padding
+                // lanes are −∞, so their exp is not read.
+                let mut top = [f32::NEG_INFINITY; LANES];
                 for (lc, ch) in row.chunks_exact_mut(LANES).enumerate() {
                     let ch: &mut [f32; LANES] = ch.try_into().expect("LANES values");
-                    for (l, v) in ch.iter_mut().enumerate() {
+                    for (l, (v, t)) in ch.iter_mut().zip(top.iter_mut()).enumerate() {
                         *v = if lc * LANES + l < steps { *v * scale } else { f32::NEG_INFINITY };
-                    }
-                }
-                let mut top = [f32::NEG_INFINITY; LANES];
-                for ch in row.chunks_exact(LANES) {
-                    for l in 0..LANES {
-                        top[l] = if ch[l] > top[l] { ch[l] } else { top[l] };
+                        *t = if *v > *t { *v } else { *t };
                     }
                 }
                 let max = max_lanes(top);
