@@ -24,7 +24,7 @@ fn main() {
         let clouds = rng.normals(batch * points * 3);
         let mut train = |steps| {
             let lr = LrSchedule::constant(1e-3);
-            tok.train(&clouds, batch, points, steps, batch, lr, 0, |_, _| {})
+            tok.train(&clouds, batch, points, steps, batch, lr, 0, None, |_, _| {})
                 .expect("train")
         };
         // One warm-up step, then a timed run.

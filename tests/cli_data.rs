@@ -273,6 +273,88 @@ fn cloud_shift_changes_training_and_bad_values_are_refused() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
+/// `tokenizer train --supervise`: a vector modality supervises the latent
+/// (another tokenizer than the plain run's), and a name that is missing, a
+/// point cloud, or wider than the latent is refused in one line.
+#[test]
+fn tokenizer_supervision_trains_and_bad_names_are_refused() {
+    let d = tmp("supervise");
+    let tcfg = d.join("tok.json");
+    std::fs::write(
+        &tcfg,
+        r#"{"encoder_mlp":[16,16],"encoder_head":[8],"z":8,"decoder":[16,16]}"#,
+    )
+    .unwrap();
+    let data = fixture();
+    let train = |output: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "tokenizer",
+            "train",
+            "--dataset",
+            &data,
+            "--config",
+            s(&tcfg),
+            "--output",
+            s(output),
+            "--steps",
+            "3",
+            "--batch",
+            "2",
+        ];
+        args.extend_from_slice(extra);
+        forcing(&args)
+    };
+    let (plain, sup) = (d.join("plain.safetensors"), d.join("sup.safetensors"));
+    let (code, _, err) = train(&plain, &[]);
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = train(&sup, &["--supervise", "pose", "--supervise-weight", "2"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        std::fs::read(&plain).unwrap() != std::fs::read(&sup).unwrap(),
+        "supervision changed nothing"
+    );
+    let never = d.join("never.safetensors");
+    // The dataset is read first (a progress line per episode), then the
+    // error is the one line after.
+    let refused = |(code, _, err): (i32, String, String), output: &Path, needle: &str| {
+        assert_ne!(code, 0);
+        let last = err.trim().lines().last().unwrap_or_default();
+        assert!(
+            last.starts_with("error: ") && last.contains(needle),
+            "{err}"
+        );
+        assert!(
+            err.lines()
+                .filter(|l| !l.starts_with("forcing: reading"))
+                .count()
+                == 1,
+            "{err}"
+        );
+        assert!(!output.exists());
+    };
+    refused(
+        train(&never, &["--supervise", "nope"]),
+        &never,
+        "no modality named 'nope'",
+    );
+    refused(
+        train(&never, &["--supervise", "cloud"]),
+        &never,
+        "'cloud' is a point cloud or camera modality",
+    );
+    std::fs::write(
+        &tcfg,
+        r#"{"encoder_mlp":[16,16],"encoder_head":[8],"z":4,"decoder":[16,16]}"#,
+    )
+    .unwrap();
+    refused(
+        train(&never, &["--supervise", "pose"]),
+        &never,
+        "'pose' has 7 values, more than the latent's 4",
+    );
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
 #[test]
 fn tokenizer_trains_encodes_decodes_and_feeds_training() {
     let d = tmp("tok");

@@ -255,6 +255,7 @@ fn bad_inputs_are_one_line_errors() {
             0,
             LrSchedule::constant(1e-3),
             0,
+            None,
             |_, _| {},
         )
         .unwrap_err();
@@ -271,6 +272,7 @@ fn bad_inputs_are_one_line_errors() {
             1,
             LrSchedule::constant(f32::NAN),
             0,
+            None,
             |_, _| {},
         )
         .unwrap_err();
@@ -279,9 +281,77 @@ fn bad_inputs_are_one_line_errors() {
             .contains("train: learning rate must be positive"),
         "{e}"
     );
+    // Supervision: the targets must match the clouds and fit the latent,
+    // and the weight must be a finite non-negative number.
+    let sup = |targets: &'static [f32], dim, weight| {
+        Some(forcing::tokenizer::Supervision {
+            targets,
+            dim,
+            weight,
+        })
+    };
+    let cfg_z = tok.config.z;
+    for (s, want) in [
+        (
+            sup(&[0.0; 3], 2, 1.0),
+            "train: 3 targets for 1 clouds of 2 supervised latent values",
+        ),
+        (
+            sup(&[0.0; 1], 1, -1.0),
+            "the supervision weight must be finite and not negative, got -1",
+        ),
+        (
+            sup(&[0.0; 1], 1, f32::NAN),
+            "the supervision weight must be finite and not negative, got NaN",
+        ),
+    ] {
+        let e = tok
+            .train(
+                &[0.0; 9],
+                1,
+                3,
+                1,
+                1,
+                LrSchedule::constant(1e-3),
+                0,
+                s,
+                |_, _| {},
+            )
+            .unwrap_err();
+        assert!(e.to_string().contains(want), "{e}");
+    }
+    let wide: &'static [f32] = Box::leak(vec![0.0; cfg_z + 1].into_boxed_slice());
+    let e = tok
+        .train(
+            &[0.0; 9],
+            1,
+            3,
+            1,
+            1,
+            LrSchedule::constant(1e-3),
+            0,
+            sup(wide, cfg_z + 1, 1.0),
+            |_, _| {},
+        )
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains(&format!("supervised latent values (z {cfg_z})")),
+        "{e}"
+    );
     let decaying_to = |end| LrSchedule { start: 1e-3, end };
     let e = tok
-        .train(&[0.0; 9], 1, 3, 1, 1, decaying_to(-1e-4), 0, |_, _| {})
+        .train(
+            &[0.0; 9],
+            1,
+            3,
+            1,
+            1,
+            decaying_to(-1e-4),
+            0,
+            None,
+            |_, _| {},
+        )
         .unwrap_err();
     assert!(
         e.to_string()
@@ -297,6 +367,7 @@ fn bad_inputs_are_one_line_errors() {
             1,
             LrSchedule::constant(1e-3),
             0,
+            None,
             |_, _| {},
         )
         .unwrap_err();
@@ -313,7 +384,7 @@ fn bad_inputs_are_one_line_errors() {
     );
     let mut grad = vec![0.0; tok.params.len()];
     let e = tok
-        .loss_and_grad(&[0.0; 9], 1, 3, &[0], &[0.0; 9], &mut grad)
+        .loss_and_grad(&[0.0; 9], 1, 3, &[0], &[0.0; 9], None, &mut grad)
         .unwrap_err();
     assert!(e.to_string().contains("step 0 is not in 1..=200"), "{e}");
     let e = chamfer(&[0.0; 6], 2, &[0.0; 5], 2).unwrap_err();

@@ -5,7 +5,9 @@
 use forcing::rng::Rng;
 use forcing::tokenizer::layout::{Csl, Lin};
 use forcing::tokenizer::ops;
-use forcing::tokenizer::{Tokenizer, TokenizerConfig};
+use forcing::tokenizer::{Supervision, Tokenizer, TokenizerConfig};
+
+mod common;
 
 const H: f64 = 1e-5;
 
@@ -445,7 +447,10 @@ impl RefModel<'_> {
         &p[slot.offset..slot.offset + slot.shape.iter().product::<usize>()]
     }
 
-    /// The training loss of Luo & Hu, in f64, from the flat parameters.
+    /// The training loss of Luo & Hu, in f64, from the flat parameters,
+    /// plus `weight` times the mean squared error of the first `dim` latent
+    /// values against `targets: [batch, dim]` when `sup` is given.
+    #[allow(clippy::too_many_arguments)]
     fn loss(
         &self,
         p: &[f64],
@@ -454,6 +459,7 @@ impl RefModel<'_> {
         n: usize,
         t: &[usize],
         noise: &[f64],
+        sup: Option<(&[f64], usize, f64)>,
     ) -> f64 {
         let cfg = &self.tok.config;
         // Encoder: per-point MLP with ReLU after all but the last layer.
@@ -514,17 +520,31 @@ impl RefModel<'_> {
             inp = w;
         }
         let m = (batch * n * 3) as f64;
-        (0..batch * n * 3)
+        let reconstruction = (0..batch * n * 3)
             .map(|i| (xt[i] + a[i] - noise[i]).powi(2))
             .sum::<f64>()
-            / m
+            / m;
+        let supervised = sup.map_or(0.0, |(y, dim, weight)| {
+            let sq: f64 = (0..batch)
+                .flat_map(|b| (0..dim).map(move |k| (b, k)))
+                .map(|(b, k)| (z[b * cfg.z + k] - y[b * dim + k]).powi(2))
+                .sum();
+            weight * sq / (batch * dim) as f64
+        });
+        reconstruction + supervised
     }
 }
 
 /// The training loss and its gradient against the f64 reference, computed
 /// by `loss_and_grad` (`parts = None`) or by `split_loss_and_grad` with the
-/// batch of 3 split into that many parts.
-fn check_training_loss(encoder_mlp: Vec<usize>, encoder_head: Vec<usize>, parts: Option<usize>) {
+/// batch of 3 split into that many parts; `sup` adds a supervised latent
+/// term of that width and weight, on targets from a fresh seed.
+fn check_training_loss(
+    encoder_mlp: Vec<usize>,
+    encoder_head: Vec<usize>,
+    parts: Option<usize>,
+    sup: Option<(usize, f32)>,
+) {
     let cfg = TokenizerConfig {
         encoder_mlp,
         encoder_head,
@@ -540,25 +560,36 @@ fn check_training_loss(encoder_mlp: Vec<usize>, encoder_head: Vec<usize>, parts:
     let x0 = rounded(rand_vec(&mut rng, batch * n * 3, 1.0));
     let noise = rounded(rand_vec(&mut rng, batch * n * 3, 1.0));
     let t = [37, 180, 95];
+    let targets = sup.map_or(vec![], |(dim, _)| {
+        let mut r = Rng::new(common::fresh_seed("supervised latent targets"));
+        rounded(rand_vec(&mut r, batch * dim, 1.0))
+    });
+    let targetsf = f32s(&targets);
+    let s = sup.map(|(dim, weight)| Supervision {
+        targets: &targetsf,
+        dim,
+        weight,
+    });
+    let ref_sup = sup.map(|(dim, weight)| (&targets[..], dim, weight as f64));
     let mut grad = vec![0.0f32; tok.params.len()];
     let (x0f, noisef) = (f32s(&x0), f32s(&noise));
     let loss = match parts {
-        None => tok.loss_and_grad(&x0f, batch, n, &t, &noisef, &mut grad),
+        None => tok.loss_and_grad(&x0f, batch, n, &t, &noisef, s, &mut grad),
         Some(k) => {
             // Scratch poisoned: the split must overwrite every part.
             let mut scratch = vec![vec![f32::NAN; tok.params.len()]; k];
-            tok.split_loss_and_grad(&x0f, batch, n, &t, &noisef, &mut scratch, &mut grad)
+            tok.split_loss_and_grad(&x0f, batch, n, &t, &noisef, s, &mut scratch, &mut grad)
         }
     }
     .unwrap();
     let p: Vec<f64> = tok.params.iter().map(|&v| v as f64).collect();
     let r = RefModel { tok: &tok };
-    let want = r.loss(&p, &x0, batch, n, &t, &noise);
+    let want = r.loss(&p, &x0, batch, n, &t, &noise, ref_sup);
     assert!(
         (loss as f64 - want).abs() < 1e-5 * want.max(1.0),
         "loss {loss} vs reference {want}"
     );
-    let num = numeric_grad(&p, |p| r.loss(p, &x0, batch, n, &t, &noise));
+    let num = numeric_grad(&p, |p| r.loss(p, &x0, batch, n, &t, &noise, ref_sup));
     for slot in &tok.layout.tensors {
         assert_close(&slot.name, &grad[slot.range()], &num[slot.range()]);
     }
@@ -574,13 +605,13 @@ fn check_training_loss(encoder_mlp: Vec<usize>, encoder_head: Vec<usize>, parts:
 
 #[test]
 fn training_loss_gradient_matches_finite_differences() {
-    check_training_loss(vec![8, 6], vec![5], None);
+    check_training_loss(vec![8, 6], vec![5], None, None);
 }
 
 /// One per-point layer (the pooled linear sees the points) and one head layer.
 #[test]
 fn training_loss_gradient_with_shallow_encoder_matches_finite_differences() {
-    check_training_loss(vec![7], vec![], None);
+    check_training_loss(vec![7], vec![], None, None);
 }
 
 /// Training splits its batch across threads: uneven parts (1 + 2 clouds),
@@ -588,6 +619,16 @@ fn training_loss_gradient_with_shallow_encoder_matches_finite_differences() {
 #[test]
 fn split_batch_loss_gradient_matches_finite_differences() {
     for parts in [2, 3, 5] {
-        check_training_loss(vec![8, 6], vec![5], Some(parts));
+        check_training_loss(vec![8, 6], vec![5], Some(parts), None);
+    }
+}
+
+/// The supervised latent term (`Supervision`) on three of the four latent
+/// values with a weight that makes it dominate, whole and split (uneven
+/// parts slice the targets with their clouds).
+#[test]
+fn supervised_latent_gradient_matches_finite_differences() {
+    for parts in [None, Some(2), Some(3)] {
+        check_training_loss(vec![8, 6], vec![5], parts, Some((3, 2.5)));
     }
 }

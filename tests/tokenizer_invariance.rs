@@ -43,6 +43,7 @@ fn trained(train_seed: u64) -> (Tokenizer, Vec<f32>) {
         8,
         LrSchedule::constant(1e-3),
         train_seed,
+        None,
         |step, l| losses.push((step, l)),
     )
     .unwrap();

@@ -1,10 +1,11 @@
 //! The tokenizer learns: trained briefly on spheres and boxes of different
 //! sizes, its reconstructions beat decoding from a random latent and from
 //! another shape's latent. Training and sampling are deterministic, and the
-//! encoder does not care about the order of the points.
+//! encoder does not care about the order of the points. A supervised latent
+//! carries a small object's position among larger shapes.
 
 use forcing::rng::Rng;
-use forcing::tokenizer::{chamfer, LrSchedule, Tokenizer, TokenizerConfig};
+use forcing::tokenizer::{chamfer, LrSchedule, Supervision, Tokenizer, TokenizerConfig};
 use std::time::Instant;
 
 const N: usize = 128;
@@ -99,6 +100,7 @@ fn trained_tokenizer_reconstructs_better_than_baselines() {
         8,
         LrSchedule::constant(2e-3),
         3,
+        None,
         |_, l| losses.push(l),
     )
     .unwrap();
@@ -160,4 +162,102 @@ fn trained_tokenizer_reconstructs_better_than_baselines() {
         m_recon < 0.5 * m_rand,
         "recon {m_recon} vs random-latent {m_rand}"
     );
+}
+
+/// A tabletop scene: a small box (16 points) somewhere above a large flat
+/// square (112 points, its own random place and size). Returns the points
+/// and the box's centre.
+fn scene(rng: &mut Rng) -> (Vec<f32>, [f64; 3]) {
+    let b = [
+        0.6 * rng.uniform() - 0.3,
+        0.6 * rng.uniform() - 0.3,
+        0.05 + 0.2 * rng.uniform(),
+    ];
+    let mut pts = cuboid(rng, [0.03, 0.03, 0.03], b, 16);
+    let (cx, cy, h) = (
+        0.2 * rng.uniform() - 0.1,
+        0.2 * rng.uniform() - 0.1,
+        0.3 + 0.2 * rng.uniform(),
+    );
+    for _ in 16..N {
+        let x = cx + h * (2.0 * rng.uniform() - 1.0);
+        let y = cy + h * (2.0 * rng.uniform() - 1.0);
+        pts.extend([x as f32, y as f32, 0.0]);
+    }
+    (pts, b)
+}
+
+/// `Supervision` makes the latent's first values carry the small box's
+/// position to a fraction of its spread on scenes never trained on, with
+/// the latent read directly (no probe fitted).
+#[test]
+fn supervised_latent_carries_a_small_objects_position() {
+    let mut rng = Rng::new(21);
+    let (n_train, n_test) = (256, 64);
+    let mut clouds = Vec::new();
+    let mut targets = Vec::new();
+    for _ in 0..n_train {
+        let (p, b) = scene(&mut rng);
+        clouds.extend(p);
+        targets.extend(b.map(|v| v as f32));
+    }
+    // The box's centre is uniform in ±0.3 in x and y (std 0.3/√3) and in
+    // 0.05..0.25 in z (mean 0.15, std 0.1/√3).
+    let (mean, sd) = (
+        [0.0, 0.0, 0.15],
+        [0.3 / 3f64.sqrt(), 0.3 / 3f64.sqrt(), 0.1 / 3f64.sqrt()],
+    );
+    let standard: Vec<f32> = targets
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| ((v as f64 - mean[i % 3]) / sd[i % 3]) as f32)
+        .collect();
+    let mut tok = Tokenizer::init(tiny_config(), 4).unwrap();
+    tok.fit_affine(&clouds, n_train, N).unwrap();
+    let sup = Supervision {
+        targets: &standard,
+        dim: 3,
+        weight: 4.0,
+    };
+    let steps = 800;
+    tok.train(
+        &clouds,
+        n_train,
+        N,
+        steps,
+        8,
+        LrSchedule::constant(2e-3),
+        5,
+        Some(sup),
+        |_, _| {},
+    )
+    .unwrap();
+    let mut sq = [0.0f64; 3];
+    let mut z = vec![f32::NAN; n_test * tok.config.z];
+    let mut truth = Vec::new();
+    let mut test = Vec::new();
+    for _ in 0..n_test {
+        let (p, b) = scene(&mut rng);
+        test.extend(p);
+        truth.extend(b);
+    }
+    z.copy_from_slice(&tok.encode(&test, n_test, N).unwrap());
+    for (zi, b) in z.chunks_exact(tok.config.z).zip(truth.chunks_exact(3)) {
+        for k in 0..3 {
+            sq[k] += (zi[k] as f64 * sd[k] + mean[k] - b[k]).powi(2);
+        }
+    }
+    for k in 0..3 {
+        let rmse = (sq[k] / n_test as f64).sqrt();
+        eprintln!(
+            "supervised latent: box centre axis {k} to {:.1} mm, spread {:.1} mm",
+            1e3 * rmse,
+            1e3 * sd[k]
+        );
+        assert!(
+            rmse < 0.35 * sd[k],
+            "axis {k}: the box's position to {rmse} against a spread of {}",
+            sd[k]
+        );
+    }
 }

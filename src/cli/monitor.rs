@@ -208,6 +208,7 @@ fn train(a: TrainArgs, verbose: bool) -> Result<()> {
                     },
                     seed: a.seed,
                     cloud_shift: 0.0,
+                    supervise: None,
                 },
             )?;
             Some(tok)

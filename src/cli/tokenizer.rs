@@ -6,7 +6,8 @@ use crate::error::{Error, Result};
 use crate::tensors::{self, Out, TensorFile};
 use crate::tokenizer::image::metrics;
 use crate::tokenizer::{
-    Encoders, ImageTokenizer, ImageTokenizerConfig, LrSchedule, Tokenizer, TokenizerConfig,
+    Encoders, ImageTokenizer, ImageTokenizerConfig, LrSchedule, Supervision, Tokenizer,
+    TokenizerConfig,
 };
 use crate::{bail, ensure};
 use std::path::{Path, PathBuf};
@@ -55,6 +56,16 @@ pub enum Command {
         /// is taught to see through (`train --cloud-shift`). 0: off.
         #[arg(long, default_value_t = 0.0, value_parser = super::train::parse_cloud_shift)]
         cloud_shift: f32,
+        /// A modality of the dataset (typically a privileged ground truth of
+        /// the objects' positions) whose standardised values the latent's
+        /// first dimensions are trained to carry, beside the reconstruction
+        /// (docs/tokenizer.md, "A supervised latent").
+        #[arg(long)]
+        supervise: Option<String>,
+        /// The weight of `--supervise`'s mean squared error against the
+        /// reconstruction's.
+        #[arg(long, default_value_t = 1.0, requires = "supervise")]
+        supervise_weight: f32,
     },
     /// Encode point clouds `points [B,N,3]` (raw units), or frames
     /// `frames [B,C,H,W]` with an image tokenizer, into latents `z [B,Z]`.
@@ -123,6 +134,8 @@ pub fn run(c: Command) -> Result<()> {
             lr_end,
             seed,
             cloud_shift,
+            supervise,
+            supervise_weight,
         } => {
             let lr = LrSchedule {
                 start: lr,
@@ -136,6 +149,7 @@ pub fn run(c: Command) -> Result<()> {
                 lr,
                 seed,
                 cloud_shift,
+                supervise: supervise.map(|m| (m, supervise_weight)),
             };
             let outs = ds.out_modalities();
             let camera = outs.iter().position(|m| {
@@ -143,8 +157,8 @@ pub fn run(c: Command) -> Result<()> {
             });
             if let Some(i) = camera {
                 ensure!(
-                    cloud_shift == 0.0,
-                    "--cloud-shift applies to point clouds, not the camera modality '{}'",
+                    cloud_shift == 0.0 && o.supervise.is_none(),
+                    "--cloud-shift and --supervise apply to point clouds, not the camera modality '{}'",
                     outs[i].name
                 );
                 let (frames, n, shape) = camera_frames(&ds, i)?;
@@ -287,6 +301,8 @@ pub(super) struct TrainOptions {
     pub lr: LrSchedule,
     pub seed: u64,
     pub cloud_shift: f32,
+    /// The modality the latent is supervised by, and the term's weight.
+    pub supervise: Option<(String, f32)>,
 }
 
 /// Trains a tokenizer of `cfg` on the point clouds of `ds` (the modality
@@ -331,13 +347,47 @@ pub(super) fn train_on(
         w.data.clone()
     };
     let spans = ds.spans();
+    let supervised = match &o.supervise {
+        None => None,
+        Some((name, _)) => {
+            let j = outs.iter().position(|m| &m.name == name).ok_or_else(|| {
+                Error::Msg(format!(
+                    "--supervise: {} has no modality named '{name}'",
+                    dataset.display()
+                ))
+            })?;
+            ensure!(
+                !picked.contains(&j) && !matches!(outs[j].kind, OutKind::Image(_)),
+                "--supervise: '{name}' is a point cloud or camera modality; name a vector of the dataset"
+            );
+            ensure!(
+                outs[j].dim <= cfg.z,
+                "--supervise: '{name}' has {} values, more than the latent's {}",
+                outs[j].dim,
+                cfg.z
+            );
+            Some(j)
+        }
+    };
     let mut clouds = Vec::new();
+    let mut targets = Vec::new();
     for row in data.chunks_exact(w.dim) {
         for &i in &picked {
             clouds.extend_from_slice(&row[spans[i].clone()]);
+            if let Some(j) = supervised {
+                targets.extend_from_slice(&row[spans[j].clone()]);
+            }
         }
     }
     let count = w.batch * picked.len();
+    if let Some(j) = supervised {
+        standardise(&mut targets, outs[j].dim);
+    }
+    let sup = supervised.map(|j| Supervision {
+        targets: &targets,
+        dim: outs[j].dim,
+        weight: o.supervise.as_ref().map_or(0.0, |s| s.1),
+    });
     let mut tok = Tokenizer::init(cfg, o.seed)?;
     tok.fit_affine(&clouds, count, n)?;
     let bar = super::progress::bar(o.steps as u64, "tokenizer");
@@ -349,6 +399,7 @@ pub(super) fn train_on(
         o.batch,
         o.lr,
         o.seed,
+        sup,
         |step, loss| {
             bar.set_position(step as u64);
             bar.set_message(format!("loss {loss:.4}"));
@@ -356,6 +407,32 @@ pub(super) fn train_on(
     )?;
     bar.finish();
     Ok((tok, count, n))
+}
+
+/// Each column of `v: [rows, dim]` to zero mean and unit variance (a
+/// constant column to zero), so every supervised value weighs alike.
+fn standardise(v: &mut [f32], dim: usize) {
+    let rows = (v.len() / dim).max(1) as f64;
+    for c in 0..dim {
+        let mean = v
+            .iter()
+            .skip(c)
+            .step_by(dim)
+            .map(|&x| x as f64)
+            .sum::<f64>()
+            / rows;
+        let var = v
+            .iter()
+            .skip(c)
+            .step_by(dim)
+            .map(|&x| (x as f64 - mean).powi(2))
+            .sum::<f64>()
+            / rows;
+        let scale = if var > 1e-12 { 1.0 / var.sqrt() } else { 0.0 };
+        for x in v.iter_mut().skip(c).step_by(dim) {
+            *x = ((*x as f64 - mean) * scale) as f32;
+        }
+    }
 }
 
 /// Every frame of the camera modality `i` of `ds` (`[n, C, H, W]`), with

@@ -28,7 +28,7 @@ pub use encoders::Encoders;
 pub use image::{ImageTokenizer, ImageTokenizerConfig};
 pub use layout::TokLayout;
 pub use schedule::PointSchedule;
-pub use train::LrSchedule;
+pub use train::{LrSchedule, Supervision};
 
 use crate::error::Result;
 use crate::rng::Rng;

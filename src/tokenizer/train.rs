@@ -83,6 +83,31 @@ impl LrSchedule {
     }
 }
 
+/// Privileged supervision of the latent: the first `dim` values of each
+/// cloud's `z` are pulled to that cloud's target (`targets: [batch, dim]`,
+/// standardised) by `weight` times their mean squared error. A latent
+/// trained only to reconstruct the scene keeps a small object's position
+/// to centimetres (the diffusion loss spends its capacity on every point
+/// alike); a recording's privileged ground truth, when it has one, makes
+/// the latent carry the object's state to the precision a grasp needs, and
+/// the decoder still reads the whole `z`.
+#[derive(Clone, Copy, Debug)]
+pub struct Supervision<'a> {
+    pub targets: &'a [f32],
+    pub dim: usize,
+    pub weight: f32,
+}
+
+impl Supervision<'_> {
+    /// The clouds `a..b` of the batch.
+    fn part(&self, a: usize, b: usize) -> Self {
+        Supervision {
+            targets: &self.targets[a * self.dim..b * self.dim],
+            ..*self
+        }
+    }
+}
+
 /// A training batch: clouds and noise `[batch, n, 3]`, one step in
 /// 1..=200 per cloud.
 fn check_batch(x0: &[f32], batch: usize, n: usize, t: &[usize], noise: &[f32]) -> Result<()> {
@@ -102,7 +127,9 @@ fn check_batch(x0: &[f32], batch: usize, n: usize, t: &[usize], noise: &[f32]) -
 impl Tokenizer {
     /// The training loss for affine-mapped clouds `x0: [batch, n, 3]`, steps
     /// `t[b] ∈ 1..=200` and noise `noise: [batch, n, 3]`, with its gradient
-    /// accumulated into `grad` (parameter layout).
+    /// accumulated into `grad` (parameter layout); with `sup`, plus the
+    /// latent's supervised term ([`Supervision`]).
+    #[allow(clippy::too_many_arguments)]
     pub fn loss_and_grad(
         &self,
         x0: &[f32],
@@ -110,9 +137,19 @@ impl Tokenizer {
         n: usize,
         t: &[usize],
         noise: &[f32],
+        sup: Option<Supervision>,
         grad: &mut [f32],
     ) -> Result<f32> {
         check_batch(x0, batch, n, t, noise)?;
+        if let Some(s) = &sup {
+            ensure!(
+                s.dim <= self.config.z && s.targets.len() == batch * s.dim,
+                "loss_and_grad: {} targets for {batch} clouds of {} supervised latent values (z {})",
+                s.targets.len(),
+                s.dim,
+                self.config.z
+            );
+        }
         ensure!(
             grad.len() == self.params.len(),
             "loss_and_grad: gradient has {} values, the model {}",
@@ -157,12 +194,29 @@ impl Tokenizer {
             &mut dctx,
         );
         // Only z, the tail of each context row, reaches the encoder.
-        let dz: Vec<f32> = dctx
+        let mut dz: Vec<f32> = dctx
             .chunks_exact(3 + zdim)
             .flat_map(|row| row[3..].iter().copied())
             .collect();
+        let mut loss = loss / count as f64;
+        if let Some(s) = sup.filter(|s| s.dim > 0) {
+            let m = (batch * s.dim) as f32;
+            let mut sq = 0.0f64;
+            for ((dzb, zb), yb) in dz
+                .chunks_exact_mut(zdim)
+                .zip(enc.z().chunks_exact(zdim))
+                .zip(s.targets.chunks_exact(s.dim))
+            {
+                for ((d, &z), &y) in dzb.iter_mut().zip(zb).zip(yb) {
+                    let diff = z - y;
+                    sq += (diff as f64) * (diff as f64);
+                    *d += 2.0 * s.weight * diff / m;
+                }
+            }
+            loss += s.weight as f64 * sq / m as f64;
+        }
         net::encoder_backward(&self.params, lay, x0, &mut enc, &dz, batch, n, grad);
-        Ok((loss / count as f64) as f32)
+        Ok(loss as f32)
     }
 
     /// [`Tokenizer::loss_and_grad`] with the batch split into one part per
@@ -182,11 +236,20 @@ impl Tokenizer {
         n: usize,
         t: &[usize],
         noise: &[f32],
+        sup: Option<Supervision>,
         parts: &mut [Vec<f32>],
         grad: &mut [f32],
     ) -> Result<f32> {
         use rayon::prelude::*;
         check_batch(x0, batch, n, t, noise)?;
+        if let Some(s) = &sup {
+            ensure!(
+                s.targets.len() == batch * s.dim,
+                "loss_and_grad: {} targets for {batch} clouds of {} supervised latent values",
+                s.targets.len(),
+                s.dim
+            );
+        }
         ensure!(
             !parts.is_empty() && parts.iter().all(|p| p.len() == grad.len()),
             "loss_and_grad: the part gradients must match the parameters"
@@ -202,7 +265,8 @@ impl Tokenizer {
             .map(|(g, &(a, b))| {
                 g.fill(0.0);
                 let r = a * per..b * per;
-                self.loss_and_grad(&x0[r.clone()], b - a, n, &t[a..b], &noise[r], g)
+                let sup = sup.map(|s| s.part(a, b));
+                self.loss_and_grad(&x0[r.clone()], b - a, n, &t[a..b], &noise[r], sup, g)
             })
             .collect();
         let shares: Vec<f32> = bounds
@@ -227,7 +291,8 @@ impl Tokenizer {
     /// seed the RNG draws, per step: the `batch` cloud indices, the `batch`
     /// steps t, then the noise in `[batch, n_points, 3]` order, so a seed
     /// gives the same weights on every run. The optimiser state starts fresh
-    /// on every call.
+    /// on every call. `sup` supervises the latent with one target per cloud
+    /// (`targets: [n_clouds, dim]`, [`Supervision`]).
     #[allow(clippy::too_many_arguments)]
     pub fn train(
         &mut self,
@@ -238,11 +303,26 @@ impl Tokenizer {
         batch: usize,
         lr: LrSchedule,
         seed: u64,
+        sup: Option<Supervision>,
         mut progress: impl FnMut(usize, f32),
     ) -> Result<()> {
         check_points("train", clouds, n_clouds, n_points)?;
         ensure!(batch > 0, "train: batch must be positive");
         lr.check()?;
+        if let Some(s) = &sup {
+            ensure!(
+                s.dim <= self.config.z && s.targets.len() == n_clouds * s.dim,
+                "train: {} targets for {n_clouds} clouds of {} supervised latent values (z {})",
+                s.targets.len(),
+                s.dim,
+                self.config.z
+            );
+            ensure!(
+                s.weight.is_finite() && s.weight >= 0.0,
+                "train: the supervision weight must be finite and not negative, got {}",
+                s.weight
+            );
+        }
         let mapped = self.affine.map(clouds);
         let per = n_points * 3;
         let count = split::count_for(batch * n_points).min(batch);
@@ -257,6 +337,8 @@ impl Tokenizer {
             parts: vec![vec![0.0; len]; count],
             x0: vec![0.0; batch * per],
             noise: vec![0.0; batch * per],
+            sup: sup.map(|s| (s.targets.to_vec(), s.dim, s.weight)),
+            targets: Vec::with_capacity(batch * sup.map_or(0, |s| s.dim)),
         };
         Training::fresh(task, seed).train(steps as u64, |s| progress(s.step as usize, s.loss))
     }
@@ -274,6 +356,10 @@ struct TokenizerTask<'a> {
     parts: Vec<Vec<f32>>,
     x0: Vec<f32>,
     noise: Vec<f32>,
+    /// Every cloud's supervised target `[n_clouds, dim]`, its width and
+    /// weight, and the batch's targets.
+    sup: Option<(Vec<f32>, usize, f32)>,
+    targets: Vec<f32>,
 }
 
 impl Trainable for TokenizerTask<'_> {
@@ -298,15 +384,32 @@ impl Trainable for TokenizerTask<'_> {
     fn loss_and_grad(&mut self, rng: &mut Rng, grads: &mut [f32]) -> Result<f32> {
         let (batch, n) = (self.batch, self.n_points);
         let per = n * 3;
+        self.targets.clear();
         for b in 0..batch {
             let i = rng.below(self.n_clouds as u64) as usize;
             self.x0[b * per..(b + 1) * per].copy_from_slice(&self.clouds[i * per..(i + 1) * per]);
+            if let Some((all, dim, _)) = &self.sup {
+                self.targets.extend_from_slice(&all[i * dim..(i + 1) * dim]);
+            }
         }
         let t: Vec<usize> = (0..batch)
             .map(|_| 1 + rng.below(schedule::STEPS as u64) as usize)
             .collect();
         rng.fill_normal(&mut self.noise);
-        self.tok
-            .split_loss_and_grad(&self.x0, batch, n, &t, &self.noise, &mut self.parts, grads)
+        let sup = self.sup.as_ref().map(|&(_, dim, weight)| Supervision {
+            targets: &self.targets,
+            dim,
+            weight,
+        });
+        self.tok.split_loss_and_grad(
+            &self.x0,
+            batch,
+            n,
+            &t,
+            &self.noise,
+            sup,
+            &mut self.parts,
+            grads,
+        )
     }
 }
