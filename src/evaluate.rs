@@ -248,7 +248,8 @@ pub fn tick_features(
                         "modality '{}': the insertion task places clouds relative to 'proprio' only, not '{r}'",
                         m.name
                     );
-                    crate::data::frame::relative_to(&mut pts, &tick.obs.proprio[..3]);
+                    let axes = m.relative_axes.count();
+                    crate::data::frame::relative_to(&mut pts, &tick.obs.proprio[..axes]);
                 }
                 match &enc.cloud {
                     Some(t) if pts.len() != m.dim => t.encode(&pts, 1, pts.len() / 3)?,

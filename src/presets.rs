@@ -10,6 +10,7 @@ pub fn modalities() -> Vec<Modality> {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };

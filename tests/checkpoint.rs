@@ -327,6 +327,19 @@ fn relative_to_round_trips_and_is_checked() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("not a position"), "{e}");
+    // So does `relative_axes = "xy"`, only with `relative_to`.
+    m.config.modalities[cloud].relative_axes = forcing::config::RelativeAxes::Xy;
+    let back = checkpoint::from_bytes(&checkpoint::to_bytes(&m).unwrap(), "ck").unwrap();
+    assert_eq!(back.config, m.config);
+    let xy = m.config.to_json();
+    assert!(xy.contains("\"relative_axes\":\"xy\""), "{xy}");
+    let alone = xy.replace(
+        &format!("\"relative_to\":\"{}\",", m.config.modalities[pose].name),
+        "",
+    );
+    let e = Config::from_json(&alone).unwrap_err().to_string();
+    assert!(e.contains("has relative_axes but no relative_to"), "{e}");
+    m.config.modalities[cloud].relative_axes = Default::default();
     // A crop box rides along the same way and must be a box.
     assert!(!json.contains("bounds"));
     m.config.modalities[cloud].bounds = Some([[-1.0, -2.0, 0.005], [1.0, 2.0, 0.5]]);

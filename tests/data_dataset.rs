@@ -565,6 +565,37 @@ fn relative_to_subtracts_the_pose_from_every_point() {
             }
         }
     }
+    // `relative_axes = "xy"` keeps every point's height.
+    let xy = toml.replace(
+        "points = 4",
+        "points = 4\nrelative_to = \"pose\"\nrelative_axes = \"xy\"",
+    );
+    let ds = Dataset::load(&write_toml(&dir, &xy)).unwrap();
+    let cloud = ds.modalities().pop().unwrap();
+    assert_eq!(cloud.relative_axes, forcing::config::RelativeAxes::Xy);
+    assert_eq!(ds.inspect_json()["modalities"][5]["relative_axes"], "xy");
+    for (a, b) in world.episodes().iter().zip(ds.episodes()) {
+        for (w, r) in a.data.chunks_exact(d).zip(b.data.chunks_exact(d)) {
+            for (i, (wp, rp)) in w[20..].iter().zip(&r[20..]).enumerate() {
+                let want = if i % 3 == 2 { *wp } else { wp - w[8 + i % 3] };
+                assert_eq!(*rp, want, "point value {i}");
+            }
+        }
+    }
+    for (bad, want) in [
+        (
+            "relative_axes = \"xy\"",
+            "has relative_axes but no relative_to",
+        ),
+        (
+            "relative_to = \"pose\"\nrelative_axes = \"z\"",
+            "unknown variant `z`",
+        ),
+    ] {
+        let text = toml.replace("points = 4", &format!("points = 4\n{bad}"));
+        let e = err(Dataset::load(&write_toml(&dir, &text)));
+        assert!(e.contains(want) && !e.contains('\n'), "{e}");
+    }
     for (bad, want) in [
         ("relative_to = \"nope\"", "'nope', which is not a modality"),
         (

@@ -20,6 +20,7 @@ fn model(seed: u64) -> Fdp {
         dim: 3,
         role: Role::Observation,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     });

@@ -23,6 +23,7 @@ fn config(rng: &mut Rng, p: Prediction) -> Config {
             dim: 1 + rng.below(4) as usize,
             role: Role::Observation,
             relative_to: None,
+            relative_axes: Default::default(),
             bounds: None,
             image: None,
         });

@@ -22,6 +22,7 @@ fn config(p: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };

@@ -9,6 +9,7 @@ fn cfg() -> Config {
         dim: 2,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };

@@ -350,6 +350,7 @@ fn task_readings_follow_the_modalitys_role() {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };
@@ -405,6 +406,7 @@ fn cloud_runtimes(seed: u64, place: impl Fn(&mut Modality)) -> (PolicyRuntime, P
             dim,
             role,
             relative_to: None,
+            relative_axes: Default::default(),
             bounds: None,
             image: None,
         };
@@ -489,6 +491,40 @@ fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
         e.contains("relative_to 'pose'") && e.contains("not a position"),
         "{e}"
     );
+}
+
+/// `relative_axes = "xy"`: the runtime subtracts the pose's x and y only,
+/// and every point keeps its height.
+#[test]
+fn an_xy_relative_cloud_keeps_its_heights() {
+    let mut rng = Rng::new(fresh_seed("runtime-relative-xy"));
+    let seed = rng.next_u64();
+    let (mut rt, mut reference) = cloud_runtimes(seed, |c| {
+        c.relative_to = Some("pose".to_string());
+        c.relative_axes = forcing::config::RelativeAxes::Xy;
+    });
+    for t in 0..3 {
+        let (points, pose) = (rng.normals(6), rng.normals(3));
+        let shifted: Vec<f32> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| if i % 3 == 2 { *p } else { p - pose[i % 3] })
+            .collect();
+        rt.observe(&[
+            Reading::Points(points),
+            Reading::Missing,
+            Reading::Features(pose.clone()),
+        ])
+        .unwrap();
+        reference
+            .observe(&[
+                Reading::Points(shifted),
+                Reading::Missing,
+                Reading::Features(pose),
+            ])
+            .unwrap();
+        assert_eq!(rt.act().unwrap(), reference.act().unwrap(), "step {t}");
+    }
 }
 
 /// A cloud with `bounds` is cropped in its recorded frame, resampled to the

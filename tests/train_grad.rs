@@ -482,6 +482,7 @@ fn tiny_config(prediction: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };

@@ -106,6 +106,7 @@ fn config() -> Config {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };

@@ -98,14 +98,21 @@ def crop(clouds, bounds):
     return out
 
 
-def probe(tok, seen, unseen, relative=False, ridge=1e-3, bounds=None):
+def hand_origin(eps, axes):
+    """Each tick's origin of the cloud: the hand's x y z (`axes` 3), its x y with the height
+    kept (`axes` 2, `relative_axes = "xy"`), or none (0: a world-frame cloud)."""
+    hand = np.stack([t["obs"]["hand"][:3] for ep in eps for t in ep]).copy()
+    hand[:, axes:] = 0.0
+    return hand
+
+
+def probe(tok, seen, unseen, axes=0, ridge=1e-3, bounds=None):
     """Ridge regression from the cloud latent to the cube's and the pad's xy. With
-    `relative` (a model whose cloud is relative_to the hand) the clouds are taken relative to
-    the hand, as the policy runtime takes them, and so are the positions to find; with `bounds`
-    they are cropped first, as the runtime crops them."""
+    `axes` (a model whose cloud is relative_to the hand, `hand_origin`) the clouds are taken
+    relative to the hand, as the policy runtime takes them, and so are the positions to find;
+    with `bounds` they are cropped first, as the runtime crops them."""
     def data(eps):
-        hand = np.stack([t["obs"]["hand"][:3] for ep in eps for t in ep])
-        origin = hand if relative else np.zeros_like(hand)
+        origin = hand_origin(eps, axes)
         clouds = crop(np.stack([t["obs"]["cloud"] for ep in eps for t in ep]), bounds)
         clouds = clouds - origin[:, None]
         z = np.concatenate([tok.encode(clouds[i:i + 256].astype(np.float32))
@@ -127,13 +134,12 @@ def probe(tok, seen, unseen, relative=False, ridge=1e-3, bounds=None):
             for n, r, b in zip(names, rmse, base)}
 
 
-def jump_sensitivity(tok, eps, relative=False, moved=26, seed=0, bounds=None):
+def jump_sensitivity(tok, eps, axes=0, moved=26, seed=0, bounds=None):
     """How far the latent moves when `moved` of the 256 points (a tenth) jump to random
     workspace positions, in units of how far it moves from one tick to the next on clean
     clouds (the median of each): above 1, a jump stands out of the latent's own motion."""
     rng = np.random.default_rng(seed)
-    hand = np.stack([t["obs"]["hand"][:3] for ep in eps for t in ep])
-    origin = hand if relative else np.zeros_like(hand)
+    origin = hand_origin(eps, axes)
     clouds = np.stack([t["obs"]["cloud"] for ep in eps for t in ep])
     jumped = clouds.copy()
     for c in jumped:
@@ -180,11 +186,12 @@ def main(argv=None):
     if a.tokenizer and "cloud" in names:
         mods = model.config["modalities"]
         cloud = next(m for m in mods if m["name"] == "cloud")
-        relative, bounds = bool(cloud.get("relative_to")), cloud.get("bounds")
+        axes = len(cloud.get("relative_axes", "xyz")) if cloud.get("relative_to") else 0
+        bounds = cloud.get("bounds")
         tok = forcing.Tokenizer(a.tokenizer)
         fresh = expert_episodes(a.seed, 10, first_draw=1_000_000)[0]
-        out["probe"] = probe(tok, expert_episodes(a.seed, 20)[0], fresh, relative, bounds=bounds)
-        out["jump"] = jump_sensitivity(tok, fresh[:3], relative, bounds=bounds)
+        out["probe"] = probe(tok, expert_episodes(a.seed, 20)[0], fresh, axes, bounds=bounds)
+        out["jump"] = jump_sensitivity(tok, fresh[:3], axes, bounds=bounds)
     if a.json:
         print(json.dumps(out))
         return 0

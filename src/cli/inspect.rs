@@ -147,6 +147,9 @@ fn print_model(c: &Config, params: usize) {
         }
         if let Some(r) = &m.relative_to {
             extra += &format!(", relative to {r}");
+            if !m.relative_axes.is_xyz() {
+                extra += " in x y";
+            }
         }
         if let Some(s) = m.image {
             let kind = if s.depth { "depth" } else { "image" };

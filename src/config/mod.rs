@@ -53,6 +53,33 @@ impl Prediction {
 /// cloud's own (recorded) frame (`data::frame::crop`).
 pub type Bounds = [[f32; 3]; 2];
 
+/// The coordinates of the origin a `relative_to` cloud is taken relative
+/// to. `xy` keeps the recorded heights: on a tabletop, what is on the table
+/// and what is above it stay apart by height in every cloud, which a
+/// per-point encoder can only tell when the height is not relative to a
+/// moving hand.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RelativeAxes {
+    #[default]
+    Xyz,
+    Xy,
+}
+
+impl RelativeAxes {
+    /// How many of the origin's leading values (x y z) are subtracted.
+    pub fn count(self) -> usize {
+        match self {
+            RelativeAxes::Xyz => 3,
+            RelativeAxes::Xy => 2,
+        }
+    }
+
+    pub fn is_xyz(&self) -> bool {
+        *self == RelativeAxes::Xyz
+    }
+}
+
 /// Whether `b` is a box: finite corners, min ≤ max on every axis.
 pub fn valid_bounds(b: &Bounds) -> bool {
     (0..3).all(|a| b[0][a].is_finite() && b[1][a].is_finite() && b[0][a] <= b[1][a])
@@ -69,6 +96,11 @@ pub struct Modality {
     /// before the tokenizer sees them (docs/data.md, "relative_to").
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub relative_to: Option<String>,
+    /// Which of that position's coordinates are subtracted (docs/data.md,
+    /// "relative_axes"): all three, or x and y only, so heights stay in the
+    /// recorded frame.
+    #[serde(default, skip_serializing_if = "RelativeAxes::is_xyz")]
+    pub relative_axes: RelativeAxes,
     /// A point cloud cropped to this box (`[[x, y, z] min, [x, y, z] max]`,
     /// the recorded frame, before `relative_to`) and resampled to its point
     /// count (docs/data.md, "bounds").
@@ -318,6 +350,11 @@ impl Config {
                     m.name
                 );
             }
+            ensure!(
+                m.relative_to.is_some() || m.relative_axes.is_xyz(),
+                "bad config: modality '{}' has relative_axes but no relative_to",
+                m.name
+            );
             if let Some(r) = &m.relative_to {
                 let Some(origin) = self.modalities.iter().find(|o| &o.name == r) else {
                     bail!(

@@ -10,7 +10,7 @@ use super::msgs::{Msg, MsgType, ALL_TYPES};
 use super::schema;
 use super::window::{self, Windows};
 use crate::config::ImageShape;
-use crate::config::{Modality, Role};
+use crate::config::{Modality, RelativeAxes, Role};
 use crate::error::{Error, Result};
 use crate::model::Stats;
 use crate::{bail, ensure};
@@ -46,6 +46,8 @@ struct ModalityToml {
     /// A PointCloud2 modality's points are taken relative to this
     /// PoseStamped modality's position at the same tick.
     relative_to: Option<String>,
+    /// Its x y z, or x y only.
+    relative_axes: Option<RelativeAxes>,
     /// A PointCloud2 modality's points outside this box are dropped.
     bounds: Option<Bounds>,
 }
@@ -60,6 +62,8 @@ pub struct ModalityInfo {
     pub dim: usize,
     /// The PoseStamped modality whose position the points are relative to.
     pub relative_to: Option<String>,
+    /// Which of its coordinates are subtracted.
+    pub relative_axes: RelativeAxes,
     /// The box a point cloud is cropped to.
     pub bounds: Option<Bounds>,
     /// A camera modality's frame layout.
@@ -159,6 +163,11 @@ impl Dataset {
                     m.name
                 );
             }
+            ensure!(
+                m.relative_axes.is_none() || m.relative_to.is_some(),
+                "{file}: modality '{}' has relative_axes but no relative_to",
+                m.name
+            );
             if let Some(r) = &m.relative_to {
                 ensure!(
                     cfg.modality.iter().any(|o| &o.name == r && o.relative_to.is_none()),
@@ -212,6 +221,7 @@ impl Dataset {
                     dim: ex.dim().expect("known after the first message"),
                     image: ex.image.as_ref().and_then(|s| s.shape()),
                     relative_to: s.toml.relative_to,
+                    relative_axes: s.toml.relative_axes.unwrap_or_default(),
                     bounds: s.toml.bounds,
                     msg_type: ex.ty,
                     name: s.toml.name,
@@ -240,6 +250,7 @@ impl Dataset {
                 dim: m.dim,
                 role: m.role,
                 relative_to: m.relative_to.clone(),
+                relative_axes: m.relative_axes,
                 bounds: m.bounds,
                 image: m.image,
             })
@@ -344,6 +355,9 @@ impl Dataset {
                 });
                 if let Some(r) = &m.relative_to {
                     j["relative_to"] = r.as_str().into();
+                    if !m.relative_axes.is_xyz() {
+                        j["relative_axes"] = "xy".into();
+                    }
                 }
                 if let Some(b) = &m.bounds {
                     j["bounds"] = serde_json::json!(b);
@@ -454,10 +468,11 @@ fn make_relative(path: &Path, slots: &[Slot], data: &mut [f32]) -> Result<()> {
             path.display(),
             spans[o].len()
         );
+        let axes = slot.toml.relative_axes.unwrap_or_default().count();
         for row in data.chunks_exact_mut(width) {
             let at = spans[o].start;
             let origin = [row[at], row[at + 1], row[at + 2]];
-            frame::relative_to(&mut row[spans[m].clone()], &origin);
+            frame::relative_to(&mut row[spans[m].clone()], &origin[..axes]);
         }
     }
     Ok(())

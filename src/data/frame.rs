@@ -29,8 +29,8 @@ pub fn crop(points: &[f32], bounds: &Bounds, count: usize) -> Option<Vec<f32>> {
     Some(out)
 }
 
-/// Subtracts `origin`'s first three values (x y z) from every point of
-/// `points` (x y z triples).
+/// Subtracts `origin`'s values (x y z, or x y for `relative_axes = "xy"`)
+/// from every point of `points` (x y z triples).
 pub fn relative_to(points: &mut [f32], origin: &[f32]) {
     for p in points.chunks_exact_mut(3) {
         for (v, o) in p.iter_mut().zip(origin) {

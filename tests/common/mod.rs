@@ -79,6 +79,7 @@ pub fn random_config(rng: &mut Rng, prediction: Prediction) -> Config {
             dim: 1 + rng.below(7) as usize,
             role: roles[rng.below(4) as usize],
             relative_to: None,
+            relative_axes: Default::default(),
             bounds: None,
             image: None,
         })
@@ -109,6 +110,7 @@ pub fn policy_config(prediction: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };

@@ -407,6 +407,7 @@ pub fn config(senses: &[&str], extra: Value) -> Config {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };

@@ -56,6 +56,7 @@ pub fn tiny_config(prediction: Option<forcing::config::Prediction>) -> Config {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };

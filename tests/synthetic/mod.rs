@@ -20,6 +20,7 @@ pub fn config(prediction: Prediction) -> Config {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };
