@@ -24,6 +24,7 @@ fn config() -> Config {
         dim,
         role,
         relative_to: None,
+        relative_axes: Default::default(),
         bounds: None,
         image: None,
     };
@@ -186,13 +187,20 @@ fn encoder_gradient_matches_central_differences() {
     let enc_norm: f64 = grads[n_model..].iter().map(|&g| (g as f64).powi(2)).sum();
     assert!(enc_norm > 0.0, "the encoder got no gradient");
     let mut rng = Rng::new(seed ^ 2);
-    for probe in 0..3 {
-        // A random direction over the encoder's parameters only: the
-        // denoiser's own gradient is checked in train_grad.rs.
+    let mut resolved = 0;
+    let n_enc = (p0.len() - n_model) as f64;
+    for probe in 0..5 {
+        // Directions over the encoder's parameters only (the denoiser's own
+        // gradient is checked in train_grad.rs): first the gradient's own,
+        // scaled to a random direction's length, whose slope stands above
+        // the f32 loss's resolution where a random one's may not; then
+        // random ones.
         let dir: Vec<f32> = (0..p0.len())
             .map(|i| {
                 if i < n_model {
                     0.0
+                } else if probe == 0 {
+                    (grads[i] as f64 * (n_enc / enc_norm).sqrt()) as f32
                 } else {
                     rng.normal() as f32
                 }
@@ -230,13 +238,23 @@ fn encoder_gradient_matches_central_differences() {
                 (err, numeric)
             })
             .fold((f64::MAX, 0.0), |a, b| if b.0 < a.0 { b } else { a });
+        // The loss is an f32: a difference over the larger step resolves the
+        // slope only to about two of its ulps over the step, which a small
+        // projection of the gradient can come near.
+        let resolution = 2.0 * (l0.abs() * f32::EPSILON as f64) / 1e-3;
+        let rel_resolution = resolution / analytic.abs().max(err.1.abs()).max(1e-4);
+        resolved += (rel_resolution < 0.05) as usize;
         assert!(
-            err.0 < 0.05,
-            "probe {probe}: analytic {analytic:e} vs central difference {:e} (rel {:.3})",
+            err.0 < 0.05 + rel_resolution,
+            "probe {probe}: analytic {analytic:e} vs central difference {:e} (rel {:.3}, f32 resolution {rel_resolution:.3})",
             err.1,
             err.0
         );
     }
+    assert!(
+        resolved > 0,
+        "no probe's slope stood above the f32 loss's resolution"
+    );
 }
 
 #[test]
