@@ -609,6 +609,24 @@ topic = "/task/objects_hand"   # std_msgs/msg/Float32MultiArray: cube - hand x y
 """
 
 
+# The cloud as a policy reads it best here (docs/benchmarks.md, "A supervised latent"): relative
+# to the hand in x and y with the recorded heights kept, and the table cropped away. The policy
+# trains on dataset_cloud_xy.toml; its tokenizer on dataset_supervised.toml, the same with the
+# objects relative to the hand as a privileged modality that `tokenizer train --supervise
+# objects_hand` teaches the latent to carry. Nothing privileged is read at run time.
+CLOUD_XY_TOML = DATASET_TOML.replace(
+    "# Pick-and-place", "# The cloud relative to the hand in x y: pick-and-place").replace(
+    "points = 256\n", 'points = 256\nrelative_to = "hand"\nrelative_axes = "xy"\n'
+    "bounds = [[0.15, -0.35, 0.005], [0.85, 0.35, 0.4]]\n")
+SUPERVISED_TOML = CLOUD_XY_TOML.replace(
+    "# The cloud relative", "# Its tokenizer's supervision, the cloud relative") + """
+[[modality]]
+name = "objects_hand"
+role = "privileged"
+topic = "/task/objects_hand"   # std_msgs/msg/Float32MultiArray: cube - hand x y z, pad - hand x y
+"""
+
+
 def generate(out_dir, episodes, seed, anomalies=False, log=None):
     """Writes `episodes` episodes and dataset.toml into out_dir (and anomalies.json with
     anomalies). A demonstration set keeps only the expert's successes, drawing seeds
@@ -648,6 +666,8 @@ def generate(out_dir, episodes, seed, anomalies=False, log=None):
     (out / "dataset.toml").write_text(DATASET_TOML)
     (out / "dataset_oracle.toml").write_text(ORACLE_TOML)
     (out / "dataset_state.toml").write_text(STATE_TOML)
+    (out / "dataset_cloud_xy.toml").write_text(CLOUD_XY_TOML)
+    (out / "dataset_supervised.toml").write_text(SUPERVISED_TOML)
     if anomalies:
         # One episode a line, as docs/monitor.md shows the format.
         body = ",\n".join("  " + json.dumps(e) for e in labels)

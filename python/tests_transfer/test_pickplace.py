@@ -318,6 +318,12 @@ def test_forcing_reads_the_dataset(demo_set):
     state = inspect(out / "dataset_state.toml")
     assert [(m["name"], m["dim"]) for m in state["modalities"]] == [
         ("hand", 4), ("wrench", 6), ("action", 4), ("progress", 1), ("objects_hand", 5)]
+    sup = inspect(out / "dataset_supervised.toml")
+    cloud = next(m for m in sup["modalities"] if m["name"] == "cloud")
+    assert cloud["relative_to"] == "hand" and cloud["relative_axes"] == "xy"
+    assert [(m["name"], m["dim"]) for m in sup["modalities"]][5:] == [("objects_hand", 5)]
+    xy = inspect(out / "dataset_cloud_xy.toml")
+    assert xy["modalities"] == sup["modalities"][:5] and xy["steps"] == info["steps"]
 
 
 def test_forcing_reads_the_anomaly_set(anomaly_set):
