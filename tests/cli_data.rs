@@ -273,6 +273,12 @@ fn cloud_shift_changes_training_and_bad_values_are_refused() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
+/// A tiny point cloud tokenizer config with a latent of `z` values, at `path`.
+fn tiny_tokenizer_config(path: &Path, z: usize) {
+    let json = format!(r#"{{"encoder_mlp":[16,16],"encoder_head":[8],"z":{z},"decoder":[16,16]}}"#);
+    std::fs::write(path, json).unwrap();
+}
+
 /// `tokenizer train --supervise`: a vector modality supervises the latent
 /// (another tokenizer than the plain run's), and a name that is missing, a
 /// point cloud, or wider than the latent is refused in one line.
@@ -280,11 +286,7 @@ fn cloud_shift_changes_training_and_bad_values_are_refused() {
 fn tokenizer_supervision_trains_and_bad_names_are_refused() {
     let d = tmp("supervise");
     let tcfg = d.join("tok.json");
-    std::fs::write(
-        &tcfg,
-        r#"{"encoder_mlp":[16,16],"encoder_head":[8],"z":8,"decoder":[16,16]}"#,
-    )
-    .unwrap();
+    tiny_tokenizer_config(&tcfg, 8);
     let data = fixture();
     let train = |output: &Path, extra: &[&str]| {
         let mut args = vec![
@@ -342,11 +344,7 @@ fn tokenizer_supervision_trains_and_bad_names_are_refused() {
         &never,
         "'cloud' is a point cloud or camera modality",
     );
-    std::fs::write(
-        &tcfg,
-        r#"{"encoder_mlp":[16,16],"encoder_head":[8],"z":4,"decoder":[16,16]}"#,
-    )
-    .unwrap();
+    tiny_tokenizer_config(&tcfg, 4);
     refused(
         train(&never, &["--supervise", "pose"]),
         &never,
@@ -359,11 +357,7 @@ fn tokenizer_supervision_trains_and_bad_names_are_refused() {
 fn tokenizer_trains_encodes_decodes_and_feeds_training() {
     let d = tmp("tok");
     let tcfg = d.join("tok.json");
-    std::fs::write(
-        &tcfg,
-        r#"{"encoder_mlp":[16,16],"encoder_head":[8],"z":5,"decoder":[16,16]}"#,
-    )
-    .unwrap();
+    tiny_tokenizer_config(&tcfg, 5);
     let tok = d.join("tok.safetensors");
     let never = d.join("never.safetensors");
     let train = |output: &Path, lr_end: &str| {

@@ -493,6 +493,32 @@ fn a_relative_cloud_is_shifted_by_the_pose_before_the_model_sees_it() {
     );
 }
 
+/// `rt` fed the raw cloud `points` and `reference` fed the cloud as `rt`
+/// should place it (`placed`), both beside `pose`, plan alike at step `t`.
+fn same_plan(
+    rt: &mut PolicyRuntime,
+    reference: &mut PolicyRuntime,
+    points: Vec<f32>,
+    placed: Vec<f32>,
+    pose: Vec<f32>,
+    t: usize,
+) {
+    rt.observe(&[
+        Reading::Points(points),
+        Reading::Missing,
+        Reading::Features(pose.clone()),
+    ])
+    .unwrap();
+    reference
+        .observe(&[
+            Reading::Points(placed),
+            Reading::Missing,
+            Reading::Features(pose),
+        ])
+        .unwrap();
+    assert_eq!(rt.act().unwrap(), reference.act().unwrap(), "step {t}");
+}
+
 /// `relative_axes = "xy"`: the runtime subtracts the pose's x and y only,
 /// and every point keeps its height.
 #[test]
@@ -510,20 +536,7 @@ fn an_xy_relative_cloud_keeps_its_heights() {
             .enumerate()
             .map(|(i, p)| if i % 3 == 2 { *p } else { p - pose[i % 3] })
             .collect();
-        rt.observe(&[
-            Reading::Points(points),
-            Reading::Missing,
-            Reading::Features(pose.clone()),
-        ])
-        .unwrap();
-        reference
-            .observe(&[
-                Reading::Points(shifted),
-                Reading::Missing,
-                Reading::Features(pose),
-            ])
-            .unwrap();
-        assert_eq!(rt.act().unwrap(), reference.act().unwrap(), "step {t}");
+        same_plan(&mut rt, &mut reference, points, shifted, pose, t);
     }
 }
 
@@ -560,20 +573,7 @@ fn a_cropped_cloud_keeps_the_points_inside_before_it_is_placed() {
             .enumerate()
             .map(|(i, p)| p - pose[i % 3])
             .collect();
-        rt.observe(&[
-            Reading::Points(points),
-            Reading::Missing,
-            Reading::Features(pose.clone()),
-        ])
-        .unwrap();
-        reference
-            .observe(&[
-                Reading::Points(placed),
-                Reading::Missing,
-                Reading::Features(pose),
-            ])
-            .unwrap();
-        assert_eq!(rt.act().unwrap(), reference.act().unwrap(), "step {t}");
+        same_plan(&mut rt, &mut reference, points, placed, pose, t);
     }
     let outside = vec![-1.0, 0.0, 0.0, -2.0, 0.0, 0.0];
     let e = rt
