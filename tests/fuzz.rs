@@ -312,6 +312,16 @@ fn write_seeds() {
             )
             .as_bytes(),
     );
+    write(
+        &r.join("dataset_toml"),
+        "relative_xy.toml",
+        DATASET_TOML
+            .replace(
+                "relative_to = \"pose\"",
+                "relative_to = \"pose\"\nrelative_axes = \"xy\"",
+            )
+            .as_bytes(),
+    );
 
     let cdr = r.join("cdr");
     for ty in ALL_TYPES {
@@ -344,6 +354,12 @@ fn write_seeds() {
     write(
         &r.join("config_json"),
         "v_cropped.json",
+        cfg.to_json().as_bytes(),
+    );
+    cfg.modalities[0].relative_axes = forcing::config::RelativeAxes::Xy;
+    write(
+        &r.join("config_json"),
+        "v_relative_xy.json",
         cfg.to_json().as_bytes(),
     );
 
