@@ -380,8 +380,10 @@ pub(super) fn train_on(
         }
     }
     let count = w.batch * picked.len();
+    // Standardised as the denoiser's features are, so every supervised
+    // value weighs alike.
     if let Some(j) = supervised {
-        standardise(&mut targets, outs[j].dim);
+        crate::prepare::stats(&targets, outs[j].dim).normalize(&mut targets);
     }
     let sup = supervised.map(|j| Supervision {
         targets: &targets,
@@ -407,32 +409,6 @@ pub(super) fn train_on(
     )?;
     bar.finish();
     Ok((tok, count, n))
-}
-
-/// Each column of `v: [rows, dim]` to zero mean and unit variance (a
-/// constant column to zero), so every supervised value weighs alike.
-fn standardise(v: &mut [f32], dim: usize) {
-    let rows = (v.len() / dim).max(1) as f64;
-    for c in 0..dim {
-        let mean = v
-            .iter()
-            .skip(c)
-            .step_by(dim)
-            .map(|&x| x as f64)
-            .sum::<f64>()
-            / rows;
-        let var = v
-            .iter()
-            .skip(c)
-            .step_by(dim)
-            .map(|&x| (x as f64 - mean).powi(2))
-            .sum::<f64>()
-            / rows;
-        let scale = if var > 1e-12 { 1.0 / var.sqrt() } else { 0.0 };
-        for x in v.iter_mut().skip(c).step_by(dim) {
-            *x = ((*x as f64 - mean) * scale) as f32;
-        }
-    }
 }
 
 /// Every frame of the camera modality `i` of `ds` (`[n, C, H, W]`), with
