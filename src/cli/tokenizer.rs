@@ -385,11 +385,13 @@ pub(super) fn train_on(
     if let Some(j) = supervised {
         crate::prepare::stats(&targets, outs[j].dim).normalize(&mut targets);
     }
-    let sup = supervised.map(|j| Supervision {
-        targets: &targets,
-        dim: outs[j].dim,
-        weight: o.supervise.as_ref().map_or(0.0, |s| s.1),
-    });
+    let sup = supervised
+        .zip(o.supervise.as_ref())
+        .map(|(j, &(_, weight))| Supervision {
+            targets: &targets,
+            dim: outs[j].dim,
+            weight,
+        });
     let mut tok = Tokenizer::init(cfg, o.seed)?;
     tok.fit_affine(&clouds, count, n)?;
     let bar = super::progress::bar(o.steps as u64, "tokenizer");
