@@ -82,7 +82,7 @@ fn main() -> forcing::Result<()> {
             obs.pc_full.clone(),
         ];
         for c in &mut clouds {
-            forcing::data::frame::relative_to(c, origin);
+            forcing::data::frame::relative_to(c, origin, Default::default());
         }
         for (k, pts) in clouds.iter().enumerate() {
             let z = tok.encode(pts, 1, pts.len() / 3)?;

@@ -248,8 +248,7 @@ pub fn tick_features(
                         "modality '{}': the insertion task places clouds relative to 'proprio' only, not '{r}'",
                         m.name
                     );
-                    let axes = m.relative_axes.count();
-                    crate::data::frame::relative_to(&mut pts, &tick.obs.proprio[..axes]);
+                    crate::data::frame::relative_to(&mut pts, &tick.obs.proprio, m.relative_axes);
                 }
                 match &enc.cloud {
                     Some(t) if pts.len() != m.dim => t.encode(&pts, 1, pts.len() / 3)?,

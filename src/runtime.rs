@@ -355,8 +355,8 @@ impl History {
                         // missing this step: it is discarded with it.
                         match &readings[c.modality_index(r)?] {
                             Reading::Features(origin) if origin.len() >= 3 => {
-                                let axes = c.modalities[m].relative_axes.count();
-                                crate::data::frame::relative_to(&mut p, &origin[..axes])
+                                let axes = c.modalities[m].relative_axes;
+                                crate::data::frame::relative_to(&mut p, origin, axes)
                             }
                             Reading::Missing => continue,
                             _ => bail!("modality '{name}' is relative_to '{r}', whose reading is not a position (x y z features)"),

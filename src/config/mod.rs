@@ -75,6 +75,14 @@ impl RelativeAxes {
         }
     }
 
+    /// As the dataset TOML and the model config spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            RelativeAxes::Xyz => "xyz",
+            RelativeAxes::Xy => "xy",
+        }
+    }
+
     pub fn is_xyz(&self) -> bool {
         *self == RelativeAxes::Xyz
     }

@@ -356,7 +356,7 @@ impl Dataset {
                 if let Some(r) = &m.relative_to {
                     j["relative_to"] = r.as_str().into();
                     if !m.relative_axes.is_xyz() {
-                        j["relative_axes"] = "xy".into();
+                        j["relative_axes"] = m.relative_axes.name().into();
                     }
                 }
                 if let Some(b) = &m.bounds {
@@ -468,11 +468,11 @@ fn make_relative(path: &Path, slots: &[Slot], data: &mut [f32]) -> Result<()> {
             path.display(),
             spans[o].len()
         );
-        let axes = slot.toml.relative_axes.unwrap_or_default().count();
+        let axes = slot.toml.relative_axes.unwrap_or_default();
         for row in data.chunks_exact_mut(width) {
             let at = spans[o].start;
             let origin = [row[at], row[at + 1], row[at + 2]];
-            frame::relative_to(&mut row[spans[m].clone()], &origin[..axes]);
+            frame::relative_to(&mut row[spans[m].clone()], &origin, axes);
         }
     }
     Ok(())

@@ -6,7 +6,7 @@
 //! directly (docs/benchmarks.md: 84% → 90% closed-loop on the task). Only
 //! the translation is removed; the axes stay the world's.
 
-pub use crate::config::{valid_bounds, Bounds};
+pub use crate::config::{valid_bounds, Bounds, RelativeAxes};
 
 /// The points of `points` (x y z triples) inside `bounds` (inclusive),
 /// resampled to `count` points as the dataset reader samples a cloud
@@ -29,9 +29,10 @@ pub fn crop(points: &[f32], bounds: &Bounds, count: usize) -> Option<Vec<f32>> {
     Some(out)
 }
 
-/// Subtracts `origin`'s values (x y z, or x y for `relative_axes = "xy"`)
-/// from every point of `points` (x y z triples).
-pub fn relative_to(points: &mut [f32], origin: &[f32]) {
+/// Subtracts `origin`'s x y z (or x y for `RelativeAxes::Xy`) from every
+/// point of `points` (x y z triples); `origin` holds at least three values.
+pub fn relative_to(points: &mut [f32], origin: &[f32], axes: RelativeAxes) {
+    let origin = &origin[..axes.count()];
     for p in points.chunks_exact_mut(3) {
         for (v, o) in p.iter_mut().zip(origin) {
             *v -= o;

@@ -84,12 +84,7 @@ impl Policy {
                 ];
                 if let Some(r) = &m.relative_to {
                     e.push(("relative_to", Value::from(r.as_str())));
-                    let axes = if m.relative_axes.is_xyz() {
-                        "xyz"
-                    } else {
-                        "xy"
-                    };
-                    e.push(("relative_axes", Value::from(axes)));
+                    e.push(("relative_axes", Value::from(m.relative_axes.name())));
                 }
                 if let Some(b) = &m.bounds {
                     let corner = |c: &[f32; 3]| {

@@ -99,6 +99,23 @@ pub struct Supervision<'a> {
 }
 
 impl Supervision<'_> {
+    /// One target row per cloud of `clouds`, no wider than the latent `z`,
+    /// and a finite weight that is not negative; `what` names the caller.
+    fn check(&self, what: &str, clouds: usize, z: usize) -> Result<()> {
+        ensure!(
+            self.dim <= z && self.targets.len() == clouds * self.dim,
+            "{what}: {} targets for {clouds} clouds of {} supervised latent values (z {z})",
+            self.targets.len(),
+            self.dim
+        );
+        ensure!(
+            self.weight.is_finite() && self.weight >= 0.0,
+            "{what}: the supervision weight must be finite and not negative, got {}",
+            self.weight
+        );
+        Ok(())
+    }
+
     /// The clouds `a..b` of the batch.
     fn part(&self, a: usize, b: usize) -> Self {
         Supervision {
@@ -142,13 +159,7 @@ impl Tokenizer {
     ) -> Result<f32> {
         check_batch(x0, batch, n, t, noise)?;
         if let Some(s) = &sup {
-            ensure!(
-                s.dim <= self.config.z && s.targets.len() == batch * s.dim,
-                "loss_and_grad: {} targets for {batch} clouds of {} supervised latent values (z {})",
-                s.targets.len(),
-                s.dim,
-                self.config.z
-            );
+            s.check("loss_and_grad", batch, self.config.z)?;
         }
         ensure!(
             grad.len() == self.params.len(),
@@ -243,12 +254,7 @@ impl Tokenizer {
         use rayon::prelude::*;
         check_batch(x0, batch, n, t, noise)?;
         if let Some(s) = &sup {
-            ensure!(
-                s.targets.len() == batch * s.dim,
-                "loss_and_grad: {} targets for {batch} clouds of {} supervised latent values",
-                s.targets.len(),
-                s.dim
-            );
+            s.check("loss_and_grad", batch, self.config.z)?;
         }
         ensure!(
             !parts.is_empty() && parts.iter().all(|p| p.len() == grad.len()),
@@ -310,18 +316,7 @@ impl Tokenizer {
         ensure!(batch > 0, "train: batch must be positive");
         lr.check()?;
         if let Some(s) = &sup {
-            ensure!(
-                s.dim <= self.config.z && s.targets.len() == n_clouds * s.dim,
-                "train: {} targets for {n_clouds} clouds of {} supervised latent values (z {})",
-                s.targets.len(),
-                s.dim,
-                self.config.z
-            );
-            ensure!(
-                s.weight.is_finite() && s.weight >= 0.0,
-                "train: the supervision weight must be finite and not negative, got {}",
-                s.weight
-            );
+            s.check("train", n_clouds, self.config.z)?;
         }
         let mapped = self.affine.map(clouds);
         let per = n_points * 3;
