@@ -1,6 +1,6 @@
 // Anomaly KL reduction (SPEC §4, MDF eq. 2). `kl`: one thread per scored
-// entry of a chunk (sweep: the one corrupted entry of each window; global:
-// every entry), ‖ε − ε̂‖² over the entry's d_m features, times the level's
+// entry of a chunk (sweep and isolated sweep: the one scored entry of each
+// window; global: every entry), ‖ε − ε̂‖² over the entry's d_m features, times the level's
 // KL weight, over d_m, into contrib [|I|, B, T, M] at the job's slot.
 // `accumulate`: score[b, t, m] += Σ_l contrib[l, b, t, m], one thread per
 // score, so no two threads ever write the same value (no atomics needed).
@@ -38,7 +38,7 @@ fn kl(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nw
     var w: u32;
     var e: u32;
     var slot: u32;
-    if (p.mode == 0u) {
+    if (p.mode != 1u) {
         w = idx;
         slot = p.job0 + w;
         e = slot % tm;

@@ -5,7 +5,8 @@
 // device. The level matrix is generated here as well, one thread per entry,
 // and written as the condition levels the embedding's token gather reads:
 //   sweep (mode 0): window w is job (l, b, t, m): only (t, m) at I[l];
-//   global (mode 1): window w is job (l, b): every entry at I[l].
+//   global (mode 1): window w is job (l, b): every entry at I[l];
+//   isolated (mode 2): as the sweep, and the other modalities of step t at K.
 
 // JobParams and Level are in prelude.wgsl.
 @group(0) @binding(0) var<uniform> p: JobParams;
@@ -25,11 +26,14 @@ fn level_of(w: u32, t: u32, m: u32) -> u32 {
         return 0u;
     }
     let tm = p.steps * p.m;
-    if (p.mode == 0u) {
+    if (p.mode != 1u) {
         let l = job / (p.batch * tm);
         let e = job % tm;
         if (e == t * p.m + m) {
             return lv[l].level;
+        }
+        if (p.mode == 2u && e / p.m == t) {
+            return p.top;
         }
         return 0u;
     }
@@ -39,7 +43,7 @@ fn level_of(w: u32, t: u32, m: u32) -> u32 {
 // The batch element whose clean window window w corrupts.
 fn source_of(w: u32) -> u32 {
     let job = min(p.job0 + w, p.jobs - 1u);
-    if (p.mode == 0u) {
+    if (p.mode != 1u) {
         return (job / (p.steps * p.m)) % p.batch;
     }
     return job % p.batch;

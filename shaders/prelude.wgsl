@@ -28,7 +28,7 @@ struct JobParams {
     dx: u32,
     m: u32,
     batch: u32,
-    // 0 sweep, 1 global.
+    // 0 sweep, 1 global, 2 isolated sweep.
     mode: u32,
     // Jobs before this chunk; written before each chunk is submitted.
     job0: u32,
@@ -36,7 +36,8 @@ struct JobParams {
     // 0 epsilon, 1 v_prediction, 2 sample.
     prediction: u32,
     n_levels: u32,
-    _pad0: u32,
+    // K, the level the isolated sweep hides the scored entry's step at.
+    top: u32,
     _pad1: u32,
 }
 

@@ -3,6 +3,10 @@
 //! KL between the DDPM posterior and the model's reverse step, and average.
 //! The sweep corrupts one entry at a time (all others clean) and runs every
 //! corruption of a chunk as one batch; global corrupts all entries at once.
+//! The isolated sweep is the sweep with the corrupted entry's step hidden:
+//! the other modalities of that step are at the top level K, so an entry is
+//! judged by the other steps only, and one corrupted reading cannot make
+//! the readings taken beside it look anomalous (docs/spec-notes.md).
 
 use crate::error::Result;
 use crate::forward::Forward;
@@ -10,11 +14,15 @@ use crate::prediction::{eps_hat, LevelCoeffs};
 use crate::rng::Rng;
 use crate::schedule::Schedule;
 use crate::{bail, ensure};
+use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Scoring {
+    #[default]
     Sweep,
     Global,
+    Isolated,
 }
 
 impl Scoring {
@@ -22,7 +30,8 @@ impl Scoring {
         match s {
             "sweep" => Ok(Scoring::Sweep),
             "global" => Ok(Scoring::Global),
-            _ => bail!("unknown anomaly mode '{s}' (expected sweep or global)"),
+            "isolated" => Ok(Scoring::Isolated),
+            _ => bail!("unknown anomaly mode '{s}' (expected sweep, global or isolated)"),
         }
     }
 }
@@ -133,13 +142,14 @@ pub fn anomaly(
             }
         };
         match opts.scoring {
-            Scoring::Sweep => sweep(
+            Scoring::Sweep | Scoring::Isolated => sweep(
                 f,
                 x,
                 eps,
                 batch,
                 steps,
                 &opts.levels,
+                opts.scoring == Scoring::Isolated,
                 &schedule,
                 &spans,
                 &mut score,
@@ -196,6 +206,7 @@ fn sweep(
     batch: usize,
     steps: usize,
     levels: &[usize],
+    isolate: bool,
     schedule: &Schedule,
     spans: &[std::ops::Range<usize>],
     score: &mut [f64],
@@ -205,6 +216,8 @@ fn sweep(
     let m_count = spans.len();
     let dx = spans.last().map_or(0, |s| s.end);
     let window = steps * dx;
+    let top = schedule.abar.len() - 1;
+    let hidden = LevelCoeffs::new(schedule.abar[top]);
     // Every corruption (b, level, t, m), in that order.
     let jobs: Vec<(usize, usize, usize, usize)> = (0..batch)
         .flat_map(|b| {
@@ -222,10 +235,17 @@ fn sweep(
             let dst = &mut xin[w * window..(w + 1) * window];
             dst.copy_from_slice(&x[b * window..(b + 1) * window]);
             let base = b * window + t * dx;
-            for j in spans[m].clone() {
-                dst[t * dx + j] = c.sqrt_a * x[base + j] + c.sqrt_1ma * eps[base + j];
+            for (mi, span) in spans.iter().enumerate() {
+                let (ci, level) = match (mi == m, isolate) {
+                    (true, _) => (c, i),
+                    (false, true) => (hidden, top),
+                    (false, false) => continue,
+                };
+                for j in span.clone() {
+                    dst[t * dx + j] = ci.sqrt_a * x[base + j] + ci.sqrt_1ma * eps[base + j];
+                }
+                lv[w * steps * m_count + t * m_count + mi] = level as u32;
             }
-            lv[w * steps * m_count + t * m_count + m] = i as u32;
         }
         let mut out = vec![0.0f32; n * window];
         f.forward(&xin, &lv, n, steps, &mut out)?;

@@ -4,9 +4,11 @@
 //! wide point cloud latent against a one-dimensional reward), so each
 //! modality's scores are centred and scaled on held-out clean windows, and
 //! an alarm threshold per modality is set at a chosen false-alarm rate on
-//! those same entries.
+//! those same entries. An attributed monitor also runs the isolated sweep
+//! (`anomaly::Scoring::Isolated`), calibrated alike, to say which modality
+//! of the step the sweep points at is the anomalous one.
 
-use crate::anomaly::AnomalyOptions;
+use crate::anomaly::{AnomalyOptions, Scoring};
 use crate::error::{Error, Result};
 use crate::{bail, ensure};
 use serde::{Deserialize, Serialize};
@@ -61,12 +63,44 @@ pub struct Calibration {
     /// Noise samples per level.
     pub samples: usize,
     pub seed: u64,
+    /// How the argmax is found; a file without it is a sweep monitor.
+    #[serde(default)]
+    pub scoring: MonitorScoring,
     /// The per-entry false-alarm rate the thresholds were set at.
     pub false_alarm: f64,
     /// Held-out clean episodes and windows the calibration was fitted on.
     pub held_out_episodes: usize,
     pub held_out_windows: usize,
+    /// The sweep's calibration: scores and alarms.
     pub modalities: Vec<ModalityCalibration>,
+    /// The isolated sweep's calibration of an attributed monitor (its
+    /// thresholds are not used).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub attribution: Option<Vec<ModalityCalibration>>,
+}
+
+/// How a monitor localises an anomaly.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MonitorScoring {
+    /// MDF's sweep: the argmax of its calibrated scores.
+    #[default]
+    Sweep,
+    /// The step of the sweep's argmax, and at that step the modality whose
+    /// isolated-sweep score is highest: the sweep detects (a step's other
+    /// readings help judge an entry), the isolated sweep attributes (one bad
+    /// reading cannot implicate the readings taken with it).
+    Attributed,
+}
+
+impl MonitorScoring {
+    pub fn parse(s: &str) -> Result<MonitorScoring> {
+        match s {
+            "sweep" => Ok(MonitorScoring::Sweep),
+            "attributed" => Ok(MonitorScoring::Attributed),
+            _ => bail!("unknown monitor scoring '{s}' (expected sweep or attributed)"),
+        }
+    }
 }
 
 /// The `q` quantile of `v` (linear between order statistics); `v` is
@@ -79,14 +113,66 @@ fn quantile(v: &mut [f32], q: f64) -> f32 {
     v[lo] + f * (v[hi] - v[lo])
 }
 
+/// Per modality: the median and 1.4826 × the median absolute deviation of
+/// raw scores `[B, T, M]`, and the threshold at the `1 − false_alarm`
+/// quantile of the calibrated scores.
+fn fit_modalities(
+    raw: &[f32],
+    names: &[String],
+    window: usize,
+    false_alarm: f64,
+) -> Result<Vec<ModalityCalibration>> {
+    let m_count = names.len();
+    ensure!(
+        !raw.is_empty() && raw.len().is_multiple_of(m_count * window),
+        "calibration scores do not fill whole windows of {window} steps × {m_count} modalities"
+    );
+    if let Some(i) = raw.iter().position(|v| !v.is_finite()) {
+        bail!("calibration score {i} is not finite");
+    }
+    let mut modalities = Vec::with_capacity(m_count);
+    for (m, name) in names.iter().enumerate() {
+        let mut v: Vec<f32> = raw.iter().skip(m).step_by(m_count).copied().collect();
+        let center = quantile(&mut v, 0.5);
+        let mut dev: Vec<f32> = v.iter().map(|x| (x - center).abs()).collect();
+        // A constant score (a modality the model reproduces exactly)
+        // gets a tiny scale rather than a division by zero.
+        let scale = (1.4826 * quantile(&mut dev, 0.5)).max(1e-12);
+        let mut cal: Vec<f32> = v.iter().map(|x| (x - center) / scale).collect();
+        let threshold = quantile(&mut cal, 1.0 - false_alarm);
+        modalities.push(ModalityCalibration {
+            name: name.clone(),
+            center,
+            scale,
+            threshold,
+        });
+    }
+    Ok(modalities)
+}
+
+/// `(raw − center) / scale` of scores `[B, T, M]`.
+fn apply(cal: &[ModalityCalibration], raw: &[f32]) -> Vec<f32> {
+    raw.iter()
+        .enumerate()
+        .map(|(i, &r)| {
+            let c = &cal[i % cal.len()];
+            (r - c.center) / c.scale
+        })
+        .collect()
+}
+
 impl Calibration {
     /// Fits the calibration to raw scores `[B, T, M]` of clean held-out
     /// windows: per modality the median and 1.4826 × the median absolute
     /// deviation (a standard deviation for Gaussian scores, unmoved by the
     /// heavy upper tail anomaly scores have), then the threshold at the
     /// `1 − false_alarm` quantile of the calibrated clean scores.
+    /// `isolated` holds the isolated sweep's raw scores of the same windows
+    /// for an attributed monitor.
+    #[allow(clippy::too_many_arguments)]
     pub fn fit(
         raw: &[f32],
+        isolated: Option<&[f32]>,
         names: &[String],
         opts: &AnomalyOptions,
         window: usize,
@@ -99,63 +185,82 @@ impl Calibration {
             false_alarm > 0.0 && false_alarm < 1.0,
             "the false-alarm rate must be in (0, 1), not {false_alarm}"
         );
-        ensure!(
-            !raw.is_empty() && raw.len().is_multiple_of(m_count * window),
-            "calibration scores do not fill whole windows of {window} steps × {m_count} modalities"
-        );
-        if let Some(i) = raw.iter().position(|v| !v.is_finite()) {
-            bail!("calibration score {i} is not finite");
-        }
-        let mut modalities = Vec::with_capacity(m_count);
-        for (m, name) in names.iter().enumerate() {
-            let mut v: Vec<f32> = raw.iter().skip(m).step_by(m_count).copied().collect();
-            let center = quantile(&mut v, 0.5);
-            let mut dev: Vec<f32> = v.iter().map(|x| (x - center).abs()).collect();
-            // A constant score (a modality the model reproduces exactly)
-            // gets a tiny scale rather than a division by zero.
-            let scale = (1.4826 * quantile(&mut dev, 0.5)).max(1e-12);
-            let mut cal: Vec<f32> = v.iter().map(|x| (x - center) / scale).collect();
-            let threshold = quantile(&mut cal, 1.0 - false_alarm);
-            modalities.push(ModalityCalibration {
-                name: name.clone(),
-                center,
-                scale,
-                threshold,
-            });
-        }
+        let attribution = match isolated {
+            Some(iso) => {
+                ensure!(
+                    iso.len() == raw.len(),
+                    "isolated scores cover {} entries, the sweep's {}",
+                    iso.len(),
+                    raw.len()
+                );
+                Some(fit_modalities(iso, names, window, false_alarm)?)
+            }
+            None => None,
+        };
         Ok(Calibration {
             format: MONITOR_FORMAT.to_string(),
             window,
             levels: opts.levels.clone(),
             samples: opts.samples,
             seed: opts.seed,
+            scoring: if attribution.is_some() {
+                MonitorScoring::Attributed
+            } else {
+                MonitorScoring::Sweep
+            },
             false_alarm,
             held_out_episodes,
             held_out_windows: raw.len() / (m_count * window),
-            modalities,
+            modalities: fit_modalities(raw, names, window, false_alarm)?,
+            attribution,
         })
     }
 
-    /// The anomaly options the monitor scores with (sweep scoring).
+    /// The anomaly options of the sweep the monitor scores with, and of the
+    /// isolated sweep an attributed monitor also runs.
     pub fn options(&self) -> AnomalyOptions {
         AnomalyOptions {
             levels: self.levels.clone(),
-            scoring: crate::anomaly::Scoring::Sweep,
+            scoring: Scoring::Sweep,
             samples: self.samples,
             seed: self.seed,
         }
     }
+    pub fn attribution_options(&self) -> Option<AnomalyOptions> {
+        (self.scoring == MonitorScoring::Attributed).then(|| AnomalyOptions {
+            scoring: Scoring::Isolated,
+            ..self.options()
+        })
+    }
 
-    /// Calibrated scores `[B, T, M]` of raw ones.
-    pub fn apply(&self, raw: &[f32]) -> Vec<f32> {
+    /// Each window's (t, m): the argmax of the calibrated sweep scores, its
+    /// modality replaced by the highest calibrated isolated score at that
+    /// step when `isolated` is given.
+    pub fn localise(
+        &self,
+        calibrated: &[f32],
+        isolated: Option<&[f32]>,
+        steps: usize,
+    ) -> Vec<(usize, usize)> {
         let m_count = self.modalities.len();
-        raw.iter()
-            .enumerate()
-            .map(|(i, &r)| {
-                let c = &self.modalities[i % m_count];
-                (r - c.center) / c.scale
-            })
-            .collect()
+        let mut at = crate::anomaly::localise(calibrated, steps, m_count);
+        if let Some(iso) = isolated {
+            for (b, (t, m)) in at.iter_mut().enumerate() {
+                let row = &iso[(b * steps + *t) * m_count..][..m_count];
+                *m = crate::anomaly::localise(row, 1, m_count)[0].1;
+            }
+        }
+        at
+    }
+
+    /// Calibrated sweep scores `[B, T, M]` of raw ones.
+    pub fn apply(&self, raw: &[f32]) -> Vec<f32> {
+        apply(&self.modalities, raw)
+    }
+
+    /// Calibrated isolated scores of an attributed monitor.
+    pub fn apply_isolated(&self, raw: &[f32]) -> Option<Vec<f32>> {
+        self.attribution.as_ref().map(|c| apply(c, raw))
     }
 
     /// 1 where a calibrated score is above its modality's threshold.
@@ -180,8 +285,22 @@ impl Calibration {
             self.false_alarm > 0.0 && self.false_alarm < 1.0,
             "false_alarm must be in (0, 1)"
         );
+        ensure!(
+            (self.scoring == MonitorScoring::Attributed) == self.attribution.is_some(),
+            "an attributed monitor, and only one, holds an `attribution` calibration"
+        );
         self.options().validate(k)?;
-        for c in &self.modalities {
+        let attribution = self.attribution.iter().flatten();
+        ensure!(
+            self.attribution
+                .as_ref()
+                .is_none_or(|a| a.len() == self.modalities.len()
+                    && a.iter()
+                        .zip(&self.modalities)
+                        .all(|(x, y)| x.name == y.name)),
+            "the attribution calibration's modalities are not the sweep's"
+        );
+        for c in self.modalities.iter().chain(attribution) {
             ensure!(
                 c.center.is_finite()
                     && c.scale.is_finite()
@@ -234,6 +353,11 @@ pub struct LabelledEpisode {
     /// The episode's file name in the dataset.
     pub file: String,
     pub anomalies: Vec<Label>,
+    /// Whether the episode's task succeeded, where the recording knows: a
+    /// failed episode is off the demonstrations' distribution without any
+    /// labelled anomaly, so `monitor eval` counts its alarms apart.
+    #[serde(default)]
+    pub success: Option<bool>,
 }
 
 /// One labelled anomaly. An unknown key is refused, so that a misspelt
@@ -274,17 +398,16 @@ pub struct PlacedLabel {
     pub magnitude: Option<f64>,
 }
 
-/// Counts per kind of how the calibrated scores `[B, T, M]` localise
-/// `labels`, and how the `alarms` `[B, T, M]` detect them (none counted for
-/// a detector without alarms).
+/// Counts per kind of how each window's localised (t, m) finds `labels`,
+/// and how the `alarms` `[B, T, M]` detect them (none counted for a
+/// detector without alarms).
 pub fn evaluate(
-    calibrated: &[f32],
+    argmax: &[(usize, usize)],
     alarms: Option<&[u8]>,
     steps: usize,
     m_count: usize,
     labels: &[PlacedLabel],
 ) -> std::collections::BTreeMap<String, KindResult> {
-    let argmax = crate::anomaly::localise(calibrated, steps, m_count);
     let mut out: std::collections::BTreeMap<String, KindResult> = Default::default();
     for l in labels {
         let r = out.entry(l.kind.clone()).or_default();
@@ -313,11 +436,12 @@ pub struct MagnitudeBin {
 /// Localisation and detection against anomaly size: each kind's labels that
 /// carry a magnitude, sorted by it and cut into `bins` bins of (nearly)
 /// equal count, so every point of the curve rests on as many anomalies as
-/// the others. `naive` is the baseline's scores on the same windows.
+/// the others. `monitor` and `naive` are each window's (t, m) as the monitor
+/// and the baseline localise it.
 pub fn magnitude_curve(
-    calibrated: &[f32],
+    monitor: &[(usize, usize)],
     alarms: &[u8],
-    naive: &[f32],
+    naive: &[(usize, usize)],
     steps: usize,
     m_count: usize,
     labels: &[PlacedLabel],
@@ -350,7 +474,7 @@ pub fn magnitude_curve(
                 kind: kind.to_string(),
                 lo: first.magnitude.expect("sized"),
                 hi: last.magnitude.expect("sized"),
-                monitor: one(evaluate(calibrated, Some(alarms), steps, m_count, &part)),
+                monitor: one(evaluate(monitor, Some(alarms), steps, m_count, &part)),
                 naive: one(evaluate(naive, None, steps, m_count, &part)),
             });
         }

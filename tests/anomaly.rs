@@ -1,5 +1,6 @@
 //! Anomaly scores: a constructed model whose ε̂ is known in closed form, and
-//! the sweep and global scores against the f64 reference on random models.
+//! the sweep, isolated sweep and global scores against the f64 reference on
+//! random models.
 
 mod common;
 
@@ -48,7 +49,8 @@ fn constant_epsilon_model_gives_closed_form_scores_and_localises() {
     }
     let levels = vec![2, cfg.levels / 3 + 2, cfg.levels];
     let ab = abar(cfg.levels);
-    for scoring in [Scoring::Sweep, Scoring::Global] {
+    // The model ignores its input, so hiding a step changes nothing here.
+    for scoring in [Scoring::Sweep, Scoring::Global, Scoring::Isolated] {
         let opts = AnomalyOptions {
             levels: levels.clone(),
             scoring,
@@ -87,7 +89,7 @@ fn reference_scores(
     batch: usize,
     steps: usize,
     levels: &[usize],
-    sweep: bool,
+    scoring: Scoring,
 ) -> Vec<f64> {
     let c = &r.cfg;
     let (dx, m_count) = (c.feature_dim(), c.modalities.len());
@@ -97,7 +99,7 @@ fn reference_scores(
     for &i in levels {
         let a = ab[i];
         let noised = |v: f32, e: f32| a.sqrt() * v as f64 + (1.0 - a).sqrt() * e as f64;
-        if sweep {
+        if scoring != Scoring::Global {
             for b in 0..batch {
                 for t in 0..steps {
                     for (m, span) in spans.iter().enumerate() {
@@ -108,6 +110,18 @@ fn reference_scores(
                                 noised(x[(b * steps + t) * dx + j], eps[(b * steps + t) * dx + j]);
                         }
                         lv[t * m_count + m] = i as u32;
+                        if scoring == Scoring::Isolated {
+                            // The step's other modalities at K.
+                            let top = ab[c.levels];
+                            for (mo, other) in spans.iter().enumerate().filter(|&(mo, _)| mo != m) {
+                                for j in other.clone() {
+                                    let at = (b * steps + t) * dx + j;
+                                    xin[t * dx + j] = top.sqrt() * x[at] as f64
+                                        + (1.0 - top).sqrt() * eps[at] as f64;
+                                }
+                                lv[t * m_count + mo] = c.levels as u32;
+                            }
+                        }
                         let o = r.forward(&xin, &lv, 1, steps);
                         let err: f64 = span
                             .clone()
@@ -145,7 +159,7 @@ fn reference_scores(
 }
 
 #[test]
-fn sweep_and_global_match_the_reference_for_every_prediction_type() {
+fn sweep_isolated_and_global_match_the_reference_for_every_prediction_type() {
     let seed = fresh_seed("anomaly-reference");
     let mut rng = Rng::new(seed);
     for p in [
@@ -165,7 +179,8 @@ fn sweep_and_global_match_the_reference_for_every_prediction_type() {
             2 + rng.below(cfg.levels as u64 - 1) as usize,
             cfg.levels / 2,
         ];
-        for (scoring, sweep) in [(Scoring::Sweep, true), (Scoring::Global, false)] {
+        let mut seen = Vec::new();
+        for scoring in [Scoring::Sweep, Scoring::Global, Scoring::Isolated] {
             let opts = AnomalyOptions {
                 levels: levels.clone(),
                 scoring,
@@ -173,10 +188,17 @@ fn sweep_and_global_match_the_reference_for_every_prediction_type() {
                 seed: 0,
             };
             let got = anomaly(&mut cpu, &x, batch, steps, Some(&eps), &opts).unwrap();
-            let want = reference_scores(&reference, &x, &eps, batch, steps, &levels, sweep);
+            let want = reference_scores(&reference, &x, &eps, batch, steps, &levels, scoring);
             let e = rel_err64(&got.score, &want);
             assert!(e < 1e-3, "{p:?} {scoring:?} levels {levels:?}: rel err {e}");
+            seen.push(want);
         }
+        // The three scorings are three different computations.
+        let sweep: Vec<f32> = seen[0].iter().map(|&v| v as f32).collect();
+        assert!(
+            rel_err64(&sweep, &seen[2]) > 1e-3,
+            "{p:?}: isolated = sweep"
+        );
     }
 }
 

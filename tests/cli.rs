@@ -5,14 +5,11 @@ mod common;
 
 use common::*;
 use forcing::tensors::{self, Out, TensorFile};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
-fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("forcing-cli-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp(tag: &str) -> common::Scratch {
+    common::Scratch::new(&format!("cli-{tag}"))
 }
 
 fn s(p: &Path) -> &str {
@@ -105,7 +102,39 @@ fn golden_eval_sample_and_anomaly_through_the_cli() {
     let (shape, am) = got.take_i32("argmax", &[None, None]).unwrap();
     assert_eq!(shape, vec![2, 2]);
     assert!(am.iter().all(|&v| v >= 0));
-    std::fs::remove_dir_all(&d).unwrap();
+
+    // The isolated sweep (no golden: an addition to the SPEC) is the
+    // library's, whose reference test is tests/anomaly.rs.
+    let iso = d.join("isolated.safetensors");
+    ok(&[
+        "anomaly",
+        "--checkpoint",
+        s(&ck),
+        "--input",
+        s(&golden("anomaly_input.safetensors")),
+        "--output",
+        s(&iso),
+        "--levels",
+        "50,150,300",
+        "--mode",
+        "isolated",
+        "--device",
+        "cpu",
+    ]);
+    let mut input = read("anomaly_input.safetensors");
+    let (shape, x) = f32s(&mut input, "x");
+    let (_, noise) = f32s(&mut input, "noise");
+    let mut cpu = forcing::cpu::CpuDenoiser::new(forcing::checkpoint::load(&ck).unwrap());
+    let opts = forcing::anomaly::AnomalyOptions {
+        levels: vec![50, 150, 300],
+        scoring: forcing::anomaly::Scoring::Isolated,
+        samples: 1,
+        seed: 0,
+    };
+    let want =
+        forcing::anomaly::anomaly(&mut cpu, &x, shape[0], shape[1], Some(&noise), &opts).unwrap();
+    let got = f32s(&mut TensorFile::read(&iso).unwrap(), "score").1;
+    assert_eq!(got, want.score);
 }
 
 fn len(p: &std::path::Path) -> u64 {
@@ -280,7 +309,6 @@ fn init_inspect_schedule_and_mode_sampling() {
         ],
         "unknown mode 'flying'",
     );
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 #[test]
@@ -564,7 +592,6 @@ fn bad_input_gives_one_line_and_a_nonzero_exit() {
         "no modalities",
     );
     assert!(!out.exists(), "a failed command wrote its output");
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 #[test]
@@ -631,7 +658,6 @@ fn demo_runs_on_the_shipped_assets_and_writes_its_report() {
     assert_eq!(code, 0, "{err}");
     assert!(out.contains("no monitor.safetensors"), "{out}");
     fails(&["demo", "--assets", s(&d.join("nowhere"))], "nowhere");
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 /// The arguments of `task eval` on the shipped models for one episode
@@ -731,7 +757,6 @@ fn task_dppo_tunes_the_shipped_policy() {
     ] {
         fails(&strs(&args(extra)), needle);
     }
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 /// `task eval --max-steps`: an episode the shipped policy inserts within the

@@ -8,11 +8,8 @@ use common::*;
 use forcing::tensors::{self, Out, TensorFile};
 use std::path::{Path, PathBuf};
 
-fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("forcing-clidata-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp(tag: &str) -> common::Scratch {
+    common::Scratch::new(&format!("clidata-{tag}"))
 }
 
 fn s(p: &Path) -> &str {
@@ -205,7 +202,6 @@ fn train_resume_is_bit_for_bit_and_the_checkpoint_samples() {
         err.contains("modalities") || err.contains("does not match"),
         "{err}"
     );
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 /// `train --obs-clip`: a bound no normalised feature reaches trains the
@@ -229,7 +225,6 @@ fn train_clips_observations_as_the_runtime_does() {
     assert!(read(&off) != read(&tight), "a tight bound changed nothing");
     let (out, never) = train("never.safetensors", "0");
     refused(out, &never, "neither a positive number of stds nor 'off'");
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 /// `--cloud-shift` (train and tokenizer train): 0 is the default run, a
@@ -270,7 +265,6 @@ fn cloud_shift_changes_training_and_bad_values_are_refused() {
         "nan",
     ]);
     refused(out, &tok, "--cloud-shift must be a non-negative distance");
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 /// A tiny point cloud tokenizer config with a latent of `z` values, at `path`.
@@ -350,7 +344,6 @@ fn tokenizer_supervision_trains_and_bad_names_are_refused() {
         &never,
         "'pose' has 7 values, more than the latent's 4",
     );
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 #[test]
@@ -515,7 +508,6 @@ fn tokenizer_trains_encodes_decodes_and_feeds_training() {
     }
     assert_eq!(before.affine, after.affine);
     ok(&["inspect", s(&e2e)]);
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 #[test]
@@ -599,7 +591,6 @@ fn fdp_trains_over_a_hidden_base_and_samples_like_any_model() {
     ]);
     assert_ne!(code, 0);
     assert!(err.contains("--hide"), "{err}");
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 #[test]

@@ -31,16 +31,15 @@ fn model(seed: u64) -> Fdp {
     random_fdp(base, &mut rng, true)
 }
 
-fn tmp(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("forcing-fdp-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+fn tmp() -> common::Scratch {
+    common::Scratch::new("fdp-format")
 }
 
 #[test]
 fn round_trip_is_exact_and_load_any_reads_both_formats() {
     let f = model(3);
-    let path = tmp("m.fdp.safetensors");
+    let d = tmp();
+    let path = d.join("m.fdp.safetensors");
     format::save(&f, &path).unwrap();
     let g = format::load(&path).unwrap();
     assert_eq!(g.params, f.params);
@@ -54,7 +53,7 @@ fn round_trip_is_exact_and_load_any_reads_both_formats() {
         AnyModel::Fdp(h) => assert_eq!(h.params, f.params),
         AnyModel::Denoiser(_) => panic!("an fdp/1 file loaded as a denoiser"),
     }
-    let dpath = tmp("m.denoiser.safetensors");
+    let dpath = d.join("m.denoiser.safetensors");
     forcing::checkpoint::save(&f.base, &dpath).unwrap();
     let any = load_any(&dpath).unwrap();
     assert_eq!(any.format(), "denoiser/1");

@@ -297,10 +297,8 @@ fn residual_training_lowers_the_loss_and_resumes_bit_for_bit() {
     )
     .unwrap();
     a.train(5, |_| {}).unwrap();
-    let path = std::env::temp_dir().join(format!(
-        "forcing-fdp-state-{}.safetensors",
-        std::process::id()
-    ));
+    let d = common::Scratch::new("fdp-state");
+    let path = d.join("state.safetensors");
     a.save(&path).unwrap();
     let mut la = Vec::new();
     a.train(4, |s| la.push(s.loss)).unwrap();

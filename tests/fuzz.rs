@@ -16,7 +16,7 @@ use forcing::data::msgs::{self, Header, Msg, MsgType, Time, ALL_TYPES};
 use forcing::data::Dataset;
 use forcing::fdp::{Fdp, ResidualConfig};
 use forcing::model::Denoiser;
-use forcing::monitor::LabelFile;
+use forcing::monitor::{Calibration, LabelFile};
 use forcing::tensors::{self, Out, TensorFile};
 use forcing::tokenizer::{
     Encoders, ImageTokenizer, ImageTokenizerConfig, Tokenizer, TokenizerConfig,
@@ -410,6 +410,28 @@ fn write_seeds() {
                    {\"step\": 5, \"modality\": \"pc\", \"kind\": \"雲の点\"},\
                    {\"step\": 7, \"modality\": \"pc\", \"kind\": \"\\u00e9cho \\ud83e\\udd16\", \"magnitude\": 0}]}]}";
     write(&labels, "unicode.json", unicode.as_bytes());
+
+    // Monitor calibrations: a sweep monitor and an attributed one.
+    let names: Vec<String> = ["pc_partial", "wrench", "reward"]
+        .iter()
+        .map(|n| n.to_string())
+        .collect();
+    let raw: Vec<f32> = (0..60).map(|i| (i % 7) as f32 * 0.5 + 1.0).collect();
+    let iso: Vec<f32> = raw.iter().map(|v| v * 0.3).collect();
+    let opts = forcing::anomaly::AnomalyOptions {
+        levels: vec![10, 30, 50],
+        scoring: forcing::anomaly::Scoring::Sweep,
+        samples: 16,
+        seed: 0,
+    };
+    for (name, isolated) in [("sweep.json", None), ("attributed.json", Some(&iso[..]))] {
+        let c = Calibration::fit(&raw, isolated, &names, &opts, 10, 0.01, 2).unwrap();
+        write(
+            &r.join("monitor_json"),
+            name,
+            serde_json::to_string_pretty(&c).unwrap().as_bytes(),
+        );
+    }
 
     let tmp = std::env::temp_dir().join(format!("forcing-fuzz-seeds-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
@@ -908,6 +930,25 @@ fn fuzz_labels() {
         move |b| {
             std::fs::write(&path, b).unwrap();
             let r = LabelFile::load(&path).map(|_| ());
+            if let Err(e) = &r {
+                assert!(!e.to_string().contains(['\n', '\r']), "{e:?}");
+            }
+            r
+        },
+    );
+}
+
+/// A monitor's `monitor.json` through `Calibration::load` and `validate`, as
+/// `monitor score` and `eval` open a folder; one-line errors. As the labels,
+/// JSON declares no sizes.
+#[test]
+fn fuzz_monitor_json() {
+    let path = scratch("monitor_json").join("monitor.json");
+    fuzz(
+        &target("monitor_json", 64 << 10, no_fields, no_regions),
+        move |b| {
+            std::fs::write(&path, b).unwrap();
+            let r = Calibration::load(&path).and_then(|c| c.validate(1000));
             if let Err(e) = &r {
                 assert!(!e.to_string().contains(['\n', '\r']), "{e:?}");
             }

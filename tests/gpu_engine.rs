@@ -196,7 +196,7 @@ fn gpu_anomaly_matches_cpu() {
         let mut rng = Rng::new(50);
         let x = randn(&mut rng, batch * steps * cfg.feature_dim(), 1.0);
         let noise = randn(&mut rng, x.len(), 1.0);
-        for scoring in [Scoring::Sweep, Scoring::Global] {
+        for scoring in [Scoring::Sweep, Scoring::Global, Scoring::Isolated] {
             for (samples, given) in [(1, true), (2, false)] {
                 let opts = AnomalyOptions {
                     levels: vec![2, 50, 400],

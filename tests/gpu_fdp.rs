@@ -280,9 +280,7 @@ fn gpu_fdp_through_the_cli() {
     let Some(g) = gpu("gpu_fdp_through_the_cli") else {
         return;
     };
-    let d = std::env::temp_dir().join(format!("forcing-gpu-fdp-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
+    let d = common::Scratch::new("gpu-fdp");
     let (cpu, _) = pair(&g, Prediction::VPrediction, 130);
     let fdp = cpu.into_model();
     let cfg = fdp.base.config.clone();
@@ -385,5 +383,4 @@ fn gpu_fdp_through_the_cli() {
         "1",
     ]);
     assert!(table.contains("gpu    fdp.safetensors"), "{table}");
-    std::fs::remove_dir_all(&d).unwrap();
 }

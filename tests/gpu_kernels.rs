@@ -6,6 +6,7 @@
 
 mod gpu_common;
 
+use forcing::anomaly::Scoring;
 use forcing::config::Prediction;
 use forcing::cpu::grad::{self, AttnShape};
 use forcing::cpu::pointnet::PointNetEncoder;
@@ -450,21 +451,28 @@ fn gpu_ddim_step_matches_reference() {
 }
 
 /// The level of entry (t, m) of corruption job `w` and its source batch
-/// element, for `shape` = (B, T, M).
+/// element, for `shape` = (B, T, M) and a model of `top` = K levels.
 fn job_level(
-    sweep: bool,
+    scoring: Scoring,
     w: usize,
     (t, mi): (usize, usize),
     (batch, steps, m): (usize, usize, usize),
     levels: &[(u32, f32)],
+    top: u32,
 ) -> (u32, usize) {
     let tm = steps * m;
-    if sweep {
-        let (l, b, e) = (w / (batch * tm), (w / tm) % batch, w % tm);
-        (if e == t * m + mi { levels[l].0 } else { 0 }, b)
-    } else {
-        (levels[w / batch].0, w % batch)
+    if scoring == Scoring::Global {
+        return (levels[w / batch].0, w % batch);
     }
+    let (l, b, e) = (w / (batch * tm), (w / tm) % batch, w % tm);
+    let level = if e == t * m + mi {
+        levels[l].0
+    } else if scoring == Scoring::Isolated && e / m == t {
+        top
+    } else {
+        0
+    };
+    (level, b)
 }
 
 #[test]
@@ -480,7 +488,8 @@ fn gpu_noise_matches_reference() {
     let mut rng = Rng::new(fresh_seed("gpu_noise_matches_reference"));
     let x0 = randn(&mut rng, batch * steps * dx, 1.0);
     let eps = randn(&mut rng, batch * steps * dx, 1.0);
-    for sweep in [true, false] {
+    for scoring in [Scoring::Sweep, Scoring::Global, Scoring::Isolated] {
+        let sweep = scoring != Scoring::Global;
         let jobs = if sweep {
             batch * levels.len() * steps * m
         } else {
@@ -491,7 +500,7 @@ fn gpu_noise_matches_reference() {
         let spec = gops::Jobs {
             windows,
             batch,
-            sweep,
+            scoring,
             job0,
             jobs,
         };
@@ -503,7 +512,14 @@ fn gpu_noise_matches_reference() {
                     let job = job0 + w;
                     // Padding windows past the last job copy the last job's clean window.
                     let (lvl, b) = if job < jobs {
-                        job_level(sweep, job, (t, mi), (batch, steps, m), &levels)
+                        job_level(
+                            scoring,
+                            job,
+                            (t, mi),
+                            (batch, steps, m),
+                            &levels,
+                            cfg.levels as u32,
+                        )
                     } else {
                         (0, batch - 1)
                     };
@@ -535,8 +551,8 @@ fn gpu_noise_matches_reference() {
             &mut got_lv,
         )
         .unwrap();
-        assert_eq!(got_lv, want_lv, "level matrix, sweep {sweep}");
-        assert_close(&format!("noise sweep {sweep}"), &got, &want, TOL);
+        assert_eq!(got_lv, want_lv, "level matrix, {scoring:?}");
+        assert_close(&format!("noise {scoring:?}"), &got, &want, TOL);
     }
 }
 
@@ -558,7 +574,8 @@ fn gpu_kl_and_accumulate_match_reference() {
         let levels = [(2u32, 0.7f32), (300, 1.3)];
         let nl = levels.len();
         let eps = randn(&mut rng, batch * steps * dx, 1.0);
-        for sweep in [true, false] {
+        for scoring in [Scoring::Sweep, Scoring::Global, Scoring::Isolated] {
+            let sweep = scoring != Scoring::Global;
             let jobs = if sweep {
                 batch * nl * steps * m
             } else {
@@ -595,7 +612,7 @@ fn gpu_kl_and_accumulate_match_reference() {
             let spec = gops::Jobs {
                 windows,
                 batch,
-                sweep,
+                scoring,
                 job0: 0,
                 jobs,
             };
@@ -604,12 +621,7 @@ fn gpu_kl_and_accumulate_match_reference() {
                 &g, &cfg, &s.abar, steps, spec, &levels, &xn, &o, &eps, &mut got,
             )
             .unwrap();
-            assert_close(
-                &format!("kl {prediction:?} sweep {sweep}"),
-                &got,
-                &want,
-                TOL,
-            );
+            assert_close(&format!("kl {prediction:?} {scoring:?}"), &got, &want, TOL);
             let start = randn(&mut rng, batch * tm, 1.0);
             let mut acc = start.clone();
             gops::accumulate(&g, &cfg, steps, batch, nl, &want, &mut acc).unwrap();

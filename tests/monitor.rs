@@ -10,7 +10,7 @@ use common::fresh_seed;
 use forcing::anomaly::{AnomalyOptions, Scoring};
 use forcing::monitor::{
     evaluate, magnitude_curve, neighbour_difference, Calibration, Label, LabelFile,
-    LabelledEpisode, PlacedLabel,
+    LabelledEpisode, MonitorScoring, PlacedLabel,
 };
 use forcing::rng::Rng;
 use forcing::tensors::TensorFile;
@@ -49,7 +49,7 @@ fn calibration_matches_a_naive_reference_and_meets_its_false_alarm_rate() {
         .collect();
     let names: Vec<String> = (0..m).map(|i| format!("m{i}")).collect();
     let fa = [0.01, 0.05, 0.2][rng.below(3) as usize];
-    let cal = Calibration::fit(&raw, &names, &opts(), t, fa, 2).unwrap();
+    let cal = Calibration::fit(&raw, None, &names, &opts(), t, fa, 2).unwrap();
     assert_eq!(cal.held_out_windows, b);
     for (mm, c) in cal.modalities.iter().enumerate() {
         let v: Vec<f64> = raw.iter().skip(mm).step_by(m).map(|&x| x as f64).collect();
@@ -86,6 +86,36 @@ fn calibration_matches_a_naive_reference_and_meets_its_false_alarm_rate() {
         assert_eq!(a == 1, s > c.threshold);
     }
     cal.validate(1000).unwrap();
+
+    // Attributed: the isolated scores calibrated alike; the step from the
+    // sweep, the modality from the isolated scores at that step.
+    let iso: Vec<f32> = (0..raw.len())
+        .map(|i| (offsets[i % m] + rng.normal().abs()) as f32)
+        .collect();
+    let att = Calibration::fit(&raw, Some(&iso), &names, &opts(), t, fa, 2).unwrap();
+    assert_eq!(att.scoring, MonitorScoring::Attributed);
+    assert_eq!(att.modalities, cal.modalities);
+    let alone = Calibration::fit(&iso, None, &names, &opts(), t, fa, 2).unwrap();
+    assert_eq!(att.attribution.as_ref(), Some(&alone.modalities));
+    att.validate(1000).unwrap();
+    let iso_cal = att.apply_isolated(&iso).unwrap();
+    assert_eq!(iso_cal, alone.apply(&iso));
+    let got = att.localise(&calibrated, Some(&iso_cal), t);
+    for (w, &(gt, gm)) in got.iter().enumerate() {
+        let entries = &calibrated[w * t * m..(w + 1) * t * m];
+        let best = (0..t * m)
+            .max_by(|&i, &j| entries[i].total_cmp(&entries[j]).then(j.cmp(&i)))
+            .unwrap();
+        let row = &iso_cal[(w * t + best / m) * m..][..m];
+        let mm = (0..m)
+            .max_by(|&i, &j| row[i].total_cmp(&row[j]).then(j.cmp(&i)))
+            .unwrap();
+        assert_eq!((gt, gm), (best / m, mm), "window {w}");
+    }
+    assert_eq!(
+        cal.localise(&calibrated, None, t),
+        forcing::anomaly::localise(&calibrated, t, m)
+    );
 }
 
 /// The baseline against a direct f64 computation (the nearer neighbour's
@@ -170,7 +200,13 @@ fn neighbour_difference_matches_a_naive_reference_and_finds_spikes() {
             magnitude: None,
         })
         .collect();
-    let r = evaluate(&got, None, steps, m_count, &labels);
+    let r = evaluate(
+        &forcing::anomaly::localise(&got, steps, m_count),
+        None,
+        steps,
+        m_count,
+        &labels,
+    );
     assert_eq!(r["spike"].time_mod, batch, "every spike is localised");
 }
 
@@ -191,7 +227,7 @@ fn evaluate_counts_hits_and_detections() {
         magnitude: None,
     };
     let r = evaluate(
-        &s,
+        &forcing::anomaly::localise(&s, 3, 2),
         Some(&alarms),
         3,
         2,
@@ -250,6 +286,10 @@ fn magnitude_curve_bins_by_size_and_counts_each_bin() {
         });
     }
     let alarms: Vec<u8> = monitor.iter().map(|&v| (v > 1.0) as u8).collect();
+    let (monitor, naive) = (
+        forcing::anomaly::localise(&monitor, steps, m_count),
+        forcing::anomaly::localise(&naive, steps, m_count),
+    );
     let curve = magnitude_curve(&monitor, &alarms, &naive, steps, m_count, &labels, 3);
     for kind in ["a", "b"] {
         let mine: Vec<_> = curve.iter().filter(|c| c.kind == kind).collect();
@@ -292,11 +332,11 @@ fn magnitude_curve_bins_by_size_and_counts_each_bin() {
 #[test]
 fn bad_calibrations_are_refused() {
     let names = vec!["a".to_string()];
-    assert!(Calibration::fit(&[1.0; 10], &names, &opts(), 10, 0.0, 1).is_err());
-    assert!(Calibration::fit(&[1.0; 9], &names, &opts(), 10, 0.01, 1).is_err());
-    assert!(Calibration::fit(&[f32::NAN; 10], &names, &opts(), 10, 0.01, 1).is_err());
+    assert!(Calibration::fit(&[1.0; 10], None, &names, &opts(), 10, 0.0, 1).is_err());
+    assert!(Calibration::fit(&[1.0; 9], None, &names, &opts(), 10, 0.01, 1).is_err());
+    assert!(Calibration::fit(&[f32::NAN; 10], None, &names, &opts(), 10, 0.01, 1).is_err());
     // A constant modality gets a tiny positive scale, not a division by zero.
-    let c = Calibration::fit(&[2.0; 10], &names, &opts(), 10, 0.01, 1).unwrap();
+    let c = Calibration::fit(&[2.0; 10], None, &names, &opts(), 10, 0.01, 1).unwrap();
     assert!(c.modalities[0].scale > 0.0 && c.apply(&[2.0])[0] == 0.0);
     let d = std::env::temp_dir().join(format!("forcing-monitor-cal-{}", std::process::id()));
     std::fs::create_dir_all(&d).unwrap();
@@ -309,6 +349,29 @@ fn bad_calibrations_are_refused() {
     std::fs::write(&p, text).unwrap();
     let e = Calibration::load(&p).unwrap_err().to_string();
     assert!(e.contains("windoww"), "{e}");
+    // A file without `scoring` is a sweep monitor; an attributed one needs
+    // its attribution calibration, of the same modalities.
+    let mut json: serde_json::Value = serde_json::to_value(&c).unwrap();
+    assert_eq!(json["scoring"], "sweep");
+    json.as_object_mut().unwrap().remove("scoring");
+    std::fs::write(&p, json.to_string()).unwrap();
+    assert_eq!(
+        Calibration::load(&p).unwrap().scoring,
+        MonitorScoring::Sweep
+    );
+    let mut a = c.clone();
+    a.scoring = MonitorScoring::Attributed;
+    let e = a.validate(1000).unwrap_err().to_string();
+    assert!(e.contains("attribution"), "{e}");
+    a.attribution = Some(c.modalities.clone());
+    a.validate(1000).unwrap();
+    assert_eq!(
+        a.attribution_options().map(|o| o.scoring),
+        Some(Scoring::Isolated)
+    );
+    a.attribution.as_mut().unwrap()[0].name = "b".into();
+    let e = a.validate(1000).unwrap_err().to_string();
+    assert!(e.contains("not the sweep's"), "{e}");
     let _ = std::fs::remove_dir_all(&d);
 }
 
@@ -321,13 +384,13 @@ fn label_files_parse_and_bad_ones_fail_in_one_line() {
         std::fs::write(&p, text).unwrap();
         LabelFile::load(&p)
     };
-    // The generator's extra `seed` is ignored; `magnitude` is optional.
+    // The generator's extra `seed` is ignored; `magnitude` and `success` are optional.
     let got = load(
         r#"{"episodes": [
             {"file": "episode_0002.mcap", "seed": 7, "anomalies": [
                 {"step": 33, "modality": "pc_partial", "kind": "extra_points"},
                 {"step": 4, "modality": "wrench", "kind": "push", "magnitude": 12.5}]},
-            {"file": "episode_0003.mcap", "anomalies": []}]}"#,
+            {"file": "episode_0003.mcap", "success": false, "anomalies": []}]}"#,
     )
     .unwrap();
     let label = |step, modality: &str, kind: &str, magnitude| Label {
@@ -346,10 +409,12 @@ fn label_files_parse_and_bad_ones_fail_in_one_line() {
                         label(33, "pc_partial", "extra_points", None),
                         label(4, "wrench", "push", Some(12.5)),
                     ],
+                    success: None,
                 },
                 LabelledEpisode {
                     file: "episode_0003.mcap".into(),
                     anomalies: vec![],
+                    success: Some(false),
                 },
             ],
         }
@@ -484,6 +549,7 @@ fn monitor_trains_scores_and_evaluates_from_the_cli() {
     let cal = Calibration::load(&mon.join("monitor.json")).unwrap();
     assert_eq!(cal.held_out_episodes, 1);
     assert_eq!(cal.modalities.len(), 6);
+    assert_eq!(cal.scoring, MonitorScoring::Attributed, "the default");
 
     let test_toml = test.join("dataset.toml");
     let out = d.join("s.safetensors");
@@ -506,6 +572,16 @@ fn monitor_trains_scores_and_evaluates_from_the_cli() {
     let (_, window) = f.take_i32("window", &[Some(b), Some(2)]).unwrap();
     let (_, alarm) = f.take_i32("alarm", &[Some(b), Some(10), Some(6)]).unwrap();
     let (_, argmax) = f.take_i32("argmax", &[Some(b), Some(2)]).unwrap();
+    let (_, isolated) = f
+        .take_f32("isolated", &[Some(b), Some(10), Some(6)])
+        .unwrap();
+    // The sweep's step, the isolated scores' modality at it.
+    let want: Vec<i32> = cal
+        .localise(&score, Some(&isolated), 10)
+        .iter()
+        .flat_map(|&(t, m)| [t as i32, m as i32])
+        .collect();
+    assert_eq!(argmax, want);
     // Windows every 10 ticks, in dataset order; alarms are the threshold test.
     for w in 1..b {
         let (e0, t0, e1, t1) = (
@@ -537,7 +613,41 @@ fn monitor_trains_scores_and_evaluates_from_the_cli() {
         a.push("--json");
         serde_json::from_str(&ok(&a)).unwrap()
     };
-    let v = eval_json(&[]);
+    let eval_out = d.join("e.safetensors");
+    let v = eval_json(&["--output", s(&eval_out)]);
+    // The same windows and noise as `monitor score`: the same scores.
+    let mut f = TensorFile::read(&eval_out).unwrap();
+    let (_, again) = f.take_f32("score", &[Some(b), Some(10), Some(6)]).unwrap();
+    assert_eq!(again, score);
+    let by_modality = v["false_alarm_by_modality"].as_object().unwrap();
+    assert_eq!(by_modality.len(), 6, "{v}");
+    let mean = by_modality
+        .values()
+        .map(|r| r.as_f64().unwrap())
+        .sum::<f64>()
+        / 6.0;
+    assert!(
+        (mean - v["false_alarm"].as_f64().unwrap()).abs() < 1e-9,
+        "{v}"
+    );
+    // The generator labels each episode's success: its clean episodes split
+    // into those that succeeded and those that failed.
+    let labels: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(test.join("anomalies.json")).unwrap())
+            .unwrap();
+    let clean_eps: Vec<&serde_json::Value> = labels["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["anomalies"].as_array().unwrap().is_empty())
+        .collect();
+    let failed = clean_eps.iter().filter(|e| e["success"] == false).count() as u64;
+    assert_eq!(v["clean_failed"]["episodes"].as_u64(), Some(failed), "{v}");
+    assert_eq!(
+        v["clean_succeeded"]["episodes"].as_u64(),
+        Some(clean_eps.len() as u64 - failed),
+        "{v}"
+    );
     let kinds = v["kinds"].as_object().unwrap();
     let counted: u64 = kinds
         .values()
@@ -592,9 +702,17 @@ fn monitor_trains_scores_and_evaluates_from_the_cli() {
         ],
         "--holdout",
     );
-    let (code, _, err) = train(&["--false-alarm", "0"]);
-    assert_ne!(code, 0);
-    assert!(err.contains("--false-alarm"), "{err}");
+    for (flags, needle) in [
+        (["--false-alarm", "0"], "--false-alarm"),
+        (
+            ["--scoring", "isolated"],
+            "unknown monitor scoring 'isolated'",
+        ),
+    ] {
+        let (code, _, err) = train(&flags);
+        assert_ne!(code, 0);
+        assert!(err.contains(needle), "{err}");
+    }
     let labels = d.join("labels.json");
     std::fs::write(
         &labels,

@@ -8,13 +8,10 @@ mod common;
 use common::fresh_seed;
 use forcing::plot::{self, FrameGrid, Heatmap, Panel, Series};
 use forcing::rng::Rng;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("forcing-plot-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp(tag: &str) -> common::Scratch {
+    common::Scratch::new(&format!("plot-{tag}"))
 }
 
 /// An RGB picture as decoded by the `png` crate.

@@ -347,7 +347,8 @@ impl Model {
 
     /// Anomaly scores per (timestep, modality) (SPEC §5), as `forcing
     /// anomaly`: `x [B, T, D]`, noise `levels` I (each in 2..=K),
-    /// `scoring` "sweep" (one entry corrupted at a time) or "global",
+    /// `scoring` "sweep" (one entry corrupted at a time), "isolated" (the
+    /// sweep with the corrupted entry's step hidden) or "global",
     /// `samples` noise draws per level (or one given `noise [B, T, D]`).
     #[pyo3(signature = (x, levels=vec![50, 150, 300], scoring="sweep", samples=1, seed=0, noise=None))]
     #[allow(clippy::too_many_arguments)]

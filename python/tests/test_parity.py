@@ -141,7 +141,7 @@ def test_sample_blocks_levels_noise_clip_match_cli(ckpt, tmp_path):
     np.testing.assert_array_equal(y, want)
 
 
-@pytest.mark.parametrize("scoring", ["sweep", "global"])
+@pytest.mark.parametrize("scoring", ["sweep", "isolated", "global"])
 def test_anomaly_matches_cli(ckpt, tmp_path, scoring):
     path, m = ckpt
     seed = fresh_seed("anomaly")

@@ -37,7 +37,8 @@ pub struct Args {
     /// I, comma-separated noise levels, each in 2..=K.
     #[arg(long, default_value = "50,150,300")]
     levels: String,
-    /// `sweep` (one entry corrupted at a time) or `global` (all at once).
+    /// `sweep` (one entry corrupted at a time), `isolated` (the sweep with the
+    /// corrupted entry's step hidden at K) or `global` (all at once).
     #[arg(long, default_value = "sweep")]
     mode: String,
     /// Noise samples per level, averaged (without a `noise` tensor).

@@ -6,7 +6,7 @@ use super::inputs;
 use super::obs_clip::ObsClip;
 use crate::data::Dataset;
 use crate::error::{Error, Result};
-use crate::monitor::{Calibration, LabelFile, MonitorFiles, PlacedLabel};
+use crate::monitor::{Calibration, LabelFile, MonitorFiles, MonitorScoring, PlacedLabel};
 use crate::tensors::{self, Out};
 use crate::tokenizer::{Encoders, LrSchedule, Tokenizer, TokenizerConfig};
 use crate::{bail, ensure};
@@ -72,6 +72,12 @@ pub struct TrainArgs {
     /// Noise samples per level, averaged.
     #[arg(long, default_value_t = 16)]
     samples: usize,
+    /// `attributed` (the sweep's step, and the modality at that step the
+    /// isolated sweep scores highest, so a corrupted reading does not
+    /// implicate the readings taken with it; twice the sweep's cost) or
+    /// `sweep` (MDF's argmax).
+    #[arg(long, default_value = "attributed")]
+    scoring: String,
     /// Seed of the training runs and of the scores' noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -127,6 +133,9 @@ pub struct EvalArgs {
     /// Also draw Time-Mod against magnitude per kind (monitor and naive) as a PNG.
     #[arg(long)]
     curve: Option<PathBuf>,
+    /// Also write the scores as `monitor score --output` does.
+    #[arg(long)]
+    output: Option<PathBuf>,
     /// Where the scores are computed.
     #[arg(long, default_value = "auto", value_parser = super::device_arg::DeviceArg)]
     device: String,
@@ -151,6 +160,7 @@ fn train(a: TrainArgs, verbose: bool) -> Result<()> {
         "--false-alarm must be a rate in (0, 1), not {}",
         a.false_alarm
     );
+    let scoring = MonitorScoring::parse(&a.scoring)?;
     let opts = crate::anomaly::AnomalyOptions {
         levels: super::anomaly::parse_levels(&a.levels)?,
         scoring: crate::anomaly::Scoring::Sweep,
@@ -243,6 +253,16 @@ fn train(a: TrainArgs, verbose: bool) -> Result<()> {
         w.batch
     ));
     let raw = engine.anomaly(&w.x, w.batch, w.steps, None, &opts)?;
+    let isolated = match scoring {
+        MonitorScoring::Sweep => None,
+        MonitorScoring::Attributed => {
+            let iso = crate::anomaly::AnomalyOptions {
+                scoring: crate::anomaly::Scoring::Isolated,
+                ..opts.clone()
+            };
+            Some(engine.anomaly(&w.x, w.batch, w.steps, None, &iso)?.score)
+        }
+    };
     spinner.finish_and_clear();
     let names: Vec<String> = model
         .config
@@ -250,7 +270,15 @@ fn train(a: TrainArgs, verbose: bool) -> Result<()> {
         .iter()
         .map(|m| m.name.clone())
         .collect();
-    let cal = Calibration::fit(&raw.score, &names, &opts, a.window, a.false_alarm, held_out)?;
+    let cal = Calibration::fit(
+        &raw.score,
+        isolated.as_deref(),
+        &names,
+        &opts,
+        a.window,
+        a.false_alarm,
+        held_out,
+    )?;
     cal.save(&files.calibration())?;
     eprintln!(
         "wrote {} (calibrated on {} windows of {held_out} held-out episodes)",
@@ -345,6 +373,10 @@ fn open(dir: &Path, device: &str, verbose: bool) -> Result<Opened> {
 struct Scored {
     windows: inputs::FromDataset,
     calibrated: Vec<f32>,
+    /// An attributed monitor's calibrated isolated scores.
+    isolated: Option<Vec<f32>>,
+    /// Each window's (t, m) as the monitor localises it.
+    argmax: Vec<(usize, usize)>,
     alarms: Vec<u8>,
 }
 
@@ -356,21 +388,56 @@ fn score_dataset(o: &mut Opened, ds: &Dataset, stride: usize) -> Result<Scored> 
         o.cal.window
     );
     let spinner = super::progress::spinner(format!("scoring {} windows", windows.batch));
-    let raw = o.engine.anomaly(
-        &windows.x,
-        windows.batch,
-        windows.steps,
-        None,
-        &o.cal.options(),
-    )?;
+    let (x, b, t) = (&windows.x, windows.batch, windows.steps);
+    let raw = o.engine.anomaly(x, b, t, None, &o.cal.options())?;
+    let isolated = match o.cal.attribution_options() {
+        Some(iso) => {
+            let raw = o.engine.anomaly(x, b, t, None, &iso)?;
+            o.cal.apply_isolated(&raw.score)
+        }
+        None => None,
+    };
     spinner.finish_and_clear();
     let calibrated = o.cal.apply(&raw.score);
     let alarms = o.cal.alarms(&calibrated);
+    let argmax = o.cal.localise(&calibrated, isolated.as_deref(), t);
     Ok(Scored {
         windows,
         calibrated,
+        isolated,
+        argmax,
         alarms,
     })
+}
+
+/// The tensors of `monitor score --output` (docs/monitor.md): calibrated
+/// scores, the monitor's argmax, each window's episode and first tick,
+/// alarms, and an attributed monitor's calibrated isolated scores.
+fn write_scores(path: &Path, s: &Scored, starts: &[usize], m: usize) -> Result<()> {
+    let (b, t) = (s.windows.batch, s.windows.steps);
+    let argmax: Vec<i32> = s
+        .argmax
+        .iter()
+        .flat_map(|&(t, m)| [t as i32, m as i32])
+        .collect();
+    let window: Vec<i32> = s
+        .windows
+        .episode
+        .iter()
+        .zip(starts)
+        .flat_map(|(&e, &start)| [e as i32, start as i32])
+        .collect();
+    let alarm: Vec<i32> = s.alarms.iter().map(|&v| v as i32).collect();
+    let mut out = vec![
+        ("score".into(), vec![b, t, m], Out::F32(&s.calibrated)),
+        ("argmax".into(), vec![b, 2], Out::I32(&argmax)),
+        ("window".into(), vec![b, 2], Out::I32(&window)),
+        ("alarm".into(), vec![b, t, m], Out::I32(&alarm)),
+    ];
+    if let Some(iso) = &s.isolated {
+        out.push(("isolated".into(), vec![b, t, m], Out::F32(iso)));
+    }
+    tensors::write(path, &out, None)
 }
 
 /// Each window's first tick as an index into its episode's ticks.
@@ -394,18 +461,8 @@ fn score(a: ScoreArgs, verbose: bool) -> Result<()> {
     let stride = a.stride.unwrap_or(o.cal.window);
     let s = score_dataset(&mut o, &ds, stride)?;
     let (b, t, m) = (s.windows.batch, s.windows.steps, o.cal.modalities.len());
-    let argmax: Vec<i32> = crate::anomaly::localise(&s.calibrated, t, m)
-        .iter()
-        .flat_map(|&(t, m)| [t as i32, m as i32])
-        .collect();
-    let window: Vec<i32> = s
-        .windows
-        .episode
-        .iter()
-        .zip(start_ticks(&ds, &s.windows)?)
-        .flat_map(|(&e, start)| [e as i32, start as i32])
-        .collect();
-    let alarm: Vec<i32> = s.alarms.iter().map(|&v| v as i32).collect();
+    let starts = start_ticks(&ds, &s.windows)?;
+    write_scores(&a.output, &s, &starts, m)?;
     let names: Vec<String> = o.cal.modalities.iter().map(|c| c.name.clone()).collect();
     if let Some(path) = &a.output_mcap {
         let mut mc = crate::data::McapOut::new()?;
@@ -424,23 +481,13 @@ fn score(a: ScoreArgs, verbose: bool) -> Result<()> {
             title: "Calibrated anomaly scores of the first window",
             values: &grid,
             rows: &names,
-            first_step: window[1] as usize,
+            first_step: starts[0],
             col_label: "tick",
             value_label: "calibrated score",
             mark: None,
         }
         .write(path)?;
     }
-    tensors::write(
-        &a.output,
-        &[
-            ("score".into(), vec![b, t, m], Out::F32(&s.calibrated)),
-            ("argmax".into(), vec![b, 2], Out::I32(&argmax)),
-            ("window".into(), vec![b, 2], Out::I32(&window)),
-            ("alarm".into(), vec![b, t, m], Out::I32(&alarm)),
-        ],
-        None,
-    )?;
     let alarms = s.alarms.iter().filter(|&&v| v == 1).count();
     eprintln!(
         "scored {b} windows of {t} steps: {alarms} alarms ({:.2}% of entries)",
@@ -529,6 +576,7 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
         by_file.insert(file_of(e), i);
     }
     let mut anomalous = vec![false; ds.episodes().len()];
+    let mut succeeded = vec![None; ds.episodes().len()];
     let mut wanted = Vec::new();
     for le in &labels.episodes {
         let Some(&e) = by_file.get(&le.file) else {
@@ -539,6 +587,7 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
             );
         };
         anomalous[e] |= !le.anomalies.is_empty();
+        succeeded[e] = le.success;
         for l in &le.anomalies {
             let Some(m) = names.iter().position(|n| *n == l.modality) else {
                 bail!(
@@ -557,6 +606,9 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
     let s = score_dataset(&mut o, &ds, stride)?;
     let (t, m) = (s.windows.steps, names.len());
     let starts = start_ticks(&ds, &s.windows)?;
+    if let Some(path) = &a.output {
+        write_scores(path, &s, &starts, m)?;
+    }
     let mut placed = Vec::new();
     let mut unplaced = 0;
     for (e, step, mm, kind, magnitude) in wanted {
@@ -573,12 +625,13 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
             None => unplaced += 1,
         }
     }
-    let results = crate::monitor::evaluate(&s.calibrated, Some(&s.alarms), t, m, &placed);
+    let results = crate::monitor::evaluate(&s.argmax, Some(&s.alarms), t, m, &placed);
     // The baseline on the same windows: localisation only (it has no alarms).
     let spans = o.model.config.spans();
     let naive = crate::monitor::neighbour_difference(&s.windows.x, s.windows.batch, t, &spans);
+    let naive = crate::anomaly::localise(&naive, t, m);
     let curve = crate::monitor::magnitude_curve(
-        &s.calibrated,
+        &s.argmax,
         &s.alarms,
         &naive,
         t,
@@ -590,16 +643,28 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
     if let Some(path) = &a.curve {
         draw_curve(&curve, path)?;
     }
-    // False alarms: entries of episodes without anomalies.
-    let (mut clean, mut raised) = (0usize, 0usize);
+    // False alarms: entries of episodes without anomalies, in all and apart
+    // for the clean episodes whose task succeeded and failed, where the labels
+    // say.
+    let mut clean = [
+        FalseAlarms::new(m),
+        FalseAlarms::new(m),
+        FalseAlarms::new(m),
+    ];
     for b in 0..s.windows.batch {
-        if !anomalous[s.windows.episode[b]] {
+        let e = s.windows.episode[b];
+        if !anomalous[e] {
             let w = &s.alarms[b * t * m..(b + 1) * t * m];
-            clean += w.len();
-            raised += w.iter().filter(|&&v| v == 1).count();
+            clean[0].add(e, w);
+            match succeeded[e] {
+                Some(true) => clean[1].add(e, w),
+                Some(false) => clean[2].add(e, w),
+                None => {}
+            }
         }
     }
-    let false_alarm = (clean > 0).then(|| raised as f64 / clean as f64);
+    let [clean, clean_ok, clean_failed] = clean;
+    let false_alarm = clean.rate();
     if a.json {
         println!(
             "{}",
@@ -612,7 +677,10 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
                 "unplaced": unplaced,
                 "chance": 1.0 / (t * m) as f64,
                 "false_alarm": false_alarm,
+                "false_alarm_by_modality": clean.by_modality(&names),
                 "false_alarm_asked": o.cal.false_alarm,
+                "clean_succeeded": clean_ok.json(&names),
+                "clean_failed": clean_failed.json(&names),
             })
         );
         return Ok(());
@@ -660,12 +728,97 @@ fn eval(a: EvalArgs, verbose: bool) -> Result<()> {
         println!("{unplaced} labelled anomalies fall outside every scored window (episode tails)");
     }
     match false_alarm {
-        Some(f) => println!(
-            "false alarms on clean episodes: {:.2}% of entries (asked for {:.2}%)",
-            100.0 * f,
-            100.0 * o.cal.false_alarm
-        ),
+        Some(f) => {
+            println!(
+                "false alarms on {} clean episodes: {:.2}% of entries (asked for {:.2}%): {}",
+                clean.episodes.len(),
+                100.0 * f,
+                100.0 * o.cal.false_alarm,
+                clean.modality_line(&names)
+            );
+            if let Some(f) = clean_ok.rate() {
+                println!(
+                    "  on the {} whose task succeeded: {:.2}%: {}",
+                    clean_ok.episodes.len(),
+                    100.0 * f,
+                    clean_ok.modality_line(&names)
+                );
+            }
+            if let Some(f) = clean_failed.rate() {
+                println!(
+                    "  on the {} whose task failed: {:.2}%, with an alarm in {} of them",
+                    clean_failed.episodes.len(),
+                    100.0 * f,
+                    clean_failed.alarmed.len()
+                );
+            }
+        }
         None => println!("false alarms: no clean episode in the dataset"),
     }
     Ok(())
+}
+
+/// Alarms over the entries of some clean windows, per modality, and which
+/// episodes the windows and the alarms fall in.
+struct FalseAlarms {
+    steps: usize,
+    raised: Vec<usize>,
+    episodes: std::collections::BTreeSet<usize>,
+    alarmed: std::collections::BTreeSet<usize>,
+}
+
+impl FalseAlarms {
+    fn new(m: usize) -> FalseAlarms {
+        FalseAlarms {
+            steps: 0,
+            raised: vec![0; m],
+            episodes: Default::default(),
+            alarmed: Default::default(),
+        }
+    }
+
+    /// One window `[T, M]` of alarms of episode `e`.
+    fn add(&mut self, e: usize, window: &[u8]) {
+        let m = self.raised.len();
+        self.steps += window.len() / m;
+        self.episodes.insert(e);
+        for (i, &v) in window.iter().enumerate() {
+            self.raised[i % m] += v as usize;
+        }
+        if window.contains(&1) {
+            self.alarmed.insert(e);
+        }
+    }
+
+    /// The fraction of entries raising an alarm; None without entries.
+    fn rate(&self) -> Option<f64> {
+        let n = self.steps * self.raised.len();
+        (n > 0).then(|| self.raised.iter().sum::<usize>() as f64 / n as f64)
+    }
+
+    fn by_modality(&self, names: &[String]) -> serde_json::Map<String, serde_json::Value> {
+        names
+            .iter()
+            .zip(&self.raised)
+            .filter(|_| self.steps > 0)
+            .map(|(n, &r)| (n.clone(), (r as f64 / self.steps as f64).into()))
+            .collect()
+    }
+
+    fn modality_line(&self, names: &[String]) -> String {
+        self.by_modality(names)
+            .iter()
+            .map(|(n, r)| format!("{n} {:.2}%", 100.0 * r.as_f64().unwrap_or(0.0)))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
+    fn json(&self, names: &[String]) -> serde_json::Value {
+        serde_json::json!({
+            "episodes": self.episodes.len(),
+            "alarmed_episodes": self.alarmed.len(),
+            "false_alarm": self.rate(),
+            "false_alarm_by_modality": self.by_modality(names),
+        })
+    }
 }

@@ -11,6 +11,7 @@ use super::net::{column_map, DenoiserNet, Io};
 use super::params::{level_table, JobParams, MatmulParams, Mirror, StepCoeffs};
 use super::tables::{feature_modality, span_table};
 use super::{flags, fold, matmul_groups, Cols, Gpu};
+use crate::anomaly::Scoring;
 use crate::config::Config;
 use crate::error::Result;
 use crate::model::{Denoiser, Linear, Norm};
@@ -460,7 +461,10 @@ pub fn kl(
     let p = JobParams::new(cfg, steps, jobs, levels.len());
     let lv = level_table(levels);
     let sp: Vec<u32> = span_table(cfg).concat();
-    let per = if jobs.sweep { 1 } else { steps * m };
+    let per = match jobs.scoring {
+        Scoring::Global => steps * m,
+        Scoring::Sweep | Scoring::Isolated => 1,
+    };
     let groups = gpu.threads(KL, jobs.windows * per);
     let mut score = [0f32; 4];
     let mut args = [
@@ -494,7 +498,7 @@ pub fn accumulate(
     let jobs = Jobs {
         windows: 0,
         batch,
-        sweep: true,
+        scoring: Scoring::Sweep,
         job0: 0,
         jobs: 0,
     };

@@ -5,6 +5,7 @@
 //! size, alignment and field offset against naga's layout of the WGSL.
 
 use super::Cols;
+use crate::anomaly::Scoring;
 use crate::config::{Config, Prediction};
 use crate::model::{Linear, Norm};
 use crate::sampler::DdimStep;
@@ -295,7 +296,7 @@ pub struct Jobs {
     pub windows: usize,
     /// B, the clean windows.
     pub batch: usize,
-    pub sweep: bool,
+    pub scoring: Scoring,
     /// The first job of the chunk and the number of jobs in all.
     pub job0: usize,
     pub jobs: usize,
@@ -315,7 +316,7 @@ mirror! {
         pub jobs: u32,
         pub prediction: u32,
         pub n_levels: u32,
-        _pad0: u32,
+        pub top: u32,
         _pad1: u32,
     }
 }
@@ -329,11 +330,16 @@ impl JobParams {
             dx: cfg.feature_dim() as u32,
             m: cfg.n_modalities() as u32,
             batch: j.batch as u32,
-            mode: (!j.sweep) as u32,
+            mode: match j.scoring {
+                Scoring::Sweep => 0,
+                Scoring::Global => 1,
+                Scoring::Isolated => 2,
+            },
             job0: j.job0 as u32,
             jobs: j.jobs as u32,
             prediction: prediction_code(cfg.prediction()),
             n_levels: n_levels as u32,
+            top: cfg.levels as u32,
             ..Default::default()
         }
     }

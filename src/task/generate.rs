@@ -64,6 +64,7 @@ pub struct AnomalyLabel {
 struct SidecarEpisode {
     file: String,
     seed: u64,
+    success: bool,
     anomalies: Vec<AnomalyLabel>,
 }
 
@@ -494,6 +495,7 @@ pub fn generate(episodes: usize, seed: u64, out_dir: &Path, opts: &DemoOptions) 
         sidecar.push(SidecarEpisode {
             file,
             seed: s,
+            success: r.success,
             anomalies: r.anomalies,
         });
     }

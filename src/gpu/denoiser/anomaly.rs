@@ -84,7 +84,7 @@ impl GpuDenoiser {
             &score,
         ];
         let per_window = match scoring {
-            Scoring::Sweep => 1,
+            Scoring::Sweep | Scoring::Isolated => 1,
             Scoring::Global => steps * m,
         };
         let kl = g.dispatch_threads(KL, &params, &kl_args, windows * per_window);
@@ -130,7 +130,7 @@ impl GpuDenoiser {
         }
         let n_levels = opts.levels.len();
         let (jobs, windows) = match opts.scoring {
-            Scoring::Sweep => {
+            Scoring::Sweep | Scoring::Isolated => {
                 let jobs = batch * n_levels * steps * m;
                 (jobs, jobs.min(SWEEP_CHUNK))
             }
@@ -180,7 +180,7 @@ impl GpuDenoiser {
             let chunk = Jobs {
                 windows,
                 batch,
-                sweep: opts.scoring == Scoring::Sweep,
+                scoring: opts.scoring,
                 job0,
                 jobs,
             };
