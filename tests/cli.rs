@@ -74,21 +74,25 @@ fn golden_eval_sample_and_anomaly_through_the_cli() {
     );
     assert!(e < 1e-4, "sample: {e}");
 
+    let anomaly = |out: &Path, mode: &str| {
+        ok(&[
+            "anomaly",
+            "--checkpoint",
+            s(&ck),
+            "--input",
+            s(&golden("anomaly_input.safetensors")),
+            "--output",
+            s(out),
+            "--levels",
+            "50,150,300",
+            "--mode",
+            mode,
+            "--device",
+            "cpu",
+        ])
+    };
     let out = d.join("anomaly.safetensors");
-    let (code, _, err) = forcing(&[
-        "anomaly",
-        "--checkpoint",
-        s(&ck),
-        "--input",
-        s(&golden("anomaly_input.safetensors")),
-        "--output",
-        s(&out),
-        "--levels",
-        "50,150,300",
-        "--mode",
-        "global",
-    ]);
-    assert_eq!(code, 0, "{err}");
+    anomaly(&out, "global");
     let mut got = TensorFile::read(&out).unwrap();
     let e = rel_err(
         &f32s(&mut got, "score").1,
@@ -106,21 +110,7 @@ fn golden_eval_sample_and_anomaly_through_the_cli() {
     // The isolated sweep (no golden: an addition to the SPEC) is the
     // library's, whose reference test is tests/anomaly.rs.
     let iso = d.join("isolated.safetensors");
-    ok(&[
-        "anomaly",
-        "--checkpoint",
-        s(&ck),
-        "--input",
-        s(&golden("anomaly_input.safetensors")),
-        "--output",
-        s(&iso),
-        "--levels",
-        "50,150,300",
-        "--mode",
-        "isolated",
-        "--device",
-        "cpu",
-    ]);
+    anomaly(&iso, "isolated");
     let mut input = read("anomaly_input.safetensors");
     let (shape, x) = f32s(&mut input, "x");
     let (_, noise) = f32s(&mut input, "noise");

@@ -924,18 +924,9 @@ fn fuzz_tensors() {
 /// a doubling vector), and the mutator keeps inputs within a few KiB.
 #[test]
 fn fuzz_labels() {
-    let path = scratch("labels").join("anomalies.json");
-    fuzz(
-        &target("labels", 64 << 10, no_fields, no_regions),
-        move |b| {
-            std::fs::write(&path, b).unwrap();
-            let r = LabelFile::load(&path).map(|_| ());
-            if let Err(e) = &r {
-                assert!(!e.to_string().contains(['\n', '\r']), "{e:?}");
-            }
-            r
-        },
-    );
+    fuzz_json_file("labels", "anomalies.json", |p| {
+        LabelFile::load(p).map(|_| ())
+    });
 }
 
 /// A monitor's `monitor.json` through `Calibration::load` and `validate`, as
@@ -943,18 +934,27 @@ fn fuzz_labels() {
 /// JSON declares no sizes.
 #[test]
 fn fuzz_monitor_json() {
-    let path = scratch("monitor_json").join("monitor.json");
-    fuzz(
-        &target("monitor_json", 64 << 10, no_fields, no_regions),
-        move |b| {
-            std::fs::write(&path, b).unwrap();
-            let r = Calibration::load(&path).and_then(|c| c.validate(1000));
-            if let Err(e) = &r {
-                assert!(!e.to_string().contains(['\n', '\r']), "{e:?}");
-            }
-            r
-        },
-    );
+    fuzz_json_file("monitor_json", "monitor.json", |p| {
+        Calibration::load(p).and_then(|c| c.validate(1000))
+    });
+}
+
+/// Target `name`: each input written to a file `file` and read by `load`,
+/// whose errors must stay on one line.
+fn fuzz_json_file(
+    name: &str,
+    file: &str,
+    load: impl Fn(&Path) -> forcing::error::Result<()> + Send + 'static,
+) {
+    let path = scratch(name).join(file);
+    fuzz(&target(name, 64 << 10, no_fields, no_regions), move |b| {
+        std::fs::write(&path, b).unwrap();
+        let r = load(&path);
+        if let Err(e) = &r {
+            assert!(!e.to_string().contains(['\n', '\r']), "{e:?}");
+        }
+        r
+    });
 }
 
 /// A policy server frame (msgpack-numpy observations or a control frame)
