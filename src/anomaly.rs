@@ -14,12 +14,9 @@ use crate::prediction::{eps_hat, LevelCoeffs};
 use crate::rng::Rng;
 use crate::schedule::Schedule;
 use crate::{bail, ensure};
-use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Scoring {
-    #[default]
     Sweep,
     Global,
     Isolated,

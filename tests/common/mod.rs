@@ -4,40 +4,12 @@
 pub mod reference;
 
 use forcing::tensors::TensorFile;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
-/// A scratch folder `forcing-TAG-PID` in the temp dir, made empty, and
-/// removed when dropped, so a test leaves nothing behind, failed or not.
-pub struct Scratch(PathBuf);
-
-impl Scratch {
-    pub fn new(tag: &str) -> Scratch {
-        let d = std::env::temp_dir().join(format!("forcing-{tag}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        std::fs::create_dir_all(&d).unwrap();
-        Scratch(d)
-    }
-}
-
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<Path> for Scratch {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
+mod scratch;
+#[allow(unused_imports)]
+pub use scratch::Scratch;
 
 /// `tests/fixtures/golden/NAME`: the PyTorch golden vectors, kept in the
 /// repository so the tests pass in any clone.

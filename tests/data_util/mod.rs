@@ -11,12 +11,15 @@ pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
 
-/// A fresh folder under the system temp dir, unique per test.
-pub fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("forcing-data-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+#[path = "../common/scratch.rs"]
+mod scratch_dir;
+#[allow(unused_imports)]
+pub use scratch_dir::Scratch;
+
+/// A fresh folder under the system temp dir, unique per test, removed when
+/// dropped.
+pub fn scratch(name: &str) -> Scratch {
+    Scratch::new(&format!("data-{name}"))
 }
 
 /// One message to write: topic, schema name, schema text, log time, CDR bytes.
