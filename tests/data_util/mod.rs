@@ -11,6 +11,9 @@ pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
 
+// The data tests that have no `common` module share its scratch guard by
+// path; the ones that have both load the file twice, harmlessly.
+#[allow(clippy::duplicate_mod)]
 #[path = "../common/scratch.rs"]
 mod scratch_dir;
 #[allow(unused_imports)]
