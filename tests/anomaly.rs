@@ -169,6 +169,12 @@ fn sweep_isolated_and_global_match_the_reference_for_every_prediction_type() {
     ] {
         let mut cfg = random_config(&mut rng, p);
         cfg.max_len = cfg.max_len.min(5);
+        // A LayerNorm over 2 values keeps only their order, so the narrowest
+        // models ignore most of a change of input; widen them (the heads
+        // still divide the width) so that hiding a step shows.
+        while cfg.d_model < 8 {
+            cfg.d_model *= 2;
+        }
         let model = random_model(cfg.clone(), rng.next_u64());
         let reference = RefModel::from_bytes(&checkpoint::to_bytes(&model).unwrap());
         let mut cpu = CpuDenoiser::new(model);
@@ -193,12 +199,15 @@ fn sweep_isolated_and_global_match_the_reference_for_every_prediction_type() {
             assert!(e < 1e-3, "{p:?} {scoring:?} levels {levels:?}: rel err {e}");
             seen.push(want);
         }
-        // The three scorings are three different computations.
+        // With a step holding other modalities to hide, the isolated sweep
+        // is another computation than the sweep (with one modality, the same).
         let sweep: Vec<f32> = seen[0].iter().map(|&v| v as f32).collect();
-        assert!(
-            rel_err64(&sweep, &seen[2]) > 1e-3,
-            "{p:?}: isolated = sweep"
-        );
+        let apart = rel_err64(&sweep, &seen[2]);
+        if cfg.n_modalities() > 1 {
+            assert!(apart > 1e-3, "{p:?}: isolated = sweep ({apart})");
+        } else {
+            assert!(apart < 1e-5, "{p:?}: one modality, isolated {apart} from sweep");
+        }
     }
 }
 
