@@ -206,7 +206,10 @@ fn sweep_isolated_and_global_match_the_reference_for_every_prediction_type() {
         if cfg.n_modalities() > 1 {
             assert!(apart > 1e-3, "{p:?}: isolated = sweep ({apart})");
         } else {
-            assert!(apart < 1e-5, "{p:?}: one modality, isolated {apart} from sweep");
+            assert!(
+                apart < 1e-5,
+                "{p:?}: one modality, isolated {apart} from sweep"
+            );
         }
     }
 }
