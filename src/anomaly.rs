@@ -31,6 +31,12 @@ impl Scoring {
             _ => bail!("unknown anomaly mode '{s}' (expected sweep, global or isolated)"),
         }
     }
+
+    /// A sweep (plain or isolated) scores one entry per corrupted window;
+    /// global scores every entry of each.
+    pub fn is_sweep(self) -> bool {
+        self != Scoring::Global
+    }
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -44,6 +50,14 @@ pub struct AnomalyOptions {
 }
 
 impl AnomalyOptions {
+    /// The same options with another scoring.
+    pub fn with_scoring(&self, scoring: Scoring) -> AnomalyOptions {
+        AnomalyOptions {
+            scoring,
+            ..self.clone()
+        }
+    }
+
     /// Checks the options against a model with K levels.
     pub fn validate(&self, k: usize) -> Result<()> {
         ensure!(!self.levels.is_empty(), "no anomaly levels given");

@@ -227,10 +227,8 @@ impl Calibration {
         }
     }
     pub fn attribution_options(&self) -> Option<AnomalyOptions> {
-        (self.scoring == MonitorScoring::Attributed).then(|| AnomalyOptions {
-            scoring: Scoring::Isolated,
-            ..self.options()
-        })
+        (self.scoring == MonitorScoring::Attributed)
+            .then(|| self.options().with_scoring(Scoring::Isolated))
     }
 
     /// Each window's (t, m): the argmax of the calibrated sweep scores, its

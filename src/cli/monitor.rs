@@ -256,10 +256,7 @@ fn train(a: TrainArgs, verbose: bool) -> Result<()> {
     let isolated = match scoring {
         MonitorScoring::Sweep => None,
         MonitorScoring::Attributed => {
-            let iso = crate::anomaly::AnomalyOptions {
-                scoring: crate::anomaly::Scoring::Isolated,
-                ..opts.clone()
-            };
+            let iso = opts.with_scoring(crate::anomaly::Scoring::Isolated);
             Some(engine.anomaly(&w.x, w.batch, w.steps, None, &iso)?.score)
         }
     };
@@ -796,11 +793,14 @@ impl FalseAlarms {
         (n > 0).then(|| self.raised.iter().sum::<usize>() as f64 / n as f64)
     }
 
+    /// Each modality's rate; empty without entries.
     fn by_modality(&self, names: &[String]) -> serde_json::Map<String, serde_json::Value> {
+        if self.steps == 0 {
+            return Default::default();
+        }
         names
             .iter()
             .zip(&self.raised)
-            .filter(|_| self.steps > 0)
             .map(|(n, &r)| (n.clone(), (r as f64 / self.steps as f64).into()))
             .collect()
     }

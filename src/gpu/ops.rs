@@ -461,9 +461,10 @@ pub fn kl(
     let p = JobParams::new(cfg, steps, jobs, levels.len());
     let lv = level_table(levels);
     let sp: Vec<u32> = span_table(cfg).concat();
-    let per = match jobs.scoring {
-        Scoring::Global => steps * m,
-        Scoring::Sweep | Scoring::Isolated => 1,
+    let per = if jobs.scoring.is_sweep() {
+        1
+    } else {
+        steps * m
     };
     let groups = gpu.threads(KL, jobs.windows * per);
     let mut score = [0f32; 4];

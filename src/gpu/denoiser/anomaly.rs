@@ -83,10 +83,7 @@ impl GpuDenoiser {
             &contrib,
             &score,
         ];
-        let per_window = match scoring {
-            Scoring::Sweep | Scoring::Isolated => 1,
-            Scoring::Global => steps * m,
-        };
+        let per_window = if scoring.is_sweep() { 1 } else { steps * m };
         let kl = g.dispatch_threads(KL, &params, &kl_args, windows * per_window);
         let accumulate = g.dispatch_threads(ACCUMULATE, &params, &kl_args, batch * steps * m);
         plan.anomaly = Some(AnomalyRes {
@@ -129,12 +126,11 @@ impl GpuDenoiser {
             );
         }
         let n_levels = opts.levels.len();
-        let (jobs, windows) = match opts.scoring {
-            Scoring::Sweep | Scoring::Isolated => {
-                let jobs = batch * n_levels * steps * m;
-                (jobs, jobs.min(SWEEP_CHUNK))
-            }
-            Scoring::Global => (batch * n_levels, batch * n_levels),
+        let (jobs, windows) = if opts.scoring.is_sweep() {
+            let jobs = batch * n_levels * steps * m;
+            (jobs, jobs.min(SWEEP_CHUNK))
+        } else {
+            (batch * n_levels, batch * n_levels)
         };
         let pi = self.plan(windows, steps)?;
         self.ensure_anomaly_res(pi, batch, n_levels, opts.scoring)?;
