@@ -18,8 +18,9 @@ use crate::{bail, ensure};
 
 /// A reading of one modality at run time. Actions, the reward and
 /// privileged modalities are not sensed, so they are missing (the policy
-/// discards or predicts them). The privileged cloud exists in simulation, so
-/// a model that takes it as an observation (a perception upper bound) gets it.
+/// discards or predicts them). The privileged cloud and the hole's position
+/// exist in simulation, so a model that takes them as observations (a
+/// perception upper bound) gets them.
 pub fn reading(m: &crate::config::Modality, enc: &Encoders, obs: &Observation) -> Result<Reading> {
     let name = m.name.as_str();
     if m.role == crate::config::Role::Privileged {
@@ -36,6 +37,7 @@ pub fn reading(m: &crate::config::Modality, enc: &Encoders, obs: &Observation) -
         "proprio" => Reading::Features(obs.proprio.to_vec()),
         "gripper" => Reading::Features(obs.gripper.to_vec()),
         "commanded" => Reading::Features(obs.commanded_wrench.to_vec()),
+        "hole" => Reading::Features(obs.hole.to_vec()),
         "pc_full" => cloud(&obs.pc_full),
         "rgb" => match &obs.rgb {
             Some(f) => Reading::Frame(frame_features(f, frame_shape(m, enc)?)?),
@@ -259,6 +261,7 @@ pub fn tick_features(
             "proprio" => tick.obs.proprio.to_vec(),
             "gripper" => tick.obs.gripper.to_vec(),
             "commanded" => tick.obs.commanded_wrench.to_vec(),
+            "hole" => tick.obs.hole.to_vec(),
             "rgb" => match &tick.obs.rgb {
                 Some(f) => {
                     let px = frame_features(f, frame_shape(m, enc)?)?;

@@ -3,6 +3,7 @@
 
 use forcing::data::Dataset;
 use forcing::task::generate::{episode_seeds, rollout, rollout_in, DemoOptions, ANOMALY_SIDECAR};
+use forcing::task::physics::{HOLE_RADIUS, INSERT_DEPTH, PEG_RADIUS};
 use forcing::task::{generate, read_anomaly_labels, Expert, SimOptions, Simulator};
 use std::path::PathBuf;
 
@@ -101,6 +102,10 @@ fields = ["position", "effort"]
 name = "commanded"
 role = "observation"
 topic = "/controller/commanded_wrench"
+[[modality]]
+name = "hole"
+role = "privileged"
+topic = "/privileged/hole"
 "#,
     )
     .unwrap();
@@ -109,11 +114,31 @@ topic = "/controller/commanded_wrench"
     let mut sim = Simulator::new(SimOptions::default()).unwrap();
     let mut obs = sim.reset(episode_seeds(42, 1)[0]);
     let mut expert = Expert::new(&obs);
-    for row in ep.data.chunks_exact(8).take(ep.ticks.len() - 1) {
+    let rows: Vec<&[f32]> = ep.data.chunks_exact(11).collect();
+    for row in &rows[..ep.ticks.len() - 1] {
         assert_eq!(&row[..2], &obs.gripper);
-        assert_eq!(&row[2..], &obs.commanded_wrench);
+        assert_eq!(&row[2..8], &obs.commanded_wrench);
+        assert_eq!(&row[8..], &obs.hole);
         obs = sim.step(expert.act(&obs)).unwrap().obs;
     }
+    // The hole reading is the mouth's centre relative to the tip: once the
+    // peg is inserted, the tip sits on the bore's axis, INSERT_DEPTH or more
+    // below the block's top face.
+    // The evaluator reads the same senses from a rollout in memory.
+    let mut cfg = forcing::presets::small();
+    cfg.modalities = ds.modalities();
+    let ticks = rollout(episode_seeds(42, 1)[0], false).unwrap().ticks;
+    assert_eq!(ticks.len(), rows.len());
+    for (k, (tick, row)) in ticks.iter().zip(&rows).enumerate() {
+        let x =
+            forcing::evaluate::tick_features(&cfg, tick, &mut None, &Default::default()).unwrap();
+        assert_eq!(x, *row, "tick {k}");
+    }
+    let last = rows[rows.len() - 1];
+    assert_eq!(obs.progress, 1.0);
+    let axis = (last[8] * last[8] + last[9] * last[9]).sqrt() as f64;
+    assert!(axis < HOLE_RADIUS - PEG_RADIUS + 1e-4, "axis {axis}");
+    assert!(last[10] as f64 >= INSERT_DEPTH - 1e-4, "depth {}", last[10]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -24,6 +24,8 @@ const TICK_NS: u64 = 100_000_000;
 
 pub const TOPIC_PC_PARTIAL: &str = "/camera/points";
 pub const TOPIC_PC_FULL: &str = "/privileged/points";
+/// The hole relative to the tip (`Observation::hole`), privileged.
+pub const TOPIC_HOLE: &str = "/privileged/hole";
 pub const TOPIC_WRENCH: &str = "/ft_sensor/wrench";
 pub const TOPIC_POSE: &str = "/ee_pose";
 pub const TOPIC_GRIPPER: &str = "/gripper/joint_states";
@@ -374,6 +376,20 @@ fn wrench(stamp: u64, frame: &str, w: &[f32; 6]) -> Msg {
     })
 }
 
+/// A one-dimensional Float32MultiArray whose dimension is labelled by the
+/// components' names.
+fn vector(label: &str, v: &[f32]) -> Msg {
+    Msg::Float32MultiArray(Float32MultiArray {
+        dim: vec![MultiArrayDimension {
+            label: label.to_string(),
+            size: v.len() as u32,
+            stride: v.len() as u32,
+        }],
+        data_offset: 0,
+        data: v.to_vec(),
+    })
+}
+
 /// The MCAP bytes of one rollout. `labels`: the metadata record, written
 /// when generating with anomalies (an empty list for a clean episode).
 pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Result<Vec<u8>> {
@@ -414,20 +430,9 @@ pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Res
             stamp,
             &wrench(stamp, "world", &o.commanded_wrench),
         )?;
-        w.write(
-            TOPIC_ACTION,
-            stamp,
-            &Msg::Float32MultiArray(Float32MultiArray {
-                dim: vec![MultiArrayDimension {
-                    label: "dx,dy,dz,dyaw".to_string(),
-                    size: 4,
-                    stride: 4,
-                }],
-                data_offset: 0,
-                data: t.action.to_vec(),
-            }),
-        )?;
+        w.write(TOPIC_ACTION, stamp, &vector("dx,dy,dz,dyaw", &t.action))?;
         w.write(TOPIC_REWARD, stamp, &Msg::Float32(o.progress))?;
+        w.write(TOPIC_HOLE, stamp, &vector("dx,dy,dz", &o.hole))?;
         if let Some(rgb) = &o.rgb {
             let frame = rgb.to_image(header(stamp, "camera_color_optical_frame"));
             w.write(TOPIC_RGB, stamp, &Msg::Image(frame))?;

@@ -3,7 +3,7 @@
 //! corruptions for robustness evaluation.
 
 use super::camera::{Camera, Frame, Look};
-use super::physics::{Block, Physics, StepOut};
+use super::physics::{Block, Physics, StepOut, BLOCK_HEIGHT};
 use super::sensors::{Surfaces, PARTIAL_POINTS};
 use crate::ensure;
 use crate::error::Result;
@@ -86,6 +86,10 @@ pub struct Observation {
     pub rgb: Option<Frame>,
     /// `reward`: insertion progress in [0, 1].
     pub progress: f32,
+    /// `hole`: the centre of the hole's mouth minus the tip, m, world axes:
+    /// the ground truth the tip-relative clouds show, as a simulator records
+    /// it for a supervised latent (docs/tokenizer.md).
+    pub hole: [f32; 3],
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -353,6 +357,12 @@ impl Simulator {
             commanded_wrench: out.commanded.map(|v| v as f32),
             progress: self.phys.progress() as f32,
             rgb: self.frame(),
+            hole: [
+                block.x - st.tip[0],
+                block.y - st.tip[1],
+                BLOCK_HEIGHT - st.tip[2],
+            ]
+            .map(|v| v as f32),
         }
     }
 }
