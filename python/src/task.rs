@@ -22,7 +22,7 @@ use pyo3::types::PyDict;
 /// `step(action)` takes `[dx, dy, dz, dyaw]` and returns `(obs, reward,
 /// done, info)`: the reward is insertion progress in [0, 1]; `info` holds
 /// `success`, `step`, and the privileged and unmodelled sensors
-/// (`pc_full`, `gripper`, `commanded`).
+/// (`pc_full`, `hole`, `gripper`, `commanded`).
 #[pyclass(module = "forcing._forcing")]
 pub struct InsertionEnv {
     sim: Simulator,
@@ -59,6 +59,7 @@ fn info_dict<'py>(
         "pc_full",
         to_numpy(py, &[o.pc_full.len() / 3, 3], o.pc_full.clone()),
     )?;
+    d.set_item("hole", to_numpy(py, &[3], o.hole.to_vec()))?;
     d.set_item("gripper", to_numpy(py, &[2], o.gripper.to_vec()))?;
     d.set_item("commanded", to_numpy(py, &[6], o.commanded_wrench.to_vec()))?;
     Ok(d)

@@ -52,6 +52,13 @@ def test_observation_layout():
         assert info["step"] == step and 0.0 <= reward <= 1.0
         assert info["pc_full"].shape == (128, 3)
         assert info["gripper"].shape == (2,) and info["commanded"].shape == (6,)
+        # The hole's mouth relative to the tip: the block stays put, so
+        # adding the tip back gives one point, on the block's 50 mm top face.
+        mouth = info["hole"] + obs["proprio"][:3]
+        if step == 1:
+            first = mouth
+        np.testing.assert_allclose(mouth, first, atol=1e-6)
+        assert abs(mouth[2] - 0.05) < 1e-6
     assert done and not info["success"]
     with pytest.raises(ValueError, match="the episode is over; call reset first"):
         env.step(np.zeros(4, np.float32))
