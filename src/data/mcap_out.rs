@@ -15,9 +15,7 @@
 //! Log and publish time are the step's tick time; the MCAP message sequence
 //! number is the window's index, so overlapping windows stay apart.
 
-use super::msgs::{
-    Float32MultiArray, Header, Image, Msg, MsgType, MultiArrayDimension, PointCloud2, Time,
-};
+use super::msgs::{Float32MultiArray, Header, Image, Msg, MsgType, PointCloud2, Time};
 use super::schema;
 use crate::config::{ImageShape, Modality};
 use crate::error::{Error, Result};
@@ -275,15 +273,7 @@ fn shape(stamps: &[u64], steps: usize, values: &[f32], d: usize, what: &str) -> 
 }
 
 fn array(label: &str, v: &[f32]) -> Msg {
-    Msg::Float32MultiArray(Float32MultiArray {
-        dim: vec![MultiArrayDimension {
-            label: label.to_string(),
-            size: v.len() as u32,
-            stride: v.len() as u32,
-        }],
-        data_offset: 0,
-        data: v.to_vec(),
-    })
+    Msg::Float32MultiArray(Float32MultiArray::vector(label, v))
 }
 
 fn cloud(stamp: u64, xyz: &[f32]) -> Msg {

@@ -104,6 +104,22 @@ pub struct Float32MultiArray {
     pub data: Vec<f32>,
 }
 
+impl Float32MultiArray {
+    /// A one-dimensional array whose dimension is labelled `label` (the
+    /// components' names, or what they index).
+    pub fn vector(label: &str, v: &[f32]) -> Float32MultiArray {
+        Float32MultiArray {
+            dim: vec![MultiArrayDimension {
+                label: label.to_string(),
+                size: v.len() as u32,
+                stride: v.len() as u32,
+            }],
+            data_offset: 0,
+            data: v.to_vec(),
+        }
+    }
+}
+
 /// `sensor_msgs/msg/Image`: `height` rows of `step` bytes, pixels in
 /// `encoding` (`image.rs` reads the encodings forcing knows).
 #[derive(Clone, Debug, PartialEq)]

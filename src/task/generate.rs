@@ -6,8 +6,7 @@ use super::expert::Expert;
 use super::sensors::{FULL_POINTS, PARTIAL_POINTS};
 use super::sim::{Observation, SimOptions, Simulator};
 use crate::data::msgs::{
-    Float32MultiArray, Header, JointState, Msg, MultiArrayDimension, PointCloud2, PoseStamped,
-    Time, WrenchStamped,
+    Float32MultiArray, Header, JointState, Msg, PointCloud2, PoseStamped, Time, WrenchStamped,
 };
 use crate::data::schema;
 use crate::error::{Error, Result};
@@ -376,20 +375,6 @@ fn wrench(stamp: u64, frame: &str, w: &[f32; 6]) -> Msg {
     })
 }
 
-/// A one-dimensional Float32MultiArray whose dimension is labelled by the
-/// components' names.
-fn vector(label: &str, v: &[f32]) -> Msg {
-    Msg::Float32MultiArray(Float32MultiArray {
-        dim: vec![MultiArrayDimension {
-            label: label.to_string(),
-            size: v.len() as u32,
-            stride: v.len() as u32,
-        }],
-        data_offset: 0,
-        data: v.to_vec(),
-    })
-}
-
 /// The MCAP bytes of one rollout. `labels`: the metadata record, written
 /// when generating with anomalies (an empty list for a clean episode).
 pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Result<Vec<u8>> {
@@ -430,9 +415,17 @@ pub(crate) fn episode_bytes(r: &Rollout, labels: Option<&[AnomalyLabel]>) -> Res
             stamp,
             &wrench(stamp, "world", &o.commanded_wrench),
         )?;
-        w.write(TOPIC_ACTION, stamp, &vector("dx,dy,dz,dyaw", &t.action))?;
+        w.write(
+            TOPIC_ACTION,
+            stamp,
+            &Msg::Float32MultiArray(Float32MultiArray::vector("dx,dy,dz,dyaw", &t.action)),
+        )?;
         w.write(TOPIC_REWARD, stamp, &Msg::Float32(o.progress))?;
-        w.write(TOPIC_HOLE, stamp, &vector("dx,dy,dz", &o.hole))?;
+        w.write(
+            TOPIC_HOLE,
+            stamp,
+            &Msg::Float32MultiArray(Float32MultiArray::vector("dx,dy,dz", &o.hole)),
+        )?;
         if let Some(rgb) = &o.rgb {
             let frame = rgb.to_image(header(stamp, "camera_color_optical_frame"));
             w.write(TOPIC_RGB, stamp, &Msg::Image(frame))?;
