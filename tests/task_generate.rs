@@ -121,9 +121,6 @@ topic = "/privileged/hole"
         assert_eq!(&row[8..], &obs.hole);
         obs = sim.step(expert.act(&obs)).unwrap().obs;
     }
-    // The hole reading is the mouth's centre relative to the tip: once the
-    // peg is inserted, the tip sits on the bore's axis, INSERT_DEPTH or more
-    // below the block's top face.
     // The evaluator reads the same senses from a rollout in memory.
     let mut cfg = forcing::presets::small();
     cfg.modalities = ds.modalities();
@@ -134,6 +131,9 @@ topic = "/privileged/hole"
             forcing::evaluate::tick_features(&cfg, tick, &mut None, &Default::default()).unwrap();
         assert_eq!(x, *row, "tick {k}");
     }
+    // The hole reading is the mouth's centre relative to the tip: once the
+    // peg is inserted, the tip sits on the bore's axis, INSERT_DEPTH or more
+    // below the block's top face.
     let last = rows[rows.len() - 1];
     assert_eq!(obs.progress, 1.0);
     let axis = (last[8] * last[8] + last[9] * last[9]).sqrt() as f64;
