@@ -146,10 +146,17 @@ impl Draws {
         match self {
             Draws::Shared(rng) => rng.fill_normal(out),
             Draws::PerWindow(rngs) => {
+                // Each window's stream is its own, so the windows draw side
+                // by side: with η > 0 a step's normals (Box–Muller, a log
+                // and a sine and cosine a pair) are about a tenth of a
+                // served batch's time (perf), all on one core if drawn in
+                // turn.
+                use rayon::prelude::*;
                 let w = out.len() / rngs.len();
-                for (rng, chunk) in rngs.iter_mut().zip(out.chunks_exact_mut(w)) {
-                    rng.fill_normal(chunk);
-                }
+                rngs.par_iter_mut()
+                    .zip(out.par_chunks_exact_mut(w))
+                    .with_min_len(4)
+                    .for_each(|(rng, chunk)| rng.fill_normal(chunk));
             }
         }
     }

@@ -2,18 +2,17 @@
 //! statistics and backward), compiled per ISA like the inference kernels in
 //! `cpu::simd`, so the training step is not bound by scalar loops.
 
-use crate::cpu::simd::{exp, gelu_scalar, isa, multiversion, Isa};
+use crate::cpu::simd::{exp, isa, multiversion, Isa};
 
 const GELU_C: f32 = 0.797_884_6; // sqrt(2/π)
 const GELU_K: f32 = 0.044_715;
 
-multiversion! {
-    /// `y = gelu(x)`, out of place so the backward can read `x`.
-    pub fn gelu(x: &[f32], y: &mut [f32]) {
-        for (o, &v) in y.iter_mut().zip(x) {
-            *o = gelu_scalar(v);
-        }
-    }
+/// `y = gelu(x)`, out of place so the backward can read `x`: the
+/// inference kernel on a copy, so training and inference compute the same
+/// values.
+pub fn gelu(x: &[f32], y: &mut [f32]) {
+    y.copy_from_slice(x);
+    crate::cpu::simd::gelu(y);
 }
 
 multiversion! {

@@ -94,14 +94,16 @@ pub fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     let n = (x * LOG2E + 0.5).floor();
     let r = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0 / 5040.0;
-    let p = p * r + 1.0 / 720.0;
-    let p = p * r + 1.0 / 120.0;
-    let p = p * r + 1.0 / 24.0;
-    let p = p * r + 1.0 / 6.0;
-    let p = p * r + 0.5;
-    let p = p * r + 1.0;
-    let p = p * r + 1.0;
+    // Fused multiply-adds: one instruction a term where the kernels are
+    // compiled with FMA (AVX2 and AVX-512), a library call on the baseline.
+    let p: f32 = 1.0 / 5040.0;
+    let p = p.mul_add(r, 1.0 / 720.0);
+    let p = p.mul_add(r, 1.0 / 120.0);
+    let p = p.mul_add(r, 1.0 / 24.0);
+    let p = p.mul_add(r, 1.0 / 6.0);
+    let p = p.mul_add(r, 0.5);
+    let p = p.mul_add(r, 1.0);
+    let p = p.mul_add(r, 1.0);
     // SAFETY: the clamp keeps n within −126..=127, so the cast is exact
     // (and, unlike `as`, needs no saturation code, so the loop vectorises).
     let n = unsafe { n.to_int_unchecked::<i32>() };
@@ -118,12 +120,78 @@ pub fn gelu_scalar(x: f32) -> f32 {
     x / (1.0 + exp(-2.0 * u))
 }
 
+/// In-place tanh-GELU.
+pub fn gelu(x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if isa() == Isa::Avx512 {
+        // SAFETY: `isa` found AVX-512F.
+        unsafe { gelu_avx512(x) };
+        return;
+    }
+    gelu_lanes(x);
+}
+
 multiversion! {
-    /// In-place tanh-GELU.
-    pub fn gelu(x: &mut [f32]) {
+    /// `gelu` as plain loops, for every ISA but AVX-512.
+    pub fn gelu_lanes(x: &mut [f32]) {
         for v in x.iter_mut() {
             *v = gelu_scalar(*v);
         }
+    }
+}
+
+/// `gelu_scalar` on 16 lanes at a time, the last ones masked. The division
+/// is a reciprocal estimate refined by one Newton step (within an ulp or
+/// two of it): a true division a value bounds the plain loop (perf puts
+/// 60% of its time on the quotient), where the multiply-adds around it
+/// would run several times faster.
+///
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gelu_avx512(x: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let set = _mm512_set1_ps;
+    let (n, p) = (x.len(), x.as_mut_ptr());
+    for i in (0..n).step_by(LANES) {
+        let mask: __mmask16 = if n - i >= LANES {
+            0xffff
+        } else {
+            ((1u32 << (n - i)) - 1) as __mmask16
+        };
+        let v = _mm512_maskz_loadu_ps(mask, p.add(i));
+        // −2u = −2·sqrt(2/π)·(x + 0.044715·x³), then e^(−2u) as `exp`.
+        let x3 = _mm512_mul_ps(_mm512_mul_ps(v, v), set(0.044_715));
+        let t = _mm512_mul_ps(_mm512_fmadd_ps(x3, v, v), set(-2.0 * 0.797_884_6));
+        let t = _mm512_min_ps(_mm512_max_ps(t, set(-87.0)), set(88.0));
+        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(
+            _mm512_fmadd_ps(t, set(std::f32::consts::LOG2_E), set(0.5)),
+        );
+        let r = _mm512_fnmadd_ps(k, set(0.693_145_75), t);
+        let r = _mm512_fnmadd_ps(k, set(1.428_606_8e-6), r);
+        let mut e = set(1.0 / 5040.0);
+        for c in [
+            1.0 / 720.0,
+            1.0 / 120.0,
+            1.0 / 24.0,
+            1.0 / 6.0,
+            0.5,
+            1.0,
+            1.0,
+        ] {
+            e = _mm512_fmadd_ps(e, r, set(c));
+        }
+        let bits = _mm512_slli_epi32::<23>(_mm512_add_epi32(
+            _mm512_cvttps_epi32(k),
+            _mm512_set1_epi32(127),
+        ));
+        let e = _mm512_mul_ps(e, _mm512_castsi512_ps(bits));
+        // x / (1 + e): r0 ≈ 1/d to 14 bits, r0·(2 − d·r0) to about 28.
+        let d = _mm512_add_ps(e, set(1.0));
+        let r0 = _mm512_rcp14_ps(d);
+        let inv = _mm512_mul_ps(r0, _mm512_fnmadd_ps(d, r0, set(2.0)));
+        _mm512_mask_storeu_ps(p.add(i), mask, _mm512_mul_ps(v, inv));
     }
 }
 
@@ -191,12 +259,44 @@ multiversion! {
     }
 }
 
+/// Queries whose scores and outputs are formed together: each holds its own
+/// register sums, so at most this many multiply-add chains run side by side
+/// (enough to hide the multiply-add latency on two FMA ports).
+const GROUP: usize = 8;
+
 /// Scratch values `attend` and `attend_backward` need for one sequence:
-/// one head's keys (or values) transposed, `[d_head, P]`, and one score
-/// row of `P` lanes, where `P` is `steps` rounded up to whole lanes.
+/// one head's keys (or values) transposed, `[d_head, P]`, and the score
+/// rows of a group of queries, `GROUP` rows of `P` lanes, where `P` is
+/// `steps` rounded up to whole lanes.
 pub fn attend_scratch_len(steps: usize, d: usize, heads: usize) -> usize {
     let lanes = steps.div_ceil(LANES) * LANES;
-    (d / heads + 1) * lanes
+    (d / heads + GROUP) * lanes
+}
+
+/// `steps` queries cut into groups of at most `GROUP`, as even as they
+/// go (10 is two of 5, not 8 and 2, whose pair of chains would wait on
+/// each multiply-add): `(first query, size)`.
+#[inline(always)]
+fn query_groups(steps: usize) -> impl Iterator<Item = (usize, usize)> {
+    let n = steps.div_ceil(GROUP).max(1);
+    (0..n).map(move |g| (g * steps / n, (g + 1) * steps / n - g * steps / n))
+}
+
+/// Calls `$f::<N>($args)` for the group size `$n` (1 to `GROUP`), so each
+/// size's register sums are a fixed-size array.
+macro_rules! by_group_size {
+    ($n:expr, $f:ident($($arg:expr),*)) => {
+        match $n {
+            1 => $f::<1>($($arg),*),
+            2 => $f::<2>($($arg),*),
+            3 => $f::<3>($($arg),*),
+            4 => $f::<4>($($arg),*),
+            5 => $f::<5>($($arg),*),
+            6 => $f::<6>($($arg),*),
+            7 => $f::<7>($($arg),*),
+            _ => $f::<8>($($arg),*),
+        }
+    };
 }
 
 multiversion! {
@@ -206,43 +306,151 @@ multiversion! {
     /// values), so a query's scores are d_head broadcast multiply-adds over
     /// whole lanes of keys, and its softmax runs on those lanes: a dot
     /// product per (query, key) pair ends in a horizontal sum, which cost
-    /// more than all of the pair's multiply-adds at d_head 32.
+    /// more than all of the pair's multiply-adds at d_head 32. Queries go
+    /// in groups whose sums stay in registers: each key lane (each value
+    /// lane) is loaded once per group, and the group's chains of
+    /// multiply-adds run side by side instead of each waiting on the last.
     pub fn attend(seq: &[f32], out: &mut [f32], probs: &mut [f32], kt: &mut [f32], steps: usize, d: usize, heads: usize) {
         let dh = d / heads;
         let stride = 3 * d;
         let lanes = steps.div_ceil(LANES) * LANES;
         let scale = 1.0 / (dh as f32).sqrt();
-        let (kt, row) = kt[..(dh + 1) * lanes].split_at_mut(dh * lanes);
+        let (kt, rows) = kt[..(dh + GROUP) * lanes].split_at_mut(dh * lanes);
         for h in 0..heads {
             transpose_rows(&seq[d + h * dh..], stride, steps, dh, lanes, kt);
             let ph = &mut probs[h * steps * steps..][..steps * steps];
-            for (r, p) in seq.chunks_exact(stride).zip(ph.chunks_exact_mut(steps)) {
-                lane_dots(&r[h * dh..][..dh], kt, lanes, row);
-                // Scaled, and the running maximum in the same pass; padding
-                // lanes are −∞, so their exp is not read.
-                let mut top = [f32::NEG_INFINITY; LANES];
-                for (lc, ch) in row.chunks_exact_mut(LANES).enumerate() {
-                    let ch: &mut [f32; LANES] = ch.try_into().expect("LANES values");
-                    for (l, (v, t)) in ch.iter_mut().zip(top.iter_mut()).enumerate() {
-                        *v = if lc * LANES + l < steps { *v * scale } else { f32::NEG_INFINITY };
-                        *t = if *v > *t { *v } else { *t };
-                    }
-                }
-                let max = max_lanes(top);
-                for r in row.iter_mut() {
-                    *r = exp(*r - max);
-                }
-                let inv = 1.0 / sum(&row[..steps]);
-                for (pj, &r) in p.iter_mut().zip(row.iter()) {
-                    *pj = r * inv;
-                }
+            for (first, n) in query_groups(steps) {
+                let queries = &seq[first * stride + h * dh..];
+                let rows = &mut rows[..n * lanes];
+                by_group_size!(n, group_scores(queries, stride, dh, kt, lanes, rows));
+                softmax_rows(rows, lanes, steps, scale, &mut ph[first * steps..][..n * steps]);
             }
             let values = &seq[2 * d + h * dh..];
-            for (o, p) in out.chunks_exact_mut(d).zip(ph.chunks_exact(steps)) {
-                let o = &mut o[h * dh..][..dh];
-                o.fill(0.0);
-                add_weighted_rows(o, values, stride, p);
+            for (first, n) in query_groups(steps) {
+                let o = &mut out[first * d + h * dh..];
+                let p = &ph[first * steps..];
+                by_group_size!(n, group_outputs(o, d, dh, values, stride, p, steps));
             }
+        }
+    }
+}
+
+/// The scores of `N` queries (rows `j·stride` of `queries`, `dh` values
+/// each) against every key of `kt` (`[dh, lanes]`) into `rows`, `N` rows of
+/// `lanes`: one register sum per query and lane vector.
+#[inline(always)]
+fn group_scores<const N: usize>(
+    queries: &[f32],
+    stride: usize,
+    dh: usize,
+    kt: &[f32],
+    lanes: usize,
+    rows: &mut [f32],
+) {
+    let q: [&[f32]; N] = std::array::from_fn(|g| &queries[g * stride..][..dh]);
+    for lc in (0..lanes).step_by(LANES) {
+        let mut acc = [[0.0f32; LANES]; N];
+        for c in 0..dh {
+            let k = lane_array(&kt[c * lanes + lc..]);
+            for g in 0..N {
+                axpy(&mut acc[g], q[g][c], k);
+            }
+        }
+        for (g, a) in acc.iter().enumerate() {
+            rows[g * lanes + lc..][..LANES].copy_from_slice(a);
+        }
+    }
+}
+
+/// The softmax of a group's score rows (`lanes` values each, the padding
+/// lanes from `steps` on ignored) after scaling, into `probs` (`steps`
+/// values a row). Each step runs over every row before the next, so the
+/// rows' chains (maximum, exp, sum, reciprocal) overlap instead of each
+/// row waiting on its own. The padding lanes are −∞, whose exp is below
+/// f32's resolution next to the largest score's 1, so sums run on whole
+/// lanes.
+#[inline(always)]
+fn softmax_rows(rows: &mut [f32], lanes: usize, steps: usize, scale: f32, probs: &mut [f32]) {
+    let mut max = [0.0f32; GROUP];
+    for (row, m) in rows.chunks_exact_mut(lanes).zip(max.iter_mut()) {
+        let mut top = [f32::NEG_INFINITY; LANES];
+        for (lc, ch) in row.chunks_exact_mut(LANES).enumerate() {
+            let ch: &mut [f32; LANES] = ch.try_into().expect("LANES values");
+            for (l, (v, t)) in ch.iter_mut().zip(top.iter_mut()).enumerate() {
+                *v = if lc * LANES + l < steps {
+                    *v * scale
+                } else {
+                    f32::NEG_INFINITY
+                };
+                *t = if *v > *t { *v } else { *t };
+            }
+        }
+        *m = max_lanes(top);
+    }
+    let mut inv = [0.0f32; GROUP];
+    for ((row, &m), s) in rows
+        .chunks_exact_mut(lanes)
+        .zip(max.iter())
+        .zip(inv.iter_mut())
+    {
+        let mut acc = [0.0f32; LANES];
+        for ch in row.chunks_exact_mut(LANES) {
+            let ch: &mut [f32; LANES] = ch.try_into().expect("LANES values");
+            for (v, a) in ch.iter_mut().zip(acc.iter_mut()) {
+                *v = exp(*v - m);
+                *a += *v;
+            }
+        }
+        *s = reduce(acc);
+    }
+    for s in inv.iter_mut() {
+        *s = 1.0 / *s;
+    }
+    for ((row, p), &s) in rows
+        .chunks_exact(lanes)
+        .zip(probs.chunks_exact_mut(steps))
+        .zip(inv.iter())
+    {
+        for (pj, &r) in p.iter_mut().zip(row) {
+            *pj = r * s;
+        }
+    }
+}
+
+/// `out[g·d + c] = Σ_j p[g·steps + j] · values[j·stride + c]` for `N`
+/// queries and `c < dh`: one register sum per query and lane vector, each
+/// value vector loaded once for the group; then the ragged rest.
+#[inline(always)]
+fn group_outputs<const N: usize>(
+    out: &mut [f32],
+    d: usize,
+    dh: usize,
+    values: &[f32],
+    stride: usize,
+    p: &[f32],
+    steps: usize,
+) {
+    let p: [&[f32]; N] = std::array::from_fn(|g| &p[g * steps..][..steps]);
+    let whole = dh - dh % LANES;
+    for c in (0..whole).step_by(LANES) {
+        let mut acc = [[0.0f32; LANES]; N];
+        for j in 0..steps {
+            let v = lane_array(&values[j * stride + c..]);
+            for g in 0..N {
+                axpy(&mut acc[g], p[g][j], v);
+            }
+        }
+        for (g, a) in acc.iter().enumerate() {
+            out[g * d + c..][..LANES].copy_from_slice(a);
+        }
+    }
+    for (g, pg) in p.iter().enumerate() {
+        for c in whole..dh {
+            out[g * d + c] = pg
+                .iter()
+                .enumerate()
+                .map(|(j, pj)| pj * values[j * stride + c])
+                .sum::<f32>();
         }
     }
 }
@@ -306,12 +514,62 @@ fn transpose_rows(
     lanes: usize,
     kt: &mut [f32],
 ) {
-    for col in kt[..width * lanes].chunks_exact_mut(lanes) {
-        col[rows..].fill(0.0);
+    assert!(rows <= lanes && (rows == 0 || (rows - 1) * stride + width <= x.len()));
+    assert!(kt.len() >= width * lanes && lanes.is_multiple_of(LANES));
+    #[cfg(target_arch = "x86_64")]
+    if isa() == Isa::Avx512 && lanes * stride < i32::MAX as usize {
+        // SAFETY: the CPU has AVX-512F (`isa`), and the asserts above keep
+        // every gathered index inside `x` and every store inside `kt`.
+        unsafe { gather_columns(x, stride, rows, width, lanes, kt) };
+        return;
     }
-    for j in 0..rows {
-        for (c, &v) in x[j * stride..][..width].iter().enumerate() {
-            kt[c * lanes + j] = v;
+    // Column by column, each column's lanes written whole (row by row the
+    // stores land `lanes` apart and vectorise into scatters, which are
+    // slow on AMD's cores).
+    for (c, col) in kt[..width * lanes].chunks_exact_mut(lanes).enumerate() {
+        let (head, pad) = col.split_at_mut(rows);
+        for (j, v) in head.iter_mut().enumerate() {
+            *v = x[j * stride + c];
+        }
+        pad.fill(0.0);
+    }
+}
+
+/// `transpose_rows` on AVX-512: each column of 16 lanes is one masked
+/// gather of the rows' values (lanes past `rows` read nothing and hold 0),
+/// a third of the time of the scalar copies at d_head 32.
+///
+/// # Safety
+/// The CPU has AVX-512F; `(rows − 1)·stride + width ≤ x.len()`,
+/// `width·lanes ≤ kt.len()`, `lanes` is a multiple of 16 at least `rows`,
+/// and `lanes·stride` fits an i32.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gather_columns(
+    x: &[f32],
+    stride: usize,
+    rows: usize,
+    width: usize,
+    lanes: usize,
+    kt: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let s = stride as i32;
+    let offsets = _mm512_mullo_epi32(
+        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+        _mm512_set1_epi32(s),
+    );
+    for lc in (0..lanes).step_by(LANES) {
+        let n = rows.saturating_sub(lc).min(LANES);
+        let mask = ((1u32 << n) - 1) as __mmask16;
+        for c in 0..width {
+            let v = if n == 0 {
+                _mm512_setzero_ps()
+            } else {
+                let base = x.as_ptr().add(lc * stride + c);
+                _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, offsets, base)
+            };
+            _mm512_storeu_ps(kt.as_mut_ptr().add(c * lanes + lc), v);
         }
     }
 }
