@@ -349,16 +349,30 @@ fn group_scores<const N: usize>(
 ) {
     let q: [&[f32]; N] = std::array::from_fn(|g| &queries[g * stride..][..dh]);
     for lc in (0..lanes).step_by(LANES) {
-        let mut acc = [[0.0f32; LANES]; N];
-        for c in 0..dh {
-            let k = lane_array(&kt[c * lanes + lc..]);
-            for g in 0..N {
-                axpy(&mut acc[g], q[g][c], k);
-            }
+        group_lane_sums(&q, &kt[lc..], lanes, &mut rows[lc..], lanes);
+    }
+}
+
+/// `out[g·out_stride..][..LANES] = Σ_j w[g][j] · src[j·src_stride..][..LANES]`
+/// for the `N` rows of weights `w` (all of one length): one register sum
+/// a row, each source vector loaded once for all of them.
+#[inline(always)]
+fn group_lane_sums<const N: usize>(
+    w: &[&[f32]; N],
+    src: &[f32],
+    src_stride: usize,
+    out: &mut [f32],
+    out_stride: usize,
+) {
+    let mut acc = [[0.0f32; LANES]; N];
+    for j in 0..w[0].len() {
+        let v = lane_array(&src[j * src_stride..]);
+        for g in 0..N {
+            axpy(&mut acc[g], w[g][j], v);
         }
-        for (g, a) in acc.iter().enumerate() {
-            rows[g * lanes + lc..][..LANES].copy_from_slice(a);
-        }
+    }
+    for (g, a) in acc.iter().enumerate() {
+        out[g * out_stride..][..LANES].copy_from_slice(a);
     }
 }
 
@@ -433,16 +447,7 @@ fn group_outputs<const N: usize>(
     let p: [&[f32]; N] = std::array::from_fn(|g| &p[g * steps..][..steps]);
     let whole = dh - dh % LANES;
     for c in (0..whole).step_by(LANES) {
-        let mut acc = [[0.0f32; LANES]; N];
-        for j in 0..steps {
-            let v = lane_array(&values[j * stride + c..]);
-            for g in 0..N {
-                axpy(&mut acc[g], p[g][j], v);
-            }
-        }
-        for (g, a) in acc.iter().enumerate() {
-            out[g * d + c..][..LANES].copy_from_slice(a);
-        }
+        group_lane_sums(&p, &values[c..], stride, &mut out[c..], d);
     }
     for (g, pg) in p.iter().enumerate() {
         for c in whole..dh {
@@ -520,7 +525,7 @@ fn transpose_rows(
     if isa() == Isa::Avx512 && lanes * stride < i32::MAX as usize {
         // SAFETY: the CPU has AVX-512F (`isa`), and the asserts above keep
         // every gathered index inside `x` and every store inside `kt`.
-        unsafe { gather_columns(x, stride, rows, width, lanes, kt) };
+        unsafe { gather_columns(x, stride, (rows, width, lanes), kt) };
         return;
     }
     // Column by column, each column's lanes written whole (row by row the
@@ -535,9 +540,9 @@ fn transpose_rows(
     }
 }
 
-/// `transpose_rows` on AVX-512: each column of 16 lanes is one masked
-/// gather of the rows' values (lanes past `rows` read nothing and hold 0),
-/// a third of the time of the scalar copies at d_head 32.
+/// `transpose_rows` on AVX-512, for `(rows, width, lanes)`: each column
+/// of 16 lanes is one masked gather of the rows' values (lanes past `rows`
+/// read nothing and hold 0) instead of 16 scalar copies.
 ///
 /// # Safety
 /// The CPU has AVX-512F; `(rows − 1)·stride + width ≤ x.len()`,
@@ -545,15 +550,9 @@ fn transpose_rows(
 /// and `lanes·stride` fits an i32.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn gather_columns(
-    x: &[f32],
-    stride: usize,
-    rows: usize,
-    width: usize,
-    lanes: usize,
-    kt: &mut [f32],
-) {
+unsafe fn gather_columns(x: &[f32], stride: usize, shape: (usize, usize, usize), kt: &mut [f32]) {
     use std::arch::x86_64::*;
+    let (rows, width, lanes) = shape;
     let s = stride as i32;
     let offsets = _mm512_mullo_epi32(
         _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
