@@ -109,7 +109,18 @@ def test_one_process_with_forcings_noise_follows_forcing_train(tmp_path, forcing
     mine, ref = tensors(ours), tensors(theirs)
     assert sorted(mine) == sorted(ref)
     for n in ref:
-        assert rel_err(mine[n], ref[n]) < 1e-4, n
+        if n.endswith("attn.qkv.bias"):
+            # The key bias shifts all of a query's scores alike, which the
+            # softmax cancels: its gradient is zero but for rounding, and Adam
+            # turns that noise into steps of a fraction of the learning rate,
+            # different in every implementation. Query and value biases match.
+            d = len(ref[n]) // 3
+            keys = slice(d, 2 * d)
+            assert np.abs(mine[n][keys] - ref[n][keys]).max() < 1e-3, n
+            for part in (slice(0, d), slice(2 * d, 3 * d)):
+                assert rel_err(mine[n][part], ref[n][part]) < 1e-4, n
+        else:
+            assert rel_err(mine[n], ref[n]) < 1e-4, n
     assert json.loads(ft.checkpoint.read_tensors(ours)[0]["forcing.config"]) == \
         json.loads(ft.checkpoint.read_tensors(theirs)[0]["forcing.config"])
 
