@@ -376,7 +376,9 @@ fn batched_windows_are_each_windows_plan() {
         let model = random_model(c.clone(), rng.next_u64());
         let mut cpu = CpuDenoiser::new(model.clone());
         let (t_len, m) = (2 + rng.below(4) as usize, c.n_modalities());
-        let n = 2 + rng.below(5) as usize;
+        // Up to 12 windows: from 8 on the windows draw their noise on both
+        // cores (`sample_windows` splits them four or more to a thread).
+        let n = 2 + rng.below(11) as usize;
         let opts = SampleOptions {
             steps: 2 + rng.below(5) as usize,
             eta,

@@ -282,10 +282,11 @@ fn layer_norm_backward_matches_fd() {
     );
 }
 
-/// The inference GELU in place (16 lanes at a time on AVX-512, its last
-/// ones masked, the division a refined reciprocal) against the f64
-/// tanh-GELU, value by value: ragged lengths, large inputs of both signs
-/// (where e^(−2u) is clamped) and the training GELU's values.
+/// The GELU kernels against the f64 tanh-GELU, value by value: the one
+/// inference and training run (16 lanes at a time on AVX-512, its last
+/// ones masked, the division a refined reciprocal) and the plain loop the
+/// other ISAs run, on ragged lengths and large inputs of both signs (where
+/// e^(−2u) is clamped).
 #[test]
 fn inference_gelu_matches_f64_value_by_value() {
     let mut rng = Rng::new(fresh_seed("inference_gelu_matches_f64_value_by_value"));
@@ -296,18 +297,19 @@ fn inference_gelu_matches_f64_value_by_value() {
         // alone moves GELU by 1e-6 of its value.
         let exact: Vec<f64> = f32s(&x).iter().map(|&v| v as f64).collect();
         let want = gelu64(&exact);
-        let mut got = f32s(&x);
-        forcing::cpu::ops::gelu(&mut got);
-        let mut train = vec![f32::NAN; n];
-        ops::gelu_forward(&f32s(&x), &mut train);
-        for (i, ((&g, &w), &t)) in got.iter().zip(&want).zip(&train).enumerate() {
-            let err = (g as f64 - w).abs();
-            assert!(
-                err <= 1e-6 * w.abs().max(1e-3),
-                "gelu({}) of {n} values, index {i}: {g} against {w}",
-                x[i]
-            );
-            assert_eq!(g.to_bits(), t.to_bits(), "inference {g}, training {t}");
+        let mut fast = f32s(&x);
+        forcing::cpu::ops::gelu(&mut fast);
+        let mut plain = f32s(&x);
+        forcing::cpu::simd::gelu_lanes(&mut plain);
+        for (kernel, got) in [("gelu", &fast), ("gelu_lanes", &plain)] {
+            for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                let err = (g as f64 - w).abs();
+                assert!(
+                    err <= 1e-6 * w.abs().max(1e-3),
+                    "{kernel}({}) of {n} values, index {i}: {g} against {w}",
+                    x[i]
+                );
+            }
         }
     }
 }

@@ -417,6 +417,7 @@ fn softmax_rows(rows: &mut [f32], lanes: usize, steps: usize, scale: f32, probs:
         }
         *s = reduce(acc);
     }
+    let inv = &mut inv[..rows.len() / lanes];
     for s in inv.iter_mut() {
         *s = 1.0 / *s;
     }
