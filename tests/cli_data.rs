@@ -632,3 +632,61 @@ fn inspect_of_a_damaged_recording_is_one_line_and_exits_non_zero() {
         "{err}"
     );
 }
+
+/// `train --epochs E` runs ceil(E · windows / batch) steps, the same run
+/// as `--steps` of that count, and a bad or doubled length is refused in one line.
+#[test]
+fn epochs_set_the_steps_from_the_windows() {
+    let d = tmp("epochs");
+    let windows = forcing::data::Dataset::load(Path::new(&fixture()))
+        .unwrap()
+        .windows(3, 1)
+        .unwrap()
+        .batch;
+    assert!(windows >= 1, "{windows} windows");
+    // 2.1 passes at batch 2: a fraction of a step left over, so rounding
+    // down or to the nearest would train fewer steps.
+    let steps = (2.1 * windows as f64 / 2.0).ceil() as usize;
+    assert!(steps as f64 > 2.1 * windows as f64 / 2.0, "{steps}");
+    let steps_flag = steps.to_string();
+    let run = |name: &str, length: &[&str]| {
+        let cfg = d.join("cfg.json");
+        std::fs::write(&cfg, CFG).unwrap();
+        let out = d.join(name);
+        let mut a = vec!["train", "--config", s(&cfg), "--dataset"];
+        let fx = fixture();
+        a.extend([fx.as_str(), "--batch", "2", "--window", "3", "--seed", "3"]);
+        a.extend(length);
+        a.extend(["--output", s(&out)]);
+        (forcing(&a), out)
+    };
+    let ((code, _, err), by_epochs) = run("epochs.safetensors", &["--epochs", "2.1"]);
+    assert_eq!(code, 0, "{err}");
+    let ((code, _, err), by_steps) = run("steps.safetensors", &["--steps", &steps_flag]);
+    assert_eq!(code, 0, "{err}");
+    let csv = std::fs::read_to_string(d.join("epochs.loss.csv")).unwrap();
+    assert_eq!(csv.lines().count(), steps + 1, "{csv}");
+    assert!(std::fs::read(&by_epochs).unwrap() == std::fs::read(&by_steps).unwrap());
+    for bad in ["0", "-2", "nan", "many"] {
+        let flag = format!("--epochs={bad}");
+        let (out, never) = run("never.safetensors", &[&flag]);
+        refused(out, &never, "--epochs must be a number of passes");
+    }
+    let cfg = d.join("cfg.json");
+    let never = d.join("never.safetensors");
+    let fx = fixture();
+    let out = forcing(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--dataset",
+        &fx,
+        "--epochs",
+        "1",
+        "--steps",
+        "3",
+        "--output",
+        s(&never),
+    ]);
+    refused(out, &never, "cannot be used with '--steps");
+}

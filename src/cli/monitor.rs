@@ -303,6 +303,7 @@ fn train_denoiser(a: &TrainArgs, ds: &Dataset, enc: &Encoders, files: &MonitorFi
         output: files.denoiser(),
         tokenizer: Vec::new(),
         steps: a.steps,
+        epochs: None,
         batch: a.batch,
         window: a.window,
         stride: 1,

@@ -38,6 +38,11 @@ pub struct Args {
     /// Total optimiser steps (the length of the learning-rate schedule).
     #[arg(long, default_value_t = 2000)]
     pub(super) steps: u64,
+    /// The length in passes over the training windows instead of steps:
+    /// ceil(E · windows / batch) steps, so more data trains longer at the
+    /// same number of visits per window (docs/training.md).
+    #[arg(long, conflicts_with = "steps", value_parser = parse_epochs)]
+    pub(super) epochs: Option<f64>,
     /// Windows per optimiser step.
     #[arg(long, default_value_t = 64)]
     pub(super) batch: usize,
@@ -240,12 +245,28 @@ fn parse_mode(s: &str) -> std::result::Result<crate::level::Mode, String> {
     crate::level::Mode::parse(s).map_err(|e| e.to_string())
 }
 
-fn train_config(a: &Args) -> TrainConfig {
+/// `--epochs`: a positive number of passes.
+fn parse_epochs(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v <= 1e6 => Ok(v),
+        _ => Err(format!(
+            "--epochs must be a number of passes in (0, 1e6], not '{s}'"
+        )),
+    }
+}
+
+/// The run's config for `windows` training windows: `--steps`, or the
+/// steps `--epochs` asks for.
+fn train_config(a: &Args, windows: usize) -> TrainConfig {
+    let steps = match a.epochs {
+        Some(e) => ((e * windows as f64 / a.batch.max(1) as f64).ceil() as u64).max(1),
+        None => a.steps,
+    };
     TrainConfig {
         batch: a.batch,
-        total_steps: a.steps,
+        total_steps: steps,
         lr: a.lr,
-        warmup_steps: (a.steps / 10).min(200),
+        warmup_steps: (steps / 10).min(200),
         seed: a.seed,
         hide: a.hide.clone(),
         mode_rate: a.mode_rate,
@@ -289,7 +310,7 @@ pub(super) fn train_on(ds: &Dataset, enc: &Encoders, cfg: Config, a: &Args) -> R
     } else {
         let mut model = Denoiser::init(cfg, a.seed)?;
         model.stats = stats;
-        Trainer::new(model, x, shape, train_config(a))?
+        Trainer::new(model, x, shape, train_config(a, shape[0]))?
     };
     let cfg = trainer.config().clone();
     drive(&mut trainer, &cfg, a, |t| save_resumable(t, a, &state))
@@ -304,7 +325,7 @@ fn train_end_to_end(enc: &Encoders, cfg: Config, a: &Args, windows: Windows) -> 
     let (x, shape, stats, clouds) = windows;
     let mut model = Denoiser::init(cfg, a.seed)?;
     model.stats = stats;
-    let tc = train_config(a);
+    let tc = train_config(a, shape[0]);
     let task = EndToEndTask::new(model, tok, x, shape, clouds, a.obs_clip.0, tc.clone())?;
     let mut trainer = Training::fresh(task, tc.seed);
     let tok_path = beside(&a.output, "tokenizer.safetensors");
@@ -368,7 +389,7 @@ pub fn run_residual(r: ResidualArgs) -> Result<()> {
             !a.hide.is_empty(),
             "train-residual needs --hide NAME[,NAME]: the modalities the base does not see"
         );
-        FdpTrainer::new(base, &a.hide, residual, x, shape, train_config(a))?
+        FdpTrainer::new(base, &a.hide, residual, x, shape, train_config(a, shape[0]))?
     };
     let cfg = trainer.config().clone();
     drive(&mut trainer, &cfg, a, |t| save_resumable(t, a, &state))
