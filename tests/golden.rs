@@ -12,6 +12,24 @@ use forcing::level::Blocks;
 use forcing::sampler::{sample, SampleOptions};
 use forcing::schedule::Schedule;
 
+/// The forward, the sampler and the anomaly score against the golden files
+/// again with the AVX2 and the scalar kernels.
+#[test]
+fn golden_on_narrower_isas() {
+    on_narrower_isas(&[
+        "the_isa_is_capped",
+        "eval_matches_golden",
+        "sample_matches_golden_with_blocks",
+        "all_target_sample_matches_diffusers",
+        "anomaly_matches_golden",
+    ]);
+}
+
+#[test]
+fn the_isa_is_capped() {
+    check_isa_cap();
+}
+
 fn model() -> CpuDenoiser {
     CpuDenoiser::new(checkpoint::load(&golden("denoiser.safetensors")).unwrap())
 }

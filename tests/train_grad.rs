@@ -9,7 +9,7 @@ use forcing::train::ops::{self, AttnShape, HeadCache};
 use forcing::train::{loss_and_grad, Workspace};
 
 mod common;
-use common::fresh_seed;
+use common::{check_isa_cap, fresh_seed, on_narrower_isas};
 
 // ---------- f64 reference ops ----------
 
@@ -778,4 +778,27 @@ fn split_batch_gradient_matches_fd_and_the_whole_batch() {
             "hidden: gradient {i}: {a} vs {b}"
         );
     }
+}
+
+/// Every check above again with the AVX2 and the scalar kernels.
+#[test]
+fn gradients_on_narrower_isas() {
+    on_narrower_isas(&[
+        "the_isa_is_capped",
+        "linear_backward_matches_fd",
+        "layer_norm_backward_matches_fd",
+        "inference_gelu_matches_f64_value_by_value",
+        "gelu_backward_matches_fd",
+        "attention_forward_matches_f64_across_lane_edges",
+        "attention_backward_matches_fd",
+        "fusion_and_pos_backward_match_fd",
+        "head_backward_matches_fd",
+        "whole_model_gradient_matches_fd",
+        "split_batch_gradient_matches_fd_and_the_whole_batch",
+    ]);
+}
+
+#[test]
+fn the_isa_is_capped() {
+    check_isa_cap();
 }

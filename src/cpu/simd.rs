@@ -12,41 +12,83 @@ pub enum Isa {
     Scalar,
 }
 
+/// The widest instruction set this CPU runs, capped by `FORCING_ISA`
+/// (`avx512`, `avx2` or `scalar`) so that the kernels of narrower CPUs can
+/// be run, tested and timed here; a cap above the CPU's changes nothing.
 pub fn isa() -> Isa {
     static ISA: OnceLock<Isa> = OnceLock::new();
     *ISA.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512vl")
-                && std::arch::is_x86_feature_detected!("avx512dq")
-                && std::arch::is_x86_feature_detected!("avx512bw")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Isa::Avx512;
-            }
-            // F16C came before AVX2 on every x86 CPU; the AVX2 matmul
-            // kernel reads f16 weights with it.
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-                && std::arch::is_x86_feature_detected!("f16c")
-            {
-                return Isa::Avx2;
-            }
+        let found = detected();
+        match std::env::var("FORCING_ISA") {
+            Err(_) => found,
+            Ok(cap) => match Isa::parse(&cap) {
+                Some(cap) if cap.width() < found.width() => cap,
+                Some(_) => found,
+                None => {
+                    eprintln!(
+                        "forcing: FORCING_ISA='{cap}' is not avx512, avx2 or scalar; ignored"
+                    );
+                    found
+                }
+            },
         }
-        Isa::Scalar
     })
 }
 
-/// Whether this CPU can run kernels compiled for `on` (the widest, `isa()`,
-/// or a narrower one, as tests that check every kernel need).
+impl Isa {
+    /// Vector width in bits (the scalar build's as 0), to order the ISAs.
+    fn width(self) -> u32 {
+        match self {
+            Isa::Avx512 => 512,
+            Isa::Avx2 => 256,
+            Isa::Scalar => 0,
+        }
+    }
+
+    fn parse(s: &str) -> Option<Isa> {
+        match s {
+            "avx512" => Some(Isa::Avx512),
+            "avx2" => Some(Isa::Avx2),
+            "scalar" => Some(Isa::Scalar),
+            _ => None,
+        }
+    }
+}
+
+fn detected() -> Isa {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            return Isa::Avx512;
+        }
+        // F16C came before AVX2 on every x86 CPU; the AVX2 matmul
+        // kernel reads f16 weights with it.
+        if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && std::arch::is_x86_feature_detected!("f16c")
+        {
+            return Isa::Avx2;
+        }
+    }
+    Isa::Scalar
+}
+
+/// Whether kernels compiled for `on` may run: this CPU has it and
+/// `FORCING_ISA` does not cap it (tests that check every kernel ask for
+/// each one up to `isa()`).
 pub fn runs(on: Isa) -> bool {
     match on {
         Isa::Scalar => true,
         Isa::Avx512 => isa() == Isa::Avx512,
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => {
-            std::arch::is_x86_feature_detected!("avx2")
+            isa() != Isa::Scalar
+                && std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
                 && std::arch::is_x86_feature_detected!("f16c")
         }

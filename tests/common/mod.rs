@@ -245,3 +245,44 @@ pub fn assert_refused(err: &str, name: &str, want: &str) {
     );
     assert!(!err.contains('\n'), "error '{err}' is not one line");
 }
+
+/// Re-runs the named tests of this test binary with the kernels capped at
+/// each narrower instruction set (`FORCING_ISA`, `cpu::simd::isa`), so the
+/// AVX2 and scalar builds of the multiversioned kernels meet the same
+/// references on a CPU that would never pick them. Inside such a re-run
+/// (`FORCING_ISA` set) it does nothing. Each test named must run and pass.
+pub fn on_narrower_isas(tests: &[&str]) {
+    if std::env::var_os("FORCING_ISA").is_some() {
+        return;
+    }
+    let exe = std::env::current_exe().unwrap();
+    for cap in ["avx2", "scalar"] {
+        let out = Command::new(&exe)
+            .args(["--exact", "--test-threads", "2"])
+            .args(tests)
+            .env("FORCING_ISA", cap)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success(),
+            "FORCING_ISA={cap}:\n{stdout}\n{stderr}"
+        );
+        let summary = format!("test result: ok. {} passed", tests.len());
+        assert!(
+            stdout.contains(&summary),
+            "FORCING_ISA={cap}: not every test ran:\n{stdout}"
+        );
+    }
+}
+
+/// In a re-run of `on_narrower_isas`, the kernels' ISA is the cap's.
+pub fn check_isa_cap() {
+    use forcing::cpu::simd::{isa, Isa};
+    match std::env::var("FORCING_ISA").as_deref() {
+        Ok("scalar") => assert_eq!(isa(), Isa::Scalar),
+        Ok("avx2") => assert_ne!(isa(), Isa::Avx512),
+        _ => {}
+    }
+}
