@@ -710,6 +710,7 @@ def main(argv=None):
     e.add_argument("--episodes", type=int, default=20)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--history", type=int)
+    e.add_argument("--future", type=int)
     e.add_argument("--execute", type=int)
     e.add_argument("--steps", type=int)
     e.add_argument("--device", default="cpu")
@@ -742,7 +743,7 @@ def main(argv=None):
             p.error("eval needs --checkpoint (or --expert)")
         forcing = _import_forcing()
         pol = forcing.Policy(a.checkpoint, tokenizer=a.tokenizer, device=a.device,
-                             history=a.history, execute=a.execute, steps=a.steps, seed=a.seed)
+                             history=a.history, future=a.future, execute=a.execute, steps=a.steps, seed=a.seed)
         # The observations the model has: the oracle's ground truth only where it reads it.
         names = [n for n, _, role in forcing.load(a.checkpoint, device=a.device).modalities
                  if role == "observation"]
