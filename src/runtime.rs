@@ -51,7 +51,8 @@ pub struct RuntimeOptions {
     pub history: usize,
     /// Future action rows f beyond the current step.
     pub future: usize,
-    /// Actions executed from each plan before replanning (1..=f+1).
+    /// Actions executed from each plan before replanning (1..=f+1); by
+    /// default `EXECUTE_S` of them at the model's rate (`execute_for`).
     pub execute: usize,
     /// DDIM steps per plan.
     pub steps: usize,
@@ -74,6 +75,12 @@ pub struct RuntimeOptions {
     /// bound the model was trained with (`forcing train --obs-clip`).
     pub clip: Option<f32>,
 }
+
+/// Seconds of each plan executed before the next, by default: two steps at
+/// the insertion task's 10 Hz, where the defaults were chosen, and on
+/// pick-and-place at 50 Hz all 8 planned steps, which placed 73% of 400
+/// fresh episodes against 71% with 2 (docs/benchmarks.md).
+pub const EXECUTE_S: f64 = 0.2;
 
 /// The observation clip of the runtime and of training, by default
 /// (docs/benchmarks.md, docs/training.md).
@@ -99,7 +106,8 @@ impl RuntimeOptions {
     /// The defaults, planning with the sampler the model records (a
     /// DPPO-tuned model's η and σ floor, `Config::sampling`).
     pub fn for_model(cfg: &Config) -> Result<RuntimeOptions> {
-        let d = RuntimeOptions::default();
+        let mut d = RuntimeOptions::default();
+        d.execute = RuntimeOptions::execute_for(cfg, d.future)?;
         Ok(match cfg.sampling()? {
             Some(s) => RuntimeOptions {
                 eta: s.eta,
@@ -107,6 +115,19 @@ impl RuntimeOptions {
                 ..d
             },
             None => d,
+        })
+    }
+}
+
+impl RuntimeOptions {
+    /// The actions a plan of `future` rows executes by default for `cfg`'s
+    /// model: `EXECUTE_S` at the rate it records (`Config::rate_hz`), at
+    /// least 1 and at most the plan's `future + 1`; 2 (the default) for a
+    /// model that records no rate.
+    pub fn execute_for(cfg: &Config, future: usize) -> Result<usize> {
+        Ok(match cfg.rate_hz()? {
+            Some(r) => ((EXECUTE_S * r).round() as usize).clamp(1, future + 1),
+            None => RuntimeOptions::default().execute,
         })
     }
 }

@@ -667,6 +667,9 @@ fn epochs_set_the_steps_from_the_windows() {
     let csv = std::fs::read_to_string(d.join("epochs.loss.csv")).unwrap();
     assert_eq!(csv.lines().count(), steps + 1, "{csv}");
     assert!(std::fs::read(&by_epochs).unwrap() == std::fs::read(&by_steps).unwrap());
+    // The checkpoint records the dataset's rate, which times the runtime's plans.
+    let model = forcing::checkpoint::load(&by_epochs).unwrap();
+    assert_eq!(model.config.rate_hz().unwrap(), Some(10.0));
     for bad in ["0", "-2", "nan", "many"] {
         let flag = format!("--epochs={bad}");
         let (out, never) = run("never.safetensors", &[&flag]);

@@ -650,3 +650,40 @@ fn readings_by_name_equal_readings_by_position() {
         .to_string();
     assert!(e.contains("'proprio' is given twice"), "{e}");
 }
+
+/// Plans execute 0.2 s at the rate the model records (rounded, at least
+/// one step, at most the plan's future + 1), 2 steps without a rate, and a
+/// bad recorded rate is refused in one line.
+#[test]
+fn plans_execute_in_time_at_the_models_rate() {
+    let mut c = cfg();
+    assert_eq!(RuntimeOptions::execute_for(&c, 7).unwrap(), 2);
+    assert_eq!(RuntimeOptions::for_model(&c).unwrap().execute, 2);
+    for (rate, future, want) in [
+        (10.0, 7, 2),
+        (12.4, 7, 2),
+        (12.6, 7, 3),
+        (50.0, 7, 8),
+        (50.0, 3, 4),
+        (2.0, 7, 1),
+        (100.0, 30, 20),
+    ] {
+        c.set_rate_hz(rate);
+        assert_eq!(
+            RuntimeOptions::execute_for(&c, future).unwrap(),
+            want,
+            "{rate} Hz"
+        );
+        let d = RuntimeOptions::for_model(&c).unwrap();
+        assert_eq!(
+            d.execute,
+            RuntimeOptions::execute_for(&c, d.future).unwrap()
+        );
+    }
+    for bad in ["-1", "0", "\"fast\"", "1e12"] {
+        let mut v: serde_json::Value = serde_json::from_str(&cfg().to_json()).unwrap();
+        v["rate_hz"] = serde_json::from_str(bad).unwrap();
+        let e = Config::from_json(&v.to_string()).unwrap_err().to_string();
+        assert!(e.contains("'rate_hz' is") && !e.contains('\n'), "{e}");
+    }
+}

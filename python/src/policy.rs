@@ -114,10 +114,15 @@ impl Policy {
             .detach(|| -> forcing::Result<PolicyRuntime> {
                 let (model, engine, _) = open(&checkpoint, device)?;
                 let d = RuntimeOptions::for_model(&model.config)?;
+                let future = future.unwrap_or(d.future);
+                let execute = match execute {
+                    Some(e) => e,
+                    None => RuntimeOptions::execute_for(&model.config, future)?,
+                };
                 let opts = RuntimeOptions {
                     history: history.unwrap_or(d.history),
-                    future: future.unwrap_or(d.future),
-                    execute: execute.unwrap_or(d.execute),
+                    future,
+                    execute,
                     steps: steps.unwrap_or(d.steps),
                     eta: eta.unwrap_or(d.eta),
                     min_sigma: min_sigma.unwrap_or(d.min_sigma),

@@ -152,9 +152,11 @@ pub struct RuntimeArgs {
     /// Future action rows planned beyond the current step.
     #[arg(long, default_value_t = RuntimeOptions::default().future)]
     future: usize,
-    /// Actions executed per plan before replanning.
-    #[arg(long, default_value_t = RuntimeOptions::default().execute)]
-    execute: usize,
+    /// Actions executed per plan before replanning [default: 0.2 s of them
+    /// at the rate the model was trained at (`rate_hz` in its config), at
+    /// most future + 1; 2 for a model that records no rate].
+    #[arg(long)]
+    execute: Option<usize>,
     /// DDIM steps per plan.
     #[arg(long, default_value_t = RuntimeOptions::default().steps)]
     steps: usize,
@@ -184,7 +186,10 @@ impl RuntimeArgs {
         Ok(RuntimeOptions {
             history: self.history,
             future: self.future,
-            execute: self.execute,
+            execute: match self.execute {
+                Some(e) => e,
+                None => RuntimeOptions::execute_for(cfg, self.future)?,
+            },
             steps: self.steps,
             eta: self.eta.unwrap_or(tuned.eta),
             min_sigma: self.min_sigma.unwrap_or(tuned.min_sigma),

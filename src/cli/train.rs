@@ -183,7 +183,8 @@ fn model_config(path: &Path, ds: &Dataset, enc: &Encoders) -> Result<Config> {
 }
 
 /// A model config JSON completed for the dataset: `modalities` from the
-/// dataset when left out, `prediction` `v_prediction` by default.
+/// dataset when left out, `prediction` `v_prediction` by default, and the
+/// dataset's `rate_hz` recorded (`config::RATE_KEY`).
 pub(super) fn config_for(mut v: serde_json::Value, ds: &Dataset, enc: &Encoders) -> Result<Config> {
     let Some(obj) = v.as_object_mut() else {
         bail!("bad config: not a JSON object");
@@ -193,8 +194,10 @@ pub(super) fn config_for(mut v: serde_json::Value, ds: &Dataset, enc: &Encoders)
         .or_insert_with(|| serde_json::to_value(&data_mods).expect("JSON"));
     obj.entry("prediction")
         .or_insert_with(|| "v_prediction".into());
-    let cfg = Config::from_json(&v.to_string())?;
+    let mut cfg = Config::from_json(&v.to_string())?;
     prepare::check_modalities(&cfg.modalities, &data_mods)?;
+    // The runtime times its plans by the rate one window step stands for.
+    cfg.set_rate_hz(ds.rate_hz());
     Ok(cfg)
 }
 

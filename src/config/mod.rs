@@ -228,8 +228,14 @@ pub const MAX_LEVELS: usize = 1 << 16;
 pub const MAX_PARAMS: usize = 1 << 30;
 
 /// The config keys beside the core ones: a fusion front-end (SPEC §9), an
-/// FDP residual (SPEC §8, only in `fdp/1` files) and a recorded sampler.
-pub const EXTENSION_KEYS: [&str; 3] = [FDP_KEY, "fusion", SAMPLING_KEY];
+/// FDP residual (SPEC §8, only in `fdp/1` files), a recorded sampler and
+/// the rate of the data the model was trained on.
+pub const EXTENSION_KEYS: [&str; 4] = [FDP_KEY, "fusion", SAMPLING_KEY, RATE_KEY];
+
+/// The config key under which `forcing train` records its dataset's
+/// `rate_hz`: the control rate one window step stands for, from which the
+/// runtime times its plans (`RuntimeOptions::execute_for`).
+pub const RATE_KEY: &str = "rate_hz";
 
 /// The config key that holds an FDP residual's config inside an `fdp/1`
 /// file's config (`fdp::FdpConfig`).
@@ -286,6 +292,22 @@ impl Config {
         }
     }
 
+    /// The control rate recorded under `RATE_KEY`, if any: a positive
+    /// number of steps per second, at most 1e9 as a dataset's `rate_hz`.
+    pub fn rate_hz(&self) -> Result<Option<f64>> {
+        let Some(v) = self.extra.get(RATE_KEY) else {
+            return Ok(None);
+        };
+        match v.as_f64() {
+            Some(r) if r > 0.0 && r <= 1e9 => Ok(Some(r)),
+            _ => bail!("bad config: '{RATE_KEY}' is {v}, not a rate in (0, 1e9] Hz"),
+        }
+    }
+
+    pub fn set_rate_hz(&mut self, rate_hz: f64) {
+        self.extra.insert(RATE_KEY.to_string(), rate_hz.into());
+    }
+
     pub fn set_sampling(&mut self, s: Sampling) {
         let v = serde_json::to_value(s).expect("sampling serialises");
         self.extra.insert(SAMPLING_KEY.to_string(), v);
@@ -322,6 +344,7 @@ impl Config {
         );
         ensure!(!self.modalities.is_empty(), "bad config: no modalities");
         self.sampling()?;
+        self.rate_hz()?;
         for (i, m) in self.modalities.iter().enumerate() {
             ensure!(
                 !m.name.is_empty(),

@@ -21,8 +21,9 @@ PREDICTIONS = ("epsilon", "v_prediction", "sample")
 FUSES = ("softmax", "mean", "max", "concat")
 CORE_KEYS = ("modalities", "d_model", "n_layers", "n_heads", "mlp_ratio", "level_embed_dim",
              "max_len", "levels", "prediction")
-# The blocks beside the core keys: FDP's residual (§8), fusion (§9), a recorded sampler.
-EXTENSION_KEYS = ("fdp", "fusion", "sampling")
+# The blocks beside the core keys: FDP's residual (§8), fusion (§9), a recorded sampler,
+# the rate of the training data (forcing's `config::RATE_KEY`).
+EXTENSION_KEYS = ("fdp", "fusion", "sampling", "rate_hz")
 MODALITY_KEYS = ("name", "dim", "role", "relative_to", "image")
 # A camera modality's frame layout, in forcing's `ImageShape` field order.
 IMAGE_KEYS = ("width", "height", "channels", "depth")
@@ -197,6 +198,11 @@ class Config:
                 f"bad config: unknown key '{unknown[0]}' (known: "
                 f"{', '.join(CORE_KEYS + EXTENSION_KEYS)})"
             )
+        rate = c.get("rate_hz")
+        if rate is not None and not (
+            isinstance(rate, (int, float)) and not isinstance(rate, bool) and 0 < rate <= 1e9
+        ):
+            raise ConfigError(f"bad config: 'rate_hz' is {rate!r}, not a rate in (0, 1e9] Hz")
         seen = set()
         for i, m in enumerate(mods):
             if not isinstance(m, dict):

@@ -51,6 +51,27 @@ def test_image_layout_is_written_and_checked_as_forcing_does(tmp_path, forcing, 
     assert "but an image of" in str(e.value)
 
 
+def test_a_recorded_rate_is_kept_and_a_bad_one_refused_as_forcing_does(tmp_path, forcing, seed):
+    rs = np.random.RandomState(seed % (1 << 32))
+    cfg = random_config(rs)
+    cfg["mlp_ratio"] = 2.0
+    cfg["rate_hz"] = 50.0  # what `forcing train` records from its dataset
+    path = write_config(tmp_path / "cfg.json", cfg)
+    ck = tmp_path / "rust.safetensors"
+    run(forcing, "init", "--config", path, "--output", ck, "--seed", seed)
+    mine = tmp_path / "torch.safetensors"
+    ft.Denoiser.init(Config(json.loads(Path(path).read_text())), seed).save_checkpoint(mine)
+    assert mine.read_bytes() == ck.read_bytes()
+    for bad_rate in (-1, 0, "fast"):
+        cfg["rate_hz"] = bad_rate
+        bad = write_config(tmp_path / "bad.json", cfg)
+        theirs = run(forcing, "init", "--config", bad, "--output", tmp_path / "x", check=False)
+        with pytest.raises(ValueError) as e:
+            Config(json.loads(Path(bad).read_text()))
+        assert theirs.returncode != 0 and "'rate_hz' is" in theirs.stderr
+        assert "'rate_hz' is" in str(e.value)
+
+
 @pytest.mark.parametrize("name", ["denoiser.safetensors", "fdp.safetensors",
                                   "monitor.safetensors"])
 def test_forcing_files_round_trip_bit_for_bit(tmp_path, forcing, name):
