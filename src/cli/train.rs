@@ -316,7 +316,9 @@ pub(super) fn train_on(ds: &Dataset, enc: &Encoders, cfg: Config, a: &Args) -> R
         Trainer::new(model, x, shape, train_config(a, shape[0]))?
     };
     let cfg = trainer.config().clone();
-    drive(&mut trainer, &cfg, a, |t| save_resumable(t, a, &state))
+    drive(&mut trainer, &cfg, a, shape[0], |t| {
+        save_resumable(t, a, &state)
+    })
 }
 
 /// `train --train-encoder`: the denoiser and the point cloud encoder
@@ -332,7 +334,7 @@ fn train_end_to_end(enc: &Encoders, cfg: Config, a: &Args, windows: Windows) -> 
     let task = EndToEndTask::new(model, tok, x, shape, clouds, a.obs_clip.0, tc.clone())?;
     let mut trainer = Training::fresh(task, tc.seed);
     let tok_path = beside(&a.output, "tokenizer.safetensors");
-    drive(&mut trainer, &tc, a, |t| {
+    drive(&mut trainer, &tc, a, shape[0], |t| {
         let (model, tok) = t.task().models(t.ema());
         checkpoint::save(&model, &a.output)?;
         tok.save(&tok_path)
@@ -395,7 +397,9 @@ pub fn run_residual(r: ResidualArgs) -> Result<()> {
         FdpTrainer::new(base, &a.hide, residual, x, shape, train_config(a, shape[0]))?
     };
     let cfg = trainer.config().clone();
-    drive(&mut trainer, &cfg, a, |t| save_resumable(t, a, &state))
+    drive(&mut trainer, &cfg, a, shape[0], |t| {
+        save_resumable(t, a, &state)
+    })
 }
 
 /// The training loop shared by `train` and `train-residual`: `save` writes
@@ -404,6 +408,7 @@ fn drive<T: Trainable>(
     trainer: &mut Training<T>,
     cfg: &TrainConfig,
     a: &Args,
+    windows: usize,
     save_run: impl Fn(&Training<T>) -> Result<()>,
 ) -> Result<()> {
     let csv_path = beside(&a.output, "loss.csv");
@@ -414,8 +419,9 @@ fn drive<T: Trainable>(
     let mut log = read_log(&csv_path, trainer.step_count(), a.resume)?;
     let batch = cfg.batch;
     eprintln!(
-        "training {} parameters for {total} steps, batch {batch}",
+        "training {} parameters for {total} steps, batch {batch}: {:.1} passes over {windows} windows",
         trainer.task().params().len(),
+        (total as f64 * batch as f64) / windows.max(1) as f64,
     );
     let bar = progress::bar(total, "train");
     bar.set_position(trainer.step_count());
