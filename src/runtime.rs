@@ -103,7 +103,8 @@ impl Default for RuntimeOptions {
 }
 
 impl RuntimeOptions {
-    /// The defaults, planning with the sampler the model records (a
+    /// The defaults, executing `execute_for` actions a plan at the rate
+    /// the model records and planning with the sampler it records (a
     /// DPPO-tuned model's η and σ floor, `Config::sampling`).
     pub fn for_model(cfg: &Config) -> Result<RuntimeOptions> {
         let mut d = RuntimeOptions::default();
@@ -117,9 +118,7 @@ impl RuntimeOptions {
             None => d,
         })
     }
-}
 
-impl RuntimeOptions {
     /// The actions a plan of `future` rows executes by default for `cfg`'s
     /// model: `EXECUTE_S` at the rate it records (`Config::rate_hz`), at
     /// least 1 and at most the plan's `future + 1`; 2 (the default) for a
