@@ -15,17 +15,32 @@ from forcing_torch.checkpoint import CheckpointError, read_tensors, tensor_bytes
 from forcing_torch.config import Config, _float
 
 
-@pytest.mark.parametrize("fusion", [False, True])
-def test_init_and_save_equal_forcing_init_bytes(tmp_path, forcing, seed, fusion):
-    rs = np.random.RandomState(seed % (1 << 32))
-    cfg = random_config(rs, fusion=fusion)
-    cfg["mlp_ratio"] = 2.0  # a whole ratio: forcing writes the integer 2
+def _init_equals_forcing_init(tmp_path, forcing, cfg, seed):
+    """The twin's init of `cfg`, saved, is `forcing init`'s file byte for byte."""
     path = write_config(tmp_path / "cfg.json", cfg)
     ck = tmp_path / "rust.safetensors"
     run(forcing, "init", "--config", path, "--output", ck, "--seed", seed)
     mine = tmp_path / "torch.safetensors"
     ft.Denoiser.init(Config(json.loads(Path(path).read_text())), seed).save_checkpoint(mine)
     assert mine.read_bytes() == ck.read_bytes()
+
+
+def _both_refuse(tmp_path, forcing, cfg, message):
+    """`forcing init` and the twin's `Config` refuse `cfg`, both naming `message`."""
+    bad = write_config(tmp_path / "bad.json", cfg)
+    theirs = run(forcing, "init", "--config", bad, "--output", tmp_path / "x", check=False)
+    with pytest.raises(ValueError) as e:
+        Config(json.loads(Path(bad).read_text()))
+    assert theirs.returncode != 0 and message in theirs.stderr
+    assert message in str(e.value)
+
+
+@pytest.mark.parametrize("fusion", [False, True])
+def test_init_and_save_equal_forcing_init_bytes(tmp_path, forcing, seed, fusion):
+    rs = np.random.RandomState(seed % (1 << 32))
+    cfg = random_config(rs, fusion=fusion)
+    cfg["mlp_ratio"] = 2.0  # a whole ratio: forcing writes the integer 2
+    _init_equals_forcing_init(tmp_path, forcing, cfg, seed)
 
 
 def test_image_layout_is_written_and_checked_as_forcing_does(tmp_path, forcing, seed):
@@ -36,19 +51,9 @@ def test_image_layout_is_written_and_checked_as_forcing_does(tmp_path, forcing, 
     cfg["modalities"][0]["dim"] = w * h * c
     # Keys in another order than forcing writes them: both sort them back.
     cfg["modalities"][0]["image"] = {"depth": c == 1, "channels": c, "width": w, "height": h}
-    path = write_config(tmp_path / "cfg.json", cfg)
-    ck = tmp_path / "rust.safetensors"
-    run(forcing, "init", "--config", path, "--output", ck, "--seed", seed)
-    mine = tmp_path / "torch.safetensors"
-    ft.Denoiser.init(Config(json.loads(Path(path).read_text())), seed).save_checkpoint(mine)
-    assert mine.read_bytes() == ck.read_bytes()
+    _init_equals_forcing_init(tmp_path, forcing, cfg, seed)
     cfg["modalities"][0]["image"]["width"] = w + 1
-    bad = write_config(tmp_path / "bad.json", cfg)
-    theirs = run(forcing, "init", "--config", bad, "--output", tmp_path / "x", check=False)
-    with pytest.raises(ValueError) as e:
-        Config(json.loads(Path(bad).read_text()))
-    assert theirs.returncode != 0 and "but an image of" in theirs.stderr
-    assert "but an image of" in str(e.value)
+    _both_refuse(tmp_path, forcing, cfg, "but an image of")
 
 
 def test_a_recorded_rate_is_kept_and_a_bad_one_refused_as_forcing_does(tmp_path, forcing, seed):
@@ -56,20 +61,10 @@ def test_a_recorded_rate_is_kept_and_a_bad_one_refused_as_forcing_does(tmp_path,
     cfg = random_config(rs)
     cfg["mlp_ratio"] = 2.0
     cfg["rate_hz"] = 50.0  # what `forcing train` records from its dataset
-    path = write_config(tmp_path / "cfg.json", cfg)
-    ck = tmp_path / "rust.safetensors"
-    run(forcing, "init", "--config", path, "--output", ck, "--seed", seed)
-    mine = tmp_path / "torch.safetensors"
-    ft.Denoiser.init(Config(json.loads(Path(path).read_text())), seed).save_checkpoint(mine)
-    assert mine.read_bytes() == ck.read_bytes()
+    _init_equals_forcing_init(tmp_path, forcing, cfg, seed)
     for bad_rate in (-1, 0, "fast"):
         cfg["rate_hz"] = bad_rate
-        bad = write_config(tmp_path / "bad.json", cfg)
-        theirs = run(forcing, "init", "--config", bad, "--output", tmp_path / "x", check=False)
-        with pytest.raises(ValueError) as e:
-            Config(json.loads(Path(bad).read_text()))
-        assert theirs.returncode != 0 and "'rate_hz' is" in theirs.stderr
-        assert "'rate_hz' is" in str(e.value)
+        _both_refuse(tmp_path, forcing, cfg, "'rate_hz' is")
 
 
 @pytest.mark.parametrize("name", ["denoiser.safetensors", "fdp.safetensors",
