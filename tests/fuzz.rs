@@ -362,6 +362,17 @@ fn write_seeds() {
         "v_relative_xy.json",
         cfg.to_json().as_bytes(),
     );
+    // The keys a trained and a tuned model record: its data's rate and sampler.
+    cfg.set_rate_hz(50.0);
+    cfg.set_sampling(forcing::config::Sampling {
+        eta: 1.0,
+        min_sigma: 0.05,
+    });
+    write(
+        &r.join("config_json"),
+        "v_timed.json",
+        cfg.to_json().as_bytes(),
+    );
 
     // Labelled anomalies: as `task generate --anomalies` writes them
     // (pretty, with each episode's `seed`), sized ones, and unicode names.
@@ -810,6 +821,8 @@ fn fuzz_config_json() {
             let text = std::str::from_utf8(b).map_err(|e| e.to_string())?;
             let c = Config::from_json(text).map_err(|e| e.to_string())?;
             let _ = c.to_json();
+            // The runtime's defaults read the recorded rate and sampler.
+            forcing::runtime::RuntimeOptions::for_model(&c).map_err(|e| e.to_string())?;
             Ok::<(), String>(())
         },
     );
