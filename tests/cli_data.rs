@@ -693,3 +693,70 @@ fn epochs_set_the_steps_from_the_windows() {
     ]);
     refused(out, &never, "cannot be used with '--steps");
 }
+
+/// `train --recipe policy` is the run of its flags: the shipped denoiser's
+/// size, `--mode-rate 1` and 44 passes unless a length is given. The flags
+/// it sets are refused beside it, in one line.
+#[test]
+fn the_policy_recipe_is_its_flags() {
+    let d = tmp("recipe");
+    let fx = fixture();
+    let small = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/demo/denoiser.json");
+    let run = |name: &str, flags: &[&str]| {
+        let out = d.join(name);
+        let mut a = vec!["train", "--dataset", fx.as_str(), "--batch", "2"];
+        a.extend(["--window", "3", "--seed", "5"]);
+        a.extend(flags);
+        a.extend(["--output", s(&out)]);
+        (forcing(&a), out)
+    };
+    let ((code, _, err), by_recipe) = run(
+        "recipe.safetensors",
+        &["--recipe", "policy", "--steps", "3"],
+    );
+    assert_eq!(code, 0, "{err}");
+    let ((code, _, err), by_flags) = run(
+        "flags.safetensors",
+        &["--config", small, "--mode-rate", "1", "--steps", "3"],
+    );
+    assert_eq!(code, 0, "{err}");
+    let ((code, _, err), mdf) = run("mdf.safetensors", &["--config", small, "--steps", "3"]);
+    assert_eq!(code, 0, "{err}");
+    let bytes = |p: &Path| std::fs::read(p).unwrap();
+    assert!(bytes(&by_recipe) == bytes(&by_flags));
+    // The mode windows are what the recipe changes: MDF's levels train another model.
+    assert!(bytes(&by_recipe) != bytes(&mdf));
+    let windows = forcing::data::Dataset::load(Path::new(&fx))
+        .unwrap()
+        .windows(3, 1)
+        .unwrap()
+        .batch;
+    let steps = (44.0 * windows as f64 / 2.0).ceil() as u64;
+    let ((code, _, err), _) = run(
+        "long.safetensors",
+        &["--recipe", "policy", "--stop-after", "1"],
+    );
+    assert_eq!(code, 0, "{err}");
+    let line = format!("for {steps} steps, batch 2: 44.0 passes over {windows} windows");
+    assert!(err.contains(&line), "{line} not in {err}");
+    let never = d.join("never.safetensors");
+    for (flags, needle) in [
+        (
+            &["--recipe", "policy", "--mode-rate", "0.5"][..],
+            "cannot be used with",
+        ),
+        (
+            &["--recipe", "policy", "--modes", "policy"][..],
+            "cannot be used with",
+        ),
+        (
+            &["--recipe", "mdf"][..],
+            "invalid value 'mdf' for '--recipe",
+        ),
+        (&[][..], "needs --config CFG.json (or --recipe policy)"),
+    ] {
+        let mut a = vec!["train", "--dataset", fx.as_str(), "--output", s(&never)];
+        a.extend(flags);
+        refused(forcing(&a), &never, needle);
+    }
+}

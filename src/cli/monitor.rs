@@ -300,9 +300,10 @@ fn train_denoiser(a: &TrainArgs, ds: &Dataset, enc: &Encoders, files: &MonitorFi
     let targs = super::train::Args {
         dataset: a.dataset.clone(),
         config: None,
+        recipe: None,
         output: files.denoiser(),
         tokenizer: Vec::new(),
-        steps: a.steps,
+        steps: Some(a.steps),
         epochs: None,
         batch: a.batch,
         window: a.window,

@@ -23,10 +23,17 @@ pub struct Args {
     /// The dataset config (TOML, docs/data.md).
     #[arg(long)]
     pub(super) dataset: PathBuf,
-    /// Model config JSON (required by `train`). `modalities` may be left out
-    /// (taken from the dataset); `prediction` defaults to `v_prediction` here (SPEC §3).
+    /// Model config JSON (required by `train` without `--recipe`). `modalities`
+    /// may be left out (taken from the dataset); `prediction` defaults to
+    /// `v_prediction` here (SPEC §3).
     #[arg(long)]
     pub(super) config: Option<PathBuf>,
+    /// A named set of choices (docs/training.md). `policy`: every window a
+    /// run-time mode's noise matrix (`--mode-rate 1`, all five modes), 44
+    /// passes over the windows unless `--steps` or `--epochs` is given, and
+    /// the small model (d_model 128, 4 layers) unless `--config` is given.
+    #[arg(long, value_enum, conflicts_with_all = ["mode_rate", "modes"])]
+    pub(super) recipe: Option<Recipe>,
     /// The checkpoint (EMA weights). Beside it: `NAME.state.safetensors`
     /// (everything `--resume` needs), `NAME.loss.csv`, `NAME.loss.png`.
     #[arg(long)]
@@ -35,9 +42,10 @@ pub struct Args {
     /// `patch-ae/1` for camera frames (repeat the flag for both).
     #[arg(long)]
     pub(super) tokenizer: Vec<PathBuf>,
-    /// Total optimiser steps (the length of the learning-rate schedule).
-    #[arg(long, default_value_t = 2000)]
-    pub(super) steps: u64,
+    /// Total optimiser steps (the length of the learning-rate schedule)
+    /// [default: 2000, or the recipe's length].
+    #[arg(long)]
+    pub(super) steps: Option<u64>,
     /// The length in passes over the training windows instead of steps:
     /// ceil(E · windows / batch) steps, so more data trains longer at the
     /// same number of visits per window (docs/training.md).
@@ -102,6 +110,24 @@ pub struct Args {
     #[arg(long)]
     pub(super) train_encoder: bool,
 }
+
+/// `train --recipe`: choices made together on one task and reported on
+/// another (docs/benchmarks.md, "The supervised recipe carried to the
+/// insertion task").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Recipe {
+    /// A policy that plans in every run-time mode.
+    Policy,
+}
+
+impl Recipe {
+    /// The length in passes over the training windows, chosen on the
+    /// insertion task among 25, 33 and 44.
+    const POLICY_EPOCHS: f64 = 44.0;
+}
+
+/// The run's length without `--steps` or `--epochs`.
+const DEFAULT_STEPS: u64 = 2000;
 
 /// The `forcing.format` of an `--export-windows` file.
 pub const WINDOWS_FORMAT: &str = "windows/1";
@@ -261,9 +287,14 @@ fn parse_epochs(s: &str) -> std::result::Result<f64, String> {
 /// The run's config for `windows` training windows: `--steps`, or the
 /// steps `--epochs` asks for.
 fn train_config(a: &Args, windows: usize) -> TrainConfig {
-    let steps = match a.epochs {
+    let policy = a.recipe == Some(Recipe::Policy);
+    let epochs = match (a.epochs, a.steps) {
+        (None, None) if policy => Some(Recipe::POLICY_EPOCHS),
+        (e, _) => e,
+    };
+    let steps = match epochs {
         Some(e) => ((e * windows as f64 / a.batch.max(1) as f64).ceil() as u64).max(1),
-        None => a.steps,
+        None => a.steps.unwrap_or(DEFAULT_STEPS),
     };
     TrainConfig {
         batch: a.batch,
@@ -272,7 +303,8 @@ fn train_config(a: &Args, windows: usize) -> TrainConfig {
         warmup_steps: (steps / 10).min(200),
         seed: a.seed,
         hide: a.hide.clone(),
-        mode_rate: a.mode_rate,
+        // Clap refuses `--mode-rate` and `--modes` beside a recipe.
+        mode_rate: if policy { 1.0 } else { a.mode_rate },
         modes: a.modes.clone(),
         ..TrainConfig::default()
     }
@@ -284,11 +316,24 @@ pub fn run(a: Args) -> Result<()> {
         // Before the dataset is read: a wrong flag costs nothing.
         check_end_to_end(&a, &enc)?;
     }
+    // Before the dataset is read, as the flags above.
+    ensure!(
+        a.config.is_some() || a.recipe.is_some(),
+        "forcing train needs --config CFG.json (or --recipe policy)"
+    );
     let ds = Dataset::load(&a.dataset)?;
-    let Some(config) = &a.config else {
-        bail!("forcing train needs --config CFG.json");
+    let cfg = match &a.config {
+        Some(path) => model_config(path, &ds, &enc)?,
+        None => {
+            // The recipe's model: `presets::small`, the shipped denoiser's
+            // size, on the dataset's modalities.
+            let mut v = serde_json::to_value(crate::presets::small()).expect("a config is JSON");
+            if let Some(o) = v.as_object_mut() {
+                o.remove("modalities");
+            }
+            config_for(v, &ds, &enc)?
+        }
     };
-    let cfg = model_config(config, &ds, &enc)?;
     train_on(&ds, &enc, cfg, &a)
 }
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import math
 import os
 import pickle
 import shutil
@@ -41,6 +42,9 @@ from .optim import Optimiser
 from .rng import Rng
 
 WINDOWS_FORMAT = "windows/1"
+DEFAULT_STEPS = 2000
+# `forcing train --recipe policy`'s length (src/cli/train.rs, `Recipe`).
+POLICY_EPOCHS = 44.0
 
 
 def parse_args(argv=None):
@@ -58,7 +62,15 @@ def parse_args(argv=None):
     p.add_argument("--residual-d-model", type=int, default=64)
     p.add_argument("--residual-heads", type=int, default=4)
     p.add_argument("--residual-mlp-ratio", type=float, default=4.0)
-    p.add_argument("--steps", type=int, default=2000)
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--steps", type=int,
+                        help=f"optimiser steps (default: {DEFAULT_STEPS}, or the recipe's length)")
+    length.add_argument("--epochs", type=float,
+                        help="the length in passes over the windows: ceil(E · windows / batch) steps")
+    p.add_argument("--recipe", choices=["policy"],
+                   help="forcing train's recipe: `policy` is --mode-rate 1 over the five modes, "
+                        f"{POLICY_EPOCHS:g} passes unless a length is given, and forcing's small "
+                        "model unless --config is given")
     p.add_argument("--batch", type=int, default=64, help="global batch, split over the ranks")
     p.add_argument("--window", type=int, default=10)
     p.add_argument("--stride", type=int, default=1)
@@ -68,7 +80,7 @@ def parse_args(argv=None):
     p.add_argument("--stop-after", type=int)
     p.add_argument("--save-every", type=int, default=500)
     p.add_argument("--hide", default="", help="modalities the model never sees (comma-separated)")
-    p.add_argument("--mode-rate", type=float, default=0.0)
+    p.add_argument("--mode-rate", type=float)
     p.add_argument("--modes", type=parse_modes, action="extend", default=[],
                    help="the run-time modes mode windows are drawn from, comma-separated "
                         "(default: all five); `--mode-rate 1 --modes policy` trains a pure policy")
@@ -81,7 +93,19 @@ def parse_args(argv=None):
                    help="draw ε from forcing's RNG too (slow; one process then follows "
                         "`forcing train`'s random stream)")
     a = p.parse_args(argv)
-    if a.batch < 1 or a.steps < 1 or a.save_every < 1 or a.window < 1 or a.stride < 1:
+    if a.recipe and (a.mode_rate is not None or a.modes):
+        p.error("--mode-rate and --modes cannot be used with --recipe")
+    if a.epochs is not None and not 0 < a.epochs <= 1e6:
+        p.error(f"--epochs must be a number of passes in (0, 1e6], not '{a.epochs}'")
+    if a.mode_rate is None:
+        a.mode_rate = 1.0 if a.recipe == "policy" else 0.0
+    if a.steps is None and a.epochs is None:
+        if a.recipe == "policy":
+            a.epochs = POLICY_EPOCHS
+        else:
+            a.steps = DEFAULT_STEPS
+    short = [v for v in (a.batch, a.steps, a.save_every, a.window, a.stride) if v is not None]
+    if min(short) < 1:
         p.error("--batch, --steps, --save-every, --window and --stride must be at least 1")
     if not 0 <= a.mode_rate <= 1 or not 0 <= a.structured_rate <= 1:
         p.error("--mode-rate and --structured-rate must be in [0, 1]")
@@ -117,9 +141,11 @@ def export_windows(a, path: str):
     if a.base:
         cmd = [forcing_bin(a), "train-residual", "--base", a.base, "--hide", a.hide]
     else:
-        if a.config is None:
-            raise SystemExit("error: --dataset needs --config CFG.json")
-        cmd = [forcing_bin(a), "train", "--config", a.config]
+        if a.config is None and a.recipe is None:
+            raise SystemExit("error: --dataset needs --config CFG.json (or --recipe policy)")
+        # forcing completes the config: the recipe's model when none is given.
+        cmd = [forcing_bin(a), "train"]
+        cmd += ["--config", a.config] if a.config else ["--recipe", a.recipe]
     cmd += ["--dataset", a.dataset, "--output", a.output, "--export-windows", path,
             "--window", str(a.window), "--stride", str(a.stride), "--seed", str(a.seed),
             "--obs-clip", a.obs_clip, "--cloud-shift", a.cloud_shift]
@@ -230,6 +256,9 @@ def main(argv=None):
     if shard.shape[0] == 0:
         raise SystemExit(f"error: rank {rank} has no windows ({windows.shape[0]} for {world})")
     shard = shard.to(dev)
+    if a.epochs is not None:
+        # As forcing train: the passes over all ranks' windows at the global batch.
+        a.steps = max(1, math.ceil(a.epochs * windows.shape[0] / a.batch))
     opt = Optimiser(model, lr=a.lr, warmup=min(a.steps // 10, 200), total=a.steps)
     rng = Rng(rank_seed(a.seed, rank))
     gen = torch.Generator().manual_seed(rank_seed(a.seed, rank) & 0x7FFFFFFFFFFFFFFF)

@@ -92,20 +92,26 @@ def test_two_process_ddp_run_resumes_and_forcing_samples_it(tmp_path, forcing, w
         os.replace(keep + ".tmp", keep)
 
 
-@pytest.mark.parametrize("levels", [[], ["--mode-rate", "0.7", "--modes", "world-action,policy"]],
-                         ids=["independent", "modes"])
+@pytest.mark.parametrize("levels", [["--steps", "3"],
+                                    ["--steps", "3", "--mode-rate", "0.7",
+                                     "--modes", "world-action,policy"],
+                                    ["--recipe", "policy", "--epochs", "0.3"]],
+                         ids=["independent", "modes", "recipe"])
 def test_one_process_with_forcings_noise_follows_forcing_train(tmp_path, forcing, windows_file,
                                                                levels):
     """With `--exact-noise` a single process draws forcing train's stream:
     after a few steps both EMA checkpoints hold the same weights, with MDF's
-    levels and with mode windows drawn from the named modes (in the order
-    given, as forcing draws them)."""
+    levels, with mode windows drawn from the named modes (in the order
+    given, as forcing draws them) and with the policy recipe at a length in
+    passes."""
     a = common(tmp_path, forcing)
     ours, theirs = tmp_path / "t.safetensors", tmp_path / "r.safetensors"
-    ft.train.main([*map(str, a), "--windows", str(windows_file), "--steps", "3",
+    ft.train.main([*map(str, a), "--windows", str(windows_file),
                    "--output", str(ours), "--exact-noise", "--device", "cpu", *levels])
     run(forcing, "train", *a[:6], "--window", 6, "--stride", 6, "--batch", 8, "--seed", 3,
-        "--steps", 3, "--output", theirs, *levels)
+        "--output", theirs, *levels)
+    logs = [(tmp_path / f"{n}.loss.csv").read_text().splitlines() for n in "tr"]
+    assert len(logs[0]) == len(logs[1]) > 1
     mine, ref = tensors(ours), tensors(theirs)
     assert sorted(mine) == sorted(ref)
     for n in ref:
@@ -205,3 +211,16 @@ def test_fdp_residual_trains_over_a_frozen_base(tmp_path, windows_file, forcing)
     write(tmp_path / "in.safetensors", x=x, levels=np.zeros((1, 6, cfg.n_modalities()), np.int32))
     run(forcing, "eval", "--checkpoint", out, "--input", tmp_path / "in.safetensors", "--output",
         tmp_path / "o.safetensors", "--device", "cpu")
+
+
+@pytest.mark.parametrize("flags", [["--mode-rate", "0.5"], ["--modes", "policy"]])
+def test_a_recipe_beside_the_flags_it_sets_is_refused_as_forcing_refuses_it(tmp_path, forcing,
+                                                                          capsys, flags):
+    theirs = run(forcing, "train", "--dataset", DEMO / "dataset.toml", "--output",
+                 tmp_path / "ck.safetensors", "--recipe", "policy", *flags, check=False)
+    assert theirs.returncode != 0 and "cannot be used with" in theirs.stderr
+    with pytest.raises(SystemExit) as e:
+        ft.train.parse_args(["--windows", "w.safetensors", "--output", "ck.safetensors",
+                             "--recipe", "policy", *flags])
+    assert e.value.code == 2
+    assert "cannot be used with --recipe" in capsys.readouterr().err
